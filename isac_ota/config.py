@@ -1,0 +1,302 @@
+"""The one configuration type: a typed, validated scenario.
+
+A scenario is loaded from TOML (``Scenario.from_toml``), from a dict, or built from the
+defaults, which are the paper's Table I with the NOTES readings (corrected forms) switched on.
+Every field declares its allowed range or choices; a bad value raises ``ConfigError`` naming
+the field (``section.key``) and what is allowed.  Processes receive the resulting frozen
+object and never re-validate.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from typing import Any, get_type_hints
+
+
+class ConfigError(ValueError):
+    """A configuration value outside its allowed range or choices."""
+
+
+def _f(default, *, lo=None, hi=None, choices=None, lo_open=False, doc=""):
+    """A dataclass field with its validation rule in the metadata."""
+    meta = {"lo": lo, "hi": hi, "choices": choices, "lo_open": lo_open, "doc": doc}
+    if isinstance(default, (list, tuple)):
+        return field(default_factory=lambda d=tuple(default): d, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class SwarmConfig:
+    uavs: int = _f(50, lo=1, hi=10000, doc="N, number of UAVs (Table I: 50)")
+    dt: float = _f(0.02, lo=1e-4, hi=10.0, doc="control interval Delta_t in s (Table I: 0.02)")
+    periods: int = _f(600, lo=1, hi=10_000_000, doc="K, control periods to run")
+    q_diag: tuple = _f((1.0, 1.0, 1.0, 0.1, 0.1, 0.1), lo=0.0, doc="diagonal of Qbar (Table I)")
+    r_diag: tuple = _f((1.0, 1.0, 1.0), lo=0.0, lo_open=True, doc="diagonal of Rbar (Table I)")
+    init_xy_range: tuple = _f((0.0, 100.0), lo=-1e6, hi=1e6, doc="initial x, y ~ U(lo, hi) m")
+    init_z: float = _f(0.0, lo=-1e4, hi=1e4, doc="initial altitude m (Table I: 0)")
+    obs_noise_std: float = _f(0.0, lo=0.0, hi=1e3, doc="sigma_n, std of each UAV's state observation noise")
+
+
+@dataclass(frozen=True)
+class ReferenceConfig:
+    kind: str = _f("formation", choices=("formation", "paths"),
+                   doc="formation: hold a grid; paths: lines and circles as in Fig. 8")
+    altitude: float = _f(10.0, lo=-1e4, hi=1e4, doc="reference altitude m")
+    spacing: float = _f(10.0, lo=0.0, hi=1e4, doc="formation grid spacing m")
+    center: tuple = _f((50.0, 50.0), lo=-1e6, hi=1e6, doc="formation / paths centre (x, y) m")
+    speed: float = _f(2.0, lo=0.0, hi=100.0, doc="path speed m/s")
+    radius: float = _f(15.0, lo=0.0, lo_open=True, hi=1e4, doc="circle radius m")
+
+
+@dataclass(frozen=True)
+class ChannelConfig:
+    bs_position: tuple = _f((0.0, 0.0, 5.0), lo=-1e6, hi=1e6, doc="BS xyz m (Table I)")
+    paths: int = _f(10, lo=1, hi=1000, doc="L, paths per link (1 LoS + L-1 NLoS)")
+    c0: float = _f(1e-3, lo=0.0, lo_open=True, hi=1.0, doc="C0, path loss at 1 m")
+    eta_los: float = _f(2.5, lo=0.0, hi=10.0, doc="LoS path-loss exponent")
+    eta_nlos: float = _f(3.0, lo=0.0, hi=10.0, doc="NLoS path-loss exponent")
+    angle_convention: str = _f("corrected", choices=("corrected", "printed"),
+                               doc="corrected: psi has M entries, NLoS angles U[0, pi); printed: M+1 entries, U[-pi/2, pi/2) (NOTES 1)")
+    nlos: str = _f("block", choices=("block", "static"),
+                   doc="block: NLoS gains/angles re-drawn every period; static: drawn once per run")
+    downlink_nlos: str = _f("independent", choices=("independent", "reciprocal", "printed"),
+                            doc="independent: own draws (NOTES 12); reciprocal: h_dl = h_ul^T (needs Nt = Nr); printed: reuse uplink angles")
+    csi_error_std: float = _f(0.0, lo=0.0, hi=10.0, doc="relative std of the BS's channel-estimate error")
+
+
+@dataclass(frozen=True)
+class BSConfig:
+    antennas_rx: int = _f(60, lo=1, hi=4096, doc="Nr, BS receive antennas")
+    antennas_tx: int = _f(60, lo=1, hi=4096, doc="Nt, BS transmit antennas")
+    p_bs: float = _f(1.0, lo=0.0, lo_open=True, hi=1e6, doc="P_BS, per-antenna power W")
+    sigma2_dbw: float = _f(-110.0, lo=-300.0, hi=100.0, doc="sigma^2, receiver noise variance dBW")
+
+
+@dataclass(frozen=True)
+class UplinkConfig:
+    gamma_mode: str = _f("paper", choices=("paper", "power"),
+                         doc="paper: gamma_ul as set; power: sqrt(P_UAV)/max|y| (NOTES 7)")
+    gamma_ul: float = _f(100.0, lo=0.0, lo_open=True, hi=1e12, doc="gamma_ul (Table I: 100)")
+    uav_tx_power: float = _f(0.1, lo=0.0, lo_open=True, hi=1e3, doc="UAV Tx power W (Table I: 0.1)")
+    w_form: str = _f("corrected", choices=("corrected", "printed"),
+                     doc="W_R closed form: corrected (NOTES 5) or as printed in eq. (W)")
+    sensing_dim: int = _f(0, lo=0, hi=4096, doc="d, columns of W_S^H; 0 = auto (Nr - N, at least 2)")
+
+
+@dataclass(frozen=True)
+class RadarConfig:
+    object_position: tuple = _f((10.0, 10.0, 1.0), lo=-1e6, hi=1e6, doc="sensed object xyz m (Table I)")
+    beta_mode: str = _f("amplitude", choices=("amplitude", "printed"),
+                        doc="amplitude: beta = 0.1 sqrt(C0 d^-2.5); printed: 0.1 C0 d^-2.5 (NOTES 13)")
+    rcs_factor: float = _f(0.1, lo=0.0, hi=1e6, doc="the 0.1 factor of beta")
+    ul_beam_angle: float = _f(math.pi / 4, lo=0.0, hi=math.pi,
+                              doc="look direction of the radar beam radiated during the uplink (rad)")
+    music_grid: int = _f(3142, lo=16, hi=10_000_000, doc="MUSIC grid points on [0, pi]")
+    music_normalize: bool = _f(True, doc="normalise a(alpha) in the MUSIC spectrum (uplink a = W_S psi)")
+
+
+@dataclass(frozen=True)
+class DownlinkConfig:
+    mode: str = _f("sca", choices=("sca", "ideal"), doc="sca: Algorithm 2; ideal: u delivered exactly")
+    solver: str = _f("cvxpy", choices=("cvxpy", "fast"), doc="P2-2 solver")
+    gamma_snr_db: float = _f(20.0, lo=-100.0, hi=200.0, doc="gamma_SNR dB (paper: 10..70)")
+    power_form: str = _f("per-slot", choices=("per-slot", "normalised", "printed"),
+                         doc="per-antenna power: actual per-slot |[W u[t]]_m|^2+|v_m|^2; u normalised to unit power; or as printed (NOTES 10)")
+    snr_noise: str = _f("Nr", choices=("Nr", "printed"), doc="SNR denominator Nr sigma^2 (NOTES 9) or N sigma^2 as printed")
+    taylor: str = _f("corrected", choices=("corrected", "printed"), doc="SCA minoriser (NOTES 11)")
+    sca_max_iter: int = _f(20, lo=1, hi=1000, doc="SCA iteration cap")
+    sca_tol: float = _f(1e-4, lo=0.0, lo_open=True, hi=1.0, doc="SCA stop: relative objective change")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    kind: str = _f("isac-ota", choices=("isac-ota", "lqr", "txpower-ota", "mpc"), doc="controller")
+    mpc_horizon: int = _f(20, lo=1, hi=10000, doc="MPC horizon (periods)")
+    mpc_accel_max: float = _f(10.0, lo=0.0, lo_open=True, hi=1e4, doc="MPC |acceleration| bound m/s^2")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A whole run: swarm, reference, channels, BS, uplink, radar, downlink, controller, seed."""
+    swarm: SwarmConfig = field(default_factory=SwarmConfig)
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
+    channel: ChannelConfig = field(default_factory=ChannelConfig)
+    bs: BSConfig = field(default_factory=BSConfig)
+    uplink: UplinkConfig = field(default_factory=UplinkConfig)
+    radar: RadarConfig = field(default_factory=RadarConfig)
+    downlink: DownlinkConfig = field(default_factory=DownlinkConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    seed: int = _f(1, lo=0, hi=2**63 - 1, doc="master seed; every random draw derives from it")
+    extra: dict = field(default_factory=dict)  # sections owned by other layers (emulation, vehicles)
+
+    # -- construction ---------------------------------------------------------------------
+    @classmethod
+    def from_dict(cls, data: dict) -> "Scenario":
+        data = dict(data or {})
+        kwargs: dict[str, Any] = {}
+        hints = get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            if f.name == "extra":
+                continue
+            if f.name not in data:
+                continue
+            value = data.pop(f.name)
+            sub = hints[f.name]
+            if dataclasses.is_dataclass(sub):
+                if not isinstance(value, dict):
+                    raise ConfigError(f"[{f.name}] must be a table, got {value!r}")
+                kwargs[f.name] = _build(sub, value, f.name)
+            else:
+                kwargs[f.name] = _coerce(f, value, f.name)
+        kwargs["extra"] = data
+        scenario = cls(**kwargs)
+        scenario.validate()
+        return scenario
+
+    @classmethod
+    def from_toml(cls, path) -> "Scenario":
+        try:
+            with open(path, "rb") as fh:
+                data = tomllib.load(fh)
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+        except OSError as exc:
+            raise ConfigError(f"cannot read scenario {path}: {exc.strerror}") from None
+        return cls.from_dict(data)
+
+    def to_dict(self) -> dict:
+        out = dataclasses.asdict(self)
+        extra = out.pop("extra")
+        out.update(extra)
+        return out
+
+    def with_overrides(self, overrides: dict[str, Any]) -> "Scenario":
+        """Return a copy with dotted-key overrides applied ({'bs.antennas_rx': 30})."""
+        data = self.to_dict()
+        for key, value in overrides.items():
+            if value is None:
+                continue
+            parts = key.split(".")
+            node = data
+            for p in parts[:-1]:
+                if p not in node or not isinstance(node[p], dict):
+                    node[p] = {}
+                node = node[p]
+            node[parts[-1]] = value
+        return Scenario.from_dict(data)
+
+    # -- cross-field checks -----------------------------------------------------------------
+    def validate(self) -> None:
+        if self.channel.downlink_nlos == "reciprocal" and self.bs.antennas_rx != self.bs.antennas_tx:
+            raise ConfigError("channel.downlink_nlos = 'reciprocal' needs bs.antennas_tx == bs.antennas_rx "
+                              f"(got {self.bs.antennas_tx} and {self.bs.antennas_rx})")
+        lo, hi = self.swarm.init_xy_range
+        if not lo <= hi:
+            raise ConfigError(f"swarm.init_xy_range must be (lo, hi) with lo <= hi, got {self.swarm.init_xy_range}")
+        if self.uplink.sensing_dim and self.uplink.sensing_dim > self.bs.antennas_rx:
+            raise ConfigError(f"uplink.sensing_dim must be in [0, bs.antennas_rx={self.bs.antennas_rx}], "
+                              f"got {self.uplink.sensing_dim}")
+        if tuple(self.channel.bs_position[:2]) == tuple(self.radar.object_position[:2]):
+            raise ConfigError("radar.object_position must not lie on the BS's vertical (its angle is undefined)")
+
+    # -- derived quantities -------------------------------------------------------------------
+    @property
+    def sigma2(self) -> float:
+        """Noise variance sigma^2 in W (linear)."""
+        return 10.0 ** (self.bs.sigma2_dbw / 10.0)
+
+    @property
+    def gamma_snr(self) -> float:
+        return 10.0 ** (self.downlink.gamma_snr_db / 10.0)
+
+
+def _build(cls, data: dict, prefix: str):
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        raise ConfigError(f"[{prefix}] has unknown key(s) {', '.join(unknown)}; "
+                          f"known: {', '.join(sorted(names))}")
+    kwargs = {k: _coerce(names[k], v, f"{prefix}.{k}") for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def _coerce(f: dataclasses.Field, value, name: str):
+    """Convert ``value`` to the field's type and check its rule; raise ConfigError naming ``name``."""
+    meta = f.metadata
+    default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+    rule = _describe(meta)
+    try:
+        if isinstance(default, bool):
+            if isinstance(value, str):
+                if value.lower() not in ("true", "false", "1", "0", "yes", "no"):
+                    raise ValueError
+                value = value.lower() in ("true", "1", "yes")
+            elif not isinstance(value, bool):
+                raise ValueError
+        elif isinstance(default, int):
+            if isinstance(value, bool):
+                raise ValueError
+            if isinstance(value, float):
+                if not value.is_integer():
+                    raise ValueError
+            value = int(value)
+        elif isinstance(default, float):
+            if isinstance(value, bool):
+                raise ValueError
+            value = float(value)
+        elif isinstance(default, str):
+            value = str(value)
+        elif isinstance(default, tuple):
+            if isinstance(value, str):
+                value = [v for v in value.replace("(", "").replace(")", "").split(",") if v.strip()]
+            value = tuple(float(v) for v in value)
+            if len(value) != len(default):
+                raise ConfigError(f"{name} must have {len(default)} values, got {len(value)}")
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} = {value!r} has the wrong type: expected "
+                          f"{type(default).__name__}{' ' + rule if rule else ''}") from None
+    items = value if isinstance(value, tuple) else (value,)
+    for v in items:
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ConfigError(f"{name} = {value!r} must be finite{' and ' + rule if rule else ''}")
+        if meta.get("choices") is not None and v not in meta["choices"]:
+            raise ConfigError(f"{name} = {value!r} is not allowed; choose one of {', '.join(meta['choices'])}")
+        lo, hi = meta.get("lo"), meta.get("hi")
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            if lo is not None and (v < lo or (meta.get("lo_open") and v == lo)):
+                raise ConfigError(f"{name} = {value!r} is out of range: must be {rule}")
+            if hi is not None and v > hi:
+                raise ConfigError(f"{name} = {value!r} is out of range: must be {rule}")
+    return value
+
+
+def _describe(meta) -> str:
+    if meta.get("choices"):
+        return "one of " + ", ".join(meta["choices"])
+    lo, hi = meta.get("lo"), meta.get("hi")
+    left = "(" if meta.get("lo_open") else "["
+    if lo is not None and hi is not None:
+        return f"in {left}{lo:g}, {hi:g}]"
+    if lo is not None:
+        return (">" if meta.get("lo_open") else ">=") + f" {lo:g}"
+    if hi is not None:
+        return f"<= {hi:g}"
+    return ""
+
+
+def describe_fields() -> list[tuple[str, Any, str, str]]:
+    """(dotted name, default, rule, doc) for every field; used by docs and ``isac-ota config``."""
+    rows = []
+    for top in dataclasses.fields(Scenario):
+        if top.name == "extra":
+            continue
+        sub = get_type_hints(Scenario)[top.name]
+        if dataclasses.is_dataclass(sub):
+            for f in dataclasses.fields(sub):
+                d = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+                rows.append((f"{top.name}.{f.name}", d, _describe(f.metadata), f.metadata.get("doc", "")))
+        else:
+            rows.append((top.name, top.default, _describe(top.metadata), top.metadata.get("doc", "")))
+    return rows

@@ -1,0 +1,198 @@
+"""The ISAC-OTA controller as a library: one BS period and one UAV's share of it.
+
+These pure functions are the whole loop of a period, in the order the data flows:
+agents -> air -> BS -> air -> agents.  The offline simulator composes them in one process; the
+distributed emulation runs each group in its own process with the same functions on either side
+of the wire, so both give the same numbers.  Everything that crosses a process boundary is
+rounded to its wire type (complex64 samples) here, at the same place for both.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from isac_ota.math import music as mu
+from isac_ota.math import uplink as ul
+from isac_ota.math.channels import Channels, steering
+from isac_ota.math.dynamics import uav_lqr
+from isac_ota.math.rng import crandn, stream
+
+UL_SLOTS = 6
+DL_SLOTS = 3
+WIRE = np.complex64
+
+
+def wire(a) -> np.ndarray:
+    """Round to the wire's sample type (complex64)."""
+    return np.asarray(a).astype(WIRE)
+
+
+# ---------------------------------------------------------------- agents (one UAV each)
+
+def uplink_gamma(scenario, initial_error: np.ndarray) -> float:
+    """gamma_ul: the paper's value, or sqrt(P_UAV)/max|y| from the run's initial errors (NOTES 7)."""
+    upl = scenario.uplink
+    if upl.gamma_mode == "paper":
+        return float(upl.gamma_ul)
+    peak = float(np.max(np.abs(initial_error))) if initial_error.size else 1.0
+    return float(np.sqrt(upl.uav_tx_power) / max(peak, 1e-12))
+
+
+def uav_uplink_samples(scenario, uav: int, period: int, error: np.ndarray, gamma: float) -> np.ndarray:
+    """The 6 uplink samples gamma * y of one UAV, y = e + n (observation noise, eq. (ode1))."""
+    y = np.asarray(error, float)
+    std = scenario.swarm.obs_noise_std
+    if std > 0:
+        y = y + std * stream(scenario.seed, "obs", period, uav).standard_normal(6)
+    return wire(gamma * y)
+
+
+def uav_acceleration(z: np.ndarray, a: float) -> np.ndarray:
+    """u^(n) = Re{a z^(n)} (eq. (uav_receive1), NOTES 6) from the 3 received samples."""
+    return np.real(a * np.asarray(z, dtype=np.complex128))
+
+
+# ---------------------------------------------------------------- the air
+
+def uplink_noise(scenario, period: int) -> np.ndarray:
+    """(Nr, 6) receiver noise of the 6 uplink slots."""
+    return crandn(stream(scenario.seed, "noise_ul", period), (scenario.bs.antennas_rx, UL_SLOTS), scenario.sigma2)
+
+
+def downlink_noise(scenario, period: int, n_uavs: int) -> np.ndarray:
+    """(N, 3) UAV receiver noise of the 3 downlink slots."""
+    return crandn(stream(scenario.seed, "noise_dl", period), (n_uavs, DL_SLOTS), scenario.sigma2)
+
+
+def echo_noise(scenario, period: int) -> np.ndarray:
+    return crandn(stream(scenario.seed, "noise_echo", period), (scenario.bs.antennas_rx, DL_SLOTS), scenario.sigma2)
+
+
+def air_uplink_slot(H_ul: np.ndarray, tx: np.ndarray, G: np.ndarray, radar_tx: np.ndarray,
+                    noise: np.ndarray) -> np.ndarray:
+    """r[t] = sum_n h_n (gamma y_t^(n)) + G v_ul s[t] + eps[t] (eq. (receive1), NOTES 3).
+    tx (N,) holds each UAV's sample (0 for a UAV whose frame was lost)."""
+    r = H_ul @ tx.astype(np.complex128) + G @ radar_tx.astype(np.complex128) + noise
+    return wire(r)
+
+
+def air_downlink_slot(H_dl: np.ndarray, zeta: np.ndarray, noise: np.ndarray) -> np.ndarray:
+    """z[t] = H_dl zeta[t] + eps[t]: every UAV's received sample of slot t, (N,)."""
+    return wire(H_dl @ zeta.astype(np.complex128) + noise)
+
+
+def air_echo_slot(G: np.ndarray, zeta: np.ndarray, noise: np.ndarray) -> np.ndarray:
+    """r_dl[t] = G zeta[t] + eps_dl[t] (eq. (receive33))."""
+    return wire(G @ zeta.astype(np.complex128) + noise)
+
+
+def channel_estimate(scenario, ch: Channels, period: int) -> Channels:
+    """The channel state the BS is given: perfect, or with relative estimation error; complex64."""
+    std = scenario.channel.csi_error_std
+    H_ul, H_dl = ch.H_ul, ch.H_dl
+    if std > 0:
+        rng = stream(scenario.seed, "csi", period)
+        H_ul = H_ul + std * np.sqrt(np.mean(np.abs(H_ul) ** 2)) * crandn(rng, H_ul.shape)
+        H_dl = H_dl + std * np.sqrt(np.mean(np.abs(H_dl) ** 2)) * crandn(rng, H_dl.shape)
+    return Channels(wire(H_ul), wire(H_dl), wire(ch.G), ch.beta, ch.alpha)
+
+
+# ---------------------------------------------------------------- the BS
+
+@dataclass
+class UplinkResult:
+    u: np.ndarray                 # (N, 3) control signal u_k = Re{W_R r_k}
+    alpha_ul: float               # uplink MUSIC estimate
+    spectrum_db: np.ndarray       # uplink MUSIC spectrum on the BS grid
+    lost_slots: int = 0
+    t_control_ms: float = 0.0
+    t_sensing_ms: float = 0.0
+
+
+@dataclass
+class DownlinkResult:
+    zeta: np.ndarray              # (Nt, 3) transmitted samples zeta[t] = W_T u~[t] + v s[t]
+    a: float                      # UAV receive scaling
+    solution: object | None       # DownlinkSolution (None for the ideal downlink)
+    t_solve_ms: float = 0.0
+
+
+@dataclass
+class BSController:
+    """The ISAC-OTA BS: Algorithm 1 (W_R, W_S), MUSIC and Algorithm 2, period by period."""
+    scenario: object
+    n_uavs: int
+    Kbar: np.ndarray = field(init=False)
+    grid: np.ndarray = field(init=False)
+    psi_grid: np.ndarray = field(init=False)
+    last_slots: np.ndarray | None = field(init=False, default=None)
+    warm: object | None = field(init=False, default=None)
+
+    def __post_init__(self):
+        sw, bs = self.scenario.swarm, self.scenario.bs
+        self.Kbar, _ = uav_lqr(sw.dt, sw.q_diag, sw.r_diag)
+        self.grid = mu.angle_grid(self.scenario.radar.music_grid)
+        self.psi_grid = steering(self.grid, bs.antennas_rx)
+
+    # radar waveform: 6 uplink + 3 downlink samples of s[t] ~ CN(0, 1)
+    def radar_waveform(self, period: int) -> np.ndarray:
+        return crandn(stream(self.scenario.seed, "radar", period), UL_SLOTS + DL_SLOTS)
+
+    def radar_uplink_tx(self, period: int) -> np.ndarray:
+        """(Nt, 6) radar emission v_ul s[t] during the uplink: full per-antenna power steered to
+        the configured look direction (NOTES 3: the echo is G v_ul s[t])."""
+        bs, radar = self.scenario.bs, self.scenario.radar
+        v_ul = np.sqrt(bs.p_bs) * np.conj(steering(radar.ul_beam_angle, bs.antennas_tx))
+        return wire(np.outer(v_ul, self.radar_waveform(period)[:UL_SLOTS]))
+
+    def uplink(self, csi: Channels, R_slots: np.ndarray, received: np.ndarray | None = None,
+               gamma: float = 1.0) -> UplinkResult:
+        """u_k and the uplink sensing estimate from the 6 received slots R_slots (Nr, 6).
+        ``received`` (6,) bool marks slots that arrived; a missing slot is replaced by the same
+        slot of the previous period (zero before any) and counted."""
+        t0 = time.perf_counter()
+        R = np.array(R_slots, dtype=np.complex128)
+        lost = 0
+        if received is not None and not np.all(received):
+            miss = ~np.asarray(received, bool)
+            lost = int(miss.sum())
+            R[:, miss] = 0.0 if self.last_slots is None else self.last_slots[:, miss]
+        self.last_slots = R
+        H = gamma * csi.H_ul.astype(np.complex128)
+        psi_r = steering(csi.alpha, H.shape[0])
+        C = ul.combiner(H, psi_r, self.scenario.sigma2, self.scenario.uplink.w_form)
+        u = ul.control_from_slots(C, self.Kbar, R)
+        t1 = time.perf_counter()
+        d = ul.sensing_dim(H.shape[0], H.shape[1], self.scenario.uplink.sensing_dim)
+        W_S = ul.sensing_matrix(H, d)
+        res = mu.music(W_S @ R, W_S @ self.psi_grid, self.grid, normalize=self.scenario.radar.music_normalize)
+        t2 = time.perf_counter()
+        return UplinkResult(u, res.alpha, res.spectrum_db, lost, 1e3 * (t1 - t0), 1e3 * (t2 - t1))
+
+    def downlink(self, period: int, csi: Channels, u: np.ndarray) -> DownlinkResult:
+        """Algorithm 2 (or the ideal downlink): the 3 transmitted vectors zeta[t] and a."""
+        s = self.radar_waveform(period)[UL_SLOTS:]
+        u_slots = np.asarray(u, float).T  # (3, N): row t is u~[t]
+        if self.scenario.downlink.mode == "ideal":
+            return DownlinkResult(wire(u_slots.T), 1.0, None)
+        from isac_ota.math import downlink as dl  # cvxpy is heavy: import on first use
+
+        t0 = time.perf_counter()
+        sol = dl.solve_downlink(u_slots, csi.H_dl.astype(np.complex128), csi.G.astype(np.complex128),
+                                self.scenario.sigma2, self.scenario.gamma_snr, self.scenario.bs.p_bs,
+                                self.scenario.downlink, warm=self.warm)
+        t1 = time.perf_counter()
+        self.warm = sol
+        zeta = sol.W_T @ u_slots + np.outer(sol.v, s)
+        return DownlinkResult(wire(zeta), float(sol.a), sol, 1e3 * (t1 - t0))
+
+    def sense_downlink(self, echo: np.ndarray) -> mu.MusicResult:
+        """MUSIC on the 3 downlink echo snapshots, a = psi(alpha, Nr)."""
+        return mu.music(echo.astype(np.complex128), self.psi_grid, self.grid, normalize=True)
+
+
+def ideal_downlink_rx(zeta: np.ndarray) -> np.ndarray:
+    """In the ideal downlink the BS's 'transmission' is u itself, (N, 3), delivered exactly."""
+    return zeta

@@ -1,0 +1,130 @@
+"""Geometric ULA channels and the radar response (Section II-B, eqs. (eq02) and G).
+
+psi(theta, M) = [exp(j pi m cos theta)], m = 0..M-1 (NOTES 1: the printed vector has M+1 entries,
+which no M-antenna array has). theta is the angle to the array axis (x axis), in [0, pi].
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from isac_ota.math.rng import crandn, stream
+
+
+def steering(theta, M: int) -> np.ndarray:
+    """psi(theta, M); theta scalar -> (M,), theta array (G,) -> (M, G)."""
+    m = np.arange(M)
+    th = np.asarray(theta, dtype=float)
+    if th.ndim == 0:
+        return np.exp(1j * np.pi * m * np.cos(th))
+    return np.exp(1j * np.pi * np.outer(m, np.cos(th)))
+
+
+def azimuth(points: np.ndarray, origin) -> np.ndarray:
+    """Angle to the array (x) axis in the horizontal plane, in [0, pi]: arccos(dx / rho_xy)."""
+    d = np.atleast_2d(points)[:, :2] - np.asarray(origin)[:2]
+    rho = np.hypot(d[:, 0], d[:, 1])
+    rho = np.where(rho > 0, rho, 1.0)
+    return np.arccos(np.clip(d[:, 0] / rho, -1.0, 1.0))
+
+
+def distance(points: np.ndarray, origin) -> np.ndarray:
+    d = np.linalg.norm(np.atleast_2d(points) - np.asarray(origin), axis=1)
+    return np.maximum(d, 1.0)  # the path-loss law holds beyond the 1 m reference distance
+
+
+@dataclass(frozen=True)
+class LinkDraw:
+    """Per-link path gains rho (N, L) complex and angles theta (N, L) rad; column 0 is the LoS."""
+    rho: np.ndarray
+    theta: np.ndarray
+
+
+def draw_links(points, origin, L, c0, eta_los, eta_nlos, rng, convention="corrected",
+               nlos=None) -> LinkDraw:
+    """LoS gain sqrt(C0 d^-eta_LoS) at the geometric angle; L-1 NLoS paths with
+    rho ~ CN(0, C0 d^-eta_NLoS/(L-1)) and angles U[0, pi) (corrected) or U[-pi/2, pi/2) (printed).
+    ``nlos``: a LinkDraw whose NLoS unit gains/angles are reused (static NLoS); its gains are
+    unit-variance and get rescaled by the current distance."""
+    pts = np.atleast_2d(points)
+    n = pts.shape[0]
+    d = distance(pts, origin)
+    rho = np.empty((n, L), complex)
+    theta = np.empty((n, L))
+    rho[:, 0] = np.sqrt(c0 * d ** (-eta_los))
+    theta[:, 0] = azimuth(pts, origin)
+    if L > 1:
+        if nlos is None:
+            unit, ang = unit_nlos(n, L, rng, convention)
+        else:
+            unit, ang = nlos.rho, nlos.theta
+        rho[:, 1:] = unit * np.sqrt(c0 * d ** (-eta_nlos) / (L - 1))[:, None]
+        theta[:, 1:] = ang
+    return LinkDraw(rho, theta)
+
+
+def unit_nlos(n, L, rng, convention="corrected"):
+    """Unit-variance NLoS gains and their angles, (n, L-1) each."""
+    unit = crandn(rng, (n, L - 1))
+    if convention == "corrected":
+        ang = rng.uniform(0.0, np.pi, (n, L - 1))
+    else:
+        ang = rng.uniform(-np.pi / 2, np.pi / 2, (n, L - 1))
+    return unit, ang
+
+
+def channel_matrix(link: LinkDraw, M: int) -> np.ndarray:
+    """(M, N): column n is h_n = sum_l rho_{n,l} psi(theta_{n,l}, M) (uplink orientation)."""
+    n, L = link.rho.shape
+    steer = np.exp(1j * np.pi * np.arange(M)[:, None, None] * np.cos(link.theta)[None, :, :])  # (M, n, L)
+    return np.einsum("mnl,nl->mn", steer, link.rho)
+
+
+def echo_gain(object_position, bs_position, c0, eta_los, rcs_factor=0.1, mode="amplitude") -> float:
+    """beta: 0.1 sqrt(C0 d^-2.5) (amplitude reading, NOTES 13) or 0.1 C0 d^-2.5 (as printed)."""
+    d = float(distance(np.asarray(object_position, float), bs_position)[0])
+    power = c0 * d ** (-eta_los)
+    return rcs_factor * (np.sqrt(power) if mode == "amplitude" else power)
+
+
+def radar_response(beta: float, alpha: float, Nr: int, Nt: int) -> np.ndarray:
+    """G = beta psi(alpha, Nr) psi(alpha, Nt)^T (rank one)."""
+    return beta * np.outer(steering(alpha, Nr), steering(alpha, Nt))
+
+
+@dataclass(frozen=True)
+class Channels:
+    """One period's channels. H_ul (Nr, N) raw (no gamma), H_dl (N, Nt), G (Nr, Nt)."""
+    H_ul: np.ndarray
+    H_dl: np.ndarray
+    G: np.ndarray
+    beta: float
+    alpha: float
+
+
+def draw_channels(scenario, positions: np.ndarray, period: int) -> Channels:
+    """The channels of period ``period`` from the UAVs' current positions (block fading).
+
+    Deterministic in (scenario.seed, period); with ``channel.nlos = 'static'`` the NLoS draws
+    are those of period 0 for the whole run (LoS still follows the positions)."""
+    ch, bs, radar = scenario.channel, scenario.bs, scenario.radar
+    Nr, Nt = bs.antennas_rx, bs.antennas_tx
+    n = positions.shape[0]
+    draw_period = 0 if ch.nlos == "static" else period
+    args = (positions, ch.bs_position, ch.paths, ch.c0, ch.eta_los, ch.eta_nlos)
+    ul = draw_links(*args, stream(scenario.seed, "channel_ul", draw_period), ch.angle_convention)
+    H_ul = channel_matrix(ul, Nr)
+    if ch.downlink_nlos == "reciprocal":
+        H_dl = H_ul.T.copy()
+    else:
+        rng = stream(scenario.seed, "channel_dl", draw_period)
+        if ch.downlink_nlos == "printed" and ch.paths > 1:
+            unit = crandn(rng, (n, ch.paths - 1))
+            dl = draw_links(*args, rng, ch.angle_convention, nlos=LinkDraw(unit, ul.theta[:, 1:]))
+        else:
+            dl = draw_links(*args, rng, ch.angle_convention)
+        H_dl = channel_matrix(dl, Nt).T
+    beta = echo_gain(radar.object_position, ch.bs_position, ch.c0, ch.eta_los, radar.rcs_factor, radar.beta_mode)
+    alpha = float(azimuth(np.asarray(radar.object_position, float), ch.bs_position)[0])
+    return Channels(H_ul, H_dl, radar_response(beta, alpha, Nr, Nt), beta, alpha)

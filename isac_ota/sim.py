@@ -1,0 +1,153 @@
+"""The offline simulator: K periods of the whole loop in one process, deterministic per seed.
+
+Per period k (the order of the distributed emulation): each UAV reads its state and sends
+gamma*y over 6 uplink slots; the air superposes them with the radar echo and noise; the BS builds
+u_k = Re{W_R r_k} and senses (W_S, MUSIC); it solves the downlink (Algorithm 2) and transmits; the
+air delivers each UAV its 3 samples and the BS its echo; each UAV applies Re{a z} plus its
+reference feed-forward.  Baselines (LQR, MPC, Tx-power OTA) replace the BS's control law.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from isac_ota import controller as ctl
+from isac_ota.math.channels import draw_channels
+from isac_ota.math.dynamics import step
+from isac_ota.reference import initial_state, make_reference
+
+
+@dataclass
+class SimResult:
+    controller: str
+    uavs: int
+    antennas: int
+    periods: int
+    states: np.ndarray                       # (K+1, N, 6)
+    references: np.ndarray                   # (K+1, N, 6)
+    state_error: list = field(default_factory=list)    # per period: mean |x_k - x_ref_k|
+    alpha_ul: list = field(default_factory=list)
+    alpha_dl: list = field(default_factory=list)
+    alpha_true: float = float("nan")
+    snr_db: list = field(default_factory=list)         # min achieved downlink sensing SNR per period
+    timings_ms: dict = field(default_factory=dict)
+    spectra: dict = field(default_factory=dict)        # last MUSIC spectra (grid, ul, dl)
+
+    def summary(self) -> dict:
+        out = {
+            "controller": self.controller,
+            "uavs": self.uavs,
+            "antennas": self.antennas,
+            "periods": self.periods,
+            "state_error": [float(v) for v in self.state_error],
+            "mean_abs_state_error": float(np.mean(self.state_error)),
+            "final_state_error": float(self.state_error[-1]),
+        }
+        if self.alpha_ul:
+            out["sensing_error_ul_rad"] = float(np.mean(np.abs(np.array(self.alpha_ul) - self.alpha_true)))
+        if self.alpha_dl:
+            out["sensing_error_dl_rad"] = float(np.mean(np.abs(np.array(self.alpha_dl) - self.alpha_true)))
+        if self.snr_db:
+            out["min_sensing_snr_db"] = float(np.min(self.snr_db))
+        out["timings_ms"] = {k: float(np.median(v)) for k, v in self.timings_ms.items() if v}
+        return out
+
+
+def _progress(total: int, enabled: bool, desc: str):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+    return tqdm(total=total, desc=desc, file=sys.stderr, unit="period", leave=False)
+
+
+def simulate(scenario, progress: bool | None = None) -> SimResult:
+    """Run ``scenario.swarm.periods`` periods of ``scenario.controller.kind``."""
+    sw = scenario.swarm
+    K, N = sw.periods, sw.uavs
+    kind = scenario.controller.kind
+    ref = make_reference(scenario, K)
+    x = initial_state(scenario)
+    states = np.empty((K + 1, N, 6))
+    states[0] = x
+    res = SimResult(kind, N, scenario.bs.antennas_rx, K, states, ref.x)
+    times = {"uplink": [], "sensing": [], "downlink": [], "period": []}
+    res.timings_ms = times
+
+    bs = ctl.BSController(scenario, N)
+    gamma = ctl.uplink_gamma(scenario, x - ref.x[0])
+    baseline = _baseline(scenario, kind)
+    bar = _progress(K, sys.stderr.isatty() if progress is None else progress, kind)
+    try:
+        for k in range(K):
+            t_start = time.perf_counter()
+            e = x - ref.x[k]
+            res.state_error.append(float(np.mean(np.abs(e))))
+            ch = draw_channels(scenario, x[:, :3], k)
+            res.alpha_true = ch.alpha
+            if kind == "isac-ota":
+                u_rx = _isac_period(scenario, bs, ch, e, k, gamma, res, times)
+            elif kind == "lqr":
+                u_rx = -e @ bs.Kbar.T
+            else:
+                u_rx = baseline(e, ch, k)
+            x = step(x, u_rx + ref.a[k], sw.dt)
+            states[k + 1] = x
+            times["period"].append(1e3 * (time.perf_counter() - t_start))
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    return res
+
+
+def _baseline(scenario, kind):
+    if kind in ("isac-ota", "lqr"):
+        return None
+    from isac_ota.math import baselines
+    if kind == "mpc":
+        sw, c = scenario.swarm, scenario.controller
+        m = baselines.MPC(sw.dt, sw.q_diag, sw.r_diag, c.mpc_horizon, c.mpc_accel_max)
+        return lambda e, ch, k: m.control(e)
+    if kind == "txpower-ota":
+        t = baselines.TxPowerOTA(scenario)
+        return lambda e, ch, k: t.control(e, ch, k)
+    raise ValueError(f"unknown controller {kind!r}")
+
+
+def _isac_period(scenario, bs: ctl.BSController, ch, e, k, gamma, res: SimResult, times) -> np.ndarray:
+    """One ISAC-OTA period through the same functions the processes use."""
+    N = e.shape[0]
+    # agents -> air
+    tx = np.stack([ctl.uav_uplink_samples(scenario, n, k, e[n], gamma) for n in range(N)])  # (N, 6)
+    radar_tx = bs.radar_uplink_tx(k)
+    noise = ctl.uplink_noise(scenario, k)
+    R = np.column_stack([ctl.air_uplink_slot(ch.H_ul, tx[:, t], ch.G, radar_tx[:, t], noise[:, t])
+                         for t in range(ctl.UL_SLOTS)])
+    csi = ctl.channel_estimate(scenario, ch, k)
+    # BS
+    up = bs.uplink(csi, R, gamma=gamma)
+    res.alpha_ul.append(up.alpha_ul)
+    times["uplink"].append(up.t_control_ms)
+    times["sensing"].append(up.t_sensing_ms)
+    down = bs.downlink(k, csi, up.u)
+    times["downlink"].append(down.t_solve_ms)
+    # air -> agents, air -> BS echo
+    if scenario.downlink.mode == "ideal":
+        Z = down.zeta  # (N, 3)
+    else:
+        dn = ctl.downlink_noise(scenario, k, N)
+        Z = np.column_stack([ctl.air_downlink_slot(ch.H_dl, down.zeta[:, t], dn[:, t]) for t in range(ctl.DL_SLOTS)])
+        en = ctl.echo_noise(scenario, k)
+        echo = np.column_stack([ctl.air_echo_slot(ch.G, down.zeta[:, t], en[:, t]) for t in range(ctl.DL_SLOTS)])
+        dres = bs.sense_downlink(echo)
+        res.alpha_dl.append(dres.alpha)
+        res.spectra["dl"] = dres.spectrum_db
+        if down.solution is not None:
+            res.snr_db.append(float(10 * np.log10(np.min(down.solution.snr))))
+    res.spectra["grid"] = bs.grid
+    res.spectra["ul"] = up.spectrum_db
+    return np.stack([ctl.uav_acceleration(Z[n], down.a) for n in range(N)])
