@@ -118,6 +118,27 @@ class ControllerConfig:
 
 
 @dataclass(frozen=True)
+class EmulationConfig:
+    """The distributed emulation: clock, air impairments, Zenoh. Owned by the process layer."""
+    clock: str = _f("lockstep", choices=("lockstep", "realtime"),
+                    doc="lockstep: each phase waits for its frames (deterministic); realtime: slots on a wall clock")
+    phase_timeout_s: float = _f(5.0, lo=0.0, lo_open=True, hi=3600.0, doc="lockstep: longest wait for a phase's frames")
+    ul_loss: float = _f(0.0, lo=0.0, hi=1.0, doc="uplink frame loss probability (per link and slot)")
+    dl_loss: float = _f(0.0, lo=0.0, hi=1.0, doc="downlink frame loss probability (per link and slot)")
+    loss_model: str = _f("bernoulli", choices=("bernoulli", "gilbert-elliott"), doc="loss process")
+    ge_p_good_bad: float = _f(0.05, lo=0.0, hi=1.0, doc="Gilbert-Elliott P(good -> bad) per slot")
+    ge_p_bad_good: float = _f(0.3, lo=0.0, hi=1.0, doc="Gilbert-Elliott P(bad -> good) per slot")
+    ge_loss_bad: float = _f(0.8, lo=0.0, hi=1.0, doc="Gilbert-Elliott loss probability in the bad state")
+    ge_loss_good: float = _f(0.0, lo=0.0, hi=1.0, doc="Gilbert-Elliott loss probability in the good state")
+    latency_ms: float = _f(0.0, lo=0.0, hi=60000.0, doc="fixed one-way latency added by the air, ms")
+    jitter_ms: float = _f(0.0, lo=0.0, hi=60000.0, doc="uniform latency jitter added by the air, ms")
+    prefix: str = _f("isac", doc="Zenoh key prefix")
+    zenoh_mode: str = _f("peer", choices=("peer", "client"), doc="Zenoh session mode")
+    zenoh_connect: str = _f("", doc="comma-separated Zenoh endpoints to connect to, e.g. tcp/10.0.0.2:7447")
+    zenoh_listen: str = _f("", doc="comma-separated Zenoh endpoints to listen on")
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A whole run: swarm, reference, channels, BS, uplink, radar, downlink, controller, seed."""
     swarm: SwarmConfig = field(default_factory=SwarmConfig)
@@ -128,8 +149,8 @@ class Scenario:
     radar: RadarConfig = field(default_factory=RadarConfig)
     downlink: DownlinkConfig = field(default_factory=DownlinkConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
+    emulation: EmulationConfig = field(default_factory=EmulationConfig)
     seed: int = _f(1, lo=0, hi=2**63 - 1, doc="master seed; every random draw derives from it")
-    extra: dict = field(default_factory=dict)  # sections owned by other layers (emulation, vehicles)
 
     # -- construction ---------------------------------------------------------------------
     @classmethod
@@ -138,8 +159,6 @@ class Scenario:
         kwargs: dict[str, Any] = {}
         hints = get_type_hints(cls)
         for f in dataclasses.fields(cls):
-            if f.name == "extra":
-                continue
             if f.name not in data:
                 continue
             value = data.pop(f.name)
@@ -150,7 +169,9 @@ class Scenario:
                 kwargs[f.name] = _build(sub, value, f.name)
             else:
                 kwargs[f.name] = _coerce(f, value, f.name)
-        kwargs["extra"] = data
+        if data:
+            known = ", ".join(f.name for f in dataclasses.fields(cls))
+            raise ConfigError(f"unknown scenario section(s) {', '.join(sorted(data))}; known: {known}")
         scenario = cls(**kwargs)
         scenario.validate()
         return scenario
@@ -167,10 +188,7 @@ class Scenario:
         return cls.from_dict(data)
 
     def to_dict(self) -> dict:
-        out = dataclasses.asdict(self)
-        extra = out.pop("extra")
-        out.update(extra)
-        return out
+        return dataclasses.asdict(self)
 
     def with_overrides(self, overrides: dict[str, Any]) -> "Scenario":
         """Return a copy with dotted-key overrides applied ({'bs.antennas_rx': 30})."""
@@ -252,11 +270,11 @@ def _coerce(f: dataclasses.Field, value, name: str):
             if isinstance(value, str):
                 value = [v for v in value.replace("(", "").replace(")", "").split(",") if v.strip()]
             value = tuple(float(v) for v in value)
-            if len(value) != len(default):
-                raise ConfigError(f"{name} must have {len(default)} values, got {len(value)}")
     except (TypeError, ValueError):
         raise ConfigError(f"{name} = {value!r} has the wrong type: expected "
                           f"{type(default).__name__}{' ' + rule if rule else ''}") from None
+    if isinstance(default, tuple) and len(value) != len(default):
+        raise ConfigError(f"{name} must have {len(default)} values, got {len(value)}")
     items = value if isinstance(value, tuple) else (value,)
     for v in items:
         if isinstance(v, float) and not math.isfinite(v):
@@ -290,8 +308,6 @@ def describe_fields() -> list[tuple[str, Any, str, str]]:
     """(dotted name, default, rule, doc) for every field; used by docs and ``isac-ota config``."""
     rows = []
     for top in dataclasses.fields(Scenario):
-        if top.name == "extra":
-            continue
         sub = get_type_hints(Scenario)[top.name]
         if dataclasses.is_dataclass(sub):
             for f in dataclasses.fields(sub):

@@ -1,0 +1,64 @@
+"""`isac-ota`: one CLI drives every role (mininet style).
+
+Each subcommand lives with the code it runs; this module only maps names to modules, each of which
+provides ``add_arguments(parser)`` and ``run(args) -> int``.  Modules are imported lazily so
+``isac-ota simulate`` never pays for Zenoh or MAVLink imports.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+COMMANDS = {
+    "simulate": ("deploy.simulate_cmd", "run the whole loop offline in one process"),
+    "run": ("deploy.launch", "start recorder, channel emulator, BS and agents as processes and run K periods"),
+    "bs": ("bs_controller.main", "the BS controller process"),
+    "channel": ("channel_emulator.main", "the channel emulator process (the air)"),
+    "agent": ("uav_agent.main", "a UAV agent process (one UAV or a range)"),
+    "record": ("recorder.run", "record every frame of a run to MCAP"),
+    "vehicle": ("vehicle_sim.cli", "the built-in MAVLink vehicle (ArduCopter GUIDED subset)"),
+    "figures": ("analysis.figures", "regenerate the paper's Figs. 3 to 9"),
+    "replay": ("analysis.replay", "publish a recorded log back onto Zenoh"),
+    "rerun-bs": ("analysis.rerun_bs", "re-run the BS algorithm on a log's recorded inputs"),
+    "analyze": ("analysis.analyze", "plots, HTML report and JSON summary of MCAP logs"),
+    "config": ("deploy.config_cmd", "print the scenario fields, defaults and allowed ranges"),
+}
+
+
+def build_parser(argv=None) -> tuple[argparse.ArgumentParser, object]:
+    parser = argparse.ArgumentParser(prog="isac-ota", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    wanted = None
+    if argv:
+        wanted = next((a for a in argv if not a.startswith("-")), None)
+    module = None
+    for name, (modname, help_) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_, description=help_)
+        if name == wanted:
+            module = importlib.import_module(modname)
+            module.add_arguments(p)
+            p.set_defaults(_module=module)
+    return parser, module
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser, _ = build_parser(argv)
+    args = parser.parse_args(argv)
+    if not getattr(args, "command", None):
+        parser.print_help()
+        return 2
+    from isac_ota.config import ConfigError
+    try:
+        return int(args._module.run(args) or 0)
+    except ConfigError as exc:
+        print(f"isac-ota {args.command}: configuration error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"isac-ota {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
