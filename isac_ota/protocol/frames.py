@@ -1,0 +1,600 @@
+"""Frame objects, ``encode`` and ``decode`` (pure: no network, no I/O).
+
+A frame on the wire is the protobuf serialization of its kind's message (``schema.py``), fields in
+field-number order (what every protobuf library emits), followed by a 6-byte trailer that is
+itself a protobuf field: ``crc32`` (field 2047, fixed32) = zlib CRC-32 of all the bytes before it.
+The trailer lets a decoder tell a truncated frame from a corrupt one; a protobuf decoder that knows
+nothing of it (Foxglove) just sees one more field.
+
+``decode`` checks, in this order, and raises ``FrameError(reason)`` at the first failure:
+
+=============  ==========================================================================
+reason         meaning
+=============  ==========================================================================
+``key``        the key is not in the key space, or disagrees with the frame (run, uav, sender)
+``parse``      not a frame of this protocol (no magic), corrupt bytes, CRC mismatch, bad UTF-8,
+               bad JSON in a JSON field
+``truncated``  the bytes end early (header cut, or the CRC trailer missing)
+``version``    header.version is not a supported version
+``kind``       header.kind is not the kind the key / caller expects
+``range``      period, slot, uav, level, command, enum value, string id or time out of range
+``size``       a declared shape wrong for the kind (or the run's dims), data length != shape,
+               wrong number of state entries, oversized strings or spectra
+``nan``        a non-finite value (NaN or inf) in samples or any float field
+=============  ==========================================================================
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+import struct
+import sys
+import zlib
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, NamedTuple
+
+import numpy as np
+from google.protobuf.message import DecodeError
+
+from . import keys
+from .schema import (CRC_FIELD, MAGIC, PROTOCOL_VERSION, ComplexArrayMsg, Command, HeaderMsg, Kind,
+                     SampleType, message_class)
+
+SUPPORTED_VERSIONS = frozenset({PROTOCOL_VERSION})
+REASONS = ("key", "parse", "truncated", "version", "kind", "range", "size", "nan")
+
+UL_SLOTS = 6  # uplink slots per period (the 6 state entries)
+DL_SLOTS = 3  # downlink slots per period (the 3 control entries)
+MAX_PERIOD = 10_000_000  # scenario swarm.periods upper bound
+MAX_UAVS = 10_000  # scenario swarm.uavs upper bound
+MAX_ANTENNAS = 4096  # scenario bs.antennas_* upper bound
+MAX_GRID = 10_000_000  # scenario radar.music_grid upper bound
+MAX_TEXT = 65_536  # characters in a log message / JSON field
+ID_RE = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")  # run and sender ids (one key chunk)
+_LITTLE = sys.byteorder == "little"
+_GOOD_IDS: set = set()  # ids already matched (a run has few); bounded below
+
+_TRAILER_TAG = b"\xfd\x7f"  # varint of (CRC_FIELD << 3) | 5 (fixed32 wire type)
+assert CRC_FIELD == 2047
+_MAX_HEADER = 512  # bytes; a header is ~40 + len(run) + len(sender)
+_TRAILER_LEN = len(_TRAILER_TAG) + 4
+_MAGIC_LE = struct.pack("<I", MAGIC)
+
+UPLINK_KINDS = frozenset({Kind.UPLINK_TX, Kind.BS_RX, Kind.BS_RADAR_TX})
+DOWNLINK_KINDS = frozenset({Kind.DL_TX, Kind.UAV_RX, Kind.ECHO})
+
+
+class FrameError(ValueError):
+    """A frame that fails validation. ``reason`` is one of ``REASONS``; ``detail`` is for humans."""
+
+    def __init__(self, reason: str, detail: str = "", kind: Kind | None = None):
+        assert reason in REASONS, reason
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+        self.detail = detail
+        self.kind = kind
+
+
+class Dims(NamedTuple):
+    """The run's dimensions; pass to ``decode(..., dims=)`` to also check shapes against them.
+    Any entry may be None (not checked)."""
+    n: int | None = None    # N, UAVs
+    nr: int | None = None   # Nr, BS receive antennas
+    nt: int | None = None   # Nt, BS transmit antennas
+
+
+# ------------------------------------------------------------------------------------------------
+# frame objects
+# ------------------------------------------------------------------------------------------------
+
+@dataclass(eq=False)
+class Frame:
+    """Common envelope. ``period`` k and ``slot`` t are 0-based (the paper's t = slot + 1)."""
+    KIND: ClassVar[Kind]
+    run: str
+    period: int
+    slot: int
+    sender: str
+    t_send_ns: int
+    seq: int = field(default=0, kw_only=True)
+
+    @property
+    def kind(self) -> Kind:
+        return self.KIND
+
+    def __eq__(self, other):
+        if type(other) is not type(self):
+            return NotImplemented
+        for f in dataclasses.fields(self):
+            a, b = getattr(self, f.name), getattr(other, f.name)
+            if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+                if a is None or b is None or not np.array_equal(np.asarray(a), np.asarray(b)):
+                    return False
+            elif a != b:
+                return False
+        return True
+
+
+@dataclass(eq=False)
+class UplinkTx(Frame):
+    """One UAV's transmission in uplink slot t of period k: gamma * y[t] (one complex sample)."""
+    KIND: ClassVar[Kind] = Kind.UPLINK_TX
+    sample: complex
+    uav: int
+
+
+@dataclass(eq=False)
+class BsRx(Frame):
+    """The BS's received superposition for uplink slot t: samples complex (Nr,)."""
+    KIND: ClassVar[Kind] = Kind.BS_RX
+    samples: np.ndarray
+
+
+@dataclass(eq=False)
+class BsRadarTx(Frame):
+    """The BS's radar emission during uplink slot t: samples complex (Nt,)."""
+    KIND: ClassVar[Kind] = Kind.BS_RADAR_TX
+    samples: np.ndarray
+    beam_angle: float = 0.0
+
+
+@dataclass(eq=False)
+class DlTx(Frame):
+    """The BS's downlink transmission for downlink slot t: samples complex (Nt,), receive scaling a."""
+    KIND: ClassVar[Kind] = Kind.DL_TX
+    samples: np.ndarray
+    a: complex
+
+
+@dataclass(eq=False)
+class UavRx(Frame):
+    """One UAV's received downlink sample z[t] for slot t."""
+    KIND: ClassVar[Kind] = Kind.UAV_RX
+    sample: complex
+    uav: int
+
+
+@dataclass(eq=False)
+class Echo(Frame):
+    """The downlink radar echo at the BS for downlink slot t: samples complex (Nr,)."""
+    KIND: ClassVar[Kind] = Kind.ECHO
+    samples: np.ndarray
+
+
+@dataclass(eq=False)
+class ChannelState(Frame):
+    """Channel state for the BS for period k: H_ul (Nr, N), H_dl (N, Nt), G (Nr, Nt)."""
+    KIND: ClassVar[Kind] = Kind.CHANNEL_STATE
+    h_ul: np.ndarray
+    h_dl: np.ndarray
+    g: np.ndarray
+    csi_error_std: float = 0.0
+
+
+@dataclass(eq=False)
+class Pose(Frame):
+    """Ground truth of one UAV at period k: state (6,), reference (6,), optional control (3,)."""
+    KIND: ClassVar[Kind] = Kind.POSE
+    uav: int
+    state: np.ndarray
+    reference: np.ndarray
+    control: np.ndarray | None = None
+
+
+@dataclass(eq=False)
+class Sensing(Frame):
+    """Sensing estimates for period k; MUSIC spectra optional (float32 on the wire)."""
+    KIND: ClassVar[Kind] = Kind.SENSING
+    alpha_ul: float
+    alpha_dl: float
+    snr_db: float
+    spectrum_ul: np.ndarray | None = None
+    spectrum_dl: np.ndarray | None = None
+    grid_start: float = 0.0
+    grid_stop: float = math.pi
+
+
+@dataclass(eq=False)
+class Diag(Frame):
+    """Diagnostics for period k (timings in ms, SNR, lost slots, deadline misses, solver status)."""
+    KIND: ClassVar[Kind] = Kind.DIAG
+    t_uplink_ms: float = 0.0
+    t_sensing_ms: float = 0.0
+    t_solve_ms: float = 0.0
+    t_downlink_ms: float = 0.0
+    t_period_ms: float = 0.0
+    snr_db: float = 0.0
+    lost_slots: int = 0
+    lost_slots_total: int = 0
+    deadline_miss: bool = False
+    deadline_misses_total: int = 0
+    solver_status: str = ""
+    solver_iterations: int = 0
+    objective: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass(eq=False)
+class Control(Frame):
+    """Run control: START / STOP / STEP (up to target_period) / CONFIG (config = scenario dict)."""
+    KIND: ClassVar[Kind] = Kind.CONTROL
+    command: Command
+    target_period: int = 0
+    config: dict | None = None
+
+
+@dataclass(eq=False)
+class Log(Frame):
+    """One process log line (level: Python logging level)."""
+    KIND: ClassVar[Kind] = Kind.LOG
+    level: int
+    message: str
+    logger: str = ""
+    file: str = ""
+    line: int = 0
+
+
+FRAME_CLASSES: dict[Kind, type[Frame]] = {c.KIND: c for c in (
+    UplinkTx, BsRx, BsRadarTx, DlTx, UavRx, Echo, ChannelState, Pose, Sensing, Diag, Control, Log)}
+
+
+# ------------------------------------------------------------------------------------------------
+# encode
+# ------------------------------------------------------------------------------------------------
+
+def _put_array(dst, arr, dtype: SampleType) -> None:
+    npdt = "<c8" if dtype == SampleType.C64 else "<c16"
+    a = np.ascontiguousarray(arr, dtype=npdt)
+    dst.dtype = int(dtype)
+    dst.shape.extend(a.shape)
+    dst.data = a.tobytes()
+
+
+def _opt(arr, dtype) -> np.ndarray:
+    return np.zeros(0, dtype) if arr is None else np.ascontiguousarray(arr, dtype=dtype).ravel()
+
+
+def to_message(frame: Frame, *, dtype=np.complex64, version: int = PROTOCOL_VERSION):
+    """The protobuf message of ``frame`` (no validation, no trailer). ``dtype`` is the wire sample
+    type: ``np.complex64`` (default) or ``np.complex128`` (exact, for bit-identical lockstep runs)."""
+    st = SampleType.C128 if np.dtype(dtype) == np.complex128 else SampleType.C64
+    if np.dtype(dtype) not in (np.complex64, np.complex128):
+        raise ValueError(f"dtype must be complex64 or complex128, got {dtype}")
+    kind = frame.KIND
+    m = message_class(kind)()
+    h = m.header
+    h.magic = MAGIC
+    h.version = version
+    h.kind = int(kind)
+    h.run = frame.run
+    h.period = int(frame.period)
+    h.slot = int(frame.slot)
+    h.sender = frame.sender
+    h.t_send_ns = int(frame.t_send_ns)
+    h.seq = int(frame.seq)
+    if kind in (Kind.UPLINK_TX, Kind.UAV_RX):
+        m.uav = int(frame.uav)
+        _put_array(m.samples, np.array([frame.sample]), st)
+    elif kind in (Kind.BS_RX, Kind.ECHO):
+        _put_array(m.samples, frame.samples, st)
+    elif kind == Kind.BS_RADAR_TX:
+        _put_array(m.samples, frame.samples, st)
+        m.beam_angle = float(frame.beam_angle)
+    elif kind == Kind.DL_TX:
+        _put_array(m.samples, frame.samples, st)
+        a = complex(frame.a)
+        m.a_re, m.a_im = a.real, a.imag
+    elif kind == Kind.CHANNEL_STATE:
+        _put_array(m.h_ul, frame.h_ul, st)
+        _put_array(m.h_dl, frame.h_dl, st)
+        _put_array(m.g, frame.g, st)
+        m.csi_error_std = float(frame.csi_error_std)
+    elif kind == Kind.POSE:
+        m.uav = int(frame.uav)
+        m.state.extend(_opt(frame.state, np.float64).tolist())
+        m.reference.extend(_opt(frame.reference, np.float64).tolist())
+        m.control.extend(_opt(frame.control, np.float64).tolist())
+    elif kind == Kind.SENSING:
+        m.alpha_ul, m.alpha_dl, m.snr_db = float(frame.alpha_ul), float(frame.alpha_dl), float(frame.snr_db)
+        m.spectrum_ul.extend(_opt(frame.spectrum_ul, np.float32).tolist())
+        m.spectrum_dl.extend(_opt(frame.spectrum_dl, np.float32).tolist())
+        m.grid_start, m.grid_stop = float(frame.grid_start), float(frame.grid_stop)
+    elif kind == Kind.DIAG:
+        for name in ("t_uplink_ms", "t_sensing_ms", "t_solve_ms", "t_downlink_ms", "t_period_ms",
+                     "snr_db", "objective"):
+            setattr(m, name, float(getattr(frame, name)))
+        for name in ("lost_slots", "lost_slots_total", "deadline_misses_total", "solver_iterations"):
+            setattr(m, name, int(getattr(frame, name)))
+        m.deadline_miss = bool(frame.deadline_miss)
+        m.solver_status = frame.solver_status
+        m.extra_json = json.dumps(frame.extra, sort_keys=True, allow_nan=False) if frame.extra else ""
+    elif kind == Kind.CONTROL:
+        m.command = int(frame.command)
+        m.target_period = int(frame.target_period)
+        m.config_json = (json.dumps(frame.config, sort_keys=True, allow_nan=False)
+                         if frame.config is not None else "")
+    elif kind == Kind.LOG:
+        m.level, m.message = int(frame.level), frame.message
+        m.logger, m.file, m.line = frame.logger, frame.file, int(frame.line)
+    else:  # pragma: no cover
+        raise ValueError(f"unknown kind {kind}")
+    return m
+
+
+def seal(message) -> bytes:
+    """Serialize a frame message and append the CRC trailer: the bytes that go on the wire."""
+    body = message.SerializeToString()
+    return body + _TRAILER_TAG + struct.pack("<I", zlib.crc32(body))
+
+
+def encode(frame: Frame, *, dtype=np.complex64, validate: bool = True) -> bytes:
+    """Wire bytes of ``frame``. With ``validate`` (default) the result is checked as ``decode``
+    would and a bad frame raises ``FrameError`` at the sender instead of being dropped downstream."""
+    m = to_message(frame, dtype=dtype)
+    if validate:
+        _check(frame.KIND, m, None, None)
+    return seal(m)
+
+
+# ------------------------------------------------------------------------------------------------
+# decode
+# ------------------------------------------------------------------------------------------------
+
+def _varint(data: bytes, pos: int) -> tuple[int, int]:
+    shift = result = 0
+    while True:
+        if pos >= len(data):
+            raise FrameError("truncated", "inside a length prefix")
+        b = data[pos]
+        pos += 1
+        result |= (b & 0x7F) << shift
+        if not b & 0x80:
+            return result, pos
+        shift += 7
+        if shift > 35:
+            raise FrameError("parse", "bad varint")
+
+
+def peek_header(data: bytes):
+    """Parse and check only the envelope: magic and version. Returns the Header message.
+    Raises FrameError('parse' | 'truncated' | 'version')."""
+    if not data:
+        raise FrameError("truncated", "empty")
+    if data[0] != 0x0A:
+        raise FrameError("parse", "does not start with a header")
+    hlen, pos = _varint(data, 1)
+    want = b"\x0d" + _MAGIC_LE  # field 1 of the header: fixed32 magic
+    if not want.startswith(data[pos:pos + 5]) or hlen < 5 or hlen > _MAX_HEADER:
+        raise FrameError("parse", "bad magic")
+    if pos + hlen > len(data):
+        raise FrameError("truncated", f"header needs {pos + hlen} bytes, got {len(data)}")
+    try:
+        h = HeaderMsg.FromString(data[pos:pos + hlen])
+    except DecodeError as exc:
+        raise FrameError("parse", f"header: {exc}") from None
+    if h.magic != MAGIC:
+        raise FrameError("parse", "bad magic")
+    if h.version not in SUPPORTED_VERSIONS:
+        raise FrameError("version", f"version {h.version}, supported {sorted(SUPPORTED_VERSIONS)}")
+    return h
+
+
+def decode(kind_or_key, data, *, dims: Dims | None = None, prefix: str | None = None) -> Frame:
+    """Validate ``data`` completely and return its frame object, or raise ``FrameError(reason)``.
+
+    ``kind_or_key``: a ``Kind`` (or its int / name) or a received Zenoh key (``isac/<run>/...``),
+    which also checks the frame against the key (run, uav, sender). ``dims``: the run's (N, Nr, Nt)
+    to check shapes against. ``prefix``: the key prefix (default ``keys.DEFAULT_PREFIX``)."""
+    keyinfo = None
+    if isinstance(kind_or_key, str) and "/" in kind_or_key:
+        try:
+            keyinfo = keys.parse_key(kind_or_key, prefix=prefix or keys.DEFAULT_PREFIX)
+        except ValueError as exc:
+            raise FrameError("key", str(exc)) from None
+        if keyinfo.kind is None:
+            raise FrameError("key", f"{kind_or_key} carries no frames")
+        kind = keyinfo.kind
+    else:
+        try:
+            kind = Kind[kind_or_key] if isinstance(kind_or_key, str) else Kind(kind_or_key)
+        except (KeyError, ValueError):
+            raise FrameError("kind", f"unknown kind {kind_or_key!r}") from None
+    if not isinstance(data, bytes):
+        try:
+            data = bytes(data)
+        except TypeError:
+            raise FrameError("parse", f"not bytes: {type(data).__name__}", kind) from None
+    try:
+        h = peek_header(data)
+        if h.kind != kind:
+            got = Kind(h.kind).name if h.kind in Kind._value2member_map_ else str(h.kind)
+            raise FrameError("kind", f"frame is {got}, expected {kind.name}")
+        if len(data) < _TRAILER_LEN or data[-_TRAILER_LEN:-4] != _TRAILER_TAG:
+            raise FrameError("truncated", "no CRC trailer")
+        body = data[:-_TRAILER_LEN]
+        if zlib.crc32(body) != struct.unpack("<I", data[-4:])[0]:
+            raise FrameError("parse", "CRC mismatch")
+        try:
+            m = message_class(kind).FromString(body)
+        except DecodeError as exc:
+            raise FrameError("parse", str(exc)) from None
+        return _check(kind, m, dims, keyinfo)
+    except FrameError as exc:
+        exc.kind = kind
+        raise
+
+
+# ------------------------------------------------------------------------------------------------
+# validation (shared by encode and decode) and conversion to frame objects
+# ------------------------------------------------------------------------------------------------
+
+def _finite(name: str, *values) -> None:
+    for v in values:
+        if not math.isfinite(v):
+            raise FrameError("nan", f"{name} = {v}")
+
+
+def _array(name: str, a, ndim: int, expect: tuple) -> np.ndarray:
+    """ComplexArray -> numpy (writable copy), checking dtype, shape (vs expect: ints or None) and values."""
+    if a.dtype not in (SampleType.C64, SampleType.C128):
+        raise FrameError("range", f"{name}: unknown sample type {a.dtype}")
+    shape = tuple(a.shape)
+    if len(shape) != ndim:
+        raise FrameError("size", f"{name}: shape {list(shape)}, expected {ndim} dimension(s)")
+    for d, e in zip(shape, expect):
+        if d < 1 or (e is not None and d != e):
+            raise FrameError("size", f"{name}: shape {list(shape)}, expected {list(expect)}")
+    npdt = np.dtype("<c8") if a.dtype == SampleType.C64 else np.dtype("<c16")
+    count = math.prod(shape)
+    if len(a.data) != count * npdt.itemsize:
+        raise FrameError("size", f"{name}: {len(a.data)} bytes for shape {list(shape)} of {npdt}")
+    if count == 1:  # the per-UAV kinds: skip numpy's per-call overhead
+        re_, im_ = struct.unpack("<ff" if a.dtype == SampleType.C64 else "<dd", a.data)
+        if not (math.isfinite(re_) and math.isfinite(im_)):
+            raise FrameError("nan", f"{name} has non-finite samples")
+        return np.array([complex(re_, im_)], dtype=npdt.newbyteorder("=")).reshape(shape)
+    arr = np.frombuffer(a.data, dtype=npdt).reshape(shape)
+    arr = arr.copy() if _LITTLE else arr.astype(npdt.newbyteorder("="))
+    if not np.isfinite(arr).all():
+        raise FrameError("nan", f"{name} has non-finite samples")
+    return arr
+
+
+def _floats(name: str, values, sizes: tuple, dtype=np.float64, limit: int | None = None) -> np.ndarray:
+    arr = np.array(values, dtype=dtype)
+    if (sizes and len(arr) not in sizes) or (limit is not None and len(arr) > limit):
+        raise FrameError("size", f"{name}: {len(arr)} entries, expected {sizes or f'<= {limit}'}")
+    if not np.isfinite(arr).all():
+        raise FrameError("nan", f"{name} has non-finite entries")
+    return arr
+
+
+def _text(name: str, s: str) -> str:
+    if len(s) > MAX_TEXT:
+        raise FrameError("size", f"{name}: {len(s)} characters > {MAX_TEXT}")
+    return s
+
+
+def _no_constant(c):
+    raise ValueError(f"{c} is not allowed")
+
+
+def _json(name: str, s: str):
+    if not s:
+        return None
+    _text(name, s)
+    try:
+        value = json.loads(s, parse_constant=_no_constant)
+    except ValueError as exc:
+        raise FrameError("parse", f"{name}: {exc}") from None
+    if not isinstance(value, dict):
+        raise FrameError("parse", f"{name}: not a JSON object")
+    return value
+
+
+def _check(kind: Kind, m, dims: Dims | None, keyinfo) -> Frame:
+    h = m.header
+    if h.magic != MAGIC:
+        raise FrameError("parse", "bad magic")
+    if h.version not in SUPPORTED_VERSIONS:
+        raise FrameError("version", f"version {h.version}")
+    if h.kind != kind:
+        raise FrameError("kind", f"header kind {h.kind}, expected {kind.name}")
+    for what, ident in (("run", h.run), ("sender", h.sender)):
+        if ident not in _GOOD_IDS:
+            if not ID_RE.match(ident):
+                raise FrameError("range", f"{what} id {ident!r} (1..64 of A-Z a-z 0-9 _ . -)")
+            if len(_GOOD_IDS) < 100_000:
+                _GOOD_IDS.add(ident)
+    if h.period > MAX_PERIOD:
+        raise FrameError("range", f"period {h.period} > {MAX_PERIOD}")
+    slots = UL_SLOTS if kind in UPLINK_KINDS else DL_SLOTS if kind in DOWNLINK_KINDS else 1
+    if h.slot >= slots:
+        raise FrameError("range", f"slot {h.slot} not in [0, {slots}) for {kind.name}")
+    if h.t_send_ns < 0:
+        raise FrameError("range", f"t_send_ns {h.t_send_ns} < 0")
+    if keyinfo is not None:
+        if keyinfo.run != h.run:
+            raise FrameError("key", f"frame run {h.run!r} on key of run {keyinfo.run!r}")
+        if keyinfo.process is not None and keyinfo.process != h.sender:
+            raise FrameError("key", f"frame sender {h.sender!r} on key of {keyinfo.process!r}")
+    d = dims or Dims()
+    env = (h.run, h.period, h.slot, h.sender, h.t_send_ns)
+    seq = h.seq
+
+    if kind in (Kind.UPLINK_TX, Kind.UAV_RX, Kind.POSE):
+        if m.uav >= MAX_UAVS or (d.n is not None and m.uav >= d.n):
+            raise FrameError("range", f"uav {m.uav} out of range")
+        if keyinfo is not None and keyinfo.uav != m.uav:
+            raise FrameError("key", f"frame of uav {m.uav} on key of uav {keyinfo.uav}")
+
+    if kind in (Kind.UPLINK_TX, Kind.UAV_RX):
+        a = m.samples
+        if tuple(a.shape) != (1,):
+            raise FrameError("size", f"samples: shape {list(a.shape)}, expected [1]")
+        if a.dtype not in (SampleType.C64, SampleType.C128):
+            raise FrameError("range", f"samples: unknown sample type {a.dtype}")
+        fmt = "<ff" if a.dtype == SampleType.C64 else "<dd"
+        if len(a.data) != struct.calcsize(fmt):
+            raise FrameError("size", f"samples: {len(a.data)} bytes for one sample")
+        re_, im_ = struct.unpack(fmt, a.data)
+        if not (math.isfinite(re_) and math.isfinite(im_)):
+            raise FrameError("nan", "samples has non-finite samples")
+        return FRAME_CLASSES[kind](*env, complex(re_, im_), int(m.uav), seq=seq)
+    if kind in (Kind.BS_RX, Kind.ECHO):
+        return FRAME_CLASSES[kind](*env, _array("samples", m.samples, 1, (d.nr,)), seq=seq)
+    if kind == Kind.BS_RADAR_TX:
+        arr = _array("samples", m.samples, 1, (d.nt,))
+        _finite("beam_angle", m.beam_angle)
+        return BsRadarTx(*env, arr, m.beam_angle, seq=seq)
+    if kind == Kind.DL_TX:
+        arr = _array("samples", m.samples, 1, (d.nt,))
+        _finite("a", m.a_re, m.a_im)
+        return DlTx(*env, arr, complex(m.a_re, m.a_im), seq=seq)
+    if kind == Kind.CHANNEL_STATE:
+        h_ul = _array("h_ul", m.h_ul, 2, (d.nr, d.n))
+        nr, n = h_ul.shape
+        h_dl = _array("h_dl", m.h_dl, 2, (n, d.nt))
+        nt = h_dl.shape[1]
+        g = _array("g", m.g, 2, (nr, nt))
+        if nr > MAX_ANTENNAS or nt > MAX_ANTENNAS or n > MAX_UAVS:
+            raise FrameError("size", f"dims Nr={nr}, N={n}, Nt={nt} beyond limits")
+        _finite("csi_error_std", m.csi_error_std)
+        if m.csi_error_std < 0:
+            raise FrameError("range", f"csi_error_std {m.csi_error_std} < 0")
+        return ChannelState(*env, h_ul, h_dl, g, m.csi_error_std, seq=seq)
+    if kind == Kind.POSE:
+        state = _floats("state", m.state, (6,))
+        ref = _floats("reference", m.reference, (6,))
+        ctl = _floats("control", m.control, (0, 3))
+        return Pose(*env, int(m.uav), state, ref, ctl if len(ctl) else None, seq=seq)
+    if kind == Kind.SENSING:
+        _finite("sensing", m.alpha_ul, m.alpha_dl, m.snr_db, m.grid_start, m.grid_stop)
+        sul = _floats("spectrum_ul", m.spectrum_ul, (), np.float32, MAX_GRID)
+        sdl = _floats("spectrum_dl", m.spectrum_dl, (), np.float32, MAX_GRID)
+        return Sensing(*env, m.alpha_ul, m.alpha_dl, m.snr_db, sul if len(sul) else None,
+                       sdl if len(sdl) else None, m.grid_start, m.grid_stop, seq=seq)
+    if kind == Kind.DIAG:
+        times = (m.t_uplink_ms, m.t_sensing_ms, m.t_solve_ms, m.t_downlink_ms, m.t_period_ms)
+        _finite("diag", *times, m.snr_db, m.objective)
+        if min(times) < 0:
+            raise FrameError("range", "negative timing")
+        extra = _json("extra_json", m.extra_json) or {}
+        return Diag(*env, *times, m.snr_db, m.lost_slots, m.lost_slots_total, m.deadline_miss,
+                    m.deadline_misses_total, _text("solver_status", m.solver_status),
+                    m.solver_iterations, m.objective, extra, seq=seq)
+    if kind == Kind.CONTROL:
+        if m.command not in Command._value2member_map_:
+            raise FrameError("range", f"command {m.command}")
+        if m.target_period > MAX_PERIOD:
+            raise FrameError("range", f"target_period {m.target_period}")
+        return Control(*env, Command(m.command), m.target_period, _json("config_json", m.config_json),
+                       seq=seq)
+    if kind == Kind.LOG:
+        if m.level > 100:
+            raise FrameError("range", f"level {m.level}")
+        return Log(*env, m.level, _text("message", m.message), _text("logger", m.logger),
+                   _text("file", m.file), m.line, seq=seq)
+    raise FrameError("kind", f"unknown kind {kind}")  # pragma: no cover

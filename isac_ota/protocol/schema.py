@@ -1,0 +1,268 @@
+"""The protobuf schema of the wire protocol, built in Python at import (no generated code).
+
+One ``.proto`` file, ``isac_ota/v1/frames.proto``, package ``isac_ota.v1``: one message per traffic
+kind, each starting with ``Header header = 1``, plus the shared ``ComplexArray`` and the enums.
+The descriptors live in a private ``DescriptorPool`` so they cannot clash with anything else
+loaded in the process.  ``file_descriptor_set()`` is what an MCAP schema record carries
+(encoding ``protobuf``), so Foxglove and the ``mcap-protobuf-support`` decoder read logs without
+this package.  ``proto_source()`` renders the same schema as ``.proto`` text (docs/protocol.md).
+
+Field numbers are forever: a field may be added (new number), never renumbered or re-typed
+without bumping ``PROTOCOL_VERSION`` and the package name (see docs/protocol.md, Versioning).
+"""
+from __future__ import annotations
+
+import enum
+
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+PACKAGE = "isac_ota.v1"
+FILE_NAME = "isac_ota/v1/frames.proto"
+PROTOCOL_VERSION = 1
+MAGIC = 0x49534143  # b"ISAC" read as a big-endian u32; on the wire a little-endian fixed32
+CRC_FIELD = 2047  # fixed32 crc32 trailer field present in every frame message (see frames.py)
+
+
+class Kind(enum.IntEnum):
+    """Traffic kinds; values are the ``isac_ota.v1.Kind`` enum numbers on the wire."""
+    UPLINK_TX = 1
+    BS_RX = 2
+    BS_RADAR_TX = 3
+    DL_TX = 4
+    UAV_RX = 5
+    ECHO = 6
+    CHANNEL_STATE = 7
+    POSE = 8
+    SENSING = 9
+    DIAG = 10
+    CONTROL = 11
+    LOG = 12
+
+
+class SampleType(enum.IntEnum):
+    C64 = 0   # complex64: little-endian float32 pairs (re, im)
+    C128 = 1  # complex128: little-endian float64 pairs (re, im)
+
+
+class Command(enum.IntEnum):
+    START = 1
+    STOP = 2
+    STEP = 3
+    CONFIG = 4
+
+
+# message name per kind (schema name in MCAP is PACKAGE + "." + this)
+MESSAGE_NAMES = {
+    Kind.UPLINK_TX: "UplinkTx",
+    Kind.BS_RX: "BsRx",
+    Kind.BS_RADAR_TX: "BsRadarTx",
+    Kind.DL_TX: "DlTx",
+    Kind.UAV_RX: "UavRx",
+    Kind.ECHO: "Echo",
+    Kind.CHANNEL_STATE: "ChannelState",
+    Kind.POSE: "Pose",
+    Kind.SENSING: "Sensing",
+    Kind.DIAG: "Diag",
+    Kind.CONTROL: "Control",
+    Kind.LOG: "Log",
+}
+
+_F = descriptor_pb2.FieldDescriptorProto
+_T = {
+    "double": _F.TYPE_DOUBLE, "float": _F.TYPE_FLOAT, "int64": _F.TYPE_INT64, "uint64": _F.TYPE_UINT64,
+    "uint32": _F.TYPE_UINT32, "fixed32": _F.TYPE_FIXED32, "bool": _F.TYPE_BOOL, "string": _F.TYPE_STRING,
+    "bytes": _F.TYPE_BYTES,
+}
+
+# (name, number, type, repeated, comment); type is a scalar name, "enum:X" or "msg:X"
+_COMMON_TAIL = [("crc32", CRC_FIELD, "fixed32", False,
+                 "CRC-32 (zlib) of every byte before this field; always the last 6 bytes of a frame")]
+_HEADER_FIELD = ("header", 1, "msg:Header", False, "")
+
+_MESSAGES: dict[str, tuple[str, list]] = {
+    "Header": ("Common envelope of every frame.", [
+        ("magic", 1, "fixed32", False, "0x49534143 ('ISAC')"),
+        ("version", 2, "uint32", False, "PROTOCOL_VERSION"),
+        ("kind", 3, "enum:Kind", False, "must match the message type and the key"),
+        ("run", 4, "string", False, "run id, as in the key"),
+        ("period", 5, "uint64", False, "control period k (0-based)"),
+        ("slot", 6, "uint32", False, "slot t (0-based): uplink 0..5, downlink 0..2, else 0"),
+        ("sender", 7, "string", False, "sending process id, e.g. 'bs', 'air', 'agent-0'"),
+        ("t_send_ns", 8, "int64", False, "send time, ns since the Unix epoch (time.time_ns())"),
+        ("seq", 9, "uint64", False, "optional per-sender sequence number (0 = unused)"),
+    ]),
+    "ComplexArray": ("A complex array: row-major, little-endian interleaved (re, im).", [
+        ("dtype", 1, "enum:SampleType", False, "SAMPLE_C64 (8 bytes/sample) or SAMPLE_C128 (16)"),
+        ("shape", 2, "uint32", True, "declared shape; len(data) == prod(shape) * itemsize"),
+        ("data", 3, "bytes", False, "packed samples"),
+    ]),
+    "UplinkTx": ("One UAV's uplink transmission in slot t of period k.", [
+        _HEADER_FIELD,
+        ("uav", 2, "uint32", False, "UAV index n (0-based)"),
+        ("samples", 3, "msg:ComplexArray", False, "shape [1]: gamma * y[t]"),
+    ]),
+    "BsRx": ("The BS's received superposition for uplink slot t.", [
+        _HEADER_FIELD,
+        ("samples", 2, "msg:ComplexArray", False, "shape [Nr]"),
+    ]),
+    "BsRadarTx": ("The BS's radar emission during uplink slot t.", [
+        _HEADER_FIELD,
+        ("samples", 2, "msg:ComplexArray", False, "shape [Nt]"),
+        ("beam_angle", 3, "double", False, "look direction (rad)"),
+    ]),
+    "DlTx": ("The BS's downlink transmission for downlink slot t.", [
+        _HEADER_FIELD,
+        ("samples", 2, "msg:ComplexArray", False, "shape [Nt]: W_T u~[t] + v s[t]"),
+        ("a_re", 3, "double", False, "receive scaling a (real part)"),
+        ("a_im", 4, "double", False, "receive scaling a (imaginary part)"),
+    ]),
+    "UavRx": ("One UAV's received downlink sample for slot t.", [
+        _HEADER_FIELD,
+        ("uav", 2, "uint32", False, "UAV index n (0-based)"),
+        ("samples", 3, "msg:ComplexArray", False, "shape [1]: z[t]"),
+    ]),
+    "Echo": ("The downlink radar echo at the BS for downlink slot t.", [
+        _HEADER_FIELD,
+        ("samples", 2, "msg:ComplexArray", False, "shape [Nr]"),
+    ]),
+    "ChannelState": ("Channel state for the BS, period k.", [
+        _HEADER_FIELD,
+        ("h_ul", 2, "msg:ComplexArray", False, "shape [Nr, N]"),
+        ("h_dl", 3, "msg:ComplexArray", False, "shape [N, Nt]"),
+        ("g", 4, "msg:ComplexArray", False, "shape [Nr, Nt]"),
+        ("csi_error_std", 5, "double", False, "relative std of the estimate error (0 = perfect)"),
+    ]),
+    "Pose": ("Ground-truth state of one UAV at period k.", [
+        _HEADER_FIELD,
+        ("uav", 2, "uint32", False, "UAV index n (0-based)"),
+        ("state", 3, "double", True, "6: x, y, z, vx, vy, vz"),
+        ("reference", 4, "double", True, "6: reference state"),
+        ("control", 5, "double", True, "0 or 3: the control applied at period k"),
+    ]),
+    "Sensing": ("The BS's sensing estimates for period k.", [
+        _HEADER_FIELD,
+        ("alpha_ul", 2, "double", False, "uplink angle estimate (rad)"),
+        ("alpha_dl", 3, "double", False, "downlink angle estimate (rad)"),
+        ("snr_db", 4, "double", False, "achieved sensing SNR (dB)"),
+        ("spectrum_ul", 5, "float", True, "optional uplink MUSIC spectrum on the grid"),
+        ("spectrum_dl", 6, "float", True, "optional downlink MUSIC spectrum on the grid"),
+        ("grid_start", 7, "double", False, "first grid angle (rad)"),
+        ("grid_stop", 8, "double", False, "last grid angle (rad)"),
+    ]),
+    "Diag": ("BS (or any process's) diagnostics for period k.", [
+        _HEADER_FIELD,
+        ("t_uplink_ms", 2, "double", False, "uplink phase duration"),
+        ("t_sensing_ms", 3, "double", False, "sensing (W_S, MUSIC) duration"),
+        ("t_solve_ms", 4, "double", False, "downlink solver duration"),
+        ("t_downlink_ms", 5, "double", False, "downlink phase duration"),
+        ("t_period_ms", 6, "double", False, "whole period latency"),
+        ("snr_db", 7, "double", False, "achieved downlink SNR (dB)"),
+        ("lost_slots", 8, "uint32", False, "uplink slots missing this period"),
+        ("lost_slots_total", 9, "uint64", False, "since the start of the run"),
+        ("deadline_miss", 10, "bool", False, "this period missed its deadline"),
+        ("deadline_misses_total", 11, "uint64", False, "since the start of the run"),
+        ("solver_status", 12, "string", False, "e.g. 'optimal', 'max_iter', 'failed'"),
+        ("solver_iterations", 13, "uint32", False, "SCA iterations"),
+        ("objective", 14, "double", False, "solver objective"),
+        ("extra_json", 15, "string", False, "anything else, a JSON object (or empty)"),
+    ]),
+    "Control": ("Run control.", [
+        _HEADER_FIELD,
+        ("command", 2, "enum:Command", False, "START, STOP, STEP or CONFIG"),
+        ("target_period", 3, "uint64", False, "STEP: run up to and including this period"),
+        ("config_json", 4, "string", False, "CONFIG / START: the scenario as JSON (or empty)"),
+    ]),
+    "Log": ("One process log line.", [
+        _HEADER_FIELD,
+        ("level", 2, "uint32", False, "Python logging level (10 debug .. 50 critical)"),
+        ("logger", 3, "string", False, "logger name"),
+        ("message", 4, "string", False, "the formatted message"),
+        ("file", 5, "string", False, "source file (or empty)"),
+        ("line", 6, "uint32", False, "source line (or 0)"),
+    ]),
+}
+
+_ENUMS = {
+    "Kind": [("KIND_UNSPECIFIED", 0)] + [(k.name, k.value) for k in Kind],
+    "SampleType": [("SAMPLE_C64", 0), ("SAMPLE_C128", 1)],
+    "Command": [("COMMAND_UNSPECIFIED", 0)] + [("CMD_" + c.name, c.value) for c in Command],
+}
+
+_FRAME_MESSAGES = set(MESSAGE_NAMES.values())
+
+
+def _build_file() -> descriptor_pb2.FileDescriptorProto:
+    fdp = descriptor_pb2.FileDescriptorProto(name=FILE_NAME, package=PACKAGE, syntax="proto3")
+    for ename, values in _ENUMS.items():
+        e = fdp.enum_type.add(name=ename)
+        for vname, num in values:
+            e.value.add(name=vname, number=num)
+    for mname, (_, fields) in _MESSAGES.items():
+        m = fdp.message_type.add(name=mname)
+        allf = list(fields) + (_COMMON_TAIL if mname in _FRAME_MESSAGES else [])
+        for name, num, typ, repeated, _c in allf:
+            f = m.field.add(name=name, number=num,
+                            label=_F.LABEL_REPEATED if repeated else _F.LABEL_OPTIONAL)
+            if typ.startswith("msg:"):
+                f.type = _F.TYPE_MESSAGE
+                f.type_name = f".{PACKAGE}.{typ[4:]}"
+            elif typ.startswith("enum:"):
+                f.type = _F.TYPE_ENUM
+                f.type_name = f".{PACKAGE}.{typ[5:]}"
+            else:
+                f.type = _T[typ]
+    return fdp
+
+
+_FILE_PROTO = _build_file()
+_POOL = descriptor_pool.DescriptorPool()
+_FILE_DESC = _POOL.Add(_FILE_PROTO)
+
+HeaderMsg = message_factory.GetMessageClass(_POOL.FindMessageTypeByName(f"{PACKAGE}.Header"))
+ComplexArrayMsg = message_factory.GetMessageClass(_POOL.FindMessageTypeByName(f"{PACKAGE}.ComplexArray"))
+MESSAGE_CLASSES = {
+    kind: message_factory.GetMessageClass(_POOL.FindMessageTypeByName(f"{PACKAGE}.{name}"))
+    for kind, name in MESSAGE_NAMES.items()
+}
+_SCHEMA_TO_KIND = {f"{PACKAGE}.{name}": kind for kind, name in MESSAGE_NAMES.items()}
+
+
+def message_class(kind: Kind):
+    """The protobuf message class of ``kind``."""
+    return MESSAGE_CLASSES[Kind(kind)]
+
+
+def schema_name(kind: Kind) -> str:
+    """Full protobuf name of ``kind``'s message, the MCAP schema name (e.g. 'isac_ota.v1.BsRx')."""
+    return f"{PACKAGE}.{MESSAGE_NAMES[Kind(kind)]}"
+
+
+def kind_of_schema(name: str) -> Kind | None:
+    """Inverse of ``schema_name`` (None for a name outside this package version)."""
+    return _SCHEMA_TO_KIND.get(name)
+
+
+def file_descriptor_set() -> bytes:
+    """Serialized ``FileDescriptorSet`` of the protocol (no dependencies): an MCAP protobuf schema."""
+    fds = descriptor_pb2.FileDescriptorSet()
+    fds.file.add().CopyFrom(_FILE_PROTO)
+    return fds.SerializeToString()
+
+
+def proto_source() -> str:
+    """The schema as ``.proto`` text (for docs and for users of other languages)."""
+    out = [f'syntax = "proto3";', f"package {PACKAGE};", ""]
+    for ename, values in _ENUMS.items():
+        out.append(f"enum {ename} {{")
+        out += [f"  {v} = {n};" for v, n in values]
+        out += ["}", ""]
+    for mname, (doc, fields) in _MESSAGES.items():
+        out.append(f"// {doc}")
+        out.append(f"message {mname} {{")
+        allf = list(fields) + (_COMMON_TAIL if mname in _FRAME_MESSAGES else [])
+        for name, num, typ, repeated, comment in allf:
+            t = typ.split(":", 1)[1] if ":" in typ else typ
+            line = f"  {'repeated ' if repeated else ''}{t} {name} = {num};"
+            out.append(line + (f"  // {comment}" if comment else ""))
+        out += ["}", ""]
+    return "\n".join(out)

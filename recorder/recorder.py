@@ -1,0 +1,261 @@
+"""The recorder library: every frame under ``<prefix>/<run>/**`` into one MCAP file.
+
+* one MCAP channel per Zenoh key (topic = key), message encoding ``protobuf``, with the protocol's
+  ``FileDescriptorSet`` as its schema (one schema record per kind, named ``isac_ota.v1.<Msg>``),
+  channel metadata ``kind``, ``protocol_version``, ``run``, ``prefix`` and ``uav`` / ``process`` /
+  ``target`` where the key has one;
+* the message data is the frame's bytes exactly as received (so a replay republishes them
+  bit-identically); ``log_time`` = receive time (ns, ``time.time_ns()`` in the Zenoh callback),
+  ``publish_time`` = the frame's ``t_send_ns``, ``sequence`` = per-channel count;
+* only valid frames are recorded: every received frame is decoded (``decode(key, data)``), a reject
+  is counted by (kind, reason) and dropped; the counts go into the ``rejects`` metadata record
+  at close;
+* metadata ``run_config`` (``{"json": <scenario JSON>, "run": ..., "prefix": ...}``) is written at
+  start when a scenario is given, else from the first CONTROL frame carrying a config;
+  ``recorder_stats`` and ``rejects`` are written at close;
+* chunks (zstd) are cut at ``chunk_size`` bytes and at least every ``flush_interval`` seconds and
+  flushed to the OS, so a SIGKILLed recorder leaves a file readable up to its last flush
+  (``recorder.read`` reads such a file);
+* a CONTROL STOP frame on ``ctl/all`` or ``ctl/recorder`` (or ``ctl/<process id>``) requests a stop
+  (after ``linger`` s, for late frames): ``wait()`` returns; the owner then calls ``close()``.
+
+The Zenoh callback only queues ``(key, bytes, receive time)``; a writer thread owns the MCAP writer.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+from collections import Counter
+
+import zenoh
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap.writer import CompressionType, Writer
+
+from isac_ota.protocol import (PROTOCOL_VERSION, Command, Dims, Kind, RejectCounter, file_descriptor_set, keys,
+                               schema_name)
+
+log = logging.getLogger("recorder")
+
+LIBRARY = "isac-ota recorder"
+_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+
+
+class Recorder:
+    """Record a run. ``session`` is an open Zenoh session (the caller owns and closes it).
+
+    ``start()`` opens the file, subscribes and declares the liveliness token
+    ``<prefix>/<run>/alive/recorder/<ident>`` (so a launcher that sees the token knows the
+    subscription is in place). ``close()`` undeclares, drains what was received, writes the
+    summary metadata and the MCAP footer. Usable as a context manager.
+    """
+
+    def __init__(self, session, run: str, path: str, scenario_dict: dict | None = None, *,
+                 prefix: str = keys.DEFAULT_PREFIX, ident: str = "0", flush_interval: float = 0.5,
+                 chunk_size: int = 256 * 1024, compression: str = "zstd", linger: float = 0.2,
+                 dims: Dims | None = None, liveliness: bool = True):
+        self.session = session
+        self.run = run
+        self.path = str(path)
+        self.scenario = scenario_dict
+        self.prefix = prefix
+        self.ident = ident
+        self.flush_interval = flush_interval
+        self.chunk_size = chunk_size
+        self.compression = _COMPRESSION[compression]
+        self.linger = linger
+        self.dims = dims
+        self.liveliness = liveliness
+        self.root = keys.root(run, prefix)
+        self.rejects = RejectCounter("recorder")
+        self.counts: Counter = Counter()  # messages per topic
+        self.messages = 0
+        self.deletes = 0
+        self.queue_max = 0
+        self.stop_requested = threading.Event()
+        self._stop_reason = ""
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+        self._sub = None
+        self._token = None
+        self._file = None
+        self._writer: Writer | None = None
+        self._schemas: dict[Kind, int] = {}
+        self._channels: dict[str, int] = {}
+        self._fds = file_descriptor_set()
+        self._config_written = False
+        self._closed = False
+        self._started_ns = 0
+        self._stop_at: float | None = None
+        self.flushes = 0
+
+    # -- lifecycle -------------------------------------------------------------------------------
+    def start(self) -> "Recorder":
+        self._file = open(self.path, "wb")
+        self._writer = Writer(self._file, chunk_size=self.chunk_size, compression=self.compression)
+        self._writer.start(profile="", library=LIBRARY)
+        self._started_ns = time.time_ns()
+        if self.scenario is not None:
+            self._write_config(self.scenario, source="argument")
+        self._file.flush()
+        self._thread = threading.Thread(target=self._loop, name="recorder-writer", daemon=True)
+        self._thread.start()
+        self._sub = self.session.declare_subscriber(keys.everything(self.run, self.prefix), self._on_sample)
+        if self.liveliness:
+            self._token = self.session.liveliness().declare_token(
+                keys.alive(self.run, "recorder", self.ident, self.prefix))
+        log.info("recording %s/** to %s", self.root, self.path)
+        return self
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until a CONTROL stop was received (and the linger passed); True if so."""
+        return self.stop_requested.wait(timeout)
+
+    def close(self) -> None:
+        """Stop receiving, write everything received, the summary metadata and the footer."""
+        if self._closed:
+            return
+        self._closed = True
+        for ent in (self._token, self._sub):
+            if ent is not None:
+                try:
+                    ent.undeclare()
+                except Exception:  # session already closed
+                    pass
+        self._token = self._sub = None
+        if self._thread is not None:
+            self._q.put(None)
+            self._thread.join()
+        self._finish()
+        log.info("recorded %d messages on %d channels to %s (%d rejected)", self.messages,
+                 len(self._channels), self.path, self.rejects.total)
+        self.rejects.log_summary(log)
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # -- receive path (Zenoh thread) ---------------------------------------------------------------
+    def _on_sample(self, sample) -> None:
+        try:
+            if sample.kind != zenoh.SampleKind.PUT:
+                self.deletes += 1
+                return
+            self._q.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        except Exception:  # never let an exception escape into Zenoh
+            log.exception("recorder callback")
+
+    # -- writer thread ----------------------------------------------------------------------------
+    def _loop(self) -> None:
+        last_flush = time.monotonic()
+        dirty = False
+        while True:
+            now = time.monotonic()
+            timeout = max(0.0, last_flush + self.flush_interval - now) if dirty else self.flush_interval
+            if self._stop_at is not None:
+                timeout = min(timeout, max(0.0, self._stop_at - now))
+            try:
+                item = self._q.get(timeout=timeout)
+            except queue.Empty:
+                item = ()
+            if item is None:
+                return
+            if item:
+                self.queue_max = max(self.queue_max, self._q.qsize() + 1)
+                try:
+                    dirty |= self._record(*item)
+                except Exception:
+                    log.exception("recording a frame on %s", item[0])
+            now = time.monotonic()
+            if dirty and now - last_flush >= self.flush_interval:
+                self._writer.flush()
+                self.flushes += 1
+                last_flush, dirty = now, False
+            elif not dirty and now - last_flush >= self.flush_interval:
+                last_flush = now
+            if self._stop_at is not None and now >= self._stop_at and not self.stop_requested.is_set():
+                if dirty:
+                    self._writer.flush()
+                    self.flushes += 1
+                    last_flush, dirty = now, False
+                self.stop_requested.set()
+
+    def _record(self, key: str, data: bytes, recv_ns: int) -> bool:
+        try:
+            info = keys.parse_key(key, self.prefix)
+        except ValueError as exc:
+            self.rejects.reject(None, "key", key, str(exc))
+            return False
+        if info.kind is None:
+            return False
+        frame = self.rejects.decode(key, data, dims=self.dims, prefix=self.prefix, key=key)
+        if frame is None:
+            return False
+        cid = self._channels.get(key)
+        if cid is None:
+            cid = self._add_channel(key, info)
+        self.counts[key] += 1
+        self.messages += 1
+        self._writer.add_message(channel_id=cid, log_time=recv_ns, data=data,
+                                 publish_time=frame.t_send_ns, sequence=self.counts[key])
+        if info.kind == Kind.CONTROL:
+            self._on_control(frame, info)
+        return True
+
+    def _add_channel(self, key: str, info) -> int:
+        sid = self._schemas.get(info.kind)
+        if sid is None:
+            sid = self._writer.register_schema(name=schema_name(info.kind), encoding=SchemaEncoding.Protobuf,
+                                               data=self._fds)
+            self._schemas[info.kind] = sid
+        meta = {"kind": info.kind.name, "protocol_version": str(PROTOCOL_VERSION), "run": info.run,
+                "prefix": self.prefix}
+        for name in ("uav", "process", "target"):
+            if getattr(info, name) is not None:
+                meta[name] = str(getattr(info, name))
+        cid = self._writer.register_channel(topic=key, message_encoding=MessageEncoding.Protobuf,
+                                            schema_id=sid, metadata=meta)
+        self._channels[key] = cid
+        return cid
+
+    def _on_control(self, frame, info) -> None:
+        if frame.config and not self._config_written:
+            self._write_config(frame.config, source=f"control:{frame.sender}")
+        if frame.command == Command.STOP and info.target in ("all", "recorder", self.ident) \
+                and self._stop_at is None:
+            self._stop_reason = f"CONTROL STOP from {frame.sender} on {info.target}"
+            log.info("%s; stopping in %.2f s", self._stop_reason, self.linger)
+            self._stop_at = time.monotonic() + self.linger
+
+    def _write_config(self, scenario: dict, source: str) -> None:
+        self._writer.add_metadata("run_config", {
+            "json": json.dumps(scenario, sort_keys=True, default=str), "run": self.run, "prefix": self.prefix,
+            "protocol_version": str(PROTOCOL_VERSION), "source": source})
+        self._config_written = True
+
+    def _finish(self) -> None:
+        w = self._writer
+        if w is None:
+            return
+        w.add_metadata("rejects", {"total": str(self.rejects.total), "json": json.dumps(self.rejects.as_dict()),
+                                   **{f"{k}/{r}": str(n) for k, d in self.rejects.as_dict().items()
+                                      for r, n in d.items()}})
+        w.add_metadata("recorder_stats", {
+            "messages": str(self.messages), "channels": str(len(self._channels)),
+            "rejects": str(self.rejects.total), "deletes_ignored": str(self.deletes),
+            "queue_max": str(self.queue_max), "started_ns": str(self._started_ns),
+            "stopped_ns": str(time.time_ns()), "stop_reason": self._stop_reason or "closed",
+            "counts_json": json.dumps(dict(self.counts), sort_keys=True)})
+        w.finish()
+        self._file.close()
+        self._writer = None
+
+    # -- introspection ----------------------------------------------------------------------------
+    def summary(self) -> dict:
+        return {"path": self.path, "messages": self.messages, "channels": len(self._channels),
+                "counts": dict(self.counts), "rejects": self.rejects.as_dict(),
+                "rejects_total": self.rejects.total, "queue_max": self.queue_max}

@@ -1,0 +1,128 @@
+"""The recorder process: ``isac-ota record --run RUN --out LOG.mcap [...]`` or ``python -m recorder.run``.
+
+Exit: 0 after a clean stop (SIGINT, SIGTERM, a CONTROL STOP frame, or ``--duration`` elapsed) with a
+complete MCAP file; 2 on a usage / configuration error.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+
+from isac_ota.protocol import keys
+
+log = logging.getLogger("recorder")
+
+
+def zenoh_config(connect=(), listen=(), multicast: bool = True, mode: str = "peer", config_file: str | None = None):
+    """A Zenoh config: peer mode, default settings, optional endpoints; multicast scouting on unless
+    disabled (tests and multi-host runs with explicit endpoints disable it)."""
+    import zenoh
+    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if not multicast:
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--run", required=True, help="run id (the <run> of the key space)")
+    parser.add_argument("--out", required=True, help="MCAP file to write")
+    parser.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="key prefix (default: isac)")
+    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                        help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                        help="Zenoh endpoint to listen on (repeatable)")
+    parser.add_argument("--no-multicast", action="store_true", help="disable Zenoh multicast scouting")
+    parser.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config file")
+    parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    parser.add_argument("--config", default=None, metavar="FILE",
+                        help="scenario (TOML or JSON) to store as the run_config metadata")
+    parser.add_argument("--id", dest="ident", default="0", help="recorder id in alive/recorder/<id>")
+    parser.add_argument("--flush-interval", type=float, default=0.5, metavar="S",
+                        help="cut and flush a chunk at least this often (default 0.5 s)")
+    parser.add_argument("--chunk-size", type=int, default=256 * 1024, metavar="BYTES")
+    parser.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd")
+    parser.add_argument("--linger", type=float, default=0.2, metavar="S",
+                        help="keep recording this long after a CONTROL STOP (default 0.2 s)")
+    parser.add_argument("--log-level", default="INFO")
+
+
+def _load_scenario(path: str | None):
+    if not path:
+        return None
+    if path.endswith(".json"):
+        with open(path) as fh:
+            return json.load(fh)
+    from isac_ota.config import Scenario
+    return Scenario.from_toml(path).to_dict()
+
+
+def run(args) -> int:
+    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
+                        format="%(asctime)s recorder %(levelname)s %(message)s")
+    try:
+        keys.root(args.run, args.prefix)
+        scenario = _load_scenario(args.config)
+    except (ValueError, OSError) as exc:
+        print(f"isac-ota record: {exc}", file=sys.stderr)
+        return 2
+    import zenoh
+
+    from .recorder import Recorder
+
+    stop = threading.Event()
+
+    def _signal(signum, _frame):
+        log.info("signal %s: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    old = {s: signal.signal(s, _signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        session = zenoh.open(zenoh_config(args.connect, args.listen, not args.no_multicast,
+                                          config_file=args.zenoh_config))
+    except Exception as exc:  # zenoh.ZError: bad endpoint, port in use
+        print(f"isac-ota record: cannot open Zenoh session: {exc}", file=sys.stderr)
+        return 2
+    try:
+        rec = Recorder(session, args.run, args.out, scenario, prefix=args.prefix, ident=args.ident,
+                       flush_interval=args.flush_interval, chunk_size=args.chunk_size,
+                       compression=args.compression, linger=args.linger)
+        try:
+            rec.start()
+        except OSError as exc:
+            print(f"isac-ota record: cannot write {args.out}: {exc}", file=sys.stderr)
+            return 2
+        deadline = None if args.duration is None else time.monotonic() + args.duration
+        try:
+            while not stop.is_set() and not rec.stop_requested.is_set():
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
+                stop.wait(0.05)
+        finally:
+            rec.close()
+        print(json.dumps({"mcap": args.out, "messages": rec.messages, "channels": len(rec.counts),
+                          "rejects": rec.rejects.total}), flush=True)
+    finally:
+        session.close()
+        for s, h in old.items():
+            signal.signal(s, h)
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="isac-ota record", description="record a run to MCAP")
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

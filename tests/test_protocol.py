@@ -1,0 +1,300 @@
+"""Wire protocol: round trips of every kind, the key space, and rejection of malformed frames."""
+import logging
+import math
+import os
+import random
+import threading
+
+import numpy as np
+import pytest
+from google.protobuf import descriptor_pb2
+
+from isac_ota.protocol import (DL_SLOTS, FRAME_CLASSES, MAX_PERIOD, REASONS, UL_SLOTS, BsRadarTx, BsRx, ChannelState,
+                               Command, Control, Diag, Dims, DlTx, Echo, FrameError, Kind, Log, Pose,
+                               RejectCounter, Sensing, UavRx, UplinkTx, decode, encode, file_descriptor_set, keys,
+                               kind_of_schema, proto_source, schema_name, seal, to_message)
+
+RUN = "run-1"
+NR, NT, N = 8, 6, 4
+rng = np.random.default_rng(7)
+
+
+def c(shape):
+    return (rng.standard_normal(shape) + 1j * rng.standard_normal(shape)).astype(np.complex64)
+
+
+def samples():
+    """One frame of every kind (complex values exactly representable in complex64)."""
+    t = 1_700_000_000_000_000_000
+    return [
+        UplinkTx(RUN, 3, 5, "agent-0", t, complex(np.complex64(1.25 - 0.5j)), 2),
+        BsRx(RUN, 3, 0, "air", t, c(NR)),
+        BsRadarTx(RUN, 3, 1, "bs", t, c(NT), beam_angle=0.7853981633974483),
+        DlTx(RUN, 3, 2, "bs", t, c(NT), a=0.125 + 2.5j),
+        UavRx(RUN, 3, 1, "air", t, complex(np.complex64(-3 + 4j)), 3),
+        Echo(RUN, 3, 0, "air", t, c(NR)),
+        ChannelState(RUN, 3, 0, "air", t, c((NR, N)), c((N, NT)), c((NR, NT)), csi_error_std=0.05),
+        Pose(RUN, 3, 0, "agent-0", t, 1, np.arange(6.0) * 1.1, np.arange(6.0) * -0.3, np.array([0.1, 0.2, 0.3])),
+        Pose(RUN, 4, 0, "agent-0", t, 1, np.arange(6.0), np.zeros(6)),
+        Sensing(RUN, 3, 0, "bs", t, 0.78, 0.79, 12.5, np.linspace(0, 1, 64, dtype=np.float32), None, 0.0, math.pi),
+        Diag(RUN, 3, 0, "bs", t, 1.0, 2.0, 3.0, 4.0, 11.0, 20.0, 1, 7, True, 2, "optimal", 5, -1.5,
+             {"note": "x", "p99": 3.25}),
+        Control(RUN, 0, 0, "launcher", t, Command.START, config={"swarm": {"uavs": 4}}),
+        Control(RUN, 0, 0, "launcher", t, Command.STEP, target_period=200),
+        Log(RUN, 3, 0, "bs", t, logging.WARNING, "slot 2 lost ünïcode", "bs_controller", "bs.py", 42, seq=9),
+    ]
+
+
+@pytest.mark.parametrize("frame", samples(), ids=lambda f: f.KIND.name)
+def test_round_trip_every_kind(frame):
+    data = encode(frame)
+    back = decode(frame.KIND, data)
+    assert type(back) is type(frame) and back == frame
+    # by key, as a subscriber sees it, and by kind name
+    assert decode(keys.key_for(frame), data) == frame
+    assert decode(frame.KIND.name, data) == frame
+    for name in ("samples", "h_ul", "h_dl", "g"):
+        if hasattr(frame, name):
+            assert getattr(back, name).shape == getattr(frame, name).shape
+            assert getattr(back, name).dtype == np.complex64
+            getattr(back, name)[...] = 0  # decoded arrays are writable copies
+
+
+def test_every_kind_has_a_sample_and_a_schema():
+    assert {f.KIND for f in samples()} == set(Kind) == set(FRAME_CLASSES)
+    fds = descriptor_pb2.FileDescriptorSet.FromString(file_descriptor_set())
+    names = {f"{fds.file[0].package}.{m.name}" for m in fds.file[0].message_type}
+    for k in Kind:
+        assert schema_name(k) in names and kind_of_schema(schema_name(k)) == k
+    assert "message UplinkTx {" in proto_source()
+
+
+def test_complex128_wire_is_exact():
+    x = rng.standard_normal(NR) + 1j * rng.standard_normal(NR)  # complex128, not representable in c64
+    f = BsRx(RUN, 0, 0, "air", 1, x)
+    back = decode(Kind.BS_RX, encode(f, dtype=np.complex128))
+    assert back.samples.dtype == np.complex128 and np.array_equal(back.samples, x)
+    lossy = decode(Kind.BS_RX, encode(f))
+    assert lossy.samples.dtype == np.complex64 and np.allclose(lossy.samples, x, rtol=1e-6)
+
+
+def test_dims_check_shapes_against_the_run():
+    f = BsRx(RUN, 0, 0, "air", 1, c(NR))
+    decode(Kind.BS_RX, encode(f), dims=Dims(N, NR, NT))
+    with pytest.raises(FrameError) as e:
+        decode(Kind.BS_RX, encode(f), dims=Dims(N, NR + 1, NT))
+    assert e.value.reason == "size"
+    cs = ChannelState(RUN, 0, 0, "air", 1, c((NR, N)), c((N, NT)), c((NR, NT)))
+    with pytest.raises(FrameError) as e:
+        decode(Kind.CHANNEL_STATE, encode(cs), dims=Dims(N + 1, NR, NT))
+    assert e.value.reason == "size"
+
+
+# -- malformed frames --------------------------------------------------------------------------------
+
+def reason(kind_or_key, data, **kw):
+    with pytest.raises(FrameError) as e:
+        decode(kind_or_key, data, **kw)
+    assert e.value.reason in REASONS
+    return e.value.reason
+
+
+@pytest.mark.parametrize("frame", samples(), ids=lambda f: f.KIND.name)
+def test_wrong_version(frame):
+    assert reason(frame.KIND, seal(to_message(frame, version=2))) == "version"
+    assert reason(frame.KIND, seal(to_message(frame, version=0))) == "version"
+
+
+@pytest.mark.parametrize("frame", samples(), ids=lambda f: f.KIND.name)
+def test_truncated_at_every_length(frame):
+    data = encode(frame)
+    for cut in range(0, len(data)):
+        r = reason(frame.KIND, data[:cut])
+        assert r == "truncated", (cut, len(data), r)
+
+
+@pytest.mark.parametrize("frame", samples(), ids=lambda f: f.KIND.name)
+def test_corrupt_byte_is_parse(frame):
+    data = bytearray(encode(frame))
+    for pos in range(len(data) - 6, 0, -max(1, len(data) // 25)):
+        bad = bytearray(data)
+        bad[pos] ^= 0x5A
+        assert reason(frame.KIND, bytes(bad)) in ("parse", "version", "kind", "truncated"), pos
+    # a flip inside the samples / payload (after the header) is caught by the CRC
+    bad = bytearray(data)
+    bad[-8] ^= 0x01
+    assert reason(frame.KIND, bytes(bad)) == "parse"
+
+
+def test_random_bytes_are_parse():
+    r = random.Random(1)
+    for n in list(range(1, 64)) + [100, 1000, 10000]:
+        for _ in range(5):
+            data = bytes(r.getrandbits(8) for _ in range(n))
+            for k in Kind:
+                assert reason(k, data) == "parse", (n, k)
+    assert reason(Kind.BS_RX, os.urandom(4096)) == "parse"
+    assert reason(Kind.BS_RX, b"") == "truncated"
+    assert reason(Kind.BS_RX, object()) == "parse"
+
+
+def nan_frames():
+    t = 1
+    bad = c(NR)
+    bad[3] = np.nan
+    yield BsRx(RUN, 0, 0, "air", t, bad)
+    yield BsRx(RUN, 0, 0, "air", t, np.full(NR, np.inf, np.complex64))
+    yield UplinkTx(RUN, 0, 0, "agent-0", t, complex(np.nan, 0), 0)
+    yield DlTx(RUN, 0, 0, "bs", t, c(NT), a=complex(0, np.inf))
+    yield ChannelState(RUN, 0, 0, "air", t, c((NR, N)), np.full((N, NT), np.nan, np.complex64), c((NR, NT)))
+    yield Pose(RUN, 0, 0, "agent-0", t, 0, np.array([0, 0, np.nan, 0, 0, 0.0]), np.zeros(6))
+    yield Sensing(RUN, 0, 0, "bs", t, np.nan, 0.1, 1.0)
+    yield Sensing(RUN, 0, 0, "bs", t, 0.1, 0.1, 1.0, np.array([1, np.inf], np.float32))
+    yield Diag(RUN, 0, 0, "bs", t, t_solve_ms=np.nan)
+
+
+@pytest.mark.parametrize("frame", list(nan_frames()), ids=lambda f: f.KIND.name)
+def test_nan_rejected(frame):
+    with pytest.raises(FrameError) as e:
+        encode(frame)  # the sender refuses too
+    assert e.value.reason == "nan"
+    assert reason(frame.KIND, encode(frame, validate=False)) == "nan"
+
+
+def test_wrong_size():
+    f = BsRx(RUN, 0, 0, "air", 1, c(NR))
+    m = to_message(f)
+    m.samples.data = m.samples.data[:-8]  # one sample short of the declared shape
+    assert reason(Kind.BS_RX, seal(m)) == "size"
+    m = to_message(f)
+    del m.samples.shape[:]
+    m.samples.shape.extend([NR, 1])  # 2-D where 1-D is expected
+    assert reason(Kind.BS_RX, seal(m)) == "size"
+    m = to_message(UplinkTx(RUN, 0, 0, "agent-0", 1, 1j, 0))
+    m.samples.data += m.samples.data
+    del m.samples.shape[:]
+    m.samples.shape.append(2)  # an uplink transmission carries exactly one sample
+    assert reason(Kind.UPLINK_TX, seal(m)) == "size"
+    cs = ChannelState(RUN, 0, 0, "air", 1, c((NR, N)), c((N + 1, NT)), c((NR, NT)))  # N disagrees
+    assert reason(Kind.CHANNEL_STATE, encode(cs, validate=False)) == "size"
+    p = Pose(RUN, 0, 0, "agent-0", 1, 0, np.zeros(5), np.zeros(6))
+    assert reason(Kind.POSE, encode(p, validate=False)) == "size"
+    m = to_message(f)
+    m.samples.dtype = 7
+    assert reason(Kind.BS_RX, seal(m)) == "range"
+
+
+def test_wrong_kind_for_key():
+    data = encode(BsRx(RUN, 0, 0, "air", 1, c(NR)))
+    assert reason(keys.ul_tx(RUN, 0), data) == "kind"
+    assert reason(keys.dl_echo(RUN), data) == "kind"
+    assert reason(Kind.ECHO, data) == "kind"
+    assert reason(keys.alive(RUN, "bs", "0"), data) == "key"
+    assert reason("isac/run-1/nothing/here", data) == "key"
+    assert reason("other/run-1/ul/rx", data) == "key"
+    assert reason("NOT_A_KIND", data) == "kind"
+
+
+def test_frame_disagreeing_with_key():
+    up = encode(UplinkTx(RUN, 0, 0, "agent-0", 1, 1j, 1))
+    assert reason(keys.ul_tx(RUN, 2), up) == "key"          # uav 1 on uav 2's key
+    assert reason(keys.ul_tx("run-2", 1), up) == "key"      # another run
+    d = encode(Diag(RUN, 0, 0, "bs", 1))
+    assert reason(keys.diag(RUN, "air"), d) == "key"        # sender != process of the key
+    assert decode(keys.diag(RUN, "bs"), d).sender == "bs"
+
+
+def test_ranges():
+    t = 1
+    for f in [BsRx(RUN, 0, UL_SLOTS, "air", t, c(NR)), DlTx(RUN, 0, DL_SLOTS, "bs", t, c(NT), 1),
+              Pose(RUN, 0, 1, "agent-0", t, 0, np.zeros(6), np.zeros(6)),
+              BsRx(RUN, MAX_PERIOD + 1, 0, "air", t, c(NR)), BsRx(RUN, 0, 0, "air", -5, c(NR)),
+              BsRx(RUN, 0, 0, "bad/sender", t, c(NR)), BsRx("", 0, 0, "air", t, c(NR)),
+              UplinkTx(RUN, 0, 0, "agent-0", t, 1j, 10**6), Log(RUN, 0, 0, "bs", t, 1000, "x"),
+              Diag(RUN, 0, 0, "bs", t, t_period_ms=-1.0)]:
+        assert reason(f.KIND, encode(f, validate=False)) == "range", f
+    m = to_message(Control(RUN, 0, 0, "launcher", t, Command.STOP))
+    m.command = 99
+    assert reason(Kind.CONTROL, seal(m)) == "range"
+    assert decode(Kind.BS_RX, encode(BsRx(RUN, 0, UL_SLOTS - 1, "air", t, c(NR)))).slot == UL_SLOTS - 1
+
+
+def test_bad_json_is_parse():
+    m = to_message(Control(RUN, 0, 0, "launcher", 1, Command.CONFIG))
+    m.config_json = "{not json"
+    assert reason(Kind.CONTROL, seal(m)) == "parse"
+    m.config_json = '{"x": NaN}'
+    assert reason(Kind.CONTROL, seal(m)) == "parse"
+    m.config_json = "[1, 2]"
+    assert reason(Kind.CONTROL, seal(m)) == "parse"
+
+
+# -- keys --------------------------------------------------------------------------------------------
+
+def test_key_space_round_trip():
+    cases = {
+        keys.ul_tx(RUN, 12): (Kind.UPLINK_TX, {"uav": 12}), keys.ul_rx(RUN): (Kind.BS_RX, {}),
+        keys.ul_radar(RUN): (Kind.BS_RADAR_TX, {}), keys.dl_tx(RUN): (Kind.DL_TX, {}),
+        keys.dl_rx(RUN, 0): (Kind.UAV_RX, {"uav": 0}), keys.dl_echo(RUN): (Kind.ECHO, {}),
+        keys.csi(RUN): (Kind.CHANNEL_STATE, {}), keys.pose(RUN, 3): (Kind.POSE, {"uav": 3}),
+        keys.sense(RUN): (Kind.SENSING, {}), keys.diag(RUN, "bs"): (Kind.DIAG, {"process": "bs"}),
+        keys.ctl(RUN): (Kind.CONTROL, {"target": "all"}), keys.log(RUN, "air"): (Kind.LOG, {"process": "air"}),
+        keys.alive(RUN, "agent", "2"): (None, {"role": "agent", "ident": "2"}),
+    }
+    for key, (kind, attrs) in cases.items():
+        assert key.startswith(f"isac/{RUN}/")
+        info = keys.parse_key(key)
+        assert info.run == RUN and info.kind == kind and keys.kind_of_key(key) == kind
+        for a, v in attrs.items():
+            assert getattr(info, a) == v
+    assert keys.ul_tx(RUN, 1) == "isac/run-1/ul/tx/1"
+    assert keys.everything(RUN) == "isac/run-1/**"
+    assert keys.alive_all(RUN, "agent") == "isac/run-1/alive/agent/*"
+    lab = keys.ul_rx(RUN, prefix="lab/isac")
+    assert lab == "lab/isac/run-1/ul/rx" and keys.parse_key(lab, "lab/isac").kind == Kind.BS_RX
+    for bad in ["isac/run-1/ul/tx/01", "isac/run-1/ul/tx/x", "isac/run-1/ul", "isac//ul/rx", "isac/run-1",
+                "isac/run-1/diag/a/b", "foo/run-1/ul/rx", "isac/run-1/ul/rx/extra"]:
+        with pytest.raises(ValueError):
+            keys.parse_key(bad)
+        assert keys.kind_of_key(bad) is None
+    for bad_args in [lambda: keys.ul_tx("a/b", 1), lambda: keys.ul_tx(RUN, -1), lambda: keys.ul_tx(RUN, "1"),
+                     lambda: keys.diag(RUN, "x*"), lambda: keys.root(RUN, prefix="")]:
+        with pytest.raises(ValueError):
+            bad_args()
+
+
+# -- reject counting ---------------------------------------------------------------------------------
+
+def test_reject_counter_counts_by_kind_and_reason_thread_safe(caplog):
+    rc = RejectCounter("test", log_first=3)
+    good = encode(BsRx(RUN, 0, 0, "air", 1, c(NR)))
+    caplog.set_level(logging.WARNING, logger="isac_ota.protocol")
+
+    def work():
+        for _ in range(500):
+            assert rc.decode(keys.ul_rx(RUN), good) is not None
+            assert rc.decode(keys.ul_rx(RUN), good[:-3]) is None
+            assert rc.decode(keys.ul_tx(RUN, 0), good) is None
+
+    threads = [threading.Thread(target=work) for _ in range(4)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert rc.total == 4000
+    assert rc.as_dict() == {"BS_RX": {"truncated": 2000}, "UPLINK_TX": {"kind": 2000}}
+    assert rc.count(Kind.UPLINK_TX) == 2000 and rc.count(reason="truncated") == 2000
+    assert rc.by_reason() == {"truncated": 2000, "kind": 2000}
+    assert len([r for r in caplog.records if "reject" in r.getMessage()]) == 3  # only the first few
+    caplog.clear()
+    rc.log_samples()
+    rc.log_summary(level=logging.WARNING)
+    assert len(caplog.records) == 4
+    rc.reject(None, "key", "isac/zzz", "unknown")
+    assert rc.as_dict()["unknown"] == {"key": 1}
+
+
+def test_docs_carry_the_current_schema():
+    from pathlib import Path
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()
+    assert proto_source().strip() in doc, "docs/protocol.md: regenerate the .proto block from proto_source()"
