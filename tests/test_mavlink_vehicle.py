@@ -1,0 +1,306 @@
+"""The MAVLink backend against the built-in vehicle over real loopback MAVLink links (TCP and UDP)."""
+import time
+
+import numpy as np
+import pytest
+
+from uav_agent.vehicles import CommandRefused, VehicleError, VehicleTimeout
+from uav_agent.vehicles.mavlink import MavlinkOptions, MavlinkVehicle
+from vehicle_sim.model import ModelParams
+from vehicle_sim.server import PX4_OFFBOARD, ServerOptions, VehicleServer
+
+pytestmark = pytest.mark.timeout(60)
+
+FAST_MODEL = dict(vel_max_up=4.0, accel_max_z=8.0)
+
+
+def server(listen="tcpin:127.0.0.1:0", sysid=1, lockstep=False, home=(0, 0, 0), model=None, **opt):
+    o = ServerOptions(ekf_ready_delay=opt.pop("ekf_ready_delay", 0.3),
+                      model=ModelParams(**{**FAST_MODEL, **(model or {})}), **opt)
+    return VehicleServer(listen, sysid=sysid, home=home, lockstep=lockstep, options=o).start()
+
+
+def agent(srv, offset=(0, 0, 0), sysid=None, log=None, **opt):
+    opt.setdefault("takeoff_alt", 2.0)
+    opt.setdefault("lockstep", srv.lockstep)
+    opt.setdefault("heartbeat_timeout", 1.5)
+    opt.setdefault("progress", (log.append if log is not None else (lambda s: None)))
+    return MavlinkVehicle(srv.url, offset=offset, sysid=sysid, options=MavlinkOptions(**opt))
+
+
+@pytest.fixture
+def cleanup():
+    items = []
+    yield items
+    for x in reversed(items):
+        x.close()
+
+
+def wait_for(pred, timeout, period=0.05):
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if pred():
+            return True
+        time.sleep(period)
+    return pred()
+
+
+def test_ardupilot_start_sequence_realtime(cleanup):
+    """Real-time vehicle over TCP (the lockstep tests cover UDP)."""
+    log = []
+    srv = server("tcpin:127.0.0.1:0", sysid=4, ekf_ready_delay=0.8, home=(30, -20, 0))
+    cleanup.append(srv)
+    v = agent(srv, offset=(30, -20, 0), sysid=4, log=log, start_point=(30.5, -19.5, 2),
+              settle_time=0.5)
+    cleanup.append(v)
+    t0 = time.monotonic()
+    v.start(timeout=30)
+    took = time.monotonic() - t0
+    assert took < 20
+    x = v.state()
+    np.testing.assert_allclose(x[:3], [30.5, -19.5, 2], atol=0.3)
+    assert np.linalg.norm(x[3:]) < 0.2
+    assert v.healthy() and v.armed and v.custom_mode == 4
+    assert srv.model.armed and srv.custom_mode == 4
+    cmds = [c for c, _ in srv.acks]
+    for c in (511, 176, 400, 22):          # SET_MESSAGE_INTERVAL, DO_SET_MODE, ARM, NAV_TAKEOFF
+        assert c in cmds
+    assert cmds.index(176) < cmds.index(400) < cmds.index(22)
+    assert any(r == 1 for c, r in srv.acks if c == 400) or any("pre-arm" in s for s in log), \
+        "EKF delay: either arming was TEMPORARILY_REJECTED first or the agent waited for pre-arm"
+    assert any("armed" in s for s in log)
+    # accelerations flow: +0.5 m/s^2 east for 1 s
+    for _ in range(10):
+        v.command_accel([0.5, 0.0, 0.0])
+        time.sleep(0.1)
+    assert wait_for(lambda: v.state()[3] > 0.2, 2.0)
+    v.hold()
+    assert wait_for(lambda: np.linalg.norm(v.state()[3:]) < 0.1, 5.0)
+
+
+def test_lockstep_step_response_and_determinism(cleanup):
+    """+1 m/s^2 north for 3 s over MAVLink (lockstep): ~2.7-2.8 m/s; then zero accel holds it.
+    Two independent runs give bit-identical states."""
+    finals = []
+    for listen in ("tcpin:127.0.0.1:0", "udpin:127.0.0.1:0"):
+        srv = server(listen, lockstep=True)
+        v = agent(srv)
+        cleanup += [srv, v]
+        v.start(timeout=30)
+        x0 = v.state()
+        for _ in range(30):
+            v.command_accel([0.0, 1.0, 0.0])   # north = swarm y
+            v.step(0.1)
+        x3 = v.state()
+        dv = x3[4] - x0[4]
+        assert 2.55 < dv < 2.9, dv
+        assert abs(x3[3] - x0[3]) < 0.1 and abs(x3[5] - x0[5]) < 0.2
+        for _ in range(15):
+            v.command_accel([0.0, 0.0, 0.0])
+            v.step(0.1)
+        xa = v.state()
+        for _ in range(20):
+            v.command_accel([0.0, 0.0, 0.0])
+            v.step(0.1)
+        xb = v.state()
+        assert abs(xb[4] - xa[4]) < 0.01, "zero acceleration holds the velocity"
+        assert abs(xb[4] - 3.0 - x0[4]) < 0.05
+        assert not srv.model.braking
+        finals.append(xb)
+        assert srv.steps > 60
+    np.testing.assert_array_equal(finals[0], finals[1])
+
+
+def test_px4_offboard_start(cleanup):
+    log = []
+    srv = server("udpin:127.0.0.1:0", sysid=2, autopilot="px4", ekf_ready_delay=0.5, lockstep=True)
+    v = agent(srv, sysid=2, log=log, offset=(5, 5, 0))
+    cleanup += [srv, v]
+    v.start(timeout=30)
+    assert srv.custom_mode == PX4_OFFBOARD and srv.model.armed
+    assert v.healthy()
+    assert abs(v.state()[2] - 2.0) < 0.35
+    np.testing.assert_allclose(v.state()[:2], [5, 5], atol=0.3)
+    assert any("OFFBOARD" in s for s in log)
+    for _ in range(20):                            # PX4: setpoints must keep streaming (> 2 Hz)
+        v.command_accel([0.0, 0.0, 0.0])
+        v.step(0.1)
+    assert not srv.model.braking and v.healthy()
+
+
+def test_refused_arming(cleanup):
+    log = []
+    srv = server("tcpin:127.0.0.1:0", refuse_arm=True)
+    v = agent(srv, log=log, arm_timeout=1.5, arm_retry_period=0.3)
+    cleanup += [srv, v]
+    t0 = time.monotonic()
+    with pytest.raises(CommandRefused) as ei:
+        v.start(timeout=20)
+    assert time.monotonic() - t0 < 8
+    assert ei.value.result_name == "MAV_RESULT_FAILED"
+    assert "arming" in str(ei.value) and "PreArm" in str(ei.value) and srv.url in str(ei.value)
+    assert not srv.model.armed
+
+
+def test_ekf_wait_then_timeout_is_clear(cleanup):
+    """Arming keeps being refused while the EKF is not ready: bounded by the start timeout."""
+    log = []
+    srv = server("udpin:127.0.0.1:0", ekf_ready_delay=60)
+    v = agent(srv, log=log, arm_retry_period=0.3)
+    cleanup += [srv, v]
+    t0 = time.monotonic()
+    with pytest.raises(VehicleError) as ei:
+        v.start(timeout=3.0)
+    assert time.monotonic() - t0 < 7
+    assert "pre-arm" in str(ei.value) or "arming" in str(ei.value)
+    assert any("waiting" in s or "refused" in s for s in log)
+
+
+def test_rejected_mode(cleanup):
+    srv = server("udpin:127.0.0.1:0", reject_guided=True)
+    v = agent(srv)
+    cleanup += [srv, v]
+    t0 = time.monotonic()
+    with pytest.raises(CommandRefused) as ei:
+        v.start(timeout=20)
+    assert time.monotonic() - t0 < 5
+    assert ei.value.result_name == "MAV_RESULT_DENIED"
+    assert "MAV_CMD_DO_SET_MODE" in str(ei.value)
+
+
+@pytest.mark.parametrize("listen", ["tcpin:127.0.0.1:0", "udpin:127.0.0.1:0"])
+def test_vehicle_that_never_answers(listen, cleanup):
+    srv = server(listen, no_heartbeat=True)
+    v = agent(srv)
+    cleanup += [srv, v]
+    t0 = time.monotonic()
+    with pytest.raises(VehicleTimeout) as ei:
+        v.start(timeout=1.5)
+    assert time.monotonic() - t0 < 3.5
+    assert "HEARTBEAT" in str(ei.value) and srv.url in str(ei.value)
+
+
+def test_vehicle_that_never_acks(cleanup):
+    srv = server("tcpin:127.0.0.1:0", ignore_commands=True)
+    v = agent(srv, command_timeout=0.3, command_retries=2)
+    cleanup += [srv, v]
+    t0 = time.monotonic()
+    with pytest.raises(VehicleTimeout) as ei:
+        v.start(timeout=20)
+    assert time.monotonic() - t0 < 5
+    assert "no COMMAND_ACK for MAV_CMD_SET_MESSAGE_INTERVAL" in str(ei.value)
+    assert "3 attempt" in str(ei.value)
+
+
+def test_nothing_listening(cleanup):
+    import socket
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    v = MavlinkVehicle(f"tcp:127.0.0.1:{port}", options=MavlinkOptions(progress=lambda s: None))
+    cleanup.append(v)
+    t0 = time.monotonic()
+    with pytest.raises(VehicleTimeout) as ei:
+        v.start(timeout=1.0)
+    assert time.monotonic() - t0 < 3
+    assert f"tcp:127.0.0.1:{port}" in str(ei.value)
+
+
+@pytest.mark.parametrize("listen", ["tcpin:127.0.0.1:0", "udpin:127.0.0.1:0"])
+def test_heartbeat_loss_mid_flight(listen, cleanup):
+    srv = server(listen, lockstep=True)
+    v = agent(srv, heartbeat_timeout=1.0, command_timeout=0.2, command_retries=0)
+    cleanup += [srv, v]
+    v.start(timeout=20)
+    assert v.healthy()
+    srv.go_silent()
+    t0 = time.monotonic()
+    assert wait_for(lambda: not v.healthy(), 3.0)
+    assert 0.5 < time.monotonic() - t0 < 3.0
+    with pytest.raises(VehicleTimeout):        # lockstep step gets no ACK: clear, bounded error
+        v.step(0.1)
+    v.hold()                                   # the failsafe path must not raise either
+
+
+@pytest.mark.parametrize("listen", ["tcpin:127.0.0.1:0", "udpin:127.0.0.1:0"])
+def test_vehicle_restart_reconnect_rearm_rejoin(listen, cleanup):
+    log = []
+    srv = server(listen, sysid=3, lockstep=True)
+    v = agent(srv, sysid=3, log=log, start_point=(1.0, 2.0, 2.5), heartbeat_timeout=1.0)
+    cleanup.append(v)
+    v.start(timeout=20)
+    for _ in range(5):                          # move a little, then remember where we were
+        v.command_accel([0.4, 0.0, 0.0])
+        v.step(0.1)
+    v.hold()
+    for _ in range(30):
+        v.step(0.1)
+    assert np.linalg.norm(v.state()[3:]) < 0.1
+    before = v.state()[:3]
+    host, port = srv.address
+    srv.close()                                 # the vehicle "reboots": same port, on the ground
+    proto = listen.split(":")[0]
+    srv2 = server(f"{proto}:{host}:{port}", sysid=3, lockstep=True)
+    cleanup.append(srv2)
+    assert wait_for(lambda: not v.healthy(), 5.0), "restart must be noticed (link/heartbeat/disarmed)"
+    v.recover(timeout=25)
+    assert v.healthy() and srv2.model.armed and srv2.custom_mode == 4
+    np.testing.assert_allclose(v.state()[:3], before, atol=0.35)
+    assert any("rejoined" in s for s in log)
+    for _ in range(5):
+        v.command_accel([0.0, 0.5, 0.0])
+        v.step(0.1)
+    assert v.state()[4] > 0.1                   # control flows to the new vehicle
+
+
+def test_keepalive_and_guid_timeout_brake(cleanup):
+    srv = server("udpin:127.0.0.1:0", model={"guid_timeout": 0.6})
+    v = agent(srv, keepalive=0.2, settle_time=0.3)
+    cleanup.append(srv)
+    v.start(timeout=20)
+    v.command_accel([0.3, 0.0, 0.0])           # commanded once, then the agent is idle
+    time.sleep(1.5)
+    assert not srv.model.braking, "keep-alive must re-send the setpoint before GUID_TIMEOUT"
+    assert srv.model.target.acc is not None and abs(srv.model.target.acc[1] - 0.3) < 1e-6
+    v.close()                                  # setpoints stop -> the vehicle brakes by itself
+    assert wait_for(lambda: srv.model.braking, 3.0)
+    assert wait_for(lambda: np.linalg.norm(srv.model.v) < 0.05, 5.0)
+
+
+def test_server_protocol_answers(cleanup):
+    """COMMAND_ACK results for unsupported/invalid commands, USER_1 outside lockstep, takeoff refusals."""
+    srv = server("tcpin:127.0.0.1:0")
+    v = agent(srv, command_retries=0)
+    cleanup += [srv, v]
+    v._connect(time.monotonic() + 5)
+    with pytest.raises(CommandRefused) as ei:
+        v.command(31010, 0.1, 1)                  # step, but the vehicle runs in real time
+    assert ei.value.result_name == "MAV_RESULT_UNSUPPORTED"
+    with pytest.raises(CommandRefused) as ei:
+        v.command(22, 0, 0, 0, 0, 0, 0, 5.0)      # NAV_TAKEOFF while disarmed / not GUIDED
+    assert ei.value.result_name == "MAV_RESULT_FAILED"
+    with pytest.raises(CommandRefused) as ei:
+        v.command(176, 1, 5)                      # LOITER: not implemented -> DENIED
+    assert ei.value.result_name == "MAV_RESULT_DENIED"
+    with pytest.raises(CommandRefused) as ei:
+        v.command(183, 1, 1500)                   # DO_SET_SERVO: unsupported
+    assert ei.value.result_name == "MAV_RESULT_UNSUPPORTED"
+    assert v.command(512, 32) == 0                # REQUEST_MESSAGE LOCAL_POSITION_NED
+    assert wait_for(lambda: v._pos_ned is not None, 2.0)
+
+
+def test_cli_builds_server():
+    import argparse
+
+    from vehicle_sim import cli
+    p = argparse.ArgumentParser()
+    cli.add_arguments(p)
+    a = p.parse_args(["-I", "2", "--home", "10,-5,0", "--lockstep", "--tau", "0.2"])
+    srv = cli.build_server(a)
+    try:
+        assert srv.listen == "tcpin:127.0.0.1:5780" and srv.sysid == 3 and srv.lockstep
+        assert srv.model.params.tau == 0.2 and tuple(srv.home) == (10, -5, 0)
+        assert srv.url == "tcp:127.0.0.1:5780"
+    finally:
+        srv.close()

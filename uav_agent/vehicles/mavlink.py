@@ -1,0 +1,604 @@
+"""MAVLink vehicle backend: fly an ArduCopter (GUIDED) or PX4 (OFFBOARD) autopilot with acceleration setpoints.
+
+    v = MavlinkVehicle("tcp:127.0.0.1:5760", offset=(0, 0, 0), sysid=1,
+                       options=MavlinkOptions(takeoff_alt=10))
+    v.start(timeout=120)            # heartbeat, stream request, mode, arm, takeoff, fly to start point
+    x = v.state()                   # swarm frame (x east, y north, z up)
+    v.command_accel([0.0, 1.0, 0])  # +1 m/s^2 north -> SET_POSITION_TARGET_LOCAL_NED afx=1, type_mask 3135
+
+Connection strings are pymavlink's (``tcp:host:port``, ``udpin:0.0.0.0:14540`` / ``udp:...`` to listen,
+``udpout:host:port`` to send first) plus ``serial:/dev/ttyUSB0:57600`` (or ``/dev/ttyUSB0,57600``).
+
+Threads: a reader (dispatches HEARTBEAT, LOCAL_POSITION_NED, COMMAND_ACK, STATUSTEXT, SYS_STATUS) and a
+keeper (GCS heartbeat at 1 Hz; re-sends the current setpoint when nothing was sent for ``keepalive``
+seconds, so ArduCopter's GUID_TIMEOUT / PX4's offboard loss never fires while the agent is alive).
+"""
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from . import frames
+from ._mav import enum_name, mavlink, mavutil
+from .base import CommandRefused, VehicleError, VehicleTimeout
+
+# SET_POSITION_TARGET_LOCAL_NED type_mask values (bit set = field ignored;
+# bits 0-2 position, 3-5 velocity, 6-8 acceleration, 9 force, 10 yaw, 11 yaw rate)
+TYPE_MASK_ACCEL = 0b110000111111        # 3135: acceleration only
+TYPE_MASK_VEL_ACCEL = 0b110000000111    # 3079: velocity + acceleration feed-forward
+TYPE_MASK_VEL = 0b110111000111          # 3527: velocity only (hold/brake: v = 0)
+TYPE_MASK_POS = 0b110111111000          # 3576: position only (takeoff/start point/rejoin)
+
+MAV_CMD_USER_1 = 31010                  # lockstep step of the built-in vehicle (param1 = dt)
+ARDU_GUIDED = 4
+PX4_MAIN_OFFBOARD = 6
+
+ARDUPILOT = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+PX4 = mavlink.MAV_AUTOPILOT_PX4
+
+
+def _stderr(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+@dataclass
+class MavlinkOptions:
+    compid: int | None = None               # target component (None: the heartbeat's, normally 1)
+    source_system: int = 255                # our MAVLink system id (GCS-like)
+    source_component: int = 190             # MAV_COMP_ID_MISSIONPLANNER
+    start_point: tuple | None = None        # swarm-frame start point; None: above home at takeoff_alt
+    takeoff_alt: float = 10.0               # m above home (used when start_point is None)
+    heartbeat_timeout: float = 3.0          # healthy() is False after this long without HEARTBEAT
+    command_timeout: float = 1.0            # per attempt, waiting for COMMAND_ACK
+    command_retries: int = 3                # extra attempts on no answer
+    arm_timeout: float | None = None        # how long arming may be refused (None: rest of start timeout)
+    arm_retry_period: float = 1.0
+    stream_hz: float = 20.0                 # LOCAL_POSITION_NED rate requested
+    keepalive: float | None = None          # re-send period of the current setpoint (None: 0.5 s AP, 0.1 s PX4)
+    setpoint_mode: str = "accel"            # "accel" (type_mask 3135) or "velaccel" (3079)
+    control_period: float = 0.1             # s, integrates the velocity reference in "velaccel" mode
+    lockstep: bool = False                  # vehicle advances only on step() (built-in vehicle)
+    lockstep_dt: float = 0.05               # step used while waiting during start()/recover()
+    position_tolerance: float = 0.25        # m, arrival at the start point
+    speed_tolerance: float = 0.15           # m/s, arrival at the start point
+    settle_time: float = 1.0                # s (vehicle time) within both tolerances before start() returns
+    progress: Callable[[str], None] | None = None   # progress sink (default: stderr)
+
+
+class MavlinkVehicle:
+    """A swarm vehicle behind a MAVLink link (implements uav_agent.vehicles.base.Vehicle).
+
+    conn    pymavlink connection string (see module doc).
+    offset  swarm-frame (ENU) position of the vehicle's LOCAL_NED origin (its home):
+            swarm = offset + enu(local).
+    sysid   target system id (None: the first autopilot heartbeat seen on the link).
+    """
+
+    def __init__(self, conn: str, offset=(0.0, 0.0, 0.0), sysid: int | None = None,
+                 options: MavlinkOptions | None = None):
+        self.conn_str = conn
+        self.offset = np.asarray(offset, dtype=float).reshape(3)
+        self.opt = options or MavlinkOptions()
+        if self.opt.setpoint_mode not in ("accel", "velaccel"):
+            raise ValueError("setpoint_mode must be 'accel' or 'velaccel'")
+        self._want_sysid = sysid
+        self.sysid: int | None = sysid
+        self.compid: int | None = self.opt.compid
+        self.autopilot: int | None = None
+        self._progress = self.opt.progress or _stderr
+        self._link = None
+        self._link_down = False
+        self._send_lock = threading.RLock()
+        self._cv = threading.Condition()
+        self._closed = False
+        self._started = False
+        self._t0 = time.monotonic()
+        # vehicle state seen by the reader
+        self._last_hb = -1e9
+        self._armed = False
+        self._custom_mode = -1
+        self._pos_ned: np.ndarray | None = None
+        self._vel_ned: np.ndarray | None = None
+        self._pos_rx = 0
+        self._pos_time_ms = 0
+        self._last_flying_pos: np.ndarray | None = None
+        self._acks: list[tuple[int, int, float]] = []
+        self._last_text = ""
+        self._prearm_ok: bool | None = None
+        # setpoint
+        self._setpoint: tuple | None = None     # (type_mask, pos, vel, acc) NED
+        self._last_sp_send = -1e9
+        self._v_ref: np.ndarray | None = None
+        self._step_seq = 0
+        self._holding = False
+        self._threads: list[threading.Thread] = []
+
+    # ================================================================ public API (Vehicle)
+    def start(self, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        self._connect(deadline)
+        self._bring_up(deadline, self._start_point_local())
+
+    def state(self) -> np.ndarray:
+        with self._cv:
+            if self._pos_ned is None:
+                raise VehicleError(f"no LOCAL_POSITION_NED received yet from {self._who()}")
+            return frames.local_ned_to_swarm_state(self._pos_ned, self._vel_ned, self.offset)
+
+    def command_accel(self, a) -> None:
+        a_ned = frames.enu_to_ned(np.asarray(a, dtype=float).reshape(3))
+        if self._holding:
+            self._progress(f"{self._who()}: control resumed")
+            self._holding = False
+        if self.opt.setpoint_mode == "velaccel":
+            with self._cv:
+                if self._v_ref is None:
+                    self._v_ref = self._vel_ned.copy() if self._vel_ned is not None else np.zeros(3)
+                v_ref = self._v_ref.copy()
+                self._v_ref = self._v_ref + a_ned * self.opt.control_period
+            self._set_setpoint(TYPE_MASK_VEL_ACCEL, vel=v_ref, acc=a_ned)
+        else:
+            self._set_setpoint(TYPE_MASK_ACCEL, acc=a_ned)
+
+    def hold(self) -> None:
+        """Brake: zero-velocity setpoint (ArduCopter/PX4 stop and hover), re-sent by the keep-alive."""
+        if not self._holding:
+            self._progress(f"{self._who()}: HOLD (zero velocity)")
+        self._holding = True
+        self._v_ref = None
+        self._set_setpoint(TYPE_MASK_VEL, vel=np.zeros(3))
+
+    def step(self, dt: float) -> None:
+        """Lockstep only: re-send the current setpoint, then MAV_CMD_USER_1(dt) and wait for its ACK."""
+        if not self.opt.lockstep:
+            return
+        self._step_seq += 1
+        self._send_setpoint()
+        self.command(MAV_CMD_USER_1, float(dt), float(self._step_seq))
+
+    def healthy(self) -> bool:
+        """Heartbeat within heartbeat_timeout, link up, and (once started) armed in GUIDED/OFFBOARD."""
+        if self._closed or self._link is None or self._link_down:
+            return False
+        with self._cv:
+            if time.monotonic() - self._last_hb > self.opt.heartbeat_timeout:
+                return False
+            if self._started and not (self._armed and self._mode_ok()):
+                return False
+        return True
+
+    def close(self) -> None:
+        self._closed = True
+        for t in self._threads:
+            if t is not threading.current_thread():
+                t.join(timeout=2.0)
+        self._threads = []
+        self._close_link()
+
+    # ================================================================ extra API
+    def recover(self, timeout: float, rejoin_point=None) -> None:
+        """Reconnect, re-arm, take off and fly back (after a vehicle restart or a heartbeat loss).
+
+        rejoin_point: swarm-frame point to fly to; default the last position seen while flying
+        (or the start point). Control resumes with the next command_accel (holds until then).
+        """
+        deadline = time.monotonic() + timeout
+        if rejoin_point is not None:
+            target = frames.swarm_position_to_local_ned(rejoin_point, self.offset)
+        elif self._last_flying_pos is not None:
+            target = self._last_flying_pos.copy()
+        else:
+            target = self._start_point_local()
+        self._progress(f"{self._who()}: recovering (reconnect, re-arm, rejoin at "
+                       f"{np.round(frames.local_ned_to_swarm_position(target, self.offset), 2)})")
+        self._started = False
+        self._setpoint = None
+        self._v_ref = None
+        self._close_link()
+        with self._cv:
+            self._last_hb = -1e9
+            self._pos_ned = self._vel_ned = None
+        self._connect(deadline)
+        self._bring_up(deadline, target)
+        self._progress(f"{self._who()}: rejoined")
+
+    @property
+    def armed(self) -> bool:
+        return self._armed
+
+    @property
+    def custom_mode(self) -> int:
+        return self._custom_mode
+
+    def command(self, command: int, *params: float, retries: int | None = None,
+                timeout: float | None = None) -> int:
+        """COMMAND_LONG checked against its COMMAND_ACK; returns MAV_RESULT_ACCEPTED.
+
+        Retries (confirmation 1, 2, ...) when no ACK comes; IN_PROGRESS extends the wait.
+        Raises CommandRefused (with the MAV_RESULT name) or VehicleTimeout.
+        """
+        retries = self.opt.command_retries if retries is None else retries
+        timeout = self.opt.command_timeout if timeout is None else timeout
+        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        name = enum_name("MAV_CMD", command)
+        for attempt in range(retries + 1):
+            t_sent = time.monotonic()
+            self._send(mavlink.MAVLink_command_long_message(
+                self.sysid or 0, self.compid or 0, command, min(attempt, 255), *p))
+            wait_until = t_sent + timeout
+            with self._cv:
+                while True:
+                    ack = self._take_ack(command, t_sent)
+                    if ack is not None:
+                        if ack == mavlink.MAV_RESULT_IN_PROGRESS:
+                            wait_until = time.monotonic() + timeout
+                            continue
+                        if ack == mavlink.MAV_RESULT_ACCEPTED:
+                            return ack
+                        rname = enum_name("MAV_RESULT", ack)
+                        text = f" (last STATUSTEXT: {self._last_text!r})" if self._last_text else ""
+                        raise CommandRefused(f"{name} refused by {self._who()}: {rname}{text}",
+                                             command=command, result=ack, result_name=rname)
+                    left = wait_until - time.monotonic()
+                    if left <= 0 or self._link_down or self._closed:
+                        break
+                    self._cv.wait(min(left, 0.1))
+            if self._link_down or self._closed:
+                break
+        raise VehicleTimeout(f"no COMMAND_ACK for {name} from {self._who()} after {attempt + 1} "
+                             f"attempt(s) of {timeout:.1f}s" + (" (link down)" if self._link_down else ""))
+
+    # ================================================================ connection
+    def _who(self) -> str:
+        return f"{self.conn_str} (sysid {self.sysid if self.sysid is not None else '?'})"
+
+    def _open(self):
+        s = self.conn_str
+        kw = dict(source_system=self.opt.source_system, source_component=self.opt.source_component)
+        if s.startswith("serial:"):
+            dev, _, baud = s[len("serial:"):].rpartition(":")
+            if not dev:
+                dev, baud = baud, "57600"
+            return mavutil.mavlink_connection(dev, baud=int(baud), **kw)
+        if s.startswith("tcp:"):
+            return mavutil.mavlink_connection(s, retries=0, **kw)
+        return mavutil.mavlink_connection(s, **kw)
+
+    def _connect(self, deadline: float) -> None:
+        t_open = time.monotonic()
+        last_err = None
+        while True:
+            try:
+                link = self._open()
+                break
+            except (OSError, ValueError) as e:       # e.g. TCP connection refused: SITL not up yet
+                last_err = e
+                if isinstance(e, ValueError) or time.monotonic() + 0.2 > deadline:
+                    raise VehicleTimeout(f"cannot open {self.conn_str}: {last_err}") from e
+                time.sleep(0.2)
+        # pymavlink's TCP link prints and spins on EOF/reset; make it report the link as down instead
+        if isinstance(link, mavutil.mavtcp):
+            link.handle_eof = link.handle_disconnect = (lambda lk=link: self._on_link_lost(lk))
+        with self._send_lock:
+            self._link = link
+            self._link_down = False
+        if not self._threads:
+            self._threads = [threading.Thread(target=self._reader, daemon=True, name="mav-reader"),
+                             threading.Thread(target=self._keeper, daemon=True, name="mav-keeper")]
+            for t in self._threads:
+                t.start()
+        self._send_gcs_heartbeat()
+        self._wait_heartbeat(deadline, t_open)
+
+    def _on_link_lost(self, link) -> None:
+        # only the current link can be declared lost: a late EOF from a link that recover() already
+        # replaced must not take the new one down
+        with self._send_lock:
+            if link is not self._link:
+                return
+        if not self._link_down:
+            self._link_down = True
+            self._progress(f"{self._who()}: link lost (connection closed by peer)")
+        with self._cv:
+            self._cv.notify_all()
+
+    def _close_link(self) -> None:
+        with self._send_lock:
+            link, self._link = self._link, None
+        if link is not None:
+            try:
+                link.close()
+            except Exception:
+                pass
+
+    def _wait_heartbeat(self, deadline: float, t0: float) -> None:
+        with self._cv:
+            while self._last_hb < t0 or self.autopilot is None:
+                left = deadline - time.monotonic()
+                if left <= 0 or self._closed:
+                    who = f"sysid {self._want_sysid}" if self._want_sysid is not None else "any autopilot"
+                    raise VehicleTimeout(f"no HEARTBEAT from {who} on {self.conn_str} within "
+                                         f"{time.monotonic() - t0:.1f}s")
+                self._cv.wait(min(left, 0.1))
+        if self.autopilot not in (ARDUPILOT, PX4):
+            raise VehicleError(f"{self._who()}: unsupported autopilot "
+                               f"{enum_name('MAV_AUTOPILOT', self.autopilot)}")
+        self._progress(f"{self._who()}: heartbeat, autopilot "
+                       f"{enum_name('MAV_AUTOPILOT', self.autopilot)}")
+
+    # ================================================================ threads
+    def _reader(self) -> None:
+        while not self._closed:
+            link = self._link
+            if link is None or self._link_down:
+                time.sleep(0.02)
+                continue
+            try:
+                m = link.recv_match(blocking=True, timeout=0.05)
+            except Exception:
+                if not self._closed:
+                    self._on_link_lost(link)
+                continue
+            if m is not None and self._link is link:
+                self._dispatch(m)
+
+    def _keeper(self) -> None:
+        next_hb = 0.0
+        while not self._closed:
+            now = time.monotonic()
+            if now >= next_hb:
+                next_hb = now + 1.0
+                self._send_gcs_heartbeat()
+            ka = self.opt.keepalive or (0.1 if self.autopilot == PX4 else 0.5)
+            if self._setpoint is not None and now - self._last_sp_send >= ka:
+                self._send_setpoint()
+            time.sleep(0.02)
+
+    def _dispatch(self, m) -> None:
+        t = m.get_type()
+        if t == "BAD_DATA":
+            return
+        src, comp = m.get_srcSystem(), m.get_srcComponent()
+        with self._cv:
+            if t == "HEARTBEAT":
+                if m.type == mavlink.MAV_TYPE_GCS or m.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
+                    return
+                if self.sysid is None:
+                    self.sysid = src
+                if src != self.sysid or (self.compid is not None and comp != self.compid):
+                    return
+                if self.compid is None:
+                    self.compid = comp
+                self.autopilot = m.autopilot
+                self._last_hb = time.monotonic()
+                self._armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+                self._custom_mode = int(m.custom_mode)
+                self._cv.notify_all()
+                return
+            if self.sysid is not None and src != self.sysid:
+                return
+            if t == "LOCAL_POSITION_NED":
+                self._pos_ned = np.array([m.x, m.y, m.z], dtype=float)
+                self._vel_ned = np.array([m.vx, m.vy, m.vz], dtype=float)
+                self._pos_rx += 1
+                self._pos_time_ms = int(m.time_boot_ms)
+                if self._started and self._armed and -m.z > 0.5:
+                    self._last_flying_pos = self._pos_ned.copy()
+                self._cv.notify_all()
+            elif t == "COMMAND_ACK":
+                ts = getattr(m, "target_system", 0)
+                if ts in (0, self.opt.source_system):
+                    self._acks.append((int(m.command), int(m.result), time.monotonic()))
+                    del self._acks[:-50]
+                    self._cv.notify_all()
+            elif t == "STATUSTEXT":
+                self._last_text = m.text
+                if m.severity <= mavlink.MAV_SEVERITY_WARNING or m.text.startswith(("PreArm", "Arm")):
+                    self._progress(f"{self._who()}: {m.text}")
+            elif t == "SYS_STATUS":
+                bit = mavlink.MAV_SYS_STATUS_PREARM_CHECK
+                if m.onboard_control_sensors_present & bit:
+                    self._prearm_ok = bool(m.onboard_control_sensors_health & bit)
+
+    def _take_ack(self, command: int, since: float):
+        for i, (c, r, t) in enumerate(self._acks):
+            if c == command and t >= since:
+                del self._acks[i]
+                return r
+        return None
+
+    # ================================================================ sending
+    def _send(self, msg) -> None:
+        with self._send_lock:
+            link = self._link
+            if link is None:
+                return
+            try:
+                link.mav.send(msg)
+            except Exception:
+                self._on_link_lost(link)
+
+    def _send_gcs_heartbeat(self) -> None:
+        self._send(mavlink.MAVLink_heartbeat_message(
+            mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE, 3))
+
+    def _set_setpoint(self, mask: int, pos=None, vel=None, acc=None) -> None:
+        with self._send_lock:
+            self._setpoint = (mask, pos, vel, acc)
+            self._send_setpoint()
+
+    def _send_setpoint(self) -> None:
+        with self._send_lock:
+            sp = self._setpoint
+            if sp is None:
+                return
+            mask, pos, vel, acc = sp
+            z = (0.0, 0.0, 0.0)
+            pos = z if pos is None else pos
+            vel = z if vel is None else vel
+            acc = z if acc is None else acc
+            ms = int((time.monotonic() - self._t0) * 1000) & 0xFFFFFFFF
+            self._send(mavlink.MAVLink_set_position_target_local_ned_message(
+                ms, self.sysid or 0, self.compid or 0, mavlink.MAV_FRAME_LOCAL_NED, mask,
+                *(float(x) for x in pos), *(float(x) for x in vel), *(float(x) for x in acc),
+                0.0, 0.0))
+            self._last_sp_send = time.monotonic()
+
+    # ================================================================ start sequences
+    def _start_point_local(self) -> np.ndarray:
+        if self.opt.start_point is not None:
+            return frames.swarm_position_to_local_ned(self.opt.start_point, self.offset)
+        return np.array([np.nan, np.nan, -abs(self.opt.takeoff_alt)])   # nan: above current xy
+
+    def _mode_ok(self) -> bool:
+        if self.autopilot == PX4:
+            return (self._custom_mode >> 16) & 0xFF == PX4_MAIN_OFFBOARD
+        return self._custom_mode == ARDU_GUIDED
+
+    def _advance(self, deadline: float, what: str) -> None:
+        if time.monotonic() > deadline:
+            raise VehicleTimeout(f"{self._who()}: timed out {what}")
+        if self._link_down or time.monotonic() - self._last_hb > self.opt.heartbeat_timeout:
+            raise VehicleTimeout(f"{self._who()}: lost heartbeat/link while {what}")
+        if self.opt.lockstep:
+            self.step(self.opt.lockstep_dt)
+        else:
+            time.sleep(0.05)
+
+    def _wait_position(self, deadline: float) -> None:
+        while self._pos_ned is None:
+            self._advance(deadline, "waiting for LOCAL_POSITION_NED (is the EKF origin set?)")
+
+    def _bring_up(self, deadline: float, target: np.ndarray) -> None:
+        hz = max(self.opt.stream_hz, 1.0)
+        self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                     1e6 / hz)
+        if self.autopilot == PX4:
+            self._bring_up_px4(deadline, target)
+        else:
+            self._bring_up_ardupilot(deadline, target)
+        self._fly_to(deadline, target)
+        self._holding = False
+        self._started = True
+        self._progress(f"{self._who()}: ready at {np.round(self.state()[:3], 2)} (swarm frame)")
+
+    def _set_mode_checked(self, deadline: float, p2: float, p3: float = 0.0) -> None:
+        self.command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, p2, p3)
+        t_end = min(deadline, time.monotonic() + 3.0)
+        while not self._mode_ok():
+            if time.monotonic() > t_end:
+                raise VehicleError(f"{self._who()}: mode change ACCEPTED but HEARTBEAT still shows "
+                                   f"custom_mode {self._custom_mode}")
+            self._advance(deadline, "waiting for the mode change")
+
+    def _already_flying(self) -> bool:
+        return self._armed and self._pos_ned is not None and -self._pos_ned[2] > 0.5
+
+    def _bring_up_ardupilot(self, deadline: float, target: np.ndarray) -> None:
+        self._set_mode_checked(deadline, ARDU_GUIDED)
+        self._progress(f"{self._who()}: GUIDED")
+        if self._already_flying():
+            self._progress(f"{self._who()}: already armed and airborne, skipping takeoff")
+            return
+        self._arm(deadline)
+        self._wait_position(deadline)
+        alt = -float(target[2])
+        if alt < 0.5:
+            raise VehicleError(f"{self._who()}: start point {alt:.2f} m above home is too low to fly")
+        self.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), 0, 0, alt)
+        self._progress(f"{self._who()}: taking off to {alt:.1f} m")
+        self._wait_altitude(deadline, alt)
+
+    def _bring_up_px4(self, deadline: float, target: np.ndarray) -> None:
+        self._wait_position(deadline)
+        if not self._already_flying():
+            climb = np.array([self._pos_ned[0], self._pos_ned[1], target[2]])
+            self._set_setpoint(TYPE_MASK_POS, pos=climb)   # keeper streams it (> 2 Hz)
+            t_end = time.monotonic() + 1.2
+            while time.monotonic() < t_end:
+                self._advance(deadline, "streaming setpoints before OFFBOARD")
+        else:
+            self._set_setpoint(TYPE_MASK_POS, pos=self._pos_ned.copy())
+        self._set_mode_checked(deadline, PX4_MAIN_OFFBOARD)
+        self._progress(f"{self._who()}: OFFBOARD")
+        if not self._already_flying():
+            self._arm(deadline)
+            self._wait_altitude(deadline, -float(target[2]))
+
+    def _arm(self, deadline: float) -> None:
+        if self._armed:
+            return
+        t_end = deadline if self.opt.arm_timeout is None else min(deadline,
+                                                                   time.monotonic() + self.opt.arm_timeout)
+        t0 = time.monotonic()
+        next_report = 0.0
+        last: CommandRefused | None = None
+        while True:
+            now = time.monotonic()
+            if self._prearm_ok is False and now < t_end:
+                msg = "waiting for pre-arm checks / EKF"
+            else:
+                try:
+                    self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, retries=1)
+                    with self._cv:
+                        self._armed = True      # the next HEARTBEAT confirms it
+                    self._progress(f"{self._who()}: armed after {now - t0:.1f}s")
+                    return
+                except CommandRefused as e:
+                    last = e
+                    msg = f"arming refused ({e.result_name})"
+            now = time.monotonic()
+            if now >= t_end:
+                waited = now - t0
+                if last is not None:
+                    raise CommandRefused(f"{self._who()}: arming still refused after {waited:.1f}s: "
+                                         f"{last.result_name}"
+                                         + (f" ({self._last_text})" if self._last_text else ""),
+                                         command=last.command, result=last.result,
+                                         result_name=last.result_name)
+                raise VehicleTimeout(f"{self._who()}: pre-arm checks not passed after {waited:.1f}s"
+                                     + (f" ({self._last_text})" if self._last_text else ""))
+            if now >= next_report:
+                next_report = now + 5.0
+                self._progress(f"{self._who()}: {msg}, waited {now - t0:.0f}s "
+                               f"(limit {t_end - t0:.0f}s)")
+            t_retry = min(t_end, now + self.opt.arm_retry_period)
+            while time.monotonic() < t_retry:
+                if self._link_down:
+                    raise VehicleTimeout(f"{self._who()}: link lost while waiting to arm")
+                time.sleep(0.05)
+
+    def _wait_altitude(self, deadline: float, alt: float) -> None:
+        next_report = time.monotonic() + 2.0
+        while self._pos_ned is None or -self._pos_ned[2] < 0.9 * alt:
+            self._advance(deadline, f"climbing to {alt:.1f} m")
+            if time.monotonic() > next_report and self._pos_ned is not None:
+                next_report = time.monotonic() + 2.0
+                self._progress(f"{self._who()}: climbing {-self._pos_ned[2]:.1f}/{alt:.1f} m")
+
+    def _fly_to(self, deadline: float, target: np.ndarray) -> None:
+        self._wait_position(deadline)
+        target = np.array(target, dtype=float)
+        if np.isnan(target[0]):
+            target[:2] = self._pos_ned[:2]
+        self._set_setpoint(TYPE_MASK_POS, pos=target)
+        tol, vtol = self.opt.position_tolerance, self.opt.speed_tolerance
+        settled_since = None        # vehicle time (LOCAL_POSITION_NED time_boot_ms) of settling
+        while True:
+            with self._cv:
+                err = float(np.linalg.norm(self._pos_ned - target))
+                spd = float(np.linalg.norm(self._vel_ned))
+                t_vehicle = self._pos_time_ms / 1000.0
+            if err < tol and spd < vtol:
+                if settled_since is None or t_vehicle < settled_since:
+                    settled_since = t_vehicle
+                if t_vehicle - settled_since >= self.opt.settle_time:
+                    return
+            else:
+                settled_since = None
+            self._advance(deadline, f"flying to the start point (still {err:.1f} m away)")

@@ -1,0 +1,98 @@
+"""CLI of the built-in MAVLink vehicle: ``isac-ota vehicle ...`` (or ``python -m vehicle_sim ...``).
+
+    isac-ota vehicle --listen tcpin:127.0.0.1:5760 --sysid 1 --home 0,0,0 [--lockstep]
+    isac-ota vehicle -I 2            # like SITL -I 2: tcpin:127.0.0.1:5780, sysid 3
+"""
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+
+from .model import ModelParams
+from .server import ServerOptions, VehicleServer
+
+
+def _vec3(text: str) -> tuple[float, float, float]:
+    parts = [float(x) for x in text.split(",")]
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"expected x,y,z, got {text!r}")
+    return tuple(parts)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--listen", default=None,
+                   help="pymavlink connection string to serve on (default tcpin:127.0.0.1:5760+10*I); "
+                        "e.g. udpin:127.0.0.1:14550 or udpout:127.0.0.1:14540 (PX4-like)")
+    p.add_argument("-I", "--instance", type=int, default=0,
+                   help="SITL-like instance number: port 5760+10*I and sysid I+1 unless given")
+    p.add_argument("--sysid", type=int, default=None, help="MAVLink system id (default I+1)")
+    p.add_argument("--home", type=_vec3, default=(0.0, 0.0, 0.0),
+                   help="swarm-frame (east,north,up m) position of this vehicle's home/local origin; "
+                        "the agent's --offset for this vehicle must be the same")
+    p.add_argument("--lockstep", action="store_true",
+                   help="advance physics only on MAV_CMD_USER_1 steps from the agent (deterministic)")
+    p.add_argument("--autopilot", choices=["ardupilot", "px4"], default="ardupilot",
+                   help="protocol flavour: ArduCopter GUIDED (default) or PX4 OFFBOARD")
+    p.add_argument("--ekf-delay", type=float, default=1.0,
+                   help="seconds after start before arming is accepted (ArduCopter SITL: ~40 s)")
+    p.add_argument("--tau", type=float, default=0.3, help="acceleration response time constant [s]")
+    p.add_argument("--drag", type=float, default=0.0, help="linear drag [1/s] (0: double integrator)")
+    p.add_argument("--guid-timeout", type=float, default=None,
+                   help="brake when setpoints stop for this long [s] (default 3, PX4 flavour 1)")
+    p.add_argument("--accel-max", type=float, default=5.0, help="acceleration limit [m/s^2]")
+    p.add_argument("--refuse-arm", action="store_true", help="fault: always refuse arming")
+    p.add_argument("--reject-guided", action="store_true", help="fault: refuse GUIDED/OFFBOARD")
+    p.add_argument("--ignore-commands", action="store_true", help="fault: never send COMMAND_ACK")
+    p.add_argument("--silence-after", type=float, default=None,
+                   help="fault: stop all output (heartbeat loss) after this many seconds")
+    p.add_argument("-v", "--verbose", action="store_true")
+
+
+def build_server(args) -> VehicleServer:
+    listen = args.listen or f"tcpin:127.0.0.1:{5760 + 10 * args.instance}"
+    sysid = args.sysid if args.sysid is not None else args.instance + 1
+    mp = dict(tau=args.tau, drag=args.drag, accel_max_xy=args.accel_max, accel_max_z=args.accel_max)
+    if args.guid_timeout is not None:
+        mp["guid_timeout"] = args.guid_timeout
+    opt = ServerOptions(autopilot=args.autopilot, ekf_ready_delay=args.ekf_delay,
+                        refuse_arm=args.refuse_arm, reject_guided=args.reject_guided,
+                        ignore_commands=args.ignore_commands, silence_after=args.silence_after,
+                        model=ModelParams(**mp), verbose=args.verbose)
+    return VehicleServer(listen, sysid=sysid, home=args.home, lockstep=args.lockstep, options=opt)
+
+
+def run(args) -> int:
+    srv = build_server(args)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            signal.signal(sig, lambda *_: stop.set())
+        except ValueError:      # not the main thread
+            pass
+    srv.start()
+    try:
+        url = srv.url
+    except ValueError:
+        url = "(see --listen)"
+    print(f"vehicle sysid {srv.sysid} ({args.autopilot}{', lockstep' if args.lockstep else ''}) "
+          f"serving MAVLink on {srv.listen}; agent connection string: {url}; home {tuple(float(x) for x in srv.home)}",
+          file=sys.stderr, flush=True)
+    try:
+        while not stop.wait(0.5):
+            pass
+    finally:
+        srv.close()
+    return 0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="isac-ota vehicle", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(p)
+    return run(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,473 @@
+"""Built-in MAVLink vehicle: a stand-in for ArduCopter SITL (GUIDED subset) or PX4 SITL (OFFBOARD subset).
+
+It serves MAVLink on a pymavlink connection string (``tcpin:127.0.0.1:5760``, ``udpin:127.0.0.1:14550``,
+``udpout:host:port`` ...) and implements what :class:`uav_agent.vehicles.mavlink.MavlinkVehicle` uses:
+
+* HEARTBEAT at 1 Hz: type QUADROTOR, autopilot ARDUPILOTMEGA (or PX4), custom_mode, armed flag;
+  SYS_STATUS at 1 Hz with the MAV_SYS_STATUS_PREARM_CHECK bit (healthy once the simulated EKF is ready).
+* COMMAND_LONG, each answered with COMMAND_ACK (target = the sender):
+    - MAV_CMD_SET_MESSAGE_INTERVAL (511): LOCAL_POSITION_NED (32), HOME_POSITION (242); others FAILED.
+    - MAV_CMD_REQUEST_MESSAGE (512): LOCAL_POSITION_NED, HOME_POSITION, HEARTBEAT sent once.
+    - MAV_CMD_DO_SET_MODE (176) and the SET_MODE message: ArduPilot GUIDED=4, LAND=9, BRAKE=17
+      accepted, other modes DENIED; PX4 OFFBOARD (main mode 6) accepted only after >= 1 s of setpoints
+      at > 2 Hz, otherwise DENIED.
+    - MAV_CMD_COMPONENT_ARM_DISARM (400): TEMPORARILY_REJECTED (+ STATUSTEXT "PreArm: ...") until the
+      EKF-ready delay has passed; ArduPilot needs GUIDED (or another GPS mode) to arm.
+    - MAV_CMD_NAV_TAKEOFF (22): ArduPilot, GUIDED, armed and landed -> climbs to param7 metres.
+    - MAV_CMD_USER_1 (31010), lockstep only: advance physics by param1 seconds; param2 is a step
+      sequence number (a repeated number is acknowledged but not stepped again, so retries are safe).
+      LOCAL_POSITION_NED is sent after the step and BEFORE the ACK, so when the agent sees the ACK its
+      state is the post-step state. UNSUPPORTED when not in lockstep.
+    - anything else: MAV_RESULT_UNSUPPORTED.
+* SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED: position / velocity / acceleration (type_mask
+  bits 0-8; yaw bits ignored; force bit -> ignored), applied in GUIDED (airborne) / OFFBOARD (armed).
+* LOCAL_POSITION_NED streamed at the requested interval (off until requested, like the agent expects to
+  have to request it), plus after every lockstep step.
+
+Fault injection (:class:`ServerOptions`): ``no_heartbeat`` (never sends anything at all),
+``ignore_commands`` (heartbeats but never an ACK), ``silence_after`` (all output stops after T s:
+heartbeat loss), ``refuse_arm``, ``reject_guided`` (GUIDED / OFFBOARD DENIED).
+
+Real-time mode runs physics on the wall clock; lockstep mode only when stepped (deterministic).
+"""
+from __future__ import annotations
+
+import math
+import socket
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from ._mav import mavlink, mavutil
+from .model import ModelParams, PointMass
+
+# Canberra CMAC, the ArduPilot SITL default location (used to publish HOME_POSITION lat/lon)
+REF_LAT, REF_LON, REF_ALT = -35.363261, 149.165230, 584.0
+EARTH_R = 6378137.0
+
+MAV_CMD_USER_1 = 31010
+ARDU_GUIDED, ARDU_LAND, ARDU_BRAKE, ARDU_STABILIZE = 4, 9, 17, 0
+PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_SUB_LOITER = 4, 6, 3
+PX4_HOLD = (PX4_MAIN_AUTO << 16) | (PX4_SUB_LOITER << 24)
+PX4_OFFBOARD = PX4_MAIN_OFFBOARD << 16
+
+
+@dataclass
+class ServerOptions:
+    autopilot: str = "ardupilot"           # "ardupilot" (ArduCopter GUIDED) or "px4" (OFFBOARD)
+    ekf_ready_delay: float = 1.0           # wall seconds after start before arming is accepted
+    refuse_arm: bool = False               # fault: arming always refused (MAV_RESULT_FAILED)
+    reject_guided: bool = False            # fault: GUIDED / OFFBOARD refused (MAV_RESULT_DENIED)
+    no_heartbeat: bool = False             # fault: never send anything (vehicle that never answers)
+    ignore_commands: bool = False          # fault: heartbeats, but commands are never acknowledged
+    silence_after: float | None = None     # fault: all output stops after T wall seconds
+    heartbeat_hz: float = 1.0
+    model: ModelParams = field(default_factory=ModelParams)
+    verbose: bool = False
+
+
+def enu_home_to_latlon(home_enu) -> tuple[float, float, float]:
+    """Swarm-frame home (east, north, up metres from the reference) -> lat, lon, alt (flat earth)."""
+    e, n, u = (float(x) for x in home_enu)
+    lat = REF_LAT + math.degrees(n / EARTH_R)
+    lon = REF_LON + math.degrees(e / (EARTH_R * math.cos(math.radians(REF_LAT))))
+    return lat, lon, REF_ALT + u
+
+
+class VehicleServer:
+    """One simulated vehicle serving MAVLink.
+
+    listen   pymavlink connection string the vehicle serves on (port 0 = pick a free one, see .url).
+    sysid    MAVLink system id (SYSID_THISMAV / MAV_SYS_ID); component id is 1 (autopilot).
+    home     swarm-frame (ENU) position of the vehicle's home / local origin; published as HOME_POSITION
+             lat/lon around the SITL default location. LOCAL_POSITION_NED is relative to home.
+    lockstep physics advances only on MAV_CMD_USER_1 steps.
+    """
+
+    def __init__(self, listen: str = "tcpin:127.0.0.1:5760", sysid: int = 1, home=(0.0, 0.0, 0.0),
+                 lockstep: bool = False, options: ServerOptions | None = None):
+        self.listen = listen
+        self.sysid = int(sysid)
+        self.compid = 1
+        self.home = np.asarray(home, dtype=float)
+        self.lockstep = bool(lockstep)
+        self.opt = options or ServerOptions()
+        if self.opt.autopilot not in ("ardupilot", "px4"):
+            raise ValueError(f"autopilot must be 'ardupilot' or 'px4', not {self.opt.autopilot!r}")
+        self.px4 = self.opt.autopilot == "px4"
+        params = self.opt.model
+        if self.px4 and params.guid_timeout == ModelParams().guid_timeout:
+            params = ModelParams(**{**params.__dict__, "guid_timeout": 1.0, "timeout_position": True})
+        self.model = PointMass(params=params)
+        self.custom_mode = PX4_HOLD if self.px4 else ARDU_STABILIZE
+        self.conn = mavutil.mavlink_connection(listen, source_system=self.sysid,
+                                               source_component=self.compid)
+        self._lock = threading.RLock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._t0 = time.monotonic()
+        self._intervals: dict[int, float] = {}      # msg id -> interval [s]
+        self._next_send: dict[int, float] = {}
+        self._setpoint_times: list[float] = []      # wall times of recent setpoints (PX4 offboard check)
+        self._last_step_seq: float | None = None
+        self.steps = 0
+        self._peer_seen = False
+        self.received: list = []                    # every message received (for tests/debugging)
+        self.acks: list[tuple[int, int]] = []       # (command, result) sent
+
+    # ---- lifecycle ----------------------------------------------------------------------------
+    @property
+    def address(self) -> tuple[str, int]:
+        c = self.conn
+        sock = getattr(c, "listen", None) or getattr(c, "port", None)
+        return sock.getsockname()[:2]
+
+    @property
+    def url(self) -> str:
+        """The connection string an agent uses to reach this vehicle."""
+        host, port = self.address
+        if self.listen.startswith("tcpin:"):
+            return f"tcp:{host}:{port}"
+        if self.listen.startswith("udpin:") or self.listen.startswith("udp:"):
+            return f"udpout:{host}:{port}"
+        raise ValueError(f"no agent url for {self.listen}")
+
+    def start(self) -> "VehicleServer":
+        self._t0 = time.monotonic()
+        self._thread = threading.Thread(target=self.serve_forever, name=f"vehicle-{self.sysid}",
+                                        daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=2.0)
+        try:
+            self.conn.close()
+        except Exception:
+            pass
+
+    def go_silent(self) -> None:
+        """Fault injection at run time: stop all output from now on (heartbeat loss)."""
+        self.opt.silence_after = self._elapsed()
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def _log(self, text: str) -> None:
+        if self.opt.verbose:
+            print(f"[vehicle {self.sysid}] {text}", file=sys.stderr, flush=True)
+
+    # ---- helpers ------------------------------------------------------------------------------
+    def _elapsed(self) -> float:
+        return time.monotonic() - self._t0
+
+    def _silent(self) -> bool:
+        o = self.opt
+        return o.no_heartbeat or (o.silence_after is not None and self._elapsed() > o.silence_after)
+
+    def _ekf_ready(self) -> bool:
+        return self._elapsed() >= self.opt.ekf_ready_delay
+
+    def _send(self, msg) -> None:
+        if self._silent():
+            return
+        try:
+            self.conn.mav.send(msg)
+        except Exception as e:          # client went away: keep serving
+            self._log(f"send failed: {e}")
+
+    def _ack(self, m, command: int, result: int) -> None:
+        self.acks.append((command, result))
+        self._send(mavlink.MAVLink_command_ack_message(
+            command, result, 0, 0, m.get_srcSystem(), m.get_srcComponent()))
+
+    def _statustext(self, text: str, severity=mavlink.MAV_SEVERITY_WARNING) -> None:
+        self._send(mavlink.MAVLink_statustext_message(severity, text.encode()[:50]))
+
+    def _time_boot_ms(self) -> int:
+        t = self.model.t if self.lockstep else self._elapsed()
+        return int(t * 1000) & 0xFFFFFFFF
+
+    @property
+    def mode_is_control(self) -> bool:
+        return self.custom_mode == (PX4_OFFBOARD if self.px4 else ARDU_GUIDED)
+
+    # ---- outgoing -----------------------------------------------------------------------------
+    def _send_heartbeat(self) -> None:
+        m = self.model
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if m.armed:
+            base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        if self.mode_is_control:
+            base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+        status = mavlink.MAV_STATE_ACTIVE if m.armed else mavlink.MAV_STATE_STANDBY
+        ap = mavlink.MAV_AUTOPILOT_PX4 if self.px4 else mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+        self._send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, ap, base,
+                                                     self.custom_mode, status, 3))
+
+    def _send_sys_status(self) -> None:
+        bit = mavlink.MAV_SYS_STATUS_PREARM_CHECK
+        health = bit if (self._ekf_ready() and not self.opt.refuse_arm) else 0
+        self._send(mavlink.MAVLink_sys_status_message(bit, bit, health, 0, 12600, -1, -1,
+                                                      0, 0, 0, 0, 0, 0))
+
+    def _send_local_position(self) -> None:
+        m = self.model
+        self._send(mavlink.MAVLink_local_position_ned_message(
+            self._time_boot_ms(), *(float(x) for x in m.p), *(float(x) for x in m.v)))
+
+    def _send_home(self) -> None:
+        lat, lon, alt = enu_home_to_latlon(self.home)
+        self._send(mavlink.MAVLink_home_position_message(
+            int(lat * 1e7), int(lon * 1e7), int(alt * 1000), 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0],
+            0.0, 0.0, 0.0))
+
+    _SENDERS = {mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "_send_local_position",
+                mavlink.MAVLINK_MSG_ID_HOME_POSITION: "_send_home",
+                mavlink.MAVLINK_MSG_ID_HEARTBEAT: "_send_heartbeat"}
+
+    # ---- incoming -----------------------------------------------------------------------------
+    def _for_me(self, m) -> bool:
+        ts = getattr(m, "target_system", 0)
+        return ts in (0, self.sysid)
+
+    def handle(self, m) -> None:
+        t = m.get_type()
+        if t == "BAD_DATA":
+            return
+        if not self._peer_seen:             # a new client: greet it at once instead of within 1 s
+            self._peer_seen = True
+            self._send_heartbeat()
+        self.received.append(m)
+        if len(self.received) > 10000:
+            del self.received[:5000]
+        if t == "COMMAND_LONG" and self._for_me(m):
+            if self.opt.ignore_commands:
+                return
+            self._command(m)
+        elif t == "SET_POSITION_TARGET_LOCAL_NED" and self._for_me(m):
+            self._setpoint(m)
+        elif t == "SET_MODE" and self._for_me(m):
+            if self.opt.ignore_commands:
+                return
+            res = self._set_mode(int(m.base_mode), float(m.custom_mode), 0.0)
+            self._ack(m, mavlink.MAV_CMD_DO_SET_MODE, res)
+            self._send_heartbeat()
+
+    def _command(self, m) -> None:
+        c = int(m.command)
+        R = mavlink
+        if c == R.MAV_CMD_SET_MESSAGE_INTERVAL:
+            mid, us = int(m.param1), float(m.param2)
+            if mid not in self._SENDERS:
+                return self._ack(m, c, R.MAV_RESULT_FAILED)
+            if us < 0:
+                self._intervals.pop(mid, None)
+            else:
+                self._intervals[mid] = (us if us > 0 else 250000.0) / 1e6
+                self._next_send[mid] = 0.0
+            return self._ack(m, c, R.MAV_RESULT_ACCEPTED)
+        if c == R.MAV_CMD_REQUEST_MESSAGE:
+            name = self._SENDERS.get(int(m.param1))
+            if name is None:
+                return self._ack(m, c, R.MAV_RESULT_FAILED)
+            self._ack(m, c, R.MAV_RESULT_ACCEPTED)
+            return getattr(self, name)()
+        if c == R.MAV_CMD_DO_SET_MODE:
+            self._ack(m, c, self._set_mode(int(m.param1), m.param2, m.param3))
+            return self._send_heartbeat()       # report the new mode at once (ArduPilot waits <= 1 s)
+        if c == R.MAV_CMD_COMPONENT_ARM_DISARM:
+            self._ack(m, c, self._arm(m.param1 > 0.5, int(m.param2) == 21196))
+            return self._send_heartbeat()
+        if c == R.MAV_CMD_NAV_TAKEOFF:
+            return self._ack(m, c, self._takeoff(float(m.param7)))
+        if c == MAV_CMD_USER_1:
+            if not self.lockstep:
+                return self._ack(m, c, R.MAV_RESULT_UNSUPPORTED)
+            dt, seq = float(m.param1), float(m.param2)
+            if not (0.0 < dt <= 10.0):
+                return self._ack(m, c, R.MAV_RESULT_DENIED)
+            if seq == 0 or seq != self._last_step_seq:
+                self.model.step(dt)
+                self.steps += 1
+                self._last_step_seq = seq
+            self._send_local_position()
+            return self._ack(m, c, R.MAV_RESULT_ACCEPTED)
+        return self._ack(m, c, R.MAV_RESULT_UNSUPPORTED)
+
+    def _set_mode(self, base_mode: int, p2: float, p3: float) -> int:
+        R = mavlink
+        if not base_mode & R.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return R.MAV_RESULT_DENIED
+        m = self.model
+        if self.px4:
+            main, sub = int(p2), int(p3)
+            if main != PX4_MAIN_OFFBOARD:
+                if main == PX4_MAIN_AUTO:
+                    self.custom_mode = (main << 16) | (sub << 24)
+                    m.set_target(vel=np.zeros(3))
+                    return R.MAV_RESULT_ACCEPTED
+                return R.MAV_RESULT_DENIED
+            if self.opt.reject_guided:
+                self._statustext("Switching to Offboard is currently not available")
+                return R.MAV_RESULT_DENIED
+            now = time.monotonic()
+            recent = [t for t in self._setpoint_times if now - t <= 1.0]
+            if len(recent) < 3 or now - recent[0] < 0.5:
+                self._statustext("Switching to Offboard is currently not available")
+                return R.MAV_RESULT_DENIED
+            self.custom_mode = PX4_OFFBOARD
+            return R.MAV_RESULT_ACCEPTED
+        mode = int(p2)
+        if mode == ARDU_GUIDED:
+            if self.opt.reject_guided:
+                self._statustext("Flight mode change failed")
+                return R.MAV_RESULT_DENIED
+            if self.custom_mode != ARDU_GUIDED:
+                self.custom_mode = mode
+                if m.armed and not m.on_ground:
+                    m.set_target(pos=m.p.copy())    # GUIDED entry: hold position
+            return R.MAV_RESULT_ACCEPTED
+        if mode in (ARDU_LAND, ARDU_BRAKE):
+            self.custom_mode = mode
+            m.set_target(vel=np.array([0.0, 0.0, 0.5 if mode == ARDU_LAND else 0.0]))
+            return R.MAV_RESULT_ACCEPTED
+        self._statustext("Flight mode change failed")
+        return R.MAV_RESULT_DENIED
+
+    def _arm(self, arm: bool, force: bool) -> int:
+        R = mavlink
+        m = self.model
+        if not arm:
+            if not m.on_ground and not force:
+                return R.MAV_RESULT_FAILED
+            m.armed = False
+            m.clear_target()
+            return R.MAV_RESULT_ACCEPTED
+        if m.armed:
+            return R.MAV_RESULT_ACCEPTED
+        if self.opt.refuse_arm:
+            self._statustext("PreArm: fault injected (refuse_arm)")
+            return R.MAV_RESULT_FAILED
+        if not self._ekf_ready():
+            left = self.opt.ekf_ready_delay - self._elapsed()
+            self._statustext(f"PreArm: EKF3 waiting for GPS ({left:.0f}s)")
+            return R.MAV_RESULT_TEMPORARILY_REJECTED
+        if not self.px4 and self.custom_mode not in (ARDU_GUIDED, ARDU_BRAKE):
+            self._statustext("Arm: Mode not armable")
+            return R.MAV_RESULT_FAILED
+        m.armed = True
+        m.clear_target()
+        if self.px4 and self.custom_mode == PX4_OFFBOARD and self._last_setpoint is not None:
+            self._apply_setpoint(self._last_setpoint)
+        self._statustext("Arming motors", mavlink.MAV_SEVERITY_INFO)
+        return R.MAV_RESULT_ACCEPTED
+
+    def _takeoff(self, alt: float) -> int:
+        R = mavlink
+        m = self.model
+        if self.px4:
+            return R.MAV_RESULT_UNSUPPORTED
+        if self.custom_mode != ARDU_GUIDED or not m.armed or not m.on_ground or alt <= 0:
+            return R.MAV_RESULT_FAILED
+        m.takeoff(alt)
+        return R.MAV_RESULT_ACCEPTED
+
+    _last_setpoint = None
+
+    def _setpoint(self, msg) -> None:
+        if msg.coordinate_frame != mavlink.MAV_FRAME_LOCAL_NED:
+            self._log(f"ignoring setpoint in frame {msg.coordinate_frame}")
+            return
+        mask = int(msg.type_mask)
+        if mask & mavlink.POSITION_TARGET_TYPEMASK_FORCE_SET:
+            return
+        pos = None if mask & 0b111 else np.array([msg.x, msg.y, msg.z])
+        vel = None if mask & 0b111000 else np.array([msg.vx, msg.vy, msg.vz])
+        acc = None if mask & 0b111000000 else np.array([msg.afx, msg.afy, msg.afz])
+        if pos is None and vel is None and acc is None:
+            return
+        now = time.monotonic()
+        self._setpoint_times = [t for t in self._setpoint_times if now - t <= 2.0] + [now]
+        self._last_setpoint = (pos, vel, acc)
+        self._apply_setpoint(self._last_setpoint)
+
+    def _apply_setpoint(self, sp) -> None:
+        m = self.model
+        if not (m.armed and self.mode_is_control):
+            return
+        if not self.px4 and m.on_ground:          # ArduCopter: needs NAV_TAKEOFF first
+            return
+        m.set_target(*sp)
+
+    # ---- main loop ----------------------------------------------------------------------------
+    def _check_tcp_eof(self) -> None:
+        """pymavlink's tcpin never notices a client that hung up: detect it so a new one can connect."""
+        c = self.conn
+        port = getattr(c, "port", None)
+        if not isinstance(c, mavutil.mavtcpin) or port is None:
+            return
+        try:
+            data = port.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            data = b""
+        if data == b"":
+            self._log("client disconnected")
+            port.close()
+            c.port = None
+            c.fd = c.listen.fileno()
+            c.mav.buf = bytearray()          # drop a partial frame of the old client
+            c.mav.buf_index = 0
+            self._peer_seen = False
+
+    def _periodic(self, now: float) -> None:
+        el = now - self._t0
+        if el >= self._next_hb:
+            self._next_hb = el + 1.0 / self.opt.heartbeat_hz
+            self._send_heartbeat()
+            self._send_sys_status()
+        for mid, iv in list(self._intervals.items()):
+            if el >= self._next_send.get(mid, 0.0):
+                self._next_send[mid] = el + iv
+                getattr(self, self._SENDERS[mid])()
+        # ArduCopter LAND: disarm once on the ground
+        m = self.model
+        if (not self.px4 and self.custom_mode == ARDU_LAND and m.armed and m.on_ground
+                and m.target is not None):
+            m.armed = False
+            m.clear_target()
+
+    def serve_forever(self) -> None:
+        self._next_hb = 0.0
+        last = time.monotonic()
+        next_eof_check = 0.0
+        while not self._stop.is_set():
+            try:
+                msg = self.conn.recv_match(blocking=True, timeout=0.01)
+                while msg is not None:
+                    with self._lock:
+                        self.handle(msg)
+                    msg = self.conn.recv_match(blocking=False)
+            except (OSError, ValueError) as e:
+                if self._stop.is_set():
+                    break
+                self._log(f"recv error: {e}")
+                time.sleep(0.01)
+            now = time.monotonic()
+            with self._lock:
+                if not self.lockstep:
+                    self.model.step(min(now - last, 0.2))
+                last = now
+                self._periodic(now)
+            if now >= next_eof_check:
+                next_eof_check = now + 0.1
+                self._check_tcp_eof()
