@@ -76,9 +76,14 @@ def unit_nlos(n, L, rng, convention="corrected"):
 
 def channel_matrix(link: LinkDraw, M: int) -> np.ndarray:
     """(M, N): column n is h_n = sum_l rho_{n,l} psi(theta_{n,l}, M) (uplink orientation)."""
-    n, L = link.rho.shape
-    steer = np.exp(1j * np.pi * np.arange(M)[:, None, None] * np.cos(link.theta)[None, :, :])  # (M, n, L)
-    return np.einsum("mnl,nl->mn", steer, link.rho)
+    # psi entries by recurrence e^m = e^(m-1) e: one complex exp per path instead of M (the air
+    # redraws every link each period, and exp dominated its time)
+    e1 = np.exp(1j * np.pi * np.cos(link.theta))          # (n, L)
+    steer = np.empty((M,) + e1.shape, complex)
+    steer[0] = 1.0
+    for m in range(1, M):
+        np.multiply(steer[m - 1], e1, out=steer[m])
+    return (steer * link.rho).sum(axis=-1)
 
 
 def echo_gain(object_position, bs_position, c0, eta_los, rcs_factor=0.1, mode="amplitude") -> float:
