@@ -49,9 +49,10 @@ def uav_uplink_samples(scenario, uav: int, period: int, error: np.ndarray, gamma
     return wire(gamma * y)
 
 
-def uav_acceleration(z: np.ndarray, a: float) -> np.ndarray:
-    """u^(n) = Re{a z^(n)} (eq. (uav_receive1), NOTES 6) from the 3 received samples."""
-    return np.real(a * np.asarray(z, dtype=np.complex128))
+def uav_acceleration(z: np.ndarray, scale) -> np.ndarray:
+    """u^(n) = Re{a z^(n)} (eq. (uav_receive1), NOTES 6) from the 3 received samples.
+    ``scale`` is a, or the (3,) per-slot scaling a * s_t of the normalised power form."""
+    return np.real(np.asarray(scale) * np.asarray(z, dtype=np.complex128))
 
 
 # ---------------------------------------------------------------- the air
@@ -114,7 +115,8 @@ class UplinkResult:
 @dataclass
 class DownlinkResult:
     zeta: np.ndarray              # (Nt, 3) transmitted samples zeta[t] = W_T u~[t] + v s[t]
-    a: float                      # UAV receive scaling
+    a: float                      # UAV receive scaling a (Algorithm 2)
+    scale: np.ndarray             # (3,) what each UAV multiplies slot t by: a, or a s_t (normalised form)
     solution: object | None       # DownlinkSolution (None for the ideal downlink)
     t_solve_ms: float = 0.0
 
@@ -176,7 +178,7 @@ class BSController:
         s = self.radar_waveform(period)[UL_SLOTS:]
         u_slots = np.asarray(u, float).T  # (3, N): row t is u~[t]
         if self.scenario.downlink.mode == "ideal":
-            return DownlinkResult(wire(u_slots.T), 1.0, None)
+            return DownlinkResult(wire(u_slots.T), 1.0, np.ones(DL_SLOTS), None)
         from isac_ota.math import downlink as dl  # cvxpy is heavy: import on first use
 
         t0 = time.perf_counter()
@@ -185,8 +187,8 @@ class BSController:
                                 self.scenario.downlink, warm=self.warm)
         t1 = time.perf_counter()
         self.warm = sol
-        zeta = sol.W_T @ u_slots + np.outer(sol.v, s)
-        return DownlinkResult(wire(zeta), float(sol.a), sol, 1e3 * (t1 - t0))
+        zeta = sol.zeta(u_slots, s)
+        return DownlinkResult(wire(zeta), float(sol.a), np.asarray(sol.uav_scale, float), sol, 1e3 * (t1 - t0))
 
     def sense_downlink(self, echo: np.ndarray) -> mu.MusicResult:
         """MUSIC on the 3 downlink echo snapshots, a = psi(alpha, Nr)."""

@@ -150,4 +150,4 @@ def _isac_period(scenario, bs: ctl.BSController, ch, e, k, gamma, res: SimResult
             res.snr_db.append(float(10 * np.log10(np.min(down.solution.snr))))
     res.spectra["grid"] = bs.grid
     res.spectra["ul"] = up.spectrum_db
-    return np.stack([ctl.uav_acceleration(Z[n], down.a) for n in range(N)])
+    return np.stack([ctl.uav_acceleration(Z[n], down.scale) for n in range(N)])

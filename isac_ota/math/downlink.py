@@ -1,0 +1,965 @@
+"""Downlink OTA control dispatch with a sensing-SNR floor: problems P2, P2-1, P2-2 and Algorithm 2.
+
+Model (Section "Downlink OTA Control Signal Dispatch & Sensing Optimizations", NOTES 8-14)
+------------------------------------------------------------------------------------------
+The BS sends zeta[t] = W_T u~[t] + v s[t], t = 1..3, UAV n recovers u^(n) = a z^(n).  With the
+paper's change of variables (com_variables) W~ = a W_T, v~ = a v, a~ = a^2, problem P2-1 is
+
+    min  ||H W~ - I_N||_F^2 ||u||^2/3 + ||H v~||^2 + a~ N sigma^2              (isac1_1_obj, NOTES 8)
+    s.t. ||G W~ u~[t]||^2 + ||G v~||^2 >= a~ D gamma_SNR,   t = 1, 2, 3          (isac1_1_c1)
+         per-antenna power <= a~ P_BS                                            (isac1_1_c2, NOTES 10)
+
+with D = Nr sigma^2 (``snr_noise='Nr'``, NOTES 9) or N sigma^2 (``'printed'``).  The per-antenna
+power row is, by ``power_form``:
+
+* ``'per-slot'``: |[W~ u~[t]]_m|^2 + |v~_m|^2 <= a~ P_BS for every antenna m and slot t,
+  i.e. the power actually radiated in each slot.
+* ``'printed'``: ||[W~]_{m,:}||^2 + |v~_m|^2 <= a~ P_BS on the raw u~ (as printed; it treats u~[t]
+  as unit power although ||u||^2 is 1e3..1e4, so the radiated power exceeds P_BS).
+* ``'normalised'`` (default): the BS sends the unit-power symbols ubar[t] = u~[t] / s_t with
+  s_t = ||u~[t]|| / sqrt(N) (so ||ubar[t]||^2 = N) and the paper's row ||[W~]_m||^2 + |v~_m|^2 <= a~ P_BS
+  applies to them (expected per-antenna power for unit-power symbols).  P2-1 is solved with ubar in
+  place of u~ (its first weight is then ||ubar||^2/3 = N).  The s_t are known to the UAVs:
+  the BS transmits zeta[t] = W_T ubar[t] + v s[t] and UAV n recovers u_t^(n) = s_t a z_t^(n), i.e.
+  its receive scaling in slot t is ``a * slot_scale[t]`` (``DownlinkSolution.zeta`` and
+  ``DownlinkSolution.uav_scale`` do this).  The expected dispatch error of the real u is then
+  (1/3) sum_t s_t^2 E||a z_t - ubar_t||^2 <= (||u||^2 / (3N)) * [P2-1 objective on ubar], which is
+  the physical objective reported.
+
+G is rank one (G = beta psi(alpha, Nr) psi(alpha, Nt)^T), so ||G x||^2 = kappa |b^H x|^2 with
+kappa = ||G||_2^2 and b the unit right singular vector: every SNR row is a scalar condition.
+
+SCA (Algorithm 2, P2-2): each convex quadratic on the left of (isac1_1_c1) is replaced by its
+first-order minoriser at the current point,
+
+    ||G x||^2 >= 2 Re{(G x0)^H G x} - ||G x0||^2,   x = W~ u~[t]  and  x = v~       (taylor2, NOTES 11)
+
+which is tight at x0, so the current point stays feasible and the objective never increases.
+``taylor='printed'`` uses the main-text eq. (taylor3) instead, whose linear term is
+2 ||u~[t]||^2 Re tr(W~0^H G^H G (W~ - W~0)) (u~ u~^T replaced by ||u~||^2 I).  It is tight at W~0 but
+NOT a minoriser (its gradient is wrong), so an iterate can violate the true SNR row: the achieved
+``snr`` is reported honestly and ``status`` says 'snr-violated' when that happens.
+
+Scaling (NOTES 14): the solvers see H/h0 (h0 = rms of H), u~/u0 (u0 = rms of u) and a~ in units of
+u0^2/(h0^2 P_BS); the problem is then  min N||Hs W^ - I||^2 + ||Hs v^||^2 + nu a^  with
+nu = N sigma^2/(h0^2 P_BS), rows |x^_mt|^2 + |v^_m|^2 <= a^ and SNR rows |b^H x^_t|^2 + |b^H v^|^2 >= q a^,
+q = D gamma / (kappa P_BS).  Everything reported is mapped back to physical units.
+
+Feasibility cap (raised as ``DownlinkInfeasible`` before any solve):
+with per-antenna power P_BS the largest echo power of a slot is
+max |b^H x|^2 s.t. |x_m|^2 <= P_BS, i.e. kappa P_BS ||b||_1^2 (phases of x aligned with b; for the ULA
+||b||_1^2 = Nt), so
+
+    gamma_max = kappa P_BS ||b||_1^2 / D = beta^2 Nr Nt^2 P_BS / D
+
+(= beta^2 Nt^2 P_BS / sigma^2 with D = Nr sigma^2: 66.4 dB at the amplitude beta 1.1e-4, 7.2 dB with
+the printed beta).  It is attained by the sensing beam alone (v = sqrt(P_BS) b/|b|, W = 0), so in the
+per-slot form it is exact for all three slots at once.  For the row forms ('printed', 'normalised')
+a slot can also be lit through W: gamma_max = kappa P_BS ||b||_1^2 max(1, mu/rho) / D with
+mu = max_{||z||=1} min_t |z^H u[t]|^2 (rho = 1 for normalised symbols).  mu is bracketed by
+[1 / min_{|e_t|=1} e^H (U U^T)^-1 e, min_t ||u[t]||^2]; a gamma above the certified lower end
+raises too (the message gives both ends).
+
+Solvers (``cfg.solver``): ``'cvxpy'`` states P2-2 literally in W~ (complex variables, CLARABEL);
+``'fast'`` solves the same P2-2 sequence through its Lagrange dual (``_Dual``, ``_dual_ipm``): Nt power
+multipliers mu plus 3 SNR multipliers nu with one equality (stationarity in a~), maximised by a
+primal-dual (Mehrotra) interior-point method whose every iteration costs one (two when v != 0)
+Nt x Nt Hermitian inverse and an (Nt+3) x (Nt+3) Cholesky; it stops on a relative duality gap of
+1e-7 (primal point recovered exactly feasible) and warm-starts from the previous period's
+multipliers.  The fast path covers the row power forms ('normalised', 'printed'); 'per-slot' is
+routed to cvxpy and ``DownlinkSolution.solver`` says 'cvxpy'.
+
+Both solvers first solve the SNR-free problem (no sensing rows, v = 0: per-antenna-power
+regularised zero forcing); when it meets the true SNR it is optimal for P2-1 and the SCA stops after
+that one solve.  Otherwise the SCA starts from the best of: that optimum steered onto the target
+(``_steer_point``), the previous period's point, ``_initial_point``.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg as sla
+
+__all__ = ["DownlinkSolution", "DownlinkInfeasible", "solve_downlink", "snr_cap", "p21_objective"]
+
+
+_DEBUG = False
+
+
+class DownlinkInfeasible(ValueError):
+    """gamma_SNR above what any per-antenna-power-feasible transmission can give."""
+
+
+@dataclass
+class DownlinkSolution:
+    W_T: np.ndarray      # (Nt, N) complex precoder, un-tilded (W_T = W~_T / a)
+    v: np.ndarray        # (Nt,) complex sensing beam (v = v~ / a)
+    a: float             # UAV receive scaling (a = sqrt(a~))
+    objective: float     # P2-1 objective value at the solution (physical units)
+    objective_history: list = field(default_factory=list)  # per SCA iteration, physical units
+    snr: np.ndarray = None   # (3,) achieved sensing SNR per downlink slot (linear)
+    iterations: int = 0
+    solver: str = "cvxpy"
+    status: str = "optimal"
+    max_power: float = 0.0   # W, max over antennas (and slots) of the constrained per-antenna power
+    slot_scale: np.ndarray = None  # (3,) s_t: 1 except for power_form='normalised' (W_T acts on u~[t]/s_t)
+    gap: float = float("nan")      # fast solver: relative duality gap of the last convex solve
+    ipm_iterations: int = 0        # fast solver: interior-point iterations over the whole solve
+    solve_ms: float = 0.0
+    # internal: scaled SCA point for warm starts
+    _warm: dict | None = field(default=None, repr=False)
+
+    def zeta(self, u_slots: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """(Nt, 3) transmitted samples zeta[t] = W_T u~[t]/s_t + v s[t] (s_t = slot_scale)."""
+        u = np.asarray(u_slots, float) / self.slot_scale[:, None]
+        return self.W_T @ u.T + np.outer(self.v, np.asarray(s))
+
+    @property
+    def uav_scale(self) -> np.ndarray:
+        """(3,) the UAVs' receive scaling per slot: u_t^(n) = uav_scale[t] z_t^(n) (= a s_t)."""
+        return self.a * self.slot_scale
+
+
+# ----------------------------------------------------------------------------------------------
+# problem data (scaled)
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class _Data:
+    N: int
+    Nt: int
+    Hs: np.ndarray        # (N, Nt) H / h0
+    us: np.ndarray        # (3, N) transmitted symbols / u0  (rows)
+    b: np.ndarray         # (Nt,) unit right singular vector of G
+    kappa: float          # ||G||_2^2
+    q: float              # scaled SNR level
+    nu: float             # scaled noise weight
+    rho: float            # row-form weight on ||W_m||^2 (printed: 1/u0^2, normalised: 1)
+    form: str             # 'slot' | 'rows'
+    taylor: str
+    h0: float
+    u0: float             # variable scale of u in the tilde -> scaled map
+    obj_scale: float      # physical objective = obj_scale * scaled objective
+    slot_scale: np.ndarray
+    p_bs: float
+    D: float
+    gamma: float
+    unorm2: np.ndarray    # (3,) ||us[t]||^2
+
+
+def _rank_one(G: np.ndarray) -> tuple[np.ndarray, float]:
+    U, s, Vh = np.linalg.svd(G, full_matrices=False)
+    if s[0] <= 0:
+        raise ValueError("G is zero: no echo, the sensing SNR cannot be met")
+    if len(s) > 1 and s[1] > 1e-6 * s[0]:
+        raise ValueError(f"G must be rank one (G = beta psi_r psi_t^T); sigma_2/sigma_1 = {s[1] / s[0]:.2e}")
+    return Vh[0].conj(), float(s[0] ** 2)
+
+
+def _prepare(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg) -> _Data:
+    u = np.asarray(u_slots, float)
+    H = np.asarray(H_dl, complex)
+    N, Nt = H.shape
+    if u.shape != (3, N):
+        raise ValueError(f"u_slots must be (3, N={N}), got {u.shape}")
+    if G.shape[1] != Nt:
+        raise ValueError(f"G must have Nt={Nt} columns, got {G.shape}")
+    Nr = G.shape[0]
+    b, kappa = _rank_one(np.asarray(G, complex))
+    h0 = float(np.sqrt(np.mean(np.abs(H) ** 2)))
+    if not h0 > 0:
+        raise ValueError("H_dl is zero")
+    D = (Nr if cfg.snr_noise == "Nr" else N) * sigma2
+    unorm = float(np.sum(u ** 2))
+    u0raw = math.sqrt(unorm / (3 * N)) if unorm > 0 else 1.0
+    if cfg.power_form == "normalised":
+        st = np.linalg.norm(u, axis=1) / math.sqrt(N)
+        st = np.where(st > 0, st, 1.0)
+        us = u / st[:, None]
+        u0, rho, form = 1.0, 1.0, "rows"
+    else:
+        st = np.ones(3)
+        us = u / u0raw
+        u0 = u0raw
+        form = "slot" if cfg.power_form == "per-slot" else "rows"
+        rho = 1.0 / u0raw ** 2 if form == "rows" else 1.0
+    return _Data(N=N, Nt=Nt, Hs=H / h0, us=us, b=b, kappa=kappa, q=D * gamma_snr / (kappa * p_bs),
+                 nu=N * sigma2 / (h0 ** 2 * p_bs), rho=rho, form=form, taylor=cfg.taylor, h0=h0, u0=u0,
+                 obj_scale=u0raw ** 2, slot_scale=st, p_bs=p_bs, D=D, gamma=gamma_snr,
+                 unorm2=np.sum(us ** 2, axis=1))
+
+
+def _mu_bounds(us: np.ndarray) -> tuple[float, float]:
+    """Bracket mu = max_{||z||=1} min_t |z^H u[t]|^2 (z complex, u[t] real rows of us)."""
+    n2 = np.sum(us ** 2, axis=1)
+    ub = float(np.min(n2))
+    if ub <= 0:
+        return 0.0, 0.0
+    lb = 0.0
+    M = us @ us.T
+    if np.linalg.matrix_rank(M) == 3:
+        Mi = np.linalg.inv(M)
+        ph = np.linspace(0, 2 * np.pi, 73)[:-1]
+        e2, e3 = np.exp(1j * ph)[:, None], np.exp(1j * ph)[None, :]
+        val = (Mi[0, 0] + Mi[1, 1] + Mi[2, 2] + 2 * Mi[0, 1] * np.real(e2) + 2 * Mi[0, 2] * np.real(e3)
+               + 2 * Mi[1, 2] * np.real(np.conj(e2) * e3))
+        lb = float(1.0 / np.min(val))
+    # single-direction candidates z = u[s]/||u[s]|| and the normalised sum
+    for z in list(us) + [us.sum(0)]:
+        nz = np.linalg.norm(z)
+        if nz > 0:
+            lb = max(lb, float(np.min((us @ z / nz) ** 2)))
+    return min(lb, ub), ub
+
+
+def snr_cap(u_slots, G, sigma2, p_bs, cfg, N: int | None = None) -> tuple[float, float]:
+    """(certified, upper) bounds on the largest achievable min_t SNR (linear); equal for 'per-slot'."""
+    u = np.asarray(u_slots, float)
+    N = u.shape[1] if N is None else N
+    b, kappa = _rank_one(np.asarray(G, complex))
+    D = (G.shape[0] if cfg.snr_noise == "Nr" else N) * sigma2
+    base = kappa * p_bs * float(np.sum(np.abs(b))) ** 2 / D
+    if cfg.power_form == "per-slot":
+        return base, base
+    if cfg.power_form == "normalised":
+        st = np.linalg.norm(u, axis=1) / math.sqrt(N)
+        us, rho = u / np.where(st > 0, st, 1.0)[:, None], 1.0
+    else:
+        us, rho = u, 1.0
+    lb, ub = _mu_bounds(us)
+    return base * max(1.0, lb / rho), base * max(1.0, ub / rho)
+
+
+def _check_cap(d: _Data, cfg, u_slots, G, sigma2) -> None:
+    lo, hi = snr_cap(u_slots, G, sigma2, d.p_bs, cfg, d.N)
+    g = d.gamma
+    if g > hi * (1 + 1e-9):
+        raise DownlinkInfeasible(
+            f"gamma_SNR = {10 * np.log10(g):.2f} dB is infeasible: the per-antenna power P_BS = {d.p_bs:g} W caps "
+            f"the echo SNR at gamma_max = kappa P_BS ||b||_1^2 / D = {hi:.4g} ({10 * np.log10(hi):.2f} dB) "
+            f"[power_form={cfg.power_form}, snr_noise={cfg.snr_noise}]")
+    if g > lo * (1 + 1e-9):
+        raise DownlinkInfeasible(
+            f"gamma_SNR = {10 * np.log10(g):.2f} dB: no feasible point can be certified; the cap lies in "
+            f"[{lo:.4g}, {hi:.4g}] ([{10 * np.log10(lo):.2f}, {10 * np.log10(hi):.2f}] dB) for power_form={cfg.power_form}")
+
+
+# ----------------------------------------------------------------------------------------------
+# scaled-problem helpers (W is the scaled W^ acting on the rows of us)
+# ----------------------------------------------------------------------------------------------
+def _objective(d: _Data, W, v, a) -> float:
+    R = d.Hs @ W
+    R[np.diag_indices(d.N)] -= 1.0
+    return float(d.N * np.vdot(R, R).real + np.vdot(d.Hs @ v, d.Hs @ v).real + d.nu * a)
+
+
+def _power(d: _Data, W, v) -> np.ndarray:
+    """Per-antenna power rows (scaled, in units of a^): (Nt, 3) for 'slot', (Nt,) for 'rows'."""
+    if d.form == "slot":
+        X = W @ d.us.T
+        return np.abs(X) ** 2 + (np.abs(v) ** 2)[:, None]
+    return d.rho * np.sum(np.abs(W) ** 2, axis=1) + np.abs(v) ** 2
+
+
+def _snr_terms(d: _Data, W, v) -> np.ndarray:
+    """|b^H x_t|^2 + |b^H v|^2 per slot (scaled: SNR = this / (q a^) * gamma)."""
+    c = d.b.conj() @ (W @ d.us.T)
+    return np.abs(c) ** 2 + abs(np.vdot(d.b, v)) ** 2
+
+
+def _snr_rows(d: _Data, W0, v0):
+    """Linearised SNR rows at (W0, v0):  Re{<Aw_t, W>} + Re{<av, v>} >= q a + e_t  as arrays.
+
+    Returned as (Aw (3, Nt, N), av (Nt,), e (3,)) with <A, W> = sum conj(A) * W  ... i.e. row t reads
+    2 Re{ sum(conj(Aw_t) W) + conj(av) . v } - e_t >= q a.
+    """
+    bH = d.b.conj()
+    x0 = W0 @ d.us.T              # (Nt, 3)
+    c = bH @ x0                   # (3,)
+    dv = np.vdot(d.b, v0)         # b^H v0
+    av = d.b * dv                 # conj(av).v = conj(dv) b^H v ... (b * dv)^H v = conj(dv) b^H v
+    if d.taylor == "corrected":
+        # 2 Re{conj(c_t) b^H W u_t}: coefficient matrix of W is conj(conj(c_t) b^* u_t^T) = c_t b u_t^T
+        Aw = np.einsum("t,m,tn->tmn", c, d.b, d.us)
+        e = np.abs(c) ** 2 + abs(dv) ** 2
+    else:
+        # eq. (taylor3): |c_t|^2 + 2||u_t||^2 Re{(b^H W0)^* . (b^H (W - W0))}
+        r0 = bH @ W0              # (N,)
+        Aw = np.einsum("t,m,n->tmn", d.unorm2, d.b, r0)
+        e = -np.abs(c) ** 2 + 2 * d.unorm2 * np.vdot(r0, r0).real + abs(dv) ** 2
+    return Aw, av, e
+
+
+def _row_value(Aw, av, e, W, v) -> np.ndarray:
+    return 2 * np.real(np.einsum("tmn,mn->t", Aw.conj(), W) + np.vdot(av, v)) - e
+
+
+# ----------------------------------------------------------------------------------------------
+# initial point
+# ----------------------------------------------------------------------------------------------
+def _initial_point(d: _Data):
+    """A feasible point of P2-1: regularised ZF + an aligned sensing beam, best-scaled.
+
+    All rows are invariant under (W, v, a) -> (cW, cv, c^2 a), so the unit-power point is rescaled by
+    the c that minimises the objective.
+    """
+    W, v, a = _initial_unit(d)
+    HW, Hv = d.Hs @ W, d.Hs @ v
+    den = d.N * np.vdot(HW, HW).real + np.vdot(Hv, Hv).real + d.nu * a
+    cs = d.N * np.trace(HW).real / den if den > 0 else 1.0
+    if cs > 0:
+        W, v, a = cs * W, cs * v, cs * cs * a
+    return W, v, a
+
+
+def _initial_unit(d: _Data):
+    """Unit-power (a^ = 1) feasible point."""
+    Hs, N, Nt = d.Hs, d.N, d.Nt
+    reg = 1e-3 * np.trace(Hs @ Hs.conj().T).real / N
+    W = Hs.conj().T @ np.linalg.solve(Hs @ Hs.conj().T + reg * np.eye(N), np.eye(N))
+    pw = _power(d, W, np.zeros(Nt))
+    W = W / math.sqrt(float(np.max(pw)))
+    s = _snr_terms(d, W, np.zeros(Nt))
+    B = float(np.sum(np.abs(d.b))) ** 2
+    phase_b = np.where(np.abs(d.b) > 0, d.b / np.maximum(np.abs(d.b), 1e-300), 1.0)
+    q = d.q * (1 + 1e-9)
+    if np.min(s) >= q:
+        return W, np.zeros(Nt, complex), 1.0
+    smin = float(np.min(s))
+    if q <= B:
+        theta = min(1.0, max(0.0, (q - smin) / max(B - smin, 1e-300)) * (1 + 1e-9))
+        theta = min(theta, 1.0)
+        return W * math.sqrt(1 - theta), math.sqrt(theta) * phase_b, 1.0
+    # row form with gamma above the v-only cap: light the target through W = b z^H / sqrt(rho)
+    best = None
+    for z in list(d.us) + [d.us.sum(0)] + _equalisers(d.us):
+        nz = np.linalg.norm(z)
+        if nz == 0:
+            continue
+        z = z / nz
+        Ws = np.outer(phase_b, z.conj()) / math.sqrt(d.rho)
+        val = float(np.min(_snr_terms(d, Ws, np.zeros(Nt))))
+        if best is None or val > best[0]:
+            best = (val, Ws)
+    Ws = best[1]
+    for theta in np.linspace(0.0, 1.0, 41)[1:]:
+        Wc = (1 - theta) * W + theta * Ws
+        Wc = Wc / math.sqrt(float(np.max(_power(d, Wc, np.zeros(Nt)))))
+        if np.min(_snr_terms(d, Wc, np.zeros(Nt))) >= q:
+            return Wc, np.zeros(Nt, complex), 1.0
+    raise DownlinkInfeasible("no feasible initial point found for the row power form")
+
+
+def _equalisers(us):
+    M = us @ us.T
+    if np.linalg.matrix_rank(M) < 3:
+        return []
+    Mi = np.linalg.inv(M)
+    ph = np.linspace(0, 2 * np.pi, 73)[:-1]
+    e2, e3 = np.meshgrid(np.exp(1j * ph), np.exp(1j * ph), indexing="ij")
+    val = (Mi[0, 0] + Mi[1, 1] + Mi[2, 2] + 2 * Mi[0, 1] * np.real(e2) + 2 * Mi[0, 2] * np.real(e3)
+           + 2 * Mi[1, 2] * np.real(np.conj(e2) * e3))
+    i = np.unravel_index(np.argmin(val), val.shape)
+    e = np.array([1.0, e2[i], e3[i]])
+    # z with z^H u_t = conj(e_t) c : z = U^T Mi conj(e)
+    return [us.T @ (Mi @ e.conj())]
+
+
+# ----------------------------------------------------------------------------------------------
+# P2-2 with cvxpy (reference)
+# ----------------------------------------------------------------------------------------------
+def _cvxpy_p22(d: _Data, W0, v0, a0, snr_rows: bool = True):
+    import cvxpy as cp
+
+    N, Nt = d.N, d.Nt
+    W = cp.Variable((Nt, N), complex=True)
+    v = cp.Variable(Nt, complex=True)
+    a = cp.Variable(nonneg=True)
+    obj = d.N * cp.sum_squares(d.Hs @ W - np.eye(N)) + cp.sum_squares(d.Hs @ v) + d.nu * a
+    cons = []
+    if d.form == "slot":
+        X = W @ d.us.T
+        for t in range(3):
+            cons.append(cp.square(cp.abs(X[:, t])) + cp.square(cp.abs(v)) <= a)
+    else:
+        cons.append(d.rho * cp.sum(cp.square(cp.abs(W)), axis=1) + cp.square(cp.abs(v)) <= a)
+    Aw, av, e = _snr_rows(d, W0, v0)
+    for t in range(3 if snr_rows else 0):
+        lhs = 2 * cp.real(cp.sum(cp.multiply(Aw[t].conj(), W)) + av.conj() @ v) - e[t]
+        cons.append(lhs >= d.q * a)
+    prob = cp.Problem(cp.Minimize(obj), cons)
+    try:
+        prob.solve(solver="CLARABEL")
+    except cp.SolverError:
+        return None
+    if prob.status not in ("optimal", "optimal_inaccurate") or W.value is None:
+        return None
+    Wv, vv, av_ = W.value, v.value, float(a.value)
+    # tighten a^ to the smallest value the rows allow (solver tolerance), keep SNR rows
+    return Wv, vv, av_
+
+
+# ----------------------------------------------------------------------------------------------
+# P2-2 fast solver: a primal-dual interior-point method on the Lagrange dual (row power forms)
+# ----------------------------------------------------------------------------------------------
+class _Dual:
+    """The Lagrange dual of P2-2 (row power forms) at one linearisation point.
+
+    Scaled P2-2:  min f0(W, v) + nu0 a   s.t.  p_m = rho ||w_m||^2 + |v_m|^2 <= a      (m = 1..Nt)
+                                               l_t = 2 Re{b^H W conj(g_t)} + 2 Re{conj(dv) b^H v} - e_t >= q a
+    with f0 = N ||Hs W - I||^2 + ||Hs v||^2 and the rows of ``Gm`` the g_t (``k`` = 0 or 3 SNR rows;
+    corrected minoriser: g_t = c_t us_t, c_t = b^H W0 us_t, dv = b^H v0, e_t = |c_t|^2 + |dv|^2).
+    Multipliers z = (mu (Nt), nu (k)) >= 0; stationarity in a gives E^T z = nu0 with E = [1; -q].
+    For fixed z the minimiser is (two Nt x Nt Hermitian solves)
+
+        (N A + rho diag mu) W = N Hs^H + b r^T,  r = sum_t nu_t g_t;   (A + diag mu) v = b dv sum(nu)
+
+    (A = Hs^H Hs), phi(z) = L(x*(z), z), grad phi = (p(x*), -l(x*)) and the Hessian is closed form.
+    """
+
+    def __init__(self, d: _Data, A, Gm=None, e=None, dv=0.0):
+        self.d, self.A = d, A
+        self.Nt, self.N = d.Nt, d.N
+        self.k = 0 if Gm is None else Gm.shape[0]
+        self.Gm = np.zeros((0, d.N), complex) if Gm is None else Gm
+        self.e = np.zeros(0) if e is None else np.asarray(e, float)
+        self.dv = complex(dv)
+        self.use_v = self.k > 0 and abs(self.dv) > 0
+        self.E = np.concatenate([np.ones(self.Nt), -d.q * np.ones(self.k)])
+        self.NA = d.N * A
+        self.NHH = d.N * d.Hs.conj().T
+        self.NH = d.N * d.Hs
+        self.di = np.diag_indices(self.Nt)
+        self.zero_v = np.zeros(self.Nt, complex)
+        self.zero_l = np.zeros(0)
+        self.bc = d.b.conj()
+        self.GmH = self.Gm.conj().T          # (N, k)
+
+    def evaluate(self, z, hess=True):
+        d, Nt, N, k, rho = self.d, self.Nt, self.N, self.k, self.d.rho
+        mu, nu = z[:Nt], z[Nt:]
+        K = self.NA.copy()
+        K[self.di] += rho * mu
+        X = _hpd_inv(K)
+        W = X @ self.NHH
+        if k:
+            Xb = X @ d.b
+            r = nu @ self.Gm
+            W += np.outer(Xb, r)
+        Wr, Wi = W.real, W.imag
+        pw = rho * (np.einsum("ij,ij->i", Wr, Wr) + np.einsum("ij,ij->i", Wi, Wi))
+        v = self.zero_v
+        if k:
+            Y = W @ self.GmH                                       # (Nt, k)
+            lv = 2 * np.real(self.bc @ Y) - self.e
+            if self.use_v:
+                Kv = self.A.copy()
+                Kv[self.di] += mu
+                Xv = _hpd_inv(Kv)
+                Xvb = Xv @ d.b
+                S = self.dv * nu.sum()
+                v = Xvb * S
+                pw = pw + np.abs(v) ** 2
+                bv = complex(self.bc @ v)
+                lv = lv + 2 * np.real(np.conj(self.dv) * bv)
+        else:
+            lv = self.zero_l
+        out = dict(W=W, v=v, p=pw, l=lv)
+        if hess:
+            n = Nt + k
+            H = np.empty((n, n))
+            Om = W @ W.conj().T
+            H[:Nt, :Nt] = 2 * rho * rho * np.real(X * Om.T)
+            if self.use_v:
+                H[:Nt, :Nt] += 2 * np.real(Xv * np.outer(v.conj(), v))
+            if k:
+                B = -2 * rho * np.real(Xb[:, None] * Y.conj())              # (Nt, k)
+                bXb = float(np.real(self.bc @ Xb))
+                C = 2 * bXb * np.real(self.Gm.conj() @ self.Gm.T)          # [s, t] = 2 bXb Re{g_t^T conj(g_s)}
+                if self.use_v:
+                    B = B - 2 * np.real(Xvb * np.conj(v) * self.dv)[:, None]
+                    C = C + 2 * abs(self.dv) ** 2 * float(np.real(self.bc @ Xvb))
+                H[:Nt, Nt:] = B
+                H[Nt:, :Nt] = B.T
+                H[Nt:, Nt:] = C
+            out["H"] = H
+        return out
+
+
+def _hpd_inv(K):
+    """Inverse of a Hermitian positive definite matrix (Cholesky, LAPACK potrf/potri)."""
+    c, info = _potrf(K, lower=False, clean=False, overwrite_a=True)
+    if info != 0:
+        raise np.linalg.LinAlgError("not positive definite")
+    X, info = _potri(c, lower=False, overwrite_c=True)
+    if info != 0:
+        raise np.linalg.LinAlgError("potri failed")
+    U = np.triu(X, 1)
+    return np.triu(X) + U.conj().T
+
+
+_potrf, _potri = sla.lapack.get_lapack_funcs(("potrf", "potri"), (np.zeros(1, complex),))
+_dpotrf, _dpotrs = sla.lapack.get_lapack_funcs(("potrf", "potrs"), (np.zeros(1),))
+
+
+def _primal(d: _Data, ev, x0):
+    """A feasible primal point from the dual's minimiser: a = max p; if an SNR row is short, move toward
+    the (feasible) linearisation point x0 = (W0, v0, a0) along the segment (p convex, l affine)."""
+    W, v, p, lv = ev["W"], ev["v"], ev["p"], ev["l"]
+    a = float(np.max(p))
+    if lv.size == 0 or np.min(lv) >= d.q * a:
+        return W, v, a, 0.0
+    W0, v0, a0, l0 = x0
+    # theta: largest in [0, 1] with theta a + (1 - theta) a0 <= min_t (theta l_t + (1 - theta) l0_t) / q
+    if np.min(l0 - d.q * a0) < 0:       # x0 is not feasible for this P2-2 (accelerated linearisation)
+        return W, v, a, 1.0
+    th = 1.0
+    for t in range(lv.size):
+        num = l0[t] / d.q - a0
+        den = (a - lv[t] / d.q) + num
+        if den > 0:
+            th = min(th, num / den)
+    th = max(0.0, min(1.0, th * (1 - 1e-12)))
+    Wt, vt = th * W + (1 - th) * W0, th * v + (1 - th) * v0
+    at = float(np.max(_power(d, Wt, vt)))
+    return Wt, vt, at, 1.0 - th
+
+
+def _dual_ipm(d: _Data, dual: _Dual, x0, z0=None, tol=1e-7, max_iter=60):
+    """Maximise phi over {z >= 0, E^T z = nu0} by a primal-dual (Mehrotra) interior-point method.
+
+    KKT of min -phi: -grad phi - s + y E = 0, E^T z = nu0, z s = 0; at the solution y = a and s the
+    primal slacks (a - p_m, l_t - q a).  Stop when the duality gap of the recovered feasible primal
+    point, f(x, a) - phi(z) (phi(z) is a lower bound since z stays dual feasible), is <= tol f.
+    """
+    Nt, k = dual.Nt, dual.k
+    n = Nt + k
+    E = dual.E
+    nu0 = d.nu
+    EE = float(E @ E)
+    if z0 is None or z0.size != n:
+        z = np.concatenate([np.full(Nt, nu0 / Nt), np.zeros(k)])
+        if k:
+            z[Nt:] = nu0 / (d.q * Nt) if d.q > 0 else nu0 / Nt
+            z[:Nt] = (nu0 + d.q * z[Nt:].sum()) / Nt
+    else:
+        z = np.maximum(np.asarray(z0, float), 0.0)
+        zu = np.concatenate([np.full(Nt, nu0 / Nt), np.full(k, nu0 / (max(d.q, 1e-300) * Nt))])
+        if k:
+            zu[:Nt] = (nu0 + d.q * zu[Nt:].sum()) / Nt
+        z = 0.95 * z + 0.05 * zu
+        # restore E^T z = nu0 on the mu block
+        z[:Nt] += (nu0 - float(E @ z)) / Nt
+        if np.min(z[:Nt]) <= 0:
+            z = zu
+    ev = dual.evaluate(z)
+    a = float(np.max(ev["p"]))
+    y = a
+    g = np.concatenate([-ev["p"], ev["l"]])
+    s = y * E - g
+    floor = 1e-3 * max(abs(y), 1e-300)
+    s = np.maximum(s, floor)
+    best = None
+    gap = best_gap = np.inf
+    stall = 0
+    it = 0
+    for it in range(1, max_iter + 1):
+        Wp, vp, ap, moved = _primal(d, ev, x0) if k else (ev["W"], ev["v"], float(np.max(ev["p"])), 0.0)
+        if moved:
+            fp = _objective(d, Wp, vp, ap)
+            phi = (_objective(d, ev["W"], ev["v"], 0.0) + float(z[:Nt] @ ev["p"]) - float(z[Nt:] @ ev["l"]))
+            gap = fp - phi
+        else:   # x = x*(z) itself: f - phi = nu0 a - mu.p + nu.l (no cancellation)
+            gap = nu0 * ap - float(z[:Nt] @ ev["p"]) + float(z[Nt:] @ ev["l"])
+            fp = None
+        if best is None or gap < best[5]:
+            best = (Wp, vp, ap, fp, z.copy(), gap)
+        fscale = nu0 * ap if fp is None else fp      # nu0 a <= f: a conservative scale
+        if _DEBUG:
+            print(f"  ipm it {it} k={k} gap {gap / fscale:.2e} zmin {z.min():.2e} smin {s.min():.2e} y {y:.4e} a {ap:.4e} moved {moved:.2e}")
+        if gap <= tol * fscale:
+            break
+        stall = stall + 1 if (gap > 0.5 * best_gap and gap < 1e-4 * fscale) else 0
+        best_gap = min(best_gap, gap)
+        if stall >= 3:          # rounding floor (cond(N A + diag mu) ~ 1/min mu): keep the best point
+            break
+        H = ev["H"]
+        g = np.concatenate([-ev["p"], ev["l"]])
+        rd = g - s + y * E
+        mu_c = float(z @ s) / n
+        M = H + np.diag(s / z)
+        L, info = _dpotrf(M, lower=True, clean=False, overwrite_a=True)
+        if info != 0:
+            break
+        Mi_E = _dpotrs(L, E, lower=True)[0]
+        EMiE = float(E @ Mi_E)
+
+        def solve(rc):
+            Mi_rhs = _dpotrs(L, -rd - rc / z, lower=True)[0]
+            dy = float(E @ Mi_rhs) / EMiE
+            dz = Mi_rhs - dy * Mi_E
+            ds = (-rc - s * dz) / z
+            return dz, ds, dy
+
+        # predictor
+        rc = z * s
+        dz, ds, dy = solve(rc)
+        ap_ = _max_step(z, dz)
+        as_ = _max_step(s, ds)
+        alpha = min(ap_, as_)
+        mu_aff = float((z + alpha * dz) @ (s + alpha * ds)) / n
+        sigma = (mu_aff / mu_c) ** 3 if mu_c > 0 else 0.0
+        # corrector
+        rc = z * s + dz * ds - sigma * mu_c
+        dz, ds, dy = solve(rc)
+        alpha = min(1.0, 0.99 * _max_step(z, dz), 0.99 * _max_step(s, ds))
+        if _DEBUG:
+            print(f"     sigma {sigma:.2e} alpha {alpha:.3f} |rd| {np.abs(rd).max():.2e}")
+        zn = z + alpha * dz
+        corr = (nu0 - float(E @ zn)) / Nt      # keep E^T z = nu0 exactly (rounding)
+        if np.min(zn[:Nt]) + corr > 0:
+            zn[:Nt] += corr
+        z, s, y = zn, s + alpha * ds, y + alpha * dy
+        ev = dual.evaluate(z)
+    Wp, vp, ap, fp, zb, gap = best
+    if fp is None:
+        fp = _objective(d, Wp, vp, ap)
+    return Wp, vp, ap, dict(z=zb, gap=gap / max(abs(fp), 1e-300), iters=it)
+
+
+def _max_step(x, dx):
+    neg = dx < 0
+    if not np.any(neg):
+        return np.inf
+    return float(np.min(-x[neg] / dx[neg]))
+
+
+def _objective_sc(d: _Data, W, v, a) -> float:
+    return _objective(d, W, v, a)
+
+
+def _fast_p22(d: _Data, W0, v0, a0, cache: dict, z0=None, tol=1e-7):
+    """P2-2 (row power forms) through its dual; returns (W, v, a, info) or 'unsupported'."""
+    if d.form != "rows":
+        return "unsupported"
+    if "A" not in cache:
+        cache["A"] = d.Hs.conj().T @ d.Hs
+    Aw, av, e = _snr_rows(d, W0, v0)
+    # every Aw_t is rank one, b g_t^T:  g_t = Aw_t^T conj(b)  (||b|| = 1)
+    Gm = np.einsum("tmn,m->tn", Aw, d.b.conj())
+    dv = np.vdot(d.b, v0)
+    dual = _Dual(d, cache["A"], Gm, e, dv)
+    l0 = _row_value(Aw, av, e, W0, v0)
+    return _dual_ipm(d, dual, (W0, v0, a0, l0), z0=z0, tol=tol)
+
+
+def _fast_p22_at(d: _Data, c0, dv0, x0, cache: dict, z0=None, tol=1e-7):
+    """P2-2 linearised at the echo amplitudes c0 (3,) and b^H v0 = dv0 (corrected minoriser, valid for
+    any c0); x0 = (W, v, a) is a point of P2-1 used for the feasibility repair when it is feasible."""
+    if "A" not in cache:
+        cache["A"] = d.Hs.conj().T @ d.Hs
+    Gm = c0[:, None] * d.us
+    e = np.abs(c0) ** 2 + abs(dv0) ** 2
+    dual = _Dual(d, cache["A"], Gm, e, dv0)
+    W0, v0, a0 = x0
+    l0 = 2 * np.real(np.conj(c0) * (d.b.conj() @ (W0 @ d.us.T)) + np.conj(dv0) * np.vdot(d.b, v0)) - e
+    return _dual_ipm(d, dual, (W0, v0, a0, l0), z0=z0, tol=tol)
+
+
+def _lin_params(d: _Data, W, v) -> np.ndarray:
+    c = d.b.conj() @ (W @ d.us.T)
+    dv = np.vdot(d.b, v)
+    return np.concatenate([c.real, c.imag, [dv.real, dv.imag]])
+
+
+def _fast_sca(d: _Data, W, v, a, hist, tol, max_iter, cache, z_sca, info):
+    """The SCA of Algorithm 2 with Anderson acceleration of the linearisation point.
+
+    The P2-2 of an iteration depends on the current point only through y = (c_t = b^H W u_t, b^H v)
+    (8 reals): the SCA is the fixed-point map y -> y(x*(y)).  Anderson (depth 3) extrapolates y; the
+    minoriser is valid at ANY y, so the accelerated P2-2's solution is checked against the true SNR and
+    accepted only when it is feasible and lowers the objective; otherwise the plain SCA step is taken
+    from the current point, so the history stays non-increasing and every iterate is feasible."""
+    Ys, Fs = [], []
+    ipm_tol = 1e-4
+    n_ipm = 0
+    status = "max_iter"
+    it = 0
+    y = _lin_params(d, W, v)
+    n_acc = 0
+    for it in range(1, max_iter + 1):
+        cand = []
+        if len(Ys) >= 2:
+            Gr = np.array(Fs) - np.array(Ys)            # residuals g_i = F(y_i) - y_i
+            dG, dF = np.diff(Gr, axis=0), np.diff(np.array(Fs), axis=0)
+            gam = np.linalg.lstsq(dG.T, Gr[-1], rcond=None)[0]
+            cand.append(Fs[-1] - gam @ dF)
+        cand.append(y)                                 # the plain SCA step
+        accepted = None
+        for j, yc in enumerate(cand):
+            c0 = yc[0:3] + 1j * yc[3:6]
+            dv0 = complex(yc[6], yc[7])
+            Wn, vn, an, inf = _fast_p22_at(d, c0, dv0, (W, v, a), cache, z0=z_sca, tol=ipm_tol)
+            n_ipm += inf["iters"]
+            an = max(an, float(np.max(_power(d, Wn, vn))))
+            if np.min(_snr_terms(d, Wn, vn)) < d.q * an * (1 - 1e-9):
+                continue
+            on = p21_objective(d, Wn, vn, an)
+            if on > hist[-1] * (1 + 1e-12):
+                continue
+            accepted = (yc, Wn, vn, an, on, inf)
+            n_acc += j == 0 and len(cand) == 2
+            break
+        if accepted is None:
+            status = "optimal"
+            it -= 1
+            break
+        yc, W, v, a, on, inf = accepted
+        z_sca = inf["z"]
+        info["gap"] = inf["gap"]
+        y_new = _lin_params(d, W, v)
+        Ys.append(yc)
+        Fs.append(y_new)
+        if len(Ys) > 4:
+            Ys.pop(0)
+            Fs.pop(0)
+        y = y_new
+        hist.append(on)
+        rel = abs(hist[-2] - on) / max(abs(on), 1e-300)
+        if rel <= tol:
+            if ipm_tol > 1e-7:
+                ipm_tol = 1e-7
+                continue
+            status = "optimal"
+            break
+        ipm_tol = max(1e-7, min(ipm_tol, 1e-2 * rel))
+    info["ipm_iters"] = info.get("ipm_iters", 0) + n_ipm
+    info["accelerated"] = n_acc
+    return W, v, a, it, status, z_sca
+
+
+def _fast_free(d: _Data, cache: dict, z0=None, tol=1e-7):
+    """The SNR-free problem (k = 0, v = 0): per-antenna-power regularised zero forcing, Nt multipliers."""
+    if "A" not in cache:
+        cache["A"] = d.Hs.conj().T @ d.Hs
+    dual = _Dual(d, cache["A"])
+    return _dual_ipm(d, dual, (None, None, None, None), z0=z0, tol=tol)
+
+
+# ----------------------------------------------------------------------------------------------
+# Algorithm 2
+# ----------------------------------------------------------------------------------------------
+def p21_objective(d: _Data, W, v, a) -> float:
+    """Physical P2-1 objective of a scaled point."""
+    return d.obj_scale * _objective(d, W, v, a)
+
+
+def _repair(d: _Data, W, v, a):
+    """Make a (solver-tolerance) point exactly feasible: a^ = max(a^, max power rows), then check SNR."""
+    a = max(float(a), float(np.max(_power(d, W, v))))
+    return W, v, a
+
+
+def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm=None) -> DownlinkSolution:
+    """Algorithm 2: SCA on P2-1 via the convex problems P2-2 (see the module docstring).
+
+    Step 0 (both solvers): solve the SNR-free convex problem (P2-2 without the sensing rows, v = 0).
+    If its solution meets the TRUE sensing SNR it is globally optimal for P2-1 and the SCA has
+    converged in one solve.  Otherwise the SCA runs from a feasible point (warm or ``_initial_point``).
+
+    Raises ``DownlinkInfeasible`` (before solving) when gamma_snr exceeds the SNR cap
+    gamma_max = kappa P_BS ||b||_1^2 / D (= beta^2 Nr Nt^2 P_BS / D for the ULA; per-slot form).
+    """
+    t_start = time.perf_counter()
+    d = _prepare(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg)
+    _check_cap(d, cfg, u_slots, G, sigma2)
+    solver = cfg.solver
+    if solver == "fast" and d.form != "rows":
+        solver = "cvxpy"          # per-slot power rows: no dual fast path, the reference solver is used
+    ws = warm._warm if (warm is not None and getattr(warm, "_warm", None) is not None
+                        and warm._warm.get("shape") == (d.Nt, d.N) and warm._warm.get("form") == d.form) else None
+    W, v, a = _initial_point(d)
+    hist = [p21_objective(d, W, v, a)]
+    cache: dict = {}
+    info = {"gap": float("nan")}
+    # ---- step 0: SNR-free problem
+    if solver == "fast":
+        Wf, vf, af, inf0 = _fast_free(d, cache, z0=None if ws is None else ws.get("z_free"))
+        info["z_free"] = inf0["z"]
+        info["gap"] = inf0["gap"]
+        info["ipm_iters"] = inf0["iters"]
+    else:
+        res = _cvxpy_p22(d, W, v, a, snr_rows=False)
+        Wf = None
+        if res is not None:
+            Wf, vf, af = _repair(d, *res)
+    if Wf is not None:
+        of = p21_objective(d, Wf, vf, af)
+        if np.min(_snr_terms(d, Wf, vf)) >= d.q * af * (1 + 1e-9) and of <= hist[-1] * (1 + 1e-9):
+            hist.append(of)
+            return _finish(d, Wf, vf, af, hist, 1, solver, "optimal", G, t_start, info, ws)
+    # ---- SCA from a feasible point: the SNR-free optimum steered onto the target, the warm point or
+    # the generic initial point, whichever is best
+    if Wf is not None:
+        sW, sv, sa = _steer_point(d, Wf, vf)
+        if sW is not None:
+            osp = p21_objective(d, sW, sv, sa)
+            if osp < hist[0]:
+                W, v, a = sW, sv, sa
+                hist = [osp]
+    if ws is not None:
+        wW, wv, wa = _warm_point(d, ws)
+        if wW is None:
+            # last period's point, steered onto the target for this period's channel and u
+            wW, wv, wa = _steer_point(d, ws["W"], ws["v"])
+        if wW is not None:
+            ow = p21_objective(d, wW, wv, wa)
+            if ow < hist[0]:
+                W, v, a = wW, wv, wa
+                hist = [ow]
+    status = "max_iter"
+    it = 0
+    z_sca = None if ws is None else ws.get("z_sca")
+    tol = cfg.sca_tol if _FAST_SCA_TOL is None or solver != "fast" else min(cfg.sca_tol, _FAST_SCA_TOL)
+    max_iter = cfg.sca_max_iter if _FAST_SCA_MIN_ITER is None or solver != "fast" else max(cfg.sca_max_iter, _FAST_SCA_MIN_ITER)
+    n_ipm = info.get("ipm_iters", 0)
+    if solver == "fast" and d.taylor == "corrected" and _ANDERSON:
+        W, v, a, it, status, z_sca = _fast_sca(d, W, v, a, hist, tol, max_iter, cache, z_sca, info)
+        info["z_sca"] = z_sca
+        return _finish(d, W, v, a, hist, it, solver, status, G, t_start, info, ws)
+    ipm_tol = 1e-4
+    for it in range(1, max_iter + 1):
+        if solver == "fast":
+            # inexact SCA: each P2-2 to a duality gap well below the last objective change (the
+            # iterate is always exactly feasible, so this only affects the progress), final 1e-7
+            Wn, vn, an, inf = _fast_p22(d, W, v, a, cache, z0=z_sca, tol=ipm_tol)
+            z_sca = inf["z"]
+            info["gap"] = inf["gap"]
+            n_ipm += inf["iters"]
+            res = (Wn, vn, an)
+        else:
+            res = _cvxpy_p22(d, W, v, a)
+        if res is None:
+            status = "solver-failed" if it > 1 else "infeasible-fallback"
+            it -= 1
+            break
+        Wn, vn, an = _repair(d, *res)
+        on = p21_objective(d, Wn, vn, an)
+        if d.taylor == "corrected" and np.min(_snr_terms(d, Wn, vn)) < d.q * an * (1 - 1e-7):
+            # solver tolerance left the SNR row short: keep the previous (feasible) point
+            status = "optimal"
+            it -= 1
+            break
+        if on > hist[-1] * (1 + 1e-9):
+            status = "optimal"
+            it -= 1
+            break
+        W, v, a = Wn, vn, an
+        hist.append(on)
+        rel = abs(hist[-2] - on) / max(abs(on), 1e-300)
+        if rel <= tol:
+            if solver == "fast" and ipm_tol > 1e-7:
+                ipm_tol = 1e-7          # converged on inexact solves: finish with one exact solve
+                continue
+            status = "optimal"
+            break
+        ipm_tol = max(1e-7, min(ipm_tol, 1e-2 * rel))
+    info["z_sca"] = z_sca
+    info["ipm_iters"] = n_ipm
+    return _finish(d, W, v, a, hist, it, solver, status, G, t_start, info, ws)
+
+
+# Optional tighter stop for the fast SCA (None: the configured cfg.sca_tol / cfg.sca_max_iter, the same
+# rule as the cvxpy reference).  E.g. 1e-7 / 100 reach the SCA limit, at 5 to 10x the cost.
+_FAST_SCA_TOL = None
+_FAST_SCA_MIN_ITER = None
+_ANDERSON = True          # fast SCA: Anderson-accelerated linearisation points (see _fast_sca)
+
+
+def _steer_point(d: _Data, Wf, vf):
+    """A feasible point near the SNR-free optimum Wf: W = Wf + beta b z^H with z^H us_t = e_t, the phase
+    of c_t = b^H Wf us_t, so every slot's echo amplitude grows to |c_t| + beta; the smallest feasible
+    beta is found by bisection, then the point is best-scaled (all rows are scale invariant)."""
+    c = d.b.conj() @ (Wf @ d.us.T)
+    M = d.us @ d.us.T
+    if np.linalg.matrix_rank(M) < 3:
+        return None, None, None
+    e = np.where(np.abs(c) > 0, c / np.maximum(np.abs(c), 1e-300), 1.0)
+    z = d.us.T @ np.linalg.solve(M, np.conj(e))          # us_t^T z = conj(e_t)  ->  z^H us_t = e_t
+    D = np.outer(d.b, z.conj())
+    v0 = np.asarray(vf, complex)
+
+    def ok(beta):
+        W = Wf + beta * D
+        return np.min(_snr_terms(d, W, v0)) >= d.q * float(np.max(_power(d, W, v0))) * (1 + 1e-9)
+
+    hi = 1.0
+    scale = float(np.sqrt(np.max(_power(d, Wf, v0))))
+    hi = scale
+    for _ in range(60):
+        if ok(hi):
+            break
+        hi *= 2.0
+    else:
+        return None, None, None
+    lo = 0.0
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        if ok(mid):
+            hi = mid
+        else:
+            lo = mid
+        if hi - lo <= 1e-10 * hi:
+            break
+    W = Wf + hi * D
+    a = float(np.max(_power(d, W, v0)))
+    HW, Hv = d.Hs @ W, d.Hs @ v0
+    den = d.N * np.vdot(HW, HW).real + np.vdot(Hv, Hv).real + d.nu * a
+    cs = d.N * np.trace(HW).real / den if den > 0 else 1.0
+    if cs > 0:
+        W, v0, a = cs * W, cs * v0, cs * cs * a
+    return W, v0, a
+
+
+def _warm_point(d: _Data, w: dict):
+    W, v = w["W"], w["v"]
+    a = float(np.max(_power(d, W, v)))
+    if not a > 0 or np.min(_snr_terms(d, W, v)) < d.q * a * (1 + 1e-9):
+        return None, None, None
+    return W, v, a
+
+
+def _finish(d: _Data, W, v, a, hist, it, solver, status, G, t_start, info=None, ws=None) -> DownlinkSolution:
+    # scaled -> physical.  The symbols W_T multiplies are tx = u0 * us (raw u~, or ubar when
+    # normalised, u0 = 1): W~ tx_t = u0 W^ us_t / h0  =>  W~ = W^/h0,  v~ = u0 v^/h0,
+    # a~ = u0^2 a^ / (h0^2 P_BS);  W_T = W~/a, v = v~/a, a = sqrt(a~).
+    aa = math.sqrt(d.u0 ** 2 * a / (d.h0 ** 2 * d.p_bs))
+    W_T = W / (d.h0 * aa)
+    v_T = d.u0 * v / (d.h0 * aa)
+    tx = d.us * d.u0
+    Gc = np.asarray(G, complex)
+    X = W_T @ tx.T
+    snr = (np.sum(np.abs(Gc @ X) ** 2, axis=0) + np.sum(np.abs(Gc @ v_T) ** 2)) / d.D
+    if d.form == "slot":
+        maxp = float(np.max(np.abs(X) ** 2 + (np.abs(v_T) ** 2)[:, None]))
+    else:
+        maxp = float(np.max(np.sum(np.abs(W_T) ** 2, axis=1) + np.abs(v_T) ** 2))
+    if d.taylor == "printed" and np.min(snr) < d.gamma * (1 - 1e-6):
+        status = "snr-violated"
+    info = info or {}
+    sol = DownlinkSolution(W_T=W_T, v=v_T, a=aa, objective=hist[-1], objective_history=list(hist),
+                           snr=snr, iterations=it, solver=solver, status=status, max_power=maxp,
+                           slot_scale=d.slot_scale.copy(), gap=float(info.get("gap", float("nan"))),
+                           ipm_iterations=int(info.get("ipm_iters", 0)),
+                           solve_ms=1e3 * (time.perf_counter() - t_start))
+    w = {"W": W, "v": v, "shape": (d.Nt, d.N), "form": d.form}
+    for key in ("z_free", "z_sca"):   # dual warm starts: keep the last known multipliers
+        val = info.get(key)
+        if val is None and ws is not None:
+            val = ws.get(key)
+        if val is not None:
+            w[key] = val
+    sol._warm = w
+    return sol

@@ -1,0 +1,155 @@
+"""Downlink SCA (Algorithm 2, P2-1/P2-2): the fast dual solver against the cvxpy reference, feasibility,
+monotonicity, infeasible caps."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from isac_ota.config import DownlinkConfig
+from isac_ota.math import downlink as dl
+
+SIGMA2 = 1e-11
+
+
+def psi(theta, M):
+    return np.exp(1j * np.pi * np.arange(M) * np.cos(theta))
+
+
+def instance(N, Nt, seed, L=6, beta=1.1e-4, alpha=np.pi / 4, uscale=30.0):
+    """Geometric channels h = sum_l rho_l psi(theta_l)^T, rho ~ sqrt(1e-3 d^-2.5), d ~ 50 m."""
+    rng = np.random.default_rng(seed)
+    H = np.zeros((N, Nt), complex)
+    for n in range(N):
+        d = rng.uniform(40.0, 60.0)
+        for _ in range(L):
+            rho = np.sqrt(1e-3 * d ** -2.5) * (rng.standard_normal() + 1j * rng.standard_normal()) / np.sqrt(2)
+            H[n] += rho * psi(rng.uniform(0, np.pi), Nt)
+    G = beta * np.outer(psi(alpha, Nt), psi(alpha, Nt))
+    u = uscale * rng.standard_normal((3, N))
+    return u, H, G
+
+
+def check_feasible(sol, u, gamma, form, p_bs=1.0, tol=1e-6):
+    assert np.all(sol.snr >= gamma * (1 - tol)), (10 * np.log10(sol.snr), 10 * np.log10(gamma))
+    if form == "per-slot":
+        pw = np.max(np.abs(sol.W_T @ u.T) ** 2 + (np.abs(sol.v) ** 2)[:, None])
+    else:
+        pw = np.max(np.sum(np.abs(sol.W_T) ** 2, axis=1) + np.abs(sol.v) ** 2)
+    assert pw <= p_bs * (1 + tol)
+    assert sol.max_power <= p_bs * (1 + tol)
+    h = np.array(sol.objective_history)
+    assert np.all(np.diff(h) <= 1e-9 * np.abs(h[:-1]))
+    assert np.isclose(sol.objective, h[-1])
+
+
+def cap_db(u, G, cfg):
+    return 10 * np.log10(dl.snr_cap(u, G, SIGMA2, 1.0, cfg)[0])
+
+
+def pair(u, H, G, gamma, form, **kw):
+    ref = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, DownlinkConfig(solver="cvxpy", power_form=form, **kw))
+    fast = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, DownlinkConfig(solver="fast", power_form=form, **kw))
+    return ref, fast
+
+
+@pytest.mark.parametrize("form", ["normalised", "printed"])
+@pytest.mark.parametrize("seed", [0, 3])
+def test_fast_matches_cvxpy_snr_slack(form, seed):
+    """SNR slack: the SNR-free optimum (v = 0) meets the true SNR, one solve, both solvers agree."""
+    u, H, G = instance(6, 10, seed)
+    gamma = 1.0      # 0 dB: far below what zero forcing lights the target with at this size
+    ref, fast = pair(u, H, G, gamma, form)
+    for sol in (ref, fast):
+        check_feasible(sol, u, gamma, form)
+        assert sol.iterations == 1 and sol.status == "optimal"
+    # relative duality gap (stop at 1e-7; the printed scaling's near-zero-forcing conditioning floors it ~1e-6)
+    assert fast.solver == "fast" and fast.gap <= (1e-6 if form == "normalised" else 1e-5)
+    assert np.linalg.norm(fast.v) ** 2 < 1e-12
+    # equal within 1e-4, or better than the reference (CLARABEL is inexact on the printed scaling)
+    assert fast.objective <= ref.objective * (1 + 1e-4)
+    assert fast.objective >= ref.objective * (1 - 1e-2)
+
+
+@pytest.mark.parametrize("form", ["normalised", "printed"])
+@pytest.mark.parametrize("N,Nt,seed,margin_db", [(6, 10, 1, 10.0), (8, 12, 2, 8.0)])
+def test_fast_matches_cvxpy_snr_active(form, N, Nt, seed, margin_db):
+    u, H, G = instance(N, Nt, seed)
+    gamma = 10 ** ((cap_db(u, G, DownlinkConfig(power_form=form)) - margin_db) / 10)
+    ref, fast = pair(u, H, G, gamma, form, sca_max_iter=40)
+    for sol in (ref, fast):
+        check_feasible(sol, u, gamma, form)
+    assert fast.solver == "fast"
+    assert np.min(fast.snr) <= gamma * 1.001          # the sensing row binds
+    assert fast.iterations >= 2
+    assert fast.objective <= ref.objective * (1 + 1e-4)
+    assert fast.objective >= ref.objective * (1 - 1e-2)
+
+
+def test_dual_hessian_and_gap():
+    """The closed-form dual gradient/Hessian (with the nu block and v) match finite differences."""
+    u, H, G = instance(5, 8, 7)
+    d = dl._prepare(u, H, G, SIGMA2, 1e5, 1.0, DownlinkConfig(power_form="normalised"))
+    A = d.Hs.conj().T @ d.Hs
+    W0, v0, _ = dl._initial_point(d)
+    rng = np.random.default_rng(0)
+    v0 = v0 + 0.1 * (rng.standard_normal(d.Nt) + 1j * rng.standard_normal(d.Nt))
+    Aw, av, e = dl._snr_rows(d, W0, v0)
+    du = dl._Dual(d, A, np.einsum("tmn,m->tn", Aw, d.b.conj()), e, np.vdot(d.b, v0))
+    z = 1e-2 + np.abs(rng.standard_normal(d.Nt + 3)) * 1e-2
+
+    def phi_grad(z):
+        ev = du.evaluate(z, hess=False)
+        return np.concatenate([ev["p"], -ev["l"]])
+
+    H0 = du.evaluate(z)["H"]
+    h = 1e-6
+    Hn = np.column_stack([(phi_grad(z + h * np.eye(z.size)[i]) - phi_grad(z - h * np.eye(z.size)[i])) / (2 * h)
+                          for i in range(z.size)])
+    assert np.abs(Hn + H0).max() <= 1e-5 * np.abs(Hn).max()
+
+
+def test_infeasible_gamma_raises_with_cap():
+    u, H, G = instance(6, 10, 4)
+    cfg = DownlinkConfig(solver="fast", power_form="per-slot")
+    cap = dl.snr_cap(u, G, SIGMA2, 1.0, cfg)[0]
+    assert np.isclose(cap, (1.1e-4) ** 2 * 10 ** 2 * 1.0 / SIGMA2)   # beta^2 Nt^2 P_BS / sigma^2
+    for form in ("normalised", "printed", "per-slot"):
+        c = DownlinkConfig(solver="fast", power_form=form)
+        hi = dl.snr_cap(u, G, SIGMA2, 1.0, c)[1]
+        with pytest.raises(dl.DownlinkInfeasible, match="gamma_max"):
+            dl.solve_downlink(u, H, G, SIGMA2, 1.01 * hi, 1.0, c)
+    # just below the certified cap is feasible
+    cfgn = DownlinkConfig(solver="fast", power_form="normalised", sca_max_iter=3)
+    lo = dl.snr_cap(u, G, SIGMA2, 1.0, cfgn)[0]
+    sol = dl.solve_downlink(u, H, G, SIGMA2, 0.98 * lo, 1.0, cfgn)
+    check_feasible(sol, u, 0.98 * lo, "normalised")
+
+
+def test_per_slot_routes_to_reference():
+    u, H, G = instance(4, 6, 5)
+    sol = dl.solve_downlink(u, H, G, SIGMA2, 10.0, 1.0, DownlinkConfig(solver="fast", power_form="per-slot",
+                                                                       sca_max_iter=3))
+    assert sol.solver == "cvxpy"
+    check_feasible(sol, u, 10.0, "per-slot")
+    sol = dl.solve_downlink(u, H, G, SIGMA2, 10.0, 1.0, DownlinkConfig(solver="cvxpy", taylor="printed",
+                                                                       snr_noise="printed", sca_max_iter=3))
+    assert sol.status in ("optimal", "max_iter", "snr-violated")
+
+
+def test_warm_start_reuses_multipliers():
+    u, H, G = instance(6, 10, 8)
+    cfg = DownlinkConfig(solver="fast")
+    a = dl.solve_downlink(u, H, G, SIGMA2, 100.0, 1.0, cfg)
+    b = dl.solve_downlink(u * 1.01, H, G, SIGMA2, 100.0, 1.0, cfg, warm=a)
+    assert "z_free" in a._warm and b.gap <= 1e-6
+    check_feasible(b, u * 1.01, 100.0, "normalised")
+
+
+def test_normalised_mapping_recovers_u():
+    """With power_form='normalised' the UAV recovers u via uav_scale (noise-free check)."""
+    u, H, G = instance(4, 8, 6)
+    sol = dl.solve_downlink(u, H, G, SIGMA2, 10.0, 1.0, DownlinkConfig(solver="fast", power_form="normalised"))
+    zeta = sol.zeta(u, np.zeros(3))
+    z = H @ zeta                              # (N, 3)
+    rec = z * sol.uav_scale[None, :]
+    assert np.linalg.norm(rec - u.T) / np.linalg.norm(u) < 0.05
