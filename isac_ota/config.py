@@ -102,8 +102,8 @@ class DownlinkConfig:
     mode: str = _f("sca", choices=("sca", "ideal"), doc="sca: Algorithm 2; ideal: u delivered exactly")
     solver: str = _f("cvxpy", choices=("cvxpy", "fast"), doc="P2-2 solver")
     gamma_snr_db: float = _f(20.0, lo=-100.0, hi=200.0, doc="gamma_SNR dB (paper: 10..70)")
-    power_form: str = _f("per-slot", choices=("per-slot", "normalised", "printed"),
-                         doc="per-antenna power: actual per-slot |[W u[t]]_m|^2+|v_m|^2; u normalised to unit power; or as printed (NOTES 10)")
+    power_form: str = _f("normalised", choices=("normalised", "per-slot", "printed"),
+                         doc="per-antenna power (NOTES 10): normalised: u[t] scaled to unit power (scale known to the UAVs) under the paper's row-norm constraint; per-slot: actual |[W u[t]]_m|^2+|v_m|^2; printed: row norm on the raw u")
     snr_noise: str = _f("Nr", choices=("Nr", "printed"), doc="SNR denominator Nr sigma^2 (NOTES 9) or N sigma^2 as printed")
     taylor: str = _f("corrected", choices=("corrected", "printed"), doc="SCA minoriser (NOTES 11)")
     sca_max_iter: int = _f(20, lo=1, hi=1000, doc="SCA iteration cap")
@@ -136,6 +136,46 @@ class EmulationConfig:
     zenoh_mode: str = _f("peer", choices=("peer", "client"), doc="Zenoh session mode")
     zenoh_connect: str = _f("", doc="comma-separated Zenoh endpoints to connect to, e.g. tcp/10.0.0.2:7447")
     zenoh_listen: str = _f("", doc="comma-separated Zenoh endpoints to listen on")
+    ul_uav_loss: float = _f(0.0, lo=0.0, hi=1.0,
+                            doc="per-UAV uplink transmission loss (the sample drops out of the superposition; counted by the air). ul_loss is the BS's loss of a whole received slot")
+    link_overrides: str = _f("", doc='per-link impairments as JSON, e.g. {"dl/3": {"loss": 0.5, "latency_ms": 2}}; links: ul, ul/<n>, dl/<n>, echo')
+    rt_ul_close: float = _f(0.35, lo=0.0, lo_open=True, hi=1.0, doc="realtime: the air closes the uplink at this fraction of dt")
+    rt_bs_deadline: float = _f(0.45, lo=0.0, lo_open=True, hi=1.0, doc="realtime: the BS stops waiting for uplink slots at this fraction of dt")
+    rt_dl_deadline: float = _f(0.8, lo=0.0, lo_open=True, hi=1.0, doc="realtime: DL_TX sent after this fraction of dt is a deadline miss")
+    rt_apply: float = _f(0.95, lo=0.0, lo_open=True, hi=1.0, doc="realtime: agents apply the control (or count it lost) at this fraction of dt")
+    failsafe_s: float = _f(1.0, lo=0.0, lo_open=True, hi=3600.0, doc="agent failsafe: no control for this long -> vehicle.hold()")
+    batch: bool = _f(True, doc="batched frames: one UPLINK_BATCH / POSE_BATCH per agent process and period, one UAV_RX_BATCH back, BS_RX_BATCH and DL_TX_BATCH (false: one frame per UAV and slot)")
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """How the agents fly their UAVs (uav_agent/vehicles/fleet.py; docs/sitl.md). The agent's
+    no-control failsafe is emulation.failsafe_s."""
+    backend: str = _f("builtin", choices=("builtin", "integrator", "mavlink"),
+                      doc="builtin: built-in MAVLink vehicles (vehicle_sim) started by `isac-ota run`; integrator: in-process double integrator (bit-for-bit `simulate`); mavlink: external SITL / real autopilots at vehicle.connection")
+    connection: str = _f("tcp:127.0.0.1:{port}",
+                         doc="mavlink backend: connection string of UAV i, a format string with {i} (UAV index), {port} (= base_port + port_step*i), {sysid}; e.g. tcp:127.0.0.1:{port} (ArduCopter SITL -I i), udpin:0.0.0.0:{port} with base_port 14540, port_step 1 (PX4 SITL -i i)")
+    base_port: int = _f(5760, lo=0, hi=65535, doc="{port} of UAV 0 in vehicle.connection")
+    port_step: int = _f(10, lo=0, hi=1000, doc="{port} increment per UAV (ArduCopter SITL -I: 10, PX4 SITL -i: 1)")
+    sysid_base: int = _f(1, lo=0, hi=255, doc="MAVLink system id of UAV i = sysid_base + i (0: accept the first autopilot heartbeat)")
+    homes: str = _f("start", choices=("start", "line", "list"),
+                    doc="swarm-frame home (local origin) of each vehicle: start: under the UAV's start point (x0, y0, init_z - takeoff_alt); line: (i*home_spacing, 0, -takeoff_alt) (SITL homes ~home_spacing m apart eastwards); list: vehicle.home_list")
+    home_spacing: float = _f(10.0, lo=0.0, hi=1e5, doc="homes = line: east spacing of the homes m")
+    home_list: str = _f("", doc="homes = list: JSON [[east, north, up], ...] swarm-frame home of every UAV (N entries)")
+    takeoff_alt: float = _f(2.0, lo=0.5, hi=1e4,
+                            doc="height of the swarm frame's z = 0 plane above the vehicles' homes (start/line homes lie at z = -takeoff_alt), so the paper's initial altitude init_z = 0 is flyable; every vehicle takes off and flies to its start point = isac_ota.reference.initial_state, the simulator's initial state")
+    start_timeout_s: float = _f(60.0, lo=0.0, lo_open=True, hi=3600.0, doc="per vehicle: connect, arm, take off, reach the start point (ArduCopter SITL: 120, its EKF needs ~40 s)")
+    start_tolerance: float = _f(0.05, lo=0.0, lo_open=True, hi=100.0, doc="at the start point: within this many m and m/s for 1 s (vehicle time); SITL: 0.25")
+    setpoint_mode: str = _f("accel", choices=("accel", "velaccel"), doc="accel: type_mask 3135 (acceleration only); velaccel: 3079 (integrated velocity + acceleration, against drag / GUID_OPTIONS=48)")
+    heartbeat_timeout_s: float = _f(3.0, lo=0.0, lo_open=True, hi=600.0, doc="a vehicle without HEARTBEAT for this long is gone (its UAV's liveliness token alive/uav/<n> is dropped)")
+    command_timeout_s: float = _f(0.0, lo=0.0, hi=60.0, doc="COMMAND_ACK wait per attempt; 0: auto (builtin 0.25 s, mavlink 1 s)")
+    recover_timeout_s: float = _f(30.0, lo=0.0, lo_open=True, hi=3600.0, doc="a gone vehicle: one reconnect / re-arm / rejoin attempt (retried until the run ends)")
+    tau: float = _f(0.3, lo=0.0, hi=10.0, doc="builtin: first-order acceleration lag s (ArduCopter 4.7 SITL measured ~0.3)")
+    drag: float = _f(0.0, lo=0.0, hi=100.0, doc="builtin: linear drag 1/s (0: double integrator, like GUID_OPTIONS=0)")
+    accel_max: float = _f(100.0, lo=0.0, lo_open=True, hi=1e4, doc="builtin: commanded acceleration limit m/s^2 (wide: the paper's LQR asks up to ~80 m/s^2 at N=10)")
+    speed_max: float = _f(50.0, lo=0.0, lo_open=True, hi=1e4, doc="builtin: horizontal speed limit m/s")
+    climb_max: float = _f(10.0, lo=0.0, lo_open=True, hi=1e4, doc="builtin: climb / descent rate limit m/s")
+    ekf_delay_s: float = _f(0.5, lo=0.0, hi=600.0, doc="builtin: arming refused (EKF not ready) for this long after boot")
 
 
 @dataclass(frozen=True)
@@ -150,6 +190,7 @@ class Scenario:
     downlink: DownlinkConfig = field(default_factory=DownlinkConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     emulation: EmulationConfig = field(default_factory=EmulationConfig)
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
     seed: int = _f(1, lo=0, hi=2**63 - 1, doc="master seed; every random draw derives from it")
 
     # -- construction ---------------------------------------------------------------------

@@ -53,6 +53,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd")
     parser.add_argument("--linger", type=float, default=0.2, metavar="S",
                         help="keep recording this long after a CONTROL STOP (default 0.2 s)")
+    parser.add_argument("--foxglove", action="store_true",
+                        help="also write Foxglove-native channels derived from the frames (scene, poses, "
+                             "logs, per-UAV error; see analysis/foxglove.py)")
     parser.add_argument("--log-level", default="INFO")
 
 
@@ -95,7 +98,8 @@ def run(args) -> int:
     try:
         rec = Recorder(session, args.run, args.out, scenario, prefix=args.prefix, ident=args.ident,
                        flush_interval=args.flush_interval, chunk_size=args.chunk_size,
-                       compression=args.compression, linger=args.linger)
+                       compression=args.compression, linger=args.linger,
+                       foxglove=getattr(args, "foxglove", False))
         try:
             rec.start()
         except OSError as exc:

@@ -6,6 +6,8 @@ import random
 import threading
 
 import numpy as np
+
+from isac_ota.protocol import frames as fr
 import pytest
 from google.protobuf import descriptor_pb2
 
@@ -42,6 +44,13 @@ def samples():
         Control(RUN, 0, 0, "launcher", t, Command.START, config={"swarm": {"uavs": 4}}),
         Control(RUN, 0, 0, "launcher", t, Command.STEP, target_period=200),
         Log(RUN, 3, 0, "bs", t, logging.WARNING, "slot 2 lost ünïcode", "bs_controller", "bs.py", 42, seq=9),
+        # batched kinds (emulation.batch)
+        fr.UplinkBatch(RUN, 3, 0, "agent-0", t, np.array([0, 2]), c((2, 6))),
+        fr.UavRxBatch(RUN, 3, 0, "air", t, "agent-0", np.array([0, 2]), c((2, 3)), np.array([0.5, 1 + 1j, 0]),
+                      np.array([[True, False, True], [True, True, True]])),
+        fr.PoseBatch(RUN, 3, 0, "agent-0", t, np.array([1]), np.arange(6.0)[None], np.zeros((1, 6))),
+        fr.BsRxBatch(RUN, 3, 0, "air", t, np.array([0, 1, 4]), c((NR, 3))),
+        fr.DlTxBatch(RUN, 3, 0, "bs", t, c((NT, 3)), np.array([1.0, 2.0, 0.5j])),
     ]
 
 

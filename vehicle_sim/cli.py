@@ -2,6 +2,9 @@
 
     isac-ota vehicle --listen tcpin:127.0.0.1:5760 --sysid 1 --home 0,0,0 [--lockstep]
     isac-ota vehicle -I 2            # like SITL -I 2: tcpin:127.0.0.1:5780, sysid 3
+    isac-ota vehicle --fleet --scenario-json s.json --ids 0-9 --urls-out urls.json [--fault restart:3:8]
+                                     # host mode: one server per UAV of the scenario on free loopback
+                                     # ports (what `isac-ota run` starts for vehicle.backend = builtin)
 """
 from __future__ import annotations
 
@@ -48,6 +51,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--silence-after", type=float, default=None,
                    help="fault: stop all output (heartbeat loss) after this many seconds")
     p.add_argument("-v", "--verbose", action="store_true")
+    h = p.add_argument_group("host mode (--fleet): several vehicles of a scenario in one process")
+    h.add_argument("--fleet", action="store_true",
+                   help="serve one built-in vehicle per UAV of --ids, configured from the scenario's "
+                        "[vehicle] section (homes, sysids, tau, drag, limits) and clock (lockstep)")
+    h.add_argument("--scenario-json", metavar="FILE", help="host mode: the scenario (as the launcher writes it)")
+    h.add_argument("--ids", default="all", metavar="RANGE", help="host mode: UAVs to serve, e.g. 0-9")
+    h.add_argument("--host", default="127.0.0.1", help="host mode: address to listen on (port: free)")
+    h.add_argument("--urls-out", metavar="FILE",
+                   help="host mode: write {uav: agent connection string} JSON here once serving")
+    h.add_argument("--fault", action="append", default=[], metavar="KIND:UAV:T",
+                   help="host mode fault drill (repeatable): silence:UAV:T (heartbeat loss) or "
+                        "restart:UAV:T (reboot on the same port, on the ground), at T s of that "
+                        "vehicle's clock (lockstep: simulated time since boot; else wall time)")
 
 
 def build_server(args) -> VehicleServer:
@@ -63,7 +79,82 @@ def build_server(args) -> VehicleServer:
     return VehicleServer(listen, sysid=sysid, home=args.home, lockstep=args.lockstep, options=opt)
 
 
+def parse_faults(items) -> list[tuple[str, int, float]]:
+    out = []
+    for item in items or []:
+        try:
+            kind, uav, t = item.split(":")
+            if kind not in ("silence", "restart"):
+                raise ValueError
+            out.append((kind, int(uav), float(t)))
+        except ValueError:
+            raise SystemExit(f"isac-ota vehicle: --fault expects silence|restart:UAV:T, got {item!r}")
+    return out
+
+
+def _clock(srv) -> float:
+    return srv.model.t if srv.lockstep else srv._elapsed()
+
+
+def run_fleet(args) -> int:
+    """Host mode: one VehicleServer per UAV of --ids, faults on schedule, until SIGTERM/SIGINT."""
+    import json
+    import os
+
+    from isac_ota.config import Scenario
+    from uav_agent.agent import parse_ids
+    from uav_agent.vehicles import fleet
+
+    if not args.scenario_json:
+        raise SystemExit("isac-ota vehicle --fleet needs --scenario-json")
+    with open(args.scenario_json) as fh:
+        sc = Scenario.from_dict(json.load(fh))
+    ids = parse_ids(args.ids, sc.swarm.uavs)
+    faults = [f for f in parse_faults(args.fault) if f[1] in ids]
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            signal.signal(sig, lambda *_: stop.set())
+        except ValueError:
+            pass
+    servers = dict(zip(ids, fleet.host_servers(sc, ids, listen=f"tcpin:{args.host}:0")))
+    urls = {str(n): s.url for n, s in servers.items()}
+    if args.urls_out:
+        tmp = args.urls_out + ".tmp"
+        with open(tmp, "w") as fh:
+            json.dump(urls, fh)
+        os.replace(tmp, args.urls_out)
+    print(f"vehicle host: {len(servers)} built-in vehicle(s) ({'lockstep' if fleet.lockstep(sc) else 'real time'}) "
+          f"{json.dumps(urls)}", file=sys.stderr, flush=True)
+    try:
+        while not stop.wait(0.02):
+            for f in list(faults):
+                kind, n, t = f
+                srv = servers[n]
+                if _clock(srv) < t:
+                    continue
+                faults.remove(f)
+                if kind == "silence":
+                    srv.go_silent()
+                    print(f"vehicle host: UAV {n} (sysid {srv.sysid}) silent from t={_clock(srv):.2f} s",
+                          file=sys.stderr, flush=True)
+                else:
+                    host, port = srv.address
+                    srv.close()
+                    servers[n] = VehicleServer(f"tcpin:{host}:{port}", sysid=srv.sysid, home=srv.home,
+                                               lockstep=srv.lockstep,
+                                               options=fleet.server_options(sc)).start()
+                    print(f"vehicle host: UAV {n} (sysid {srv.sysid}) restarted at t={t:.2f} s on "
+                          f"{host}:{port}", file=sys.stderr, flush=True)
+    finally:
+        for srv in servers.values():
+            srv.close()
+    return 0
+
+
 def run(args) -> int:
+    if getattr(args, "fleet", False):
+        return run_fleet(args)
     srv = build_server(args)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -62,7 +62,9 @@ _MAX_HEADER = 512  # bytes; a header is ~40 + len(run) + len(sender)
 _TRAILER_LEN = len(_TRAILER_TAG) + 4
 _MAGIC_LE = struct.pack("<I", MAGIC)
 
-UPLINK_KINDS = frozenset({Kind.UPLINK_TX, Kind.BS_RX, Kind.BS_RADAR_TX})
+UPLINK_KINDS = frozenset({Kind.UPLINK_TX, Kind.BS_RX, Kind.BS_RADAR_TX})  # header.slot < 6
+BATCH_KINDS = frozenset({Kind.UPLINK_BATCH, Kind.UAV_RX_BATCH, Kind.POSE_BATCH, Kind.BS_RX_BATCH,
+                         Kind.DL_TX_BATCH})  # a whole period in one frame: header.slot = 0
 DOWNLINK_KINDS = frozenset({Kind.DL_TX, Kind.UAV_RX, Kind.ECHO})
 
 
@@ -236,8 +238,64 @@ class Log(Frame):
     line: int = 0
 
 
+# -- batched kinds (emulation.batch): one frame per period and agent process instead of one per
+#    UAV and slot; the per-UAV / per-slot kinds above stay valid and interoperate.
+
+@dataclass(eq=False)
+class UplinkBatch(Frame):
+    """All uplink samples of period k of one agent process's UAVs: samples complex (n, 6)."""
+    KIND: ClassVar[Kind] = Kind.UPLINK_BATCH
+    uavs: np.ndarray          # (n,) int, strictly increasing
+    samples: np.ndarray       # (n, 6) complex64: row i = gamma * y[0..5] of uavs[i]
+
+
+@dataclass(eq=False)
+class UavRxBatch(Frame):
+    """The downlink of period k for one agent process: z (n, 3), per-slot scaling (3,), received mask."""
+    KIND: ClassVar[Kind] = Kind.UAV_RX_BATCH
+    agent: str                # the receiving agent process (its key: dl/rxb/<agent>)
+    uavs: np.ndarray          # (n,) int
+    samples: np.ndarray       # (n, 3) complex64, 0 where not received
+    scale: np.ndarray         # (3,) complex128: a (or a s_t) of each slot, 0 for a slot never sent
+    received: np.ndarray      # (n, 3) bool
+
+
+@dataclass(eq=False)
+class PoseBatch(Frame):
+    """Ground truth of one agent process's UAVs at period k: states, references (n, 6), controls (n, 3)."""
+    KIND: ClassVar[Kind] = Kind.POSE_BATCH
+    uavs: np.ndarray
+    states: np.ndarray
+    references: np.ndarray
+    controls: np.ndarray | None = None
+
+    def poses(self) -> list[Pose]:
+        """The equivalent per-UAV POSE frames."""
+        env = (self.run, self.period, self.slot, self.sender, self.t_send_ns)
+        return [Pose(*env, int(n), self.states[i], self.references[i],
+                     None if self.controls is None else self.controls[i], seq=self.seq)
+                for i, n in enumerate(self.uavs)]
+
+
+@dataclass(eq=False)
+class BsRxBatch(Frame):
+    """The BS's received superpositions of period k: samples complex (Nr, m) for the m delivered ``slots``."""
+    KIND: ClassVar[Kind] = Kind.BS_RX_BATCH
+    slots: np.ndarray         # (m,) int, strictly increasing, < 6
+    samples: np.ndarray       # (Nr, m) complex64
+
+
+@dataclass(eq=False)
+class DlTxBatch(Frame):
+    """The BS's 3 downlink transmissions of period k: samples complex (Nt, 3), per-slot scaling (3,)."""
+    KIND: ClassVar[Kind] = Kind.DL_TX_BATCH
+    samples: np.ndarray
+    scale: np.ndarray         # (3,) complex128
+
+
 FRAME_CLASSES: dict[Kind, type[Frame]] = {c.KIND: c for c in (
-    UplinkTx, BsRx, BsRadarTx, DlTx, UavRx, Echo, ChannelState, Pose, Sensing, Diag, Control, Log)}
+    UplinkTx, BsRx, BsRadarTx, DlTx, UavRx, Echo, ChannelState, Pose, Sensing, Diag, Control, Log,
+    UplinkBatch, UavRxBatch, PoseBatch, BsRxBatch, DlTxBatch)}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -318,6 +376,26 @@ def to_message(frame: Frame, *, dtype=np.complex64, version: int = PROTOCOL_VERS
     elif kind == Kind.LOG:
         m.level, m.message = int(frame.level), frame.message
         m.logger, m.file, m.line = frame.logger, frame.file, int(frame.line)
+    elif kind == Kind.UPLINK_BATCH:
+        m.uavs.extend(np.asarray(frame.uavs).tolist())
+        _put_array(m.samples, frame.samples, st)
+    elif kind == Kind.UAV_RX_BATCH:
+        m.uavs.extend(np.asarray(frame.uavs).tolist())
+        _put_array(m.samples, frame.samples, st)
+        _put_array(m.scale, frame.scale, SampleType.C128)   # exact: a is a double in DL_TX too
+        m.received.extend(np.asarray(frame.received, bool).ravel().tolist())
+        m.agent = frame.agent
+    elif kind == Kind.POSE_BATCH:
+        m.uavs.extend(np.asarray(frame.uavs).tolist())
+        m.states.extend(_opt(frame.states, np.float64).tolist())
+        m.references.extend(_opt(frame.references, np.float64).tolist())
+        m.controls.extend(_opt(frame.controls, np.float64).tolist())
+    elif kind == Kind.BS_RX_BATCH:
+        m.slots.extend(np.asarray(frame.slots).tolist())
+        _put_array(m.samples, frame.samples, st)
+    elif kind == Kind.DL_TX_BATCH:
+        _put_array(m.samples, frame.samples, st)
+        _put_array(m.scale, frame.scale, SampleType.C128)
     else:  # pragma: no cover
         raise ValueError(f"unknown kind {kind}")
     return m
@@ -597,4 +675,52 @@ def _check(kind: Kind, m, dims: Dims | None, keyinfo) -> Frame:
             raise FrameError("range", f"level {m.level}")
         return Log(*env, m.level, _text("message", m.message), _text("logger", m.logger),
                    _text("file", m.file), m.line, seq=seq)
+    if kind in BATCH_KINDS:
+        return _check_batch(kind, m, d, keyinfo, env, seq)
+    raise FrameError("kind", f"unknown kind {kind}")  # pragma: no cover
+
+
+def _index_list(name: str, values, limit: int, hi: int | None) -> np.ndarray:
+    """A repeated uint32 of indices: 1..limit entries, strictly increasing, each < hi (if given)."""
+    n = len(values)
+    if n < 1 or n > limit:
+        raise FrameError("size", f"{name}: {n} entries, expected 1..{limit}")
+    arr = np.array(values, dtype=np.int64)
+    if n > 1 and not bool(np.all(arr[1:] > arr[:-1])):
+        raise FrameError("range", f"{name} not strictly increasing")
+    top = int(arr[-1])
+    if top >= limit if hi is None else top >= hi:
+        raise FrameError("range", f"{name}: {top} out of range")
+    return arr
+
+
+def _check_batch(kind: Kind, m, d: Dims, keyinfo, env, seq) -> Frame:
+    if kind == Kind.BS_RX_BATCH:
+        slots = _index_list("slots", m.slots, UL_SLOTS, UL_SLOTS)
+        arr = _array("samples", m.samples, 2, (d.nr, len(slots)))
+        return BsRxBatch(*env, slots, arr, seq=seq)
+    if kind == Kind.DL_TX_BATCH:
+        arr = _array("samples", m.samples, 2, (d.nt, DL_SLOTS))
+        return DlTxBatch(*env, arr, _array("scale", m.scale, 1, (DL_SLOTS,)), seq=seq)
+    uavs = _index_list("uavs", m.uavs, MAX_UAVS, d.n if d.n is not None else MAX_UAVS)
+    n = len(uavs)
+    if kind == Kind.UPLINK_BATCH:
+        return UplinkBatch(*env, uavs, _array("samples", m.samples, 2, (n, UL_SLOTS)), seq=seq)
+    if kind == Kind.UAV_RX_BATCH:
+        agent = m.agent
+        if not ID_RE.match(agent):
+            raise FrameError("range", f"agent id {agent!r}")
+        if keyinfo is not None and keyinfo.target != agent:
+            raise FrameError("key", f"batch for {agent!r} on key of {keyinfo.target!r}")
+        arr = _array("samples", m.samples, 2, (n, DL_SLOTS))
+        scale = _array("scale", m.scale, 1, (DL_SLOTS,))
+        if len(m.received) != n * DL_SLOTS:
+            raise FrameError("size", f"received: {len(m.received)} entries, expected {n * DL_SLOTS}")
+        received = np.array(m.received, dtype=bool).reshape(n, DL_SLOTS)
+        return UavRxBatch(*env, agent, uavs, arr, scale, received, seq=seq)
+    if kind == Kind.POSE_BATCH:
+        states = _floats("states", m.states, (6 * n,)).reshape(n, 6)
+        refs = _floats("references", m.references, (6 * n,)).reshape(n, 6)
+        ctl = _floats("controls", m.controls, (0, 3 * n))
+        return PoseBatch(*env, uavs, states, refs, ctl.reshape(n, 3) if len(ctl) else None, seq=seq)
     raise FrameError("kind", f"unknown kind {kind}")  # pragma: no cover

@@ -16,6 +16,11 @@ key (after ``<prefix>/<run>/``)    kind            published by
 ``ctl/<target>``                   CONTROL         the launcher; target 'all', a role or a process
 ``log/<process>``                  LOG             process <process> (= the frame's sender)
 ``alive/<role>/<id>``              (liveliness)    every process: a Zenoh liveliness token
+``ul/txb/<process>``               UPLINK_BATCH    agent process <process> (= the frame's sender)
+``ul/rxb``                         BS_RX_BATCH     the air, to the BS
+``dl/txb``                         DL_TX_BATCH     the BS
+``dl/rxb/<process>``               UAV_RX_BATCH    the air, to agent process <process>
+``poseb/<process>``                POSE_BATCH      agent process <process> (= the frame's sender)
 =================================  ==============  =============================================
 
 ``<uav>`` is the decimal UAV index (0-based, no leading zeros); ``<run>``, ``<process>``,
@@ -26,6 +31,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from functools import lru_cache
 
 from .schema import Kind
 
@@ -108,6 +114,34 @@ def pose_all(run, prefix=DEFAULT_PREFIX) -> str:
     return f"{root(run, prefix)}/pose/*"
 
 
+def ul_txb(run, process, prefix=DEFAULT_PREFIX) -> str:
+    return f"{root(run, prefix)}/ul/txb/{_id('process', process)}"
+
+
+def ul_txb_all(run, prefix=DEFAULT_PREFIX) -> str:
+    return f"{root(run, prefix)}/ul/txb/*"
+
+
+def ul_rxb(run, prefix=DEFAULT_PREFIX) -> str:
+    return f"{root(run, prefix)}/ul/rxb"
+
+
+def dl_txb(run, prefix=DEFAULT_PREFIX) -> str:
+    return f"{root(run, prefix)}/dl/txb"
+
+
+def dl_rxb(run, process, prefix=DEFAULT_PREFIX) -> str:
+    return f"{root(run, prefix)}/dl/rxb/{_id('process', process)}"
+
+
+def pose_batch(run, process, prefix=DEFAULT_PREFIX) -> str:
+    return f"{root(run, prefix)}/poseb/{_id('process', process)}"
+
+
+def pose_batch_all(run, prefix=DEFAULT_PREFIX) -> str:
+    return f"{root(run, prefix)}/poseb/*"
+
+
 def sense(run, prefix=DEFAULT_PREFIX) -> str:
     return f"{root(run, prefix)}/sense"
 
@@ -165,6 +199,16 @@ def key_for(frame, prefix: str = DEFAULT_PREFIX, target: str = "all") -> str:
         return ctl(run, target, prefix)
     if k == Kind.LOG:
         return log(run, frame.sender, prefix)
+    if k == Kind.UPLINK_BATCH:
+        return ul_txb(run, frame.sender, prefix)
+    if k == Kind.BS_RX_BATCH:
+        return ul_rxb(run, prefix)
+    if k == Kind.DL_TX_BATCH:
+        return dl_txb(run, prefix)
+    if k == Kind.UAV_RX_BATCH:
+        return dl_rxb(run, frame.agent, prefix)
+    if k == Kind.POSE_BATCH:
+        return pose_batch(run, frame.sender, prefix)
     raise ValueError(f"no key for kind {k}")  # pragma: no cover
 
 
@@ -182,13 +226,20 @@ class KeyInfo:
 
 
 _FIXED = {("ul", "rx"): Kind.BS_RX, ("ul", "radar"): Kind.BS_RADAR_TX, ("dl", "tx"): Kind.DL_TX,
-          ("dl", "echo"): Kind.ECHO, ("csi",): Kind.CHANNEL_STATE, ("sense",): Kind.SENSING}
+          ("dl", "echo"): Kind.ECHO, ("csi",): Kind.CHANNEL_STATE, ("sense",): Kind.SENSING,
+          ("ul", "rxb"): Kind.BS_RX_BATCH, ("dl", "txb"): Kind.DL_TX_BATCH}
+_SENDER_KEYS = {("ul", "txb"): Kind.UPLINK_BATCH, ("poseb",): Kind.POSE_BATCH}  # <process> = sender
+_TARGET_KEYS = {("dl", "rxb"): Kind.UAV_RX_BATCH}                               # <process> = recipient
 _UAV_KEYS = {("ul", "tx"): Kind.UPLINK_TX, ("dl", "rx"): Kind.UAV_RX, ("pose",): Kind.POSE}
 
 
 def parse_key(key: str, prefix: str = DEFAULT_PREFIX) -> KeyInfo:
     """Map a received key back to its kind and parameters; ValueError if it is not in the key space."""
-    key = str(key)
+    return _parse_key(str(key), prefix)
+
+
+@lru_cache(maxsize=8192)   # a run has few keys; a ValueError is not cached
+def _parse_key(key: str, prefix: str) -> KeyInfo:
     pre = _check_prefix(prefix) + "/"
     if not key.startswith(pre):
         raise ValueError(f"key {key!r} is not under prefix {prefix!r}")
@@ -202,6 +253,10 @@ def parse_key(key: str, prefix: str = DEFAULT_PREFIX) -> KeyInfo:
         if not _UAV.match(rest[-1]):
             raise ValueError(f"key {key!r}: {rest[-1]!r} is not a UAV index")
         return KeyInfo(prefix, run, _UAV_KEYS[rest[:-1]], uav=int(rest[-1]))
+    if len(rest) >= 2 and rest[:-1] in _SENDER_KEYS and _ID.match(rest[-1]):
+        return KeyInfo(prefix, run, _SENDER_KEYS[rest[:-1]], process=rest[-1])
+    if len(rest) >= 2 and rest[:-1] in _TARGET_KEYS and _ID.match(rest[-1]):
+        return KeyInfo(prefix, run, _TARGET_KEYS[rest[:-1]], target=rest[-1])
     if len(rest) == 2 and rest[0] in ("diag", "log") and _ID.match(rest[1]):
         return KeyInfo(prefix, run, Kind.DIAG if rest[0] == "diag" else Kind.LOG, process=rest[1])
     if len(rest) == 2 and rest[0] == "ctl" and _ID.match(rest[1]):

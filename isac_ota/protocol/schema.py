@@ -37,6 +37,12 @@ class Kind(enum.IntEnum):
     DIAG = 10
     CONTROL = 11
     LOG = 12
+    # batched kinds (protocol 1, added: a decoder that does not know them rejects them as 'kind')
+    UPLINK_BATCH = 13
+    UAV_RX_BATCH = 14
+    POSE_BATCH = 15
+    BS_RX_BATCH = 16
+    DL_TX_BATCH = 17
 
 
 class SampleType(enum.IntEnum):
@@ -65,6 +71,11 @@ MESSAGE_NAMES = {
     Kind.DIAG: "Diag",
     Kind.CONTROL: "Control",
     Kind.LOG: "Log",
+    Kind.UPLINK_BATCH: "UplinkBatch",
+    Kind.UAV_RX_BATCH: "UavRxBatch",
+    Kind.POSE_BATCH: "PoseBatch",
+    Kind.BS_RX_BATCH: "BsRxBatch",
+    Kind.DL_TX_BATCH: "DlTxBatch",
 }
 
 _F = descriptor_pb2.FieldDescriptorProto
@@ -179,6 +190,36 @@ _MESSAGES: dict[str, tuple[str, list]] = {
         ("message", 4, "string", False, "the formatted message"),
         ("file", 5, "string", False, "source file (or empty)"),
         ("line", 6, "uint32", False, "source line (or 0)"),
+    ]),
+    "UplinkBatch": ("All uplink samples of period k from one agent process (emulation.batch).", [
+        _HEADER_FIELD,
+        ("uavs", 2, "uint32", True, "the n UAV indices, strictly increasing"),
+        ("samples", 3, "msg:ComplexArray", False, "shape [n, 6]: row i = gamma * y[0..5] of uavs[i]"),
+    ]),
+    "UavRxBatch": ("The downlink of period k for one agent process's UAVs (emulation.batch).", [
+        _HEADER_FIELD,
+        ("uavs", 2, "uint32", True, "the n UAV indices, strictly increasing"),
+        ("samples", 3, "msg:ComplexArray", False, "shape [n, 3]: z[0..2] of uavs[i] (0 where lost)"),
+        ("scale", 4, "msg:ComplexArray", False, "shape [3]: the receive scaling of each slot (a or a s_t; 0 for a slot never sent)"),
+        ("received", 5, "bool", True, "n*3 row-major: sample delivered (false = lost on dl/<n>, or slot never sent)"),
+        ("agent", 6, "string", False, "the receiving agent process (= the key's <process>)"),
+    ]),
+    "PoseBatch": ("Ground truth of one agent process's UAVs at period k (emulation.batch).", [
+        _HEADER_FIELD,
+        ("uavs", 2, "uint32", True, "the n UAV indices, strictly increasing"),
+        ("states", 3, "double", True, "n*6 row-major"),
+        ("references", 4, "double", True, "n*6 row-major"),
+        ("controls", 5, "double", True, "0 or n*3 row-major: the controls applied at period k"),
+    ]),
+    "BsRxBatch": ("The BS's received superpositions of the uplink slots of period k (emulation.batch).", [
+        _HEADER_FIELD,
+        ("slots", 2, "uint32", True, "the m delivered slots, strictly increasing (lost slots left out)"),
+        ("samples", 3, "msg:ComplexArray", False, "shape [Nr, m]: column j = slot slots[j]"),
+    ]),
+    "DlTxBatch": ("The BS's 3 downlink transmissions of period k (emulation.batch).", [
+        _HEADER_FIELD,
+        ("samples", 2, "msg:ComplexArray", False, "shape [Nt, 3] (ideal downlink: [N, 3])"),
+        ("scale", 3, "msg:ComplexArray", False, "shape [3]: the receive scaling of each slot"),
     ]),
 }
 

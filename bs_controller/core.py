@@ -1,0 +1,359 @@
+"""The BS process's pure per-period core (no network; unit-tested directly).
+
+Per period k: emit the radar's uplink emission BS_RADAR_TX (k, 0..5); collect CHANNEL_STATE (k)
+and BS_RX (k, 0..5); the uplink phase closes when all 6 slots are in, when the air's end-of-phase
+DIAG (extra.phase = 'ul') says the rest were lost, or at the deadline (lockstep: phase_timeout_s
+after the period opened; realtime: t0 + (k + rt_bs_deadline) dt).  Missing slots go to
+``BSController.uplink``'s ``received`` mask (replaced by the previous period's, counted).  Then
+``BSController.downlink`` -> DL_TX (k, 0..2) and the period's DIAG; the echo ECHO (k, 0..2) is
+sensed (``sense_downlink``) when it is in (or at the air's 'dl' marker / deadline) -> SENSING (k).
+The BS never blocks: every wait has a deadline.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from isac_ota import controller as ctl
+from isac_ota.math.channels import Channels, azimuth, echo_gain
+from isac_ota.math import music as mu
+from isac_ota.math import uplink as ul
+from isac_ota.math.channels import steering
+from isac_ota.protocol.frames import BsRadarTx, Diag, DlTx, DlTxBatch, Sensing
+from isac_ota.protocol.schema import Kind
+from isac_ota.reference import initial_state, make_reference
+
+UL, DL = ctl.UL_SLOTS, ctl.DL_SLOTS
+NO_ESTIMATE = -1.0  # alpha_dl / snr_db sentinel in SENSING when there is no downlink estimate
+
+
+def geometry(scenario) -> tuple[float, float]:
+    """(beta, alpha) of the sensed object: fixed by the scenario (as in draw_channels)."""
+    ch, radar = scenario.channel, scenario.radar
+    beta = echo_gain(radar.object_position, ch.bs_position, ch.c0, ch.eta_los, radar.rcs_factor, radar.beta_mode)
+    alpha = float(azimuth(np.asarray(radar.object_position, float), ch.bs_position)[0])
+    return beta, alpha
+
+
+def run_gamma(scenario) -> float:
+    """gamma_ul of the run, from the initial errors (as simulate computes it)."""
+    return ctl.uplink_gamma(scenario, initial_state(scenario) - make_reference(scenario, 1).x[0])
+
+
+@dataclass
+class _Up:
+    k: int
+    opened: float
+    csi: object = None
+    slots: dict = field(default_factory=dict)
+    air_closed: bool = False
+    expect: tuple = tuple(range(UL))   # slots the air delivered (from its 'ul' marker)
+
+
+@dataclass
+class _Echo:
+    k: int
+    opened: float
+    alpha_ul: float
+    snr_db: float
+    slots: dict = field(default_factory=dict)
+    air_closed: bool = False
+    expect: tuple = tuple(range(DL))
+
+
+class BSCore:
+    def __init__(self, scenario, run: str, sender: str = "bs"):
+        self.sc = scenario
+        self.run = run
+        self.sender = sender
+        self.N = scenario.swarm.uavs
+        self.K = scenario.swarm.periods
+        self.dt = scenario.swarm.dt
+        self.em = scenario.emulation
+        self.realtime = self.em.clock == "realtime"
+        self.ideal = scenario.downlink.mode == "ideal"
+        self.bs = ctl.BSController(scenario, self.N)
+        self.gamma = run_gamma(scenario)
+        self.beta, self.alpha = geometry(scenario)
+        self.t0: float | None = None
+        self.started = False
+        self.k = 0                     # the period whose uplink is being collected
+        self.next_k = 0                # the next period to open
+        self.up: _Up | None = None
+        self.early: dict[int, _Up] = {}
+        self.echoes: dict[int, _Echo] = {}
+        self.prev_csi = None
+        self.stats = {"lost_slots": 0, "deadline_misses": 0, "csi_missing": 0, "skipped": 0,
+                      "late": 0, "periods": 0}
+        self.done = False
+        self.batch = bool(getattr(self.em, "batch", False))   # DL_TX_BATCH instead of 3 DL_TX
+        self._sense_jobs: list = []   # uplink sensing (MUSIC) of periods whose DL_TX already went out
+
+    # -- schedule -----------------------------------------------------------------------------
+    def _start_time(self, k) -> float:
+        return self.t0 + k * self.dt
+
+    def start(self, now: float, t0: float | None = None) -> list:
+        if self.started:
+            return []
+        self.started = True
+        self.t0 = t0 if t0 is not None else now
+        return self._open(0, now)
+
+    def _open(self, k: int, now: float) -> list:
+        self.next_k = k
+        if k >= self.K:
+            self.up = None
+            return []
+        if self.realtime and now < self._start_time(k):
+            self.up = None        # opened by poll() at the period start
+            return []
+        self.up = self.early.pop(k, None) or _Up(k, now)
+        self.up.opened = now if not self.realtime else self._start_time(k)
+        self.k = k
+        radar = self.bs.radar_uplink_tx(k)
+        ang = float(self.sc.radar.ul_beam_angle)
+        out = [(now, BsRadarTx(self.run, k, t, self.sender, 0, radar[:, t], ang)) for t in range(UL)]
+        out += self._try_close(now)
+        return out
+
+    def ul_deadline(self) -> float:
+        if self.realtime:
+            return self._start_time(self.up.k) + self.em.rt_bs_deadline * self.dt
+        return self.up.opened + self.em.phase_timeout_s
+
+    def echo_deadline(self, e: _Echo) -> float:
+        if self.realtime:
+            return self._start_time(e.k) + self.dt
+        return e.opened + self.em.phase_timeout_s
+
+    # -- input --------------------------------------------------------------------------------
+    def _up_for(self, k: int, now: float) -> _Up | None:
+        if self.up is not None and self.up.k == k:
+            return self.up
+        if k >= (self.up.k + 1 if self.up is not None else self.next_k) and k < self.K:
+            return self.early.setdefault(k, _Up(k, now))
+        self.stats["late"] += 1
+        return None
+
+    def on_frame(self, f, now: float) -> list:
+        kind = f.KIND
+        if kind == Kind.CHANNEL_STATE:
+            u = self._up_for(f.period, now)
+            if u is not None:
+                u.csi = Channels(f.h_ul, f.h_dl, f.g, self.beta, self.alpha)
+                return self._try_close(now)
+        elif kind == Kind.BS_RX:
+            u = self._up_for(f.period, now)
+            if u is not None:
+                u.slots[f.slot] = f.samples
+                return self._try_close(now)
+        elif kind == Kind.BS_RX_BATCH:
+            u = self._up_for(f.period, now)
+            if u is not None:
+                for j, t in enumerate(f.slots.tolist()):
+                    u.slots[t] = f.samples[:, j]
+                return self._try_close(now)
+        elif kind == Kind.DIAG and f.sender == "air":
+            phase = f.extra.get("phase")
+            if phase == "ul":
+                u = self._up_for(f.period, now)
+                if u is not None:
+                    u.air_closed = True
+                    u.expect = tuple(int(t) for t in f.extra.get("sent", range(UL)))
+                    return self._try_close(now)
+            elif phase == "dl" and f.period in self.echoes:
+                e = self.echoes[f.period]
+                e.air_closed = True
+                e.expect = tuple(int(t) for t in f.extra.get("echo", range(DL)))
+                return self._try_echo(f.period, now)
+        elif kind == Kind.ECHO:
+            e = self.echoes.get(f.period)
+            if e is None:
+                self.stats["late"] += 1
+            else:
+                e.slots[f.slot] = f.samples
+                return self._try_echo(f.period, now)
+        return []
+
+    def _try_close(self, now: float, force: bool = False) -> list:
+        u = self.up
+        if u is None or not self.started:
+            return []
+        complete = u.csi is not None and (len(u.slots) == UL or
+                                          (u.air_closed and all(t in u.slots for t in u.expect)))
+        if not (complete or force):
+            return []
+        return self._period(u, now, timed_out=not complete)
+
+    # -- one period ---------------------------------------------------------------------------
+    def _period(self, u: _Up, now: float, timed_out: bool) -> list:
+        import time
+
+        k = u.k
+        out: list = []
+        csi = u.csi
+        if csi is None:
+            self.stats["csi_missing"] += 1
+            csi = self.prev_csi
+        if csi is None:       # nothing to work with: skip the period (the agents time out)
+            self.stats["skipped"] += 1
+            self.stats["deadline_misses"] += 1
+            out.append((now, Diag(self.run, k, 0, self.sender, 0, deadline_miss=True,
+                                  deadline_misses_total=self.stats["deadline_misses"],
+                                  lost_slots=UL, lost_slots_total=self.stats["lost_slots"],
+                                  solver_status="skipped", extra={"reason": "no channel state"})))
+            return out + self._open(k + 1, now)
+        self.prev_csi = csi
+        received = np.array([t in u.slots for t in range(UL)])
+        R = np.column_stack([u.slots[t] if received[t] else np.zeros(self.sc.bs.antennas_rx, ctl.WIRE)
+                             for t in range(UL)])
+        w0 = time.perf_counter()
+        up = self._uplink_control(csi, R, received=None if received.all() else received, gamma=self.gamma)
+        self.stats["lost_slots"] += up.lost_slots
+        try:
+            down = self.bs.downlink(k, csi, up.u)
+        except ValueError as exc:   # DownlinkInfeasible and friends: no DL this period, counted
+            self.stats["skipped"] += 1
+            self.stats["deadline_misses"] += 1
+            out.append((now, Diag(self.run, k, 0, self.sender, 0, deadline_miss=True,
+                                  deadline_misses_total=self.stats["deadline_misses"],
+                                  lost_slots=up.lost_slots, lost_slots_total=self.stats["lost_slots"],
+                                  solver_status="failed", extra={"reason": str(exc)[:500]})))
+            return out + self._open(k + 1, now)
+        w1 = time.perf_counter()
+        if self.batch:
+            out.append((now, DlTxBatch(self.run, k, 0, self.sender, 0, down.zeta,
+                                       np.asarray(down.scale, complex))))
+        for t in ([] if self.batch else range(DL)):  # each slot carries the UAVs' scaling of that slot (a, or a s_t)
+            out.append((now, DlTx(self.run, k, t, self.sender, 0, down.zeta[:, t], complex(down.scale[t]))))
+        sent = now + (w1 - w0)
+        miss = timed_out
+        if self.realtime:
+            miss = miss or sent > self._start_time(k) + self.em.rt_dl_deadline * self.dt
+        self.stats["deadline_misses"] += int(miss)
+        self.stats["periods"] += 1
+        snr = NO_ESTIMATE
+        status, iters, obj = "ideal", 0, 0.0
+        if down.solution is not None:
+            sol = down.solution
+            snr = float(10 * np.log10(np.min(sol.snr)))
+            status = str(getattr(sol, "status", "ok"))
+            iters = int(getattr(sol, "iterations", 0) or 0)
+            obj = float(getattr(sol, "objective", 0.0) or 0.0)
+            if not math.isfinite(obj):
+                obj = 0.0
+        if not self.ideal:
+            self.echoes[k] = _Echo(k, now, None, snr)
+        # realtime: the uplink sensing (MUSIC, ~10 ms at Nr = 60) runs after the DL_TX is out (the
+        # next poll), off the control path; the period's DIAG and SENSING follow it
+        self._sense_jobs.append((k, up, down, u.opened, sent, miss, timed_out, snr, status, iters, obj,
+                                 self.stats["lost_slots"], self.stats["deadline_misses"]))
+        if not self.realtime:   # lockstep: inline, as BSController.uplink (realtime: deferred to poll)
+            out += self._run_sense(now)
+        return out + self._open(k + 1, now)
+
+    def _uplink_control(self, csi, R_slots, received, gamma) -> ctl.UplinkResult:
+        """The control half of ``BSController.uplink`` (same operations, same order, same state):
+        u = Re{W_R r}.  The sensing half (``_uplink_sensing``) runs once the DL_TX is out."""
+        bs = self.bs
+        t0 = time.perf_counter()
+        R = np.array(R_slots, dtype=np.complex128)
+        lost = 0
+        if received is not None and not np.all(received):
+            miss = ~np.asarray(received, bool)
+            lost = int(miss.sum())
+            R[:, miss] = 0.0 if bs.last_slots is None else bs.last_slots[:, miss]
+        bs.last_slots = R
+        H = gamma * csi.H_ul.astype(np.complex128)
+        psi_r = steering(csi.alpha, H.shape[0])
+        C = ul.combiner(H, psi_r, self.sc.sigma2, self.sc.uplink.w_form)
+        u = ul.control_from_slots(C, bs.Kbar, R)
+        t1 = time.perf_counter()
+        res = ctl.UplinkResult(u, NO_ESTIMATE, None, lost, 1e3 * (t1 - t0), 0.0)
+        res._sense_input = (H, R)
+        return res
+
+    def _uplink_sensing(self, up) -> None:
+        t1 = time.perf_counter()
+        H, R = up._sense_input
+        d = ul.sensing_dim(H.shape[0], H.shape[1], self.sc.uplink.sensing_dim)
+        W_S = ul.sensing_matrix(H, d)
+        res = mu.music(W_S @ R, W_S @ self.bs.psi_grid, self.bs.grid, normalize=self.sc.radar.music_normalize)
+        up.alpha_ul, up.spectrum_db = res.alpha, res.spectrum_db
+        up.t_sensing_ms = 1e3 * (time.perf_counter() - t1)
+        del up._sense_input
+
+    def _run_sense(self, now: float) -> list:
+        out: list = []
+        jobs, self._sense_jobs = self._sense_jobs, []
+        for k, up, down, opened, sent, miss, timed_out, snr, status, iters, obj, lost_tot, miss_tot in jobs:
+            self._uplink_sensing(up)
+            out.append((now, Diag(self.run, k, 0, self.sender, 0, t_uplink_ms=up.t_control_ms,
+                              t_sensing_ms=up.t_sensing_ms, t_solve_ms=down.t_solve_ms,
+                              t_period_ms=max(0.0, 1e3 * (sent - opened)),
+                              snr_db=snr if math.isfinite(snr) else NO_ESTIMATE,
+                              lost_slots=up.lost_slots, lost_slots_total=lost_tot,
+                              deadline_miss=bool(miss), deadline_misses_total=miss_tot,
+                              solver_status=status, solver_iterations=iters, objective=obj,
+                              extra={"csi_missing_total": self.stats["csi_missing"],
+                                     "timed_out": bool(timed_out)})))
+            if self.ideal:
+                out.append((now, Sensing(self.run, k, 0, self.sender, 0, float(up.alpha_ul), NO_ESTIMATE,
+                                         NO_ESTIMATE)))
+            elif k in self.echoes:
+                self.echoes[k].alpha_ul = float(up.alpha_ul)
+                out += self._try_echo(k, now)
+        return out
+
+    def _try_echo(self, k: int, now: float, force: bool = False) -> list:
+        e = self.echoes.get(k)
+        if e is not None and e.alpha_ul is None:   # its uplink sensing has not run yet
+            if not self._sense_jobs:
+                return []
+            return self._run_sense(now)
+        if e is None or not (len(e.slots) == DL or force or
+                             (e.air_closed and all(t in e.slots for t in e.expect))):
+            return []
+        del self.echoes[k]
+        alpha_dl = NO_ESTIMATE
+        if e.slots:
+            echo = np.column_stack([e.slots[t] for t in sorted(e.slots)])
+            alpha_dl = float(self.bs.sense_downlink(echo).alpha)
+        snr = e.snr_db if math.isfinite(e.snr_db) else NO_ESTIMATE
+        out = [(now, Sensing(self.run, k, 0, self.sender, 0, e.alpha_ul, alpha_dl, snr))]
+        if k == self.K - 1 and self.up is None:
+            self.done = True
+        return out
+
+    # -- time ---------------------------------------------------------------------------------
+    def poll(self, now: float) -> list:
+        out: list = []
+        if not self.started:
+            return out
+        if self._sense_jobs:
+            out += self._run_sense(now)
+        if self.up is None and self.realtime and self.next_k < self.K and now >= self._start_time(self.next_k):
+            out += self._open(self.next_k, now)
+        if self.up is not None and now >= self.ul_deadline():
+            out += self._try_close(now, force=True)
+        for k in list(self.echoes):
+            if now >= self.echo_deadline(self.echoes[k]):
+                out += self._try_echo(k, now, force=True)
+        if (self.up is None and not self.echoes and not self._sense_jobs
+                and self.stats["periods"] + self.stats["skipped"] >= self.K):
+            self.done = True
+        return out
+
+    def next_deadline(self) -> float | None:
+        if self._sense_jobs:
+            return 0.0   # run them now
+        ds = [self.echo_deadline(e) for e in self.echoes.values()]
+        if self.up is not None:
+            ds.append(self.ul_deadline())
+        elif self.realtime and self.started and self.next_k < self.K:
+            ds.append(self._start_time(self.next_k))
+        return min(ds) if ds else None

@@ -1,0 +1,74 @@
+"""`isac-ota bs`: the BS controller process. A thin loop around BSCore."""
+from __future__ import annotations
+
+from deploy.scenario_args import add_scenario_arguments
+from deploy.zenoh_session import Bus, ProcessLoop, role_arguments, role_scenario, setup_logging
+from isac_ota.protocol import keys
+
+
+def add_arguments(p):
+    add_scenario_arguments(p)
+    role_arguments(p)
+
+
+def run(args) -> int:
+    from channel_emulator.main import check_controller, finish
+
+    setup_logging(args.log_level)
+    sc = role_scenario(args)
+    check_controller(sc, "bs")
+    from bs_controller.core import BSCore
+
+    bus = Bus(sc, args.run, "bs", listen=args.listen, connect=args.connect)
+    r, pre = args.run, sc.emulation.prefix
+    for k in (keys.ul_rx(r, pre), keys.csi(r, pre), keys.dl_echo(r, pre), keys.diag(r, "air", pre),
+              keys.ctl_all(r, pre), keys.ul_rxb(r, pre)):
+        bus.subscribe(k)
+    try:
+        core = BSCore(sc, r, "bs")
+        if sc.downlink.mode == "sca":  # import the solver before the first period, not inside it
+            from isac_ota.math import downlink  # noqa: F401
+        _watch_uavs(bus, core, r, pre)
+        bus.alive("bs", "bs")
+        loop = ProcessLoop(bus, core)
+        rc = loop.run()
+        return finish(bus, core, loop, rc)
+    finally:
+        bus.close()
+
+
+def _watch_uavs(bus, core, run: str, prefix: str) -> None:
+    """The agents' per-UAV liveliness tokens alive/uav/<n>: a UAV whose vehicle is gone (heartbeat /
+    link lost) drops its token, a recovered one re-declares it. Logged and counted (final DIAG
+    stats uav_gone_events / uavs_gone); the run itself keeps going (the agent keeps the UAV's frames
+    flowing with its last known state)."""
+    import logging
+
+    import zenoh
+
+    log = logging.getLogger("bs_controller")
+    root = keys.alive_all(run, "uav", prefix)[:-1]
+    core.stats.setdefault("uav_gone_events", 0)
+    gone: set = set()
+    seen: set = set()
+
+    def cb(sample):
+        try:
+            n = int(str(sample.key_expr)[len(root):])
+            if sample.kind == zenoh.SampleKind.DELETE:
+                if n in seen and n not in gone and not getattr(core, "done", False):
+                    gone.add(n)
+                    core.stats["uav_gone_events"] += 1
+                    log.warning("UAV %d gone (liveliness token dropped)", n)
+            else:
+                seen.add(n)
+                if n in gone:
+                    gone.discard(n)
+                    log.warning("UAV %d back", n)
+            core.stats["uavs_gone"] = sorted(gone)
+        except Exception:   # never raise into zenoh
+            pass
+
+    bus._subs.append(bus.session.liveliness().declare_subscriber(keys.alive_all(run, "uav", prefix), cb,
+                                                                 history=True))
+

@@ -1,0 +1,384 @@
+"""The air as a pure per-period state machine (no network; unit-tested directly).
+
+``AirCore.on_frame(frame, now)`` and ``AirCore.poll(now)`` return ``[(due_time, frame), ...]``:
+frames to publish at (or after) ``due_time`` (latency emulation); the process loop keeps them in
+a heap and publishes them in (due, insertion) order.
+
+Per period k:
+
+* POSE (k, n) from every UAV -> channels ``draw_channels(scenario, positions, k)`` -> the
+  CHANNEL_STATE for the BS (``controller.channel_estimate``: perfect or with estimation error).
+* UPLINK_TX (k, t, n) from every UAV and BS_RADAR_TX (k, t) from the BS -> slot t closes ->
+  ``air_uplink_slot(H_ul, tx[:, t], G, radar[:, t], noise[:, t])`` -> BS_RX (k, t) unless the
+  'ul' link loses it.  A UAV whose transmission is lost ('ul/<n>') or missing at the phase close
+  contributes 0.  When all 6 slots are closed the air publishes its DIAG (extra.phase = 'ul',
+  extra.sent = the slots it delivered): the BS's end-of-phase marker, so a lost slot never costs
+  a timeout (Zenoh does not order frames across keys, so the marker lists what to expect).
+* DL_TX (k, t) from the BS -> ``air_downlink_slot(H_dl, zeta, noise)`` -> UAV_RX (k, t, n) for
+  every UAV (unless 'dl/<n>' loses it) and ``air_echo_slot`` -> ECHO (k, t); after the 3 slots a
+  DIAG (extra.phase = 'dl', extra.lost = [[uav, slot], ...], extra.slots, extra.echo) closes the
+  downlink: the agents' and the BS's end-of-phase marker.
+
+Phases close when complete, or at their deadline: lockstep ``phase_timeout_s`` after the phase
+opened; realtime on the wall-clock schedule (``rt_ul_close``, ``rt_apply`` fractions of dt from
+the period start ``t0 + k dt``).  A frame for a closed phase is late: counted and dropped.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from isac_ota import controller as ctl
+from isac_ota.math.channels import draw_channels
+from isac_ota.protocol.frames import BsRx, BsRxBatch, ChannelState, Diag, Echo, UavRx, UavRxBatch
+from isac_ota.protocol.schema import Kind
+from isac_ota.reference import initial_state
+
+from .impairments import Impairments
+
+UL, DL = ctl.UL_SLOTS, ctl.DL_SLOTS
+
+
+@dataclass
+class DlSlot:
+    """One slot of a DL_TX_BATCH, handled as the DL_TX it replaces."""
+    slot: int
+    samples: np.ndarray
+    a: complex
+
+
+@dataclass
+class _Period:
+    k: int
+    opened: float
+    n: int
+    poses: dict = field(default_factory=dict)
+    ch: object = None
+    noise_ul: np.ndarray | None = None
+    tx: np.ndarray | None = None           # (N, 6) complex64
+    have: np.ndarray | None = None         # (N, 6) bool: arrived (or lost on its link)
+    radar: dict = field(default_factory=dict)
+    ul_closed: list = field(default_factory=lambda: [False] * UL)
+    ul_done: bool = False
+    ul_done_at: float = 0.0
+    dl_seen: list = field(default_factory=lambda: [False] * DL)
+    dl_done: bool = False
+    last_due: float = 0.0
+    ul_lost_slots: int = 0
+    ul_uav_lost: int = 0
+    ul_missing: int = 0
+    dl_lost: int = 0
+    ul_sent: list = field(default_factory=list)     # uplink slots delivered to the BS
+    dl_lost_pairs: list = field(default_factory=list)  # [uav, slot] downlink samples lost
+    echo_sent: list = field(default_factory=list)
+    ul_batch: list = field(default_factory=list)    # batch mode: (slot, r, due) delivered slots
+    z_dl: np.ndarray | None = None                  # (N, 3) complex64: downlink samples (batched agents)
+    rx_dl: np.ndarray | None = None                 # (N, 3) bool: delivered to a batched agent
+    due_dl: np.ndarray | None = None                # (N,) latest due time of UAV n's samples
+    scale_dl: np.ndarray | None = None              # (3,) complex128: the slots' receive scaling
+
+
+class AirCore:
+    def __init__(self, scenario, run: str, sender: str = "air"):
+        self.sc = scenario
+        self.run = run
+        self.sender = sender
+        self.N = scenario.swarm.uavs
+        self.dt = scenario.swarm.dt
+        self.em = scenario.emulation
+        self.realtime = self.em.clock == "realtime"
+        self.ideal = scenario.downlink.mode == "ideal"
+        self.imp = Impairments(self.em, scenario.seed)
+        self.t0: float | None = None           # realtime schedule origin (wall clock, s)
+        self.periods: dict[int, _Period] = {}
+        self.finished: set[int] = set()        # finished periods (forgotten; later frames are late)
+        self.floor = 0                         # every period < floor is finished
+        self.last_pos = initial_state(scenario)[:, :3].copy()
+        self.batch = bool(getattr(self.em, "batch", False))   # BS_RX_BATCH to the BS
+        self.groups: dict[str, np.ndarray] = {}   # batched agent process -> its UAVs (UAV_RX_BATCH)
+        self.batched = np.zeros(self.N, bool)     # UAV n is hosted by a batched agent
+        self.ul_links = [f"ul/{n}" for n in range(self.N)]
+        self.dl_links = [f"dl/{n}" for n in range(self.N)]
+        self.stats = {"ul_lost_slots": 0, "ul_uav_lost": 0, "ul_missing": 0, "dl_lost": 0,
+                      "late": 0, "periods_ul": 0, "periods_dl": 0, "dl_without_channel": 0}
+
+    # -- run control --------------------------------------------------------------------------
+    started = True   # the air reacts to frames from the start; START only sets the schedule
+
+    def start(self, now: float, t0: float | None = None) -> list:
+        self.t0 = now if t0 is None else t0
+        return []
+
+    @property
+    def done(self) -> bool:
+        return self.stats["periods_dl"] >= self.sc.swarm.periods and not self.periods
+
+    # -- schedule ---------------------------------------------------------------------------
+    def _start(self, k: int) -> float | None:
+        return None if self.t0 is None else self.t0 + k * self.dt
+
+    def ul_deadline(self, p: _Period) -> float:
+        if self.realtime and self.t0 is not None:
+            return self._start(p.k) + self.em.rt_ul_close * self.dt
+        return p.opened + self.em.phase_timeout_s
+
+    def dl_deadline(self, p: _Period) -> float:
+        if self.realtime and self.t0 is not None:
+            return self._start(p.k) + 0.5 * (self.em.rt_dl_deadline + self.em.rt_apply) * self.dt
+        return p.ul_done_at + self.em.phase_timeout_s
+
+    def _period(self, k: int, now: float) -> _Period | None:
+        if k < self.floor or k in self.finished:
+            return None
+        p = self.periods.get(k)
+        if p is None:
+            p = _Period(k, now, self.N)
+            p.tx = np.zeros((self.N, UL), ctl.WIRE)
+            p.have = np.zeros((self.N, UL), bool)
+            self.periods[k] = p
+        return p
+
+    # -- input --------------------------------------------------------------------------------
+    def on_frame(self, f, now: float) -> list:
+        kind = f.KIND
+        if kind == Kind.CONTROL:
+            return []
+        p = self._period(f.period, now)
+        if p is None:   # a batch's samples count one each, as the frames they replace
+            self.stats["late"] += f.samples.size if kind == Kind.UPLINK_BATCH else 1
+            return []
+        out: list = []
+        if kind == Kind.POSE:
+            if p.ch is None and 0 <= f.uav < self.N:
+                p.poses[f.uav] = np.asarray(f.state[:3], float)
+                if len(p.poses) == self.N:
+                    out += self._channels(p, now)
+        elif kind == Kind.POSE_BATCH:
+            if not self._group(f):
+                return []
+            if p.ch is None:
+                for i, n in enumerate(f.uavs.tolist()):
+                    p.poses[n] = np.asarray(f.states[i, :3], float)
+                if len(p.poses) == self.N:
+                    out += self._channels(p, now)
+        elif kind == Kind.UPLINK_BATCH:
+            if not self._group(f):
+                return []
+            self._uplink_batch(p, f)
+        elif kind == Kind.DL_TX_BATCH:
+            if p.dl_done or all(p.dl_seen):
+                self.stats["late"] += 1
+                return []
+            for t in range(DL):
+                if not p.dl_seen[t]:
+                    out += self._downlink(p, DlSlot(t, f.samples[:, t], complex(f.scale[t])), now)
+        elif kind == Kind.UPLINK_TX:
+            if p.ul_done or p.ul_closed[f.slot] or not 0 <= f.uav < self.N:
+                self.stats["late"] += 1
+            elif not p.have[f.uav, f.slot]:
+                p.have[f.uav, f.slot] = True
+                if self.imp.lost(f"ul/{f.uav}", f.period, f.slot):
+                    p.ul_uav_lost += 1
+                else:
+                    p.tx[f.uav, f.slot] = f.sample
+        elif kind == Kind.BS_RADAR_TX:
+            if p.ul_done or p.ul_closed[f.slot]:
+                self.stats["late"] += 1
+            else:
+                p.radar[f.slot] = f.samples
+        elif kind == Kind.DL_TX:
+            if p.dl_done or p.dl_seen[f.slot]:
+                self.stats["late"] += 1
+                return []
+            out += self._downlink(p, f, now)
+        else:
+            return []
+        out += self._advance(p, now)
+        return out
+
+    def _group(self, f) -> bool:
+        """Register the batched agent process ``f.sender`` hosting ``f.uavs`` (False: bad UAV ids)."""
+        g = self.groups.get(f.sender)
+        if g is None or not np.array_equal(g, f.uavs):
+            if f.uavs[-1] >= self.N:
+                self.stats["late"] += 1
+                return False
+            self.groups[f.sender] = np.asarray(f.uavs, np.int64)
+            self.batched[f.uavs] = True
+        return True
+
+    def _uplink_batch(self, p: _Period, f) -> None:
+        """A batch's (uav, slot) samples, each as if it came in its own UPLINK_TX: a sample of a
+        closed slot is late (counted, dropped); each draws its own 'ul/<n>' loss."""
+        for i, n in enumerate(f.uavs.tolist()):
+            if p.ul_done:
+                self.stats["late"] += UL
+                continue
+            lost = self.imp.lost_mask(self.ul_links[n], f.period)
+            row, have = f.samples[i], p.have[n]
+            for t in range(UL):
+                if p.ul_closed[t]:
+                    self.stats["late"] += 1
+                elif not have[t]:
+                    have[t] = True
+                    if lost[t]:
+                        p.ul_uav_lost += 1
+                    else:
+                        p.tx[n, t] = row[t]
+
+    # -- uplink -------------------------------------------------------------------------------
+    def _channels(self, p: _Period, now: float) -> list:
+        pos = self.last_pos.copy()
+        for n, xyz in p.poses.items():
+            pos[n] = xyz
+        self.last_pos = pos
+        p.ch = draw_channels(self.sc, pos, p.k)
+        p.noise_ul = ctl.uplink_noise(self.sc, p.k)
+        csi = ctl.channel_estimate(self.sc, p.ch, p.k)
+        frame = ChannelState(self.run, p.k, 0, self.sender, 0, csi.H_ul, csi.H_dl, csi.G,
+                             float(self.sc.channel.csi_error_std))
+        return [(now, frame)]
+
+    def _advance(self, p: _Period, now: float, force: bool = False) -> list:
+        """Close every uplink slot that is complete (or all of them when forced)."""
+        out: list = []
+        if p.ul_done:
+            return out
+        if force and p.ch is None:
+            out += self._channels(p, now)   # missing poses: last known positions
+        if p.ch is None:
+            return out
+        for t in range(UL):
+            if p.ul_closed[t]:
+                continue
+            complete = t in p.radar and bool(p.have[:, t].all())
+            if not (complete or force):
+                break   # slots close in order
+            p.ul_closed[t] = True
+            missing = int((~p.have[:, t]).sum())
+            p.ul_missing += missing
+            radar = p.radar.get(t)
+            if radar is None:
+                radar = np.zeros(self.sc.bs.antennas_tx, ctl.WIRE)
+            r = ctl.air_uplink_slot(p.ch.H_ul, p.tx[:, t], p.ch.G, radar, p.noise_ul[:, t])
+            if self.imp.lost("ul", p.k, t):
+                p.ul_lost_slots += 1
+                continue
+            due = now + self.imp.delay_s("ul", p.k, t)
+            p.last_due = max(p.last_due, due)
+            p.ul_sent.append(t)
+            if self.batch:
+                p.ul_batch.append((t, r, due))
+            else:
+                out.append((due, BsRx(self.run, p.k, t, self.sender, 0, r)))
+        if all(p.ul_closed) and p.ul_batch:   # one BS_RX_BATCH with every delivered slot
+            slots = np.array([t for t, _, _ in p.ul_batch], np.int64)
+            R = np.column_stack([r for _, r, _ in p.ul_batch])
+            out.append((max(d for _, _, d in p.ul_batch), BsRxBatch(self.run, p.k, 0, self.sender, 0, slots, R)))
+            p.ul_batch = []
+        if all(p.ul_closed):
+            p.ul_done = True
+            p.ul_done_at = now
+            p.tx = p.have = None
+            for name, v in (("ul_lost_slots", p.ul_lost_slots), ("ul_uav_lost", p.ul_uav_lost),
+                            ("ul_missing", p.ul_missing)):
+                self.stats[name] += v
+            self.stats["periods_ul"] += 1
+            extra = {"phase": "ul", "sent": p.ul_sent, "ul_uav_lost": p.ul_uav_lost,
+                     "ul_missing": p.ul_missing, "late_total": self.stats["late"]}
+            d = Diag(self.run, p.k, 0, self.sender, 0, lost_slots=p.ul_lost_slots,
+                     lost_slots_total=self.stats["ul_lost_slots"], extra=extra)
+            out.append((max(now, p.last_due), d))
+        return out
+
+    # -- downlink -----------------------------------------------------------------------------
+    def _downlink(self, p: _Period, f, now: float) -> list:
+        out: list = []
+        p.dl_seen[f.slot] = True
+        if p.ch is None:
+            self.stats["dl_without_channel"] += 1
+        else:
+            t, k = f.slot, p.k
+            zeta = f.samples
+            if self.ideal:
+                z = ctl.wire(zeta)
+            else:
+                z = ctl.air_downlink_slot(p.ch.H_dl, zeta, ctl.downlink_noise(self.sc, k, self.N)[:, t])
+            if self.groups and p.z_dl is None:
+                p.z_dl = np.zeros((self.N, DL), ctl.WIRE)
+                p.rx_dl = np.zeros((self.N, DL), bool)
+                p.due_dl = np.full(self.N, now)
+                p.scale_dl = np.zeros(DL, complex)
+            if p.scale_dl is not None:
+                p.scale_dl[t] = f.a
+            for n in range(self.N):
+                link = self.dl_links[n]
+                if self.imp.lost(link, k, t):
+                    p.dl_lost += 1
+                    p.dl_lost_pairs.append([n, t])
+                    continue
+                due = now + self.imp.delay_s(link, k, t)
+                p.last_due = max(p.last_due, due)
+                if self.batched[n]:   # goes out in its agent's UAV_RX_BATCH when the downlink closes
+                    p.z_dl[n, t] = z[n]
+                    p.rx_dl[n, t] = True
+                    p.due_dl[n] = max(p.due_dl[n], due)
+                else:
+                    out.append((due, UavRx(self.run, k, t, self.sender, 0, complex(z[n]), n)))
+            if not self.ideal and not self.imp.lost("echo", k, t):
+                echo = ctl.air_echo_slot(p.ch.G, zeta, ctl.echo_noise(self.sc, k)[:, t])
+                due = now + self.imp.delay_s("echo", k, t)
+                p.last_due = max(p.last_due, due)
+                p.echo_sent.append(t)
+                out.append((due, Echo(self.run, k, t, self.sender, 0, echo)))
+        if all(p.dl_seen):
+            out += self._close_dl(p, now)
+        return out
+
+    def _close_dl(self, p: _Period, now: float) -> list:
+        out = []
+        if p.z_dl is not None:   # one UAV_RX_BATCH per batched agent process
+            for agent, uavs in self.groups.items():
+                fr = UavRxBatch(self.run, p.k, 0, self.sender, 0, agent, uavs, p.z_dl[uavs], p.scale_dl.copy(),
+                                p.rx_dl[uavs])
+                out.append((max(now, float(p.due_dl[uavs].max())), fr))
+            p.z_dl = p.rx_dl = None
+        return out + self._close_dl_marker(p, now)
+
+    def _close_dl_marker(self, p: _Period, now: float) -> list:
+        p.dl_done = True
+        self.stats["dl_lost"] += p.dl_lost
+        self.stats["periods_dl"] += 1
+        extra = {"phase": "dl", "dl_lost": p.dl_lost, "lost": p.dl_lost_pairs,
+                 "slots": [t for t in range(DL) if p.dl_seen[t]] if p.ch is not None else [],
+                 "echo": p.echo_sent}
+        d = Diag(self.run, p.k, 0, self.sender, 0, lost_slots=p.ul_lost_slots,
+                 lost_slots_total=self.stats["ul_lost_slots"], extra=extra)
+        return [(max(now, p.last_due), d)]
+
+    # -- time ---------------------------------------------------------------------------------
+    def poll(self, now: float) -> list:
+        out: list = []
+        for k in sorted(self.periods):
+            p = self.periods[k]
+            if not p.ul_done and now >= self.ul_deadline(p):
+                out += self._advance(p, now, force=True)
+            if p.ul_done and not p.dl_done and now >= self.dl_deadline(p):
+                out += self._close_dl(p, now)
+        for k in [k for k, p in self.periods.items() if p.dl_done]:
+            del self.periods[k]
+            self.finished.add(k)
+        if len(self.finished) > 256:
+            self.floor = max(self.finished) - 128
+            self.finished = {k for k in self.finished if k >= self.floor}
+        return out
+
+    def next_deadline(self) -> float | None:
+        ds = []
+        for p in self.periods.values():
+            if not p.ul_done:
+                ds.append(self.ul_deadline(p))
+            elif not p.dl_done:
+                ds.append(self.dl_deadline(p))
+        return min(ds) if ds else None

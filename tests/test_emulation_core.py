@@ -1,0 +1,259 @@
+"""Unit tests of the emulation's pure cores (no network): impairments, the air, the BS, the agents,
+and the three cores wired through an in-memory bus (encode/decode round trip) against simulate."""
+from __future__ import annotations
+
+import collections
+
+import numpy as np
+import pytest
+
+from bs_controller.core import BSCore, geometry, run_gamma
+from channel_emulator.core import AirCore
+from channel_emulator.impairments import Impairments
+from isac_ota import controller as ctl
+from isac_ota.config import EmulationConfig, Scenario
+from isac_ota.math.channels import Channels, draw_channels
+from isac_ota.protocol import frames as fr
+from isac_ota.protocol.schema import Kind
+from isac_ota.reference import initial_state, make_reference
+from isac_ota.sim import simulate
+from uav_agent.agent import AgentCore, parse_ids
+from uav_agent.vehicles.integrator import IntegratorVehicle
+
+
+def small(**ov):
+    base = {"swarm.uavs": 4, "swarm.periods": 8, "bs.antennas_rx": 12, "bs.antennas_tx": 12,
+            "downlink.mode": "ideal", "radar.music_grid": 256,
+            "emulation.batch": False}   # the per-UAV / per-slot kinds (tests/test_batch.py: batched)
+    base.update(ov)
+    return Scenario().with_overrides(base)
+
+
+# ------------------------------------------------------------------------------ impairments
+
+def test_bernoulli_rate_and_determinism():
+    em = EmulationConfig(ul_loss=0.1, dl_loss=0.3)
+    a, b = Impairments(em, seed=7), Impairments(em, seed=7)
+    ul = np.array([a.lost_mask("ul", k) for k in range(4000)])
+    dl = np.array([a.lost_mask("dl/3", k) for k in range(4000)])
+    assert abs(ul.mean() - 0.1) < 0.01 and abs(dl.mean() - 0.3) < 0.015
+    assert np.array_equal(ul, [b.lost_mask("ul", k) for k in range(4000)])
+    c = Impairments(em, seed=8)
+    assert not np.array_equal(ul, [c.lost_mask("ul", k) for k in range(4000)])
+    # links are independent streams
+    assert not np.array_equal(dl, [a.lost_mask("dl/4", k) for k in range(4000)])
+
+
+def test_gilbert_elliott_rate_and_bursts():
+    em = EmulationConfig(loss_model="gilbert-elliott", ge_p_good_bad=0.05, ge_p_bad_good=0.25,
+                         ge_loss_bad=1.0, ge_loss_good=0.0)
+    imp = Impairments(em, seed=3)
+    seq = np.concatenate([imp.lost_mask("ul/0", k) for k in range(5000)])
+    pi_bad = 0.05 / (0.05 + 0.25)
+    assert abs(seq.mean() - pi_bad) < 0.03
+    # bursty: mean run length of losses ~ 1 / p_bad_good = 4 (Bernoulli at the same rate: ~1.2)
+    runs, cur = [], 0
+    for v in seq:
+        if v:
+            cur += 1
+        elif cur:
+            runs.append(cur)
+            cur = 0
+    assert 3.0 < np.mean(runs) < 5.0
+
+
+def test_latency_fixed_plus_jitter_and_runtime_change():
+    imp = Impairments(EmulationConfig(latency_ms=5.0, jitter_ms=2.0), seed=1)
+    d = np.array([[imp.delay_s("dl/0", k, t) for t in range(3)] for k in range(500)])
+    assert d.min() >= 0.005 and d.max() <= 0.007 and d.std() > 0
+    assert imp.delay_s("dl/0", 10, 1) == Impairments(EmulationConfig(latency_ms=5.0, jitter_ms=2.0), 1).delay_s("dl/0", 10, 1)
+    imp.update({"latency_ms": 0.0, "jitter_ms": 0.0, "links": {"dl/2": {"loss": 1.0, "latency_ms": 9.0}}})
+    assert imp.delay_s("dl/0", 3, 0) == 0.0 and imp.delay_s("dl/2", 3, 0) == pytest.approx(0.009)
+    assert imp.lost_mask("dl/2", 3).all() and not imp.lost_mask("dl/1", 3).any()
+
+
+# ------------------------------------------------------------------------------ the air
+
+def _uplink_inputs(sc, k):
+    N = sc.swarm.uavs
+    x = initial_state(sc)
+    ref = make_reference(sc, sc.swarm.periods)
+    gamma = run_gamma(sc)
+    tx = np.stack([ctl.uav_uplink_samples(sc, n, k, x[n] - ref.x[k][n], gamma) for n in range(N)])
+    radar = ctl.BSController(sc, N).radar_uplink_tx(k)
+    return x, ref, tx, radar
+
+
+def _feed_uplink(air, sc, k, x, ref, tx, radar, now=0.0, skip=()):
+    out = []
+    for n in range(sc.swarm.uavs):
+        out += air.on_frame(fr.Pose("r", k, 0, "agent", 0, n, x[n], ref.x[k][n]), now)
+    for t in range(6):
+        out += air.on_frame(fr.BsRadarTx("r", k, t, "bs", 0, radar[:, t]), now)
+        for n in range(sc.swarm.uavs):
+            if (n, t) not in skip:
+                out += air.on_frame(fr.UplinkTx("r", k, t, "agent", 0, complex(tx[n, t]), n), now)
+    return out
+
+
+def test_air_uplink_slots_equal_the_model():
+    sc = small()
+    k = 0
+    x, ref, tx, radar = _uplink_inputs(sc, k)
+    air = AirCore(sc, "r")
+    out = _feed_uplink(air, sc, k, x, ref, tx, radar)
+    kinds = [f.KIND for _, f in out]
+    assert kinds[0] == Kind.CHANNEL_STATE and kinds.count(Kind.BS_RX) == 6 and kinds[-1] == Kind.DIAG
+    ch = draw_channels(sc, x[:, :3], k)
+    noise = ctl.uplink_noise(sc, k)
+    rx = [f for _, f in out if f.KIND == Kind.BS_RX]
+    for f in rx:
+        want = ctl.air_uplink_slot(ch.H_ul, tx[:, f.slot], ch.G, radar[:, f.slot], noise[:, f.slot])
+        assert np.array_equal(f.samples, want)
+    csi = [f for _, f in out if f.KIND == Kind.CHANNEL_STATE][0]
+    assert np.array_equal(csi.h_ul, ctl.channel_estimate(sc, ch, k).H_ul)
+    assert out[-1][1].extra == {"phase": "ul", "sent": list(range(6)), "ul_uav_lost": 0, "ul_missing": 0,
+                                "late_total": 0}
+
+
+def test_air_slot_loss_latency_and_timeout():
+    sc = small(**{"emulation.ul_loss": 0.5, "emulation.latency_ms": 3.0, "emulation.phase_timeout_s": 1.0})
+    x, ref, tx, radar = _uplink_inputs(sc, 0)
+    air = AirCore(sc, "r")
+    lost = air.imp.lost_mask("ul", 0)
+    out = _feed_uplink(air, sc, 0, x, ref, tx, radar, now=10.0, skip={(1, 5)})
+    rx = [(due, f) for due, f in out if f.KIND == Kind.BS_RX]
+    assert sorted(f.slot for _, f in rx) == [t for t in range(5) if not lost[t]]
+    assert all(due == pytest.approx(10.003) for due, _ in rx)          # latency scheduled
+    assert air.poll(10.5) == []                                        # slot 5 waits for UAV 1
+    out = air.poll(11.01)                                              # ... until the phase timeout
+    marker = out[-1][1]
+    assert marker.KIND == Kind.DIAG and marker.extra["ul_missing"] == 1
+    assert marker.extra["sent"] == [t for t in range(6) if not lost[t]]
+    assert out[-1][0] >= max(d for d, _ in rx + out[:-1])               # marker after every BS_RX
+    # a frame for the closed phase is late: counted, dropped
+    assert air.on_frame(fr.UplinkTx("r", 0, 5, "agent", 0, 1j, 1), 11.1) == [] and air.stats["late"] == 1
+
+
+def test_air_downlink_loss_and_marker():
+    sc = small(**{"emulation.dl_loss": 0.4, "downlink.mode": "ideal"})
+    x, ref, tx, radar = _uplink_inputs(sc, 0)
+    air = AirCore(sc, "r")
+    _feed_uplink(air, sc, 0, x, ref, tx, radar)
+    zeta = (np.arange(12).reshape(4, 3) + 1j).astype(np.complex64)
+    out = []
+    for t in range(3):
+        out += air.on_frame(fr.DlTx("r", 0, t, "bs", 0, zeta[:, t], 1.0), 0.0)
+    rx = [f for _, f in out if f.KIND == Kind.UAV_RX]
+    lost = [[n, t] for t in range(3) for n in range(4) if air.imp.lost(f"dl/{n}", 0, t)]
+    assert len(rx) == 12 - len(lost)
+    for f in rx:
+        assert f.sample == complex(zeta[f.uav, f.slot])
+    marker = out[-1][1]
+    assert marker.extra["phase"] == "dl" and sorted(marker.extra["lost"]) == sorted(lost)
+
+
+# ------------------------------------------------------------------------------ the BS
+
+def test_bs_missing_slot_handled_and_counted():
+    sc = small()
+    k = 0
+    x, ref, tx, radar = _uplink_inputs(sc, k)
+    ch = draw_channels(sc, x[:, :3], k)
+    noise = ctl.uplink_noise(sc, k)
+    R = np.column_stack([ctl.air_uplink_slot(ch.H_ul, tx[:, t], ch.G, radar[:, t], noise[:, t]) for t in range(6)])
+    csi = ctl.channel_estimate(sc, ch, k)
+    bs = BSCore(sc, "r")
+    out = bs.start(0.0)
+    assert [f.KIND for _, f in out] == [Kind.BS_RADAR_TX] * 6
+    out = bs.on_frame(fr.ChannelState("r", k, 0, "air", 0, csi.H_ul, csi.H_dl, csi.G), 0.0)
+    for t in (0, 1, 3, 4, 5):
+        out += bs.on_frame(fr.BsRx("r", k, t, "air", 0, R[:, t]), 0.0)
+    assert not any(f.KIND == Kind.DL_TX for _, f in out)       # still waiting for slot 2
+    out = bs.on_frame(fr.Diag("r", k, 0, "air", 0, extra={"phase": "ul", "sent": [0, 1, 3, 4, 5]}), 0.0)
+    dl = [f for _, f in out if f.KIND == Kind.DL_TX]
+    diag = [f for _, f in out if f.KIND == Kind.DIAG][0]
+    assert len(dl) == 3 and diag.lost_slots == 1 and bs.stats["lost_slots"] == 1 and not diag.deadline_miss
+    ref_bs = ctl.BSController(sc, sc.swarm.uavs)
+    beta, alpha = geometry(sc)
+    recv = np.array([True, True, False, True, True, True])
+    R2 = R.copy()
+    R2[:, 2] = 0
+    up = ref_bs.uplink(Channels(csi.H_ul, csi.H_dl, csi.G, beta, alpha), R2, received=recv, gamma=run_gamma(sc))
+    assert np.array_equal(np.column_stack([f.samples for f in dl]), ctl.wire(up.u))
+    # next period opened at once (lockstep); its deadline passes without frames -> counted, no hang
+    assert bs.up.k == 1
+    out = bs.poll(100.0)
+    assert bs.stats["deadline_misses"] == 1 and bs.up is not None and bs.up.k == 2
+
+
+def test_agent_failsafe_and_missing_samples():
+    sc = small(**{"emulation.phase_timeout_s": 0.5, "emulation.failsafe_s": 1.2})
+    ids = parse_ids("1-2", 4)
+    x0 = initial_state(sc)
+    veh = {n: IntegratorVehicle(x0[n], sc.swarm.dt) for n in ids}
+    ag = AgentCore(sc, "r", ids, veh, "agent-1-2")
+    out = ag.start(0.0)
+    assert sum(f.KIND == Kind.POSE for _, f in out) == 2 and sum(f.KIND == Kind.UPLINK_TX for _, f in out) == 12
+    # period 0: a and 2 of 6 samples, then the air's marker says UAV 2 slot 1 was lost
+    for t in range(3):   # the scaling a comes per slot
+        ag.on_frame(fr.DlTx("r", 0, t, "bs", 0, np.zeros(4, np.complex64), 1.0), 0.1)
+    for n, t in ((1, 0), (1, 1), (1, 2), (2, 0), (2, 2)):
+        ag.on_frame(fr.UavRx("r", 0, t, "air", 0, 1.0 + 0j, n), 0.1)
+    out = ag.on_frame(fr.Diag("r", 0, 0, "air", 0, extra={"phase": "dl", "lost": [[2, 1]], "slots": [0, 1, 2]}), 0.1)
+    diag = [f for _, f in out if f.KIND == Kind.DIAG][0]
+    assert diag.lost_slots == 1 and not diag.deadline_miss and ag.k == 1
+    assert np.allclose(veh[2]._u, [[1.0, 0.0, 1.0]])     # the lost sample counts as z = 0
+    # nothing arrives any more: periods time out, then the failsafe holds the vehicles
+    now = 0.1
+    for _ in range(3):
+        now += 0.6
+        ag.poll(now)
+    assert ag.stats["deadline_misses"] == 3 and ag.stats["failsafe"] == 2 * 1 and veh[1].holding
+
+
+def test_parse_ids():
+    assert parse_ids("0-3,7", 10) == [0, 1, 2, 3, 7] and parse_ids("all", 3) == [0, 1, 2]
+    with pytest.raises(ValueError):
+        parse_ids("5-12", 10)
+
+
+# ------------------------------------------------------------------------------ all cores, in memory
+
+def run_in_memory(sc):
+    """The three cores connected by an in-memory bus; every frame goes through encode/decode."""
+    N = sc.swarm.uavs
+    air, bs = AirCore(sc, "r"), BSCore(sc, "r")
+    x0 = initial_state(sc)
+    veh = {n: IntegratorVehicle(x0[n], sc.swarm.dt) for n in range(N)}
+    agents = [AgentCore(sc, "r", [0, 1], veh, "agent-0-1"), AgentCore(sc, "r", list(range(2, N)), veh, "agent-2")]
+    routes = {
+        Kind.POSE: [air], Kind.UPLINK_TX: [air], Kind.BS_RADAR_TX: [air], Kind.DL_TX: [air, *agents],
+        Kind.BS_RX: [bs], Kind.CHANNEL_STATE: [bs], Kind.ECHO: [bs], Kind.UAV_RX: agents,
+        Kind.DIAG: [bs, *agents], Kind.SENSING: [],
+    }
+    q = collections.deque()
+    poses = np.full((sc.swarm.periods + 1, N, 6), np.nan)
+    dims = fr.Dims(N, sc.bs.antennas_rx, N if sc.downlink.mode == "ideal" else sc.bs.antennas_tx)
+    for c in (bs, *agents):
+        q.extend(c.start(0.0))
+    while q:
+        _, f = q.popleft()
+        f2 = fr.decode(f.KIND, fr.encode(f), dims=dims if f.KIND == Kind.DL_TX else fr.Dims(N, sc.bs.antennas_rx, sc.bs.antennas_tx))
+        if f2.KIND == Kind.POSE:
+            poses[f2.period, f2.uav] = f2.state
+        if f2.KIND == Kind.DIAG and f2.sender != "air":
+            continue
+        for c in routes[f2.KIND]:
+            q.extend(c.on_frame(f2, 0.0))
+    bs.poll(0.0)
+    assert all(a.done for a in agents) and bs.done
+    return poses
+
+
+@pytest.mark.parametrize("mode", ["ideal"])
+def test_cores_in_memory_equal_simulate(mode):
+    sc = small(**{"swarm.periods": 12, "downlink.mode": mode})
+    poses = run_in_memory(sc)
+    ref = simulate(sc, progress=False)
+    assert np.array_equal(poses, ref.states)

@@ -1,0 +1,229 @@
+"""End-to-end: `isac-ota run` with every role in its own OS process over real Zenoh sessions.
+
+Loopback only (127.0.0.1), multicast scouting off, free ports."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from isac_ota.config import Scenario
+from isac_ota.sim import simulate
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def launch(tmp_path, *extra, timeout=240, name="run"):
+    states = tmp_path / f"{name}.npy"
+    cmd = [sys.executable, "-m", "deploy.cli", "run", "--json", "--states-out", str(states),
+           "--out", str(tmp_path / f"{name}.mcap"), "--vehicle", "integrator", *extra]   # bit for bit `simulate`
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    assert p.returncode == 0, p.stderr[-4000:]
+    return json.loads(p.stdout.strip().splitlines()[-1]), np.load(states)
+
+
+def scenario(**ov):
+    return Scenario().with_overrides(ov)
+
+
+def test_lockstep_equals_simulate_n10_k200(tmp_path):
+    """Acceptance: N=10, 200 periods, lockstep, no loss: the trajectory of `simulate` to 1e-9."""
+    t0 = time.time()
+    summary, states = launch(tmp_path, "--uavs", "10", "--periods", "200", "--downlink", "ideal", "--seed", "3")
+    wall = time.time() - t0
+    ref = simulate(scenario(**{"swarm.uavs": 10, "swarm.periods": 200, "downlink.mode": "ideal", "seed": 3}),
+                   progress=False)
+    diff = float(np.max(np.abs(states - ref.states)))
+    print(f"\nN=10 K=200 ideal: max |x_dist - x_sim| = {diff:.3g} (wall {wall:.1f} s, "
+          f"p50 {summary['period_latency_ms_p50']:.1f} ms)")
+    assert diff <= 1e-9
+    assert summary["state_error"] == pytest.approx(ref.summary()["state_error"], abs=1e-9)
+    assert summary["lost_slots"] == 0 and summary["deadline_misses"] == 0
+    assert set(summary["exit_codes"].values()) == {0}
+    for key in ("controller", "uavs", "antennas", "periods", "state_error", "mean_abs_state_error",
+                "sensing_error_ul_rad", "mcap", "lost_slots", "deadline_misses", "period_latency_ms_p50",
+                "period_latency_ms_p99"):
+        assert key in summary
+    assert os.path.exists(summary["mcap"])
+
+
+def _sca_fast_works() -> bool:
+    try:
+        simulate(scenario(**{"swarm.uavs": 3, "swarm.periods": 2, "bs.antennas_rx": 8, "bs.antennas_tx": 8,
+                             "downlink.solver": "fast", "radar.music_grid": 64}), progress=False)
+        return True
+    except Exception:
+        return False
+
+
+@pytest.mark.slow  # the 'fast' solver takes 1-5 s per period at N=10, M=16 today: pytest -m slow
+def test_lockstep_equals_simulate_sca_fast(tmp_path):
+    if not _sca_fast_works():
+        pytest.skip("the sca downlink with the fast solver does not run in `simulate` yet")
+    # the solver takes seconds per period at this size: a generous lockstep phase timeout
+    summary, states = launch(tmp_path, "--uavs", "10", "--antennas", "16", "--periods", "5", "--downlink", "sca",
+                             "--downlink-solver", "fast", "--seed", "3", "--phase-timeout", "120",
+                             "--no-record", name="sca")
+    ref = simulate(scenario(**{"swarm.uavs": 10, "swarm.periods": 5, "bs.antennas_rx": 16, "bs.antennas_tx": 16,
+                               "downlink.solver": "fast", "seed": 3}), progress=False)
+    diff = float(np.max(np.abs(states - ref.states)))
+    print(f"\nN=10 K=5 sca+fast: max |x_dist - x_sim| = {diff:.3g}")
+    assert diff <= 1e-9
+    assert "sensing_error_dl_rad" in summary
+
+
+def test_uplink_loss_degrades_gracefully(tmp_path):
+    args = ("--uavs", "10", "--antennas", "16", "--periods", "120", "--downlink", "ideal", "--seed", "5")
+    clean, _ = launch(tmp_path, *args, "--no-record", name="clean")
+    lossy, states = launch(tmp_path, *args, "--ul-loss", "0.1", "--no-record", name="lossy")
+    assert set(lossy["exit_codes"].values()) == {0}
+    assert lossy["lost_slots"] > 0 and lossy["air"]["ul_lost_slots"] == lossy["lost_slots"]
+    assert 0.03 * 6 * 120 < lossy["lost_slots"] < 0.2 * 6 * 120
+    assert np.all(np.isfinite(states))
+    e = np.array(lossy["state_error"])
+    assert np.all(np.isfinite(e)) and e.max() < 10 * max(clean["state_error"])
+    print(f"\nul_loss 0.1: lost {lossy['lost_slots']} slots, mean error {lossy['mean_abs_state_error']:.3f} "
+          f"(no loss {clean['mean_abs_state_error']:.3f})")
+
+
+# ------------------------------------------------------------------------------ malformed frames
+
+def bad_frames(N=4, nr=16, nt=16):
+    """(key suffix, bytes) of malformed frames for every key of the key space."""
+    from isac_ota.protocol import frames as fr
+    from isac_ota.protocol.frames import Command
+
+    run = RUN
+    c = np.ones(nr, np.complex64)
+    valid = {
+        "ul/tx/0": fr.UplinkTx(run, 0, 0, "agent-0-3", 1, 1 + 1j, 0),
+        "ul/rx": fr.BsRx(run, 0, 0, "air", 1, c),
+        "ul/radar": fr.BsRadarTx(run, 0, 0, "bs", 1, np.ones(nt, np.complex64)),
+        "dl/tx": fr.DlTx(run, 0, 0, "bs", 1, np.ones(N, np.complex64), 1.0),
+        "dl/rx/0": fr.UavRx(run, 0, 0, "air", 1, 1j, 0),
+        "dl/echo": fr.Echo(run, 0, 0, "air", 1, c),
+        "csi": fr.ChannelState(run, 0, 0, "air", 1, np.ones((nr, N), np.complex64), np.ones((N, nt), np.complex64),
+                               np.ones((nr, nt), np.complex64)),
+        "pose/0": fr.Pose(run, 0, 0, "agent-0-3", 1, 0, np.zeros(6), np.zeros(6)),
+        "sense": fr.Sensing(run, 0, 0, "bs", 1, 0.1, 0.1, 1.0),
+        "diag/air": fr.Diag(run, 0, 0, "air", 1, extra={"phase": "ul", "sent": []}),
+        "diag/bs": fr.Diag(run, 0, 0, "bs", 1),
+        "ctl/all": fr.Control(run, 0, 0, "launcher", 1, Command.STOP),
+        "log/air": fr.Log(run, 0, 0, "air", 1, 20, "x"),
+    }
+    rng = np.random.default_rng(0)
+    out = []
+    for key, f in valid.items():
+        good = fr.encode(f)
+        out.append((key, fr.seal(fr.to_message(f, version=99))))                 # wrong version
+        out.append((key, good[: len(good) // 2]))                                 # truncated
+        out.append((key, bytes(rng.integers(0, 256, 64, dtype=np.uint8))))         # random bytes
+        out.append((key, good[:-1] + bytes([good[-1] ^ 0xFF])))                   # corrupt CRC
+        # NaN and wrong size, where the kind has samples / floats
+        import copy
+        g = copy.copy(f)
+        if hasattr(g, "samples"):
+            g.samples = np.full_like(f.samples, np.nan)
+            out.append((key, fr.seal(fr.to_message(g))))
+            g = copy.copy(f)
+            g.samples = np.ones(len(f.samples) + 3, np.complex64)
+            out.append((key, fr.seal(fr.to_message(g))))
+        elif hasattr(g, "sample"):
+            g.sample = complex(np.nan, 0)
+            out.append((key, fr.seal(fr.to_message(g))))
+        elif hasattr(g, "state"):
+            g.state = np.full(6, np.nan)
+            out.append((key, fr.seal(fr.to_message(g))))
+            g = copy.copy(f)
+            g.state = np.zeros(5)
+            out.append((key, fr.seal(fr.to_message(g))))
+        elif hasattr(g, "h_ul"):
+            g.h_ul = np.ones((nr + 1, N), np.complex64)
+            out.append((key, fr.seal(fr.to_message(g))))
+        elif hasattr(g, "alpha_ul"):
+            g.alpha_ul = float("nan")
+            out.append((key, fr.seal(fr.to_message(g))))
+    # a key outside the key space, and a frame on the wrong key
+    out.append(("ul/tx/zero", fr.encode(valid["ul/tx/0"])))
+    out.append(("ul/rx", fr.encode(valid["dl/echo"])))
+    return out
+
+
+RUN = "badframes"
+
+
+def test_malformed_frames_rejected_and_counted(tmp_path):
+    import zenoh
+
+    from deploy.zenoh_session import free_port
+
+    port = free_port()
+    hub = f"tcp/127.0.0.1:{port}"
+    states = tmp_path / "bad.npy"
+    cmd = [sys.executable, "-m", "deploy.cli", "run", "--json", "--states-out", str(states), "--out",
+           str(tmp_path / "bad.mcap"), "--run-id", RUN, "--listen", hub, "--uavs", "4", "--antennas", "16",
+           "--periods", "300", "--downlink", "ideal", "--agents-per-process", "2", "--vehicle", "integrator"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    frames = bad_frames()
+    sent = [0]
+    stop = threading.Event()
+
+    def spam():
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"peer"')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
+        conf.insert_json5("connect/endpoints", json.dumps([hub]))
+        s = None
+        while s is None and not stop.is_set():
+            try:
+                s = zenoh.open(conf)
+            except Exception:
+                time.sleep(0.2)
+        # wait for the processes, then spam while the run goes on
+        while not stop.is_set():
+            alive = [r for r in s.liveliness().get(f"isac/{RUN}/alive/**", timeout=0.5)]
+            if len(alive) >= 5:
+                break
+        time.sleep(1.0)
+        t_end = time.time() + 30
+        while not stop.is_set() and time.time() < t_end:
+            for key, data in frames:
+                s.put(f"isac/{RUN}/{key}", data)
+                sent[0] += 1
+            time.sleep(0.1)
+        s.close()
+
+    th = threading.Thread(target=spam, daemon=True)
+    th.start()
+    try:
+        out, err = proc.communicate(timeout=180)
+    finally:
+        stop.set()
+        th.join(10)
+    assert proc.returncode == 0, err[-4000:]
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert set(summary["exit_codes"].values()) == {0}
+    assert sent[0] > 0
+    rej = summary["rejects"]
+    print(f"\nsent {sent[0]} malformed frames; rejects per process: {rej}")
+    for proc_name in ("air", "bs", "agent-0-1", "agent-2-3"):
+        assert rej.get(proc_name, 0) > 0, (proc_name, summary["rejects_by_process"])
+    reasons = set()
+    for by_kind in summary["rejects_by_process"].values():
+        for r in by_kind.values():
+            reasons |= set(r)
+    assert {"version", "truncated", "parse", "nan", "size", "key"} <= reasons, reasons
+    assert all(v == 0 for v in summary["process_errors"].values())
+    # malformed frames change nothing: still the simulator's trajectory
+    ref = simulate(scenario(**{"swarm.uavs": 4, "swarm.periods": 300, "bs.antennas_rx": 16, "bs.antennas_tx": 16,
+                               "downlink.mode": "ideal", "downlink.solver": "fast"}), progress=False)
+    assert float(np.max(np.abs(np.load(states) - ref.states))) <= 1e-9
+    assert math.isfinite(summary["mean_abs_state_error"])

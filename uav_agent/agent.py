@@ -1,0 +1,284 @@
+"""The UAV agent's pure per-period core for one UAV or a range of them (no network).
+
+Per period k, for every hosted UAV n: read the state x from its vehicle, publish POSE (k, n)
+(ground truth and reference), transmit its 6 uplink samples ``uav_uplink_samples(e = x - x_ref)``
+as UPLINK_TX (k, 0..5, n) (lockstep: at once; realtime: on the slot schedule inside the uplink
+window); collect its 3 downlink samples UAV_RX (k, 0..2, n) and the BS's receive scaling a (from
+the DL_TX frames, which every agent also hears); the downlink closes when everything is in, at the
+air's end-of-downlink DIAG (extra.phase = 'dl'), or at the deadline (lockstep: phase_timeout_s
+after the period began; realtime: t0 + (k + rt_apply) dt).  Then u = Re{a z} (a lost sample
+counts as z = 0, counted) plus the reference feed-forward a_ref[k], ``vehicle.command_accel(u)``,
+``vehicle.step(dt)``.  Failsafe: a UAV without any control for ``failsafe_s`` -> ``vehicle.hold()``.
+After the last period every UAV publishes its final POSE (K).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from isac_ota import controller as ctl
+from isac_ota.protocol.frames import Diag, Pose, PoseBatch, UplinkBatch, UplinkTx
+from isac_ota.protocol.schema import Kind
+from isac_ota.reference import make_reference
+
+from bs_controller.core import run_gamma
+
+UL, DL = ctl.UL_SLOTS, ctl.DL_SLOTS
+
+
+@dataclass
+class _Dl:
+    k: int
+    opened: float
+    z: np.ndarray
+    have: np.ndarray
+    a: complex | None = None
+    air_closed: bool = False
+    expect: np.ndarray | None = None   # samples the air delivered (from its 'dl' marker)
+
+
+def parse_ids(text: str, n_uavs: int) -> list[int]:
+    """'0-9', '3', '0,2,5-7' or 'all' -> sorted UAV indices, each in [0, N)."""
+    if text in (None, "", "all"):
+        return list(range(n_uavs))
+    ids: set[int] = set()
+    for part in str(text).split(","):
+        part = part.strip()
+        if "-" in part:
+            lo, hi = part.split("-", 1)
+            ids.update(range(int(lo), int(hi) + 1))
+        elif part:
+            ids.add(int(part))
+    bad = [i for i in ids if not 0 <= i < n_uavs]
+    if bad or not ids:
+        raise ValueError(f"UAV ids {text!r} must be in [0, {n_uavs}) (got {sorted(bad) or 'none'})")
+    return sorted(ids)
+
+
+class AgentCore:
+    def __init__(self, scenario, run: str, uavs: list[int], vehicles: dict, sender: str):
+        self.sc = scenario
+        self.run = run
+        self.uavs = list(uavs)
+        self.idx = {n: i for i, n in enumerate(self.uavs)}
+        self.vehicles = vehicles
+        self.sender = sender
+        self.K = scenario.swarm.periods
+        self.dt = scenario.swarm.dt
+        self.em = scenario.emulation
+        self.realtime = self.em.clock == "realtime"
+        self.ref = make_reference(scenario, self.K)
+        self.gamma = run_gamma(scenario)
+        self.t0: float | None = None
+        self.started = False
+        self.k = 0
+        self.dl: _Dl | None = None
+        self.pending: dict[int, list] = {}     # frames of a period not begun yet
+        self.last_control = {}
+        self.last_u = {n: None for n in self.uavs}
+        self.done = False
+        self.stats = {"dl_lost": 0, "deadline_misses": 0, "failsafe": 0, "late": 0, "periods": 0}
+        self.latency_ms: list[float] = []
+        self.batch = bool(getattr(self.em, "batch", False))   # POSE_BATCH / UPLINK_BATCH out
+        self._uav_arr = np.array(self.uavs, np.int64)
+
+    def start(self, now: float, t0: float | None = None) -> list:
+        if self.started:
+            return []
+        self.started = True
+        self.t0 = now if t0 is None else t0
+        for n in self.uavs:
+            self.last_control[n] = max(now, self.t0)
+        if self.realtime and now < self.t0:
+            return []
+        return self._begin(0, now)
+
+    def _start_time(self, k: int) -> float:
+        return self.t0 + k * self.dt
+
+    # -- period -------------------------------------------------------------------------------
+    def _begin(self, k: int, now: float) -> list:
+        self.k = k
+        out = []
+        final = k >= self.K
+        if self.batch:   # one POSE_BATCH for all hosted UAVs
+            out.append((now, self._pose_batch(k)))
+        for n in ([] if self.batch else self.uavs):
+            x = self.vehicles[n].state()
+            ref = self.ref.x[min(k, self.K)][n]
+            u = self.last_u[n]
+            out.append((now, Pose(self.run, k, 0, self.sender, 0, n, x, ref, u)))
+        if final:
+            self.dl = None
+            self.done = True
+            return out
+        base = self._start_time(k) if self.realtime else now
+        spacing = self.em.rt_ul_close * self.dt / (2 * UL) if self.realtime else 0.0
+        if self.batch:   # all 6 slots of all hosted UAVs in one UPLINK_BATCH at the period start
+            out.append((max(now, base), self._uplink_batch(k)))
+        for n in ([] if self.batch else self.uavs):
+            e = self.vehicles[n].state() - self.ref.x[k][n]
+            s = ctl.uav_uplink_samples(self.sc, n, k, e, self.gamma)
+            for t in range(UL):
+                out.append((max(now, base + t * spacing), UplinkTx(self.run, k, t, self.sender, 0, complex(s[t]), n)))
+        m = len(self.uavs)
+        self.dl = _Dl(k, base if self.realtime else now, np.zeros((m, DL), complex), np.zeros((m, DL), bool))
+        for f in self.pending.pop(k, []):
+            self._store(f)
+        return out + self._try_apply(now)
+
+    def deadline(self) -> float:
+        if self.realtime:
+            return self._start_time(self.dl.k) + self.em.rt_apply * self.dt
+        return self.dl.opened + self.em.phase_timeout_s
+
+    def _pose_batch(self, k: int) -> PoseBatch:
+        kk = min(k, self.K)
+        states = np.array([self.vehicles[n].state() for n in self.uavs], float)
+        refs = np.array([self.ref.x[kk][n] for n in self.uavs], float)
+        us = [self.last_u[n] for n in self.uavs]
+        controls = None if any(u is None for u in us) else np.array(us, float)
+        return PoseBatch(self.run, k, 0, self.sender, 0, self._uav_arr, states, refs, controls)
+
+    def _uplink_batch(self, k: int) -> UplinkBatch:
+        s = self._ul_buf = np.empty((len(self.uavs), UL), ctl.WIRE)
+        for i, n in enumerate(self.uavs):
+            e = self.vehicles[n].state() - self.ref.x[k][n]
+            s[i] = ctl.uav_uplink_samples(self.sc, n, k, e, self.gamma)
+        return UplinkBatch(self.run, k, 0, self.sender, 0, self._uav_arr, s)
+
+    def _store(self, f) -> None:
+        d = self.dl
+        if f.KIND == Kind.UAV_RX_BATCH:   # the whole downlink of the period: self-contained
+            for j, n in enumerate(f.uavs):
+                i = self.idx.get(int(n))
+                if i is None:
+                    continue
+                rx = f.received[j] & ~d.have[i]
+                d.z[i, rx] = f.samples[j, rx]
+                d.have[i] |= rx
+            if d.a is None:
+                d.a = np.full(DL, np.nan, complex)
+            d.a[:] = np.where(f.received.any(axis=0), f.scale, np.nan)
+            d.air_closed = True
+            d.expect = np.zeros_like(d.have)
+            for j, n in enumerate(f.uavs):
+                i = self.idx.get(int(n))
+                if i is not None:
+                    d.expect[i] = f.received[j]
+            return
+        if f.KIND == Kind.UAV_RX:
+            i = self.idx.get(f.uav)
+            if i is not None and not d.have[i, f.slot]:
+                d.z[i, f.slot] = f.sample
+                d.have[i, f.slot] = True
+        elif f.KIND == Kind.DL_TX:
+            if d.a is None:
+                d.a = np.full(DL, np.nan, complex)
+            d.a[f.slot] = f.a
+        elif f.KIND == Kind.DIAG:
+            d.air_closed = True
+            # what the air will not deliver: lost samples and slots the BS never sent
+            expect = np.zeros_like(d.have)
+            for t in f.extra.get("slots", []):
+                if 0 <= int(t) < DL:
+                    expect[:, int(t)] = True
+            for n, t in f.extra.get("lost", []):
+                i = self.idx.get(int(n))
+                if i is not None and 0 <= int(t) < DL:
+                    expect[i, int(t)] = False
+            d.expect = expect
+
+    def on_frame(self, f, now: float) -> list:
+        kind = f.KIND
+        if kind not in (Kind.UAV_RX, Kind.DL_TX, Kind.UAV_RX_BATCH) and not (kind == Kind.DIAG and f.sender == "air"
+                                                          and f.extra.get("phase") == "dl"):
+            return []
+        if kind == Kind.UAV_RX and f.uav not in self.idx:
+            return []
+        if self.dl is not None and f.period == self.dl.k:
+            self._store(f)
+            return self._try_apply(now)
+        if f.period > (self.dl.k if self.dl is not None else self.k - 1) and f.period < self.K:
+            self.pending.setdefault(f.period, []).append(f)
+            return []
+        if kind == Kind.UAV_RX:
+            self.stats["late"] += 1
+        elif kind == Kind.UAV_RX_BATCH:   # late: its samples count as lost (already, at the apply)
+            self.stats["late"] += int(f.received.sum())
+        return []
+
+    def _try_apply(self, now: float, force: bool = False) -> list:
+        d = self.dl
+        if d is None:
+            return []
+        # complete: every sample the air delivers is in, and the scaling a of every slot they are in
+        # (DL_TX frames come per slot and Zenoh does not order them against UAV_RX)
+        complete = d.a is not None and (
+            (bool(d.have.all()) and not np.isnan(d.a).any()) or
+            (d.air_closed and bool(np.all(d.have | ~d.expect))
+             and not np.isnan(d.a[d.expect.any(axis=0)]).any()))
+        if not (complete or force):
+            return []
+        return self._apply(now, timed_out=not complete)
+
+    def _apply(self, now: float, timed_out: bool) -> list:
+        d, k = self.dl, self.dl.k
+        a = d.a
+        lost = int((~d.have).sum())
+        self.stats["dl_lost"] += lost
+        failsafe = 0
+        for i, n in enumerate(self.uavs):
+            v = self.vehicles[n]
+            if a is not None and d.have[i].any():
+                aa = np.where(np.isnan(a), 0, a)  # a slot whose scaling never came gives no control
+                aa = aa.real if not np.any(aa.imag) else aa
+                u = ctl.uav_acceleration(d.z[i], aa) + self.ref.a[k][n]
+                self.last_control[n] = now
+                v.command_accel(u)
+                self.last_u[n] = u
+            elif now - self.last_control[n] > self.em.failsafe_s:
+                v.hold()
+                failsafe += 1
+                self.last_u[n] = np.zeros(3)
+            else:   # no control this period: reference feed-forward only
+                u = np.asarray(self.ref.a[k][n], float)
+                v.command_accel(u)
+                self.last_u[n] = u
+            v.step(self.dt)
+        self.stats["failsafe"] += failsafe
+        self.stats["deadline_misses"] += int(timed_out)
+        self.stats["periods"] += 1
+        lat = max(0.0, 1e3 * (now - d.opened))
+        self.latency_ms.append(lat)
+        diag = Diag(self.run, k, 0, self.sender, 0, t_period_ms=lat, lost_slots=lost,
+                    lost_slots_total=self.stats["dl_lost"], deadline_miss=bool(timed_out),
+                    deadline_misses_total=self.stats["deadline_misses"],
+                    extra={"uavs": [self.uavs[0], self.uavs[-1]], "failsafe": failsafe,
+                           "failsafe_total": self.stats["failsafe"], "a_missing": a is None})
+        self.dl = None
+        out = [(now, diag)]
+        if self.realtime and k + 1 <= self.K and now < self._start_time(k + 1):
+            self.k = k + 1        # begun by poll() at the period start
+            return out
+        return out + self._begin(k + 1, now)
+
+    # -- time ---------------------------------------------------------------------------------
+    def poll(self, now: float) -> list:
+        if not self.started or self.done:
+            return []
+        if self.dl is None:
+            if self.realtime and now >= self._start_time(self.k):
+                return self._begin(self.k, now)
+            return []
+        if now >= self.deadline():
+            return self._try_apply(now, force=True)
+        return []
+
+    def next_deadline(self) -> float | None:
+        if not self.started or self.done:
+            return None
+        if self.dl is None:
+            return self._start_time(self.k) if self.realtime else None
+        return self.deadline()

@@ -1,0 +1,131 @@
+"""`isac-ota agent --ids 0-9`: a UAV agent process hosting one UAV or a range of them.
+
+Start: build the vehicles from ``scenario.vehicle`` (uav_agent/vehicles/fleet.py), bring every one up
+in parallel (MAVLink: heartbeat, mode, arm, take off, fly to the start point = the simulator's initial
+state; integrator: at once), and only then declare the agent's liveliness token (the launcher sends
+START once every agent is alive, so the run begins with every vehicle airborne at its start point)
+and one token ``alive/uav/<n>`` per UAV.  A vehicle lost mid-run (heartbeat / link) drops its UAV's
+token, is reported by a LOG frame (``UAV n gone``), and is recovered in the background; it rejoins
+(token and LOG ``UAV n rejoined``) without stopping the other UAVs (uav_agent/supervisor.py).
+"""
+from __future__ import annotations
+
+import logging
+import sys
+import time
+
+from deploy.scenario_args import add_scenario_arguments
+from deploy.zenoh_session import Bus, ProcessLoop, role_arguments, role_scenario, setup_logging
+from isac_ota.protocol import keys
+
+log = logging.getLogger("uav_agent")
+
+
+def add_arguments(p):
+    add_scenario_arguments(p)
+    role_arguments(p)
+    p.add_argument("--ids", default="all", metavar="RANGE",
+                   help="UAVs hosted by this process: '0-9', '3', '0,2,5-7' or 'all' (default)")
+    p.add_argument("--vehicle", choices=("builtin", "integrator", "mavlink"), default=None,
+                   help="vehicle backend (default: the scenario's vehicle.backend); builtin without "
+                        "--vehicle-urls hosts the built-in MAVLink vehicles in this process")
+    p.add_argument("--vehicle-urls", default=None, metavar="URL,URL,...",
+                   help="MAVLink connection string of every hosted UAV, in --ids order (default: "
+                        "vehicle.connection for mavlink; the launcher passes its vehicle hosts' URLs)")
+
+
+def make_vehicles(scenario, ids, backend: str | None = None, urls=None) -> dict:
+    """{n: started vehicle} (kept for callers that only need integrators)."""
+    from uav_agent.vehicles import fleet
+
+    vehicles, _servers = fleet.make_vehicles(scenario, ids, backend, urls)
+    fleet.start_all(vehicles, scenario.vehicle.start_timeout_s)
+    return vehicles
+
+
+def run(args) -> int:
+    from channel_emulator.main import check_controller, finish
+    from isac_ota.config import ConfigError
+    from isac_ota.protocol.frames import Log
+    from uav_agent.agent import AgentCore, parse_ids
+    from uav_agent.supervisor import SupervisedVehicle, VehicleSupervisor
+    from uav_agent.vehicles import fleet
+    from uav_agent.vehicles.base import VehicleError
+
+    setup_logging(args.log_level)
+    sc = role_scenario(args)
+    if args.vehicle:
+        sc = sc.with_overrides({"vehicle.backend": args.vehicle})
+    check_controller(sc, "agent")
+    try:
+        ids = parse_ids(args.ids, sc.swarm.uavs)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    urls = [u.strip() for u in args.vehicle_urls.split(",")] if args.vehicle_urls else None
+    ident = f"agent-{ids[0]}" if len(ids) == 1 else f"agent-{ids[0]}-{ids[-1]}"
+    bus = Bus(sc, args.run, ident, listen=args.listen, connect=args.connect)
+    r, pre = args.run, sc.emulation.prefix
+    for n in ids:
+        bus.subscribe(keys.dl_rx(r, n, pre))
+    for k in (keys.dl_tx(r, pre), keys.diag(r, "air", pre), keys.ctl_all(r, pre)):
+        bus.subscribe(k)
+    bus.subscribe(keys.dl_rxb(r, ident, pre))   # UAV_RX_BATCH (emulation.batch)
+    vehicles, servers, tokens = {}, [], {}
+    sup = None
+    backend = sc.vehicle.backend
+    progress = (lambda s: print(s, file=sys.stderr, flush=True)) if backend == "mavlink" else log.info
+    try:
+        vehicles, servers = fleet.make_vehicles(sc, ids, backend, urls, progress=progress)
+        t0 = time.monotonic()
+        if backend == "integrator":
+            for v in vehicles.values():
+                v.start(0.0)
+        else:
+            print(f"{ident}: starting {len(vehicles)} {backend} vehicle(s)", file=sys.stderr, flush=True)
+            try:
+                fleet.start_all(vehicles, sc.vehicle.start_timeout_s)
+            except VehicleError as exc:
+                print(f"{ident}: vehicle start failed: {exc}", file=sys.stderr, flush=True)
+                return 4
+            print(f"{ident}: every vehicle airborne at its start point after "
+                  f"{time.monotonic() - t0:.1f} s", file=sys.stderr, flush=True)
+        liveliness = bus.session.liveliness()
+
+        def on_change(n: int, alive: bool) -> None:
+            tok = tokens.pop(n, None)
+            if tok is not None:
+                tok.undeclare()
+            if alive:
+                tokens[n] = liveliness.declare_token(keys.alive(r, "uav", str(n), pre))
+            msg = f"UAV {n} {'rejoined' if alive else 'gone'}"
+            print(f"{ident}: {msg}", file=sys.stderr, flush=True)
+            try:
+                bus.put(Log(r, int(getattr(core, "k", 0)), 0, ident, time.time_ns(),
+                            logging.WARNING if not alive else logging.INFO, msg, "uav_agent.supervisor"))
+            except Exception:   # noqa: BLE001 - reporting must not break the loop
+                log.exception("LOG frame")
+
+        sup = VehicleSupervisor(vehicles, recover_timeout=sc.vehicle.recover_timeout_s, on_change=on_change)
+        proxies = {n: SupervisedVehicle(n, v, sup, v.state()) for n, v in vehicles.items()}
+        core = AgentCore(sc, r, ids, proxies, ident)
+        for n in ids:
+            tokens[n] = liveliness.declare_token(keys.alive(r, "uav", str(n), pre))
+        bus.alive("agent", ident)
+        loop = ProcessLoop(bus, core)
+        rc = loop.run()
+        core.stats.update({**sup.stats, "uavs_gone": sorted(sup.gone),
+                           "vehicle_events": [[round(t, 3), n, what] for t, n, what in sup.events]})
+        return finish(bus, core, loop, rc)
+    finally:
+        if sup is not None:
+            sup.close()
+        for tok in tokens.values():
+            try:
+                tok.undeclare()
+            except Exception:   # noqa: BLE001
+                pass
+        for v in vehicles.values():
+            v.close()
+        for s in servers:
+            s.close()
+        bus.close()
