@@ -16,6 +16,9 @@
 * chunks (zstd) are cut at ``chunk_size`` bytes and at least every ``flush_interval`` seconds and
   flushed to the OS, so a SIGKILLed recorder leaves a file readable up to its last flush
   (``recorder.read`` reads such a file);
+* ``foxglove=True`` also writes Foxglove-native channels derived from the frames (the swarm as a
+  ``foxglove.SceneUpdate`` in the frame ``swarm``, ``foxglove.PosesInFrame``, LOG frames as
+  ``foxglove.Log``, per-UAV error / BS SNR as JSON; see ``analysis/foxglove.py``); off by default;
 * a CONTROL STOP frame on ``ctl/all`` or ``ctl/recorder`` (or ``ctl/<process id>``) requests a stop
   (after ``linger`` s, for late frames): ``wait()`` returns; the owner then calls ``close()``.
 
@@ -55,7 +58,7 @@ class Recorder:
     def __init__(self, session, run: str, path: str, scenario_dict: dict | None = None, *,
                  prefix: str = keys.DEFAULT_PREFIX, ident: str = "0", flush_interval: float = 0.5,
                  chunk_size: int = 256 * 1024, compression: str = "zstd", linger: float = 0.2,
-                 dims: Dims | None = None, liveliness: bool = True):
+                 dims: Dims | None = None, liveliness: bool = True, foxglove: bool = False):
         self.session = session
         self.run = run
         self.path = str(path)
@@ -90,6 +93,9 @@ class Recorder:
         self._started_ns = 0
         self._stop_at: float | None = None
         self.flushes = 0
+        self.foxglove = foxglove
+        self._fox = None          # (FoxgloveDeriver, FoxgloveWriter) once the file is open
+        self.foxglove_messages = 0
 
     # -- lifecycle -------------------------------------------------------------------------------
     def start(self) -> "Recorder":
@@ -99,6 +105,9 @@ class Recorder:
         self._started_ns = time.time_ns()
         if self.scenario is not None:
             self._write_config(self.scenario, source="argument")
+        if self.foxglove:
+            from analysis.foxglove import FoxgloveDeriver, FoxgloveWriter
+            self._fox = (FoxgloveDeriver(self.scenario), FoxgloveWriter(self._writer))
         self._file.flush()
         self._thread = threading.Thread(target=self._loop, name="recorder-writer", daemon=True)
         self._thread.start()
@@ -204,6 +213,11 @@ class Recorder:
                                  publish_time=frame.t_send_ns, sequence=self.counts[key])
         if info.kind == Kind.CONTROL:
             self._on_control(frame, info)
+        if self._fox is not None:
+            try:
+                self.foxglove_messages += self._fox[1].write(self._fox[0].on_frame(frame, recv_ns))
+            except Exception:  # a derived channel must never cost a recorded frame
+                log.exception("foxglove channels for %s", key)
         return True
 
     def _add_channel(self, key: str, info) -> int:
@@ -241,6 +255,11 @@ class Recorder:
         w = self._writer
         if w is None:
             return
+        if self._fox is not None:
+            try:
+                self.foxglove_messages += self._fox[1].write(self._fox[0].flush())
+            except Exception:
+                log.exception("foxglove channels at close")
         w.add_metadata("rejects", {"total": str(self.rejects.total), "json": json.dumps(self.rejects.as_dict()),
                                    **{f"{k}/{r}": str(n) for k, d in self.rejects.as_dict().items()
                                       for r, n in d.items()}})
@@ -249,7 +268,8 @@ class Recorder:
             "rejects": str(self.rejects.total), "deletes_ignored": str(self.deletes),
             "queue_max": str(self.queue_max), "started_ns": str(self._started_ns),
             "stopped_ns": str(time.time_ns()), "stop_reason": self._stop_reason or "closed",
-            "counts_json": json.dumps(dict(self.counts), sort_keys=True)})
+            "counts_json": json.dumps(dict(self.counts), sort_keys=True),
+            **({"foxglove_messages": str(self.foxglove_messages)} if self.foxglove else {})})
         w.finish()
         self._file.close()
         self._writer = None

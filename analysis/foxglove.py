@@ -1,0 +1,347 @@
+"""Foxglove-native channels derived from a run's frames (for the 3D, Plot and Log panels).
+
+``FoxgloveDeriver`` turns protocol frames into Foxglove messages; ``FoxgloveWriter`` registers
+their schemas/channels on an MCAP writer and writes them.  Used live by the recorder
+(``Recorder(..., foxglove=True)``) and offline by ``convert(log, out)``
+(``isac-ota analyze LOG --foxglove OUT.mcap``: a copy of the log with the channels added).
+
+Channels (all in the coordinate frame ``swarm``, declared on ``/tf`` as a child of ``world``):
+
+=======================  ==========================  ===========================================
+topic                    schema (encoding)           content
+=======================  ==========================  ===========================================
+``/tf``                  foxglove.FrameTransforms    ``world`` -> ``swarm`` (identity), at start
+``/foxglove/swarm``      foxglove.SceneUpdate        per POSE: entity ``uav/<n>`` (sphere at the
+                                                     UAV, cube at its reference, error line);
+                                                     at start: ``bs`` (cube) and ``object``
+``/foxglove/poses``      foxglove.PosesInFrame       per period: every UAV's position
+``/foxglove/references`` foxglove.PosesInFrame       per period: every UAV's reference position
+``/foxglove/log``        foxglove.Log                every LOG frame (name = sending process)
+``/foxglove/metrics``    JSON (jsonschema)           per period: ``mean_error``, ``errors[n]``,
+                                                     ``pos_error_m[n]`` (plottable per UAV)
+``/foxglove/bs``         JSON (jsonschema)           per BS DIAG: ``snr_db``, ``lost_slots``,
+                                                     ``deadline_miss``, ``t_*_ms``
+``/foxglove/sensing``    JSON (jsonschema)           per SENSING: ``alpha_ul``, ``alpha_dl``,
+                                                     ``snr_db``, ``alpha_true``, errors
+=======================  ==========================  ===========================================
+"""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+
+FRAME_ID = "swarm"
+WORLD = "world"
+TOPIC_TF = "/tf"
+TOPIC_SCENE = "/foxglove/swarm"
+TOPIC_POSES = "/foxglove/poses"
+TOPIC_REFS = "/foxglove/references"
+TOPIC_LOG = "/foxglove/log"
+TOPIC_METRICS = "/foxglove/metrics"
+TOPIC_BS = "/foxglove/bs"
+TOPIC_SENSING = "/foxglove/sensing"
+SCHEMAS = {TOPIC_TF: "foxglove.FrameTransforms", TOPIC_SCENE: "foxglove.SceneUpdate",
+           TOPIC_POSES: "foxglove.PosesInFrame", TOPIC_REFS: "foxglove.PosesInFrame", TOPIC_LOG: "foxglove.Log"}
+_JSON_SCHEMAS = {
+    TOPIC_METRICS: {"type": "object", "properties": {
+        "period": {"type": "integer"}, "time_s": {"type": "number"}, "mean_error": {"type": "number"},
+        "errors": {"type": "array", "items": {"type": "number"}},
+        "pos_error_m": {"type": "array", "items": {"type": "number"}}}},
+    TOPIC_BS: {"type": "object", "properties": {
+        "period": {"type": "integer"}, "snr_db": {"type": "number"}, "lost_slots": {"type": "integer"},
+        "lost_slots_total": {"type": "integer"}, "deadline_miss": {"type": "boolean"},
+        "t_uplink_ms": {"type": "number"}, "t_sensing_ms": {"type": "number"}, "t_solve_ms": {"type": "number"},
+        "t_period_ms": {"type": "number"}, "solver_status": {"type": "string"}}},
+    TOPIC_SENSING: {"type": "object", "properties": {
+        "period": {"type": "integer"}, "alpha_ul": {"type": "number"}, "alpha_dl": {"type": "number"},
+        "snr_db": {"type": "number"}, "alpha_true": {"type": "number"}, "error_ul": {"type": "number"},
+        "error_dl": {"type": "number"}}},
+}
+_LEVELS = ((40, 4), (30, 3), (20, 2), (10, 1))  # python logging level -> foxglove.Log.Level (>=50: FATAL)
+
+
+def _pb():
+    from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+    from foxglove_schemas_protobuf.Log_pb2 import Log
+    from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+    return {"foxglove.FrameTransforms": FrameTransforms, "foxglove.SceneUpdate": SceneUpdate,
+            "foxglove.PosesInFrame": PosesInFrame, "foxglove.Log": Log}
+
+
+def _stamp(msg_ts, t_ns: int) -> None:
+    msg_ts.seconds, msg_ts.nanos = divmod(int(t_ns), 1_000_000_000)
+
+
+def _color(c, i: int, alpha: float = 1.0) -> None:
+    import colorsys
+    r, g, b = colorsys.hsv_to_rgb((i * 0.618034) % 1.0, 0.75, 0.95)
+    c.r, c.g, c.b, c.a = r, g, b, alpha
+
+
+def _level(py_level: int) -> int:
+    if py_level >= 50:
+        return 5
+    for lo, fl in _LEVELS:
+        if py_level >= lo:
+            return fl
+    return 0
+
+
+class FoxgloveDeriver:
+    """Frames in, Foxglove messages out: ``on_frame(frame, t_ns) -> [(topic, message, t_ns)]`` where
+    message is a protobuf object (SCHEMAS) or a dict (the JSON topics)."""
+
+    def __init__(self, scenario_dict: dict | None = None, n_uavs: int | None = None, frame_id: str = FRAME_ID):
+        self.frame_id = frame_id
+        self.sc = scenario_dict or {}
+        self.N = n_uavs or (self.sc.get("swarm", {}) or {}).get("uavs")
+        self.dt = float((self.sc.get("swarm", {}) or {}).get("dt", 0.0) or 0.0)
+        self.pb = _pb()
+        self.open: dict[int, dict] = {}     # period -> uav -> (state, ref)
+        self.max_k = -1
+        self.alpha_true = None
+        try:
+            ch, radar = self.sc["channel"], self.sc["radar"]
+            d = np.asarray(radar["object_position"], float)[:2] - np.asarray(ch["bs_position"], float)[:2]
+            self.alpha_true = float(np.arccos(np.clip(d[0] / max(np.hypot(*d), 1e-12), -1, 1)))
+        except (KeyError, TypeError, ValueError):
+            pass
+        self.started = False
+
+    def start(self, t_ns: int) -> list:
+        """The static messages: the frame transform and the BS / sensed object entities."""
+        self.started = True
+        tf = self.pb["foxglove.FrameTransforms"]()
+        x = tf.transforms.add()
+        _stamp(x.timestamp, t_ns)
+        x.parent_frame_id, x.child_frame_id = WORLD, self.frame_id
+        x.rotation.w = 1.0
+        out = [(TOPIC_TF, tf, t_ns)]
+        su = self.pb["foxglove.SceneUpdate"]()
+        try:
+            bs = self.sc["channel"]["bs_position"]
+            e = su.entities.add()
+            _stamp(e.timestamp, t_ns)
+            e.frame_id, e.id, e.frame_locked = self.frame_id, "bs", True
+            c = e.cubes.add()
+            c.pose.position.x, c.pose.position.y, c.pose.position.z = (float(v) for v in bs)
+            c.pose.orientation.w = 1.0
+            c.size.x = c.size.y = c.size.z = 3.0
+            c.color.r, c.color.g, c.color.b, c.color.a = 0.2, 0.2, 0.2, 1.0
+            t = e.texts.add()
+            t.pose.position.x, t.pose.position.y, t.pose.position.z = float(bs[0]), float(bs[1]), float(bs[2]) + 3
+            t.pose.orientation.w = 1.0
+            t.billboard, t.font_size, t.text = True, 14.0, "BS"
+            t.color.r = t.color.g = t.color.b = t.color.a = 1.0
+            obj = self.sc["radar"]["object_position"]
+            e = su.entities.add()
+            _stamp(e.timestamp, t_ns)
+            e.frame_id, e.id, e.frame_locked = self.frame_id, "object", True
+            s = e.spheres.add()
+            s.pose.position.x, s.pose.position.y, s.pose.position.z = (float(v) for v in obj)
+            s.pose.orientation.w = 1.0
+            s.size.x = s.size.y = s.size.z = 2.0
+            s.color.r, s.color.g, s.color.b, s.color.a = 1.0, 0.2, 0.2, 0.9
+        except (KeyError, TypeError, ValueError):
+            pass
+        if su.entities:
+            out.append((TOPIC_SCENE, su, t_ns))
+        return out
+
+    def on_frame(self, f, t_ns: int) -> list:
+        from isac_ota.protocol import Kind
+
+        out = [] if self.started else self.start(t_ns)
+        k = f.KIND
+        if k == Kind.POSE:
+            out += self._pose(f, t_ns)
+        elif k == Kind.LOG:
+            m = self.pb["foxglove.Log"]()
+            _stamp(m.timestamp, f.t_send_ns or t_ns)
+            m.level, m.message, m.name = _level(f.level), f.message, f.sender
+            m.file, m.line = f.file, int(f.line)
+            out.append((TOPIC_LOG, m, t_ns))
+        elif k == Kind.DIAG and f.sender == "bs" and not f.extra.get("final"):
+            out.append((TOPIC_BS, {"period": f.period, "snr_db": f.snr_db, "lost_slots": f.lost_slots,
+                                   "lost_slots_total": f.lost_slots_total, "deadline_miss": f.deadline_miss,
+                                   "t_uplink_ms": f.t_uplink_ms, "t_sensing_ms": f.t_sensing_ms,
+                                   "t_solve_ms": f.t_solve_ms, "t_period_ms": f.t_period_ms,
+                                   "solver_status": f.solver_status}, t_ns))
+        elif k == Kind.SENSING:
+            d = {"period": f.period, "alpha_ul": f.alpha_ul, "alpha_dl": f.alpha_dl, "snr_db": f.snr_db}
+            if self.alpha_true is not None:
+                d["alpha_true"] = self.alpha_true
+                d["error_ul"] = abs(f.alpha_ul - self.alpha_true)
+                if f.alpha_dl >= 0:
+                    d["error_dl"] = abs(f.alpha_dl - self.alpha_true)
+            out.append((TOPIC_SENSING, d, t_ns))
+        return out
+
+    def _pose(self, f, t_ns: int) -> list:
+        n, k = f.uav, f.period
+        x, r = np.asarray(f.state, float), np.asarray(f.reference, float)
+        su = self.pb["foxglove.SceneUpdate"]()
+        e = su.entities.add()
+        _stamp(e.timestamp, t_ns)
+        e.frame_id, e.id, e.frame_locked = self.frame_id, f"uav/{n}", True
+        kv = e.metadata.add()
+        kv.key, kv.value = "period", str(k)
+        s = e.spheres.add()
+        s.pose.position.x, s.pose.position.y, s.pose.position.z = x[:3]
+        s.pose.orientation.w = 1.0
+        s.size.x = s.size.y = s.size.z = 1.5
+        _color(s.color, n)
+        c = e.cubes.add()
+        c.pose.position.x, c.pose.position.y, c.pose.position.z = r[:3]
+        c.pose.orientation.w = 1.0
+        c.size.x = c.size.y = c.size.z = 0.6
+        _color(c.color, n, 0.4)
+        ln = e.lines.add()
+        ln.type = 0  # LINE_STRIP
+        ln.thickness, ln.scale_invariant = 1.0, True
+        ln.pose.orientation.w = 1.0
+        for p in (x[:3], r[:3]):
+            q = ln.points.add()
+            q.x, q.y, q.z = (float(v) for v in p)
+        _color(ln.color, n, 0.6)
+        out = [(TOPIC_SCENE, su, t_ns)]
+        self.open.setdefault(k, {})[n] = (x, r, t_ns)
+        if self.N is not None and len(self.open[k]) >= self.N:
+            out += self._close(k)
+        if k > self.max_k:
+            self.max_k = k
+            for j in [j for j in self.open if j < k - 1]:
+                out += self._close(j)
+        return out
+
+    def _close(self, k: int) -> list:
+        per = self.open.pop(k, None)
+        if not per:
+            return []
+        t_ns = max(v[2] for v in per.values())
+        out = []
+        for topic, idx in ((TOPIC_POSES, 0), (TOPIC_REFS, 1)):
+            m = self.pb["foxglove.PosesInFrame"]()
+            _stamp(m.timestamp, t_ns)
+            m.frame_id = self.frame_id
+            for n in sorted(per):
+                p = m.poses.add()
+                p.position.x, p.position.y, p.position.z = (float(v) for v in per[n][idx][:3])
+                p.orientation.w = 1.0
+            out.append((topic, m, t_ns))
+        size = max(per) + 1
+        errs = [None] * size
+        pos = [None] * size
+        for n, (x, r, _) in per.items():
+            errs[n] = float(np.mean(np.abs(x - r)))
+            pos[n] = float(np.linalg.norm((x - r)[:3]))
+        vals = [v for v in errs if v is not None]
+        out.append((TOPIC_METRICS, {"period": k, "time_s": k * self.dt, "mean_error": float(np.mean(vals)),
+                                    "errors": errs, "pos_error_m": pos}, t_ns))
+        return out
+
+    def flush(self) -> list:
+        out = []
+        for k in sorted(self.open):
+            out += self._close(k)
+        return out
+
+
+class FoxgloveWriter:
+    """Registers the Foxglove schemas/channels on an ``mcap.writer.Writer`` on first use."""
+
+    def __init__(self, writer):
+        self.w = writer
+        self.channels: dict[str, int] = {}
+        self.seq: dict[str, int] = {}
+        self.messages = 0
+
+    def _channel(self, topic: str, msg) -> int:
+        cid = self.channels.get(topic)
+        if cid is not None:
+            return cid
+        if isinstance(msg, dict):
+            sid = self.w.register_schema(name="isac_ota." + topic.strip("/").replace("/", "."), encoding="jsonschema",
+                                         data=json.dumps(_JSON_SCHEMAS[topic]).encode())
+            cid = self.w.register_channel(topic=topic, message_encoding="json", schema_id=sid,
+                                          metadata={"derived": "foxglove"})
+        else:
+            from mcap_protobuf.schema import build_file_descriptor_set
+            sid = self.w.register_schema(name=msg.DESCRIPTOR.full_name, encoding="protobuf",
+                                         data=build_file_descriptor_set(type(msg)).SerializeToString())
+            cid = self.w.register_channel(topic=topic, message_encoding="protobuf", schema_id=sid,
+                                          metadata={"derived": "foxglove", "frame_id": FRAME_ID})
+        self.channels[topic] = cid
+        return cid
+
+    def write(self, items) -> int:
+        for topic, msg, t_ns in items:
+            if isinstance(msg, dict):
+                msg = _clean(msg)
+            cid = self._channel(topic, msg)
+            data = (json.dumps(msg, allow_nan=False, default=_nan_safe).encode() if isinstance(msg, dict)
+                    else msg.SerializeToString())
+            n = self.seq.get(topic, 0) + 1
+            self.seq[topic] = n
+            self.w.add_message(channel_id=cid, log_time=int(t_ns), publish_time=int(t_ns), data=data, sequence=n)
+            self.messages += 1
+        return len(items)
+
+
+def _nan_safe(o):
+    return None
+
+
+def _clean(d: dict) -> dict:
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
+
+
+def convert(src: str, dst: str, *, skip_corrupt: bool = False) -> int:
+    """Copy ``src`` to ``dst`` (same schemas, channels, messages, metadata) adding the Foxglove channels;
+    returns the number of Foxglove messages written.  Streaming (bounded memory)."""
+    from mcap.writer import CompressionType, Writer
+
+    from recorder.read import LogReader
+
+    from .logmeta import read_run_config
+
+    cfg, _ = read_run_config(src)
+    reader = LogReader(src, skip_corrupt=skip_corrupt)
+    fh = open(dst, "wb")
+    w = Writer(fh, compression=CompressionType.ZSTD)
+    w.start(profile="", library="isac-ota foxglove convert")
+    fw = FoxgloveWriter(w)
+    der = FoxgloveDeriver(cfg)
+    schemas: dict[int, int] = {}
+    channels: dict[int, int] = {}
+    meta_done: set = set()
+    for m in reader:
+        for name, md in reader.metadata.items():
+            if name not in meta_done:
+                w.add_metadata(name, md)
+                meta_done.add(name)
+        ch = reader.channels[m.channel_id]
+        cid = channels.get(m.channel_id)
+        if cid is None:
+            sc = reader.schemas.get(ch.schema_id)
+            sid = 0
+            if sc is not None:
+                sid = schemas.get(sc.id)
+                if sid is None:
+                    sid = schemas[sc.id] = w.register_schema(name=sc.name, encoding=sc.encoding, data=sc.data)
+            cid = channels[m.channel_id] = w.register_channel(topic=ch.topic, message_encoding=ch.message_encoding,
+                                                              schema_id=sid, metadata=dict(ch.metadata))
+        w.add_message(channel_id=cid, log_time=m.log_time_ns, publish_time=m.publish_time_ns, data=m.data,
+                      sequence=m.sequence)
+        if m.frame is not None:
+            fw.write(der.on_frame(m.frame, m.log_time_ns))
+    fw.write(der.flush())
+    for name, md in reader.metadata.items():
+        if name not in meta_done:
+            w.add_metadata(name, md)
+    w.finish()
+    fh.close()
+    return fw.messages

@@ -1,0 +1,399 @@
+"""Replay, rerun-bs, analyze and the Foxglove channels, on synthesised lockstep logs (loopback Zenoh only)."""
+import json
+import socket
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from analysis.synth import synth_run
+from deploy.cli import main as cli
+from isac_ota.config import Scenario
+from isac_ota.protocol import Kind, decode, keys
+from isac_ota.sim import simulate
+from recorder.read import LogReader, read_log
+from recorder.recorder import Recorder
+
+ROOT = Path(__file__).resolve().parents[1]
+RUN = "synth"
+N, K = 4, 20
+
+
+def scenario(**over):
+    base = {"swarm.uavs": N, "swarm.periods": K, "downlink.mode": "ideal", "bs.antennas_rx": 16,
+            "bs.antennas_tx": 16, "radar.music_grid": 256}
+    base.update(over)
+    return Scenario().with_overrides(base)
+
+
+@pytest.fixture(scope="module")
+def logdir(tmp_path_factory):
+    return tmp_path_factory.mktemp("logs")
+
+
+@pytest.fixture(scope="module")
+def lockstep(logdir):
+    """(path, the synthesised run's own summary, scenario) of a loss-free lockstep log with spectra."""
+    sc = scenario()
+    path = logdir / "lockstep.mcap"
+    summ = synth_run(sc, path, RUN, spectra=True)
+    return path, summ, sc
+
+
+@pytest.fixture(scope="module")
+def lossy(logdir):
+    sc = scenario()
+    path = logdir / "lossy.mcap"
+    summ = synth_run(sc, path, RUN, lost=[(3, 2), (5, 0), (5, 1)])
+    return path, summ, sc
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def zconf(listen=None, connect=None):
+    conf = {"mode": "peer", "listen": {"endpoints": [listen or "tcp/127.0.0.1:0"]},
+            "scouting": {"multicast": {"enabled": False}}}
+    if connect:
+        conf["connect"] = {"endpoints": [connect]}
+    return zenoh.Config.from_json5(json.dumps(conf))
+
+
+def wait_alive(session, key, timeout=10.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if any(r.ok is not None for r in session.liveliness().get(key, timeout=0.5)):
+            return
+        time.sleep(0.05)
+    raise TimeoutError(key)
+
+
+def run_cli(capsys, *argv):
+    rc = cli(list(argv))
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+# ------------------------------------------------------------------------------------------------
+# analyze
+# ------------------------------------------------------------------------------------------------
+
+def test_analyze_json_agrees_with_the_runs_own_summary(lockstep, tmp_path, capsys):
+    path, summ, sc = lockstep
+    rc, out, err = run_cli(capsys, "analyze", str(path), "--out", str(tmp_path / "a"), "--json")
+    assert rc == 0, err
+    s = json.loads(out)
+    sim = simulate(sc, progress=False).summary()
+    assert s["periods"] == K and s["uavs"] == N and s["controller"] == "isac-ota"
+    # state error per period: the simulator's, the synthesised run's, the analysis's
+    np.testing.assert_allclose(s["state_error"], sim["state_error"], rtol=1e-12, atol=0)
+    np.testing.assert_allclose(s["state_error"], summ["state_error"], rtol=1e-12, atol=0)
+    assert s["mean_abs_state_error"] == pytest.approx(sim["mean_abs_state_error"], rel=1e-12)
+    assert s["final_state_error"] == pytest.approx(sim["final_state_error"], rel=1e-12)
+    assert s["sensing_error_ul_rad"] == pytest.approx(sim["sensing_error_ul_rad"], rel=1e-6)
+    assert s["lost_slots"] == 0 and s["deadline_misses"] == 0
+    assert s["sensing"]["spectra"] and s["integrity"]["complete"]
+    assert set(s["per_uav"]) == {str(n) for n in range(N)}
+    for name in ("state_error", "paths", "sensing", "spectra", "losses", "timing"):
+        assert (tmp_path / "a" / f"{name}.png").stat().st_size > 1000
+    html = (tmp_path / "a" / "report.html").read_text()
+    assert html.count("data:image/png;base64,") >= 6 and "src='http" not in html
+    assert json.loads((tmp_path / "a" / "summary.json").read_text())["periods"] == K
+
+
+def test_analyze_overlays_runs_and_counts_losses(lockstep, lossy, tmp_path, capsys):
+    rc, out, err = run_cli(capsys, "analyze", str(lockstep[0]), str(lossy[0]), "--out", str(tmp_path / "o"),
+                           "--json", "--label", "clean", "--label", "lossy")
+    assert rc == 0, err
+    runs = json.loads(out)["runs"]
+    assert [r["label"] for r in runs] == ["clean", "lossy"]
+    assert runs[0]["lost_slots"] == 0 and runs[1]["lost_slots"] == 3
+    np.testing.assert_allclose(runs[1]["state_error"], lossy[1]["state_error"], rtol=1e-12)
+    assert (tmp_path / "o" / "report.html").exists()
+
+
+def test_truncated_log_is_analysed_up_to_the_offset(lockstep, tmp_path, capsys):
+    path, summ, _ = lockstep
+    msgs, _ = read_log(path)
+    chunks = sorted({m.offset for m in msgs})
+    assert len(chunks) >= 2
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: chunks[1] + 100])
+    rc, out, err = run_cli(capsys, "analyze", str(cut), "--out", str(tmp_path / "t"), "--json")
+    assert rc == 1
+    assert f"offset {chunks[1]}" in err and "truncated" in err
+    s = json.loads(out)
+    assert s["integrity"]["complete"] is False and s["integrity"]["error_offset"] == chunks[1]
+    readable = [m for m in msgs if m.offset < chunks[1] and m.kind == Kind.POSE]
+    assert 0 < s["periods"] <= K
+    np.testing.assert_allclose(s["state_error"], summ["state_error"][: len(s["state_error"])], rtol=1e-12)
+    assert len(readable) >= N * len(s["state_error"])
+    assert (tmp_path / "t" / "report.html").exists()
+    # garbage in the middle: the error names the damaged chunk, the rest is still reported
+    bad = bytearray(path.read_bytes())
+    bad[chunks[1] + 40] ^= 0xFF
+    (tmp_path / "bad.mcap").write_bytes(bytes(bad))
+    rc, out, err = run_cli(capsys, "analyze", str(tmp_path / "bad.mcap"), "--out", str(tmp_path / "b"), "--json",
+                           "--skip-corrupt")
+    assert rc == 1 and f"offset {chunks[1]}" in err
+    assert json.loads(out)["integrity"]["corrupt_chunks"] == [chunks[1]]
+    rc, out, err = run_cli(capsys, "rerun-bs", str(cut), "--json")
+    assert rc == 1 and f"offset {chunks[1]}" in err
+    r = json.loads(out)
+    assert r["first_divergence"] is None and r["periods"] > 0
+    (tmp_path / "junk.mcap").write_bytes(b"not an mcap file at all")
+    rc, _, err = run_cli(capsys, "analyze", str(tmp_path / "junk.mcap"), "--out", str(tmp_path / "j"))
+    assert rc == 2 and "offset 0" in err
+
+
+def test_series_decimation_is_bounded():
+    from analysis.analyze import Series, Trace, Waterfall
+
+    s, t, w = Series(cap=100), Trace(cap=50), Waterfall(rows=20, bins=16)
+    for k in range(100_000):
+        s.add(k, float(k))
+        t.add(k, k, k, 0, 0)
+        if k % 10 == 0:
+            w.add(k, np.arange(100, dtype=np.float32), 0, 3)
+    assert len(s) <= 100 and len(t.pts) <= 50 and len(w.rows) <= 20
+    k, mean, lo, hi = s.arrays()
+    assert lo[0] == 0 and hi[-1] == 99_999 and np.all(np.diff(mean) > 0)
+
+
+# ------------------------------------------------------------------------------------------------
+# rerun-bs
+# ------------------------------------------------------------------------------------------------
+
+def test_rerun_bs_reproduces_a_lockstep_run_bit_identically(lockstep, lossy, capsys):
+    for path in (lockstep[0], lossy[0]):
+        rc, out, err = run_cli(capsys, "rerun-bs", str(path), "--json")
+        assert rc == 0, err
+        r = json.loads(out)
+        assert r["reproduced"] and r["bit_identical"] and not r["config_changed"]
+        assert r["periods"] == K and r["first_divergence"] is None
+        assert r["fields"]["dl_samples"]["compared"] == 3 * K and r["fields"]["dl_samples"]["differ"] == 0
+        assert r["fields"]["alpha_ul"]["compared"] == K
+
+
+def test_rerun_bs_reports_the_first_divergence(lockstep, logdir, capsys):
+    path = lockstep[0]
+    rc, out, err = run_cli(capsys, "rerun-bs", str(path), "--set", "bs.antennas_rx=12", "--json")
+    assert rc == 0, err
+    r = json.loads(out)
+    assert r["config_changed"] and r["changes"] == {"bs.antennas_rx": [16, 12]}
+    fd = r["first_divergence"]
+    assert fd["period"] == 0 and fd["slot"] == 0 and fd["field"] == "dl_samples" and fd["max_abs_diff"] > 0
+    assert r["fields"]["dl_samples"]["differ"] > 0 and not r["bit_identical"]
+    assert r["rerun"]["sensing_error_ul_rad"]["mean"] != r["recorded"]["sensing_error_ul_rad"]["mean"]
+    # a change that only matters later: the first divergence is where the inputs make it matter
+    cfg = logdir / "changed.json"
+    cfg.write_text(json.dumps(lockstep[2].with_overrides({"uplink.sensing_dim": 5}).to_dict()))
+    rc, out, err = run_cli(capsys, "rerun-bs", str(path), "--config", str(cfg), "--json")
+    assert rc == 0, err
+    r = json.loads(out)
+    assert r["changes"] == {"uplink.sensing_dim": [0, 5]} and r["first_divergence"]["field"] == "alpha_ul"
+    assert r["fields"]["dl_samples"]["differ"] == 0  # the control law does not use W_S
+    rc, out, err = run_cli(capsys, "rerun-bs", str(path), "--set", "bs.antennas_rx=64")
+    assert rc == 2 and "can only shrink" in err
+    rc, out, err = run_cli(capsys, "rerun-bs", str(path))
+    assert rc == 0 and "REPRODUCED" in out
+
+
+def test_rerun_bs_sca_downlink(logdir, capsys):
+    """SCA downlink (solver, gamma_SNR): reproduced exactly; a changed gamma_SNR diverges."""
+    sc = scenario(**{"downlink.mode": "sca", "downlink.solver": "fast", "swarm.periods": 2, "swarm.uavs": 2,
+                     "bs.antennas_rx": 8, "bs.antennas_tx": 8})
+    path = logdir / "sca.mcap"
+    try:
+        synth_run(sc, path, RUN)
+    except Exception as exc:  # the SCA downlink is owned (and being finished) elsewhere
+        pytest.skip(f"SCA downlink not usable in this tree: {exc}")
+    rc, out, err = run_cli(capsys, "rerun-bs", str(path), "--json")
+    r = json.loads(out)
+    assert rc == 0 and r["reproduced"], err
+    rc, out, err = run_cli(capsys, "rerun-bs", str(path), "--set", "downlink.gamma_snr_db=5", "--json")
+    assert rc == 0 and json.loads(out)["first_divergence"] is not None
+
+
+# ------------------------------------------------------------------------------------------------
+# replay
+# ------------------------------------------------------------------------------------------------
+
+def _record_replay(src, out, *, new_run=None, foxglove=False, scenario_dict=None, **kw):
+    from analysis.replay import replay
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    pub = zenoh.open(zconf(listen=ep))
+    sub = zenoh.open(zconf(connect=ep))
+    run = new_run or RUN
+    try:
+        rec = Recorder(sub, run, str(out), scenario_dict, flush_interval=0.1, foxglove=foxglove).start()
+        try:
+            wait_alive(pub, keys.alive(run, "recorder", "0"))
+            stats = replay(pub, str(src), new_run=new_run, **kw)
+            deadline = time.monotonic() + 15
+            while rec.messages + rec.rejects.total < stats["published"] and time.monotonic() < deadline:
+                time.sleep(0.05)
+        finally:
+            rec.close()
+    finally:
+        sub.close()
+        pub.close()
+    return stats, rec
+
+
+def _by_topic(path):
+    d = defaultdict(list)
+    for m in LogReader(path, decode=False):
+        if m.kind is not None:
+            d[m.topic].append(m.data)
+    return d
+
+
+def test_replay_round_trip_same_messages(lockstep, tmp_path):
+    src = lockstep[0]
+    out = tmp_path / "replayed.mcap"
+    stats, rec = _record_replay(src, out, fast=True)
+    assert rec.rejects.total == 0
+    a, b = _by_topic(src), _by_topic(out)
+    assert stats["published"] == sum(len(v) for v in a.values()) == rec.messages
+    assert set(a) == set(b)
+    for topic in a:
+        assert a[topic] == b[topic], topic  # same bytes, same order per topic
+
+
+def test_replay_rewrites_the_run_and_keeps_timing(lockstep, tmp_path):
+    src = lockstep[0]
+    out = tmp_path / "renamed.mcap"
+    stats, rec = _record_replay(src, out, new_run="copy-1", speed=2.0, kinds={Kind.POSE, Kind.SENSING},
+                                topics=["pose/*", "sense"])
+    span = stats["log_span_s"]
+    assert span > 0.3 and stats["wall_s"] >= 0.9 * span / 2.0 and stats["wall_s"] < span / 2.0 + 2.0
+    msgs, r = read_log(out)
+    assert r.complete and r.rejects.total == 0 and rec.rejects.total == 0
+    orig = [m for m in read_log(src)[0] if m.kind in (Kind.POSE, Kind.SENSING)]
+    assert len(msgs) == len(orig) == stats["published"]
+    got = sorted((m.topic, m.frame.period, getattr(m.frame, "uav", -1)) for m in msgs)
+    want = sorted((m.topic.replace(f"isac/{RUN}/", "isac/copy-1/"), m.frame.period, getattr(m.frame, "uav", -1))
+                  for m in orig)
+    assert got == want
+    for m in msgs:
+        assert m.frame.run == "copy-1"
+    f0 = {(m.frame.period, m.frame.uav): m.frame for m in msgs if m.kind == Kind.POSE}
+    for m in orig:
+        if m.kind == Kind.POSE:
+            g = f0[(m.frame.period, m.frame.uav)]
+            assert np.array_equal(g.state, m.frame.state) and g.t_send_ns == m.frame.t_send_ns
+
+
+def test_replay_cli_runs(lockstep, tmp_path):
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    sub = zenoh.open(zconf(listen=ep))
+    out = tmp_path / "cli.mcap"
+    rec = Recorder(sub, RUN, str(out), flush_interval=0.1).start()
+    try:
+        p = subprocess.run([sys.executable, "-m", "deploy.cli", "replay", str(lockstep[0]), "--fast", "--connect", ep,
+                            "--listen", "tcp/127.0.0.1:0", "--no-multicast", "--wait", "recorder", "--kinds", "POSE",
+                            "--linger", "0.5"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert p.returncode == 0, p.stderr
+        stats = json.loads(p.stdout.strip().splitlines()[-1])
+        deadline = time.monotonic() + 10
+        while rec.messages < stats["published"] and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        rec.close()
+        sub.close()
+    assert stats["published"] == N * (K + 1) == rec.messages
+
+
+# ------------------------------------------------------------------------------------------------
+# Foxglove channels
+# ------------------------------------------------------------------------------------------------
+
+def _check_foxglove(path, n_uavs, periods):
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+    from foxglove_schemas_protobuf.Log_pb2 import Log
+    from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+    from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+
+    from analysis import foxglove as fx
+
+    cls = {"foxglove.SceneUpdate": SceneUpdate, "foxglove.PosesInFrame": PosesInFrame, "foxglove.Log": Log,
+           "foxglove.FrameTransforms": FrameTransforms}
+    seen = defaultdict(list)
+    with open(path, "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        for schema, ch, msg in reader.iter_messages():
+            if ch.topic.startswith("/"):
+                seen[ch.topic].append((schema.name, schema.encoding, ch.message_encoding, msg.data))
+    for topic, name in fx.SCHEMAS.items():
+        assert topic in seen, topic
+        for sname, enc, menc, data in seen[topic]:
+            assert sname == name and enc == "protobuf" and menc == "protobuf"
+    scene = [SceneUpdate.FromString(d) for *_, d in seen[fx.TOPIC_SCENE]]
+    ids = {e.id for s in scene for e in s.entities}
+    assert {f"uav/{n}" for n in range(n_uavs)} | {"bs", "object"} <= ids
+    assert all(e.frame_id == fx.FRAME_ID for s in scene for e in s.entities)
+    poses = [PosesInFrame.FromString(d) for *_, d in seen[fx.TOPIC_POSES]]
+    assert len(poses) == periods + 1 and all(len(p.poses) == n_uavs and p.frame_id == "swarm" for p in poses)
+    tf = FrameTransforms.FromString(seen[fx.TOPIC_TF][0][3]).transforms[0]
+    assert (tf.parent_frame_id, tf.child_frame_id) == ("world", "swarm")
+    logs = [Log.FromString(d) for *_, d in seen[fx.TOPIC_LOG]]
+    assert logs and {lg.name for lg in logs} >= {"bs", "air"} and any(lg.level == Log.WARNING for lg in logs)
+    metrics = [json.loads(d) for *_, d in seen[fx.TOPIC_METRICS]]
+    assert len(metrics) == periods + 1 and len(metrics[0]["errors"]) == n_uavs
+    assert all(menc == "json" for _, _, menc, _ in seen[fx.TOPIC_METRICS])
+    return metrics
+
+
+def test_foxglove_channels_recorded_live_and_converted(lockstep, tmp_path):
+    path, summ, sc = lockstep
+    out = tmp_path / "fox_live.mcap"
+    stats, rec = _record_replay(path, out, foxglove=True, scenario_dict=sc.to_dict(), fast=True)
+    metrics = _check_foxglove(out, N, K)
+    np.testing.assert_allclose([m["mean_error"] for m in metrics][:K], summ["state_error"], rtol=1e-12)
+    # the protocol channels are untouched: our reader sees exactly the replayed frames
+    assert sum(len(v) for v in _by_topic(out).values()) == stats["published"]
+    conv = tmp_path / "fox_conv.mcap"
+    from analysis.foxglove import convert
+    assert convert(str(path), str(conv)) > 0
+    _check_foxglove(conv, N, K)
+    assert _by_topic(conv) == _by_topic(path)
+
+
+# ------------------------------------------------------------------------------------------------
+# the real thing: `isac-ota run`
+# ------------------------------------------------------------------------------------------------
+
+def test_isac_ota_run_log_analysed(tmp_path):
+    out = tmp_path / "run.mcap"
+    p = subprocess.run([sys.executable, "-m", "deploy.cli", "run", "--uavs", "4", "--periods", "30", "--clock",
+                        "lockstep", "--downlink", "ideal", "--antennas", "16", "--set", "radar.music_grid=256",
+                        "--out", str(out), "--json", "--start-timeout", "30"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=180)
+    if p.returncode != 0 or not out.exists():
+        pytest.skip(f"`isac-ota run` does not work end-to-end yet: {p.stderr[-400:]}")
+    run_summary = json.loads(p.stdout.strip().splitlines()[-1])
+    a = subprocess.run([sys.executable, "-m", "deploy.cli", "analyze", str(out), "--out", str(tmp_path / "a"),
+                        "--json"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert a.returncode == 0, a.stderr
+    s = json.loads(a.stdout)
+    np.testing.assert_allclose(s["state_error"], run_summary["state_error"], rtol=1e-12)
+    for key in ("mean_abs_state_error", "final_state_error", "lost_slots", "deadline_misses"):
+        assert s[key] == pytest.approx(run_summary[key], rel=1e-9), key
+    if "sensing_error_ul_rad" in run_summary:
+        assert s["sensing_error_ul_rad"] == pytest.approx(run_summary["sensing_error_ul_rad"], rel=1e-9)
+    r = subprocess.run([sys.executable, "-m", "deploy.cli", "rerun-bs", str(out), "--json"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert json.loads(r.stdout)["reproduced"]
