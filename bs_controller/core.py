@@ -19,9 +19,6 @@ import numpy as np
 
 from isac_ota import controller as ctl
 from isac_ota.math.channels import Channels, azimuth, echo_gain
-from isac_ota.math import music as mu
-from isac_ota.math import uplink as ul
-from isac_ota.math.channels import steering
 from isac_ota.protocol.frames import BsRadarTx, Diag, DlTx, DlTxBatch, Sensing
 from isac_ota.protocol.schema import Kind
 from isac_ota.reference import initial_state, make_reference
@@ -111,14 +108,31 @@ class BSCore:
         if self.realtime and now < self._start_time(k):
             self.up = None        # opened by poll() at the period start
             return []
+        out: list = []
+        if self.realtime:   # behind the schedule (a stall): periods whose uplink deadline passed are
+            # skipped, not worked off one by one late (every one a miss and the agents already past it)
+            while k < self.K - 1 and now >= self._start_time(k) + self.em.rt_bs_deadline * self.dt:
+                out += self._skip(k, now, "behind schedule")
+                k += 1
+            self.next_k = k
         self.up = self.early.pop(k, None) or _Up(k, now)
         self.up.opened = now if not self.realtime else self._start_time(k)
         self.k = k
         radar = self.bs.radar_uplink_tx(k)
         ang = float(self.sc.radar.ul_beam_angle)
-        out = [(now, BsRadarTx(self.run, k, t, self.sender, 0, radar[:, t], ang)) for t in range(UL)]
+        out += [(now, BsRadarTx(self.run, k, t, self.sender, 0, radar[:, t], ang)) for t in range(UL)]
         out += self._try_close(now)
         return out
+
+    def _skip(self, k: int, now: float, reason: str) -> list:
+        """Realtime: period k not run (counted as skipped and as a deadline miss; its DIAG says why)."""
+        self.early.pop(k, None)
+        self.stats["skipped"] += 1
+        self.stats["deadline_misses"] += 1
+        return [(now, Diag(self.run, k, 0, self.sender, 0, deadline_miss=True,
+                           deadline_misses_total=self.stats["deadline_misses"],
+                           lost_slots=0, lost_slots_total=self.stats["lost_slots"],
+                           solver_status="skipped", extra={"reason": reason}))]
 
     def ul_deadline(self) -> float:
         if self.realtime:
@@ -212,7 +226,7 @@ class BSCore:
         R = np.column_stack([u.slots[t] if received[t] else np.zeros(self.sc.bs.antennas_rx, ctl.WIRE)
                              for t in range(UL)])
         w0 = time.perf_counter()
-        up = self._uplink_control(csi, R, received=None if received.all() else received, gamma=self.gamma)
+        up = self.bs.uplink_control(csi, R, received=None if received.all() else received, gamma=self.gamma)
         self.stats["lost_slots"] += up.lost_slots
         try:
             down = self.bs.downlink(k, csi, up.u)
@@ -256,42 +270,11 @@ class BSCore:
             out += self._run_sense(now)
         return out + self._open(k + 1, now)
 
-    def _uplink_control(self, csi, R_slots, received, gamma) -> ctl.UplinkResult:
-        """The control half of ``BSController.uplink`` (same operations, same order, same state):
-        u = Re{W_R r}.  The sensing half (``_uplink_sensing``) runs once the DL_TX is out."""
-        bs = self.bs
-        t0 = time.perf_counter()
-        R = np.array(R_slots, dtype=np.complex128)
-        lost = 0
-        if received is not None and not np.all(received):
-            miss = ~np.asarray(received, bool)
-            lost = int(miss.sum())
-            R[:, miss] = 0.0 if bs.last_slots is None else bs.last_slots[:, miss]
-        bs.last_slots = R
-        H = gamma * csi.H_ul.astype(np.complex128)
-        psi_r = steering(csi.alpha, H.shape[0])
-        C = ul.combiner(H, psi_r, self.sc.sigma2, self.sc.uplink.w_form)
-        u = ul.control_from_slots(C, bs.Kbar, R)
-        t1 = time.perf_counter()
-        res = ctl.UplinkResult(u, NO_ESTIMATE, None, lost, 1e3 * (t1 - t0), 0.0)
-        res._sense_input = (H, R)
-        return res
-
-    def _uplink_sensing(self, up) -> None:
-        t1 = time.perf_counter()
-        H, R = up._sense_input
-        d = ul.sensing_dim(H.shape[0], H.shape[1], self.sc.uplink.sensing_dim)
-        W_S = ul.sensing_matrix(H, d)
-        res = mu.music(W_S @ R, W_S @ self.bs.psi_grid, self.bs.grid, normalize=self.sc.radar.music_normalize)
-        up.alpha_ul, up.spectrum_db = res.alpha, res.spectrum_db
-        up.t_sensing_ms = 1e3 * (time.perf_counter() - t1)
-        del up._sense_input
-
     def _run_sense(self, now: float) -> list:
         out: list = []
         jobs, self._sense_jobs = self._sense_jobs, []
         for k, up, down, opened, sent, miss, timed_out, snr, status, iters, obj, lost_tot, miss_tot in jobs:
-            self._uplink_sensing(up)
+            self.bs.uplink_sensing(up)
             out.append((now, Diag(self.run, k, 0, self.sender, 0, t_uplink_ms=up.t_control_ms,
                               t_sensing_ms=up.t_sensing_ms, t_solve_ms=down.t_solve_ms,
                               t_period_ms=max(0.0, 1e3 * (sent - opened)),

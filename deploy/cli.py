@@ -6,9 +6,16 @@ provides ``add_arguments(parser)`` and ``run(args) -> int``.  Modules are import
 """
 from __future__ import annotations
 
-import argparse
-import importlib
-import sys
+import os
+
+# One BLAS thread, set before numpy loads: results then do not depend on the thread count (the
+# SCA amplifies last-bit differences), and on 2 cores threaded BLAS was ~10x slower for these sizes.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import importlib  # noqa: E402
+import sys  # noqa: E402
 
 COMMANDS = {
     "simulate": ("deploy.simulate_cmd", "run the whole loop offline in one process"),

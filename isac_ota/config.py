@@ -100,7 +100,7 @@ class RadarConfig:
 @dataclass(frozen=True)
 class DownlinkConfig:
     mode: str = _f("sca", choices=("sca", "ideal"), doc="sca: Algorithm 2; ideal: u delivered exactly")
-    solver: str = _f("cvxpy", choices=("cvxpy", "fast"), doc="P2-2 solver")
+    solver: str = _f("fast", choices=("fast", "cvxpy"), doc="P2-2 solver: fast (dual interior point) or cvxpy (the reference)")
     gamma_snr_db: float = _f(20.0, lo=-100.0, hi=200.0, doc="gamma_SNR dB (paper: 10..70)")
     power_form: str = _f("normalised", choices=("normalised", "per-slot", "printed"),
                          doc="per-antenna power (NOTES 10): normalised: u[t] scaled to unit power (scale known to the UAVs) under the paper's row-norm constraint; per-slot: actual |[W u[t]]_m|^2+|v_m|^2; printed: row norm on the raw u")
@@ -139,10 +139,10 @@ class EmulationConfig:
     ul_uav_loss: float = _f(0.0, lo=0.0, hi=1.0,
                             doc="per-UAV uplink transmission loss (the sample drops out of the superposition; counted by the air). ul_loss is the BS's loss of a whole received slot")
     link_overrides: str = _f("", doc='per-link impairments as JSON, e.g. {"dl/3": {"loss": 0.5, "latency_ms": 2}}; links: ul, ul/<n>, dl/<n>, echo')
-    rt_ul_close: float = _f(0.35, lo=0.0, lo_open=True, hi=1.0, doc="realtime: the air closes the uplink at this fraction of dt")
-    rt_bs_deadline: float = _f(0.45, lo=0.0, lo_open=True, hi=1.0, doc="realtime: the BS stops waiting for uplink slots at this fraction of dt")
-    rt_dl_deadline: float = _f(0.8, lo=0.0, lo_open=True, hi=1.0, doc="realtime: DL_TX sent after this fraction of dt is a deadline miss")
-    rt_apply: float = _f(0.95, lo=0.0, lo_open=True, hi=1.0, doc="realtime: agents apply the control (or count it lost) at this fraction of dt")
+    rt_ul_close: float = _f(0.45, lo=0.0, lo_open=True, hi=1.0, doc="realtime: the air closes the uplink at this fraction of dt")
+    rt_bs_deadline: float = _f(0.55, lo=0.0, lo_open=True, hi=1.0, doc="realtime: the BS stops waiting for uplink slots at this fraction of dt")
+    rt_dl_deadline: float = _f(0.85, lo=0.0, lo_open=True, hi=1.0, doc="realtime: DL_TX sent after this fraction of dt is a deadline miss")
+    rt_apply: float = _f(0.97, lo=0.0, lo_open=True, hi=1.0, doc="realtime: agents apply the control (or count it lost) at this fraction of dt")
     failsafe_s: float = _f(1.0, lo=0.0, lo_open=True, hi=3600.0, doc="agent failsafe: no control for this long -> vehicle.hold()")
     batch: bool = _f(True, doc="batched frames: one UPLINK_BATCH / POSE_BATCH per agent process and period, one UAV_RX_BATCH back, BS_RX_BATCH and DL_TX_BATCH (false: one frame per UAV and slot)")
 

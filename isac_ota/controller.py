@@ -97,7 +97,10 @@ def channel_estimate(scenario, ch: Channels, period: int) -> Channels:
         rng = stream(scenario.seed, "csi", period)
         H_ul = H_ul + std * np.sqrt(np.mean(np.abs(H_ul) ** 2)) * crandn(rng, H_ul.shape)
         H_dl = H_dl + std * np.sqrt(np.mean(np.abs(H_dl) ** 2)) * crandn(rng, H_dl.shape)
-    return Channels(wire(H_ul), wire(H_dl), wire(ch.G), ch.beta, ch.alpha)
+    # C order, as decoded frames are: BLAS sums in a layout-dependent order, and the SCA turns
+    # last-bit differences into visible ones
+    c = np.ascontiguousarray
+    return Channels(c(wire(H_ul)), c(wire(H_dl)), c(wire(ch.G)), ch.beta, ch.alpha)
 
 
 # ---------------------------------------------------------------- the BS
@@ -110,6 +113,7 @@ class UplinkResult:
     lost_slots: int = 0
     t_control_ms: float = 0.0
     t_sensing_ms: float = 0.0
+    _sense_input: tuple | None = field(default=None, repr=False)  # (gamma H_ul, R) for the sensing half
 
 
 @dataclass
@@ -154,6 +158,12 @@ class BSController:
         """u_k and the uplink sensing estimate from the 6 received slots R_slots (Nr, 6).
         ``received`` (6,) bool marks slots that arrived; a missing slot is replaced by the same
         slot of the previous period (zero before any) and counted."""
+        return self.uplink_sensing(self.uplink_control(csi, R_slots, received, gamma))
+
+    def uplink_control(self, csi: Channels, R_slots: np.ndarray, received: np.ndarray | None = None,
+                       gamma: float = 1.0) -> UplinkResult:
+        """The control half of ``uplink``: u_k = Re{W_R r_k} (the sensing fields are left unset,
+        so a real-time BS can transmit before it runs MUSIC)."""
         t0 = time.perf_counter()
         R = np.array(R_slots, dtype=np.complex128)
         lost = 0
@@ -166,12 +176,21 @@ class BSController:
         psi_r = steering(csi.alpha, H.shape[0])
         C = ul.combiner(H, psi_r, self.scenario.sigma2, self.scenario.uplink.w_form)
         u = ul.control_from_slots(C, self.Kbar, R)
+        up = UplinkResult(u, float("nan"), None, lost, 1e3 * (time.perf_counter() - t0))
+        up._sense_input = (H, R)
+        return up
+
+    def uplink_sensing(self, up: UplinkResult) -> UplinkResult:
+        """The sensing half of ``uplink``: W_S and MUSIC on the same slots (Section IV-B)."""
         t1 = time.perf_counter()
+        H, R = up._sense_input
         d = ul.sensing_dim(H.shape[0], H.shape[1], self.scenario.uplink.sensing_dim)
         W_S = ul.sensing_matrix(H, d)
         res = mu.music(W_S @ R, W_S @ self.psi_grid, self.grid, normalize=self.scenario.radar.music_normalize)
-        t2 = time.perf_counter()
-        return UplinkResult(u, res.alpha, res.spectrum_db, lost, 1e3 * (t1 - t0), 1e3 * (t2 - t1))
+        up.alpha_ul, up.spectrum_db = res.alpha, res.spectrum_db
+        up.t_sensing_ms = 1e3 * (time.perf_counter() - t1)
+        del up._sense_input
+        return up
 
     def downlink(self, period: int, csi: Channels, u: np.ndarray) -> DownlinkResult:
         """Algorithm 2 (or the ideal downlink): the 3 transmitted vectors zeta[t] and a."""
@@ -182,7 +201,8 @@ class BSController:
         from isac_ota.math import downlink as dl  # cvxpy is heavy: import on first use
 
         t0 = time.perf_counter()
-        sol = dl.solve_downlink(u_slots, csi.H_dl.astype(np.complex128), csi.G.astype(np.complex128),
+        c128 = lambda a: np.ascontiguousarray(a, dtype=np.complex128)  # noqa: E731 (layout fixed, see channel_estimate)
+        sol = dl.solve_downlink(u_slots, c128(csi.H_dl), c128(csi.G),
                                 self.scenario.sigma2, self.scenario.gamma_snr, self.scenario.bs.p_bs,
                                 self.scenario.downlink, warm=self.warm)
         t1 = time.perf_counter()

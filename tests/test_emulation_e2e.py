@@ -54,29 +54,16 @@ def test_lockstep_equals_simulate_n10_k200(tmp_path):
     assert os.path.exists(summary["mcap"])
 
 
-def _sca_fast_works() -> bool:
-    try:
-        simulate(scenario(**{"swarm.uavs": 3, "swarm.periods": 2, "bs.antennas_rx": 8, "bs.antennas_tx": 8,
-                             "downlink.solver": "fast", "radar.music_grid": 64}), progress=False)
-        return True
-    except Exception:
-        return False
-
-
-@pytest.mark.slow  # the 'fast' solver takes 1-5 s per period at N=10, M=16 today: pytest -m slow
 def test_lockstep_equals_simulate_sca_fast(tmp_path):
-    if not _sca_fast_works():
-        pytest.skip("the sca downlink with the fast solver does not run in `simulate` yet")
-    # the solver takes seconds per period at this size: a generous lockstep phase timeout
-    summary, states = launch(tmp_path, "--uavs", "10", "--antennas", "16", "--periods", "5", "--downlink", "sca",
-                             "--downlink-solver", "fast", "--seed", "3", "--phase-timeout", "120",
-                             "--no-record", name="sca")
-    ref = simulate(scenario(**{"swarm.uavs": 10, "swarm.periods": 5, "bs.antennas_rx": 16, "bs.antennas_tx": 16,
+    """The SCA downlink with the fast solver: the distributed run is still the simulator's."""
+    summary, states = launch(tmp_path, "--uavs", "10", "--antennas", "16", "--periods", "60", "--downlink", "sca",
+                             "--downlink-solver", "fast", "--seed", "3", "--no-record", name="sca")
+    ref = simulate(scenario(**{"swarm.uavs": 10, "swarm.periods": 60, "bs.antennas_rx": 16, "bs.antennas_tx": 16,
                                "downlink.solver": "fast", "seed": 3}), progress=False)
     diff = float(np.max(np.abs(states - ref.states)))
-    print(f"\nN=10 K=5 sca+fast: max |x_dist - x_sim| = {diff:.3g}")
+    print(f"\nN=10 K=60 sca+fast: max |x_dist - x_sim| = {diff:.3g}")
     assert diff <= 1e-9
-    assert "sensing_error_dl_rad" in summary
+    assert summary["sensing_error_dl_rad"] == pytest.approx(ref.summary()["sensing_error_dl_rad"], abs=1e-9)
 
 
 def test_uplink_loss_degrades_gracefully(tmp_path):

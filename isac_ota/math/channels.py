@@ -129,7 +129,7 @@ def draw_channels(scenario, positions: np.ndarray, period: int) -> Channels:
             dl = draw_links(*args, rng, ch.angle_convention, nlos=LinkDraw(unit, ul.theta[:, 1:]))
         else:
             dl = draw_links(*args, rng, ch.angle_convention)
-        H_dl = channel_matrix(dl, Nt).T
+        H_dl = np.ascontiguousarray(channel_matrix(dl, Nt).T)
     beta = echo_gain(radar.object_position, ch.bs_position, ch.c0, ch.eta_los, radar.rcs_factor, radar.beta_mode)
     alpha = float(azimuth(np.asarray(radar.object_position, float), ch.bs_position)[0])
     return Channels(H_ul, H_dl, radar_response(beta, alpha, Nr, Nt), beta, alpha)
