@@ -32,13 +32,13 @@ def run(args) -> int:
     print(f"controller {summary['controller']}  (Tx-power OTA is a reconstruction, see docs/model.md)"
           if summary["controller"] == "txpower-ota" else f"controller {summary['controller']}")
     print(f"uavs {summary['uavs']}  antennas {summary['antennas']}  periods {summary['periods']}")
-    print(f"mean |x - x_ref|     {summary['mean_abs_state_error']:.6g}")
-    print(f"final |x - x_ref|    {summary['final_state_error']:.6g}")
+    print(f"mean |x - x_ref|        {summary['mean_abs_state_error']:.6g}")
+    print(f"final |x - x_ref|       {summary['final_state_error']:.6g}")
     for key, label in (("sensing_error_ul_rad", "uplink sensing error"), ("sensing_error_dl_rad", "downlink sensing error")):
         if key in summary:
-            print(f"{label:<21}{summary[key]:.4g} rad")
+            print(f"{label:<24}{summary[key]:.4g} rad")
     if "min_sensing_snr_db" in summary:
-        print(f"min sensing SNR      {summary['min_sensing_snr_db']:.2f} dB")
+        print(f"min sensing SNR         {summary['min_sensing_snr_db']:.2f} dB")
     for k, v in summary["timings_ms"].items():
-        print(f"median {k:<14}{v:.3f} ms")
+        print(f"median {k:<17}{v:.3f} ms")
     return 0
