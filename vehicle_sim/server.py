@@ -40,7 +40,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from ._mav import mavlink, mavutil
+from isac_ota.protocol.mavlink import mavlink, mavutil
 from .model import ModelParams, PointMass
 
 # Canberra CMAC, the ArduPilot SITL default location (used to publish HOME_POSITION lat/lon)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import socket
 import threading
 
-from ._mav import mavlink
+from isac_ota.protocol.mavlink import mavlink
 
 
 class UdpSniffer:

@@ -24,7 +24,7 @@ from typing import Callable
 import numpy as np
 
 from . import frames
-from ._mav import enum_name, mavlink, mavutil
+from isac_ota.protocol.mavlink import enum_name, mavlink, mavutil
 from .base import CommandRefused, VehicleError, VehicleTimeout
 
 # SET_POSITION_TARGET_LOCAL_NED type_mask values (bit set = field ignored;

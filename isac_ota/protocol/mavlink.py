@@ -1,4 +1,5 @@
-"""pymavlink import with MAVLink 2 selected (ArduPilot and PX4 SITL speak MAVLink 2).
+"""The MAVLink wire protocol (autopilot side): pymavlink imported with MAVLink 2 selected, shared by
+the agent's vehicle backend and the built-in vehicle (ArduPilot and PX4 SITL speak MAVLink 2).
 
 pymavlink picks the wire protocol from the MAVLINK20 environment variable at import time and can
 switch it globally when a v2 frame arrives on a v1 link; select v2 up front, once, for everyone.
