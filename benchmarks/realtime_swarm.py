@@ -1,12 +1,21 @@
 """Real-time benchmark: N agents at dt = 20 ms on this machine, every role its own process.
 
-    python benchmarks/realtime_swarm.py [--uavs 50] [--periods 300] [--agents-per-process 10]
-                                        [--downlink ideal] [--antennas 60] [-- extra run args]
+    python benchmarks/realtime_swarm.py [--uavs 10,50] [--periods 300] [--downlinks ideal,sca]
+                                        [--before REV] [--after-exclude PATHS] [--save FILE.json]
+                                        [-- extra run args]
 
-Runs ``isac-ota run --clock realtime`` and prints deadline misses, lost slots and the p50/p99
-period latency (agent side: period start -> control applied) plus the BS's median timings.
-The downlink defaults to 'ideal' because the SCA solve does not fit a 20 ms period yet
-(pass --downlink sca to measure it).
+Runs ``isac-ota run --clock realtime --vehicle integrator`` for every N and downlink (ideal, and SCA
+with the fast solver) and prints deadline misses, lost slots and the p50/p99 period latency (agent
+side: period start -> control applied).  With ``--before REV`` (e.g. HEAD) the same matrix also runs
+on that git revision (exported with ``git archive`` to a temporary tree) and the table shows
+before/after side by side.
+
+First it probes the platform: one idle process sleeping 1 ms at a time for ``--probe-s`` seconds,
+counting wake-ups more than 5 ms late.  On a Firecracker VM (this machine) the vCPUs stall for
+10-70 ms a few times a second even idle; each such stall costs one to three 20 ms periods whatever
+the code does, so the deadline misses have a floor set by the machine, not by the emulation.
+
+Last recorded figures: benchmarks/realtime_swarm_results.txt (table) and .json (every run).
 """
 from __future__ import annotations
 
@@ -15,63 +24,145 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DOWNLINKS = {"ideal": ["--downlink", "ideal"], "sca": ["--downlink", "sca", "--downlink-solver", "fast"]}
+ROWS = ["deadline_misses", "deadline_misses_bs", "deadline_misses_agents", "skipped_bs", "lost_slots",
+        "dl_lost_samples", "late_frames_air", "period_latency_ms_p50", "period_latency_ms_p99",
+        "bs_solve_ms", "exit_ok"]
+
+
+def probe(seconds: float) -> dict:
+    """Late wake-ups of an idle sleeper (the platform's scheduling hiccups)."""
+    late = []
+    t_end = time.perf_counter() + seconds
+    while time.perf_counter() < t_end:
+        t = time.perf_counter()
+        time.sleep(0.001)
+        d = time.perf_counter() - t - 0.001
+        if d > 0.005:
+            late.append(d)
+    return {"seconds": seconds, "late_wakeups_gt5ms_per_s": round(len(late) / seconds, 2),
+            "late_wakeups_gt20ms": sum(d > 0.02 for d in late),
+            "worst_ms": round(1e3 * max(late), 1) if late else 0.0}
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--uavs", type=int, default=50)
+    p.add_argument("--uavs", default="10,50", help="comma list of N")
     p.add_argument("--periods", type=int, default=300)
     p.add_argument("--antennas", type=int, default=60)
     p.add_argument("--agents-per-process", type=int, default=10)
-    p.add_argument("--downlink", default="ideal", choices=("ideal", "sca"))
+    p.add_argument("--downlinks", default="ideal,sca", help="comma list: ideal, sca (SCA, fast solver)")
     p.add_argument("--dt", type=float, default=0.02)
+    p.add_argument("--vehicle", default="integrator", choices=("integrator", "builtin"))
+    p.add_argument("--before", metavar="REV", help="also run git revision REV (e.g. HEAD) and compare")
+    p.add_argument("--after-exclude", metavar="PATHS",
+                   help="run 'after' on HEAD plus the working tree's changes except these comma-separated "
+                        "paths (e.g. a file someone else is editing)")
+    p.add_argument("--probe-s", type=float, default=5.0, help="platform probe length (0: none)")
+    p.add_argument("--save", metavar="FILE.json", help="write every figure to this JSON file")
     p.add_argument("--json", action="store_true")
-    p.add_argument("--modes", default="batch,unbatched",
-                   help="comma list: batch (emulation.batch=true), unbatched (the per-UAV/per-slot baseline)")
     args, extra = p.parse_known_args(argv)
-    rows = []
-    for mode in args.modes.split(","):
-        r = run_one(args, extra + ["--set", f"emulation.batch={'true' if mode == 'batch' else 'false'}"])
-        if r is None:
-            return 1
-        r["mode"] = mode
-        rows.append(r)
+    extra = [a for a in extra if a != "--"]
+    plat = probe(args.probe_s) if args.probe_s > 0 else None
+    trees = [("after", ROOT if not args.after_exclude else export("HEAD", args.after_exclude))]
+    if args.before:
+        trees.insert(0, ("before", export(args.before)))
+    results = []
+    for n in [int(x) for x in args.uavs.split(",")]:
+        for dl in args.downlinks.split(","):
+            for label, tree in trees:
+                r = run_one(args, n, dl, tree, extra)
+                r.update({"tree": label, "rev": args.before if label == "before" else "worktree"})
+                results.append(r)
+                print(f"  {label:<6} N={n:<3} {dl:<5} misses {r['deadline_misses']} lost {r['lost_slots']} "
+                      f"p50 {r['period_latency_ms_p50']} p99 {r['period_latency_ms_p99']}", file=sys.stderr)
+    out = {"platform": plat, "periods": args.periods, "dt_ms": 1e3 * args.dt, "cpus": os.cpu_count(),
+           "vehicle": args.vehicle, "runs": results}
+    if args.save:
+        with open(args.save, "w") as fh:
+            json.dump(out, fh, indent=1)
     if args.json:
-        print(json.dumps(rows))
+        print(json.dumps(out))
     else:
-        keys = ["mode", "deadline_misses", "deadline_misses_bs", "deadline_misses_agents", "lost_slots",
-                "dl_lost_samples", "late_frames_air", "period_latency_ms_p50", "period_latency_ms_p99", "run_wall_s"]
-        print(f"N={args.uavs} K={args.periods} dt={1e3 * args.dt:.0f} ms downlink={args.downlink} cpus={os.cpu_count()}")
-        for k in keys:
-            print(f"{k:<24}" + "".join(f"{(round(r[k], 2) if isinstance(r[k], float) else r[k])!s:>16}" for r in rows))
-    return 0
+        print_table(out, [t for t, _ in trees])
+    return 0 if all(r["exit_ok"] for r in results) else 1
 
 
-def run_one(args, extra):
+def export(rev: str, worktree_but: str | None = None) -> str:
+    """A temporary tree of git revision ``rev``; with ``worktree_but`` (comma-separated paths) the
+    working tree's uncommitted changes are applied on top, except those paths."""
+    tmp = tempfile.mkdtemp(prefix="isac-bench-")
+    arch = subprocess.run(["git", "-C", ROOT, "archive", rev], capture_output=True, check=True)
+    subprocess.run(["tar", "-x", "-C", tmp], input=arch.stdout, check=True)
+    if worktree_but is not None:
+        excl = [f":!{x.strip()}" for x in worktree_but.split(",") if x.strip()]
+        diff = subprocess.run(["git", "-C", ROOT, "diff", "--binary", rev, "--", ".", *excl],
+                              capture_output=True, check=True)
+        if diff.stdout:
+            subprocess.run(["git", "apply", "-"], cwd=tmp, input=diff.stdout, check=True)
+        for f in subprocess.run(["git", "-C", ROOT, "ls-files", "--others", "--exclude-standard"],
+                                capture_output=True, text=True, check=True).stdout.split():
+            if f.endswith(".py") and not any(f == x[2:] for x in excl):
+                os.makedirs(os.path.dirname(os.path.join(tmp, f)) or tmp, exist_ok=True)
+                with open(os.path.join(ROOT, f), "rb") as a, open(os.path.join(tmp, f), "wb") as b:
+                    b.write(a.read())
+    return tmp
+
+
+def print_table(out: dict, labels: list) -> None:
+    pl = out["platform"]
+    print(f"K={out['periods']} dt={out['dt_ms']:.0f} ms cpus={out['cpus']} vehicle={out['vehicle']}"
+          + (f"  platform: {pl['late_wakeups_gt5ms_per_s']}/s idle wake-ups >5 ms late, "
+             f"{pl['late_wakeups_gt20ms']} >20 ms, worst {pl['worst_ms']} ms in {pl['seconds']:.0f} s" if pl else ""))
+    cols = sorted({(r["uavs"], r["downlink"]) for r in out["runs"]}, key=lambda c: (c[0], c[1] != "ideal"))
+    head = f"{'':<24}" + "".join(f"{f'N={n} {dl}':>{14 * len(labels)}}" for n, dl in cols)
+    print(head)
+    print(f"{'':<24}" + "".join(f"{lab:>14}" for _ in cols for lab in labels))
+    by = {(r["uavs"], r["downlink"], r["tree"]): r for r in out["runs"]}
+    for k in ROWS:
+        line = f"{k:<24}"
+        for n, dl in cols:
+            for lab in labels:
+                v = by.get((n, dl, lab), {}).get(k)
+                line += f"{(round(v, 2) if isinstance(v, float) else v)!s:>14}"
+        print(line)
+
+
+def run_one(args, n: int, dl: str, tree: str, extra) -> dict:
     cmd = [sys.executable, "-m", "deploy.cli", "run", "--clock", "realtime", "--json", "--no-record",
-           "--uavs", str(args.uavs), "--periods", str(args.periods), "--antennas", str(args.antennas),
-           "--agents-per-process", str(args.agents_per_process), "--downlink", args.downlink,
-           "--set", f"swarm.dt={args.dt}", *[a for a in extra if a != "--"]]
+           "--uavs", str(n), "--periods", str(args.periods), "--antennas", str(args.antennas),
+           "--agents-per-process", str(args.agents_per_process), *DOWNLINKS[dl], "--vehicle", args.vehicle,
+           "--set", f"swarm.dt={args.dt}", *extra]
+    env = dict(os.environ)
+    env["PYTHONPATH"] = tree + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     t0 = time.time()
-    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
-    if r.returncode != 0:
+    r = subprocess.run(cmd, cwd=tree, capture_output=True, text=True, env=env)
+    res = {"uavs": n, "downlink": dl, "periods": args.periods, "dt_ms": 1e3 * args.dt, "exit_ok": False,
+           "total_wall_s": round(time.time() - t0, 1)}
+    try:
+        s = json.loads(r.stdout.strip().splitlines()[-1])
+    except (IndexError, ValueError):
         print(r.stderr[-3000:], file=sys.stderr)
-        return None
-    s = json.loads(r.stdout.strip().splitlines()[-1])
-    res = {
-        "uavs": s["uavs"], "periods": s["periods"], "dt_ms": 1e3 * args.dt, "antennas": s["antennas"],
-        "agent_processes": -(-args.uavs // args.agents_per_process), "downlink": args.downlink,
+        return {**res, **{k: None for k in ROWS if k not in res}}
+    bs_final = s.get("process_errors", {})
+    res.update({
+        "exit_ok": r.returncode == 0 and all(v == 0 for v in s.get("exit_codes", {}).values()),
+        "antennas": s["antennas"], "agent_processes": -(-n // args.agents_per_process),
         "deadline_misses": s["deadline_misses"], "deadline_misses_bs": s["deadline_misses_bs"],
         "deadline_misses_agents": s["deadline_misses_agents"], "lost_slots": s["lost_slots"],
+        "skipped_bs": s.get("bs_skipped"),
         "dl_lost_samples": s["dl_lost_samples"], "late_frames_air": s["air"].get("late"),
         "ul_missing_air": s["air"].get("ul_missing"),
         "period_latency_ms_p50": s["period_latency_ms_p50"], "period_latency_ms_p99": s["period_latency_ms_p99"],
-        "bs_timings_ms": s["timings_ms"], "mean_abs_state_error": s["mean_abs_state_error"],
-        "run_wall_s": s["wall_s"], "total_wall_s": time.time() - t0, "cpus": os.cpu_count(),
-    }
+        "bs_solve_ms": s["timings_ms"].get("downlink"), "bs_timings_ms": s["timings_ms"],
+        "miss_periods_bs": s.get("deadline_miss_periods_bs"),
+        "mean_abs_state_error": s["mean_abs_state_error"], "run_wall_s": s["wall_s"],
+        "process_errors": bs_final,
+    })
     return res
 
 

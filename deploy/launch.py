@@ -86,6 +86,11 @@ def build_scenario(args):
     return sc
 
 
+RT_LEAD_S = 3.0   # realtime: period 0 starts this long after START; the Zenoh peers are still meshing
+                  # and the first frames on each key are slow for the first ~1-2 s (at N=50 a 1 s
+                  # lead missed periods 0-12)
+
+
 def agent_ranges(n: int, per: int) -> list[tuple[int, int]]:
     per = max(1, per)
     return [(lo, min(n, lo + per) - 1) for lo in range(0, n, per)]
@@ -173,10 +178,12 @@ def run(args) -> int:
         _wait_alive(bus, children, expected, start_timeout, run_id, pre)
         time.sleep(0.5)  # let gossip finish meshing the peers
         t_start_wall = time.time()
-        t0_ns = int((t_start_wall + (1.0 if em.clock == "realtime" else 0.0)) * 1e9)
+        t0_ns = int((t_start_wall + (RT_LEAD_S if em.clock == "realtime" else 0.0)) * 1e9)
         start = Control(run_id, 0, 0, "launcher", time.time_ns(), Command.START, K - 1, {"t0_ns": t0_ns})
         bus.put(start)
         col = Collector(sc)
+        from deploy.zenoh_session import quiet_gc
+        quiet_gc()
         stall = args.stall_timeout or (3 * em.phase_timeout_s + 10.0)
         last_progress = time.time()
         last_start = time.time()
@@ -341,6 +348,7 @@ class Collector:
         self.bs_diag: dict[int, object] = {}
         self.agent_lat: dict[int, float] = {}
         self.agent_miss: dict[str, int] = {}
+        self.agent_miss_k: dict[int, int] = {}   # period -> agent processes that missed it
         self.agent_lost: dict[str, int] = {}
         self.finals: dict[str, dict] = {}
         self.air_diag: dict = {}
@@ -374,6 +382,8 @@ class Collector:
                 self.bs_diag[k] = f
             elif f.sender.startswith("agent"):
                 self.agent_lat[k] = max(self.agent_lat.get(k, 0.0), f.t_period_ms)
+                if f.deadline_miss:
+                    self.agent_miss_k[k] = self.agent_miss_k.get(k, 0) + 1
                 self.agent_miss[f.sender] = f.deadline_misses_total
                 self.agent_lost[f.sender] = f.lost_slots_total
             elif f.sender == "air":
@@ -422,7 +432,7 @@ class Collector:
             out["sensing_error_dl_rad"] = float(np.mean([abs(a - self.alpha_true) for a in self.alpha_dl.values()]))
         if self.snr:
             out["min_sensing_snr_db"] = float(min(self.snr.values()))
-        d = list(self.bs_diag.values())
+        d = [x for x in self.bs_diag.values() if x.solver_status not in ("skipped", "failed")]
         out["timings_ms"] = {}
         if d:
             out["timings_ms"] = {"uplink": float(np.median([x.t_uplink_ms for x in d])),
@@ -437,9 +447,12 @@ class Collector:
         out["deadline_misses_bs"] = bs_miss
         out["deadline_misses_agents"] = ag_miss
         out["dl_lost_samples"] = int(sum(self.agent_lost.values()))
+        out["deadline_miss_periods_bs"] = sorted(k for k, x in self.bs_diag.items() if x.deadline_miss)
+        out["deadline_miss_periods_agents"] = sorted(self.agent_miss_k)
         lat = np.array([self.agent_lat[k] for k in sorted(self.agent_lat)])
         out["period_latency_ms_p50"] = float(np.percentile(lat, 50)) if len(lat) else None
         out["period_latency_ms_p99"] = float(np.percentile(lat, 99)) if len(lat) else None
+        out["bs_skipped"] = int(self.finals.get("bs", {}).get("stats", {}).get("skipped", 0))
         air = self.finals.get("air", {}).get("stats", {})
         out["air"] = air
         out["rejects"] = {p: v.get("rejects_total", 0) for p, v in self.finals.items()}

@@ -257,6 +257,58 @@ def setup_logging(level: str) -> None:
 # the process loop every role runs around its pure core
 # ---------------------------------------------------------------------------------------------
 
+def quiet_gc() -> None:
+    """Keep the cyclic GC off the period: collect once, then freeze everything alive (the imports,
+    the scenario, the cores: tens of thousands of objects that a full collection would traverse,
+    10 ms alone and several times that on a loaded 2-core machine, every ~25 periods) into the
+    permanent generation, and make full collections rare.  The loops allocate few cycles."""
+    import gc
+
+    gc.collect()
+    gc.freeze()
+    g0, g1, _ = gc.get_threshold()
+    gc.set_threshold(max(g0, 5000), g1, 1000)
+
+
+class LoopTiming:
+    """Per-phase time of a process loop (perf_counter): count, total and max per phase (frame kind
+    handled, poll, flush), plus the longest stalls (a phase > 5 ms, or a wake-up > 2 ms late) with
+    their wall time, for the final DIAG (``extra.loop``)."""
+
+    STALL_S = 0.005
+
+    def __init__(self, keep: int = 20):
+        self.phases: dict[str, list] = {}
+        self.stalls: list = []
+        self.keep = keep
+
+    def add(self, phase: str, dt: float, at: float) -> None:
+        v = self.phases.get(phase)
+        if v is None:
+            v = self.phases[phase] = [0, 0.0, 0.0]
+        v[0] += 1
+        v[1] += dt
+        if dt > v[2]:
+            v[2] = dt
+        if dt > self.STALL_S:
+            self.event(phase, at, dt)
+
+    def event(self, phase: str, at: float, dt: float) -> None:
+        self.stalls.append((dt, at, phase))
+        if len(self.stalls) > 4 * self.keep:
+            self.stalls = sorted(self.stalls, reverse=True)[: self.keep]
+        v = self.phases.setdefault("stalls_" + phase, [0, 0.0, 0.0])
+        v[0] += 1
+        v[1] += dt
+        v[2] = max(v[2], dt)
+
+    def report(self) -> dict:
+        ph = {k: {"n": n, "total_ms": round(1e3 * t, 2), "mean_ms": round(1e3 * t / max(n, 1), 4),
+                  "max_ms": round(1e3 * m, 2)} for k, (n, t, m) in sorted(self.phases.items())}
+        top = sorted(self.stalls, reverse=True)[: self.keep]
+        return {"phases": ph, "stalls": [[round(at, 4), p, round(1e3 * dt, 2)] for dt, at, p in top]}
+
+
 class ProcessLoop:
     """Single-threaded loop: decode inbox frames -> core.on_frame; core.poll on deadlines; publish
     the core's (due, frame) outputs in (due, insertion) order.  CONTROL frames: START (config
@@ -280,6 +332,7 @@ class ProcessLoop:
         self.stop = False
         self.stopped_by = ""
         self.errors = 0
+        self.timing = LoopTiming()
 
     def _push(self, outs) -> None:
         import heapq
@@ -334,6 +387,8 @@ class ProcessLoop:
         done_at = None
         ppid = os.getppid()
         next_parent_check = t_begin + 1.0
+        tm = self.timing
+        quiet_gc()
         while not self.stop:
             now = time.time()
             if now >= next_parent_check:   # orphaned (the launcher was killed): stop
@@ -348,6 +403,9 @@ class ProcessLoop:
             if self.heap:
                 wake = min(wake, self.heap[0][0])
             frames = self.bus.drain(max(0.0, wake - now))
+            t_in = time.time()
+            if not frames and wake >= now and t_in - wake > 0.002:   # woke up late: the OS did not schedule us
+                tm.event("oversleep", wake, t_in - wake)
             rounds = 0
             while frames and rounds < 16:   # bounded: a flood must not starve the deadlines
                 rounds += 1
@@ -356,8 +414,13 @@ class ProcessLoop:
                 # draw) arrived before the deadline poll() is about to enforce: handle them first
                 frames = self.bus.drain(0.0) if not self.bus.inbox.empty() else []
             now = time.time()
+            c0 = time.perf_counter()
             self._push(self.core.poll(now))
+            c1 = time.perf_counter()
             self._flush(now)
+            c2 = time.perf_counter()
+            tm.add("poll", c1 - c0, now)
+            tm.add("flush", c2 - c1, now)
             if self.core.done and not self.heap:
                 done_at = done_at or now
                 if now - done_at > self.idle_exit_s:
@@ -373,8 +436,10 @@ class ProcessLoop:
         from isac_ota.protocol.schema import Kind
 
         if True:
+            tm = self.timing
             for f in frames:
                 now = time.time()
+                c0 = time.perf_counter()
                 try:
                     if f.KIND == Kind.CONTROL:
                         self._control(f, now)
@@ -383,4 +448,7 @@ class ProcessLoop:
                 except Exception:
                     self.errors += 1
                     log.exception("frame %s period %s slot %s failed", f.KIND.name, f.period, f.slot)
+                c1 = time.perf_counter()
                 self._flush(now)
+                tm.add(f.KIND.name, c1 - c0, now)
+                tm.add("flush", time.perf_counter() - c1, now)

@@ -26,7 +26,7 @@ def test_defaults_are_table_one():
     ("swarm.uavs", 0, "swarm.uavs"),
     ("swarm.dt", -1, "swarm.dt = -1"),
     ("bs.antennas_rx", 1.5, "bs.antennas_rx"),
-    ("downlink.solver", "gurobi", "choose one of cvxpy, fast"),
+    ("downlink.solver", "gurobi", "choose one of fast, cvxpy"),
     ("bs.p_bs", 0.0, "bs.p_bs = 0.0 is out of range: must be in (0, 1e+06]"),
     ("swarm.q_diag", (1, 1, 1), "must have 6 values"),
     ("radar.rcs_factor", float("nan"), "must be finite"),

@@ -80,6 +80,37 @@ def test_uplink_loss_degrades_gracefully(tmp_path):
           f"(no loss {clean['mean_abs_state_error']:.3f})")
 
 
+def test_realtime_n10_summary(tmp_path):
+    """Real time at dt = 20 ms, N = 10, 100 periods (ideal downlink, integrator vehicles): the run
+    completes and its summary is complete and self-consistent.  Timing is not asserted (this machine's
+    vCPUs stall for tens of ms at times; benchmarks/realtime_swarm.py records the figures)."""
+    K = 100
+    s, states = launch(tmp_path, "--clock", "realtime", "--uavs", "10", "--periods", str(K), "--downlink", "ideal",
+                       "--set", "swarm.dt=0.02", "--no-record", name="rt")
+    assert s["clock"] == "realtime" and s["uavs"] == 10 and s["periods"] == K
+    assert s["exit_codes"] and set(s["exit_codes"].values()) == {0}
+    for key in ("deadline_misses", "deadline_misses_bs", "deadline_misses_agents", "bs_skipped", "lost_slots",
+                "dl_lost_samples", "period_latency_ms_p50", "period_latency_ms_p99", "timings_ms", "air",
+                "deadline_miss_periods_bs", "deadline_miss_periods_agents", "state_error", "wall_s"):
+        assert key in s, key
+    assert s["deadline_misses"] == s["deadline_misses_bs"] + s["deadline_misses_agents"]
+    assert 0 <= s["bs_skipped"] <= s["deadline_misses_bs"] <= K
+    assert 0 <= s["deadline_misses_agents"] <= K          # one agent process
+    assert len(s["deadline_miss_periods_bs"]) == s["deadline_misses_bs"]
+    assert len(s["deadline_miss_periods_agents"]) == s["deadline_misses_agents"]
+    assert all(0 <= k < K for k in s["deadline_miss_periods_bs"] + s["deadline_miss_periods_agents"])
+    assert 0 <= s["lost_slots"] <= 6 * K and 0 <= s["dl_lost_samples"] <= 3 * 10 * K
+    p50, p99 = s["period_latency_ms_p50"], s["period_latency_ms_p99"]
+    assert p50 is not None and 0.0 < p50 <= p99 and math.isfinite(p99)
+    assert s["air"]["periods_ul"] == K and s["air"]["periods_dl"] == K
+    assert set(s["timings_ms"]) == {"uplink", "sensing", "downlink", "bs_period"}
+    assert sum(v for v in s["process_errors"].values()) == 0
+    assert states.shape == (K + 1, 10, 6) and np.all(np.isfinite(states))
+    assert len(s["state_error"]) == K and all(math.isfinite(e) for e in s["state_error"])
+    print(f"\nrealtime N=10 K={K}: misses {s['deadline_misses']} (bs {s['deadline_misses_bs']}, skipped "
+          f"{s['bs_skipped']}), lost slots {s['lost_slots']}, p50 {p50:.1f} ms p99 {p99:.1f} ms")
+
+
 # ------------------------------------------------------------------------------ malformed frames
 
 def bad_frames(N=4, nr=16, nt=16):

@@ -82,6 +82,7 @@ class AgentCore:
         self.latency_ms: list[float] = []
         self.batch = bool(getattr(self.em, "batch", False))   # POSE_BATCH / UPLINK_BATCH out
         self._uav_arr = np.array(self.uavs, np.int64)
+        self._pose_sent = -1   # the last period whose POSE went out
 
     def start(self, now: float, t0: float | None = None) -> list:
         if self.started:
@@ -102,13 +103,8 @@ class AgentCore:
         self.k = k
         out = []
         final = k >= self.K
-        if self.batch:   # one POSE_BATCH for all hosted UAVs
-            out.append((now, self._pose_batch(k)))
-        for n in ([] if self.batch else self.uavs):
-            x = self.vehicles[n].state()
-            ref = self.ref.x[min(k, self.K)][n]
-            u = self.last_u[n]
-            out.append((now, Pose(self.run, k, 0, self.sender, 0, n, x, ref, u)))
+        if self._pose_sent != k:   # realtime: usually sent already, right after the last apply
+            out += self._poses(k, now)
         if final:
             self.dl = None
             self.done = True
@@ -127,6 +123,18 @@ class AgentCore:
         for f in self.pending.pop(k, []):
             self._store(f)
         return out + self._try_apply(now)
+
+    def _poses(self, k: int, now: float) -> list:
+        self._pose_sent = k
+        if self.batch:   # one POSE_BATCH for all hosted UAVs
+            return [(now, self._pose_batch(k))]
+        out = []
+        for n in self.uavs:
+            x = self.vehicles[n].state()
+            ref = self.ref.x[min(k, self.K)][n]
+            u = self.last_u[n]
+            out.append((now, Pose(self.run, k, 0, self.sender, 0, n, x, ref, u)))
+        return out
 
     def deadline(self) -> float:
         if self.realtime:
@@ -261,7 +269,9 @@ class AgentCore:
         out = [(now, diag)]
         if self.realtime and k + 1 <= self.K and now < self._start_time(k + 1):
             self.k = k + 1        # begun by poll() at the period start
-            return out
+            # the pose of k + 1 is known now (the vehicle has stepped): report it at once, so the air
+            # draws the channels of k + 1 in the idle rest of this period, off the next one's uplink
+            return out + self._poses(k + 1, now)
         return out + self._begin(k + 1, now)
 
     # -- time ---------------------------------------------------------------------------------

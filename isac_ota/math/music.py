@@ -31,12 +31,18 @@ def music(snapshots: np.ndarray, steer_grid: np.ndarray, grid: np.ndarray, sourc
     X = np.asarray(snapshots)
     Sigma = X @ X.conj().T
     w, V = np.linalg.eigh(Sigma)           # ascending
-    F_perp = V[:, : max(V.shape[1] - sources, 0)]
-    if F_perp.shape[1] == 0:
+    d = V.shape[1]
+    if d - sources <= 0:
         raise ValueError("MUSIC needs at least sources + 1 dimensions (d >= 2 for one object)")
-    proj = np.sum(np.abs(F_perp.conj().T @ steer_grid) ** 2, axis=0)
+    # ||F_perp^H a||^2 = ||a||^2 - ||F_s^H a||^2 (V is unitary, F_s the `sources` largest
+    # eigenvectors): `sources` inner products per grid point instead of d - sources, the same
+    # spectrum up to rounding (floored at 1e-15 ||a||^2, the cancellation's noise level)
+    norm2 = np.sum(np.abs(steer_grid) ** 2, axis=0)
+    F_s = V[:, d - sources:]
+    proj = norm2 - np.sum(np.abs(F_s.conj().T @ steer_grid) ** 2, axis=0)
+    proj = np.maximum(proj, 1e-15 * norm2)
     if normalize:
-        proj = proj / np.maximum(np.sum(np.abs(steer_grid) ** 2, axis=0), 1e-300)
+        proj = proj / np.maximum(norm2, 1e-300)
     spec = 1.0 / np.maximum(proj, 1e-300)
     i = int(np.argmax(spec))
     alpha = float(grid[i])
