@@ -63,7 +63,7 @@ def run(scenario, periods, n_cvxpy, label):
     bs = ctl.BSController(scenario, N)
     gamma_ul = ctl.uplink_gamma(scenario, x - ref.x[0])
     gamma, p_bs, form = scenario.gamma_snr, scenario.bs.p_bs, scenario.downlink.power_form
-    t_up, t_dn, t_bs, t_cpu, viol, screened, ipm, sca = [], [], [], [], [], [], [], []
+    t_up, t_dn, t_bs, t_cpu, viol, screened, ipm, sca, p21 = [], [], [], [], [], [], [], [], []
     samples = set(np.linspace(periods // 4, periods - 1, n_cvxpy).astype(int).tolist()) if n_cvxpy else set()
     saved = []
     for k in range(periods):
@@ -92,7 +92,8 @@ def run(scenario, periods, n_cvxpy, label):
         sol = down.solution
         u_slots = np.asarray(up.u, float).T
         viol.append(violation(sol, u_slots, gamma, p_bs, form))
-        screened.append(sol.iterations == 1 and len(sol.objective_history) == 2)
+        screened.append(getattr(sol, "method", "") == "snr-free")
+        p21.append(getattr(sol, "method", "") == "p21-dual")
         ipm.append(sol.ipm_iterations)
         sca.append(sol.iterations)
         if k in samples:
@@ -104,7 +105,7 @@ def run(scenario, periods, n_cvxpy, label):
     err = float(np.mean(np.abs(x - ref.x[periods])))
     out = dict(label=label, t_up=np.array(t_up), t_dn=np.array(t_dn), t_bs=np.array(t_bs), t_cpu=np.array(t_cpu),
                viol=max(viol),
-               screened=float(np.mean(screened)), ipm=np.median(ipm), sca=np.median(sca), final_err=err,
+               screened=float(np.mean(screened)), p21=float(np.mean(p21)), ipm=np.median(ipm), sca=np.median(sca), final_err=err,
                gaps=[], t_ref=[], t_fast_ref=[], ref_viol=0.0)
     cfg_ref = scenario.downlink.__class__(**{**scenario.downlink.__dict__, "solver": "cvxpy"})
     for k, u_slots, H, G, sol in saved:
@@ -159,18 +160,19 @@ def main():
                 print_row(r)
     print()
     print(f"{'case':26s} {'BS period ms':>17s} {'uplink ms':>16s} {'downlink ms':>16s} {'screen':>6s} "
-          f"{'SCA':>4s} {'IPM':>4s} {'dl cpu':>7s} {'viol':>8s} | {'cvxpy ms':>9s} {'ratio':>8s} {'max|gap|':>9s} {'ref viol':>8s}")
+          f"{'P2-1':>5s} {'SCA':>4s} {'IPM':>4s} {'dl cpu':>7s} {'viol':>8s} | {'cvxpy ms':>9s} {'ratio':>8s} {'max|gap|':>9s} {'ref viol':>8s}")
     print(f"{'':26s} {'median':>8s} {'p99':>8s} {'median':>8s} {'p99':>7s} {'median':>8s} {'p99':>7s}")
     for r in rows:
         line = (f"{r['label']:26s} {np.median(r['t_bs']):8.2f} {pct(r['t_bs'], 99):8.2f} {np.median(r['t_up']):8.2f} "
                 f"{pct(r['t_up'], 99):7.2f} {np.median(r['t_dn']):8.2f} {pct(r['t_dn'], 99):7.2f} "
-                f"{100 * r['screened']:5.0f}% {r['sca']:4.0f} {r['ipm']:4.0f} {np.median(r['t_cpu']):7.2f} {r['viol']:8.1e} |")
+                f"{100 * r['screened']:5.0f}% {100 * r['p21']:4.0f}% {r['sca']:4.0f} {r['ipm']:4.0f} {np.median(r['t_cpu']):7.2f} {r['viol']:8.1e} |")
         if r["t_ref"]:
             ratio = np.median(r["t_ref"]) / np.median(r["t_fast_ref"])
             line += (f" {np.median(r['t_ref']):9.0f} {ratio:7.0f}x {np.max(np.abs(r['gaps'])):9.1e} "
                      f"{r['ref_viol']:8.1e}  signed gaps {' '.join(f'{g:+.1e}' for g in r['gaps'])}")
         print(line)
-    print("\nscreen: periods where the SNR-free optimum met the true SNR (SCA converged in one solve);"
+    print("\nscreen: periods where the SNR-free optimum met the true SNR (step 0 optimal); P2-1: periods solved"
+          " by P2-1's own dual (certified optimum; the rest ran the SCA fallback);"
           " SCA/IPM: median SCA and interior-point iterations; dl cpu: median downlink CPU ms (process time: load-independent); gap = (fast - cvxpy)/cvxpy objective;"
           " ratio = cvxpy / fast downlink solve time on the sampled periods.")
 
@@ -178,7 +180,7 @@ def main():
 def print_row(r):
     print(f"{r['label']}: BS period median {np.median(r['t_bs']):.2f} ms p99 {pct(r['t_bs'], 99):.2f} ms "
           f"(uplink {np.median(r['t_up']):.2f}, downlink {np.median(r['t_dn']):.2f}); screened "
-          f"{100 * r['screened']:.0f}%; worst violation {r['viol']:.1e}; final mean |error| {r['final_err']:.3g}"
+          f"{100 * r['screened']:.0f}%; P2-1 dual {100 * r['p21']:.0f}%; worst violation {r['viol']:.1e}; final mean |error| {r['final_err']:.3g}"
           + (f"; cvxpy {np.median(r['t_ref']):.0f} ms, gaps {['%+.1e' % g for g in r['gaps']]}" if r["t_ref"] else ""),
           flush=True)
 

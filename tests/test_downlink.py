@@ -80,9 +80,97 @@ def test_fast_matches_cvxpy_snr_active(form, N, Nt, seed, margin_db):
         check_feasible(sol, u, gamma, form)
     assert fast.solver == "fast"
     assert np.min(fast.snr) <= gamma * 1.001          # the sensing row binds
-    assert fast.iterations >= 2
+    assert ref.iterations >= 2
+    # the fast path solves P2-1 through its own dual (a certified optimum) or, when that dual's optimum
+    # sits on the boundary of its W domain (the Lagrangian in W singular), falls back to the SCA
+    assert fast.method in ("p21-dual", "sca") and (fast.method == "sca" or fast.gap <= 1e-6)
     assert fast.objective <= ref.objective * (1 + 1e-4)
     assert fast.objective >= ref.objective * (1 - 1e-2)
+
+
+@pytest.mark.parametrize("form", ["normalised", "printed"])
+@pytest.mark.parametrize("N,Nt,seed,margin_db", [(10, 12, 11, 3.0), (12, 16, 12, 12.0), (8, 10, 13, 1.0)])
+def test_p21_dual_vs_cvxpy_snr_active(form, N, Nt, seed, margin_db):
+    """SNR-active instances: the P2-1 dual path is within 1e-4 of (or below) the cvxpy SCA, feasible to
+    1e-6, and its certified gap bounds it against ANY feasible point, the reference's included."""
+    u, H, G = instance(N, Nt, seed)
+    gamma = 10 ** ((cap_db(u, G, DownlinkConfig(power_form=form)) - margin_db) / 10)
+    ref, fast = pair(u, H, G, gamma, form)
+    for sol in (ref, fast):
+        check_feasible(sol, u, gamma, form)
+    assert np.min(fast.snr) <= gamma * 1.001
+    assert fast.objective <= ref.objective * (1 + 1e-4)
+    # the P2-1 dual certifies its point, or (dual optimum on its W-domain boundary) the SCA takes over
+    assert fast.method in ("p21-dual", "sca")
+    if fast.method == "p21-dual":
+        assert fast.iterations == 1 and fast.gap <= 1e-6
+        # weak duality: the dual value (1 - gap) f lower-bounds every feasible objective
+        assert fast.objective * (1 - fast.gap) <= ref.objective * (1 + 1e-9)
+    if form == "normalised":
+        assert fast.method == "p21-dual"
+
+
+def test_p21_dual_and_sca_fallback_agree(monkeypatch):
+    """With the P2-1 dual switched off the fast path is the SCA (Algorithm 2); both reach the same
+    optimum within 1e-4 (the SCA from above)."""
+    u, H, G = instance(10, 12, 11)
+    cfg = DownlinkConfig(solver="fast", sca_max_iter=200, sca_tol=1e-9)
+    gamma = 10 ** ((cap_db(u, G, cfg) - 3.0) / 10)
+    p21 = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg)
+    monkeypatch.setattr(dl, "_P21_DUAL", False)
+    sca = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg)
+    assert p21.method == "p21-dual" and sca.method == "sca" and sca.iterations >= 2
+    for sol in (p21, sca):
+        check_feasible(sol, u, gamma, "normalised")
+    assert p21.objective <= sca.objective * (1 + 1e-7)
+    assert sca.objective <= p21.objective * (1 + 1e-4)
+
+
+def test_p21_dual_warm_start_skips_step0():
+    """After two SNR-active periods the next one goes straight to the P2-1 dual from the last
+    multipliers (no step 0) and reaches the cold-start optimum."""
+    u, H, G = instance(10, 12, 11)
+    cfg = DownlinkConfig(solver="fast")
+    gamma = 10 ** ((cap_db(u, G, cfg) - 3.0) / 10)
+    rng = np.random.default_rng(3)
+    warm = None
+    for k in range(3):
+        Hk = H * (1 + 0.03 * k * rng.standard_normal(H.shape))
+        uk = u * (1 + 0.01 * k)
+        sol = dl.solve_downlink(uk, Hk, G, SIGMA2, gamma, 1.0, cfg, warm=warm)
+        assert sol.method == "p21-dual" and sol._warm["snr_active"] and "z_nc" in sol._warm
+        assert sol._warm["active_run"] == k + 1
+        check_feasible(sol, uk, gamma, "normalised")
+        warm = sol
+    cold = dl.solve_downlink(uk, Hk, G, SIGMA2, gamma, 1.0, cfg)
+    assert "z_free" in cold._warm
+    assert abs(sol.objective - cold.objective) <= 1e-6 * cold.objective
+
+
+def test_p21_dual_derivatives():
+    """_NCDual: gradient (-p, |c|^2) and the Hessian of -phi_W (with the Woodbury term of the quadratic
+    SNR rows) match finite differences of phi_W."""
+    u, H, G = instance(5, 8, 7)
+    d = dl._prepare(u, H, G, SIGMA2, 1e5, 1.0, DownlinkConfig(power_form="normalised"))
+    du = dl._NCDual(d, d.Hs.conj().T @ d.Hs)
+    rng = np.random.default_rng(0)
+    z = 1e-2 + np.abs(rng.standard_normal(d.Nt + 3)) * 1e-2
+    z[d.Nt:] *= 1e-3
+    ev = du.evaluate(z)
+    assert ev is not None
+
+    def phi(z):
+        return dl._nc_phi(d, du.evaluate(z, hess=False))
+
+    def grad(z):
+        return du.evaluate(z)["grad"]
+
+    n, h = z.size, 1e-7
+    I = np.eye(n)
+    gn = np.array([(phi(z + h * I[i]) - phi(z - h * I[i])) / (2 * h) for i in range(n)])
+    assert np.abs(-gn - ev["grad"]).max() <= 1e-6 * np.abs(gn).max()
+    Hn = np.column_stack([(grad(z + h * I[i]) - grad(z - h * I[i])) / (2 * h) for i in range(n)])
+    assert np.abs(Hn - ev["H"]).max() <= 1e-5 * np.abs(Hn).max()
 
 
 def test_dual_hessian_and_gap():

@@ -73,6 +73,21 @@ Both solvers first solve the SNR-free problem (no sensing rows, v = 0: per-anten
 regularised zero forcing); when it meets the true SNR it is optimal for P2-1 and the SCA stops after
 that one solve.  Otherwise the SCA starts from the best of: that optimum steered onto the target
 (``_steer_point``), the previous period's point, ``_initial_point``.
+
+P2-1 through its own dual (``solver='fast'``, ``taylor='corrected'``, ``_P21_DUAL``; ``_NCDual``,
+``_nc_ipm``): with the TRUE quadratic SNR rows and multipliers z = (mu, lam) the Lagrangian in W is a
+quadratic whose minimiser is W = X (N Hs^H + b r^T), r = us^T (lam o c), with the echo amplitudes c
+from the 3 x 3 system (I - beta M Lam) c = b^H X N Hs^H us^T (beta = b^H X b, M = us us^T); it exists
+iff beta lam_max(Lam^1/2 M Lam^1/2) < 1.  The v part is homogeneous, bounded iff
+gv(z) = 1/(b^H (A + diag mu)^-1 b) - sum(lam) >= 0 (concave), and its multiplier tau gives
+v = sqrt(tau) Kv^-1 b / (b^H Kv^-1 b).  The dual (concave, Nt + 3 variables) is maximised by a
+Mehrotra IPM (one Nt x Nt inverse for W, one Cholesky for v, an (Nt+3) Cholesky per iteration; the
+Hessian is the SCA dual's plus a rank-3 Woodbury term).  Its value lower-bounds P2-1 (weak duality),
+so the recovered point (x*(z), steered onto the true SNR) with relative gap <= 1e-7 is a CERTIFIED
+global optimum: no SCA outer loop.  When the dual optimum lies on the W-domain boundary (the
+Lagrangian in W singular, seen on small 'printed' instances) the gap does not close and the SCA above
+runs instead (``DownlinkSolution.method`` = 'sca').  After two consecutive SNR-active periods step 0
+is skipped and the IPM starts from the last multipliers.
 """
 from __future__ import annotations
 
@@ -108,6 +123,7 @@ class DownlinkSolution:
     slot_scale: np.ndarray = None  # (3,) s_t: 1 except for power_form='normalised' (W_T acts on u~[t]/s_t)
     gap: float = float("nan")      # fast solver: relative duality gap of the last convex solve
     ipm_iterations: int = 0        # fast solver: interior-point iterations over the whole solve
+    method: str = "sca"            # 'snr-free' (step 0 optimal), 'p21-dual' (P2-1's dual, certified), 'sca
     solve_ms: float = 0.0
     # internal: scaled SCA point for warm starts
     _warm: dict | None = field(default=None, repr=False)
@@ -500,7 +516,7 @@ def _hpd_inv(K):
     return np.triu(X) + U.conj().T
 
 
-_potrf, _potri = sla.lapack.get_lapack_funcs(("potrf", "potri"), (np.zeros(1, complex),))
+_potrf, _potri, _potrs_c = sla.lapack.get_lapack_funcs(("potrf", "potri", "potrs"), (np.zeros(1, complex),))
 _dpotrf, _dpotrs = sla.lapack.get_lapack_funcs(("potrf", "potrs"), (np.zeros(1),))
 
 
@@ -749,6 +765,261 @@ def _fast_free(d: _Data, cache: dict, z0=None, tol=1e-7):
 
 
 # ----------------------------------------------------------------------------------------------
+# P2-1 directly: the Lagrange dual with the TRUE quadratic SNR rows (no SCA outer loop)
+# ----------------------------------------------------------------------------------------------
+class _NCDual:
+    """Lagrange dual of P2-1 itself (row power forms).  Multipliers z = (mu (Nt), lam (3)) >= 0 with
+    E^T z = nu0 (stationarity in a).  For fixed z the Lagrangian in W,
+
+        N||Hs W - I||^2 + rho sum mu_m ||w_m||^2 - sum_t lam_t |b^H W us_t|^2,
+
+    is a convex quadratic iff beta lam_max(L M L) < 1 (beta = b^H X b, X = (N A + rho diag mu)^-1,
+    M = us us^T, L = diag sqrt(lam)); its minimiser is W = X N Hs^H + X b r^T with r = us^T (lam o c)
+    and the echo amplitudes c = b^H W us^T from the 3 x 3 system (I - beta M Lam) c = b^H X N Hs^H us^T.
+    The v part, ||Hs v||^2 + sum mu |v_m|^2 - (sum lam) |b^H v|^2, is bounded (minimum 0 at v = 0) iff
+    Z = A + diag mu - (sum lam) b b^H >= 0: the dual is  max phi_W(z)  s.t. z >= 0, E^T z = nu0, Z >= 0,
+    a concave maximisation whose value lower-bounds P2-1 at every dual-feasible z (weak duality)."""
+
+    def __init__(self, d: _Data, A):
+        self.d, self.A = d, A
+        self.Nt, self.N = d.Nt, d.N
+        self.E = np.concatenate([np.ones(d.Nt), -d.q * np.ones(3)])
+        self.NA = d.N * A
+        self.NHH = d.N * d.Hs.conj().T
+        self.di = np.diag_indices(d.Nt)
+        self.bc = d.b.conj()
+        self.M = d.us @ d.us.T
+        self.Mh = np.linalg.cholesky(self.M + 1e-300 * np.eye(3)) if np.linalg.matrix_rank(self.M) == 3 else None
+
+    def evaluate(self, z, hess=True):
+        """None when z is outside the dual domain; else W, c, p, phi (= phi_W) and, with hess, the
+        gradient / Hessian of -phi_W and of the barrier pieces."""
+        d, Nt, rho = self.d, self.Nt, self.d.rho
+        mu, lam = z[:Nt], z[Nt:]
+        if np.min(mu) <= 0 or np.min(lam) < 0:
+            return None
+        K = self.NA.copy()
+        K[self.di] += rho * mu
+        try:
+            X = _hpd_inv(K)
+        except np.linalg.LinAlgError:
+            return None
+        Xb = X @ d.b
+        beta = float(np.real(self.bc @ Xb))
+        sl = np.sqrt(lam)
+        wdom = beta * float(np.max(np.linalg.eigvalsh(sl[:, None] * self.M * sl[None, :])))
+        self.margin = wdom
+        if wdom >= 1 - 1e-12:
+            return None
+        rW0 = Xb.conj() @ self.NHH                      # b^H X N Hs^H  (N,)
+        cf = d.us @ rW0                                 # (3,)
+        S = np.eye(3) - beta * self.M * lam[None, :]    # I - beta M Lam
+        c = np.linalg.solve(S, cf)
+        r = d.us.T @ (lam * c)
+        W = X @ self.NHH + np.outer(Xb, r)
+        Wr, Wi = W.real, W.imag
+        p = rho * (np.einsum("ij,ij->i", Wr, Wr) + np.einsum("ij,ij->i", Wi, Wi))
+        l = np.abs(c) ** 2
+        # v block: Z = A + diag mu - sum(lam) b b^H >= 0  <=>  g = 1 - sum(lam) b^H Kv^-1 b > 0
+        Kv = self.A.copy()
+        Kv[self.di] += mu
+        try:
+            cv, info = _potrf(Kv, lower=False, clean=False, overwrite_a=False)
+            if info != 0:
+                return None
+        except np.linalg.LinAlgError:
+            return None
+        y = _potrs_c(cv, d.b.astype(complex), lower=False)[0]
+        fv = float(np.real(self.bc @ y))
+        L = float(lam.sum())
+        g = 1.0 - L * fv
+        self.margin = max(wdom, L * fv)
+        if g <= 0:
+            return None
+        out = dict(W=W, c=c, p=p, l=l, g=g, y=y, fv=fv, X=X, Xb=Xb, beta=beta, cv=cv, z=z)
+        if not hess:
+            return out
+        n = Nt + 3
+        # -phi_W: gradient (-p, l); Hessian 2 Re tr(J_i^H Q^-1 J_j), Q^-1 = X + rank-3 (Woodbury)
+        H = np.empty((n, n))
+        Om = W @ W.conj().T
+        H[:Nt, :Nt] = 2 * rho * rho * np.real(X * Om.T)
+        Gm = c[:, None] * d.us
+        Y = W @ Gm.conj().T
+        B = -2 * rho * np.real(Xb[:, None] * Y.conj())
+        C = 2 * beta * np.real(Gm.conj() @ Gm.T)
+        H[:Nt, Nt:] = B
+        H[Nt:, :Nt] = B.T
+        H[Nt:, Nt:] = C
+        Kap = np.empty((n, 3), complex)
+        Kap[:Nt] = rho * Xb.conj()[:, None] * (W @ d.us.T)
+        Kap[Nt:] = -(c[:, None] * beta) * self.M
+        T = np.linalg.solve(S.T, np.diag(lam)).T       # Lam S^-1
+        T = 0.5 * (T + T.T)
+        H += 2 * np.real(Kap.conj() @ T @ Kap.T)
+        out["grad"] = np.concatenate([-p, l])
+        out["H"] = H
+        return out
+
+
+def _nc_phi(d: _Data, ev) -> float:
+    """phi(z) = L(x*(z), z): the dual value, a lower bound on the (scaled) P2-1 optimum."""
+    z = ev["z"]
+    R = d.Hs @ ev["W"]
+    R[np.diag_indices(d.N)] -= 1.0
+    return float(d.N * np.vdot(R, R).real) + float(z[:d.Nt] @ ev["p"]) - float(z[d.Nt:] @ ev["l"])
+
+
+def _nc_ipm(d: _Data, cache: dict, z0, tol=1e-7, max_iter=80, tau0=None):
+    """Maximise the P2-1 dual (``_NCDual``) by a primal-dual (Mehrotra) interior-point method.
+
+    Minimise F0 = -phi_W(z) s.t. z >= 0 (slacks s), E^T z = nu0 (multiplier y, = a at the solution) and
+    the v-domain row gv(z) = 1/(b^H Kv^-1 b) - sum(lam) >= 0 (concave; multiplier tau = |b^H v|^2).
+    The primal point: W = W*(z), v = sqrt(tau) Kv^-1 b / (b^H Kv^-1 b), a = max power row; steered onto
+    the true SNR if a row is short (``_steer_point``); the stop is the CERTIFIED relative duality gap
+    f(x) - phi(z) <= tol f (phi(z) lower-bounds P2-1 at every dual-feasible z).  Returns
+    (W, v, a, info) or None."""
+    if "A" not in cache:
+        cache["A"] = d.Hs.conj().T @ d.Hs
+    dual = _NCDual(d, cache["A"])
+    if dual.Mh is None:
+        return None
+    Nt = d.Nt
+    n = Nt + 3
+    E = dual.E
+    nu0 = d.nu
+    zu = np.concatenate([np.full(Nt, nu0 / Nt), np.full(3, nu0 / (max(d.q, 1e-300) * Nt))])
+    zu[:Nt] = (nu0 + d.q * zu[Nt:].sum()) / Nt
+    z = np.maximum(np.asarray(z0, float), 0.0) if z0 is not None and len(z0) == n else zu.copy()
+    z = 0.95 * z + 0.05 * zu
+    z[:Nt] *= (nu0 + d.q * float(z[Nt:].sum())) / float(z[:Nt].sum())   # E^T z = nu0, mu > 0
+    ev = dual.evaluate(z)
+    k = 0
+    while ev is None and k < 30:
+        # outside the domain (e.g. last period's multipliers on this period's channel): shrink lam
+        # by the violated margin (beta lam_max(L M L) < 1 and sum(lam) b^H Kv^-1 b < 1), rebalance mu
+        z[Nt:] *= min(0.9, 0.9 / max(getattr(dual, "margin", 2.0), 1e-300))
+        z[:Nt] *= (nu0 + d.q * float(z[Nt:].sum())) / float(z[:Nt].sum())
+        ev = dual.evaluate(z)
+        k += 1
+    if ev is None:
+        return None
+
+    def gv_parts(ev):
+        fv, yv = ev["fv"], ev["y"]
+        ay = np.abs(yv) ** 2
+        gval = 1.0 / fv - float(z[Nt:].sum())
+        grad = np.concatenate([ay / fv ** 2, -np.ones(3)])
+        return gval, grad
+
+    def gv_hess(ev):
+        fv, yv = ev["fv"], ev["y"]
+        ay = np.abs(yv) ** 2
+        Xv, _ = _potri(ev["cv"], lower=False, overwrite_c=False)
+        Xv = np.triu(Xv) + np.triu(Xv, 1).conj().T
+        Hf = 2 * np.real(np.conj(yv)[:, None] * Xv * yv[None, :])
+        Hm = 2 * np.outer(ay, ay) / fv ** 3 - Hf / fv ** 2
+        Hg = np.zeros((n, n))
+        Hg[:Nt, :Nt] = Hm
+        return Hg
+
+    a = float(np.max(ev["p"]))
+    y = a
+    gval, ggrad = gv_parts(ev)
+    tau = 1e-6 * nu0 * a / max(gval, 1e-300) if not tau0 else 0.95 * tau0 + 1e-6 * nu0 * a / max(gval, 1e-300)
+    s = y * E + ev["grad"] - tau * ggrad
+    s = np.maximum(s, 1e-3 * max(abs(y), 1e-300) * np.abs(E))
+    best = None
+    phib = -np.inf
+    it = 0
+    n_eval = 1
+    blow = 0
+    for it in range(1, max_iter + 1):
+        gval, ggrad = gv_parts(ev)
+        vv = math.sqrt(max(tau, 0.0)) * ev["y"] / ev["fv"]
+        W = ev["W"]
+        pw = ev["p"] + np.abs(vv) ** 2
+        ap = float(np.max(pw))
+        feas = np.min(ev["l"] + abs(np.vdot(d.b, vv)) ** 2) >= d.q * ap * (1 + 1e-9)
+        compl = float(z @ s) + tau * gval
+        cand = None
+        near = compl <= 1e2 * tol * nu0 * max(abs(y), ap) or it == max_iter
+        if near or feas:
+            ev["phi"] = _nc_phi(d, ev)
+            phib = max(phib, ev["phi"])
+        if feas:
+            cand = (W, vv, ap)
+        elif near:
+            # near the optimum (complementarity small): the steered point certifies the gap
+            cand = _steer_point(d, W, vv)
+            if cand[0] is None:
+                cand = None
+        if cand is not None:
+            fp = _objective(d, *cand)
+            if best is None or fp < best[3]:
+                best = (cand[0], cand[1], cand[2], fp, z.copy(), tau)
+        if _DEBUG:
+            print(f"  nc it {it} f {best[3] if best else np.nan:.8e} phi {ev.get('phi', np.nan):.8e} gap "
+                  f"{(best[3] - phib) / best[3] if best else np.nan:.2e} y {y:.4e} a {ap:.4e} tau {tau:.3e} gv {gval:.3e} "
+                  f"lam {z[Nt:]} feas {feas}")
+        if best is not None and best[3] - phib <= tol * abs(best[3]):
+            break
+        # the W-domain boundary (beta lam_max(L M L) -> 1; x*(z) blows up, a >> y): the P2-1 dual
+        # does not close its gap there (seen as a stall); give up early, the SCA takes over
+        blow = blow + 1 if (it >= 10 and ap > 10 * abs(y) and getattr(dual, "margin", 0.0) > 0.999) else 0
+        if blow >= 12:
+            break
+        # residuals
+        r1 = ev["grad"] - s - tau * ggrad + y * E
+        mu_c = (float(z @ s) + tau * gval) / (n + 1)
+        H0 = ev["H"] - tau * gv_hess(ev) if tau * gval > 1e-12 * abs(float(z @ s)) or tau > 1e-9 * nu0 * abs(y) else ev["H"]
+        Mx = H0 + np.diag(s / z) + (tau / gval) * np.outer(ggrad, ggrad)
+        L, info = _dpotrf(Mx, lower=True, clean=False, overwrite_a=True)
+        if info != 0:
+            break
+        Mi_E = _dpotrs(L, E, lower=True)[0]
+        EMiE = float(E @ Mi_E)
+
+        def solve(rz, rt):
+            # rz = target z*s - (z s) terms; rt = target tau*g - tau g
+            rhs = -r1 + rz / z + ggrad * (rt / gval)
+            Mi = _dpotrs(L, rhs, lower=True)[0]
+            dy = float(E @ Mi) / EMiE
+            dz = Mi - dy * Mi_E
+            ds = (rz - s * dz) / z
+            dtau = (rt - tau * float(ggrad @ dz)) / gval
+            return dz, ds, dtau, dy
+
+        dz, ds, dtau, dy = solve(-z * s, -tau * gval)
+        al = min(1.0, _max_step(z, dz), _max_step(s, ds), _max_step(np.array([tau]), np.array([dtau])))
+        mu_aff = (float((z + al * dz) @ (s + al * ds)) + (tau + al * dtau) * max(gval + al * float(ggrad @ dz), 0.0)) / (n + 1)
+        sigma = min(1.0, (mu_aff / mu_c) ** 3) if mu_c > 0 else 0.0
+        dz, ds, dtau, dy = solve(sigma * mu_c - z * s - dz * ds, sigma * mu_c - tau * gval - dtau * float(ggrad @ dz))
+        alpha = min(1.0, 0.99 * _max_step(z, dz), 0.99 * _max_step(s, ds),
+                    0.99 * _max_step(np.array([tau]), np.array([dtau])))
+        en = None
+        for _ in range(30):
+            zn = z + alpha * dz
+            zn[:Nt] += (nu0 - float(E @ zn)) / Nt
+            if np.min(zn) > 0:
+                en = dual.evaluate(zn)
+                n_eval += 1
+                if en is not None and 1.0 / en["fv"] - float(zn[Nt:].sum()) > 0:
+                    break
+                en = None
+            alpha *= 0.5
+        if en is None:
+            break
+        if _DEBUG:
+            print(f"     alpha {alpha:.3f} sigma {sigma:.2e} al_aff {al:.3f}")
+        z, s, tau, y, ev = zn, s + alpha * ds, tau + alpha * dtau, y + alpha * dy, en
+    if best is None:
+        return None
+    Wb, vb, ab, fb, zb, taub = best
+    return Wb, vb, ab, dict(z=zb, tau=taub, gap=(fb - phib) / abs(fb), iters=it, evals=n_eval, f=fb)
+
+
+# ----------------------------------------------------------------------------------------------
 # Algorithm 2
 # ----------------------------------------------------------------------------------------------
 def p21_objective(d: _Data, W, v, a) -> float:
@@ -759,6 +1030,28 @@ def p21_objective(d: _Data, W, v, a) -> float:
 def _repair(d: _Data, W, v, a):
     """Make a (solver-tolerance) point exactly feasible: a^ = max(a^, max power rows), then check SNR."""
     a = max(float(a), float(np.max(_power(d, W, v))))
+    return W, v, a
+
+
+def _p21_attempt(d: _Data, cache: dict, z0, hist, info, tau0=None):
+    """Solve P2-1 through its own dual (``_nc_ipm``); accept the point when its certified relative gap
+    is <= _P21_ACCEPT and it does not raise the history.  Returns (W, v, a) or None (SCA fallback; the
+    multipliers found are kept for the warm start either way)."""
+    res = _nc_ipm(d, cache, z0, tol=_P21_TOL, tau0=tau0)
+    if res is None:
+        info["method"] = "sca"          # the SCA fallback runs
+        return None
+    W, v, a, inf = res
+    info["ipm_iters"] = info.get("ipm_iters", 0) + inf["iters"]
+    info["z_nc"] = inf["z"]
+    info["tau_nc"] = inf["tau"]
+    f = p21_objective(d, W, v, a)
+    if not (inf["gap"] <= _P21_ACCEPT and f <= hist[-1] * (1 + 1e-9)):
+        info["method"] = "sca"          # the SCA fallback runs
+        return None
+    hist.append(f)
+    info["gap"] = inf["gap"]
+    info["method"] = "p21-dual"
     return W, v, a
 
 
@@ -784,12 +1077,20 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm=None) ->
     hist = [p21_objective(d, W, v, a)]
     cache: dict = {}
     info = {"gap": float("nan")}
+    use_p21 = solver == "fast" and d.taylor == "corrected" and _P21_DUAL
+    z_nc = None if ws is None else ws.get("z_nc")
+    if use_p21 and z_nc is not None and z_nc.size == d.Nt + 3 and ws.get("active_run", 0) >= 2:
+        # last period's SNR row was active: solve P2-1's dual directly from its multipliers (it also
+        # covers an SNR-slack period: the lam -> 0), no step 0
+        out = _p21_attempt(d, cache, z_nc, hist, info, tau0=ws.get("tau_nc"))
+        if out is not None:
+            return _finish(d, *out, hist, 1, solver, "optimal", G, t_start, info, ws)
     # ---- step 0: SNR-free problem
     if solver == "fast":
         Wf, vf, af, inf0 = _fast_free(d, cache, z0=None if ws is None else ws.get("z_free"))
         info["z_free"] = inf0["z"]
         info["gap"] = inf0["gap"]
-        info["ipm_iters"] = inf0["iters"]
+        info["ipm_iters"] = info.get("ipm_iters", 0) + inf0["iters"]
     else:
         res = _cvxpy_p22(d, W, v, a, snr_rows=False)
         Wf = None
@@ -799,7 +1100,12 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm=None) ->
         of = p21_objective(d, Wf, vf, af)
         if np.min(_snr_terms(d, Wf, vf)) >= d.q * af * (1 + 1e-9) and of <= hist[-1] * (1 + 1e-9):
             hist.append(of)
+            info["method"] = "snr-free"
             return _finish(d, Wf, vf, af, hist, 1, solver, "optimal", G, t_start, info, ws)
+    if use_p21:
+        out = _p21_attempt(d, cache, np.concatenate([info["z_free"], np.zeros(3)]), hist, info)
+        if out is not None:
+            return _finish(d, *out, hist, 1, solver, "optimal", G, t_start, info, ws)
     # ---- SCA from a feasible point: the SNR-free optimum steered onto the target, the warm point or
     # the generic initial point, whichever is best
     if Wf is not None:
@@ -876,6 +1182,11 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm=None) ->
 _FAST_SCA_TOL = None
 _FAST_SCA_MIN_ITER = None
 _ANDERSON = True          # fast SCA: Anderson-accelerated linearisation points (see _fast_sca)
+# fast solver, taylor='corrected': solve P2-1 through its own Lagrange dual (``_nc_ipm``, certified
+# global optimum when the gap closes); the SCA (Algorithm 2) is the fallback.  False: the SCA only.
+_P21_DUAL = True
+_P21_TOL = 1e-7           # stop: certified relative duality gap
+_P21_ACCEPT = 1e-6        # accept the P2-1 dual's point below this gap, else fall back to the SCA
 
 
 def _steer_point(d: _Data, Wf, vf):
@@ -890,10 +1201,22 @@ def _steer_point(d: _Data, Wf, vf):
     z = d.us.T @ np.linalg.solve(M, np.conj(e))          # us_t^T z = conj(e_t)  ->  z^H us_t = e_t
     D = np.outer(d.b, z.conj())
     v0 = np.asarray(vf, complex)
+    # along W = Wf + beta D every echo amplitude is |c_t| + beta and (row forms) every power row is a
+    # quadratic in beta: ok(beta) costs O(Nt + 3) instead of a product with us
+    ac = np.abs(c)
+    dv2 = abs(np.vdot(d.b, v0)) ** 2
+    if d.form == "rows":
+        p0 = _power(d, Wf, v0)
+        p1 = 2 * d.rho * np.real(np.conj(d.b) * (Wf @ z))
+        p2 = d.rho * np.abs(d.b) ** 2 * float(np.vdot(z, z).real)
 
-    def ok(beta):
-        W = Wf + beta * D
-        return np.min(_snr_terms(d, W, v0)) >= d.q * float(np.max(_power(d, W, v0))) * (1 + 1e-9)
+        def ok(beta):
+            return (float(np.min((ac + beta) ** 2)) + dv2
+                    >= d.q * float(np.max(p0 + beta * (p1 + beta * p2))) * (1 + 1e-9))
+    else:
+        def ok(beta):
+            W = Wf + beta * D
+            return np.min(_snr_terms(d, W, v0)) >= d.q * float(np.max(_power(d, W, v0))) * (1 + 1e-9)
 
     hi = 1.0
     scale = float(np.sqrt(np.max(_power(d, Wf, v0))))
@@ -952,10 +1275,13 @@ def _finish(d: _Data, W, v, a, hist, it, solver, status, G, t_start, info=None, 
     sol = DownlinkSolution(W_T=W_T, v=v_T, a=aa, objective=hist[-1], objective_history=list(hist),
                            snr=snr, iterations=it, solver=solver, status=status, max_power=maxp,
                            slot_scale=d.slot_scale.copy(), gap=float(info.get("gap", float("nan"))),
-                           ipm_iterations=int(info.get("ipm_iters", 0)),
+                           ipm_iterations=int(info.get("ipm_iters", 0)), method=info.get("method", "sca"),
                            solve_ms=1e3 * (time.perf_counter() - t_start))
-    w = {"W": W, "v": v, "shape": (d.Nt, d.N), "form": d.form}
-    for key in ("z_free", "z_sca"):   # dual warm starts: keep the last known multipliers
+    active = bool(np.min(snr) <= d.gamma * (1 + 1e-6))
+    w = {"W": W, "v": v, "shape": (d.Nt, d.N), "form": d.form, "snr_active": active,
+         # consecutive SNR-active periods: from 2 on the next period skips step 0 (see solve_downlink)
+         "active_run": (ws.get("active_run", 0) + 1 if ws is not None else 1) if active else 0}
+    for key in ("z_free", "z_sca", "z_nc", "tau_nc"):   # dual warm starts: keep the last known multipliers
         val = info.get(key)
         if val is None and ws is not None:
             val = ws.get(key)
