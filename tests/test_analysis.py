@@ -212,10 +212,7 @@ def test_rerun_bs_sca_downlink(logdir, capsys):
     sc = scenario(**{"downlink.mode": "sca", "downlink.solver": "fast", "swarm.periods": 2, "swarm.uavs": 2,
                      "bs.antennas_rx": 8, "bs.antennas_tx": 8})
     path = logdir / "sca.mcap"
-    try:
-        synth_run(sc, path, RUN)
-    except Exception as exc:  # the SCA downlink is owned (and being finished) elsewhere
-        pytest.skip(f"SCA downlink not usable in this tree: {exc}")
+    synth_run(sc, path, RUN)
     rc, out, err = run_cli(capsys, "rerun-bs", str(path), "--json")
     r = json.loads(out)
     assert rc == 0 and r["reproduced"], err
@@ -381,8 +378,7 @@ def test_isac_ota_run_log_analysed(tmp_path):
                         "lockstep", "--downlink", "ideal", "--antennas", "16", "--set", "radar.music_grid=256",
                         "--out", str(out), "--json", "--start-timeout", "30"],
                        cwd=ROOT, capture_output=True, text=True, timeout=180)
-    if p.returncode != 0 or not out.exists():
-        pytest.skip(f"`isac-ota run` does not work end-to-end yet: {p.stderr[-400:]}")
+    assert p.returncode == 0 and out.exists(), p.stderr[-2000:]
     run_summary = json.loads(p.stdout.strip().splitlines()[-1])
     a = subprocess.run([sys.executable, "-m", "deploy.cli", "analyze", str(out), "--out", str(tmp_path / "a"),
                         "--json"], cwd=ROOT, capture_output=True, text=True, timeout=120)
