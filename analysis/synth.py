@@ -24,15 +24,15 @@ import json
 import logging
 
 import numpy as np
-from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from isac_ota import controller as ctl
 from isac_ota.math.channels import Channels, draw_channels
 from isac_ota.math.dynamics import step
 from isac_ota.protocol import (PROTOCOL_VERSION, Diag, Echo, Kind, Log, Pose, UavRx, UplinkTx, BsRx,
-                               ChannelState, decode, encode, file_descriptor_set, keys, schema_name)
+                               ChannelState, decode, encode, keys)
 from isac_ota.reference import initial_state, make_reference
+from recorder.recorder import McapChannels
 
 LIBRARY = "isac-ota synth"
 
@@ -48,9 +48,7 @@ class LogWriter:
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
         self.writer = Writer(self._fh, chunk_size=chunk_size, compression=comp)
         self.writer.start(profile="", library=LIBRARY)
-        self._fds = file_descriptor_set()
-        self._schemas: dict = {}
-        self._channels: dict = {}
+        self._channels = McapChannels(self.writer, prefix)
         self.counts: dict = {}
         self.messages = 0
         if scenario_dict is not None:
@@ -59,24 +57,7 @@ class LogWriter:
                 "protocol_version": str(PROTOCOL_VERSION), "source": "synth"})
 
     def _channel(self, key: str) -> int:
-        cid = self._channels.get(key)
-        if cid is not None:
-            return cid
-        info = keys.parse_key(key, self.prefix)
-        sid = self._schemas.get(info.kind)
-        if sid is None:
-            sid = self.writer.register_schema(name=schema_name(info.kind), encoding=SchemaEncoding.Protobuf,
-                                              data=self._fds)
-            self._schemas[info.kind] = sid
-        meta = {"kind": info.kind.name, "protocol_version": str(PROTOCOL_VERSION), "run": info.run,
-                "prefix": self.prefix}
-        for name in ("uav", "process", "target"):
-            if getattr(info, name) is not None:
-                meta[name] = str(getattr(info, name))
-        cid = self.writer.register_channel(topic=key, message_encoding=MessageEncoding.Protobuf, schema_id=sid,
-                                           metadata=meta)
-        self._channels[key] = cid
-        return cid
+        return self._channels.id(key)
 
     def write_raw(self, key: str, data: bytes, log_time_ns: int, publish_time_ns: int) -> None:
         cid = self._channel(key)
@@ -147,7 +128,7 @@ def synth_run(scenario, path, run: str = "synth", *, lost=(), t0_ns: int = 1_700
     bs = BSCore(sc, run)
     spec_bs = ctl.BSController(sc, N) if spectra else None
     bs_out = list(bs.start(clock.now / 1e9))
-    state_error, alpha_ul, alpha_dl, snrs = [], [], [], []
+    state_error = []
     last_u = [None] * N
     ul_lost_total = 0
     dl_lost_total = {a: 0 for a in set(agent_of.values())}

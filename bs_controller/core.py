@@ -205,7 +205,6 @@ class BSCore:
 
     # -- one period ---------------------------------------------------------------------------
     def _period(self, u: _Up, now: float, timed_out: bool) -> list:
-        import time
 
         k = u.k
         out: list = []

@@ -121,7 +121,6 @@ def run(args) -> int:
     from deploy.zenoh_session import LOOPBACK, Bus, free_port
     from isac_ota.protocol import keys
     from isac_ota.protocol.frames import Command, Control
-    from isac_ota.protocol.schema import Kind
 
     sc = build_scenario(args)
     N, K, em = sc.swarm.uavs, sc.swarm.periods, sc.emulation

@@ -320,7 +320,6 @@ class ProcessLoop:
 
     def __init__(self, bus: Bus, core, *, on_config=None, idle_exit_s: float = 60.0,
                  start_timeout_s: float = 600.0):
-        import heapq  # noqa: F401
 
         self.bus = bus
         self.core = core
@@ -379,7 +378,6 @@ class ProcessLoop:
                 signal.signal(s, _sig)
             except ValueError:  # not the main thread (tests)
                 pass
-        from isac_ota.protocol.schema import Kind
 
         import os
 

@@ -46,6 +46,41 @@ LIBRARY = "isac-ota recorder"
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 
 
+class McapChannels:
+    """Schema and channel ids of one MCAP file: one protobuf schema per frame kind (the serialized
+    FileDescriptorSet), one channel per key with the key's metadata. Shared by the recorder and the
+    log synthesiser so both lay logs out the same way."""
+
+    def __init__(self, writer: Writer, prefix: str):
+        self.writer, self.prefix = writer, prefix
+        self._fds = file_descriptor_set()
+        self._schemas: dict[Kind, int] = {}
+        self._ids: dict[str, int] = {}
+
+    def __len__(self) -> int:
+        return len(self._ids)
+
+    def id(self, key: str, info=None) -> int:
+        cid = self._ids.get(key)
+        if cid is not None:
+            return cid
+        info = info if info is not None else keys.parse_key(key, self.prefix)
+        sid = self._schemas.get(info.kind)
+        if sid is None:
+            sid = self.writer.register_schema(name=schema_name(info.kind), encoding=SchemaEncoding.Protobuf,
+                                              data=self._fds)
+            self._schemas[info.kind] = sid
+        meta = {"kind": info.kind.name, "protocol_version": str(PROTOCOL_VERSION), "run": info.run,
+                "prefix": self.prefix}
+        for name in ("uav", "process", "target"):
+            if getattr(info, name) is not None:
+                meta[name] = str(getattr(info, name))
+        cid = self.writer.register_channel(topic=key, message_encoding=MessageEncoding.Protobuf, schema_id=sid,
+                                           metadata=meta)
+        self._ids[key] = cid
+        return cid
+
+
 class Recorder:
     """Record a run. ``session`` is an open Zenoh session (the caller owns and closes it).
 
@@ -85,9 +120,7 @@ class Recorder:
         self._token = None
         self._file = None
         self._writer: Writer | None = None
-        self._schemas: dict[Kind, int] = {}
-        self._channels: dict[str, int] = {}
-        self._fds = file_descriptor_set()
+        self._channels: McapChannels | tuple = ()   # the file's channel table, once it is open
         self._config_written = False
         self._closed = False
         self._started_ns = 0
@@ -101,6 +134,7 @@ class Recorder:
     def start(self) -> "Recorder":
         self._file = open(self.path, "wb")
         self._writer = Writer(self._file, chunk_size=self.chunk_size, compression=self.compression)
+        self._channels = McapChannels(self._writer, self.prefix)
         self._writer.start(profile="", library=LIBRARY)
         self._started_ns = time.time_ns()
         if self.scenario is not None:
@@ -204,9 +238,7 @@ class Recorder:
         frame = self.rejects.decode(key, data, dims=self.dims, prefix=self.prefix, key=key)
         if frame is None:
             return False
-        cid = self._channels.get(key)
-        if cid is None:
-            cid = self._add_channel(key, info)
+        cid = self._channels.id(key, info)
         self.counts[key] += 1
         self.messages += 1
         self._writer.add_message(channel_id=cid, log_time=recv_ns, data=data,
@@ -219,22 +251,6 @@ class Recorder:
             except Exception:  # a derived channel must never cost a recorded frame
                 log.exception("foxglove channels for %s", key)
         return True
-
-    def _add_channel(self, key: str, info) -> int:
-        sid = self._schemas.get(info.kind)
-        if sid is None:
-            sid = self._writer.register_schema(name=schema_name(info.kind), encoding=SchemaEncoding.Protobuf,
-                                               data=self._fds)
-            self._schemas[info.kind] = sid
-        meta = {"kind": info.kind.name, "protocol_version": str(PROTOCOL_VERSION), "run": info.run,
-                "prefix": self.prefix}
-        for name in ("uav", "process", "target"):
-            if getattr(info, name) is not None:
-                meta[name] = str(getattr(info, name))
-        cid = self._writer.register_channel(topic=key, message_encoding=MessageEncoding.Protobuf,
-                                            schema_id=sid, metadata=meta)
-        self._channels[key] = cid
-        return cid
 
     def _on_control(self, frame, info) -> None:
         if frame.config and not self._config_written:

@@ -13,7 +13,7 @@ After the last period every UAV publishes its final POSE (K).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 

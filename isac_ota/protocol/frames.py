@@ -33,13 +33,13 @@ import struct
 import sys
 import zlib
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, NamedTuple
+from typing import ClassVar, NamedTuple
 
 import numpy as np
 from google.protobuf.message import DecodeError
 
 from . import keys
-from .schema import (CRC_FIELD, MAGIC, PROTOCOL_VERSION, ComplexArrayMsg, Command, HeaderMsg, Kind,
+from .schema import (CRC_FIELD, MAGIC, PROTOCOL_VERSION, Command, HeaderMsg, Kind,
                      SampleType, message_class)
 
 SUPPORTED_VERSIONS = frozenset({PROTOCOL_VERSION})
