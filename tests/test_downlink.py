@@ -241,3 +241,20 @@ def test_normalised_mapping_recovers_u():
     z = H @ zeta                              # (N, 3)
     rec = z * sol.uav_scale[None, :]
     assert np.linalg.norm(rec - u.T) / np.linalg.norm(u) < 0.05
+
+
+def test_p21_dual_point_with_an_invalid_bound_falls_back_to_sca(monkeypatch):
+    """A 'dual value' above a feasible objective (negative gap) certifies nothing: the SCA decides."""
+    from isac_ota.math import downlink as dl_mod
+
+    fake_point = (np.zeros((2, 2)), np.zeros(2), 1.0)
+    monkeypatch.setattr(dl_mod, "_nc_ipm", lambda *a, **k: (*fake_point, dict(z=None, tau=0.0, gap=-0.5,
+                                                                               iters=3, evals=3, f=1.0)))
+    monkeypatch.setattr(dl_mod, "p21_objective", lambda *a, **k: 0.5)
+    info = {}
+    assert dl_mod._p21_attempt(None, {}, None, [1.0], info) is None and info["method"] == "sca"
+    # the same point with a valid, closed gap is accepted
+    monkeypatch.setattr(dl_mod, "_nc_ipm", lambda *a, **k: (*fake_point, dict(z=None, tau=0.0, gap=1e-8,
+                                                                               iters=3, evals=3, f=1.0)))
+    info = {}
+    assert dl_mod._p21_attempt(None, {}, None, [1.0], info) is not None and info["method"] == "p21-dual"

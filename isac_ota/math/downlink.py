@@ -1046,7 +1046,10 @@ def _p21_attempt(d: _Data, cache: dict, z0, hist, info, tau0=None):
     info["z_nc"] = inf["z"]
     info["tau_nc"] = inf["tau"]
     f = p21_objective(d, W, v, a)
-    if not (inf["gap"] <= _P21_ACCEPT and f <= hist[-1] * (1 + 1e-9)):
+    # a dual value above a feasible objective is no bound (the 3x3 echo system near singular at the
+    # W-domain edge): it certifies nothing, so the SCA decides
+    valid = inf["gap"] >= -1e-9
+    if not (valid and inf["gap"] <= _P21_ACCEPT and f <= hist[-1] * (1 + 1e-9)):
         info["method"] = "sca"          # the SCA fallback runs
         return None
     hist.append(f)
