@@ -32,7 +32,7 @@ import numpy as np
 
 from isac_ota.protocol import Kind
 
-from .logmeta import damage, damage_message, read_run_config, scenario_from_dict, warn
+from .logmeta import damage, damage_message, json_default, read_run_config, scenario_from_dict, warn
 
 FULL_CAP = 100_000        # periods of mean state error kept exactly
 SAMPLE_CAP = 200_000      # values per percentile sample (exact below)
@@ -526,7 +526,7 @@ def run(args) -> int:
     os.makedirs(out_dir, exist_ok=True)
     doc = summaries[0] if len(summaries) == 1 else {"runs": summaries}
     with open(os.path.join(out_dir, "summary.json"), "w") as fh:
-        json.dump(doc, fh, indent=1, default=_json_default)
+        json.dump(doc, fh, indent=1, default=json_default)
     if not args.no_plots:
         from .report import write_report
         write_report(runs, summaries, out_dir)
@@ -535,7 +535,7 @@ def run(args) -> int:
         n = convert(args.logs[0], args.foxglove)
         print(f"isac-ota analyze: wrote {args.foxglove} ({n} Foxglove messages added)", file=sys.stderr)
     if args.json:
-        json.dump(doc, sys.stdout, default=_json_default)
+        json.dump(doc, sys.stdout, default=json_default)
         sys.stdout.write("\n")
     else:
         for s in summaries:
@@ -544,11 +544,3 @@ def run(args) -> int:
                   f"lost slots {s['lost_slots']}, deadline misses {s['deadline_misses']}")
         print(f"wrote {out_dir}/summary.json" + ("" if args.no_plots else f", {out_dir}/report.html"))
     return 1 if damaged else 0
-
-
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)

@@ -97,3 +97,14 @@ def damage_message(prog: str, path: str, reader: LogReader) -> str | None:
 def warn(msg: str | None) -> None:
     if msg:
         print(msg, file=sys.stderr, flush=True)
+
+
+def json_default(o):
+    """json.dump default for numpy scalars and arrays (anything else as its str)."""
+    import numpy as np
+
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)

@@ -35,7 +35,8 @@ import numpy as np
 
 from isac_ota.protocol import Kind
 
-from .logmeta import damage, damage_message, load_config_file, parse_sets, read_run_config, scenario_from_dict, warn
+from .logmeta import (damage, damage_message, json_default, load_config_file, parse_sets, read_run_config,
+                      scenario_from_dict, warn)
 
 LAG = 4  # periods: inputs of period k are complete once frames of period k + LAG are seen
 UL, DL = 6, 3
@@ -448,7 +449,7 @@ def run(args) -> int:
     reader = r.pop("_reader")
     warn(damage_message("isac-ota rerun-bs", args.log, reader))
     if args.json:
-        json.dump(r, sys.stdout, default=_json_default)
+        json.dump(r, sys.stdout, default=json_default)
         sys.stdout.write("\n")
     else:
         _print(r)
@@ -456,11 +457,3 @@ def run(args) -> int:
     if not r["config_changed"] and not r["reproduced"]:
         return 1
     return 1 if bad else 0
-
-
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)

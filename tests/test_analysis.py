@@ -1,6 +1,5 @@
 """Replay, rerun-bs, analyze and the Foxglove channels, on synthesised lockstep logs (loopback Zenoh only)."""
 import json
-import socket
 import subprocess
 import sys
 import time
@@ -18,6 +17,7 @@ from isac_ota.protocol import Kind, decode, keys
 from isac_ota.sim import simulate
 from recorder.read import LogReader, read_log
 from recorder.recorder import Recorder
+from zenoh_helpers import free_port, zconf
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN = "synth"
@@ -52,19 +52,6 @@ def lossy(logdir):
     summ = synth_run(sc, path, RUN, lost=[(3, 2), (5, 0), (5, 1)])
     return path, summ, sc
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def zconf(listen=None, connect=None):
-    conf = {"mode": "peer", "listen": {"endpoints": [listen or "tcp/127.0.0.1:0"]},
-            "scouting": {"multicast": {"enabled": False}}}
-    if connect:
-        conf["connect"] = {"endpoints": [connect]}
-    return zenoh.Config.from_json5(json.dumps(conf))
 
 
 def wait_alive(session, key, timeout=10.0):

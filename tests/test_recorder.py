@@ -2,7 +2,6 @@
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -21,23 +20,11 @@ from recorder.read import LogError, LogReader, read_log, summarize
 from recorder.recorder import Recorder
 
 from test_protocol import samples  # one valid frame of every kind
+from zenoh_helpers import free_port, zconf
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN = "run-1"
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def zconf(listen=None, connect=None):
-    conf = {"mode": "peer", "listen": {"endpoints": [listen or "tcp/127.0.0.1:0"]},
-            "scouting": {"multicast": {"enabled": False}}}
-    if connect:
-        conf["connect"] = {"endpoints": [connect]}
-    return zenoh.Config.from_json5(json.dumps(conf))
 
 
 @pytest.fixture
