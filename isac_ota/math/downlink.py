@@ -249,6 +249,9 @@ def snr_cap(u_slots, G, sigma2, p_bs, cfg, N: int | None = None) -> tuple[float,
 
 
 def _check_cap(d: _Data, cfg, u_slots, G, sigma2) -> None:
+    # the sensing beam alone reaches kappa P_BS ||b||_1^2 / D in every form: below it no bracket is needed
+    if d.gamma <= d.kappa * d.p_bs * float(np.sum(np.abs(d.b))) ** 2 / d.D * (1 - 1e-9):
+        return
     lo, hi = snr_cap(u_slots, G, sigma2, d.p_bs, cfg, d.N)
     g = d.gamma
     if g > hi * (1 + 1e-9):
@@ -512,8 +515,23 @@ def _hpd_inv(K):
     X, info = _potri(c, lower=False, overwrite_c=True)
     if info != 0:
         raise np.linalg.LinAlgError("potri failed")
-    U = np.triu(X, 1)
-    return np.triu(X) + U.conj().T
+    return _herm_upper(X)
+
+
+_UPPER: dict = {}
+# P2-1 dual start: lam shrunk until the domain margin is <= _M0, so the IPM starts off the edge where
+# its first steps would be tiny (a warm start from last period's multipliers sits right on it)
+_M0 = 0.9
+
+
+def _herm_upper(X):
+    """The Hermitian matrix whose upper triangle (diagonal included) is that of X (LAPACK leaves the
+    lower triangle unspecified)."""
+    n = X.shape[0]
+    m = _UPPER.get(n)
+    if m is None:
+        m = _UPPER[n] = np.triu(np.ones((n, n), bool))
+    return np.where(m, X, X.conj().T)
 
 
 _potrf, _potri, _potrs_c = sla.lapack.get_lapack_funcs(("potrf", "potri", "potrs"), (np.zeros(1, complex),))
@@ -788,29 +806,61 @@ class _NCDual:
         self.NHH = d.N * d.Hs.conj().T
         self.di = np.diag_indices(d.Nt)
         self.bc = d.b.conj()
+        self.b = np.ascontiguousarray(d.b, complex)
         self.M = d.us @ d.us.T
         self.Mh = np.linalg.cholesky(self.M + 1e-300 * np.eye(3)) if np.linalg.matrix_rank(self.M) == 3 else None
 
-    def evaluate(self, z, hess=True):
-        """None when z is outside the dual domain; else W, c, p, phi (= phi_W) and, with hess, the
-        gradient / Hessian of -phi_W and of the barrier pieces."""
+    def domain(self, z):
+        """The cheap half of ``evaluate``: None when z is outside the dual domain, else the two
+        Cholesky factors and the scalars the domain test needs (no inverse, no minimiser), so a
+        rejected line-search trial costs two factorisations."""
         d, Nt, rho = self.d, self.Nt, self.d.rho
         mu, lam = z[:Nt], z[Nt:]
         if np.min(mu) <= 0 or np.min(lam) < 0:
             return None
         K = self.NA.copy()
         K[self.di] += rho * mu
-        try:
-            X = _hpd_inv(K)
-        except np.linalg.LinAlgError:
+        cK, info = _potrf(K, lower=False, clean=False, overwrite_a=True)
+        if info != 0:
             return None
-        Xb = X @ d.b
+        Xb = _potrs_c(cK, self.b, lower=False)[0]
         beta = float(np.real(self.bc @ Xb))
         sl = np.sqrt(lam)
         wdom = beta * float(np.max(np.linalg.eigvalsh(sl[:, None] * self.M * sl[None, :])))
         self.margin = wdom
         if wdom >= 1 - 1e-12:
             return None
+        # v block: Z = A + diag mu - sum(lam) b b^H >= 0  <=>  g = 1 - sum(lam) b^H Kv^-1 b > 0
+        Kv = self.A.copy()
+        Kv[self.di] += mu
+        cv, info = _potrf(Kv, lower=False, clean=False, overwrite_a=True)
+        if info != 0:
+            return None
+        y = _potrs_c(cv, self.b, lower=False)[0]
+        fv = float(np.real(self.bc @ y))
+        L = float(lam.sum())
+        g = 1.0 - L * fv
+        self.margin = max(wdom, L * fv)
+        if g <= 0:
+            return None
+        return dict(cK=cK, Xb=Xb, beta=beta, cv=cv, y=y, fv=fv, g=g, z=z)
+
+    def evaluate(self, z, hess=True):
+        """None when z is outside the dual domain; else W, c, p, phi (= phi_W) and, with hess, the
+        gradient / Hessian of -phi_W and of the barrier pieces."""
+        dm = self.domain(z)
+        return None if dm is None else self.complete(dm, hess)
+
+    def complete(self, dm, hess=True):
+        """``evaluate`` from the factors of ``domain``: the minimiser W, its rows and echoes, and the
+        derivatives."""
+        d, Nt, rho = self.d, self.Nt, self.d.rho
+        z, Xb, beta = dm["z"], dm["Xb"], dm["beta"]
+        lam = z[Nt:]
+        Xu, info = _potri(dm["cK"], lower=False, overwrite_c=True)
+        if info != 0:
+            return None
+        X = _herm_upper(Xu)
         rW0 = Xb.conj() @ self.NHH                      # b^H X N Hs^H  (N,)
         cf = d.us @ rW0                                 # (3,)
         S = np.eye(3) - beta * self.M * lam[None, :]    # I - beta M Lam
@@ -820,23 +870,7 @@ class _NCDual:
         Wr, Wi = W.real, W.imag
         p = rho * (np.einsum("ij,ij->i", Wr, Wr) + np.einsum("ij,ij->i", Wi, Wi))
         l = np.abs(c) ** 2
-        # v block: Z = A + diag mu - sum(lam) b b^H >= 0  <=>  g = 1 - sum(lam) b^H Kv^-1 b > 0
-        Kv = self.A.copy()
-        Kv[self.di] += mu
-        try:
-            cv, info = _potrf(Kv, lower=False, clean=False, overwrite_a=False)
-            if info != 0:
-                return None
-        except np.linalg.LinAlgError:
-            return None
-        y = _potrs_c(cv, d.b.astype(complex), lower=False)[0]
-        fv = float(np.real(self.bc @ y))
-        L = float(lam.sum())
-        g = 1.0 - L * fv
-        self.margin = max(wdom, L * fv)
-        if g <= 0:
-            return None
-        out = dict(W=W, c=c, p=p, l=l, g=g, y=y, fv=fv, X=X, Xb=Xb, beta=beta, cv=cv, z=z)
+        out = dict(W=W, c=c, p=p, l=l, X=X, **dm)
         if not hess:
             return out
         n = Nt + 3
@@ -895,10 +929,11 @@ def _nc_ipm(d: _Data, cache: dict, z0, tol=1e-7, max_iter=80, tau0=None):
     z[:Nt] *= (nu0 + d.q * float(z[Nt:].sum())) / float(z[:Nt].sum())   # E^T z = nu0, mu > 0
     ev = dual.evaluate(z)
     k = 0
-    while ev is None and k < 30:
-        # outside the domain (e.g. last period's multipliers on this period's channel): shrink lam
-        # by the violated margin (beta lam_max(L M L) < 1 and sum(lam) b^H Kv^-1 b < 1), rebalance mu
-        z[Nt:] *= min(0.9, 0.9 / max(getattr(dual, "margin", 2.0), 1e-300))
+    while (ev is None or dual.margin > _M0) and k < 30:
+        # outside the domain or hugging its edge (e.g. last period's multipliers on this period's
+        # channel): shrink lam by the margin (beta lam_max(L M L) < 1 and sum(lam) b^H Kv^-1 b < 1),
+        # rebalance mu
+        z[Nt:] *= min(0.9, _M0 / max(getattr(dual, "margin", 2.0), 1e-300))
         z[:Nt] *= (nu0 + d.q * float(z[Nt:].sum())) / float(z[:Nt].sum())
         ev = dual.evaluate(z)
         k += 1
@@ -916,7 +951,7 @@ def _nc_ipm(d: _Data, cache: dict, z0, tol=1e-7, max_iter=80, tau0=None):
         fv, yv = ev["fv"], ev["y"]
         ay = np.abs(yv) ** 2
         Xv, _ = _potri(ev["cv"], lower=False, overwrite_c=False)
-        Xv = np.triu(Xv) + np.triu(Xv, 1).conj().T
+        Xv = _herm_upper(Xv)
         Hf = 2 * np.real(np.conj(yv)[:, None] * Xv * yv[None, :])
         Hm = 2 * np.outer(ay, ay) / fv ** 3 - Hf / fv ** 2
         Hg = np.zeros((n, n))
@@ -1002,10 +1037,12 @@ def _nc_ipm(d: _Data, cache: dict, z0, tol=1e-7, max_iter=80, tau0=None):
             zn = z + alpha * dz
             zn[:Nt] += (nu0 - float(E @ zn)) / Nt
             if np.min(zn) > 0:
-                en = dual.evaluate(zn)
+                dm = dual.domain(zn)      # a rejected trial costs two factorisations only
                 n_eval += 1
-                if en is not None and 1.0 / en["fv"] - float(zn[Nt:].sum()) > 0:
-                    break
+                if dm is not None and 1.0 / dm["fv"] - float(zn[Nt:].sum()) > 0:
+                    en = dual.complete(dm)
+                    if en is not None:
+                        break
                 en = None
             alpha *= 0.5
         if en is None:
