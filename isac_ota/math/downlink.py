@@ -1232,7 +1232,7 @@ _P21_ACCEPT = 1e-6        # accept the P2-1 dual's point below this gap, else fa
 def _steer_point(d: _Data, Wf, vf):
     """A feasible point near the SNR-free optimum Wf: W = Wf + beta b z^H with z^H us_t = e_t, the phase
     of c_t = b^H Wf us_t, so every slot's echo amplitude grows to |c_t| + beta; the smallest feasible
-    beta is found by bisection, then the point is best-scaled (all rows are scale invariant)."""
+    beta is found by grid refinement, then the point is best-scaled (all rows are scale invariant)."""
     c = d.b.conj() @ (Wf @ d.us.T)
     M = d.us @ d.us.T
     if np.linalg.matrix_rank(M) < 3:
@@ -1245,37 +1245,54 @@ def _steer_point(d: _Data, Wf, vf):
     # quadratic in beta: ok(beta) costs O(Nt + 3) instead of a product with us
     ac = np.abs(c)
     dv2 = abs(np.vdot(d.b, v0)) ** 2
+    scale = float(np.sqrt(np.max(_power(d, Wf, v0))))
     if d.form == "rows":
         p0 = _power(d, Wf, v0)
         p1 = 2 * d.rho * np.real(np.conj(d.b) * (Wf @ z))
         p2 = d.rho * np.abs(d.b) ** 2 * float(np.vdot(z, z).real)
 
-        def ok(beta):
-            return (float(np.min((ac + beta) ** 2)) + dv2
-                    >= d.q * float(np.max(p0 + beta * (p1 + beta * p2))) * (1 + 1e-9))
+        def ok_all(betas):   # ok() on a whole grid of beta at once
+            bb = betas[:, None]
+            snr = np.min((ac[None, :] + bb) ** 2, axis=1) + dv2
+            return snr >= d.q * np.max(p0[None, :] + bb * (p1[None, :] + bb * p2[None, :]), axis=1) * (1 + 1e-9)
+
+        # the smallest feasible beta: bracket on a doubling grid, then shrink the bracket 32x per
+        # grid (7 grids to 1e-10 relative instead of ~50 scalar bisection steps)
+        grid = scale * 2.0 ** np.arange(60)
+        okv = ok_all(grid)
+        if not okv.any():
+            return None, None, None
+        j = int(np.argmax(okv))
+        lo, hi = (grid[j - 1] if j > 0 else 0.0), grid[j]
+        while hi - lo > 1e-10 * hi:
+            g = np.linspace(lo, hi, 33)
+            okv = ok_all(g)
+            i = int(np.argmax(okv))       # okv[-1] (= hi) is feasible
+            if i == 0:
+                hi = g[0]
+                break
+            lo, hi = g[i - 1], g[i]
     else:
         def ok(beta):
             W = Wf + beta * D
             return np.min(_snr_terms(d, W, v0)) >= d.q * float(np.max(_power(d, W, v0))) * (1 + 1e-9)
 
-    hi = 1.0
-    scale = float(np.sqrt(np.max(_power(d, Wf, v0))))
-    hi = scale
-    for _ in range(60):
-        if ok(hi):
-            break
-        hi *= 2.0
-    else:
-        return None, None, None
-    lo = 0.0
-    for _ in range(50):
-        mid = 0.5 * (lo + hi)
-        if ok(mid):
-            hi = mid
+        hi = scale
+        for _ in range(60):
+            if ok(hi):
+                break
+            hi *= 2.0
         else:
-            lo = mid
-        if hi - lo <= 1e-10 * hi:
-            break
+            return None, None, None
+        lo = 0.0
+        for _ in range(50):
+            mid = 0.5 * (lo + hi)
+            if ok(mid):
+                hi = mid
+            else:
+                lo = mid
+            if hi - lo <= 1e-10 * hi:
+                break
     W = Wf + hi * D
     a = float(np.max(_power(d, W, v0)))
     HW, Hv = d.Hs @ W, d.Hs @ v0
