@@ -29,24 +29,19 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DOWNLINKS = {"ideal": ["--downlink", "ideal"], "sca": ["--downlink", "sca", "--downlink-solver", "fast"]}
-ROWS = ["deadline_misses", "deadline_misses_bs", "deadline_misses_agents", "skipped_bs", "lost_slots",
+ROWS = ["deadline_misses", "deadline_misses_bs", "bs_misses_not_stall", "platform_stalls_gt20ms",
+        "deadline_misses_agents", "skipped_bs", "lost_slots",
         "dl_lost_samples", "late_frames_air", "period_latency_ms_p50", "period_latency_ms_p99",
         "bs_solve_ms", "exit_ok"]
 
 
 def probe(seconds: float) -> dict:
-    """Late wake-ups of an idle sleeper (the platform's scheduling hiccups)."""
-    late = []
-    t_end = time.perf_counter() + seconds
-    while time.perf_counter() < t_end:
-        t = time.perf_counter()
-        time.sleep(0.001)
-        d = time.perf_counter() - t - 0.001
-        if d > 0.005:
-            late.append(d)
-    return {"seconds": seconds, "late_wakeups_gt5ms_per_s": round(len(late) / seconds, 2),
-            "late_wakeups_gt20ms": sum(d > 0.02 for d in late),
-            "worst_ms": round(1e3 * max(late), 1) if late else 0.0}
+    """Late wake-ups of an idle sleeper (the platform's scheduling hiccups; deploy/platform_probe.py)."""
+    from deploy.platform_probe import probe as run_probe, stats
+
+    s = stats(run_probe(seconds), seconds)
+    return {"seconds": seconds, "late_wakeups_gt5ms_per_s": s["stalls_gt5ms_per_s"],
+            "late_wakeups_gt20ms": s["stalls_gt20ms"], "worst_ms": s["worst_ms"]}
 
 
 def main(argv=None) -> int:
@@ -54,7 +49,8 @@ def main(argv=None) -> int:
     p.add_argument("--uavs", default="10,50", help="comma list of N")
     p.add_argument("--periods", type=int, default=300)
     p.add_argument("--antennas", type=int, default=60)
-    p.add_argument("--agents-per-process", type=int, default=10)
+    p.add_argument("--agents-per-process", type=int, default=50,
+                   help="UAVs per agent process (50: one process; on 2 cores fewer processes keep the period better)")
     p.add_argument("--downlinks", default="ideal,sca", help="comma list: ideal, sca (SCA, fast solver)")
     p.add_argument("--dt", type=float, default=0.02)
     p.add_argument("--vehicle", default="integrator", choices=("integrator", "builtin"))
@@ -160,6 +156,11 @@ def run_one(args, n: int, dl: str, tree: str, extra) -> dict:
         "period_latency_ms_p50": s["period_latency_ms_p50"], "period_latency_ms_p99": s["period_latency_ms_p99"],
         "bs_solve_ms": s["timings_ms"].get("downlink"), "bs_timings_ms": s["timings_ms"],
         "miss_periods_bs": s.get("deadline_miss_periods_bs"),
+        # BS misses no platform stall explains (the run's own probe, deploy/platform_probe.py)
+        "bs_misses_not_stall": len(s.get("deadline_miss_periods_bs_unexplained", [])) if "platform_stalls" in s else None,
+        "miss_periods_bs_not_stall": s.get("deadline_miss_periods_bs_unexplained"),
+        "platform_stalls_gt20ms": s.get("platform_stalls", {}).get("stalls_gt20ms"),
+        "platform_stalls": s.get("platform_stalls"),
         "mean_abs_state_error": s["mean_abs_state_error"], "run_wall_s": s["wall_s"],
         "process_errors": bs_final,
     })

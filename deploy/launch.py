@@ -47,6 +47,8 @@ def add_arguments(p):
     g.add_argument("--log-level", default="WARNING", help="children's log level")
     g.add_argument("--keep-logs", action="store_true", help="keep the children's stderr logs")
     g.add_argument("--no-foxglove", action="store_true", help="record without the derived Foxglove channels")
+    g.add_argument("--no-probe", action="store_true",
+                   help="realtime: do not run the platform stall probe beside the run (deploy/platform_probe.py)")
     v = p.add_argument_group("vehicles")
     v.add_argument("--vehicle", choices=("builtin", "integrator", "mavlink"), default=None,
                    help="builtin (default): built-in MAVLink vehicles in their own process(es), lockstep "
@@ -175,6 +177,14 @@ def run(args) -> int:
         if sc.vehicle.backend != "integrator":   # agents are alive once their vehicles are airborne
             start_timeout = max(start_timeout, sc.vehicle.start_timeout_s + 30.0)
         _wait_alive(bus, children, expected, start_timeout, run_id, pre)
+        probe = None
+        if em.clock == "realtime" and not getattr(args, "no_probe", False):
+            # the platform's own freezes, measured beside the run, so the summary can tell the misses
+            # a frozen VM explains from those the emulation causes
+            probe_path = os.path.join(tmp, "stalls.txt")
+            probe = subprocess.Popen([sys.executable, "-m", "deploy.platform_probe", "--out", probe_path],
+                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                     stderr=subprocess.DEVNULL, start_new_session=True)
         time.sleep(0.5)  # let gossip finish meshing the peers
         t_start_wall = time.time()
         t0_ns = int((t_start_wall + (RT_LEAD_S if em.clock == "realtime" else 0.0)) * 1e9)
@@ -211,8 +221,16 @@ def run(args) -> int:
         rc = 1
         col = locals().get("col")
     finally:
+        probe = locals().get("probe")
+        if probe is not None and probe.poll() is None:
+            probe.terminate()
         codes = _stop(bus, children, run_id, locals().get("col"))
         codes.update(_stop(None, vehicle_hosts, run_id, None, grace=0.0))
+        if probe is not None:
+            try:
+                probe.wait(5.0)
+            except subprocess.TimeoutExpired:
+                probe.kill()
     bus.close()
     if rc:
         for c in children:
@@ -220,6 +238,8 @@ def run(args) -> int:
                 print(f"--- {c.name} (rc={c.proc.returncode}) ---\n{c.tail()}", file=sys.stderr)
         return rc
     summary = col.summary()
+    if probe is not None:
+        summary.update(platform_summary(summary, probe_path, t0_ns / 1e9, sc.swarm.dt, t_end_wall - t_start_wall))
     summary.update({"mcap": out, "run": run_id, "clock": em.clock, "exit_codes": codes,
                     "wall_s": t_end_wall - t_start_wall, "launch_s": t_start_wall - t_launch,
                     "logs": tmp if args.keep_logs else None})
@@ -240,6 +260,17 @@ def run(args) -> int:
     else:
         _print_summary(summary)
     return rc
+
+
+def platform_summary(summary: dict, probe_path: str, t0: float, dt: float, seconds: float) -> dict:
+    """The run's platform stalls and which BS deadline misses they explain (``platform_probe``)."""
+    from deploy.platform_probe import attribute_misses, read_events, stats
+
+    events = read_events(probe_path)
+    explained, unexplained = attribute_misses(summary.get("deadline_miss_periods_bs", []), t0, dt, events)
+    return {"platform_stalls": stats(events, seconds),
+            "deadline_misses_bs_explained": len(explained),
+            "deadline_miss_periods_bs_unexplained": unexplained}
 
 
 def _start_vehicle_hosts(sc, args, scen_path, tmp, hosts: list, timeout: float = 30.0) -> dict | None:
@@ -474,6 +505,10 @@ def _print_summary(s: dict) -> None:
             print(f"{label:<21}{s[key]:.4g} rad")
     print(f"lost uplink slots    {s['lost_slots']}   lost downlink samples {s['dl_lost_samples']}")
     print(f"deadline misses      {s['deadline_misses']} (bs {s['deadline_misses_bs']}, agents {s['deadline_misses_agents']})")
+    if "platform_stalls" in s:
+        ps = s["platform_stalls"]
+        print(f"platform stalls      {ps['stalls_gt5ms']} > 5 ms, {ps['stalls_gt20ms']} > 20 ms (worst {ps['worst_ms']} ms): "
+              f"they explain {s['deadline_misses_bs_explained']} of the BS's {s['deadline_misses_bs']} misses")
     if s["period_latency_ms_p50"] is not None:
         print(f"period latency       p50 {s['period_latency_ms_p50']:.2f} ms  p99 {s['period_latency_ms_p99']:.2f} ms")
     print(f"wall time            {s['wall_s']:.2f} s  ({s['periods'] / max(s['wall_s'], 1e-9):.1f} periods/s)")

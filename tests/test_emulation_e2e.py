@@ -107,6 +107,12 @@ def test_realtime_n10_summary(tmp_path):
     assert sum(v for v in s["process_errors"].values()) == 0
     assert states.shape == (K + 1, 10, 6) and np.all(np.isfinite(states))
     assert len(s["state_error"]) == K and all(math.isfinite(e) for e in s["state_error"])
+    # the platform probe ran beside the run; its attribution covers every BS miss exactly once
+    ps = s["platform_stalls"]
+    assert ps["seconds"] > 0 and 0 <= ps["stalls_gt20ms"] <= ps["stalls_gt5ms"]
+    unexplained = s["deadline_miss_periods_bs_unexplained"]
+    assert set(unexplained) <= set(s["deadline_miss_periods_bs"])
+    assert s["deadline_misses_bs_explained"] + len(unexplained) == s["deadline_misses_bs"]
     print(f"\nrealtime N=10 K={K}: misses {s['deadline_misses']} (bs {s['deadline_misses_bs']}, skipped "
           f"{s['bs_skipped']}), lost slots {s['lost_slots']}, p50 {p50:.1f} ms p99 {p99:.1f} ms")
 
