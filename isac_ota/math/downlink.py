@@ -519,9 +519,6 @@ def _hpd_inv(K):
 
 
 _UPPER: dict = {}
-# P2-1 dual start: lam shrunk until the domain margin is <= _M0, so the IPM starts off the edge where
-# its first steps would be tiny (a warm start from last period's multipliers sits right on it)
-_M0 = 0.9
 
 
 def _herm_upper(X):
@@ -841,7 +838,7 @@ class _NCDual:
         L = float(lam.sum())
         g = 1.0 - L * fv
         self.margin = max(wdom, L * fv)
-        if g <= 0:
+        if g <= 0 or 1.0 / fv - L <= 0:   # both forms: the IPM divides by gv = 1/fv - sum(lam)
             return None
         return dict(cK=cK, Xb=Xb, beta=beta, cv=cv, y=y, fv=fv, g=g, z=z)
 
@@ -1039,7 +1036,7 @@ def _nc_ipm(d: _Data, cache: dict, z0, tol=1e-7, max_iter=80, tau0=None):
             if np.min(zn) > 0:
                 dm = dual.domain(zn)      # a rejected trial costs two factorisations only
                 n_eval += 1
-                if dm is not None and 1.0 / dm["fv"] - float(zn[Nt:].sum()) > 0:
+                if dm is not None:
                     en = dual.complete(dm)
                     if en is not None:
                         break
@@ -1227,6 +1224,9 @@ _ANDERSON = True          # fast SCA: Anderson-accelerated linearisation points 
 _P21_DUAL = True
 _P21_TOL = 1e-7           # stop: certified relative duality gap
 _P21_ACCEPT = 1e-6        # accept the P2-1 dual's point below this gap, else fall back to the SCA
+# P2-1 dual start: lam shrunk until the domain margin is <= _M0, so the IPM starts off the edge where
+# its first steps would be tiny (a warm start from last period's multipliers sits right on it)
+_M0 = 0.9
 
 
 def _steer_point(d: _Data, Wf, vf):
@@ -1245,9 +1245,9 @@ def _steer_point(d: _Data, Wf, vf):
     # quadratic in beta: ok(beta) costs O(Nt + 3) instead of a product with us
     ac = np.abs(c)
     dv2 = abs(np.vdot(d.b, v0)) ** 2
-    scale = float(np.sqrt(np.max(_power(d, Wf, v0))))
+    p0 = _power(d, Wf, v0)
+    scale = float(np.sqrt(np.max(p0)))
     if d.form == "rows":
-        p0 = _power(d, Wf, v0)
         p1 = 2 * d.rho * np.real(np.conj(d.b) * (Wf @ z))
         p2 = d.rho * np.abs(d.b) ** 2 * float(np.vdot(z, z).real)
 
