@@ -87,7 +87,12 @@ so the recovered point (x*(z), steered onto the true SNR) with relative gap <= 1
 global optimum: no SCA outer loop.  When the dual optimum lies on the W-domain boundary (the
 Lagrangian in W singular, seen on small 'printed' instances) the gap does not close and the SCA above
 runs instead (``DownlinkSolution.method`` = 'sca').  After two consecutive SNR-active periods step 0
-is skipped and the IPM starts from the last multipliers.
+is skipped and the IPM starts from the last multipliers.  The v row gv >= 0 is carried with a slack
+(gv(z) = sg is a Newton residual): a trial point may sit a little outside the v-domain, where the v
+part of the Lagrangian is bounded by gv ||v||^2 >= gv Nt a_max (a_max = f_best / nu, as any point
+better than the best one has nu a <= f), so the bound stays valid without cutting the step at the
+concave edge.  A trial step whose x*(z) blows up (max power row > ``_BLOW`` times the power level y:
+z running into the W-domain edge, where phi -> -inf) is halved.
 """
 from __future__ import annotations
 
@@ -838,8 +843,10 @@ class _NCDual:
         L = float(lam.sum())
         g = 1.0 - L * fv
         self.margin = max(wdom, L * fv)
-        if g <= 0 or 1.0 / fv - L <= 0:   # both forms: the IPM divides by gv = 1/fv - sum(lam)
+        if not fv > 0:
             return None
+        # the v row gv = 1/fv - sum(lam) may be < 0 here: the IPM carries it with a slack, and
+        # ``_nc_phi`` bounds the v part then (no line-search cut-backs at the concave v-domain edge)
         return dict(cK=cK, Xb=Xb, beta=beta, cv=cv, y=y, fv=fv, g=g, z=z)
 
     def evaluate(self, z, hess=True):
@@ -966,18 +973,22 @@ def _nc_ipm(d: _Data, cache: dict, z0, tol=1e-7, max_iter=80, tau0=None):
     it = 0
     n_eval = 1
     blow = 0
+    sg = gval
     for it in range(1, max_iter + 1):
         gval, ggrad = gv_parts(ev)
+        rg = gval - sg           # the v row gv(z) = sg, sg > 0, is a residual of the Newton system
         vv = math.sqrt(max(tau, 0.0)) * ev["y"] / ev["fv"]
         W = ev["W"]
         pw = ev["p"] + np.abs(vv) ** 2
         ap = float(np.max(pw))
         feas = np.min(ev["l"] + abs(np.vdot(d.b, vv)) ** 2) >= d.q * ap * (1 + 1e-9)
-        compl = float(z @ s) + tau * gval
+        compl = float(z @ s) + tau * sg
         cand = None
         near = compl <= 1e2 * tol * nu0 * max(abs(y), ap) or it == max_iter
-        if near or feas:
-            ev["phi"] = _nc_phi(d, ev)
+        if (near or feas) and (gval >= 0 or best is not None):
+            # gv < 0: v^H Z v >= gv ||v||^2 >= gv Nt a_max with a_max = f_best / nu (any point better
+            # than the best one has nu a <= f), so the bound stays valid
+            ev["phi"] = _nc_phi(d, ev) + (min(gval, 0.0) * Nt * best[3] / nu0 if gval < 0 else 0.0)
             phib = max(phib, ev["phi"])
         if feas:
             cand = (W, vv, ap)
@@ -1003,9 +1014,9 @@ def _nc_ipm(d: _Data, cache: dict, z0, tol=1e-7, max_iter=80, tau0=None):
             break
         # residuals
         r1 = ev["grad"] - s - tau * ggrad + y * E
-        mu_c = (float(z @ s) + tau * gval) / (n + 1)
-        H0 = ev["H"] - tau * gv_hess(ev) if tau * gval > 1e-12 * abs(float(z @ s)) or tau > 1e-9 * nu0 * abs(y) else ev["H"]
-        Mx = H0 + np.diag(s / z) + (tau / gval) * np.outer(ggrad, ggrad)
+        mu_c = (float(z @ s) + tau * sg) / (n + 1)
+        H0 = ev["H"] - tau * gv_hess(ev) if tau * sg > 1e-12 * abs(float(z @ s)) or tau > 1e-9 * nu0 * abs(y) else ev["H"]
+        Mx = H0 + np.diag(s / z) + (tau / sg) * np.outer(ggrad, ggrad)
         L, info = _dpotrf(Mx, lower=True, clean=False, overwrite_a=True)
         if info != 0:
             break
@@ -1013,22 +1024,25 @@ def _nc_ipm(d: _Data, cache: dict, z0, tol=1e-7, max_iter=80, tau0=None):
         EMiE = float(E @ Mi_E)
 
         def solve(rz, rt):
-            # rz = target z*s - (z s) terms; rt = target tau*g - tau g
-            rhs = -r1 + rz / z + ggrad * (rt / gval)
+            # rz = target z*s - (z s) terms; rt = target tau*sg - tau sg; the v row linearised,
+            # gv + ggrad dz = sg + dsg
+            rhs = -r1 + rz / z + ggrad * ((rt - tau * rg) / sg)
             Mi = _dpotrs(L, rhs, lower=True)[0]
             dy = float(E @ Mi) / EMiE
             dz = Mi - dy * Mi_E
             ds = (rz - s * dz) / z
-            dtau = (rt - tau * float(ggrad @ dz)) / gval
-            return dz, ds, dtau, dy
+            dsg = rg + float(ggrad @ dz)
+            dtau = (rt - tau * dsg) / sg
+            return dz, ds, dtau, dy, dsg
 
-        dz, ds, dtau, dy = solve(-z * s, -tau * gval)
-        al = min(1.0, _max_step(z, dz), _max_step(s, ds), _max_step(np.array([tau]), np.array([dtau])))
-        mu_aff = (float((z + al * dz) @ (s + al * ds)) + (tau + al * dtau) * max(gval + al * float(ggrad @ dz), 0.0)) / (n + 1)
+        dz, ds, dtau, dy, dsg = solve(-z * s, -tau * sg)
+        ts, dts = np.array([tau, sg]), np.array([dtau, dsg])
+        al = min(1.0, _max_step(z, dz), _max_step(s, ds), _max_step(ts, dts))
+        mu_aff = (float((z + al * dz) @ (s + al * ds)) + (tau + al * dtau) * (sg + al * dsg)) / (n + 1)
         sigma = min(1.0, (mu_aff / mu_c) ** 3) if mu_c > 0 else 0.0
-        dz, ds, dtau, dy = solve(sigma * mu_c - z * s - dz * ds, sigma * mu_c - tau * gval - dtau * float(ggrad @ dz))
-        alpha = min(1.0, 0.99 * _max_step(z, dz), 0.99 * _max_step(s, ds),
-                    0.99 * _max_step(np.array([tau]), np.array([dtau])))
+        dz, ds, dtau, dy, dsg = solve(sigma * mu_c - z * s - dz * ds, sigma * mu_c - tau * sg - dtau * dsg)
+        ts, dts = np.array([tau, sg]), np.array([dtau, dsg])
+        alpha = min(1.0, 0.99 * _max_step(z, dz), 0.99 * _max_step(s, ds), 0.99 * _max_step(ts, dts))
         en = None
         for _ in range(30):
             zn = z + alpha * dz
@@ -1038,7 +1052,8 @@ def _nc_ipm(d: _Data, cache: dict, z0, tol=1e-7, max_iter=80, tau0=None):
                 n_eval += 1
                 if dm is not None:
                     en = dual.complete(dm)
-                    if en is not None:
+                    # x*(z) blowing up (z running into the W-domain edge, where phi -> -inf): shorter step
+                    if en is not None and (float(np.max(en["p"])) <= _BLOW * max(abs(y + alpha * dy), ap) or alpha < 1e-3):
                         break
                 en = None
             alpha *= 0.5
@@ -1047,6 +1062,7 @@ def _nc_ipm(d: _Data, cache: dict, z0, tol=1e-7, max_iter=80, tau0=None):
         if _DEBUG:
             print(f"     alpha {alpha:.3f} sigma {sigma:.2e} al_aff {al:.3f}")
         z, s, tau, y, ev = zn, s + alpha * ds, tau + alpha * dtau, y + alpha * dy, en
+        sg += alpha * dsg
     if best is None:
         return None
     Wb, vb, ab, fb, zb, taub = best
@@ -1227,12 +1243,16 @@ _P21_ACCEPT = 1e-6        # accept the P2-1 dual's point below this gap, else fa
 # P2-1 dual start: lam shrunk until the domain margin is <= _M0, so the IPM starts off the edge where
 # its first steps would be tiny (a warm start from last period's multipliers sits right on it)
 _M0 = 0.9
+# P2-1 dual line search: a trial whose x*(z) has a power row above _BLOW times the level y is halved
+# (c50/c60 replays: 1.5 certified 250/300 and 221/300 periods, 10: 237 and fewer, none: 233 / 178)
+_BLOW = 1.5
 
 
 def _steer_point(d: _Data, Wf, vf):
     """A feasible point near the SNR-free optimum Wf: W = Wf + beta b z^H with z^H us_t = e_t, the phase
     of c_t = b^H Wf us_t, so every slot's echo amplitude grows to |c_t| + beta; the smallest feasible
-    beta is found by grid refinement, then the point is best-scaled (all rows are scale invariant)."""
+    beta is 0 or a root of one antenna's quadratic (row forms; bisection for the per-slot form), then
+    the point is best-scaled (all rows are scale invariant)."""
     c = d.b.conj() @ (Wf @ d.us.T)
     M = d.us @ d.us.T
     if np.linalg.matrix_rank(M) < 3:
@@ -1251,27 +1271,31 @@ def _steer_point(d: _Data, Wf, vf):
         p1 = 2 * d.rho * np.real(np.conj(d.b) * (Wf @ z))
         p2 = d.rho * np.abs(d.b) ** 2 * float(np.vdot(z, z).real)
 
-        def ok_all(betas):   # ok() on a whole grid of beta at once
+        def ok_all(betas):   # ok() on a whole set of beta at once
             bb = betas[:, None]
             snr = np.min((ac[None, :] + bb) ** 2, axis=1) + dv2
             return snr >= d.q * np.max(p0[None, :] + bb * (p1[None, :] + bb * p2[None, :]), axis=1) * (1 + 1e-9)
 
-        # the smallest feasible beta: bracket on a doubling grid, then shrink the bracket 32x per
-        # grid (7 grids to 1e-10 relative instead of ~50 scalar bisection steps)
-        grid = scale * 2.0 ** np.arange(60)
-        okv = ok_all(grid)
+        # for beta >= 0 the weakest slot is the one with the smallest |c_t|, so ok(beta) is
+        # f_m(beta) = (|c|min + beta)^2 + |b^H v|^2 - q' (p0 + beta p1 + beta^2 p2)_m >= 0 for every
+        # antenna m: the smallest feasible beta is 0 or a root of one f_m (taken just above the root)
+        qq = d.q * (1 + 1e-9)
+        cm = float(np.min(ac))
+        A2 = 1.0 - qq * p2
+        B1 = 2.0 * cm - qq * p1
+        C0 = cm * cm + dv2 - qq * p0
+        disc = B1 * B1 - 4.0 * A2 * C0
+        okd = disc >= 0
+        sq = np.sqrt(np.where(okd, disc, 0.0))
+        qr = -0.5 * (B1 + np.where(B1 >= 0, sq, -sq))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            roots = np.concatenate([np.where(okd, qr / A2, np.nan), np.where(okd, C0 / qr, np.nan)])
+        roots = roots[np.isfinite(roots) & (roots > 0)]
+        cands = np.concatenate([[0.0], np.sort(roots) * (1 + 1e-12)])
+        okv = ok_all(cands)
         if not okv.any():
             return None, None, None
-        j = int(np.argmax(okv))
-        lo, hi = (grid[j - 1] if j > 0 else 0.0), grid[j]
-        while hi - lo > 1e-10 * hi:
-            g = np.linspace(lo, hi, 33)
-            okv = ok_all(g)
-            i = int(np.argmax(okv))       # okv[-1] (= hi) is feasible
-            if i == 0:
-                hi = g[0]
-                break
-            lo, hi = g[i - 1], g[i]
+        hi = float(cands[int(np.argmax(okv))])
     else:
         def ok(beta):
             W = Wf + beta * D
