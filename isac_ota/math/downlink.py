@@ -171,6 +171,17 @@ class _Data:
 
 
 def _rank_one(G: np.ndarray) -> tuple[np.ndarray, float]:
+    # G = sigma w b^H: G^H times its strongest column is parallel to b (one product instead of a
+    # 60 x 60 SVD, 0.6 ms); the SVD only decides when the Frobenius residual says "not rank one"
+    cn = np.einsum("ij,ij->j", G.real, G.real) + np.einsum("ij,ij->j", G.imag, G.imag)
+    x = G.conj().T @ G[:, int(np.argmax(cn))]
+    nx = float(np.linalg.norm(x))
+    if nx > 0:
+        b = x / nx
+        Gb = G @ b
+        kappa = float(np.vdot(Gb, Gb).real)
+        if float(cn.sum()) - kappa <= 1e-13 * kappa:
+            return b, kappa
     U, s, Vh = np.linalg.svd(G, full_matrices=False)
     if s[0] <= 0:
         raise ValueError("G is zero: no echo, the sensing SNR cannot be met")
@@ -874,9 +885,14 @@ class _NCDual:
         Wr, Wi = W.real, W.imag
         p = rho * (np.einsum("ij,ij->i", Wr, Wr) + np.einsum("ij,ij->i", Wi, Wi))
         l = np.abs(c) ** 2
-        out = dict(W=W, c=c, p=p, l=l, X=X, **dm)
-        if not hess:
-            return out
+        out = dict(W=W, c=c, p=p, l=l, X=X, S=S, **dm)
+        return self.hessian(out) if hess else out
+
+    def hessian(self, out):
+        """Add the gradient and Hessian of -phi_W to a ``complete(..., hess=False)`` result."""
+        d, Nt, rho = self.d, self.Nt, self.d.rho
+        W, c, X, Xb, beta, S = out["W"], out["c"], out["X"], out["Xb"], out["beta"], out["S"]
+        lam = out["z"][Nt:]
         n = Nt + 3
         # -phi_W: gradient (-p, l); Hessian 2 Re tr(J_i^H Q^-1 J_j), Q^-1 = X + rank-3 (Woodbury)
         H = np.empty((n, n))
@@ -895,7 +911,7 @@ class _NCDual:
         T = np.linalg.solve(S.T, np.diag(lam)).T       # Lam S^-1
         T = 0.5 * (T + T.T)
         H += 2 * np.real(Kap.conj() @ T @ Kap.T)
-        out["grad"] = np.concatenate([-p, l])
+        out["grad"] = np.concatenate([-out["p"], out["l"]])
         out["H"] = H
         return out
 
@@ -1051,9 +1067,10 @@ def _nc_ipm(d: _Data, cache: dict, z0, tol=1e-7, max_iter=80, tau0=None):
                 dm = dual.domain(zn)      # a rejected trial costs two factorisations only
                 n_eval += 1
                 if dm is not None:
-                    en = dual.complete(dm)
+                    en = dual.complete(dm, hess=False)
                     # x*(z) blowing up (z running into the W-domain edge, where phi -> -inf): shorter step
                     if en is not None and (float(np.max(en["p"])) <= _BLOW * max(abs(y + alpha * dy), ap) or alpha < 1e-3):
+                        en = dual.hessian(en)     # only for the accepted trial
                         break
                 en = None
             alpha *= 0.5
@@ -1099,7 +1116,8 @@ def _p21_attempt(d: _Data, cache: dict, z0, hist, info, tau0=None):
     # a dual value above a feasible objective is no bound (the 3x3 echo system near singular at the
     # W-domain edge): it certifies nothing, so the SCA decides
     valid = inf["gap"] >= -1e-9
-    if not (valid and inf["gap"] <= _P21_ACCEPT and f <= hist[-1] * (1 + 1e-9)):
+    below = not hist or f <= hist[-1] * (1 + 1e-9)
+    if not (valid and inf["gap"] <= _P21_ACCEPT and below):
         info["method"] = "sca"          # the SCA fallback runs
         return None
     hist.append(f)
@@ -1126,8 +1144,12 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm=None) ->
         solver = "cvxpy"          # per-slot power rows: no dual fast path, the reference solver is used
     ws = warm._warm if (warm is not None and getattr(warm, "_warm", None) is not None
                         and warm._warm.get("shape") == (d.Nt, d.N) and warm._warm.get("form") == d.form) else None
-    W, v, a = _initial_point(d)
-    hist = [p21_objective(d, W, v, a)]
+    # the generic initial point is only needed by the cvxpy path and the SCA fallback (0.4 ms at N=50)
+    hist: list = []
+    W = v = a = None
+    if solver != "fast":
+        W, v, a = _initial_point(d)
+        hist = [p21_objective(d, W, v, a)]
     cache: dict = {}
     info = {"gap": float("nan")}
     use_p21 = solver == "fast" and d.taylor == "corrected" and _P21_DUAL
@@ -1151,7 +1173,7 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm=None) ->
             Wf, vf, af = _repair(d, *res)
     if Wf is not None:
         of = p21_objective(d, Wf, vf, af)
-        if np.min(_snr_terms(d, Wf, vf)) >= d.q * af * (1 + 1e-9) and of <= hist[-1] * (1 + 1e-9):
+        if np.min(_snr_terms(d, Wf, vf)) >= d.q * af * (1 + 1e-9) and (not hist or of <= hist[-1] * (1 + 1e-9)):
             hist.append(of)
             info["method"] = "snr-free"
             return _finish(d, Wf, vf, af, hist, 1, solver, "optimal", G, t_start, info, ws)
@@ -1161,6 +1183,9 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm=None) ->
             return _finish(d, *out, hist, 1, solver, "optimal", G, t_start, info, ws)
     # ---- SCA from a feasible point: the SNR-free optimum steered onto the target, the warm point or
     # the generic initial point, whichever is best
+    if not hist:
+        W, v, a = _initial_point(d)
+        hist = [p21_objective(d, W, v, a)]
     if Wf is not None:
         sW, sv, sa = _steer_point(d, Wf, vf)
         if sW is not None:
