@@ -258,3 +258,32 @@ def test_p21_dual_point_with_an_invalid_bound_falls_back_to_sca(monkeypatch):
                                                                                iters=3, evals=3, f=1.0)))
     info = {}
     assert dl_mod._p21_attempt(None, {}, None, [1.0], info) is not None and info["method"] == "p21-dual"
+
+
+def test_sym3_max_eig_matches_eigvalsh():
+    # the W-domain test of the P2-1 dual runs on this closed form: it must equal LAPACK to rounding,
+    # including zero multipliers and repeated eigenvalues
+    rng = np.random.default_rng(3)
+    cases = [(np.eye(3), np.ones(3)), (np.eye(3), np.zeros(3)), (np.ones((3, 3)), np.array([1.0, 0.0, 2.0]))]
+    for _ in range(500):
+        U = rng.standard_normal((3, 40))
+        cases.append((U @ U.T, rng.exponential(size=3) * (rng.random(3) > 0.2)))
+    for M, lam in cases:
+        sl = np.sqrt(lam)
+        ref = float(np.max(np.linalg.eigvalsh(sl[:, None] * M * sl[None, :])))
+        assert abs(dl._sym3_max_eig(M, lam) - ref) <= 1e-12 * max(ref, 1.0)
+
+
+def test_rank_one_fast_path_and_rejection():
+    rng = np.random.default_rng(5)
+    a = np.exp(1j * rng.uniform(0, 6.3, 8))
+    t = np.exp(1j * rng.uniform(0, 6.3, 6))
+    G = 2e-4 * np.outer(a, t)
+    b, kappa = dl._rank_one(G)
+    assert np.isclose(np.linalg.norm(b), 1.0)
+    assert np.isclose(kappa, np.linalg.norm(G, 2) ** 2, rtol=1e-12)
+    assert np.isclose(abs(np.vdot(b, t.conj())) / np.linalg.norm(t), 1.0, rtol=1e-12)   # G = w b^H
+    with pytest.raises(ValueError, match="rank one"):
+        dl._rank_one(G + 1e-3 * np.max(np.abs(G)) * rng.standard_normal(G.shape))
+    with pytest.raises(ValueError, match="zero"):
+        dl._rank_one(np.zeros((4, 6), complex))

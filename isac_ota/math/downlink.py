@@ -83,7 +83,7 @@ gv(z) = 1/(b^H (A + diag mu)^-1 b) - sum(lam) >= 0 (concave), and its multiplier
 v = sqrt(tau) Kv^-1 b / (b^H Kv^-1 b).  The dual (concave, Nt + 3 variables) is maximised by a
 Mehrotra IPM (one Nt x Nt inverse for W, one Cholesky for v, an (Nt+3) Cholesky per iteration; the
 Hessian is the SCA dual's plus a rank-3 Woodbury term).  Its value lower-bounds P2-1 (weak duality),
-so the recovered point (x*(z), steered onto the true SNR) with relative gap <= 1e-7 is a CERTIFIED
+so the recovered point (x*(z), steered onto the true SNR) with relative gap <= 1e-6 (``_P21_TOL``) is a CERTIFIED
 global optimum: no SCA outer loop.  When the dual optimum lies on the W-domain boundary (the
 Lagrangian in W singular, seen on small 'printed' instances) the gap does not close and the SCA above
 runs instead (``DownlinkSolution.method`` = 'sca').  After two consecutive SNR-active periods step 0
@@ -838,8 +838,7 @@ class _NCDual:
             return None
         Xb = _potrs_c(cK, self.b, lower=False)[0]
         beta = float(np.real(self.bc @ Xb))
-        sl = np.sqrt(lam)
-        wdom = beta * float(np.max(np.linalg.eigvalsh(sl[:, None] * self.M * sl[None, :])))
+        wdom = beta * _sym3_max_eig(self.M, lam)
         self.margin = wdom
         if wdom >= 1 - 1e-12:
             return None
@@ -914,6 +913,25 @@ class _NCDual:
         out["grad"] = np.concatenate([-out["p"], out["l"]])
         out["H"] = H
         return out
+
+
+def _sym3_max_eig(M, lam) -> float:
+    """Largest eigenvalue of L M L, L = diag(sqrt(lam)), M symmetric 3 x 3 (the trigonometric closed
+    form in Python floats: a tenth of eigvalsh's call overhead, it runs on every line-search trial)."""
+    (m00, m01, m02), (_, m11, m12), (_, _, m22) = M.tolist()
+    l0, l1, l2 = (max(float(x), 0.0) for x in lam)
+    a00, a11, a22 = m00 * l0, m11 * l1, m22 * l2
+    a01, a02, a12 = m01 * math.sqrt(l0 * l1), m02 * math.sqrt(l0 * l2), m12 * math.sqrt(l1 * l2)
+    p1 = a01 * a01 + a02 * a02 + a12 * a12
+    q = (a00 + a11 + a22) / 3.0
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    p2 = b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * p1
+    if p2 <= 1e-300:
+        return q
+    p = math.sqrt(p2 / 6.0)
+    det = (b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02))
+    r = max(-1.0, min(1.0, det / (2.0 * p ** 3)))
+    return q + 2.0 * p * math.cos(math.acos(r) / 3.0)
 
 
 def _nc_phi(d: _Data, ev) -> float:
@@ -1263,7 +1281,7 @@ _ANDERSON = True          # fast SCA: Anderson-accelerated linearisation points 
 # fast solver, taylor='corrected': solve P2-1 through its own Lagrange dual (``_nc_ipm``, certified
 # global optimum when the gap closes); the SCA (Algorithm 2) is the fallback.  False: the SCA only.
 _P21_DUAL = True
-_P21_TOL = 1e-7           # stop: certified relative duality gap
+_P21_TOL = 1e-6           # stop: certified relative duality gap (= the acceptance level)
 _P21_ACCEPT = 1e-6        # accept the P2-1 dual's point below this gap, else fall back to the SCA
 # P2-1 dual start: lam shrunk until the domain margin is <= _M0, so the IPM starts off the edge where
 # its first steps would be tiny (a warm start from last period's multipliers sits right on it)
