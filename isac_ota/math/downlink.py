@@ -1043,8 +1043,10 @@ def _nc_ipm(d: _Data, cache: dict, z0, tol=1e-7, max_iter=80, tau0=None):
             break
         # the W-domain boundary (beta lam_max(L M L) -> 1; x*(z) blows up, a >> y): the P2-1 dual
         # does not close its gap there (seen as a stall); give up early, the SCA takes over
-        blow = blow + 1 if (it >= 10 and ap > 10 * abs(y) and getattr(dual, "margin", 0.0) > 0.999) else 0
-        if blow >= 12:
+        # (replay of a 300-period 60 dB trajectory: 3 iterations with a > 5 y on the edge flag 116 of the
+        # 147 attempts that never close, at iteration ~19 instead of ~28, and 3 of 232 that do)
+        blow = blow + 1 if (ap > 5 * abs(y) and getattr(dual, "margin", 0.0) > 0.999) else 0
+        if blow >= 3:
             break
         # residuals
         r1 = ev["grad"] - s - tau * ggrad + y * E
@@ -1401,7 +1403,9 @@ def _finish(d: _Data, W, v, a, hist, it, solver, status, G, t_start, info=None, 
                            slot_scale=d.slot_scale.copy(), gap=float(info.get("gap", float("nan"))),
                            ipm_iterations=int(info.get("ipm_iters", 0)), method=info.get("method", "sca"),
                            solve_ms=1e3 * (time.perf_counter() - t_start))
-    active = bool(np.min(snr) <= d.gamma * (1 + 1e-6))
+    # SNR-active: the sensing row shaped this period's solution (the SCA's iterates end strictly
+    # inside the row, so its periods count too; only a step-0 (SNR-free) optimum is not)
+    active = bool(np.min(snr) <= d.gamma * (1 + 1e-6)) or info.get("method") in ("p21-dual", "sca")
     w = {"W": W, "v": v, "shape": (d.Nt, d.N), "form": d.form, "snr_active": active,
          # consecutive SNR-active periods: from 2 on the next period skips step 0 (see solve_downlink)
          "active_run": (ws.get("active_run", 0) + 1 if ws is not None else 1) if active else 0}
