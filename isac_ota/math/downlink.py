@@ -821,6 +821,7 @@ class _NCDual:
         self.bc = d.b.conj()
         self.b = np.ascontiguousarray(d.b, complex)
         self.M = d.us @ d.us.T
+        self.Mt = tuple(tuple(r) for r in self.M.tolist())     # Python floats for _sym3_max_eig
         self.Mh = np.linalg.cholesky(self.M + 1e-300 * np.eye(3)) if np.linalg.matrix_rank(self.M) == 3 else None
 
     def domain(self, z):
@@ -832,19 +833,19 @@ class _NCDual:
         if np.min(mu) <= 0 or np.min(lam) < 0:
             return None
         K = self.NA.copy()
-        K[self.di] += rho * mu
+        K.flat[::Nt + 1] += rho * mu
         cK, info = _potrf(K, lower=False, clean=False, overwrite_a=True)
         if info != 0:
             return None
         Xb = _potrs_c(cK, self.b, lower=False)[0]
         beta = float(np.real(self.bc @ Xb))
-        wdom = beta * _sym3_max_eig(self.M, lam)
+        wdom = beta * _sym3_max_eig(self.Mt, lam)
         self.margin = wdom
         if wdom >= 1 - 1e-12:
             return None
         # v block: Z = A + diag mu - sum(lam) b b^H >= 0  <=>  g = 1 - sum(lam) b^H Kv^-1 b > 0
         Kv = self.A.copy()
-        Kv[self.di] += mu
+        Kv.flat[::Nt + 1] += mu
         cv, info = _potrf(Kv, lower=False, clean=False, overwrite_a=True)
         if info != 0:
             return None
@@ -878,13 +879,17 @@ class _NCDual:
         rW0 = Xb.conj() @ self.NHH                      # b^H X N Hs^H  (N,)
         cf = d.us @ rW0                                 # (3,)
         S = np.eye(3) - beta * self.M * lam[None, :]    # I - beta M Lam
-        c = np.linalg.solve(S, cf)
+        try:
+            Si = _inv3(S)
+        except np.linalg.LinAlgError:
+            return None
+        c = Si @ cf
         r = d.us.T @ (lam * c)
-        W = X @ self.NHH + np.outer(Xb, r)
-        Wr, Wi = W.real, W.imag
-        p = rho * (np.einsum("ij,ij->i", Wr, Wr) + np.einsum("ij,ij->i", Wi, Wi))
-        l = np.abs(c) ** 2
-        out = dict(W=W, c=c, p=p, l=l, X=X, S=S, **dm)
+        W = X @ self.NHH
+        W += Xb[:, None] * r[None, :]
+        p = rho * np.einsum("ij,ij->i", W, W.conj()).real
+        l = c.real ** 2 + c.imag ** 2
+        out = dict(W=W, c=c, p=p, l=l, X=X, S=S, Si=Si, **dm)
         return self.hessian(out) if hess else out
 
     def hessian(self, out):
@@ -907,7 +912,7 @@ class _NCDual:
         Kap = np.empty((n, 3), complex)
         Kap[:Nt] = rho * Xb.conj()[:, None] * (W @ d.us.T)
         Kap[Nt:] = -(c[:, None] * beta) * self.M
-        T = np.linalg.solve(S.T, np.diag(lam)).T       # Lam S^-1
+        T = lam[:, None] * out["Si"]                   # Lam S^-1
         T = 0.5 * (T + T.T)
         H += 2 * np.real(Kap.conj() @ T @ Kap.T)
         out["grad"] = np.concatenate([-out["p"], out["l"]])
@@ -915,10 +920,23 @@ class _NCDual:
         return out
 
 
+def _inv3(S):
+    """Inverse of a 3 x 3 matrix by cofactors (np.linalg.solve's call overhead is ~30 us; this runs on
+    every line-search trial of the P2-1 dual)."""
+    (a, b, c), (d, e, f), (g, h, i) = S.tolist()
+    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * A + b * B + c * C
+    if det == 0:
+        raise np.linalg.LinAlgError("singular 3 x 3 system")
+    return np.array([[A, c * h - b * i, b * f - c * e],
+                     [B, a * i - c * g, c * d - a * f],
+                     [C, b * g - a * h, a * e - b * d]]) / det
+
+
 def _sym3_max_eig(M, lam) -> float:
     """Largest eigenvalue of L M L, L = diag(sqrt(lam)), M symmetric 3 x 3 (the trigonometric closed
     form in Python floats: a tenth of eigvalsh's call overhead, it runs on every line-search trial)."""
-    (m00, m01, m02), (_, m11, m12), (_, _, m22) = M.tolist()
+    (m00, m01, m02), (_, m11, m12), (_, _, m22) = M if isinstance(M, tuple) else M.tolist()
     l0, l1, l2 = (max(float(x), 0.0) for x in lam)
     a00, a11, a22 = m00 * l0, m11 * l1, m22 * l2
     a01, a02, a12 = m01 * math.sqrt(l0 * l1), m02 * math.sqrt(l0 * l2), m12 * math.sqrt(l1 * l2)
@@ -965,7 +983,7 @@ def _nc_ipm(d: _Data, cache: dict, z0, tol=1e-7, max_iter=80, tau0=None):
     z = np.maximum(np.asarray(z0, float), 0.0) if z0 is not None and len(z0) == n else zu.copy()
     z = 0.95 * z + 0.05 * zu
     z[:Nt] *= (nu0 + d.q * float(z[Nt:].sum())) / float(z[:Nt].sum())   # E^T z = nu0, mu > 0
-    ev = dual.evaluate(z)
+    ev = dual.domain(z)
     k = 0
     while (ev is None or dual.margin > _M0) and k < 30:
         # outside the domain or hugging its edge (e.g. last period's multipliers on this period's
@@ -973,8 +991,10 @@ def _nc_ipm(d: _Data, cache: dict, z0, tol=1e-7, max_iter=80, tau0=None):
         # rebalance mu
         z[Nt:] *= min(0.9, _M0 / max(getattr(dual, "margin", 2.0), 1e-300))
         z[:Nt] *= (nu0 + d.q * float(z[Nt:].sum())) / float(z[:Nt].sum())
-        ev = dual.evaluate(z)
+        ev = dual.domain(z)       # the domain test only; the minimiser once the start is chosen
         k += 1
+    if ev is not None:
+        ev = dual.complete(ev)
     if ev is None:
         return None
 
