@@ -17,6 +17,7 @@ Nothing of Kronecker size is built: only N x Nr or (Nr-1) x (Nr-1) solves.
 from __future__ import annotations
 
 import numpy as np
+import scipy.linalg as sla
 
 
 def gamma0(psi_r: np.ndarray) -> np.ndarray:
@@ -76,7 +77,17 @@ def sensing_dim(Nr: int, N: int, requested: int = 0) -> int:
 
 
 def sensing_matrix(H: np.ndarray, d: int) -> np.ndarray:
-    """W_S = D^H with D the d left singular vectors of H_ul of least singular values (Section IV-B)."""
+    """W_S = D^H with D the d left singular vectors of H_ul of least singular values (Section IV-B).
+
+    With the default d = Nr - N and H of full column rank these span the orthogonal complement of
+    range(H) (singular values 0), which a complete QR gives at a third of the SVD's cost; MUSIC only
+    sees the subspace (its spectrum is invariant under a unitary change of basis of W_S's rows)."""
+    Nr, N = H.shape
+    if 0 < N < Nr and d == Nr - N:
+        Q, Rq = sla.qr(H, mode="full", check_finite=False)
+        dg = np.abs(np.diagonal(Rq))
+        if dg.min() > 1e-10 * dg.max():
+            return Q[:, N:].conj().T
     U, _, _ = np.linalg.svd(H, full_matrices=True)
     return U[:, U.shape[1] - d:].conj().T
 
