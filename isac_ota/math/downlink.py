@@ -177,7 +177,10 @@ def _rank_one(G: np.ndarray) -> tuple[np.ndarray, float]:
     x = G.conj().T @ G[:, int(np.argmax(cn))]
     nx = float(np.linalg.norm(x))
     if nx > 0:
-        b = x / nx
+        # one power-iteration step: G from complex64 wire data is rank one only to ~1e-7, and the
+        # SVD's b is the top singular vector (the step shrinks the direction error by s2/s1)
+        x = G.conj().T @ (G @ (x / nx))
+        b = x / float(np.linalg.norm(x))
         Gb = G @ b
         kappa = float(np.vdot(Gb, Gb).real)
         if float(cn.sum()) - kappa <= 1e-13 * kappa:
