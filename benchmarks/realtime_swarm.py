@@ -32,7 +32,7 @@ DOWNLINKS = {"ideal": ["--downlink", "ideal"], "sca": ["--downlink", "sca", "--d
 ROWS = ["deadline_misses", "deadline_misses_bs", "bs_misses_not_stall", "platform_stalls_gt20ms",
         "deadline_misses_agents", "skipped_bs", "lost_slots",
         "dl_lost_samples", "late_frames_air", "period_latency_ms_p50", "period_latency_ms_p99",
-        "bs_solve_ms", "exit_ok"]
+        "bs_solve_ms", "downlink_time_limited", "exit_ok"]
 
 
 def probe(seconds: float) -> dict:
@@ -155,6 +155,7 @@ def run_one(args, n: int, dl: str, tree: str, extra) -> dict:
         "ul_missing_air": s["air"].get("ul_missing"),
         "period_latency_ms_p50": s["period_latency_ms_p50"], "period_latency_ms_p99": s["period_latency_ms_p99"],
         "bs_solve_ms": s["timings_ms"].get("downlink"), "bs_timings_ms": s["timings_ms"],
+        "downlink_time_limited": s.get("downlink_time_limited"),
         "miss_periods_bs": s.get("deadline_miss_periods_bs"),
         # BS misses no platform stall explains (the run's own probe, deploy/platform_probe.py)
         "bs_misses_not_stall": len(s.get("deadline_miss_periods_bs_unexplained", [])) if "platform_stalls" in s else None,

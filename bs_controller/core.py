@@ -227,8 +227,11 @@ class BSCore:
         w0 = time.perf_counter()
         up = self.bs.uplink_control(csi, R, received=None if received.all() else received, gamma=self.gamma)
         self.stats["lost_slots"] += up.lost_slots
+        deadline = None
+        if self.realtime:   # the solver must leave time to send before the DL_TX deadline
+            deadline = w0 + (self._start_time(k) + (self.em.rt_dl_deadline - self.em.rt_solve_margin) * self.dt - now)
         try:
-            down = self.bs.downlink(k, csi, up.u)
+            down = self.bs.downlink(k, csi, up.u, deadline=deadline)
         except ValueError as exc:   # DownlinkInfeasible and friends: no DL this period, counted
             self.stats["skipped"] += 1
             self.stats["deadline_misses"] += 1

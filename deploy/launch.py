@@ -483,6 +483,8 @@ class Collector:
         out["period_latency_ms_p50"] = float(np.percentile(lat, 50)) if len(lat) else None
         out["period_latency_ms_p99"] = float(np.percentile(lat, 99)) if len(lat) else None
         out["bs_skipped"] = int(self.finals.get("bs", {}).get("stats", {}).get("skipped", 0))
+        # real time: periods whose downlink solve hit its deadline and sent the best feasible point
+        out["downlink_time_limited"] = int(sum(1 for x in self.bs_diag.values() if x.solver_status == "time-limit"))
         air = self.finals.get("air", {}).get("stats", {})
         out["air"] = air
         out["rejects"] = {p: v.get("rejects_total", 0) for p, v in self.finals.items()}

@@ -141,6 +141,9 @@ class BSController:
         self.Kbar, _ = uav_lqr(sw.dt, sw.q_diag, sw.r_diag)
         self.grid = mu.angle_grid(self.scenario.radar.music_grid)
         self.psi_grid = steering(self.grid, bs.antennas_rx)
+        if self.scenario.downlink.mode != "ideal":
+            # the solver module now, not inside the first period (a real-time BS missed period 0)
+            from isac_ota.math import downlink  # noqa: F401
 
     # radar waveform: 6 uplink + 3 downlink samples of s[t] ~ CN(0, 1)
     def radar_waveform(self, period: int) -> np.ndarray:
@@ -192,8 +195,9 @@ class BSController:
         del up._sense_input
         return up
 
-    def downlink(self, period: int, csi: Channels, u: np.ndarray) -> DownlinkResult:
-        """Algorithm 2 (or the ideal downlink): the 3 transmitted vectors zeta[t] and a."""
+    def downlink(self, period: int, csi: Channels, u: np.ndarray, deadline: float | None = None) -> DownlinkResult:
+        """Algorithm 2 (or the ideal downlink): the 3 transmitted vectors zeta[t] and a.  ``deadline``
+        (time.perf_counter() value, real-time BS): the solver returns its best feasible point by then."""
         s = self.radar_waveform(period)[UL_SLOTS:]
         u_slots = np.asarray(u, float).T  # (3, N): row t is u~[t]
         if self.scenario.downlink.mode == "ideal":
@@ -204,7 +208,7 @@ class BSController:
         c128 = lambda a: np.ascontiguousarray(a, dtype=np.complex128)  # noqa: E731 (layout fixed, see channel_estimate)
         sol = dl.solve_downlink(u_slots, c128(csi.H_dl), c128(csi.G),
                                 self.scenario.sigma2, self.scenario.gamma_snr, self.scenario.bs.p_bs,
-                                self.scenario.downlink, warm=self.warm)
+                                self.scenario.downlink, warm=self.warm, deadline=deadline)
         t1 = time.perf_counter()
         self.warm = sol
         zeta = sol.zeta(u_slots, s)

@@ -287,3 +287,24 @@ def test_rank_one_fast_path_and_rejection():
         dl._rank_one(G + 1e-3 * np.max(np.abs(G)) * rng.standard_normal(G.shape))
     with pytest.raises(ValueError, match="zero"):
         dl._rank_one(np.zeros((4, 6), complex))
+
+
+@pytest.mark.parametrize("budget_s", [-1.0, 0.002, 100.0])
+def test_deadline_returns_a_feasible_point(budget_s):
+    # a real-time BS passes its DL_TX deadline: a past deadline or one hit mid-solve gives the best
+    # feasible point so far (status 'time-limit', never an infeasible one); a generous one changes nothing
+    import time
+
+    u, H, G = instance(12, 16, 4)
+    cfg = DownlinkConfig(solver="fast", power_form="normalised")
+    gamma = 10 ** ((cap_db(u, G, cfg) - 3.0) / 10)     # SNR-active: the P2-1 dual / SCA path runs
+    free = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg)
+    assert free.method in ("p21-dual", "sca")
+    sol = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg, deadline=time.perf_counter() + budget_s)
+    check_feasible(sol, u, gamma, "normalised")
+    if budget_s < 0:
+        assert sol.status == "time-limit" and sol.method == "time-limit"
+    if budget_s > 10:
+        assert sol.status != "time-limit"
+        assert np.isclose(sol.objective, free.objective, rtol=1e-9)
+    assert sol.objective >= free.objective * (1 - 1e-6)   # a deadline never beats the full solve

@@ -187,6 +187,49 @@ def test_bs_missing_slot_handled_and_counted():
     assert bs.stats["deadline_misses"] == 1 and bs.up is not None and bs.up.k == 2
 
 
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_bs_gives_the_solver_its_dl_deadline(clock, monkeypatch):
+    # real time: the downlink solver is told when the DL_TX must leave (rt_dl_deadline - rt_solve_margin
+    # of dt after the period start, in perf_counter time); a solve stopped there sends its best feasible
+    # point and the DIAG says 'time-limit'.  Lockstep is never time-limited (deterministic).
+    import time
+
+    sc = small(**{"downlink.mode": "sca", "downlink.solver": "fast", "emulation.clock": clock,
+                  "downlink.gamma_snr_db": 45.0,          # SNR-active: step 0 alone is not optimal
+                  "swarm.dt": 0.02})
+    k = 0
+    x, ref, tx, radar = _uplink_inputs(sc, k)
+    ch = draw_channels(sc, x[:, :3], k)
+    noise = ctl.uplink_noise(sc, k)
+    R = np.column_stack([ctl.air_uplink_slot(ch.H_ul, tx[:, t], ch.G, radar[:, t], noise[:, t]) for t in range(6)])
+    csi = ctl.channel_estimate(sc, ch, k)
+    bs = BSCore(sc, "r")
+    seen = []
+    orig = bs.bs.downlink
+
+    def spy(period, csi_, u, deadline=None):
+        seen.append((time.perf_counter(), deadline))
+        return orig(period, csi_, u, deadline=time.perf_counter() - 1.0 if deadline is not None else None)
+
+    monkeypatch.setattr(bs.bs, "downlink", spy)
+    now = 0.004                       # 4 ms into period 0 (t0 = 0)
+    out = bs.start(now, t0=0.0)
+    out += bs.on_frame(fr.ChannelState("r", k, 0, "air", 0, csi.H_ul, csi.H_dl, csi.G), now)
+    for t in range(6):
+        out += bs.on_frame(fr.BsRx("r", k, t, "air", 0, R[:, t]), now)
+    out += bs.poll(now)               # realtime: the DIAG follows the deferred uplink sensing
+    assert len(seen) == 1
+    called, deadline = seen[0]
+    diag = [f for _, f in out if f.KIND == Kind.DIAG and f.period == k][0]
+    assert len([f for _, f in out if f.KIND == Kind.DL_TX]) == 3        # sent either way
+    if clock == "lockstep":
+        assert deadline is None and diag.solver_status != "time-limit"
+    else:
+        budget = (sc.emulation.rt_dl_deadline - sc.emulation.rt_solve_margin) * sc.swarm.dt - now
+        assert budget - 0.005 <= deadline - called <= budget + 1e-6
+        assert diag.solver_status == "time-limit"
+
+
 def test_agent_failsafe_and_missing_samples():
     sc = small(**{"emulation.phase_timeout_s": 0.5, "emulation.failsafe_s": 1.2})
     ids = parse_ids("1-2", 4)

@@ -92,7 +92,9 @@ class AgentCore:
         for n in self.uavs:
             self.last_control[n] = max(now, self.t0)
         if self.realtime and now < self.t0:
-            return []
+            # POSE (0) now, not at the period start: the air draws period 0's channels and the BS
+            # has its CHANNEL_STATE before t0, as for every later period (sent after the last apply)
+            return self._poses(0, now)
         return self._begin(0, now)
 
     def _start_time(self, k: int) -> float:

@@ -577,7 +577,7 @@ def _primal(d: _Data, ev, x0):
     return Wt, vt, at, 1.0 - th
 
 
-def _dual_ipm(d: _Data, dual: _Dual, x0, z0=None, tol=1e-7, max_iter=60):
+def _dual_ipm(d: _Data, dual: _Dual, x0, z0=None, tol=1e-7, max_iter=60, deadline=None):
     """Maximise phi over {z >= 0, E^T z = nu0} by a primal-dual (Mehrotra) interior-point method.
 
     KKT of min -phi: -grad phi - s + y E = 0, E^T z = nu0, z s = 0; at the solution y = a and s the
@@ -615,6 +615,7 @@ def _dual_ipm(d: _Data, dual: _Dual, x0, z0=None, tol=1e-7, max_iter=60):
     gap = best_gap = np.inf
     stall = 0
     it = 0
+    interrupted = False
     for it in range(1, max_iter + 1):
         Wp, vp, ap, moved = _primal(d, ev, x0) if k else (ev["W"], ev["v"], float(np.max(ev["p"])), 0.0)
         if moved:
@@ -626,6 +627,9 @@ def _dual_ipm(d: _Data, dual: _Dual, x0, z0=None, tol=1e-7, max_iter=60):
             fp = None
         if best is None or gap < best[5]:
             best = (Wp, vp, ap, fp, z.copy(), gap)
+        if deadline is not None and time.perf_counter() >= deadline:
+            interrupted = True  # under a deadline: the caller checks the point's true SNR
+            break
         fscale = nu0 * ap if fp is None else fp      # nu0 a <= f: a conservative scale
         if _DEBUG:
             print(f"  ipm it {it} k={k} gap {gap / fscale:.2e} zmin {z.min():.2e} smin {s.min():.2e} y {y:.4e} a {ap:.4e} moved {moved:.2e}")
@@ -676,7 +680,7 @@ def _dual_ipm(d: _Data, dual: _Dual, x0, z0=None, tol=1e-7, max_iter=60):
     Wp, vp, ap, fp, zb, gap = best
     if fp is None:
         fp = _objective(d, Wp, vp, ap)
-    return Wp, vp, ap, dict(z=zb, gap=gap / max(abs(fp), 1e-300), iters=it)
+    return Wp, vp, ap, dict(z=zb, gap=gap / max(abs(fp), 1e-300), iters=it, interrupted=interrupted)
 
 
 def _max_step(x, dx):
@@ -715,7 +719,7 @@ def _fast_p22_at(d: _Data, c0, dv0, x0, cache: dict, z0=None, tol=1e-7):
     dual = _Dual(d, cache["A"], Gm, e, dv0)
     W0, v0, a0 = x0
     l0 = 2 * np.real(np.conj(c0) * (d.b.conj() @ (W0 @ d.us.T)) + np.conj(dv0) * np.vdot(d.b, v0)) - e
-    return _dual_ipm(d, dual, (W0, v0, a0, l0), z0=z0, tol=tol)
+    return _dual_ipm(d, dual, (W0, v0, a0, l0), z0=z0, tol=tol, deadline=cache.get("deadline"))
 
 
 def _lin_params(d: _Data, W, v) -> np.ndarray:
@@ -739,7 +743,13 @@ def _fast_sca(d: _Data, W, v, a, hist, tol, max_iter, cache, z_sca, info):
     it = 0
     y = _lin_params(d, W, v)
     n_acc = 0
+    deadline = cache.get("deadline")
     for it in range(1, max_iter + 1):
+        if deadline is not None and time.perf_counter() >= deadline:
+            cache["expired"] = True     # the current iterate is feasible: it is the answer
+            status = "time-limit"
+            it -= 1
+            break
         cand = []
         if len(Ys) >= 2:
             Gr = np.array(Fs) - np.array(Ys)            # residuals g_i = F(y_i) - y_i
@@ -795,7 +805,7 @@ def _fast_free(d: _Data, cache: dict, z0=None, tol=1e-7):
     if "A" not in cache:
         cache["A"] = d.Hs.conj().T @ d.Hs
     dual = _Dual(d, cache["A"])
-    return _dual_ipm(d, dual, (None, None, None, None), z0=z0, tol=tol)
+    return _dual_ipm(d, dual, (None, None, None, None), z0=z0, tol=tol, deadline=cache.get("deadline"))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1031,7 +1041,18 @@ def _nc_ipm(d: _Data, cache: dict, z0, tol=1e-7, max_iter=80, tau0=None):
     n_eval = 1
     blow = 0
     sg = gval
+    deadline = cache.get("deadline")
     for it in range(1, max_iter + 1):
+        if deadline is not None and time.perf_counter() >= deadline:
+            cache["expired"] = True
+            # the current iterate steered onto the SNR: usually far better than the start points
+            vv = math.sqrt(max(tau, 0.0)) * ev["y"] / ev["fv"]
+            cand = _steer_point(d, ev["W"], vv)
+            if cand[0] is not None:
+                fp = _objective(d, *cand)
+                if best is None or fp < best[3]:
+                    best = (cand[0], cand[1], cand[2], fp, z.copy(), tau)
+            break
         gval, ggrad = gv_parts(ev)
         rg = gval - sg           # the v row gv(z) = sg, sg > 0, is a residual of the Newton system
         vv = math.sqrt(max(tau, 0.0)) * ev["y"] / ev["fv"]
@@ -1143,6 +1164,16 @@ def _repair(d: _Data, W, v, a):
     return W, v, a
 
 
+def _with_objective(d: _Data, W, v, a):
+    return W, v, a, (p21_objective(d, W, v, a) if W is not None else None)
+
+
+def _offer(info, W, v, a, f) -> None:
+    """Keep the best feasible point seen (``info['best']``): what a solve stopped by its deadline returns."""
+    if W is not None and (info.get("best") is None or f < info["best"][3]):
+        info["best"] = (W, v, a, f)
+
+
 def _p21_attempt(d: _Data, cache: dict, z0, hist, info, tau0=None):
     """Solve P2-1 through its own dual (``_nc_ipm``); accept the point when its certified relative gap
     is <= _P21_ACCEPT and it does not raise the history.  Returns (W, v, a) or None (SCA fallback; the
@@ -1156,6 +1187,7 @@ def _p21_attempt(d: _Data, cache: dict, z0, hist, info, tau0=None):
     info["z_nc"] = inf["z"]
     info["tau_nc"] = inf["tau"]
     f = p21_objective(d, W, v, a)
+    _offer(info, W, v, a, f)        # feasible (or steered onto the SNR): a time-limit answer
     # a dual value above a feasible objective is no bound (the 3x3 echo system near singular at the
     # W-domain edge): it certifies nothing, so the SCA decides
     valid = inf["gap"] >= -1e-9
@@ -1169,7 +1201,8 @@ def _p21_attempt(d: _Data, cache: dict, z0, hist, info, tau0=None):
     return W, v, a
 
 
-def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm=None) -> DownlinkSolution:
+def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm=None,
+                   deadline: float | None = None) -> DownlinkSolution:
     """Algorithm 2: SCA on P2-1 via the convex problems P2-2 (see the module docstring).
 
     Step 0 (both solvers): solve the SNR-free convex problem (P2-2 without the sensing rows, v = 0).
@@ -1178,6 +1211,12 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm=None) ->
 
     Raises ``DownlinkInfeasible`` (before solving) when gamma_snr exceeds the SNR cap
     gamma_max = kappa P_BS ||b||_1^2 / D (= beta^2 Nr Nt^2 P_BS / D for the ULA; per-slot form).
+
+    ``deadline`` (a ``time.perf_counter()`` value; fast solver only): a real-time BS must send by then.
+    The P2-1 dual and the SCA stop at it and the best FEASIBLE point found so far is returned with
+    ``status = 'time-limit'`` (candidates: the P2-1 dual's feasible or steered points, the SNR-free
+    optimum steered onto the target, last period's point, the generic initial point; the SCA's own
+    iterates are feasible).  Feasibility never depends on the deadline, only optimality.
     """
     t_start = time.perf_counter()
     d = _prepare(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg)
@@ -1193,9 +1232,28 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm=None) ->
     if solver != "fast":
         W, v, a = _initial_point(d)
         hist = [p21_objective(d, W, v, a)]
-    cache: dict = {}
+    cache: dict = {} if deadline is None or solver != "fast" else {"deadline": float(deadline)}
     info = {"gap": float("nan")}
     use_p21 = solver == "fast" and d.taylor == "corrected" and _P21_DUAL
+    Wf = vf = None
+
+    def expired() -> bool:
+        return "deadline" in cache and (cache.get("expired", False) or time.perf_counter() >= cache["deadline"])
+
+    def best_so_far() -> DownlinkSolution:
+        # the deadline passed: the best feasible point known (there is always one, the initial point)
+        if Wf is not None:
+            _offer(info, *_with_objective(d, *_steer_point(d, Wf, vf)))
+        if ws is not None:
+            pt = _warm_point(d, ws)
+            _offer(info, *_with_objective(d, *(pt if pt[0] is not None else _steer_point(d, ws["W"], ws["v"]))))
+        if info.get("best") is None:
+            W0, v0, a0 = _initial_point(d)
+            _offer(info, W0, v0, a0, p21_objective(d, W0, v0, a0))
+        Wb, vb, ab, fb = info["best"]
+        info["method"] = "time-limit"
+        return _finish(d, Wb, vb, ab, [fb], 0, solver, "time-limit", G, t_start, info, ws)
+
     z_nc = None if ws is None else ws.get("z_nc")
     if use_p21 and z_nc is not None and z_nc.size == d.Nt + 3 and ws.get("active_run", 0) >= 2:
         # last period's SNR row was active: solve P2-1's dual directly from its multipliers (it also
@@ -1203,6 +1261,8 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm=None) ->
         out = _p21_attempt(d, cache, z_nc, hist, info, tau0=ws.get("tau_nc"))
         if out is not None:
             return _finish(d, *out, hist, 1, solver, "optimal", G, t_start, info, ws)
+        if expired():
+            return best_so_far()
     # ---- step 0: SNR-free problem
     if solver == "fast":
         Wf, vf, af, inf0 = _fast_free(d, cache, z0=None if ws is None else ws.get("z_free"))
@@ -1214,16 +1274,25 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm=None) ->
         Wf = None
         if res is not None:
             Wf, vf, af = _repair(d, *res)
+    if solver == "fast" and inf0.get("interrupted"):
+        # stopped by the deadline: not the SNR-free optimum, so no optimality claim; a candidate only
+        if np.min(_snr_terms(d, Wf, vf)) >= d.q * af * (1 + 1e-9):
+            _offer(info, Wf, vf, af, p21_objective(d, Wf, vf, af))
+        return best_so_far()
     if Wf is not None:
         of = p21_objective(d, Wf, vf, af)
         if np.min(_snr_terms(d, Wf, vf)) >= d.q * af * (1 + 1e-9) and (not hist or of <= hist[-1] * (1 + 1e-9)):
             hist.append(of)
             info["method"] = "snr-free"
             return _finish(d, Wf, vf, af, hist, 1, solver, "optimal", G, t_start, info, ws)
+    if expired():
+        return best_so_far()
     if use_p21:
         out = _p21_attempt(d, cache, np.concatenate([info["z_free"], np.zeros(3)]), hist, info)
         if out is not None:
             return _finish(d, *out, hist, 1, solver, "optimal", G, t_start, info, ws)
+        if expired():
+            return best_so_far()
     # ---- SCA from a feasible point: the SNR-free optimum steered onto the target, the warm point or
     # the generic initial point, whichever is best
     if not hist:
