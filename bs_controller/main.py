@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from deploy.scenario_args import add_scenario_arguments
+from deploy.warmup import warm_up_role
 from deploy.zenoh_session import Bus, ProcessLoop, role_arguments, role_scenario, setup_logging
 from isac_ota.protocol import keys
 
@@ -29,6 +30,7 @@ def run(args) -> int:
         if sc.downlink.mode == "sca":  # import the solver before the first period, not inside it
             from isac_ota.math import downlink  # noqa: F401
         _watch_uavs(bus, core, r, pre)
+        warm_up_role(sc, "bs")      # real time: first-call costs before t0, not in period 0
         bus.alive("bs", "bs")
         loop = ProcessLoop(bus, core)
         rc = loop.run()

@@ -5,6 +5,7 @@ import json
 import sys
 
 from deploy.scenario_args import add_scenario_arguments
+from deploy.warmup import warm_up_role
 from deploy.zenoh_session import Bus, ProcessLoop, role_arguments, role_scenario, setup_logging
 from isac_ota.protocol import keys
 
@@ -48,6 +49,7 @@ def run(args) -> int:
         def on_config(cfg):
             core.imp.update(cfg.get("emulation", cfg))
 
+        warm_up_role(sc, "air")      # real time: first-call costs before t0, not in period 0
         bus.alive("air", "air")
         loop = ProcessLoop(bus, core, on_config=on_config)
         rc = loop.run()

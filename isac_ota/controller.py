@@ -141,9 +141,6 @@ class BSController:
         self.Kbar, _ = uav_lqr(sw.dt, sw.q_diag, sw.r_diag)
         self.grid = mu.angle_grid(self.scenario.radar.music_grid)
         self.psi_grid = steering(self.grid, bs.antennas_rx)
-        if self.scenario.downlink.mode != "ideal":
-            # the solver module now, not inside the first period (a real-time BS missed period 0)
-            from isac_ota.math import downlink  # noqa: F401
 
     # radar waveform: 6 uplink + 3 downlink samples of s[t] ~ CN(0, 1)
     def radar_waveform(self, period: int) -> np.ndarray:

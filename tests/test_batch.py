@@ -7,18 +7,13 @@ import copy
 import numpy as np
 import pytest
 
-from bs_controller.core import BSCore
-from channel_emulator.core import AirCore
-from deploy.zenoh_session import dims_of
+from deploy import warmup as warm
 from isac_ota.config import Scenario
 from isac_ota.protocol import frames as fr
 from isac_ota.protocol import keys
 from isac_ota.protocol.rejects import RejectCounter
 from isac_ota.protocol.schema import Kind
-from isac_ota.reference import initial_state
 from isac_ota.sim import simulate
-from uav_agent.agent import AgentCore
-from uav_agent.vehicles.integrator import IntegratorVehicle
 
 RUN = "b"
 
@@ -31,60 +26,10 @@ def small(**ov):
 
 
 def run_cores(sc, groups=((0, 2), (3, 5))):
-    """Air, BS and agents (one per UAV range) as pure cores, every frame through encode -> decode
-    on its key (as over Zenoh), lockstep.  Returns (states (K+1, N, 6), cores, kinds seen)."""
-    N, K = sc.swarm.uavs, sc.swarm.periods
-    x0 = initial_state(sc)
-    air, bs = AirCore(sc, RUN), BSCore(sc, RUN)
-    agents = []
-    for lo, hi in groups:
-        ids = list(range(lo, hi + 1))
-        veh = {n: IntegratorVehicle(x0[n], sc.swarm.dt) for n in ids}
-        agents.append(AgentCore(sc, RUN, ids, veh, f"agent-{lo}-{hi}"))
-    states = np.full((K + 1, N, 6), np.nan)
-    dims = dims_of(sc)
-    rej = RejectCounter("t")
-    seen: dict = {}
-    queue = []
-
-    def wire(f):
-        key = keys.key_for(f)
-        d = dims["DL_TX"] if f.KIND in (Kind.DL_TX, Kind.DL_TX_BATCH) else dims["default"]
-        g = rej.decode(key, fr.encode(f, validate=False), dims=d, key=key)
-        assert g is not None, (key, rej.samples)
-        return key, g
-
-    def emit(outs):
-        for _, f in outs:
-            queue.append(wire(f))
-
-    emit(bs.start(0.0))
-    for a in agents:
-        emit(a.start(0.0))
-    emit(air.start(0.0))
-    steps = 0
-    while queue:
-        steps += 1
-        assert steps < 200_000
-        key, f = queue.pop(0)
-        seen[f.KIND] = seen.get(f.KIND, 0) + 1
-        k = f.KIND
-        if k == Kind.POSE:
-            states[f.period, f.uav] = f.state
-        elif k == Kind.POSE_BATCH:
-            states[f.period, f.uavs] = f.states
-        if k in (Kind.POSE, Kind.POSE_BATCH, Kind.UPLINK_TX, Kind.UPLINK_BATCH, Kind.BS_RADAR_TX,
-                 Kind.DL_TX, Kind.DL_TX_BATCH):
-            emit(air.on_frame(f, 0.0))
-        if k in (Kind.CHANNEL_STATE, Kind.BS_RX, Kind.BS_RX_BATCH, Kind.ECHO) or (k == Kind.DIAG and f.sender == "air"):
-            emit(bs.on_frame(f, 0.0))
-        for a in agents:
-            if k == Kind.UAV_RX_BATCH and key.rsplit("/", 1)[-1] != a.sender:
-                continue
-            if k in (Kind.UAV_RX, Kind.DL_TX, Kind.UAV_RX_BATCH) or (k == Kind.DIAG and f.sender == "air"):
-                emit(a.on_frame(f, 0.0))
-    assert rej.total == 0
-    return states, (air, bs, agents), seen
+    """deploy.warmup.run_cores on two agents; every frame must decode."""
+    states, cores, seen, rejected = warm.run_cores(sc, groups, run=RUN)
+    assert rejected == 0
+    return states, cores, seen
 
 
 @pytest.mark.parametrize("batch", [True, False])
@@ -203,3 +148,14 @@ def test_malformed_batches_rejected_and_counted():
             assert rej.count(reason=reason) == before + 1, (key, reason, rej.as_dict())
     assert rej.total == len(bad) + sum(r is not None for _, _, r in bad)
     assert {"version", "parse", "nan", "size", "range", "key"} <= set(rej.by_reason())
+
+
+def test_warm_up_leaves_the_run_untouched():
+    # the real-time warm-up runs the whole loop in memory on a throwaway copy: it needs no network,
+    # and a run after it is bit-for-bit the run without it (no shared state in the cores or streams)
+    sc = small(**{"downlink.mode": "sca", "downlink.solver": "fast", "emulation.clock": "realtime"})
+    before = simulate(sc.with_overrides({"emulation.clock": "lockstep"}), progress=False)
+    assert warm.warm_up(sc, periods=2) > 0
+    after, _, seen, rejected = warm.run_cores(sc.with_overrides({"emulation.clock": "lockstep"}))
+    assert rejected == 0 and seen[Kind.DL_TX_BATCH] == sc.swarm.periods
+    assert float(np.max(np.abs(after - before.states))) == 0.0

@@ -15,6 +15,7 @@ import sys
 import time
 
 from deploy.scenario_args import add_scenario_arguments
+from deploy.warmup import warm_up_role
 from deploy.zenoh_session import Bus, ProcessLoop, role_arguments, role_scenario, setup_logging
 from isac_ota.protocol import keys
 
@@ -110,6 +111,7 @@ def run(args) -> int:
         core = AgentCore(sc, r, ids, proxies, ident)
         for n in ids:
             tokens[n] = liveliness.declare_token(keys.alive(r, "uav", str(n), pre))
+        warm_up_role(sc, "agent")      # real time: first-call costs before t0, not in period 0
         bus.alive("agent", ident)
         loop = ProcessLoop(bus, core)
         rc = loop.run()

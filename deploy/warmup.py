@@ -1,0 +1,109 @@
+"""The air, BS and agent cores wired in memory: every frame through encode -> decode on its key, as
+over Zenoh, in lockstep.
+
+Two uses: tests (the distributed cores reproduce ``simulate`` bit for bit without a network), and
+the real-time warm-up: before announcing itself, every role process runs two periods of the whole
+loop on a throwaway copy of its scenario, so the first real periods do not pay Python's and the
+libraries' first-call costs (imports inside functions, LAPACK dispatch, protobuf descriptors, the
+solver's code paths).  Measured at N=50 with the SCA downlink: periods 0-2 missed their deadline
+without it.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from bs_controller.core import BSCore
+from channel_emulator.core import AirCore
+from deploy.zenoh_session import dims_of
+from isac_ota.protocol import frames as fr
+from isac_ota.protocol import keys
+from isac_ota.protocol.rejects import RejectCounter
+from isac_ota.protocol.schema import Kind
+from isac_ota.reference import initial_state
+from uav_agent.agent import AgentCore
+from uav_agent.vehicles.integrator import IntegratorVehicle
+
+
+def run_cores(sc, groups=None, run: str = "warmup"):
+    """Air, BS and agents (one per UAV range ``groups``, default one agent for all) as pure cores.
+    Returns (states (K+1, N, 6), (air, bs, agents), kinds seen, rejected frames)."""
+    N, K = sc.swarm.uavs, sc.swarm.periods
+    groups = groups or ((0, N - 1),)
+    x0 = initial_state(sc)
+    air, bs = AirCore(sc, run), BSCore(sc, run)
+    agents = []
+    for lo, hi in groups:
+        ids = list(range(lo, hi + 1))
+        veh = {n: IntegratorVehicle(x0[n], sc.swarm.dt) for n in ids}
+        agents.append(AgentCore(sc, run, ids, veh, f"agent-{lo}-{hi}"))
+    states = np.full((K + 1, N, 6), np.nan)
+    dims = dims_of(sc)
+    rej = RejectCounter("warmup")
+    seen: dict = {}
+    queue = []
+
+    def emit(outs):
+        for _, f in outs:
+            key = keys.key_for(f)
+            d = dims["DL_TX"] if f.KIND in (Kind.DL_TX, Kind.DL_TX_BATCH) else dims["default"]
+            g = rej.decode(key, fr.encode(f, validate=False), dims=d, key=key)
+            if g is not None:
+                queue.append((key, g))
+
+    emit(bs.start(0.0))
+    for a in agents:
+        emit(a.start(0.0))
+    emit(air.start(0.0))
+    steps = 0
+    while queue and steps < 200_000 * max(1, K):
+        steps += 1
+        key, f = queue.pop(0)
+        seen[f.KIND] = seen.get(f.KIND, 0) + 1
+        k = f.KIND
+        if k == Kind.POSE:
+            states[f.period, f.uav] = f.state
+        elif k == Kind.POSE_BATCH:
+            states[f.period, f.uavs] = f.states
+        if k in (Kind.POSE, Kind.POSE_BATCH, Kind.UPLINK_TX, Kind.UPLINK_BATCH, Kind.BS_RADAR_TX,
+                 Kind.DL_TX, Kind.DL_TX_BATCH):
+            emit(air.on_frame(f, 0.0))
+        if k in (Kind.CHANNEL_STATE, Kind.BS_RX, Kind.BS_RX_BATCH, Kind.ECHO) or (k == Kind.DIAG and f.sender == "air"):
+            emit(bs.on_frame(f, 0.0))
+        for a in agents:
+            if k == Kind.UAV_RX_BATCH and key.rsplit("/", 1)[-1] != a.sender:
+                continue
+            if k in (Kind.UAV_RX, Kind.DL_TX, Kind.UAV_RX_BATCH) or (k == Kind.DIAG and f.sender == "air"):
+                emit(a.on_frame(f, 0.0))
+    return states, (air, bs, agents), seen, rej.total
+
+
+def warm_up(sc, periods: int = 2) -> float:
+    """Run ``periods`` lockstep periods of the whole loop in memory on a copy of ``sc`` (same sizes,
+    downlink, batching; integrator vehicles, no impairments); returns the seconds it took.  Nothing
+    leaves the process and the real run's state is untouched (separate core instances; the random
+    streams are keyed by seed and period, not global)."""
+    t = time.perf_counter()
+    ws = sc.with_overrides({"swarm.periods": periods, "emulation.clock": "lockstep",
+                            "vehicle.backend": "integrator", "emulation.ul_loss": 0.0,
+                            "emulation.dl_loss": 0.0, "emulation.ul_uav_loss": 0.0,
+                            "emulation.latency_ms": 0.0, "emulation.jitter_ms": 0.0,
+                            "emulation.link_overrides": ""})
+    run_cores(ws)
+    return time.perf_counter() - t
+
+
+def warm_up_role(sc, role: str) -> None:
+    """Real-time runs only: ``warm_up`` before the role announces itself (the launcher waits for
+    every role's liveliness, so the warm-up is off the schedule).  A failure is logged, never fatal:
+    the run then pays the first-call costs in its first periods."""
+    if sc.emulation.clock != "realtime":
+        return
+    import logging
+
+    log = logging.getLogger(f"isac_ota.{role}")
+    try:
+        log.info("warm-up: %.0f ms", 1e3 * warm_up(sc))
+    except Exception:   # noqa: BLE001 - the warm-up is an optimisation, the run goes on without it
+        log.exception("warm-up failed (the first periods pay the first-call costs)")
