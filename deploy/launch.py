@@ -504,7 +504,7 @@ def _print_summary(s: dict) -> None:
     print(f"final |x - x_ref|    {s['final_state_error']:.6g}")
     for key, label in (("sensing_error_ul_rad", "uplink sensing error"), ("sensing_error_dl_rad", "downlink sensing error")):
         if key in s:
-            print(f"{label:<21}{s[key]:.4g} rad")
+            print(f"{label:<20} {s[key]:.4g} rad")
     print(f"lost uplink slots    {s['lost_slots']}   lost downlink samples {s['dl_lost_samples']}")
     print(f"deadline misses      {s['deadline_misses']} (bs {s['deadline_misses_bs']}, agents {s['deadline_misses_agents']})")
     if "platform_stalls" in s:
