@@ -507,6 +507,8 @@ def _print_summary(s: dict) -> None:
             print(f"{label:<20} {s[key]:.4g} rad")
     print(f"lost uplink slots    {s['lost_slots']}   lost downlink samples {s['dl_lost_samples']}")
     print(f"deadline misses      {s['deadline_misses']} (bs {s['deadline_misses_bs']}, agents {s['deadline_misses_agents']})")
+    if s.get("downlink_time_limited"):
+        print(f"downlink time-limited {s['downlink_time_limited']} periods (the solver's deadline: best feasible point sent)")
     if "platform_stalls" in s:
         ps = s["platform_stalls"]
         print(f"platform stalls      {ps['stalls_gt5ms']} > 5 ms, {ps['stalls_gt20ms']} > 20 ms (worst {ps['worst_ms']} ms): "
