@@ -308,3 +308,37 @@ def test_deadline_returns_a_feasible_point(budget_s):
         assert sol.status != "time-limit"
         assert np.isclose(sol.objective, free.objective, rtol=1e-9)
     assert sol.objective >= free.objective * (1 - 1e-6)   # a deadline never beats the full solve
+
+
+class _TickClock:
+    """A deterministic stand-in for the time module inside downlink: every perf_counter() call
+    advances 1 ms, so a deadline expires after a fixed number of the solver's checks."""
+
+    def __init__(self):
+        self.t = 0.0
+
+    def perf_counter(self):
+        self.t += 1e-3
+        return self.t
+
+
+def test_deadline_stops_the_sca_with_a_feasible_iterate(monkeypatch):
+    # the SCA fallback under a deadline: it stops between (or inside) its P2-2 solves and returns its
+    # current iterate, feasible, between the start and the unlimited SCA's objective
+    monkeypatch.setattr(dl, "_P21_DUAL", False)            # force Algorithm 2 itself
+    u, H, G = instance(12, 16, 4)
+    cfg = DownlinkConfig(solver="fast", power_form="normalised", sca_max_iter=40, sca_tol=1e-9)
+    gamma = 10 ** ((cap_db(u, G, cfg) - 3.0) / 10)
+    full = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg)
+    assert full.method == "sca" and full.iterations >= 4
+    clock = _TickClock()
+    monkeypatch.setattr(dl, "time", clock)
+    seen = []
+    for ticks in (2, 10, 30, 60):
+        clock.t = 0.0
+        part = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg, deadline=ticks * 1e-3)
+        check_feasible(part, u, gamma, "normalised")
+        assert part.status == "time-limit", ticks
+        assert full.objective * (1 - 1e-9) <= part.objective
+        seen.append(part.objective)
+    assert seen[-1] < seen[0]          # a later deadline gets further

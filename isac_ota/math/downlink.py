@@ -773,7 +773,8 @@ def _fast_sca(d: _Data, W, v, a, hist, tol, max_iter, cache, z_sca, info):
             n_acc += j == 0 and len(cand) == 2
             break
         if accepted is None:
-            status = "optimal"
+            # no candidate improved: converged, or (deadline) the P2-2 solves were cut short
+            status = "time-limit" if deadline is not None and time.perf_counter() >= deadline else "optimal"
             it -= 1
             break
         yc, W, v, a, on, inf = accepted

@@ -172,7 +172,7 @@ _MESSAGES: dict[str, tuple[str, list]] = {
         ("lost_slots_total", 9, "uint64", False, "since the start of the run"),
         ("deadline_miss", 10, "bool", False, "this period missed its deadline"),
         ("deadline_misses_total", 11, "uint64", False, "since the start of the run"),
-        ("solver_status", 12, "string", False, "e.g. 'optimal', 'max_iter', 'failed'"),
+        ("solver_status", 12, "string", False, "'optimal', 'max_iter', 'time-limit' (real-time deadline: best feasible point), 'failed', 'skipped', 'ideal'"),
         ("solver_iterations", 13, "uint32", False, "SCA iterations"),
         ("objective", 14, "double", False, "solver objective"),
         ("extra_json", 15, "string", False, "anything else, a JSON object (or empty)"),
