@@ -476,7 +476,7 @@ class _Dual:
         self.GmH = self.Gm.conj().T          # (N, k)
 
     def evaluate(self, z, hess=True):
-        d, Nt, N, k, rho = self.d, self.Nt, self.N, self.k, self.d.rho
+        d, Nt, k, rho = self.d, self.Nt, self.k, self.d.rho
         mu, nu = z[:Nt], z[Nt:]
         K = self.NA.copy()
         K[self.di] += rho * mu
@@ -588,7 +588,6 @@ def _dual_ipm(d: _Data, dual: _Dual, x0, z0=None, tol=1e-7, max_iter=60, deadlin
     n = Nt + k
     E = dual.E
     nu0 = d.nu
-    EE = float(E @ E)
     if z0 is None or z0.size != n:
         z = np.concatenate([np.full(Nt, nu0 / Nt), np.zeros(k)])
         if k:
@@ -842,7 +841,7 @@ class _NCDual:
         """The cheap half of ``evaluate``: None when z is outside the dual domain, else the two
         Cholesky factors and the scalars the domain test needs (no inverse, no minimiser), so a
         rejected line-search trial costs two factorisations."""
-        d, Nt, rho = self.d, self.Nt, self.d.rho
+        Nt, rho = self.Nt, self.d.rho
         mu, lam = z[:Nt], z[Nt:]
         if np.min(mu) <= 0 or np.min(lam) < 0:
             return None
@@ -903,13 +902,13 @@ class _NCDual:
         W += Xb[:, None] * r[None, :]
         p = rho * np.einsum("ij,ij->i", W, W.conj()).real
         l = c.real ** 2 + c.imag ** 2
-        out = dict(W=W, c=c, p=p, l=l, X=X, S=S, Si=Si, **dm)
+        out = dict(W=W, c=c, p=p, l=l, X=X, Si=Si, **dm)
         return self.hessian(out) if hess else out
 
     def hessian(self, out):
         """Add the gradient and Hessian of -phi_W to a ``complete(..., hess=False)`` result."""
         d, Nt, rho = self.d, self.Nt, self.d.rho
-        W, c, X, Xb, beta, S = out["W"], out["c"], out["X"], out["Xb"], out["beta"], out["S"]
+        W, c, X, Xb, beta = out["W"], out["c"], out["X"], out["Xb"], out["beta"]
         lam = out["z"][Nt:]
         n = Nt + 3
         # -phi_W: gradient (-p, l); Hessian 2 Re tr(J_i^H Q^-1 J_j), Q^-1 = X + rank-3 (Woodbury)
