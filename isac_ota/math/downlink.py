@@ -1242,11 +1242,8 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm=None,
 
     def best_so_far() -> DownlinkSolution:
         # the deadline passed: the best feasible point known (there is always one, the initial point)
-        if Wf is not None:
-            _offer(info, *_with_objective(d, *_steer_point(d, Wf, vf)))
-        if ws is not None:
-            pt = _warm_point(d, ws)
-            _offer(info, *_with_objective(d, *(pt if pt[0] is not None else _steer_point(d, ws["W"], ws["v"]))))
+        for pt in _sca_starts(d, Wf, vf, ws):
+            _offer(info, *_with_objective(d, *pt))
         if info.get("best") is None:
             W0, v0, a0 = _initial_point(d)
             _offer(info, W0, v0, a0, p21_objective(d, W0, v0, a0))
@@ -1298,23 +1295,11 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm=None,
     if not hist:
         W, v, a = _initial_point(d)
         hist = [p21_objective(d, W, v, a)]
-    if Wf is not None:
-        sW, sv, sa = _steer_point(d, Wf, vf)
-        if sW is not None:
-            osp = p21_objective(d, sW, sv, sa)
-            if osp < hist[0]:
-                W, v, a = sW, sv, sa
-                hist = [osp]
-    if ws is not None:
-        wW, wv, wa = _warm_point(d, ws)
-        if wW is None:
-            # last period's point, steered onto the target for this period's channel and u
-            wW, wv, wa = _steer_point(d, ws["W"], ws["v"])
-        if wW is not None:
-            ow = p21_objective(d, wW, wv, wa)
-            if ow < hist[0]:
-                W, v, a = wW, wv, wa
-                hist = [ow]
+    for sW, sv, sa in _sca_starts(d, Wf, vf, ws):
+        osp = p21_objective(d, sW, sv, sa)
+        if osp < hist[0]:
+            W, v, a = sW, sv, sa
+            hist = [osp]
     status = "max_iter"
     it = 0
     z_sca = None if ws is None else ws.get("z_sca")
@@ -1462,6 +1447,18 @@ def _steer_point(d: _Data, Wf, vf):
     if cs > 0:
         W, v0, a = cs * W, cs * v0, cs * cs * a
     return W, v0, a
+
+
+def _sca_starts(d: _Data, Wf, vf, ws):
+    """Feasible starts besides the initial point, in order: the SNR-free optimum steered onto the
+    target, last period's point (as is if still feasible, else steered for this period's channel and u)."""
+    out = []
+    if Wf is not None:
+        out.append(_steer_point(d, Wf, vf))
+    if ws is not None:
+        pt = _warm_point(d, ws)
+        out.append(pt if pt[0] is not None else _steer_point(d, ws["W"], ws["v"]))
+    return [pt for pt in out if pt[0] is not None]
 
 
 def _warm_point(d: _Data, w: dict):
