@@ -446,13 +446,28 @@ class VehicleServer:
             m.armed = False
             m.clear_target()
 
+    def _wait_s(self, now: float) -> float:
+        """How long the loop may wait for a message: until the next periodic send is due (heartbeat,
+        streamed messages), at most 50 ms.  A fixed 10 ms poll woke 50 vehicle threads 5000 times a
+        second in a fleet, most of it for nothing; the model integrates fixed substeps whatever
+        the wake-up rate, and a message still wakes the loop at once."""
+        el = now - self._t0
+        due = min([self._next_hb, *self._next_send.values()]) if self._next_send else self._next_hb
+        return min(0.05, max(0.0005, due - el))
+
     def serve_forever(self) -> None:
         self._next_hb = 0.0
         last = time.monotonic()
         next_eof_check = 0.0
         while not self._stop.is_set():
             try:
-                msg = self.conn.recv_match(blocking=True, timeout=0.01)
+                msg = self.conn.recv_match(blocking=True, timeout=self._wait_s(time.monotonic()))
+                if msg is not None and not self.lockstep:
+                    # the vehicle flies on the old command up to the moment the new one arrives
+                    with self._lock:
+                        t = time.monotonic()
+                        self.model.step(min(t - last, 0.2))
+                        last = t
                 while msg is not None:
                     with self._lock:
                         self.handle(msg)
