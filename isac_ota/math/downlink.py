@@ -659,15 +659,13 @@ def _dual_ipm(d: _Data, dual: _Dual, x0, z0=None, tol=1e-7, max_iter=60, deadlin
         # predictor
         rc = z * s
         dz, ds, dy = solve(rc)
-        ap_ = _max_step(z, dz)
-        as_ = _max_step(s, ds)
-        alpha = min(ap_, as_)
+        alpha = _max_step_all((z, dz), (s, ds))
         mu_aff = float((z + alpha * dz) @ (s + alpha * ds)) / n
         sigma = (mu_aff / mu_c) ** 3 if mu_c > 0 else 0.0
         # corrector
         rc = z * s + dz * ds - sigma * mu_c
         dz, ds, dy = solve(rc)
-        alpha = min(1.0, 0.99 * _max_step(z, dz), 0.99 * _max_step(s, ds))
+        alpha = min(1.0, 0.99 * _max_step_all((z, dz), (s, ds)))
         if _DEBUG:
             print(f"     sigma {sigma:.2e} alpha {alpha:.3f} |rd| {np.abs(rd).max():.2e}")
         zn = z + alpha * dz
@@ -682,11 +680,15 @@ def _dual_ipm(d: _Data, dual: _Dual, x0, z0=None, tol=1e-7, max_iter=60, deadlin
     return Wp, vp, ap, dict(z=zb, gap=gap / max(abs(fp), 1e-300), iters=it, interrupted=interrupted)
 
 
-def _max_step(x, dx):
+def _max_step_all(*pairs) -> float:
+    """min over (x, dx) pairs of the largest step keeping x + alpha dx >= 0 (inf if none limits):
+    one pass over the concatenated vectors instead of a call per pair."""
+    x = np.concatenate([p[0] for p in pairs])
+    dx = np.concatenate([p[1] for p in pairs])
     neg = dx < 0
-    if not np.any(neg):
+    if not neg.any():
         return np.inf
-    return float(np.min(-x[neg] / dx[neg]))
+    return float(np.min(x[neg] / -dx[neg]))
 
 
 def _objective_sc(d: _Data, W, v, a) -> float:
@@ -1117,12 +1119,12 @@ def _nc_ipm(d: _Data, cache: dict, z0, tol=1e-7, max_iter=80, tau0=None):
 
         dz, ds, dtau, dy, dsg = solve(-z * s, -tau * sg)
         ts, dts = np.array([tau, sg]), np.array([dtau, dsg])
-        al = min(1.0, _max_step(z, dz), _max_step(s, ds), _max_step(ts, dts))
+        al = min(1.0, _max_step_all((z, dz), (s, ds), (ts, dts)))
         mu_aff = (float((z + al * dz) @ (s + al * ds)) + (tau + al * dtau) * (sg + al * dsg)) / (n + 1)
         sigma = min(1.0, (mu_aff / mu_c) ** 3) if mu_c > 0 else 0.0
         dz, ds, dtau, dy, dsg = solve(sigma * mu_c - z * s - dz * ds, sigma * mu_c - tau * sg - dtau * dsg)
         ts, dts = np.array([tau, sg]), np.array([dtau, dsg])
-        alpha = min(1.0, 0.99 * _max_step(z, dz), 0.99 * _max_step(s, ds), 0.99 * _max_step(ts, dts))
+        alpha = min(1.0, 0.99 * _max_step_all((z, dz), (s, ds), (ts, dts)))
         en = None
         for _ in range(30):
             zn = z + alpha * dz
