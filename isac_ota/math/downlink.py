@@ -1097,7 +1097,7 @@ def _nc_ipm(d: _Data, cache: dict, z0, tol=1e-7, max_iter=80, tau0=None):
         # residuals
         r1 = ev["grad"] - s - tau * ggrad + y * E
         mu_c = (float(z @ s) + tau * sg) / (n + 1)
-        H0 = ev["H"] - tau * gv_hess(ev) if tau * sg > 1e-12 * abs(float(z @ s)) or tau > 1e-9 * nu0 * abs(y) else ev["H"]
+        H0 = ev["H"] - tau * gv_hess(ev) if tau > _GV_HESS * nu0 * abs(y) else ev["H"]
         Mx = H0 + np.diag(s / z) + (tau / sg) * np.outer(ggrad, ggrad)
         L, info = _dpotrf(Mx, lower=True, clean=False, overwrite_a=True)
         if info != 0:
@@ -1370,6 +1370,11 @@ _M0 = 0.9
 # P2-1 dual line search: a trial whose x*(z) has a power row above _BLOW times the level y is halved
 # (c50/c60 replays: 1.5 certified 250/300 and 221/300 periods, 10: 237 and fewer, none: 233 / 178)
 _BLOW = 1.5
+# the v row's curvature term -tau Hess(gv) enters the Newton matrix only when its multiplier tau
+# (= |b^H v|^2) exceeds this fraction of nu y: below it the term changes the step by O(tau) and costs
+# an Nt x Nt inverse per iteration (60 dB replay: median 16.0 -> 13.4 ms, the same certified periods;
+# the certificate does not depend on it)
+_GV_HESS = 1e-3
 
 
 def _steer_point(d: _Data, Wf, vf):
