@@ -86,13 +86,18 @@ Hessian is the SCA dual's plus a rank-3 Woodbury term).  Its value lower-bounds 
 so the recovered point (x*(z), steered onto the true SNR) with relative gap <= 1e-6 (``_P21_TOL``) is a CERTIFIED
 global optimum: no SCA outer loop.  When the dual optimum lies on the W-domain boundary (the
 Lagrangian in W singular, seen on small 'printed' instances) the gap does not close and the SCA above
-runs instead (``DownlinkSolution.method`` = 'sca').  After two consecutive SNR-active periods step 0
-is skipped and the IPM starts from the last multipliers.  The v row gv >= 0 is carried with a slack
+runs instead (``DownlinkSolution.method`` = 'sca').  After two consecutive SNR-active periods (a
+P2-1-dual or SCA-fallback period counts: the SCA ends strictly inside the row) step 0 is skipped and
+the IPM starts from the last multipliers.  The v row gv >= 0 is carried with a slack
 (gv(z) = sg is a Newton residual): a trial point may sit a little outside the v-domain, where the v
 part of the Lagrangian is bounded by gv ||v||^2 >= gv Nt a_max (a_max = f_best / nu, as any point
 better than the best one has nu a <= f), so the bound stays valid without cutting the step at the
 concave edge.  A trial step whose x*(z) blows up (max power row > ``_BLOW`` times the power level y:
 z running into the W-domain edge, where phi -> -inf) is halved.
+
+Real time (``solve_downlink(..., deadline=...)``, fast solver): every interior-point loop checks the
+clock; at the deadline the best FEASIBLE point seen is returned with ``status = 'time-limit'`` (see
+``solve_downlink``).  Offline and lockstep solves never pass a deadline.
 """
 from __future__ import annotations
 
