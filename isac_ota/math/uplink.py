@@ -80,7 +80,7 @@ def sensing_matrix(H: np.ndarray, d: int) -> np.ndarray:
     """W_S = D^H with D the d left singular vectors of H_ul of least singular values (Section IV-B).
 
     With the default d = Nr - N and H of full column rank these span the orthogonal complement of
-    range(H) (singular values 0), which a complete QR gives at a third of the SVD's cost; MUSIC only
+    range(H) (singular values 0), which a complete QR gives at a fifth of the SVD's cost; MUSIC only
     sees the subspace (its spectrum is invariant under a unitary change of basis of W_S's rows)."""
     Nr, N = H.shape
     if 0 < N < Nr and d == Nr - N:
