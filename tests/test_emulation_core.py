@@ -155,14 +155,19 @@ def test_air_downlink_loss_and_marker():
 
 # ------------------------------------------------------------------------------ the BS
 
-def test_bs_missing_slot_handled_and_counted():
-    sc = small()
-    k = 0
+def _bs_inputs(sc, k):
+    """The BS's inputs of period k from the model: the 6 received slots (Nr, 6) and the channel state."""
     x, ref, tx, radar = _uplink_inputs(sc, k)
     ch = draw_channels(sc, x[:, :3], k)
     noise = ctl.uplink_noise(sc, k)
     R = np.column_stack([ctl.air_uplink_slot(ch.H_ul, tx[:, t], ch.G, radar[:, t], noise[:, t]) for t in range(6)])
-    csi = ctl.channel_estimate(sc, ch, k)
+    return R, ctl.channel_estimate(sc, ch, k)
+
+
+def test_bs_missing_slot_handled_and_counted():
+    sc = small()
+    k = 0
+    R, csi = _bs_inputs(sc, k)
     bs = BSCore(sc, "r")
     out = bs.start(0.0)
     assert [f.KIND for _, f in out] == [Kind.BS_RADAR_TX] * 6
@@ -198,11 +203,7 @@ def test_bs_gives_the_solver_its_dl_deadline(clock, monkeypatch):
                   "downlink.gamma_snr_db": 45.0,          # SNR-active: step 0 alone is not optimal
                   "swarm.dt": 0.02})
     k = 0
-    x, ref, tx, radar = _uplink_inputs(sc, k)
-    ch = draw_channels(sc, x[:, :3], k)
-    noise = ctl.uplink_noise(sc, k)
-    R = np.column_stack([ctl.air_uplink_slot(ch.H_ul, tx[:, t], ch.G, radar[:, t], noise[:, t]) for t in range(6)])
-    csi = ctl.channel_estimate(sc, ch, k)
+    R, csi = _bs_inputs(sc, k)
     bs = BSCore(sc, "r")
     seen = []
     orig = bs.bs.downlink
