@@ -4,7 +4,7 @@
 
 Synthesises, per requested length, a log of a real-time run (every period: N POSE, 6N UPLINK_TX,
 6 BS_RADAR_TX, CHANNEL_STATE, 6 BS_RX, 3 DL_TX, 3N UAV_RX, 3 ECHO, SENSING, the BS's, the air's
-and every agent process's DIAG; Nr = Nt = 60, the paper's sizes) with ``analysis.synth.LogWriter``
+and every agent process's DIAG; Nr = Nt = 60, the paper's sizes) with ``deploy.synth.LogWriter``
 (bulky sample frames are pre-encoded once and reused: analyze never decodes them, but they are in
 the file, compressed, and the reader has to go through them), then runs ``isac-ota analyze --json``
 on it in a fresh child process and reports that child's peak RSS (``resource.getrusage`` in the child),
@@ -27,7 +27,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from analysis.synth import LogWriter  # noqa: E402
+from deploy.synth import LogWriter  # noqa: E402
 from isac_ota.config import Scenario  # noqa: E402
 from isac_ota.protocol import (BsRadarTx, BsRx, ChannelState, Diag, DlTx, Echo, Pose, Sensing, UavRx,  # noqa: E402
                                UplinkTx, encode, keys)

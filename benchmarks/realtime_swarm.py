@@ -36,8 +36,8 @@ ROWS = ["deadline_misses", "deadline_misses_bs", "bs_misses_not_stall", "platfor
 
 
 def probe(seconds: float) -> dict:
-    """Late wake-ups of an idle sleeper (the platform's scheduling hiccups; deploy/platform_probe.py)."""
-    from deploy.platform_probe import probe as run_probe, stats
+    """Late wake-ups of an idle sleeper (the platform's scheduling hiccups; isac_ota/runtime/platform_probe.py)."""
+    from isac_ota.runtime.platform_probe import probe as run_probe, stats
 
     s = stats(run_probe(seconds), seconds)
     return {"seconds": seconds, "late_wakeups_gt5ms_per_s": s["stalls_gt5ms_per_s"],
@@ -157,7 +157,7 @@ def run_one(args, n: int, dl: str, tree: str, extra) -> dict:
         "bs_solve_ms": s["timings_ms"].get("downlink"), "bs_timings_ms": s["timings_ms"],
         "downlink_time_limited": s.get("downlink_time_limited"),
         "miss_periods_bs": s.get("deadline_miss_periods_bs"),
-        # BS misses no platform stall explains (the run's own probe, deploy/platform_probe.py)
+        # BS misses no platform stall explains (the run's own probe, isac_ota/runtime/platform_probe.py)
         "bs_misses_not_stall": len(s.get("deadline_miss_periods_bs_unexplained", [])) if "platform_stalls" in s else None,
         "miss_periods_bs_not_stall": s.get("deadline_miss_periods_bs_unexplained"),
         "platform_stalls_gt20ms": s.get("platform_stalls", {}).get("stalls_gt20ms"),

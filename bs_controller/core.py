@@ -18,26 +18,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from isac_ota import controller as ctl
-from isac_ota.math.channels import Channels, azimuth, echo_gain
+from isac_ota.math.channels import Channels
 from isac_ota.protocol.frames import BsRadarTx, Diag, DlTx, DlTxBatch, Sensing
 from isac_ota.protocol.schema import Kind
-from isac_ota.reference import initial_state, make_reference
 
 UL, DL = ctl.UL_SLOTS, ctl.DL_SLOTS
 NO_ESTIMATE = -1.0  # alpha_dl / snr_db sentinel in SENSING when there is no downlink estimate
-
-
-def geometry(scenario) -> tuple[float, float]:
-    """(beta, alpha) of the sensed object: fixed by the scenario (as in draw_channels)."""
-    ch, radar = scenario.channel, scenario.radar
-    beta = echo_gain(radar.object_position, ch.bs_position, ch.c0, ch.eta_los, radar.rcs_factor, radar.beta_mode)
-    alpha = float(azimuth(np.asarray(radar.object_position, float), ch.bs_position)[0])
-    return beta, alpha
-
-
-def run_gamma(scenario) -> float:
-    """gamma_ul of the run, from the initial errors (as simulate computes it)."""
-    return ctl.uplink_gamma(scenario, initial_state(scenario) - make_reference(scenario, 1).x[0])
 
 
 @dataclass
@@ -73,8 +59,8 @@ class BSCore:
         self.realtime = self.em.clock == "realtime"
         self.ideal = scenario.downlink.mode == "ideal"
         self.bs = ctl.BSController(scenario, self.N)
-        self.gamma = run_gamma(scenario)
-        self.beta, self.alpha = geometry(scenario)
+        self.gamma = ctl.run_gamma(scenario)
+        self.beta, self.alpha = ctl.object_geometry(scenario)
         self.t0: float | None = None
         self.started = False
         self.k = 0                     # the period whose uplink is being collected

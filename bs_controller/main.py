@@ -1,9 +1,10 @@
 """`isac-ota bs`: the BS controller process. A thin loop around BSCore."""
 from __future__ import annotations
 
-from deploy.scenario_args import add_scenario_arguments
-from deploy.warmup import warm_up_role
-from deploy.zenoh_session import Bus, ProcessLoop, role_arguments, role_scenario, setup_logging
+from isac_ota.runtime.scenario_args import add_scenario_arguments
+from isac_ota.runtime.bus import Bus
+from isac_ota.runtime.loop import ProcessLoop
+from isac_ota.runtime.role import check_controller, finish, role_arguments, role_scenario, setup_logging, warm_up_role
 from isac_ota.protocol import keys
 
 
@@ -13,7 +14,6 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from channel_emulator.main import check_controller, finish
 
     setup_logging(args.log_level)
     sc = role_scenario(args)
@@ -30,7 +30,7 @@ def run(args) -> int:
         if sc.downlink.mode == "sca":  # import the solver before the first period, not inside it
             from isac_ota.math import downlink  # noqa: F401
         _watch_uavs(bus, core, r, pre)
-        warm_up_role(sc, "bs")      # real time: first-call costs before t0, not in period 0
+        warm_up_role(sc, "bs", getattr(args, "warm_up", None))      # real time: first-call costs before t0, not in period 0
         bus.alive("bs", "bs")
         loop = ProcessLoop(bus, core)
         rc = loop.run()

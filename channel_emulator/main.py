@@ -1,12 +1,11 @@
 """`isac-ota channel`: the channel emulator process (the air). A thin loop around AirCore."""
 from __future__ import annotations
 
-import json
-import sys
 
-from deploy.scenario_args import add_scenario_arguments
-from deploy.warmup import warm_up_role
-from deploy.zenoh_session import Bus, ProcessLoop, role_arguments, role_scenario, setup_logging
+from isac_ota.runtime.scenario_args import add_scenario_arguments
+from isac_ota.runtime.bus import Bus
+from isac_ota.runtime.loop import ProcessLoop
+from isac_ota.runtime.role import check_controller, finish, role_arguments, role_scenario, setup_logging, warm_up_role
 from isac_ota.protocol import keys
 
 
@@ -21,15 +20,6 @@ def add_arguments(p):
 
 def emulation_overrides(args) -> dict:
     return {f"emulation.{k}": getattr(args, k, None) for k in ("ul_loss", "dl_loss", "latency_ms", "jitter_ms")}
-
-
-def check_controller(scenario, role: str) -> None:
-    from isac_ota.config import ConfigError
-
-    if scenario.controller.kind != "isac-ota":
-        raise ConfigError(f"controller.kind = {scenario.controller.kind!r}: the distributed emulation runs "
-                          "the ISAC-OTA loop only (the baselines lqr/mpc/txpower-ota exchange no frames "
-                          "over the air); use `isac-ota simulate --controller ...` for them")
 
 
 def run(args) -> int:
@@ -49,31 +39,10 @@ def run(args) -> int:
         def on_config(cfg):
             core.imp.update(cfg.get("emulation", cfg))
 
-        warm_up_role(sc, "air")      # real time: first-call costs before t0, not in period 0
+        warm_up_role(sc, "air", getattr(args, "warm_up", None))      # real time: first-call costs before t0, not in period 0
         bus.alive("air", "air")
         loop = ProcessLoop(bus, core, on_config=on_config)
         rc = loop.run()
         return finish(bus, core, loop, rc)
     finally:
         bus.close()
-
-
-def finish(bus, core, loop, rc: int) -> int:
-    """Publish the process's final DIAG (totals, rejects) and close."""
-    from isac_ota.protocol.frames import Diag
-
-    stats = dict(core.stats)
-    report = {"final": True, "stats": stats, "rejects": bus.rejects.as_dict(),
-              "rejects_total": bus.rejects.total, "errors": loop.errors, "stopped_by": loop.stopped_by,
-              "received": bus.received, "sent": bus.sent,
-              "loop": loop.timing.report() if hasattr(loop, "timing") else {}, "t0": getattr(core, "t0", None)}
-    try:
-        period = min(int(getattr(core, "k", 0)), 10_000_000)
-        bus.put(Diag(bus.run, period, 0, bus.sender, 0, extra=report))
-        import time
-        time.sleep(0.2)
-    except Exception:
-        pass
-    print(json.dumps({"process": bus.sender, **report}), file=sys.stderr)
-    bus.close()
-    return rc

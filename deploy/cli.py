@@ -23,14 +23,26 @@ COMMANDS = {
     "bs": ("bs_controller.main", "the BS controller process"),
     "channel": ("channel_emulator.main", "the channel emulator process (the air)"),
     "agent": ("uav_agent.main", "a UAV agent process (one UAV or a range)"),
-    "record": ("recorder.run", "record every frame of a run to MCAP"),
-    "vehicle": ("vehicle_sim.cli", "the built-in MAVLink vehicle (ArduCopter GUIDED subset)"),
-    "figures": ("analysis.figures", "regenerate the paper's Figs. 3 to 9"),
-    "replay": ("analysis.replay", "publish a recorded log back onto Zenoh"),
-    "rerun-bs": ("analysis.rerun_bs", "re-run the BS algorithm on a log's recorded inputs"),
-    "analyze": ("analysis.analyze", "plots, HTML report and JSON summary of MCAP logs"),
+    "record": ("isac_ota.recorder.run", "record every frame of a run to MCAP"),
+    "vehicle": ("isac_ota.vehicle_sim.cli", "the built-in MAVLink vehicle (ArduCopter GUIDED subset)"),
+    "figures": ("isac_ota.analysis.figures", "regenerate the paper's Figs. 3 to 9"),
+    "replay": ("isac_ota.analysis.replay", "publish a recorded log back onto Zenoh"),
+    "rerun-bs": ("isac_ota.analysis.rerun_bs", "re-run the BS algorithm on a log's recorded inputs"),
+    "analyze": ("isac_ota.analysis.analyze", "plots, HTML report and JSON summary of MCAP logs"),
     "config": ("deploy.config_cmd", "print the scenario fields, defaults and allowed ranges"),
 }
+
+
+def _warm_up(sc) -> float:
+    from deploy.inmemory import warm_up
+
+    return warm_up(sc)
+
+
+def _host_vehicles(sc, ids) -> list:
+    from isac_ota.vehicle_sim.fleet import host_servers
+
+    return host_servers(sc, ids)
 
 
 def build_parser(argv=None) -> tuple[argparse.ArgumentParser, object]:
@@ -57,6 +69,10 @@ def main(argv=None) -> int:
         parser.print_help()
         return 2
     from isac_ota.config import ConfigError
+
+    # The roles depend on nothing above them; what only the whole deployment knows is handed in.
+    args.warm_up = _warm_up
+    args.host_vehicles = _host_vehicles
     try:
         return int(args._module.run(args) or 0)
     except ConfigError as exc:

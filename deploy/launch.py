@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from deploy.scenario_args import add_scenario_arguments, scenario_from_args
+from isac_ota.runtime.scenario_args import add_scenario_arguments, scenario_from_args
 
 
 def add_arguments(p):
@@ -48,7 +48,7 @@ def add_arguments(p):
     g.add_argument("--keep-logs", action="store_true", help="keep the children's stderr logs")
     g.add_argument("--no-foxglove", action="store_true", help="record without the derived Foxglove channels")
     g.add_argument("--no-probe", action="store_true",
-                   help="realtime: do not run the platform stall probe beside the run (deploy/platform_probe.py)")
+                   help="realtime: do not run the platform stall probe beside the run (isac_ota/runtime/platform_probe.py)")
     v = p.add_argument_group("vehicles")
     v.add_argument("--vehicle", choices=("builtin", "integrator", "mavlink"), default=None,
                    help="builtin (default): built-in MAVLink vehicles in their own process(es), lockstep "
@@ -83,7 +83,7 @@ def build_scenario(args):
         except ImportError:
             pass
     sc = sc.with_overrides(ov)
-    from channel_emulator.main import check_controller
+    from isac_ota.runtime.role import check_controller
     check_controller(sc, "run")
     return sc
 
@@ -120,7 +120,7 @@ class Child:
 
 
 def run(args) -> int:
-    from deploy.zenoh_session import LOOPBACK, Bus, free_port
+    from isac_ota.runtime.bus import LOOPBACK, Bus, free_port
     from isac_ota.protocol import keys
     from isac_ota.protocol.frames import Command, Control
 
@@ -182,7 +182,7 @@ def run(args) -> int:
             # the platform's own freezes, measured beside the run, so the summary can tell the misses
             # a frozen VM explains from those the emulation causes
             probe_path = os.path.join(tmp, "stalls.txt")
-            probe = subprocess.Popen([sys.executable, "-m", "deploy.platform_probe", "--out", probe_path],
+            probe = subprocess.Popen([sys.executable, "-m", "isac_ota.runtime.platform_probe", "--out", probe_path],
                                      stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                      stderr=subprocess.DEVNULL, start_new_session=True)
         time.sleep(0.5)  # let gossip finish meshing the peers
@@ -191,7 +191,7 @@ def run(args) -> int:
         start = Control(run_id, 0, 0, "launcher", time.time_ns(), Command.START, K - 1, {"t0_ns": t0_ns})
         bus.put(start)
         col = Collector(sc)
-        from deploy.zenoh_session import quiet_gc
+        from isac_ota.runtime.loop import quiet_gc
         quiet_gc()
         stall = args.stall_timeout or (3 * em.phase_timeout_s + 10.0)
         last_progress = time.time()
@@ -264,7 +264,7 @@ def run(args) -> int:
 
 def platform_summary(summary: dict, probe_path: str, t0: float, dt: float, seconds: float) -> dict:
     """The run's platform stalls and which BS deadline misses they explain (``platform_probe``)."""
-    from deploy.platform_probe import attribute_misses, read_events, stats
+    from isac_ota.runtime.platform_probe import attribute_misses, read_events, stats
 
     events = read_events(probe_path)
     explained, unexplained = attribute_misses(summary.get("deadline_miss_periods_bs", []), t0, dt, events)
@@ -363,7 +363,7 @@ class Collector:
     """What the launcher hears: POSE (states), DIAG (BS, agents, air, finals), SENSING."""
 
     def __init__(self, sc):
-        from bs_controller.core import geometry
+        from isac_ota.controller import object_geometry
         from isac_ota.reference import make_reference
 
         self.sc = sc
@@ -371,7 +371,7 @@ class Collector:
         self.states = np.full((self.K + 1, self.N, 6), np.nan)
         self.refs = make_reference(sc, self.K).x
         self.have = np.zeros((self.K + 1, self.N), bool)
-        self.alpha_true = geometry(sc)[1]
+        self.alpha_true = object_geometry(sc)[1]
         self.alpha_ul: dict[int, float] = {}
         self.alpha_dl: dict[int, float] = {}
         self.snr: dict[int, float] = {}

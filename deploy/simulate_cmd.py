@@ -4,7 +4,7 @@ from __future__ import annotations
 import json
 import sys
 
-from deploy.scenario_args import add_scenario_arguments, scenario_from_args
+from isac_ota.runtime.scenario_args import add_scenario_arguments, scenario_from_args
 
 
 def add_arguments(p):

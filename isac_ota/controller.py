@@ -24,6 +24,23 @@ DL_SLOTS = 3
 WIRE = np.complex64
 
 
+def object_geometry(scenario) -> tuple[float, float]:
+    """(beta, alpha) of the sensed object: echo gain and angle, fixed by the scenario (as in draw_channels)."""
+    from isac_ota.math.channels import azimuth, echo_gain
+
+    ch, radar = scenario.channel, scenario.radar
+    beta = echo_gain(radar.object_position, ch.bs_position, ch.c0, ch.eta_los, radar.rcs_factor, radar.beta_mode)
+    alpha = float(azimuth(np.asarray(radar.object_position, float), ch.bs_position)[0])
+    return beta, alpha
+
+
+def run_gamma(scenario) -> float:
+    """gamma_ul of the run, from the initial errors (as simulate computes it)."""
+    from isac_ota.reference import initial_state, make_reference
+
+    return uplink_gamma(scenario, initial_state(scenario) - make_reference(scenario, 1).x[0])
+
+
 def wire(a) -> np.ndarray:
     """Round to the wire's sample type (complex64)."""
     return np.asarray(a).astype(WIRE)

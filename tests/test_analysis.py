@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 import zenoh
 
-from analysis.synth import synth_run
+from deploy.synth import synth_run
 from deploy.cli import main as cli
 from isac_ota.config import Scenario
 from isac_ota.protocol import Kind, decode, keys
 from isac_ota.sim import simulate
-from recorder.read import LogReader, read_log
-from recorder.recorder import Recorder
+from isac_ota.mcaplog.read import LogReader, read_log
+from isac_ota.recorder.recorder import Recorder
 from zenoh_helpers import free_port, zconf
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -142,7 +142,7 @@ def test_truncated_log_is_analysed_up_to_the_offset(lockstep, tmp_path, capsys):
 
 
 def test_series_decimation_is_bounded():
-    from analysis.analyze import Series, Trace, Waterfall
+    from isac_ota.analysis.analyze import Series, Trace, Waterfall
 
     s, t, w = Series(cap=100), Trace(cap=50), Waterfall(rows=20, bins=16)
     for k in range(100_000):
@@ -212,7 +212,7 @@ def test_rerun_bs_sca_downlink(logdir, capsys):
 # ------------------------------------------------------------------------------------------------
 
 def _record_replay(src, out, *, new_run=None, foxglove=False, scenario_dict=None, **kw):
-    from analysis.replay import replay
+    from isac_ota.analysis.replay import replay
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     pub = zenoh.open(zconf(listen=ep))
@@ -310,7 +310,7 @@ def _check_foxglove(path, n_uavs, periods):
     from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
     from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 
-    from analysis import foxglove as fx
+    from isac_ota.mcaplog import foxglove as fx
 
     cls = {"foxglove.SceneUpdate": SceneUpdate, "foxglove.PosesInFrame": PosesInFrame, "foxglove.Log": Log,
            "foxglove.FrameTransforms": FrameTransforms}
@@ -349,7 +349,7 @@ def test_foxglove_channels_recorded_live_and_converted(lockstep, tmp_path):
     # the protocol channels are untouched: our reader sees exactly the replayed frames
     assert sum(len(v) for v in _by_topic(out).values()) == stats["published"]
     conv = tmp_path / "fox_conv.mcap"
-    from analysis.foxglove import convert
+    from isac_ota.analysis.foxglove import convert
     assert convert(str(path), str(conv)) > 0
     _check_foxglove(conv, N, K)
     assert _by_topic(conv) == _by_topic(path)

@@ -7,7 +7,7 @@ import copy
 import numpy as np
 import pytest
 
-from deploy import warmup as warm
+from deploy import inmemory as warm
 from isac_ota.config import Scenario
 from isac_ota.protocol import frames as fr
 from isac_ota.protocol import keys
@@ -26,7 +26,7 @@ def small(**ov):
 
 
 def run_cores(sc, groups=((0, 2), (3, 5))):
-    """deploy.warmup.run_cores on two agents; every frame must decode."""
+    """deploy.inmemory.run_cores on two agents; every frame must decode."""
     states, cores, seen, rejected = warm.run_cores(sc, groups, run=RUN)
     assert rejected == 0
     return states, cores, seen

@@ -7,7 +7,8 @@ import collections
 import numpy as np
 import pytest
 
-from bs_controller.core import BSCore, geometry, run_gamma
+from bs_controller.core import BSCore
+from isac_ota.controller import object_geometry as geometry, run_gamma
 from channel_emulator.core import AirCore
 from channel_emulator.impairments import Impairments
 from isac_ota import controller as ctl
@@ -17,7 +18,8 @@ from isac_ota.protocol import frames as fr
 from isac_ota.protocol.schema import Kind
 from isac_ota.reference import initial_state, make_reference
 from isac_ota.sim import simulate
-from uav_agent.agent import AgentCore, parse_ids
+from uav_agent.agent import AgentCore
+from isac_ota.runtime.role import parse_ids
 from uav_agent.vehicles.integrator import IntegratorVehicle
 
 

@@ -186,7 +186,7 @@ RUN = "badframes"
 def test_malformed_frames_rejected_and_counted(tmp_path):
     import zenoh
 
-    from deploy.zenoh_session import free_port
+    from isac_ota.runtime.bus import free_port
 
     port = free_port()
     hub = f"tcp/127.0.0.1:{port}"

@@ -5,7 +5,7 @@ import math
 
 import pytest
 
-from analysis import figures
+from isac_ota.analysis import figures
 
 FIGS = ("fig3", "fig4", "fig5", "fig6", "fig7", "fig8", "fig9")
 

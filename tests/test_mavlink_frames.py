@@ -36,7 +36,7 @@ def test_offset_positions_and_state():
 
 
 def test_latlon_offset_matches_builtin_vehicle_home():
-    from vehicle_sim.server import REF_ALT, REF_LAT, REF_LON, enu_home_to_latlon
+    from isac_ota.vehicle_sim.server import REF_ALT, REF_LAT, REF_LON, enu_home_to_latlon
     home = (120.0, -75.0, 3.0)
     lat, lon, alt = enu_home_to_latlon(home)
     off = frames.latlon_to_offset(lat, lon, alt, REF_LAT, REF_LON, REF_ALT)

@@ -1,7 +1,7 @@
 """The built-in vehicle's pure point-mass model (LOCAL_NED)."""
 import numpy as np
 
-from vehicle_sim.model import ModelParams, PointMass
+from isac_ota.vehicle_sim.model import ModelParams, PointMass
 
 
 def flying(**kw) -> PointMass:

@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 
 from uav_agent.vehicles.mavlink import MavlinkOptions, MavlinkVehicle
-from vehicle_sim.model import ModelParams
-from vehicle_sim.server import ServerOptions, VehicleServer
-from vehicle_sim.sniff import UdpSniffer
+from isac_ota.vehicle_sim.model import ModelParams
+from isac_ota.vehicle_sim.server import ServerOptions, VehicleServer
+from isac_ota.vehicle_sim.sniff import UdpSniffer
 
 pytestmark = pytest.mark.timeout(60)
 

@@ -6,8 +6,8 @@ import pytest
 
 from uav_agent.vehicles import CommandRefused, VehicleError, VehicleTimeout
 from uav_agent.vehicles.mavlink import MavlinkOptions, MavlinkVehicle
-from vehicle_sim.model import ModelParams
-from vehicle_sim.server import PX4_OFFBOARD, ServerOptions, VehicleServer
+from isac_ota.vehicle_sim.model import ModelParams
+from isac_ota.vehicle_sim.server import PX4_OFFBOARD, ServerOptions, VehicleServer
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -293,7 +293,7 @@ def test_server_protocol_answers(cleanup):
 def test_cli_builds_server():
     import argparse
 
-    from vehicle_sim import cli
+    from isac_ota.vehicle_sim import cli
     p = argparse.ArgumentParser()
     cli.add_arguments(p)
     a = p.parse_args(["-I", "2", "--home", "10,-5,0", "--lockstep", "--tau", "0.2"])

@@ -3,7 +3,7 @@ import subprocess
 import sys
 import time
 
-from deploy.platform_probe import attribute_misses, probe, read_events, stats
+from isac_ota.runtime.platform_probe import attribute_misses, probe, read_events, stats
 
 
 def test_attribute_misses_windows():
@@ -50,7 +50,7 @@ def test_probe_sees_a_busy_stall():
 
 def test_probe_process_writes_and_stops(tmp_path):
     out = tmp_path / "s.txt"
-    p = subprocess.Popen([sys.executable, "-m", "deploy.platform_probe", "--out", str(out)])
+    p = subprocess.Popen([sys.executable, "-m", "isac_ota.runtime.platform_probe", "--out", str(out)])
     time.sleep(0.5)
     p.terminate()
     assert p.wait(5) == 0

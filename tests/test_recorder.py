@@ -16,8 +16,8 @@ from mcap.stream_reader import StreamReader
 from mcap_protobuf.decoder import DecoderFactory
 
 from isac_ota.protocol import Command, Control, Kind, Log, UplinkTx, encode, keys, seal, to_message
-from recorder.read import LogError, LogReader, read_log, summarize
-from recorder.recorder import Recorder
+from isac_ota.mcaplog.read import LogError, LogReader, read_log, summarize
+from isac_ota.recorder.recorder import Recorder
 
 from test_protocol import samples  # one valid frame of every kind
 from zenoh_helpers import free_port, zconf
@@ -139,7 +139,7 @@ def test_recorder_records_every_kind_and_counts_rejects(pub, endpoint, tmp_path)
 
 
 def _start_recorder(endpoint, out, *extra):
-    cmd = [sys.executable, "-m", "recorder.run", "--run", RUN, "--out", str(out), "--connect", endpoint,
+    cmd = [sys.executable, "-m", "isac_ota.recorder.run", "--run", RUN, "--out", str(out), "--connect", endpoint,
            "--no-multicast", "--log-level", "WARNING", *extra]
     return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 

@@ -3,7 +3,7 @@ import json
 
 import zenoh
 
-from deploy.zenoh_session import free_port  # noqa: F401  (re-exported for the tests)
+from isac_ota.runtime.bus import free_port  # noqa: F401  (re-exported for the tests)
 
 
 def zconf(listen=None, connect=None):

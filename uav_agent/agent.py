@@ -22,7 +22,6 @@ from isac_ota.protocol.frames import Diag, Pose, PoseBatch, UplinkBatch, UplinkT
 from isac_ota.protocol.schema import Kind
 from isac_ota.reference import make_reference
 
-from bs_controller.core import run_gamma
 
 UL, DL = ctl.UL_SLOTS, ctl.DL_SLOTS
 
@@ -38,24 +37,6 @@ class _Dl:
     expect: np.ndarray | None = None   # samples the air delivered (from its 'dl' marker)
 
 
-def parse_ids(text: str, n_uavs: int) -> list[int]:
-    """'0-9', '3', '0,2,5-7' or 'all' -> sorted UAV indices, each in [0, N)."""
-    if text in (None, "", "all"):
-        return list(range(n_uavs))
-    ids: set[int] = set()
-    for part in str(text).split(","):
-        part = part.strip()
-        if "-" in part:
-            lo, hi = part.split("-", 1)
-            ids.update(range(int(lo), int(hi) + 1))
-        elif part:
-            ids.add(int(part))
-    bad = [i for i in ids if not 0 <= i < n_uavs]
-    if bad or not ids:
-        raise ValueError(f"UAV ids {text!r} must be in [0, {n_uavs}) (got {sorted(bad) or 'none'})")
-    return sorted(ids)
-
-
 class AgentCore:
     def __init__(self, scenario, run: str, uavs: list[int], vehicles: dict, sender: str):
         self.sc = scenario
@@ -69,7 +50,7 @@ class AgentCore:
         self.em = scenario.emulation
         self.realtime = self.em.clock == "realtime"
         self.ref = make_reference(scenario, self.K)
-        self.gamma = run_gamma(scenario)
+        self.gamma = ctl.run_gamma(scenario)
         self.t0: float | None = None
         self.started = False
         self.k = 0

@@ -14,9 +14,10 @@ import logging
 import sys
 import time
 
-from deploy.scenario_args import add_scenario_arguments
-from deploy.warmup import warm_up_role
-from deploy.zenoh_session import Bus, ProcessLoop, role_arguments, role_scenario, setup_logging
+from isac_ota.runtime.scenario_args import add_scenario_arguments
+from isac_ota.runtime.bus import Bus
+from isac_ota.runtime.loop import ProcessLoop
+from isac_ota.runtime.role import check_controller, finish, role_arguments, role_scenario, setup_logging, warm_up_role
 from isac_ota.protocol import keys
 
 log = logging.getLogger("uav_agent")
@@ -35,20 +36,11 @@ def add_arguments(p):
                         "vehicle.connection for mavlink; the launcher passes its vehicle hosts' URLs)")
 
 
-def make_vehicles(scenario, ids, backend: str | None = None, urls=None) -> dict:
-    """{n: started vehicle} (kept for callers that only need integrators)."""
-    from uav_agent.vehicles import fleet
-
-    vehicles, _servers = fleet.make_vehicles(scenario, ids, backend, urls)
-    fleet.start_all(vehicles, scenario.vehicle.start_timeout_s)
-    return vehicles
-
-
 def run(args) -> int:
-    from channel_emulator.main import check_controller, finish
     from isac_ota.config import ConfigError
     from isac_ota.protocol.frames import Log
-    from uav_agent.agent import AgentCore, parse_ids
+    from uav_agent.agent import AgentCore
+    from isac_ota.runtime.role import parse_ids
     from uav_agent.supervisor import SupervisedVehicle, VehicleSupervisor
     from uav_agent.vehicles import fleet
     from uav_agent.vehicles.base import VehicleError
@@ -76,7 +68,8 @@ def run(args) -> int:
     backend = sc.vehicle.backend
     progress = (lambda s: print(s, file=sys.stderr, flush=True)) if backend == "mavlink" else log.info
     try:
-        vehicles, servers = fleet.make_vehicles(sc, ids, backend, urls, progress=progress)
+        vehicles, servers = fleet.make_vehicles(sc, ids, backend, urls, progress=progress,
+                                                   host_servers=getattr(args, "host_vehicles", None))
         t0 = time.monotonic()
         if backend == "integrator":
             for v in vehicles.values():
@@ -111,7 +104,7 @@ def run(args) -> int:
         core = AgentCore(sc, r, ids, proxies, ident)
         for n in ids:
             tokens[n] = liveliness.declare_token(keys.alive(r, "uav", str(n), pre))
-        warm_up_role(sc, "agent")      # real time: first-call costs before t0, not in period 0
+        warm_up_role(sc, "agent", getattr(args, "warm_up", None))      # real time: first-call costs before t0, not in period 0
         bus.alive("agent", ident)
         loop = ProcessLoop(bus, core)
         rc = loop.run()

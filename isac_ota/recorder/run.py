@@ -1,4 +1,4 @@
-"""The recorder process: ``isac-ota record --run RUN --out LOG.mcap [...]`` or ``python -m recorder.run``.
+"""The recorder process: ``isac-ota record --run RUN --out LOG.mcap [...]`` or ``python -m isac_ota.recorder.run``.
 
 Exit: 0 after a clean stop (SIGINT, SIGTERM, a CONTROL STOP frame, or ``--duration`` elapsed) with a
 complete MCAP file; 2 on a usage / configuration error.
@@ -14,23 +14,9 @@ import threading
 import time
 
 from isac_ota.protocol import keys
+from isac_ota.runtime.bus import zenoh_config
 
 log = logging.getLogger("recorder")
-
-
-def zenoh_config(connect=(), listen=(), multicast: bool = True, mode: str = "peer", config_file: str | None = None):
-    """A Zenoh config: peer mode, default settings, optional endpoints; multicast scouting on unless
-    disabled (tests and multi-host runs with explicit endpoints disable it)."""
-    import zenoh
-    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
-    if connect:
-        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    if listen:
-        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    if not multicast:
-        conf.insert_json5("scouting/multicast/enabled", "false")
-    return conf
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

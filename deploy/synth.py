@@ -32,7 +32,7 @@ from isac_ota.math.dynamics import step
 from isac_ota.protocol import (PROTOCOL_VERSION, Diag, Echo, Kind, Log, Pose, UavRx, UplinkTx, BsRx,
                                ChannelState, decode, encode, keys)
 from isac_ota.reference import initial_state, make_reference
-from recorder.recorder import McapChannels
+from isac_ota.mcaplog.channels import McapChannels
 
 LIBRARY = "isac-ota synth"
 

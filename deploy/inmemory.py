@@ -1,8 +1,9 @@
-"""The air, BS and agent cores wired in memory: every frame through encode -> decode on its key, as
+"""The in-memory deployment: the air, BS and agent cores wired in memory: every frame through encode -> decode on its key, as
 over Zenoh, in lockstep.
 
 Two uses: tests (the distributed cores reproduce ``simulate`` bit for bit without a network), and
-the real-time warm-up: before announcing itself, every role process runs two periods of the whole
+the real-time warm-up (the CLI hands ``warm_up`` to every role, ``isac_ota.runtime.role.warm_up_role``):
+before announcing itself, every role process runs two periods of the whole
 loop on a throwaway copy of its scenario, so the first real periods do not pay Python's and the
 libraries' first-call costs (imports inside functions, LAPACK dispatch, protobuf descriptors, the
 solver's code paths).  Measured at N=50 with the SCA downlink: periods 0-2 missed their deadline
@@ -16,12 +17,12 @@ import numpy as np
 
 from bs_controller.core import BSCore
 from channel_emulator.core import AirCore
-from deploy.zenoh_session import dims_of
 from isac_ota.protocol import frames as fr
 from isac_ota.protocol import keys
 from isac_ota.protocol.rejects import RejectCounter
 from isac_ota.protocol.schema import Kind
 from isac_ota.reference import initial_state
+from isac_ota.runtime.bus import dims_of
 from uav_agent.agent import AgentCore
 from uav_agent.vehicles.integrator import IntegratorVehicle
 
@@ -92,18 +93,3 @@ def warm_up(sc, periods: int = 2) -> float:
                             "emulation.link_overrides": ""})
     run_cores(ws)
     return time.perf_counter() - t
-
-
-def warm_up_role(sc, role: str) -> None:
-    """Real-time runs only: ``warm_up`` before the role announces itself (the launcher waits for
-    every role's liveliness, so the warm-up is off the schedule).  A failure is logged, never fatal:
-    the run then pays the first-call costs in its first periods."""
-    if sc.emulation.clock != "realtime":
-        return
-    import logging
-
-    log = logging.getLogger(f"isac_ota.{role}")
-    try:
-        log.info("warm-up: %.0f ms", 1e3 * warm_up(sc))
-    except Exception:   # noqa: BLE001 - the warm-up is an optimisation, the run goes on without it
-        log.exception("warm-up failed (the first periods pay the first-call costs)")

@@ -5,7 +5,7 @@ import json
 import sys
 
 from isac_ota.protocol import Kind
-from recorder.read import LogError, LogReader
+from isac_ota.mcaplog.read import LogError, LogReader
 
 
 def read_run_config(path) -> tuple[dict | None, dict]:

@@ -15,10 +15,10 @@
   ``recorder_stats`` and ``rejects`` are written at close;
 * chunks (zstd) are cut at ``chunk_size`` bytes and at least every ``flush_interval`` seconds and
   flushed to the OS, so a SIGKILLed recorder leaves a file readable up to its last flush
-  (``recorder.read`` reads such a file);
+  (``isac_ota.mcaplog.read`` reads such a file);
 * ``foxglove=True`` also writes Foxglove-native channels derived from the frames (the swarm as a
   ``foxglove.SceneUpdate`` in the frame ``swarm``, ``foxglove.PosesInFrame``, LOG frames as
-  ``foxglove.Log``, per-UAV error / BS SNR as JSON; see ``analysis/foxglove.py``); off by default;
+  ``foxglove.Log``, per-UAV error / BS SNR as JSON; see ``isac_ota/analysis/foxglove.py``); off by default;
 * a CONTROL STOP frame on ``ctl/all`` or ``ctl/recorder`` (or ``ctl/<process id>``) requests a stop
   (after ``linger`` s, for late frames): ``wait()`` returns; the owner then calls ``close()``.
 
@@ -34,51 +34,16 @@ import time
 from collections import Counter
 
 import zenoh
-from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
-from isac_ota.protocol import (PROTOCOL_VERSION, Command, Dims, Kind, RejectCounter, file_descriptor_set, keys,
-                               schema_name)
+from isac_ota.protocol import (PROTOCOL_VERSION, Command, Dims, Kind, RejectCounter, keys)
+
+from isac_ota.mcaplog.channels import McapChannels
 
 log = logging.getLogger("recorder")
 
 LIBRARY = "isac-ota recorder"
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-
-
-class McapChannels:
-    """Schema and channel ids of one MCAP file: one protobuf schema per frame kind (the serialized
-    FileDescriptorSet), one channel per key with the key's metadata. Shared by the recorder and the
-    log synthesiser so both lay logs out the same way."""
-
-    def __init__(self, writer: Writer, prefix: str):
-        self.writer, self.prefix = writer, prefix
-        self._fds = file_descriptor_set()
-        self._schemas: dict[Kind, int] = {}
-        self._ids: dict[str, int] = {}
-
-    def __len__(self) -> int:
-        return len(self._ids)
-
-    def id(self, key: str, info=None) -> int:
-        cid = self._ids.get(key)
-        if cid is not None:
-            return cid
-        info = info if info is not None else keys.parse_key(key, self.prefix)
-        sid = self._schemas.get(info.kind)
-        if sid is None:
-            sid = self.writer.register_schema(name=schema_name(info.kind), encoding=SchemaEncoding.Protobuf,
-                                              data=self._fds)
-            self._schemas[info.kind] = sid
-        meta = {"kind": info.kind.name, "protocol_version": str(PROTOCOL_VERSION), "run": info.run,
-                "prefix": self.prefix}
-        for name in ("uav", "process", "target"):
-            if getattr(info, name) is not None:
-                meta[name] = str(getattr(info, name))
-        cid = self.writer.register_channel(topic=key, message_encoding=MessageEncoding.Protobuf, schema_id=sid,
-                                           metadata=meta)
-        self._ids[key] = cid
-        return cid
 
 
 class Recorder:
@@ -140,7 +105,7 @@ class Recorder:
         if self.scenario is not None:
             self._write_config(self.scenario, source="argument")
         if self.foxglove:
-            from analysis.foxglove import FoxgloveDeriver, FoxgloveWriter
+            from isac_ota.mcaplog.foxglove import FoxgloveDeriver, FoxgloveWriter
             self._fox = (FoxgloveDeriver(self.scenario), FoxgloveWriter(self._writer))
         self._file.flush()
         self._thread = threading.Thread(target=self._loop, name="recorder-writer", daemon=True)

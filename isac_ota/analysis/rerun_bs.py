@@ -281,7 +281,7 @@ def rerun(path: str, overrides: dict | None = None, config: dict | None = None, 
           tol: float = 0.0, bs_sender: str = "bs", periods: int | None = None, skip_corrupt: bool = False,
           progress: bool = False) -> dict:
     """Re-run the BS on the log's inputs; returns the report (see the module doc)."""
-    from recorder.read import LogReader
+    from isac_ota.mcaplog.read import LogReader
 
     rec_dict, _ = read_run_config(path)
     if rec_dict is None and config is None:
@@ -433,7 +433,7 @@ def _print(r: dict) -> None:
 
 def run(args) -> int:
     from isac_ota.config import ConfigError
-    from recorder.read import LogError
+    from isac_ota.mcaplog.read import LogError
 
     try:
         overrides = parse_sets(args.set)

@@ -7,7 +7,7 @@ process: it sleeps ``--tick-ms`` at a time and writes every wake-up more than ``
 line ``<wall time s> <lateness ms>`` (flushed at once, so the launcher can read it at any time).
 ``attribute_misses`` then splits the run's deadline misses into those a stall explains and the rest.
 
-    python -m deploy.platform_probe --out stalls.txt [--seconds 5]
+    python -m isac_ota.runtime.platform_probe --out stalls.txt [--seconds 5]
 """
 from __future__ import annotations
 

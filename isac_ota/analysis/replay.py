@@ -119,7 +119,7 @@ def replay(session, path: str, *, speed: float = 1.0, fast: bool = False, topics
     """Publish the log's messages on ``session``; returns stats (published, wall_s, log_span_s, max_lag_ms)."""
     import zenoh
 
-    from recorder.read import LogReader
+    from isac_ota.mcaplog.read import LogReader
 
     if speed <= 0:
         raise ValueError("--speed must be > 0")
@@ -192,8 +192,8 @@ def run(args) -> int:
 
     import zenoh
 
-    from recorder.read import LogError
-    from recorder.run import zenoh_config
+    from isac_ota.mcaplog.read import LogError
+    from isac_ota.runtime.bus import zenoh_config
 
     from .logmeta import damage_message, warn
 
@@ -255,7 +255,7 @@ def run(args) -> int:
 
 def _log_run(path: str, prefix: str) -> str | None:
     """The run id of a log: from run_config, else from its first topic."""
-    from recorder.read import LogReader
+    from isac_ota.mcaplog.read import LogReader
 
     from .logmeta import read_run_config
 

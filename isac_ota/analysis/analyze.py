@@ -1,6 +1,6 @@
 """`isac-ota analyze LOG.mcap [B.mcap ...]`: what happened in a run, from its MCAP log.
 
-One streaming pass per log (``recorder.read.LogReader`` with a kind filter: POSE, SENSING, DIAG,
+One streaming pass per log (``isac_ota.mcaplog.read.LogReader`` with a kind filter: POSE, SENSING, DIAG,
 LOG; the bulky sample frames are never decoded) feeds ``RunAnalysis``, which aggregates per period
 on the fly and keeps only bounded state:
 
@@ -54,7 +54,7 @@ def add_arguments(p) -> None:
     p.add_argument("--label", action="append", default=[], help="legend label per log (repeatable)")
     p.add_argument("--skip-corrupt", action="store_true", help="skip damaged chunks and go on")
     p.add_argument("--foxglove", metavar="OUT.mcap",
-                   help="also write a copy of the (first) log with Foxglove channels added (analysis.foxglove)")
+                   help="also write a copy of the (first) log with Foxglove channels added (isac_ota.analysis.foxglove)")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -491,7 +491,7 @@ class RunAnalysis:
 
 def analyze_log(path: str, label: str = "", skip_corrupt: bool = False):
     """(RunAnalysis, LogReader) of one log, in one streaming pass."""
-    from recorder.read import LogReader
+    from isac_ota.mcaplog.read import LogReader
 
     cfg, _meta = read_run_config(path)
     ra = RunAnalysis(cfg, label or os.path.basename(path))
@@ -504,7 +504,7 @@ def analyze_log(path: str, label: str = "", skip_corrupt: bool = False):
 
 
 def run(args) -> int:
-    from recorder.read import LogError
+    from isac_ota.mcaplog.read import LogError
 
     runs, summaries, damaged = [], [], False
     for i, path in enumerate(args.logs):

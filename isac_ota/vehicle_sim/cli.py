@@ -1,4 +1,4 @@
-"""CLI of the built-in MAVLink vehicle: ``isac-ota vehicle ...`` (or ``python -m vehicle_sim ...``).
+"""CLI of the built-in MAVLink vehicle: ``isac-ota vehicle ...`` (or ``python -m isac_ota.vehicle_sim ...``).
 
     isac-ota vehicle --listen tcpin:127.0.0.1:5760 --sysid 1 --home 0,0,0 [--lockstep]
     isac-ota vehicle -I 2            # like SITL -I 2: tcpin:127.0.0.1:5780, sysid 3
@@ -102,8 +102,10 @@ def run_fleet(args) -> int:
     import os
 
     from isac_ota.config import Scenario
-    from uav_agent.agent import parse_ids
-    from uav_agent.vehicles import fleet
+    from isac_ota import fleet as swarm
+    from isac_ota.runtime.role import parse_ids
+
+    from . import fleet
 
     if not args.scenario_json:
         raise SystemExit("isac-ota vehicle --fleet needs --scenario-json")
@@ -124,7 +126,7 @@ def run_fleet(args) -> int:
         with open(tmp, "w") as fh:
             json.dump(urls, fh)
         os.replace(tmp, args.urls_out)
-    print(f"vehicle host: {len(servers)} built-in vehicle(s) ({'lockstep' if fleet.lockstep(sc) else 'real time'}) "
+    print(f"vehicle host: {len(servers)} built-in vehicle(s) ({'lockstep' if swarm.lockstep(sc) else 'real time'}) "
           f"{json.dumps(urls)}", file=sys.stderr, flush=True)
     try:
         while not stop.wait(0.02):

@@ -1,0 +1,234 @@
+"""The one Zenoh session helper every process uses.
+
+``make_config`` turns ``Scenario.emulation`` (plus --listen/--connect overrides) into a
+``zenoh.Config``: peer mode (or client), multicast scouting OFF, explicit endpoints.  For local
+runs the launcher listens on ``tcp/127.0.0.1:<free port>`` and every child connects to it and
+listens on ``tcp/127.0.0.1:0``; gossip scouting then meshes the peers directly.
+
+``Bus`` wraps a session for a process loop: Zenoh callbacks only push ``(key, bytes)`` into a
+queue; the process's single loop thread decodes (``RejectCounter.decode``, so a malformed frame
+is counted and dropped, never raised) and dispatches.  ``put`` encodes and publishes a frame on
+its key (``keys.key_for``).  ``alive`` declares the liveliness token
+``<prefix>/<run>/alive/<role>/<id>``.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import socket
+import time
+
+from isac_ota.protocol import keys
+from isac_ota.protocol.frames import Dims, encode
+from isac_ota.protocol.rejects import RejectCounter
+
+log = logging.getLogger("isac_ota.bus")
+
+from isac_ota.protocol.schema import Kind  # noqa: E402
+
+_DL_TX_KINDS = (Kind.DL_TX, Kind.DL_TX_BATCH)   # N samples (not Nt) in the ideal downlink
+_SAMPLE_KINDS = frozenset({Kind.UPLINK_TX, Kind.BS_RX, Kind.BS_RADAR_TX, Kind.DL_TX, Kind.UAV_RX, Kind.ECHO,
+                           Kind.UPLINK_BATCH, Kind.UAV_RX_BATCH, Kind.BS_RX_BATCH, Kind.DL_TX_BATCH,
+                           Kind.CHANNEL_STATE})
+
+LOOPBACK = "127.0.0.1"
+
+
+def free_port(host: str = LOOPBACK) -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def _endpoints(value) -> list[str]:
+    if not value:
+        return []
+    if isinstance(value, (list, tuple)):
+        return [str(v).strip() for v in value if str(v).strip()]
+    return [v.strip() for v in str(value).split(",") if v.strip()]
+
+
+def make_config(emulation, listen=None, connect=None):
+    """zenoh.Config from EmulationConfig; ``listen``/``connect`` (str or list) override it.
+    Without any listen endpoint a process listens on tcp/127.0.0.1:0 (loopback only)."""
+    import zenoh
+
+    listen_eps = _endpoints(listen) or _endpoints(emulation.zenoh_listen)
+    connect_eps = _endpoints(connect) or _endpoints(emulation.zenoh_connect)
+    if not listen_eps and emulation.zenoh_mode == "peer":
+        listen_eps = [f"tcp/{LOOPBACK}:0"]
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps(emulation.zenoh_mode))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("listen/endpoints", json.dumps(listen_eps))
+    c.insert_json5("connect/endpoints", json.dumps(connect_eps))
+    return c
+
+
+def zenoh_config(connect=(), listen=(), multicast: bool = True, mode: str = "peer", config_file: str | None = None):
+    """A Zenoh config: peer mode, default settings, optional endpoints; multicast scouting on unless
+    disabled (tests and multi-host runs with explicit endpoints disable it)."""
+    import zenoh
+    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if not multicast:
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+def open_session(emulation, listen=None, connect=None):
+    import zenoh
+
+    return zenoh.open(make_config(emulation, listen, connect))
+
+
+def dims_of(scenario, ideal_downlink: bool | None = None) -> dict:
+    """Per-kind Dims for decode: DL_TX carries N samples (not Nt) in the ideal downlink."""
+    N, nr, nt = scenario.swarm.uavs, scenario.bs.antennas_rx, scenario.bs.antennas_tx
+    ideal = scenario.downlink.mode == "ideal" if ideal_downlink is None else ideal_downlink
+    full = Dims(N, nr, nt)
+    return {"default": full, "DL_TX": Dims(N, nr, N if ideal else nt)}
+
+
+class Bus:
+    """A process's Zenoh session: queue-fed subscribers, frame publishing, liveliness."""
+
+    def __init__(self, scenario, run: str, sender: str, *, listen=None, connect=None,
+                 session=None, name: str | None = None):
+        em = scenario.emulation
+        self.scenario = scenario
+        self.run = run
+        self.prefix = em.prefix
+        self.sender = sender
+        self.session = session or open_session(em, listen, connect)
+        self._own_session = session is None
+        self.inbox: queue.Queue = queue.Queue()
+        self.rejects = RejectCounter(name or sender)
+        self._subs = []
+        self._pubs: dict[str, object] = {}
+        self._pub_cache: dict[tuple, object] = {}
+        self.realtime = em.clock == "realtime"
+        self._token = None
+        self._dims = dims_of(scenario)
+        self.sent = 0
+        self.received = 0
+
+    # -- receive ------------------------------------------------------------------------------
+    def subscribe(self, key_expr: str) -> None:
+        inbox = self.inbox
+
+        def cb(sample):
+            try:
+                inbox.put((str(sample.key_expr), sample.payload.to_bytes()))
+            except Exception:  # never let a callback raise into zenoh
+                pass
+
+        self._subs.append(self.session.declare_subscriber(key_expr, cb))
+
+    def decode(self, key: str, data: bytes):
+        """The frame on ``key`` or None (counted in ``rejects``)."""
+        kind = keys.kind_of_key(key, self.prefix)
+        if kind is None:
+            self.rejects.reject(None, "key", key, "not in the key space")
+            return None
+        dims = self._dims["DL_TX"] if kind in _DL_TX_KINDS else self._dims["default"]
+        f = self.rejects.decode(key, data, dims=dims, prefix=self.prefix, key=key)
+        if f is not None and f.run != self.run:
+            self.rejects.reject(kind, "key", key, f"run {f.run!r}")
+            return None
+        if f is not None:
+            self.received += 1
+        return f
+
+    def get(self, timeout: float):
+        """Next decoded frame (or None on timeout or reject)."""
+        try:
+            key, data = self.inbox.get(timeout=max(0.0, timeout))
+        except queue.Empty:
+            return None
+        return self.decode(key, data)
+
+    def drain(self, timeout: float, limit: int = 100000):
+        """Decoded frames: wait up to ``timeout`` for the first, then take what is queued."""
+        out = []
+        f = self.get(timeout)
+        if f is not None:
+            out.append(f)
+        for _ in range(limit):
+            try:
+                key, data = self.inbox.get_nowait()
+            except queue.Empty:
+                break
+            f = self.decode(key, data)
+            if f is not None:
+                out.append(f)
+        return out
+
+    # -- send ---------------------------------------------------------------------------------
+    def put(self, frame, target: str = "all") -> None:
+        kind = frame.KIND
+        ck = (kind, getattr(frame, "uav", None), getattr(frame, "agent", None), frame.sender, target)
+        pub = self._pub_cache.get(ck)   # the key (a regex-checked string) is built once per publisher
+        if pub is None:
+            key = keys.key_for(frame, self.prefix, target)
+            pub = self._pubs.get(key)
+            if pub is None:
+                pub = self._declare(key, kind)
+            self._pub_cache[ck] = pub
+        pub.put(encode(frame, validate=False))
+        self.sent += 1
+
+    def _declare(self, key: str, kind):
+        """One publisher per key, declared once.  express: no batching delay in Zenoh.  Congestion
+        control BLOCK (never drop locally) except realtime sample frames (DROP: a frame that cannot
+        go out now would be late anyway, and the receivers count it lost).  POSE / DIAG / CONTROL
+        always BLOCK (DROP in realtime lost final POSEs in tests)."""
+        import zenoh
+
+        drop = self.realtime and kind in _SAMPLE_KINDS
+        cc = zenoh.CongestionControl.DROP if drop else zenoh.CongestionControl.BLOCK
+        prio = zenoh.Priority.INTERACTIVE_HIGH if kind in _SAMPLE_KINDS else zenoh.Priority.DATA
+        pub = self.session.declare_publisher(key, express=True, congestion_control=cc, priority=prio)
+        self._pubs[key] = pub
+        return pub
+
+    def put_raw(self, key: str, data: bytes) -> None:
+        self.session.put(key, data)
+
+    # -- liveliness ---------------------------------------------------------------------------
+    def alive(self, role: str, ident: str) -> None:
+        self._token = self.session.liveliness().declare_token(keys.alive(self.run, role, ident, self.prefix))
+
+    def alive_list(self, timeout: float = 1.0) -> list[str]:
+        out = []
+        for reply in self.session.liveliness().get(keys.alive_all(self.run, prefix=self.prefix), timeout=timeout):
+            try:
+                out.append(str(reply.ok.key_expr))
+            except Exception:
+                pass
+        return out
+
+    def close(self) -> None:
+        for obj in [self._token, *self._subs, *self._pubs.values()]:
+            if obj is None:
+                continue
+            try:
+                obj.undeclare()
+            except Exception:
+                pass
+        self._subs, self._pubs, self._token = [], {}, None
+        self._pub_cache = {}
+        if self._own_session:
+            try:
+                self.session.close()
+            except Exception:
+                pass
+
+
+def now_ns() -> int:
+    return time.time_ns()

@@ -1,0 +1,103 @@
+"""What every role process shares around its core: its command-line options, its scenario, logging,
+the checks before it starts, the warm-up, and the final DIAG it publishes when it stops."""
+from __future__ import annotations
+
+import json
+import logging
+import sys
+
+
+def role_arguments(p) -> None:
+    """Options every role shares: run id, endpoints, the scenario as a JSON file."""
+    g = p.add_argument_group("emulation")
+    g.add_argument("--run", default="run", metavar="ID", help="run id (key space <prefix>/<run>/...)")
+    g.add_argument("--scenario-json", metavar="FILE", help="the whole scenario as JSON (the launcher writes it)")
+    g.add_argument("--connect", metavar="ENDPOINTS", help="comma-separated Zenoh endpoints to connect to")
+    g.add_argument("--listen", metavar="ENDPOINTS", help="comma-separated Zenoh endpoints to listen on")
+    g.add_argument("--clock", choices=("lockstep", "realtime"), help="clock mode")
+    g.add_argument("--log-level", default="WARNING")
+
+
+def role_scenario(args):
+    """The scenario of a role: --scenario-json (from the launcher) or the usual scenario flags."""
+    from isac_ota.config import Scenario
+
+    from isac_ota.runtime.scenario_args import scenario_from_args
+
+    if getattr(args, "scenario_json", None):
+        with open(args.scenario_json) as fh:
+            sc = Scenario.from_dict(json.load(fh))
+        extra = {}
+    else:
+        sc = scenario_from_args(args)
+        extra = {}
+    if getattr(args, "clock", None):
+        extra["emulation.clock"] = args.clock
+    return sc.with_overrides(extra) if extra else sc
+
+
+def setup_logging(level: str) -> None:
+    logging.basicConfig(level=getattr(logging, str(level).upper(), logging.WARNING),
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+
+def check_controller(scenario, role: str) -> None:
+    from isac_ota.config import ConfigError
+
+    if scenario.controller.kind != "isac-ota":
+        raise ConfigError(f"controller.kind = {scenario.controller.kind!r}: the distributed emulation runs "
+                          "the ISAC-OTA loop only (the baselines lqr/mpc/txpower-ota exchange no frames "
+                          "over the air); use `isac-ota simulate --controller ...` for them")
+
+
+def parse_ids(text: str, n_uavs: int) -> list[int]:
+    """'0-9', '3', '0,2,5-7' or 'all' -> sorted UAV indices, each in [0, N)."""
+    if text in (None, "", "all"):
+        return list(range(n_uavs))
+    ids: set[int] = set()
+    for part in str(text).split(","):
+        part = part.strip()
+        if "-" in part:
+            lo, hi = part.split("-", 1)
+            ids.update(range(int(lo), int(hi) + 1))
+        elif part:
+            ids.add(int(part))
+    bad = [i for i in ids if not 0 <= i < n_uavs]
+    if bad or not ids:
+        raise ValueError(f"UAV ids {text!r} must be in [0, {n_uavs}) (got {sorted(bad) or 'none'})")
+    return sorted(ids)
+
+
+def warm_up_role(sc, role: str, warm_up=None) -> None:
+    """Real-time runs only: run ``warm_up(sc)`` (the whole loop in memory for two periods; the CLI
+    hands the in-memory deployment in, ``deploy.inmemory.warm_up``) before the role announces itself
+    (the launcher waits for every role's liveliness, so the warm-up is off the schedule).  A failure
+    is logged, never fatal: the run then pays the first-call costs in its first periods."""
+    if sc.emulation.clock != "realtime" or warm_up is None:
+        return
+    log = logging.getLogger(f"isac_ota.{role}")
+    try:
+        log.info("warm-up: %.0f ms", 1e3 * warm_up(sc))
+    except Exception:   # noqa: BLE001 - the warm-up is an optimisation, the run goes on without it
+        log.exception("warm-up failed (the first periods pay the first-call costs)")
+
+
+def finish(bus, core, loop, rc: int) -> int:
+    """Publish the process's final DIAG (totals, rejects) and close."""
+    from isac_ota.protocol.frames import Diag
+
+    stats = dict(core.stats)
+    report = {"final": True, "stats": stats, "rejects": bus.rejects.as_dict(),
+              "rejects_total": bus.rejects.total, "errors": loop.errors, "stopped_by": loop.stopped_by,
+              "received": bus.received, "sent": bus.sent,
+              "loop": loop.timing.report() if hasattr(loop, "timing") else {}, "t0": getattr(core, "t0", None)}
+    try:
+        period = min(int(getattr(core, "k", 0)), 10_000_000)
+        bus.put(Diag(bus.run, period, 0, bus.sender, 0, extra=report))
+        import time
+        time.sleep(0.2)
+    except Exception:
+        pass
+    print(json.dumps({"process": bus.sender, **report}), file=sys.stderr)
+    bus.close()
+    return rc

@@ -1,0 +1,35 @@
+"""The layering contract (pyproject.toml [tool.importlinter]): deploy -> roles and analysis -> the
+shared package; no role imports another.  ``lint-imports`` shows the same on the command line."""
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _lint() -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", "import sys; from importlinter.cli import lint_imports_command; "
+                           "sys.exit(lint_imports_command())"], cwd=ROOT, capture_output=True, text=True,
+                          timeout=120)
+
+
+def test_import_contract_kept():
+    r = _lint()
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]
+    assert "1 kept, 0 broken" in r.stdout
+
+
+def test_import_contract_catches_a_sideways_import(tmp_path):
+    """A role importing another role breaks the contract (checked on a copy of the tree)."""
+    import shutil
+
+    for d in ("isac_ota", "bs_controller", "uav_agent", "channel_emulator", "deploy"):
+        shutil.copytree(ROOT / d, tmp_path / d, ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
+    with open(tmp_path / "uav_agent" / "agent.py", "a") as fh:
+        fh.write("\nimport bs_controller.core  # sideways\n")
+    r = subprocess.run([sys.executable, "-c", "import sys; sys.path.insert(0, '.'); "
+                        "from importlinter.cli import lint_imports_command; sys.exit(lint_imports_command())"],
+                       cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0
+    assert "uav_agent is not allowed to import bs_controller" in r.stdout
