@@ -359,9 +359,10 @@ class RunAnalysis:
     def _sensing(self, f) -> None:
         k = f.period
         self.sensing_periods += 1
-        self.alpha_ul.add(k, f.alpha_ul)
-        if self.alpha_true is not None:
-            self.err_ul.add(abs(f.alpha_ul - self.alpha_true))
+        if f.alpha_ul >= 0:   # NO_ESTIMATE (-1): too few uplink slots received that period
+            self.alpha_ul.add(k, f.alpha_ul)
+            if self.alpha_true is not None:
+                self.err_ul.add(abs(f.alpha_ul - self.alpha_true))
         if f.alpha_dl >= 0:
             self.alpha_dl.add(k, f.alpha_dl)
             if self.alpha_true is not None:

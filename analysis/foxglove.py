@@ -174,7 +174,8 @@ class FoxgloveDeriver:
             d = {"period": f.period, "alpha_ul": f.alpha_ul, "alpha_dl": f.alpha_dl, "snr_db": f.snr_db}
             if self.alpha_true is not None:
                 d["alpha_true"] = self.alpha_true
-                d["error_ul"] = abs(f.alpha_ul - self.alpha_true)
+                if f.alpha_ul >= 0:
+                    d["error_ul"] = abs(f.alpha_ul - self.alpha_true)
                 if f.alpha_dl >= 0:
                     d["error_dl"] = abs(f.alpha_dl - self.alpha_true)
             out.append((TOPIC_SENSING, d, t_ns))

@@ -134,16 +134,18 @@ class OfflineBS:
             status = str(getattr(down.solution, "status", "ok"))
             if not math.isfinite(snr):
                 snr = NO_ESTIMATE
+        alpha_ul = float(up.alpha_ul) if math.isfinite(up.alpha_ul) else NO_ESTIMATE  # nan: too few slots
         if self.ideal:
-            sensing = (float(up.alpha_ul), NO_ESTIMATE, NO_ESTIMATE)
+            sensing = (alpha_ul, NO_ESTIMATE, NO_ESTIMATE)
         else:
             if self.echo_mode == "recorded":
                 echo = [p.echo[t][:self.nr] for t in sorted(p.echo)]
             else:
                 en = ctl.echo_noise(self.sc, p.k)
                 echo = [ctl.air_echo_slot(csi.G, down.zeta[:, t], en[:, t]) for t in range(DL)]
-            alpha_dl = float(self.bs.sense_downlink(np.column_stack(echo)).alpha) if echo else NO_ESTIMATE
-            sensing = (float(up.alpha_ul), alpha_dl, snr)
+            res = self.bs.sense_downlink(np.column_stack(echo)) if echo else None
+            alpha_dl = NO_ESTIMATE if res is None else float(res.alpha)
+            sensing = (alpha_ul, alpha_dl, snr)
         return {"status": status, "dl": dl, "sensing": sensing, "lost_slots": up.lost_slots,
                 "u": np.asarray(up.u, float)}
 
@@ -241,7 +243,8 @@ class Comparison:
             for fld, r, n in zip(("alpha_ul", "alpha_dl", "snr_db"), rec, out["sensing"]):
                 self._note(p.k, None, fld, abs(r - n), r == n)
             for who, (aul, adl, snr) in (("recorded", rec), ("rerun", out["sensing"])):
-                self._add(self.err[who]["ul"], abs(aul - self.alpha_true))
+                if aul >= 0:
+                    self._add(self.err[who]["ul"], abs(aul - self.alpha_true))
                 if adl >= 0:
                     self._add(self.err[who]["dl"], abs(adl - self.alpha_true))
                 if snr != NO_ESTIMATE:

@@ -198,7 +198,8 @@ def synth_run(scenario, path, run: str = "synth", *, lost=(), t0_ns: int = 1_700
             R = np.column_stack([r_slots.get(t, np.zeros(sc.bs.antennas_rx, ctl.WIRE)) for t in range(ctl.UL_SLOTS)])
             c = Channels(csi.H_ul, csi.H_dl, csi.G, bs.beta, bs.alpha)
             up = spec_bs.uplink(c, R, received=None if got.all() else got, gamma=bs.gamma)
-            spectra_ul[k] = np.asarray(up.spectrum_db, np.float32)
+            if up.music is not None:
+                spectra_ul[k] = np.asarray(up.spectrum_db, np.float32)
         dl = flush_bs([o for o in outs if o[1].KIND != Kind.BS_RADAR_TX])
         bs_out = [o for o in outs if o[1].KIND == Kind.BS_RADAR_TX]
         # air: downlink to the agents, echo to the BS

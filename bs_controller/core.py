@@ -4,7 +4,8 @@ Per period k: emit the radar's uplink emission BS_RADAR_TX (k, 0..5); collect CH
 and BS_RX (k, 0..5); the uplink phase closes when all 6 slots are in, when the air's end-of-phase
 DIAG (extra.phase = 'ul') says the rest were lost, or at the deadline (lockstep: phase_timeout_s
 after the period opened; realtime: t0 + (k + rt_bs_deadline) dt).  Missing slots go to
-``BSController.uplink``'s ``received`` mask (replaced by the previous period's, counted).  Then
+``BSController.uplink``'s ``received`` mask (the control replaces them by the previous period's,
+counted; the uplink MUSIC uses the received slots only, and too few give alpha_ul = NO_ESTIMATE).  Then
 ``BSController.downlink`` -> DL_TX (k, 0..2) and the period's DIAG; the echo ECHO (k, 0..2) is
 sensed (``sense_downlink``) when it is in (or at the air's 'dl' marker / deadline) -> SENSING (k).
 The BS never blocks: every wait has a deadline.
@@ -24,7 +25,12 @@ from isac_ota.protocol.schema import Kind
 from isac_ota.reference import initial_state, make_reference
 
 UL, DL = ctl.UL_SLOTS, ctl.DL_SLOTS
-NO_ESTIMATE = -1.0  # alpha_dl / snr_db sentinel in SENSING when there is no downlink estimate
+NO_ESTIMATE = -1.0  # alpha_ul / alpha_dl / snr_db sentinel in SENSING when there is no estimate
+
+
+def _angle(alpha: float) -> float:
+    """An angle estimate as SENSING carries it: NO_ESTIMATE for the library's nan."""
+    return float(alpha) if math.isfinite(alpha) else NO_ESTIMATE
 
 
 def geometry(scenario) -> tuple[float, float]:
@@ -287,10 +293,10 @@ class BSCore:
                               extra={"csi_missing_total": self.stats["csi_missing"],
                                      "timed_out": bool(timed_out)})))
             if self.ideal:
-                out.append((now, Sensing(self.run, k, 0, self.sender, 0, float(up.alpha_ul), NO_ESTIMATE,
+                out.append((now, Sensing(self.run, k, 0, self.sender, 0, _angle(up.alpha_ul), NO_ESTIMATE,
                                          NO_ESTIMATE)))
             elif k in self.echoes:
-                self.echoes[k].alpha_ul = float(up.alpha_ul)
+                self.echoes[k].alpha_ul = _angle(up.alpha_ul)
                 out += self._try_echo(k, now)
         return out
 
@@ -305,9 +311,10 @@ class BSCore:
             return []
         del self.echoes[k]
         alpha_dl = NO_ESTIMATE
-        if e.slots:
+        if e.slots:   # the echoes received (fewer than radar.min_snapshots: no estimate)
             echo = np.column_stack([e.slots[t] for t in sorted(e.slots)])
-            alpha_dl = float(self.bs.sense_downlink(echo).alpha)
+            res = self.bs.sense_downlink(echo)
+            alpha_dl = NO_ESTIMATE if res is None else float(res.alpha)
         snr = e.snr_db if math.isfinite(e.snr_db) else NO_ESTIMATE
         out = [(now, Sensing(self.run, k, 0, self.sender, 0, e.alpha_ul, alpha_dl, snr))]
         if k == self.K - 1 and self.up is None:

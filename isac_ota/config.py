@@ -93,8 +93,13 @@ class RadarConfig:
     rcs_factor: float = _f(0.1, lo=0.0, hi=1e6, doc="the 0.1 factor of beta")
     ul_beam_angle: float = _f(math.pi / 4, lo=0.0, hi=math.pi,
                               doc="look direction of the radar beam radiated during the uplink (rad)")
-    music_grid: int = _f(3142, lo=16, hi=10_000_000, doc="MUSIC grid points on [0, pi]")
+    music_grid: int = _f(3142, lo=16, hi=10_000_000,
+                         doc="MUSIC grid points on [0, pi]: where the reported spectrum is evaluated (and, with music_estimator = grid, searched)")
+    music_estimator: str = _f("continuous", choices=("continuous", "grid"),
+                              doc="continuous: the maximum of the MUSIC output over [0, pi] (ULA polynomial, FFT search + Newton; no grid bias); grid: the largest music_grid point refined by a parabola (biased by up to ~1.5e-4 rad at 3142 points)")
     music_normalize: bool = _f(True, doc="normalise a(alpha) in the MUSIC spectrum (uplink a = W_S psi)")
+    min_snapshots: int = _f(1, lo=1, hi=6,
+                            doc="fewest received snapshots (uplink slots / downlink echoes) MUSIC estimates from; fewer: no estimate for that period")
 
 
 @dataclass(frozen=True)

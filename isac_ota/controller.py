@@ -108,12 +108,18 @@ def channel_estimate(scenario, ch: Channels, period: int) -> Channels:
 @dataclass
 class UplinkResult:
     u: np.ndarray                 # (N, 3) control signal u_k = Re{W_R r_k}
-    alpha_ul: float               # uplink MUSIC estimate
-    spectrum_db: np.ndarray       # uplink MUSIC spectrum on the BS grid
+    alpha_ul: float               # uplink MUSIC estimate (nan: no estimate, too few slots received)
+    music: mu.MusicResult | None  # the uplink MUSIC result (None: no estimate)
     lost_slots: int = 0
     t_control_ms: float = 0.0
     t_sensing_ms: float = 0.0
-    _sense_input: tuple | None = field(default=None, repr=False)  # (gamma H_ul, R) for the sensing half
+    sensing_slots: int = 0        # received slots the estimate used
+    _sense_input: tuple | None = field(default=None, repr=False)  # (gamma H_ul, R, received) for the sensing half
+
+    @property
+    def spectrum_db(self) -> np.ndarray | None:
+        """The uplink MUSIC spectrum on the BS grid (computed on first access; None: no estimate)."""
+        return None if self.music is None else self.music.spectrum_db
 
 
 @dataclass
@@ -132,15 +138,19 @@ class BSController:
     n_uavs: int
     Kbar: np.ndarray = field(init=False)
     grid: np.ndarray = field(init=False)
-    psi_grid: np.ndarray = field(init=False)
+    psi_grid: np.ndarray | None = field(init=False)
+    music: mu.UlaMusic = field(init=False)
     last_slots: np.ndarray | None = field(init=False, default=None)
     warm: object | None = field(init=False, default=None)
 
     def __post_init__(self):
         sw, bs = self.scenario.swarm, self.scenario.bs
         self.Kbar, _ = uav_lqr(sw.dt, sw.q_diag, sw.r_diag)
-        self.grid = mu.angle_grid(self.scenario.radar.music_grid)
-        self.psi_grid = steering(self.grid, bs.antennas_rx)
+        radar = self.scenario.radar
+        self.grid = mu.angle_grid(radar.music_grid)
+        self.music = mu.UlaMusic(self.grid, bs.antennas_rx)
+        # the grid-peak estimator's steering table (radar.music_estimator = grid only)
+        self.psi_grid = steering(self.grid, bs.antennas_rx) if radar.music_estimator == "grid" else None
 
     # radar waveform: 6 uplink + 3 downlink samples of s[t] ~ CN(0, 1)
     def radar_waveform(self, period: int) -> np.ndarray:
@@ -156,8 +166,9 @@ class BSController:
     def uplink(self, csi: Channels, R_slots: np.ndarray, received: np.ndarray | None = None,
                gamma: float = 1.0) -> UplinkResult:
         """u_k and the uplink sensing estimate from the 6 received slots R_slots (Nr, 6).
-        ``received`` (6,) bool marks slots that arrived; a missing slot is replaced by the same
-        slot of the previous period (zero before any) and counted."""
+        ``received`` (6,) bool marks slots that arrived; for the control a missing slot is replaced
+        by the same slot of the previous period (zero before any) and counted; the sensing uses the
+        received slots only (``uplink_sensing``)."""
         return self.uplink_sensing(self.uplink_control(csi, R_slots, received, gamma))
 
     def uplink_control(self, csi: Channels, R_slots: np.ndarray, received: np.ndarray | None = None,
@@ -167,8 +178,10 @@ class BSController:
         t0 = time.perf_counter()
         R = np.array(R_slots, dtype=np.complex128)
         lost = 0
+        got = None
         if received is not None and not np.all(received):
-            miss = ~np.asarray(received, bool)
+            got = np.asarray(received, bool)
+            miss = ~got
             lost = int(miss.sum())
             R[:, miss] = 0.0 if self.last_slots is None else self.last_slots[:, miss]
         self.last_slots = R
@@ -177,20 +190,36 @@ class BSController:
         C = ul.combiner(H, psi_r, self.scenario.sigma2, self.scenario.uplink.w_form)
         u = ul.control_from_slots(C, self.Kbar, R)
         up = UplinkResult(u, float("nan"), None, lost, 1e3 * (time.perf_counter() - t0))
-        up._sense_input = (H, R)
+        up._sense_input = (H, R, got)
         return up
 
     def uplink_sensing(self, up: UplinkResult) -> UplinkResult:
-        """The sensing half of ``uplink``: W_S and MUSIC on the same slots (Section IV-B)."""
+        """The sensing half of ``uplink``: W_S and MUSIC (Section IV-B) on the slots that were
+        received: a slot replaced for the control (last period's) carries the UAVs' signals through
+        last period's channel, which this period's W_S does not null. Fewer than
+        ``radar.min_snapshots`` received slots: no estimate (alpha_ul = nan, music None)."""
         t1 = time.perf_counter()
-        H, R = up._sense_input
-        d = ul.sensing_dim(H.shape[0], H.shape[1], self.scenario.uplink.sensing_dim)
-        W_S = ul.sensing_matrix(H, d)
-        res = mu.music(W_S @ R, W_S @ self.psi_grid, self.grid, normalize=self.scenario.radar.music_normalize)
-        up.alpha_ul, up.spectrum_db = res.alpha, res.spectrum_db
-        up.t_sensing_ms = 1e3 * (time.perf_counter() - t1)
+        H, R, got = up._sense_input
         del up._sense_input
+        if got is not None:
+            R = R[:, got]
+        up.sensing_slots = int(R.shape[1])
+        if up.sensing_slots < self.scenario.radar.min_snapshots:
+            up.alpha_ul, up.music = float("nan"), None
+        else:
+            d = ul.sensing_dim(H.shape[0], H.shape[1], self.scenario.uplink.sensing_dim)
+            W_S = ul.sensing_matrix(H, d)
+            res = self._music(W_S @ R, W_S, self.scenario.radar.music_normalize)
+            up.alpha_ul, up.music = res.alpha, res
+        up.t_sensing_ms = 1e3 * (time.perf_counter() - t1)
         return up
+
+    def _music(self, X: np.ndarray, W: np.ndarray | None, normalize: bool) -> mu.MusicResult:
+        """MUSIC with the configured estimator: the continuous optimum (default) or the grid peak."""
+        if self.psi_grid is None:
+            return self.music.estimate(X, W, normalize=normalize)
+        steer = self.psi_grid if W is None else W @ self.psi_grid
+        return mu.music(X, steer, self.grid, normalize=normalize)
 
     def downlink(self, period: int, csi: Channels, u: np.ndarray, deadline: float | None = None) -> DownlinkResult:
         """Algorithm 2 (or the ideal downlink): the 3 transmitted vectors zeta[t] and a.  ``deadline``
@@ -211,9 +240,13 @@ class BSController:
         zeta = sol.zeta(u_slots, s)
         return DownlinkResult(wire(zeta), float(sol.a), np.asarray(sol.uav_scale, float), sol, 1e3 * (t1 - t0))
 
-    def sense_downlink(self, echo: np.ndarray) -> mu.MusicResult:
-        """MUSIC on the 3 downlink echo snapshots, a = psi(alpha, Nr)."""
-        return mu.music(echo.astype(np.complex128), self.psi_grid, self.grid, normalize=True)
+    def sense_downlink(self, echo: np.ndarray) -> mu.MusicResult | None:
+        """MUSIC on the received downlink echo snapshots (Nr, T <= 3), a = psi(alpha, Nr); None
+        (no estimate) with fewer than ``radar.min_snapshots`` of them."""
+        echo = np.asarray(echo)
+        if echo.ndim != 2 or echo.shape[1] < self.scenario.radar.min_snapshots:
+            return None
+        return self._music(echo.astype(np.complex128), None, True)
 
 
 def ideal_downlink_rx(zeta: np.ndarray) -> np.ndarray:

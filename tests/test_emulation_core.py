@@ -192,6 +192,30 @@ def test_bs_missing_slot_handled_and_counted():
     assert bs.stats["deadline_misses"] == 1 and bs.up is not None and bs.up.k == 2
 
 
+def test_bs_uplink_sensing_without_enough_slots_reports_no_estimate():
+    """Too few received slots (radar.min_snapshots): SENSING carries alpha_ul = NO_ESTIMATE (and
+    encodes), the control still goes out; a complete period estimates again."""
+    from bs_controller.core import NO_ESTIMATE
+    sc = small(**{"radar.min_snapshots": 6})
+    bs = BSCore(sc, "r")
+    bs.start(0.0)
+    sensing = []
+    for k, slots in ((0, (0, 1, 3, 4, 5)), (1, tuple(range(6)))):
+        R, csi = _bs_inputs(sc, k)
+        out = bs.on_frame(fr.ChannelState("r", k, 0, "air", 0, csi.H_ul, csi.H_dl, csi.G), 0.0)
+        for t in slots:
+            out += bs.on_frame(fr.BsRx("r", k, t, "air", 0, R[:, t]), 0.0)
+        if len(slots) < 6:
+            out += bs.on_frame(fr.Diag("r", k, 0, "air", 0, extra={"phase": "ul", "sent": list(slots)}), 0.0)
+        assert sum(f.KIND == Kind.DL_TX for _, f in out) == 3
+        sensing += [f for _, f in out if f.KIND == Kind.SENSING]
+    assert [f.period for f in sensing] == [0, 1]
+    assert sensing[0].alpha_ul == NO_ESTIMATE
+    assert fr.decode(Kind.SENSING, fr.encode(sensing[0])).alpha_ul == NO_ESTIMATE
+    _, alpha = geometry(sc)
+    assert abs(sensing[1].alpha_ul - alpha) < 1e-2
+
+
 @pytest.mark.parametrize("clock", ["lockstep", "realtime"])
 def test_bs_gives_the_solver_its_dl_deadline(clock, monkeypatch):
     # real time: the downlink solver is told when the DL_TX must leave (rt_dl_deadline - rt_solve_margin
