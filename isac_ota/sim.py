@@ -34,7 +34,7 @@ class SimResult:
     alpha_true: float = float("nan")
     snr_db: list = field(default_factory=list)         # min achieved downlink sensing SNR per period
     timings_ms: dict = field(default_factory=dict)
-    spectra: dict = field(default_factory=dict)        # last MUSIC spectra (grid, ul, dl)
+    spectra: dict = field(default_factory=dict)        # last MUSIC spectra (grid, ul, dl) in dB
 
     def summary(self) -> dict:
         out = {
@@ -46,10 +46,13 @@ class SimResult:
             "mean_abs_state_error": float(np.mean(self.state_error)),
             "final_state_error": float(self.state_error[-1]),
         }
-        if self.alpha_ul:
-            out["sensing_error_ul_rad"] = float(np.mean(np.abs(np.array(self.alpha_ul) - self.alpha_true)))
-        if self.alpha_dl:
-            out["sensing_error_dl_rad"] = float(np.mean(np.abs(np.array(self.alpha_dl) - self.alpha_true)))
+        for name, est in (("ul", self.alpha_ul), ("dl", self.alpha_dl)):
+            a = np.array(est, float)
+            ok = np.isfinite(a)          # nan: no estimate that period (too few snapshots)
+            if ok.any():
+                out[f"sensing_error_{name}_rad"] = float(np.mean(np.abs(a[ok] - self.alpha_true)))
+            if a.size and not ok.all():
+                out[f"sensing_missing_{name}"] = int(np.sum(~ok))
         if self.snr_db:
             out["min_sensing_snr_db"] = float(np.min(self.snr_db))
         out["timings_ms"] = {k: float(np.median(v)) for k, v in self.timings_ms.items() if v}
@@ -78,7 +81,7 @@ def simulate(scenario, progress: bool | None = None) -> SimResult:
 
     bs = ctl.BSController(scenario, N)
     gamma = ctl.uplink_gamma(scenario, x - ref.x[0])
-    baseline = _baseline(scenario, kind)
+    baseline = _baseline(scenario, kind, x - ref.x[0])
     bar = _progress(K, sys.stderr.isatty() if progress is None else progress, kind)
     try:
         for k in range(K):
@@ -101,10 +104,13 @@ def simulate(scenario, progress: bool | None = None) -> SimResult:
     finally:
         if bar is not None:
             bar.close()
+    for key in ("ul", "dl"):   # the last period's MUSIC spectra, evaluated on the grid
+        if key in res.spectra:
+            res.spectra[key] = res.spectra[key].spectrum_db
     return res
 
 
-def _baseline(scenario, kind):
+def _baseline(scenario, kind, initial_error):
     if kind in ("isac-ota", "lqr"):
         return None
     from isac_ota.math import baselines
@@ -113,7 +119,7 @@ def _baseline(scenario, kind):
         m = baselines.MPC(sw.dt, sw.q_diag, sw.r_diag, c.mpc_horizon, c.mpc_accel_max)
         return lambda e, ch, k: m.control(e)
     if kind == "txpower-ota":
-        t = baselines.TxPowerOTA(scenario)
+        t = baselines.TxPowerOTA(scenario, initial_error=initial_error)   # its gamma: uplink.gamma_mode
         return lambda e, ch, k: t.control(e, ch, k)
     raise ValueError(f"unknown controller {kind!r}")
 
@@ -144,10 +150,12 @@ def _isac_period(scenario, bs: ctl.BSController, ch, e, k, gamma, res: SimResult
         en = ctl.echo_noise(scenario, k)
         echo = np.column_stack([ctl.air_echo_slot(ch.G, down.zeta[:, t], en[:, t]) for t in range(ctl.DL_SLOTS)])
         dres = bs.sense_downlink(echo)
-        res.alpha_dl.append(dres.alpha)
-        res.spectra["dl"] = dres.spectrum_db
+        res.alpha_dl.append(float("nan") if dres is None else dres.alpha)
+        if dres is not None:
+            res.spectra["dl"] = dres   # MusicResult: its spectrum is computed once, after the run
         if down.solution is not None:
             res.snr_db.append(float(10 * np.log10(np.min(down.solution.snr))))
     res.spectra["grid"] = bs.grid
-    res.spectra["ul"] = up.spectrum_db
+    if up.music is not None:
+        res.spectra["ul"] = up.music
     return np.stack([ctl.uav_acceleration(Z[n], down.scale) for n in range(N)])

@@ -180,3 +180,36 @@ def test_txpower_fixed_combiner_stable():
     tx, lq = _txpower_vs_lqr(10, 16, 600, combiner="fixed")
     assert np.all(np.isfinite(tx)) and tx.max() < 2.0 * tx[0]
     assert tx[-1] < 0.5 * tx[0] and tx[-1] > 10.0 * lq[-1]
+
+
+def test_txpower_honours_gamma_mode():
+    """uplink.gamma_mode = power: gamma = sqrt(P_UAV)/max|Kbar e0| (the peak acceleration a UAV
+    sends), not the paper's 100; the matched filter's noise grows by gamma_paper / gamma_power."""
+    n, nr = 6, 8
+    x, ref = start(n, 7)
+    e0 = x - ref
+    paper = TxPowerOTA(scenario(n, nr), combiner="fixed")
+    power = TxPowerOTA(scenario(n, nr, **{"uplink.gamma_mode": "power"}), combiner="fixed", initial_error=e0)
+    assert paper.gamma == 100.0
+    peak = np.max(np.abs(e0 @ power.Kbar.T))
+    assert power.gamma == pytest.approx(np.sqrt(0.1) / peak) and power.gamma < 0.01
+    quiet = TxPowerOTA(scenario(n, nr, **{"bs.sigma2_dbw": -300.0}), combiner="fixed")
+    ch = draw_channels(scenario(n, nr), x[:, :3], 0)
+    u0 = quiet.control(e0, ch, 0)                                  # the noise-free matched filter
+    u_paper, u_power = paper.control(e0, ch, 0), power.control(e0, ch, 0)
+    assert not np.allclose(u_paper, u_power)
+    # fixed combiner: the powers do not depend on gamma, so only the noise term scales, by 1/gamma
+    np.testing.assert_allclose(u_power - u0, (u_paper - u0) * (paper.gamma / power.gamma), rtol=1e-6, atol=1e-9)
+    with pytest.raises(ValueError, match="initial error"):
+        TxPowerOTA(scenario(n, nr, **{"uplink.gamma_mode": "power"}))
+
+
+def test_txpower_gamma_mode_changes_the_simulated_run():
+    from isac_ota.sim import simulate
+    runs = {}
+    for mode in ("paper", "power"):
+        sc = scenario(6, 8, **{"controller.kind": "txpower-ota", "swarm.periods": 300, "uplink.gamma_mode": mode})
+        runs[mode] = simulate(sc, progress=False).state_error
+    assert runs["paper"][0] == runs["power"][0]           # same start
+    # ~90 dB less uplink SNR (gamma ~3e-3 instead of 100): noisier controls, other powers
+    assert abs(runs["power"][-1] - runs["paper"][-1]) > 0.03 * runs["paper"][-1]

@@ -344,10 +344,18 @@ class TxPowerOTA:
     model, not imposed.  (The channel is re-drawn every period, so this is an explanation, not
     a proof; the closed-loop tests check it.)
 
+    Uplink gain gamma (``uplink.gamma_mode``, NOTES 7): ``paper`` uses gamma_ul (100) as the
+    ISAC-OTA uplink does; ``power`` keeps every transmitted sample within the UAV's power,
+    gamma = sqrt(P_UAV) / max|Kbar e_n| over the run's initial errors (``initial_error``): what a UAV
+    of this scheme sends is its LQR acceleration p_n v_n (p_n <= 1), not its state, so the peak is
+    taken over v = -Kbar e. Lower gamma raises the matched filter's noise by 1/gamma and shifts
+    the power allocation towards noise (kappa ~ 1/gamma^2).
+
     Ideal downlink: ``control`` returns the accelerations the UAVs apply.
     """
 
-    def __init__(self, scenario, combiner: str = "normalised", prior_cov=None, gamma=None):
+    def __init__(self, scenario, combiner: str = "normalised", prior_cov=None, gamma=None,
+                 initial_error=None):
         if combiner not in ("normalised", "fixed"):
             raise ValueError(f"combiner must be 'normalised' or 'fixed', got {combiner!r}")
         sw = scenario.swarm
@@ -359,12 +367,27 @@ class TxPowerOTA:
         Sigma = np.eye(6) if prior_cov is None else np.asarray(prior_cov, float)
         Ru = Rbar + Bbar.T @ self.Pbar @ Bbar
         self.b = float(np.trace(self.Kbar.T @ Ru @ self.Kbar @ Sigma))
-        self.gamma = float(scenario.uplink.gamma_ul if gamma is None else gamma)
+        self.gamma = float(self.uplink_gain(scenario, self.Kbar, initial_error) if gamma is None else gamma)
         self.sigma2 = float(scenario.sigma2)
         self.kappa = float(np.trace(Ru)) * self.sigma2 / (2.0 * self.gamma ** 2)
         self._z = None
         self.last_powers = None
         self.last_cost = None
+
+    @staticmethod
+    def uplink_gain(scenario, Kbar: np.ndarray, initial_error=None) -> float:
+        """gamma of this baseline's uplink under ``uplink.gamma_mode`` (see the class docstring)."""
+        upl = scenario.uplink
+        if upl.gamma_mode == "paper":
+            return float(upl.gamma_ul)
+        if initial_error is None:
+            raise ValueError("TxPowerOTA: uplink.gamma_mode = 'power' needs the run's initial error "
+                             "(initial_error, (N, 6)) to bound the transmitted accelerations")
+        e0 = np.asarray(initial_error, float)
+        if e0.ndim != 2 or e0.shape[1] != 6 or not np.all(np.isfinite(e0)):
+            raise ValueError(f"TxPowerOTA: initial_error must be a finite (N, 6) array, got shape {e0.shape}")
+        peak = float(np.max(np.abs(e0 @ np.asarray(Kbar, float).T))) if e0.size else 1.0
+        return float(np.sqrt(upl.uav_tx_power) / max(peak, 1e-12))
 
     # -- the optimised part -------------------------------------------------------------------
     def interference(self, H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
