@@ -3,7 +3,8 @@
 One batch of offline simulations (``isac_ota.sim.simulate``) feeds every figure:
 
 * Fig. 3  state error vs time: ISAC-OTA Nt=Nr=30 and 60 (gamma_SNR = 20 dB), the Tx-power OTA
-          baseline (a RECONSTRUCTION of the paper's ref. [9641840], see docs/model.md) and LQR;
+          baseline (a RECONSTRUCTION of the paper's ref. [9641840], see docs/model.md) at the same
+          Nr as each ISAC-OTA curve, and LQR;
 * Fig. 4  mean absolute state error vs Nt=Nr (10..60), gamma_SNR = 20 dB, LQR for reference;
 * Fig. 5  mean absolute state error vs gamma_SNR (10..70 dB) for a few Nr, LQR for reference;
 * Fig. 6  uplink MUSIC sensing error vs Nr (same runs as Fig. 4), the paper's stated numbers;
@@ -16,7 +17,13 @@ Runs are independent, so they go to a process pool (``--jobs``; BLAS threads pin
 workers); a tqdm bar on stderr counts simulated periods across all runs.  Every plotted number,
 the scenario settings and each run's status land in figures.json.  A run whose downlink is
 infeasible (gamma_SNR above what the echo channel allows) is recorded as such and drawn as a gap,
-never as a number.  ``--quick`` is a tiny version (N = 6, few periods) for tests.
+never as a number.  Each point of Figs. 4 and 5 is labelled with what solved its periods' downlink
+(``DownlinkSolution.method``: S = screened, the SNR-free optimum; D = P2-1's dual, certified;
+A = the SCA; T = stopped at the real-time deadline), the counts are in figures.json ("solved_by").
+Degenerate figures are not drawn (figures.json "skipped" says why): Figs. 5 and 7 with the ideal
+downlink (no solver and no echo: gamma_SNR changes nothing, there is no downlink estimate; the
+gamma sweep is then not run) or with a single gamma_SNR.  ``--quick`` is a tiny version (N = 6,
+few periods) for tests.
 """
 from __future__ import annotations
 
@@ -124,9 +131,10 @@ class Plan:
     fig3_antennas: list
     gamma_default: float
     paths_antennas: int
-    txpower_antennas: int
+    txpower_antennas: list
     paths_periods: int
     runs: dict = field(default_factory=dict)
+    skipped: dict = field(default_factory=dict)     # figure -> why it is not drawn
 
 
 def make_plan(args) -> Plan:
@@ -146,6 +154,14 @@ def make_plan(args) -> Plan:
         gamma_antennas = args.gamma_antennas or [30, 60]
         fig3_antennas = args.fig3_antennas or [30, 60]
     g0 = float(args.gamma_default)
+    skipped = {}
+    if args.downlink == "ideal":
+        # no solver and no echo: gamma_SNR changes nothing and there is no downlink estimate
+        gammas = [g0]
+        skipped["fig5"] = "ideal downlink: gamma_SNR has no effect (no downlink solver), the sweep is not run"
+        skipped["fig7"] = "ideal downlink: no downlink transmission, hence no echo and no downlink sensing"
+    elif len(set(gammas)) < 2:
+        skipped["fig5"] = skipped["fig7"] = "a single gamma_SNR: one point per curve"
     big = max(antennas + gamma_antennas + fig3_antennas)
     base = {"swarm.uavs": N, "swarm.periods": K, "downlink.mode": args.downlink,
             "downlink.solver": args.downlink_solver, "reference.kind": "formation"}
@@ -158,8 +174,9 @@ def make_plan(args) -> Plan:
         k, v = item.split("=", 1)
         base[k.strip()] = v.strip()
     plan = Plan(base, N, K, seeds, sorted(set(antennas)), sorted(set(gammas)), sorted(set(gamma_antennas)),
-                sorted(set(fig3_antennas)), g0, paths_antennas=big, txpower_antennas=big,
-                paths_periods=int(getattr(args, "paths_periods", None) or (K if quick else max(K, 1500))))
+                sorted(set(fig3_antennas)), g0, paths_antennas=big, txpower_antennas=sorted(set(fig3_antennas)),
+                paths_periods=int(getattr(args, "paths_periods", None) or (K if quick else max(K, 1500))),
+                skipped=skipped)
 
     def add(spec: RunSpec):
         plan.runs.setdefault(spec.key, spec)
@@ -174,14 +191,16 @@ def make_plan(args) -> Plan:
             add(isac(nr, g0, s))
         for nr in plan.fig3_antennas:
             add(isac(nr, g0, s))
-        for nr in plan.gamma_antennas:
-            for g in plan.gammas:
-                add(isac(nr, g, s))
+        if "fig5" not in skipped:
+            for nr in plan.gamma_antennas:
+                for g in plan.gammas:
+                    add(isac(nr, g, s))
         add(RunSpec(f"lqr_s{s}", "lqr", big, g0, s,
                     {"controller.kind": "lqr", "bs.antennas_rx": big, "bs.antennas_tx": big, "seed": s}, cost=K * 0.1))
-        add(RunSpec(f"txpower_nr{big}_s{s}", "txpower", big, g0, s,
-                    {"controller.kind": "txpower-ota", "bs.antennas_rx": big, "bs.antennas_tx": big, "seed": s},
-                    cost=K * 0.5))
+        for nr in plan.txpower_antennas:   # Fig. 3: the baseline at the Nr of each ISAC-OTA curve
+            add(RunSpec(f"txpower_nr{nr}_s{s}", "txpower", nr, g0, s,
+                        {"controller.kind": "txpower-ota", "bs.antennas_rx": nr, "bs.antennas_tx": nr, "seed": s},
+                        cost=K * 0.5))
     s0 = seeds[0]
     add(RunSpec(f"paths_nr{big}_g{g0:g}_s{s0}", "paths", big, g0, s0,
                 {"controller.kind": "isac-ota", "bs.antennas_rx": big, "bs.antennas_tx": big,
@@ -232,7 +251,8 @@ def run_one(base: dict, spec: RunSpec) -> dict:
     out["state_error"] = [float(v) for v in summ["state_error"]]
     out["mean_abs_state_error"] = summ["mean_abs_state_error"]
     out["final_state_error"] = summ["final_state_error"]
-    for k in ("sensing_error_ul_rad", "sensing_error_dl_rad", "min_sensing_snr_db"):
+    for k in ("sensing_error_ul_rad", "sensing_error_dl_rad", "min_sensing_snr_db", "downlink_methods",
+              "sensing_missing_ul", "sensing_missing_dl"):
         if k in summ:
             out[k] = summ[k]
     out["alpha_true"] = float(res.alpha_true)
@@ -344,6 +364,37 @@ def _status(results, keys):
     return ",".join(sorted(set(st))) or "missing"
 
 
+# DownlinkSolution.method -> the point label's letter (docs: S screened, D P2-1 dual, A SCA, T deadline)
+METHOD_CODE = {"snr-free": "S", "p21-dual": "D", "sca": "A", "time-limit": "T"}
+METHOD_NAME = {"snr-free": "screened (SNR-free optimum)", "p21-dual": "P2-1 dual (certified)", "sca": "SCA",
+               "time-limit": "real-time deadline"}
+
+
+def _solved_by(results, keys):
+    """Periods per downlink method, summed over the point's seeds (None: no solver, e.g. ideal)."""
+    tot: dict = {}
+    for k in keys:
+        r = results.get(k, {})
+        if r.get("status") == "ok":
+            for m, n in (r.get("downlink_methods") or {}).items():
+                tot[m] = tot.get(m, 0) + int(n)
+    return dict(sorted(tot.items())) or None
+
+
+def solver_label(counts) -> str:
+    """'S59 D41': the percentage of periods each method solved (largest first); '' without a solver."""
+    if not counts:
+        return ""
+    total = sum(counts.values())
+    parts = []
+    for m, n in sorted(counts.items(), key=lambda kv: -kv[1]):
+        base = m.split(" (")[0]
+        code = METHOD_CODE.get(base, base) + ("*" if " (" in m else "")   # *: not the fast solver
+        pct = 100.0 * n / total
+        parts.append(f"{code}{pct:.0f}" if pct >= 0.5 else f"{code}<1")
+    return " ".join(parts)
+
+
 def _trace(results, keys):
     arr = [results[k]["state_error"] for k in keys if k in results and results[k].get("status") == "ok"]
     if not arr:
@@ -356,23 +407,25 @@ def aggregate(plan: Plan, results: dict) -> dict:
     t = [k * float(plan_dt(plan)) for k in range(K)]
     isac_keys = lambda nr, g: [f"isac_nr{nr}_g{g:g}_s{s}" for s in seeds]  # noqa: E731
     lqr_keys = [f"lqr_s{s}" for s in seeds]
-    txp_keys = [f"txpower_nr{plan.txpower_antennas}_s{s}" for s in seeds]
+    txp_keys = lambda nr: [f"txpower_nr{nr}_s{s}" for s in seeds]  # noqa: E731
     lqr_mean, lqr_std, _ = _stat(results, lqr_keys, "mean_abs_state_error")
-    txp_mean, txp_std, _ = _stat(results, txp_keys, "mean_abs_state_error")
     out = {}
 
-    # Fig. 3
+    # Fig. 3: each ISAC-OTA curve with the Tx-power baseline at the same Nr
     series = []
     for nr in plan.fig3_antennas:
         keys = isac_keys(nr, g0)
         series.append({"label": f"ISAC-OTA, Nt=Nr={nr}", "controller": "isac-ota", "antennas": nr,
                        "gamma_snr_db": g0, "state_error": _trace(results, keys), "status": _status(results, keys),
                        "mean_abs_state_error": _stat(results, keys, "mean_abs_state_error")[0],
-                       "final_state_error": _stat(results, keys, "final_state_error")[0]})
-    series.append({"label": f"Tx-power OTA (reconstruction), Nr={plan.txpower_antennas}", "controller": "txpower-ota",
-                   "antennas": plan.txpower_antennas, "state_error": _trace(results, txp_keys),
-                   "status": _status(results, txp_keys), "mean_abs_state_error": txp_mean,
-                   "final_state_error": _stat(results, txp_keys, "final_state_error")[0]})
+                       "final_state_error": _stat(results, keys, "final_state_error")[0],
+                       "solved_by": _solved_by(results, keys)})
+        if nr in plan.txpower_antennas:
+            tk = txp_keys(nr)
+            series.append({"label": f"Tx-power OTA (reconstruction), Nr={nr}", "controller": "txpower-ota",
+                           "antennas": nr, "state_error": _trace(results, tk),
+                           "status": _status(results, tk), "mean_abs_state_error": _stat(results, tk, "mean_abs_state_error")[0],
+                           "final_state_error": _stat(results, tk, "final_state_error")[0]})
     series.append({"label": "LQR (N ideal channels)", "controller": "lqr", "state_error": _trace(results, lqr_keys),
                    "status": _status(results, lqr_keys), "mean_abs_state_error": lqr_mean,
                    "final_state_error": _stat(results, lqr_keys, "final_state_error")[0]})
@@ -380,11 +433,13 @@ def aggregate(plan: Plan, results: dict) -> dict:
 
     # Figs. 4 and 6 (same runs)
     f4 = {"antennas": plan.antennas, "gamma_snr_db": g0, "mean_abs_state_error": [], "std": [], "status": [],
-          "final_state_error": [], "lqr_mean_abs_state_error": lqr_mean, "lqr_std": lqr_std, "uavs": plan.uavs}
+          "final_state_error": [], "lqr_mean_abs_state_error": lqr_mean, "lqr_std": lqr_std, "uavs": plan.uavs,
+          "solved_by": []}
     f6 = {"antennas": plan.antennas, "gamma_snr_db": g0, "sensing_error_ul_rad": [], "std": [], "status": [],
           "paper_stated": PAPER_STATED["fig6_uplink_sensing_error_rad"], "uavs": plan.uavs}
     for nr in plan.antennas:
         keys = isac_keys(nr, g0)
+        f4["solved_by"].append(_solved_by(results, keys))
         m, s, _ = _stat(results, keys, "mean_abs_state_error")
         f4["mean_abs_state_error"].append(m)
         f4["std"].append(s)
@@ -401,11 +456,14 @@ def aggregate(plan: Plan, results: dict) -> dict:
           "paper_claim": PAPER_STATED["fig5_claim"]}
     f7 = {"gamma_snr_db": plan.gammas, "series": [], "paper_stated": PAPER_STATED["fig7_downlink_sensing_error_rad"]}
     for nr in plan.gamma_antennas:
-        e5 = {"antennas": nr, "mean_abs_state_error": [], "std": [], "status": [], "min_sensing_snr_db": []}
-        e7 = {"antennas": nr, "sensing_error_dl_rad": [], "std": [], "status": []}
+        e5 = {"antennas": nr, "mean_abs_state_error": [], "std": [], "status": [], "min_sensing_snr_db": [],
+              "solved_by": []}
+        e7 = {"antennas": nr, "sensing_error_dl_rad": [], "std": [], "status": [], "solved_by": []}
         for g in plan.gammas:
             keys = isac_keys(nr, g)
             st = _status(results, keys)
+            e5["solved_by"].append(_solved_by(results, keys))
+            e7["solved_by"].append(e5["solved_by"][-1])
             m, s, _ = _stat(results, keys, "mean_abs_state_error")
             e5["mean_abs_state_error"].append(m)
             e5["std"].append(s)
@@ -418,6 +476,10 @@ def aggregate(plan: Plan, results: dict) -> dict:
         f5["series"].append(e5)
         f7["series"].append(e7)
     out["fig5"], out["fig7"] = f5, f7
+    if "fig7" not in plan.skipped and not any(v is not None for e in f7["series"] for v in e["sensing_error_dl_rad"]):
+        plan.skipped["fig7"] = "no downlink sensing estimate in any run"
+    for name in plan.skipped:
+        out[name]["skipped"] = plan.skipped[name]
 
     # Figs. 8 and 9 (the paths run)
     pk = f"paths_nr{plan.paths_antennas}_g{g0:g}_s{seeds[0]}"
@@ -461,19 +523,41 @@ def plot_all(figs: dict, out_dir: str, plan: Plan) -> dict:
 
     def save(fig, name):
         p = os.path.join(out_dir, FIG_NAMES[name])
-        fig.tight_layout()
+        fig.tight_layout(rect=(0, 0.03, 1, 1) if getattr(fig, "_isac_key", False) else None)
         fig.savefig(p)
         plt.close(fig)
         paths[name] = p
 
-    # Fig. 3
+    def solver_labels(ax, xs, ys, labels):
+        """Each point's 'what solved it' label (S screened, D P2-1 dual, A SCA, T deadline)."""
+        shown = False
+        for x, y, lab in zip(xs, ys, labels):
+            if lab and np.isfinite(y):
+                ax.annotate(lab, (x, y), textcoords="offset points", xytext=(0, 5), ha="center", fontsize=5.5,
+                            color="0.3")
+                shown = True
+        return shown
+
+    def solver_key(ax):
+        fig = ax.figure
+        fig.text(0.01, 0.005, "point labels: % of periods whose downlink was solved by S screened (SNR-free "
+                 "optimum), D P2-1 dual (certified), A SCA, T deadline", fontsize=5.5, color="0.3", va="bottom")
+        fig._isac_key = True
+
+    # Fig. 3: ISAC-OTA solid, the Tx-power baseline at the same Nr dashed in the same colour, LQR dotted
     f3 = figs["fig3"]
     fig, ax = plt.subplots(figsize=(5.2, 3.6))
-    styles = ["-", "-", "--", ":"]
-    for i, s in enumerate(f3["series"]):
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    nr_color = {}
+    for s in f3["series"]:
         if s["state_error"] is None:
             continue
-        ax.semilogy(f3["time_s"], s["state_error"], styles[i % len(styles)], lw=1.4, label=s["label"])
+        if s["controller"] == "lqr":
+            style, c = ":", "k"
+        else:
+            c = nr_color.setdefault(s.get("antennas"), colors[len(nr_color) % len(colors)])
+            style = "-" if s["controller"] == "isac-ota" else "--"
+        ax.semilogy(f3["time_s"], s["state_error"], style, color=c, lw=1.4, label=s["label"])
     ax.set_xlabel("time (s)")
     ax.set_ylabel("mean |x_k - x_ref| (m, m/s)")
     ax.set_title(f"Fig. 3: state error vs time ({suffix})", fontsize=9)
@@ -485,6 +569,9 @@ def plot_all(figs: dict, out_dir: str, plan: Plan) -> dict:
     fig, ax = plt.subplots(figsize=(5.2, 3.6))
     ax.errorbar(f4["antennas"], _nan(f4["mean_abs_state_error"]), yerr=_nan(f4["std"]) if len(plan.seeds) > 1 else None,
                 fmt="o-", capsize=3, label=f"ISAC-OTA, gamma_SNR={f4['gamma_snr_db']:g} dB")
+    if solver_labels(ax, f4["antennas"], _nan(f4["mean_abs_state_error"]),
+                     [solver_label(c) for c in f4.get("solved_by", [])]):
+        solver_key(ax)
     if f4["lqr_mean_abs_state_error"] is not None:
         ax.axhline(f4["lqr_mean_abs_state_error"], color="k", ls=":", label="LQR")
     ax.axvline(N, color="gray", ls="--", lw=0.8, label=f"Nr = N = {N}")
@@ -496,22 +583,29 @@ def plot_all(figs: dict, out_dir: str, plan: Plan) -> dict:
 
     # Fig. 5
     f5 = figs["fig5"]
-    fig, ax = plt.subplots(figsize=(5.2, 3.6))
     g = np.array(f5["gamma_snr_db"], float)
+    fig, ax = plt.subplots(figsize=(5.2, 3.6))
+    labelled = False
     for s in f5["series"]:
         y = _nan(s["mean_abs_state_error"])
         line, = ax.plot(g, y, "o-", label=f"ISAC-OTA, Nt=Nr={s['antennas']}")
+        labelled |= solver_labels(ax, g, y, [solver_label(c) for c in s.get("solved_by", [])])
         bad = [gi for gi, st in zip(g, s["status"]) if not st.startswith("ok") and not st.startswith("partial")]
         if bad:
             ax.plot(bad, [np.nanmin(y) if np.isfinite(y).any() else 1.0] * len(bad), "x", ms=9, color=line.get_color(),
                     label=f"Nr={s['antennas']}: infeasible / failed")
     if f5["lqr_mean_abs_state_error"] is not None:
         ax.axhline(f5["lqr_mean_abs_state_error"], color="k", ls=":", label="LQR")
+    if labelled:
+        solver_key(ax)
     ax.set_xlabel("minimum sensing SNR gamma_SNR (dB)")
     ax.set_ylabel("mean absolute state error")
     ax.set_title(f"Fig. 5: state error vs gamma_SNR ({suffix})", fontsize=9)
     ax.legend(fontsize=8)
-    save(fig, "fig5")
+    if "fig5" in plan.skipped:
+        plt.close(fig)
+    else:
+        save(fig, "fig5")
 
     # Fig. 6
     f6 = figs["fig6"]
@@ -544,7 +638,10 @@ def plot_all(figs: dict, out_dir: str, plan: Plan) -> dict:
     ax.set_ylabel("mean |alpha_hat - alpha_o|, downlink (rad)")
     ax.set_title(f"Fig. 7: downlink sensing error vs gamma_SNR ({suffix})", fontsize=9)
     ax.legend(fontsize=8)
-    save(fig, "fig7")
+    if "fig7" in plan.skipped:
+        plt.close(fig)
+    else:
+        save(fig, "fig7")
 
     # Fig. 8
     f8 = figs["fig8"]
@@ -602,6 +699,11 @@ def run(args) -> int:
     results = execute(plan, max(1, int(args.jobs)), progress)
     figs = aggregate(plan, results)
     pngs = plot_all(figs, args.out, plan)
+    for name in plan.skipped:   # a skipped figure's PNG left by an earlier run would contradict figures.json
+        stale = os.path.join(args.out, FIG_NAMES[name])
+        if os.path.exists(stale):
+            os.remove(stale)
+            print(f"isac-ota figures: removed the stale {FIG_NAMES[name]} ({plan.skipped[name]})", file=sys.stderr)
     wall = time.perf_counter() - t0
     failed = {k: r.get("message") for k, r in results.items() if r["status"] == "error"}
     infeasible = {k: r.get("message") for k, r in results.items() if r["status"] == "infeasible"}
@@ -617,6 +719,8 @@ def run(args) -> int:
             "scenario_base": base_scenario.to_dict(),
             "txpower_note": "Tx-power OTA is the project's RECONSTRUCTION of ref. [9641840] (NOTES.md, docs/model.md)",
             "figures": {k: os.path.basename(v) for k, v in pngs.items()},
+            "skipped": dict(plan.skipped),
+            "solver_codes": {METHOD_CODE[m]: METHOD_NAME[m] for m in METHOD_CODE},
             "errors": failed, "infeasible": infeasible,
         },
         "paper_stated": PAPER_STATED,

@@ -35,6 +35,7 @@ class SimResult:
     snr_db: list = field(default_factory=list)         # min achieved downlink sensing SNR per period
     timings_ms: dict = field(default_factory=dict)
     spectra: dict = field(default_factory=dict)        # last MUSIC spectra (grid, ul, dl) in dB
+    downlink_methods: dict = field(default_factory=dict)  # periods per downlink method (what solved them)
 
     def summary(self) -> dict:
         out = {
@@ -55,6 +56,8 @@ class SimResult:
                 out[f"sensing_missing_{name}"] = int(np.sum(~ok))
         if self.snr_db:
             out["min_sensing_snr_db"] = float(np.min(self.snr_db))
+        if self.downlink_methods:
+            out["downlink_methods"] = dict(sorted(self.downlink_methods.items()))
         out["timings_ms"] = {k: float(np.median(v)) for k, v in self.timings_ms.items() if v}
         return out
 
@@ -154,7 +157,14 @@ def _isac_period(scenario, bs: ctl.BSController, ch, e, k, gamma, res: SimResult
         if dres is not None:
             res.spectra["dl"] = dres   # MusicResult: its spectrum is computed once, after the run
         if down.solution is not None:
-            res.snr_db.append(float(10 * np.log10(np.min(down.solution.snr))))
+            sol = down.solution
+            res.snr_db.append(float(10 * np.log10(np.min(sol.snr))))
+            # DownlinkSolution.method: snr-free (screened), p21-dual, sca, time-limit; the solver
+            # named when it is not the fast path
+            how = str(getattr(sol, "method", "?"))
+            if getattr(sol, "solver", "fast") != "fast":
+                how += f" ({sol.solver})"
+            res.downlink_methods[how] = res.downlink_methods.get(how, 0) + 1
     res.spectra["grid"] = bs.grid
     if up.music is not None:
         res.spectra["ul"] = up.music

@@ -44,7 +44,9 @@ def test_quick_writes_every_figure_and_json(quick):
 def test_quick_numbers_are_finite(quick):
     _, _, doc = quick
     f3 = doc["fig3"]
-    assert len(f3["series"]) == 4
+    # ISAC-OTA and Tx-power OTA at each Fig. 3 Nr, then LQR
+    assert [(x["controller"], x.get("antennas")) for x in f3["series"]] == \
+        [(c, nr) for nr in doc["meta"]["fig3_antennas"] for c in ("isac-ota", "txpower-ota")] + [("lqr", None)]
     for s in f3["series"]:
         assert len(s["state_error"]) == len(f3["time_s"]) == doc["meta"]["periods"]
         assert all(_finite(v) for v in s["state_error"]), s["label"]
@@ -109,5 +111,51 @@ def test_paper_scale_plan():
     assert plan.gammas == [10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0]
     assert plan.base["downlink.mode"] == "sca" and plan.base["downlink.solver"] == "fast"
     keys = set(plan.runs)
-    assert {"lqr_s1", "txpower_nr60_s1", "paths_nr60_g20_s1", "isac_nr10_g20_s1", "isac_nr60_g70_s1"} <= keys
-    assert len(keys) == 6 + 2 * 7 - 2 + 3   # Fig. 4 runs, Fig. 5 runs (two shared), LQR, Tx-power, paths
+    assert {"lqr_s1", "txpower_nr30_s1", "txpower_nr60_s1", "paths_nr60_g20_s1", "isac_nr10_g20_s1",
+            "isac_nr60_g70_s1"} <= keys
+    # Fig. 4 runs, Fig. 5 runs (two shared), LQR, Tx-power at Nr = 30 and 60, paths
+    assert len(keys) == 6 + 2 * 7 - 2 + 1 + 2 + 1
+    assert not plan.skipped
+
+
+def test_quick_labels_what_solved_each_point(quick):
+    """Figs. 4/5 points carry the downlink methods' period counts (one per period and seed)."""
+    _, _, doc = quick
+    K = doc["meta"]["periods"]
+    for counts in doc["fig4"]["solved_by"]:
+        assert counts and sum(counts.values()) == K
+        assert set(counts) <= {"snr-free", "p21-dual", "sca", "time-limit"}
+    for s5 in doc["fig5"]["series"]:
+        for counts, st in zip(s5["solved_by"], s5["status"]):
+            assert (counts is not None) == (st == "ok")
+    assert figures.solver_label({"snr-free": 59, "p21-dual": 41}) == "S59 D41"
+    assert figures.solver_label({"p21-dual": 999, "sca": 1}) == "D100 A<1"
+    assert figures.solver_label({"sca (cvxpy)": 1}) == "A*100" and figures.solver_label(None) == ""
+    assert not doc["meta"]["skipped"]
+
+
+@pytest.mark.timeout(300)
+def test_ideal_downlink_drops_the_degenerate_figures(tmp_path):
+    """Ideal downlink: no gamma sweep, no Fig. 5 (gamma_SNR changes nothing) and no Fig. 7 (no echo);
+    a stale PNG of theirs is removed."""
+    (tmp_path / figures.FIG_NAMES["fig7"]).write_bytes(b"old")
+    p = argparse.ArgumentParser()
+    figures.add_arguments(p)
+    args = p.parse_args(["--out", str(tmp_path), "--quick", "--jobs", "1", "--no-progress", "--downlink", "ideal",
+                         "--periods", "40", "--antennas", "4,9"])
+    assert figures.run(args) == 0
+    doc = json.loads((tmp_path / "figures.json").read_text())
+    assert set(doc["meta"]["skipped"]) == {"fig5", "fig7"}
+    assert doc["fig5"]["skipped"] and doc["fig7"]["skipped"]
+    assert not (tmp_path / figures.FIG_NAMES["fig5"]).exists() and not (tmp_path / figures.FIG_NAMES["fig7"]).exists()
+    for name in ("fig3", "fig4", "fig6", "fig8", "fig9"):
+        assert (tmp_path / figures.FIG_NAMES[name]).exists()
+    assert doc["meta"]["gamma_snr_db"] == [doc["meta"]["gamma_default_db"]]
+    assert all(c is None for c in doc["fig4"]["solved_by"])   # no solver
+
+
+def test_single_gamma_drops_figs_5_and_7():
+    p = argparse.ArgumentParser()
+    figures.add_arguments(p)
+    plan = figures.make_plan(p.parse_args(["--out", "unused", "--gamma-snr", "20"]))
+    assert set(plan.skipped) == {"fig5", "fig7"}
