@@ -717,7 +717,7 @@ def run(args) -> int:
             "fig3_antennas": plan.fig3_antennas, "paths_periods": plan.paths_periods, "gamma_default_db": plan.gamma_default,
             "overrides_all_runs": plan.base,
             "scenario_base": base_scenario.to_dict(),
-            "txpower_note": "Tx-power OTA is the project's RECONSTRUCTION of ref. [9641840] (NOTES.md, docs/model.md)",
+            "txpower_note": "Tx-power OTA is the project's RECONSTRUCTION of ref. [9641840] (docs/model.md, Baselines)",
             "figures": {k: os.path.basename(v) for k, v in pngs.items()},
             "skipped": dict(plan.skipped),
             "solver_codes": {METHOD_CODE[m]: METHOD_NAME[m] for m in METHOD_CODE},

@@ -1,7 +1,8 @@
 """The one configuration type: a typed, validated scenario.
 
 A scenario is loaded from TOML (``Scenario.from_toml``), from a dict, or built from the
-defaults, which are the paper's Table I with the NOTES readings (corrected forms) switched on.
+defaults, which are the paper's Table I with the NOTES readings (corrected forms, docs/model.md
+"Readings of the paper") switched on.
 Every field declares its allowed range or choices; a bad value raises ``ConfigError`` naming
 the field (``section.key``) and what is allowed.  Processes receive the resulting frozen
 object and never re-validate.
@@ -58,7 +59,7 @@ class ChannelConfig:
     eta_los: float = _f(2.5, lo=0.0, hi=10.0, doc="LoS path-loss exponent")
     eta_nlos: float = _f(3.0, lo=0.0, hi=10.0, doc="NLoS path-loss exponent")
     angle_convention: str = _f("corrected", choices=("corrected", "printed"),
-                               doc="corrected: psi has M entries, NLoS angles U[0, pi); printed: M+1 entries, U[-pi/2, pi/2) (NOTES 1)")
+                               doc="NLoS path angles: corrected: U[0, pi); printed: U[-pi/2, pi/2) as printed (with cos this folds every path into half the spatial spectrum). psi has M entries in both: the printed M+1-entry vector fits no M-antenna array (NOTES 1)")
     nlos: str = _f("block", choices=("block", "static"),
                    doc="block: NLoS gains/angles re-drawn every period; static: drawn once per run")
     downlink_nlos: str = _f("independent", choices=("independent", "reciprocal", "printed"),

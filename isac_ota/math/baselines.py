@@ -8,8 +8,8 @@ feed-forward.  Plain numpy in, numpy out; no I/O.
 * ``MPC``: finite-horizon QP with DARE terminal cost and |u| <= accel_max, solved by OSQP.
 * ``TxPowerOTA``: the "UAV Tx-power allocated OTA controller" of the paper's ref. [9641840]
   (Park, Di Marco, Fischione, IEEE Commun. Lett. 26(2), 2022).  Its equations are not available
-  to the project, so this is a RECONSTRUCTION following NOTES.md, not the authors' code; see the
-  class docstring for the model and the choices made.
+  to the project, so this is a RECONSTRUCTION (docs/model.md, "Baselines"), not the authors' code;
+  see the class docstring for the model and the choices made.
 """
 from __future__ import annotations
 
@@ -276,7 +276,7 @@ class TxPowerOTA:
     """The Tx-power OTA controller of the paper's ref. [9641840] -- a RECONSTRUCTION.
 
     The paper compares against "a terminal Tx-power-allocation based OTA controller" whose
-    equations are not available to the project (NOTES.md, 'The "Tx-power OTA" baseline').
+    equations are not available to the project (docs/model.md, "Baselines: Tx-power OTA").
     What the paper does say: each UAV has 6^2 = 36 precoding variables (P_n in C^{6x6}, 1800
     for N = 50), the BS (coordinator) does no channel compensation, and the scheme is stable
     but converges slowly because 1800 variables cannot shape the 150 x 300 control operator.
@@ -302,7 +302,7 @@ class TxPowerOTA:
 
         u^(n)_t = Re{h_n^H r[t]} / (gamma c_n ||h_n||^2),   t = 1, 2, 3,
 
-    with c_n = p_n (``combiner='normalised'``, the NOTES reading: the BS knows the powers it
+    with c_n = p_n (``combiner='normalised'``, the team's reading: the BS knows the powers it
     assigned) or c_n = 1 (``combiner='fixed'``).  Hence, with T = D^{-1} Re{H^H H},
     D = diag ||h_n||^2 (T_nn = 1, T_nm = Re{h_n^H h_m}/||h_n||^2 the interference),
 
