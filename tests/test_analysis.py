@@ -380,3 +380,21 @@ def test_isac_ota_run_log_analysed(tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
     assert json.loads(r.stdout)["reproduced"]
+
+
+def test_analysis_skips_periods_without_an_uplink_estimate():
+    """SENSING alpha_ul = NO_ESTIMATE (-1, too few uplink slots received) is no angle: it stays out of
+    the uplink sensing error and its series."""
+    from types import SimpleNamespace
+
+    from analysis.analyze import RunAnalysis
+    from isac_ota.protocol.frames import Sensing
+
+    sc = scenario()
+    ra = RunAnalysis(sc.to_dict())
+    for k, a_ul in enumerate((ra.alpha_true + 1e-3, -1.0, ra.alpha_true - 3e-3)):
+        f = Sensing(RUN, k, 0, "bs", 0, a_ul, -1.0, -1.0)
+        ra.add(SimpleNamespace(frame=f, kind=Kind.SENSING, log_time_ns=k + 1))
+    ra.finish()
+    assert ra.summary()["sensing_error_ul_rad"] == pytest.approx(2e-3)
+    assert ra.sensing_periods == 3
