@@ -125,7 +125,8 @@ class UlaMusic:
     numerator, a lobe's sample lies within (M-1)^2 (pi/L)^2 / 2 < 0.005 of its minimum), then a
     safeguarded Newton iteration on q' in the bracket of each sampled local minimum, best sample
     first, while a sample is within that margin of the best refined minimum (at most 4); the lowest
-    refined minimum wins. The grid (``radar.music_grid``) only sets where the reported spectrum is evaluated
+    refined minimum wins. One source: the estimate is the single maximum. The grid
+    (``radar.music_grid``) only sets where the reported spectrum is evaluated
     (``MusicResult.spectrum_db``, computed on first access).
     """
 
@@ -235,11 +236,14 @@ class UlaMusic:
                 if q[l] - self.margin >= best[0]:
                     break
                 u0 = l * h
-                ql, ul, it = self._newton(C, u0 - h, u0 + h, u0) if self._brackets(C, u0, h) else (q[l], u0, 0)
+                if self._brackets(C, u0, h):
+                    ql, ul, it = self._newton(C, u0 - h, u0 + h, u0)
+                else:   # no sign change of q' around the sample (a flat stretch): keep the sample
+                    ql, ul, it = q[l], u0, 0
                 iters += it
                 if ql < best[0]:
                     best = (ql, ul)
-        else:   # constant q (no information): report the grid's first point
+        else:   # not reached (a circular sequence has a minimum); u = 0, alpha = pi/2
             best = (q[0], 0.0)
         u = (best[1] + np.pi) % (2.0 * np.pi) - np.pi
         alpha = float(np.arccos(np.clip(u / np.pi, -1.0, 1.0)))
