@@ -270,8 +270,8 @@ class BSCore:
                 obj = 0.0
         if not self.ideal:
             self.echoes[k] = _Echo(k, now, None, snr)
-        # realtime: the uplink sensing (W_S and MUSIC, ~0.4 ms at Nr = 60; once ~10 ms) runs after the DL_TX is out (the
-        # next poll), off the control path; the period's DIAG and SENSING follow it
+        # realtime: the uplink sensing (W_S and MUSIC, ~0.4 ms at Nr = 60; once ~10 ms) runs after the
+        # DL_TX is out (the next poll), off the control path; the period's DIAG and SENSING follow it
         self._sense_jobs.append((k, up, down, u.opened, sent, miss, timed_out, snr, status, iters, obj,
                                  self.stats["lost_slots"], self.stats["deadline_misses"]))
         if not self.realtime:   # lockstep: inline, as BSController.uplink (realtime: deferred to poll)
