@@ -1,7 +1,8 @@
 """The one configuration type: a typed, validated scenario.
 
 A scenario is loaded from TOML (``Scenario.from_toml``), from a dict, or built from the
-defaults, which are the paper's Table I with the NOTES readings (corrected forms) switched on.
+defaults, which are the paper's Table I with the NOTES readings (corrected forms, docs/model.md
+"Readings of the paper") switched on.
 Every field declares its allowed range or choices; a bad value raises ``ConfigError`` naming
 the field (``section.key``) and what is allowed.  Processes receive the resulting frozen
 object and never re-validate.
@@ -58,7 +59,7 @@ class ChannelConfig:
     eta_los: float = _f(2.5, lo=0.0, hi=10.0, doc="LoS path-loss exponent")
     eta_nlos: float = _f(3.0, lo=0.0, hi=10.0, doc="NLoS path-loss exponent")
     angle_convention: str = _f("corrected", choices=("corrected", "printed"),
-                               doc="corrected: psi has M entries, NLoS angles U[0, pi); printed: M+1 entries, U[-pi/2, pi/2) (NOTES 1)")
+                               doc="NLoS path angles: corrected: U[0, pi); printed: U[-pi/2, pi/2) as printed (with cos this folds every path into half the spatial spectrum). psi has M entries in both: the printed M+1-entry vector fits no M-antenna array (NOTES 1)")
     nlos: str = _f("block", choices=("block", "static"),
                    doc="block: NLoS gains/angles re-drawn every period; static: drawn once per run")
     downlink_nlos: str = _f("independent", choices=("independent", "reciprocal", "printed"),
@@ -93,8 +94,13 @@ class RadarConfig:
     rcs_factor: float = _f(0.1, lo=0.0, hi=1e6, doc="the 0.1 factor of beta")
     ul_beam_angle: float = _f(math.pi / 4, lo=0.0, hi=math.pi,
                               doc="look direction of the radar beam radiated during the uplink (rad)")
-    music_grid: int = _f(3142, lo=16, hi=10_000_000, doc="MUSIC grid points on [0, pi]")
+    music_grid: int = _f(3142, lo=16, hi=10_000_000,
+                         doc="MUSIC grid points on [0, pi]: where the reported spectrum is evaluated (and, with music_estimator = grid, searched)")
+    music_estimator: str = _f("continuous", choices=("continuous", "grid"),
+                              doc="continuous: the maximum of the MUSIC output over [0, pi] (ULA polynomial, FFT search + Newton; no grid bias); grid: the largest music_grid point refined by a parabola (biased by up to ~1.5e-4 rad at 3142 points)")
     music_normalize: bool = _f(True, doc="normalise a(alpha) in the MUSIC spectrum (uplink a = W_S psi)")
+    min_snapshots: int = _f(1, lo=1, hi=6,
+                            doc="fewest received snapshots (uplink slots / downlink echoes) MUSIC estimates from; fewer: no estimate for that period")
 
 
 @dataclass(frozen=True)

@@ -8,8 +8,8 @@ feed-forward.  Plain numpy in, numpy out; no I/O.
 * ``MPC``: finite-horizon QP with DARE terminal cost and |u| <= accel_max, solved by OSQP.
 * ``TxPowerOTA``: the "UAV Tx-power allocated OTA controller" of the paper's ref. [9641840]
   (Park, Di Marco, Fischione, IEEE Commun. Lett. 26(2), 2022).  Its equations are not available
-  to the project, so this is a RECONSTRUCTION following NOTES.md, not the authors' code; see the
-  class docstring for the model and the choices made.
+  to the project, so this is a RECONSTRUCTION (docs/model.md, "Baselines"), not the authors' code;
+  see the class docstring for the model and the choices made.
 """
 from __future__ import annotations
 
@@ -276,7 +276,7 @@ class TxPowerOTA:
     """The Tx-power OTA controller of the paper's ref. [9641840] -- a RECONSTRUCTION.
 
     The paper compares against "a terminal Tx-power-allocation based OTA controller" whose
-    equations are not available to the project (NOTES.md, 'The "Tx-power OTA" baseline').
+    equations are not available to the project (docs/model.md, "Baselines: Tx-power OTA").
     What the paper does say: each UAV has 6^2 = 36 precoding variables (P_n in C^{6x6}, 1800
     for N = 50), the BS (coordinator) does no channel compensation, and the scheme is stable
     but converges slowly because 1800 variables cannot shape the 150 x 300 control operator.
@@ -302,7 +302,7 @@ class TxPowerOTA:
 
         u^(n)_t = Re{h_n^H r[t]} / (gamma c_n ||h_n||^2),   t = 1, 2, 3,
 
-    with c_n = p_n (``combiner='normalised'``, the NOTES reading: the BS knows the powers it
+    with c_n = p_n (``combiner='normalised'``, the team's reading: the BS knows the powers it
     assigned) or c_n = 1 (``combiner='fixed'``).  Hence, with T = D^{-1} Re{H^H H},
     D = diag ||h_n||^2 (T_nn = 1, T_nm = Re{h_n^H h_m}/||h_n||^2 the interference),
 
@@ -344,10 +344,18 @@ class TxPowerOTA:
     model, not imposed.  (The channel is re-drawn every period, so this is an explanation, not
     a proof; the closed-loop tests check it.)
 
+    Uplink gain gamma (``uplink.gamma_mode``, NOTES 7): ``paper`` uses gamma_ul (100) as the
+    ISAC-OTA uplink does; ``power`` keeps every transmitted sample within the UAV's power,
+    gamma = sqrt(P_UAV) / max|Kbar e_n| over the run's initial errors (``initial_error``): what a UAV
+    of this scheme sends is its LQR acceleration p_n v_n (p_n <= 1), not its state, so the peak is
+    taken over v = -Kbar e. Lower gamma raises the matched filter's noise by 1/gamma and shifts
+    the power allocation towards noise (kappa ~ 1/gamma^2).
+
     Ideal downlink: ``control`` returns the accelerations the UAVs apply.
     """
 
-    def __init__(self, scenario, combiner: str = "normalised", prior_cov=None, gamma=None):
+    def __init__(self, scenario, combiner: str = "normalised", prior_cov=None, gamma=None,
+                 initial_error=None):
         if combiner not in ("normalised", "fixed"):
             raise ValueError(f"combiner must be 'normalised' or 'fixed', got {combiner!r}")
         sw = scenario.swarm
@@ -359,12 +367,27 @@ class TxPowerOTA:
         Sigma = np.eye(6) if prior_cov is None else np.asarray(prior_cov, float)
         Ru = Rbar + Bbar.T @ self.Pbar @ Bbar
         self.b = float(np.trace(self.Kbar.T @ Ru @ self.Kbar @ Sigma))
-        self.gamma = float(scenario.uplink.gamma_ul if gamma is None else gamma)
+        self.gamma = float(self.uplink_gain(scenario, self.Kbar, initial_error) if gamma is None else gamma)
         self.sigma2 = float(scenario.sigma2)
         self.kappa = float(np.trace(Ru)) * self.sigma2 / (2.0 * self.gamma ** 2)
         self._z = None
         self.last_powers = None
         self.last_cost = None
+
+    @staticmethod
+    def uplink_gain(scenario, Kbar: np.ndarray, initial_error=None) -> float:
+        """gamma of this baseline's uplink under ``uplink.gamma_mode`` (see the class docstring)."""
+        upl = scenario.uplink
+        if upl.gamma_mode == "paper":
+            return float(upl.gamma_ul)
+        if initial_error is None:
+            raise ValueError("TxPowerOTA: uplink.gamma_mode = 'power' needs the run's initial error "
+                             "(initial_error, (N, 6)) to bound the transmitted accelerations")
+        e0 = np.asarray(initial_error, float)
+        if e0.ndim != 2 or e0.shape[1] != 6 or not np.all(np.isfinite(e0)):
+            raise ValueError(f"TxPowerOTA: initial_error must be a finite (N, 6) array, got shape {e0.shape}")
+        peak = float(np.max(np.abs(e0 @ np.asarray(Kbar, float).T))) if e0.size else 1.0
+        return float(np.sqrt(upl.uav_tx_power) / max(peak, 1e-12))
 
     # -- the optimised part -------------------------------------------------------------------
     def interference(self, H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
