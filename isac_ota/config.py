@@ -171,12 +171,11 @@ class VehicleConfig:
     heartbeat_timeout_s: float = _f(3.0, lo=0.0, lo_open=True, hi=600.0, doc="a vehicle without HEARTBEAT for this long is gone (its UAV's liveliness token alive/uav/<n> is dropped)")
     command_timeout_s: float = _f(0.0, lo=0.0, hi=60.0, doc="COMMAND_ACK wait per attempt; 0: auto (builtin 0.25 s, mavlink 1 s)")
     recover_timeout_s: float = _f(30.0, lo=0.0, lo_open=True, hi=3600.0, doc="a gone vehicle: one reconnect / re-arm / rejoin attempt (retried until the run ends)")
-    tau: float = _f(0.3, lo=0.0, hi=10.0, doc="builtin: first-order acceleration lag s (ArduCopter 4.7 SITL measured ~0.3)")
-    drag: float = _f(0.0, lo=0.0, hi=100.0, doc="builtin: linear drag 1/s (0: double integrator, like GUID_OPTIONS=0)")
-    accel_max: float = _f(100.0, lo=0.0, lo_open=True, hi=1e4, doc="builtin: commanded acceleration limit m/s^2 (wide: the paper's LQR asks up to ~80 m/s^2 at N=10)")
-    speed_max: float = _f(50.0, lo=0.0, lo_open=True, hi=1e4, doc="builtin: horizontal speed limit m/s")
-    climb_max: float = _f(10.0, lo=0.0, lo_open=True, hi=1e4, doc="builtin: climb / descent rate limit m/s")
-    ekf_delay_s: float = _f(0.5, lo=0.0, hi=600.0, doc="builtin: arming refused (EKF not ready) for this long after boot")
+    profile: str = _f("arducopter",
+                      doc="builtin: how the built-in vehicles respond and boot: arducopter (ArduCopter 4.7 SITL as measured: jerk-limited ramp 3.9 m/s^3, 45 deg tilt, 10.2 m/s), px4 (PX4 SIH OFFBOARD: 0.89 a_sp(t - 0.24 s) - 0.75 v, climb bias, RTL on offboard loss), ideal (first-order lag 0.3 s, no drag, wide limits: the model before profiles), or the path of a TOML profile (isac-ota vehicle-id writes one); docs/model.md 'Built-in vehicle profiles'")
+    boot: str = _f("simple", choices=("simple", "autopilot"),
+                   doc="builtin: simple: arming refused for ekf_delay_s, then GUIDED/OFFBOARD, arm, take off (position streamed from boot, SYS_STATUS sent); autopilot: the profile's autopilot boot as measured (ArduCopter: GUIDED accepted early then reset to STABILIZE at 'ArduPilot Ready', arming allowed in STABILIZE without position, LOCAL_POSITION_NED and GUIDED only once the EKF uses GPS at ekf_delay_s, auto-disarm after DISARM_DELAY 10 s on the ground, no SYS_STATUS unless requested); the profile's other boot times scale with ekf_delay_s")
+    ekf_delay_s: float = _f(0.5, lo=0.0, hi=600.0, doc="builtin: the EKF is ready (arming accepted; boot = autopilot: position available) this long after boot (real ArduCopter SITL: 41 s)")
 
 
 @dataclass(frozen=True)
@@ -260,6 +259,12 @@ class Scenario:
                               f"got {self.uplink.sensing_dim}")
         if tuple(self.channel.bs_position[:2]) == tuple(self.radar.object_position[:2]):
             raise ConfigError("radar.object_position must not lie on the BS's vertical (its angle is undefined)")
+        from isac_ota.vehicle_profile import ProfileError, load
+
+        try:
+            load(self.vehicle.profile)
+        except ProfileError as exc:
+            raise ConfigError(f"vehicle.profile: {exc}") from None
 
     # -- derived quantities -------------------------------------------------------------------
     @property

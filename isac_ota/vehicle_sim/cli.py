@@ -2,6 +2,9 @@
 
     isac-ota vehicle --listen tcpin:127.0.0.1:5760 --sysid 1 --home 0,0,0 [--lockstep]
     isac-ota vehicle -I 2            # like SITL -I 2: tcpin:127.0.0.1:5780, sysid 3
+    isac-ota vehicle --profile arducopter --boot autopilot --ekf-delay 41   # ArduCopter SITL as measured
+    isac-ota vehicle --profile px4 --listen udpin:127.0.0.1:14540           # PX4 SIH as measured
+    isac-ota vehicle --profile my-vehicle.toml   # a profile written by `isac-ota vehicle-id`
     isac-ota vehicle --fleet --scenario-json s.json --ids 0-9 --urls-out urls.json [--fault restart:3:8]
                                      # host mode: one server per UAV of the scenario on free loopback
                                      # ports (what `isac-ota run` starts for vehicle.backend = builtin)
@@ -9,6 +12,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import signal
 import sys
 import threading
@@ -36,15 +40,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "the agent's --offset for this vehicle must be the same")
     p.add_argument("--lockstep", action="store_true",
                    help="advance physics only on MAV_CMD_USER_1 steps from the agent (deterministic)")
-    p.add_argument("--autopilot", choices=["ardupilot", "px4"], default="ardupilot",
-                   help="protocol flavour: ArduCopter GUIDED (default) or PX4 OFFBOARD")
-    p.add_argument("--ekf-delay", type=float, default=1.0,
-                   help="seconds after start before arming is accepted (ArduCopter SITL: ~40 s)")
-    p.add_argument("--tau", type=float, default=0.3, help="acceleration response time constant [s]")
-    p.add_argument("--drag", type=float, default=0.0, help="linear drag [1/s] (0: double integrator)")
+    p.add_argument("--profile", default=None, metavar="NAME|FILE",
+                   help="vehicle profile: arducopter, px4, ideal or a TOML file (docs/model.md 'Built-in "
+                        "vehicle profiles'); sets the response, limits, timeouts and the autopilot flavour. "
+                        "Without it: the pre-profile model (tau 0.3 s, 5 m/s^2, 15 m/s)")
+    p.add_argument("--boot", choices=["simple", "autopilot"], default="simple",
+                   help="with --profile: simple boot, or the profile's autopilot boot (ArduCopter: mode "
+                        "reset at 'ArduPilot Ready', position only once the EKF uses GPS, auto-disarm ...)")
+    p.add_argument("--autopilot", choices=["ardupilot", "px4"], default=None,
+                   help="protocol flavour: ArduCopter GUIDED (default) or PX4 OFFBOARD (default: the profile's)")
+    p.add_argument("--ekf-delay", type=float, default=None,
+                   help="seconds after start before arming is accepted / the EKF uses GPS (default 1; "
+                        "--profile with --boot autopilot: the profile's, ArduCopter SITL 41 s)")
+    p.add_argument("--tau", type=float, default=None, help="acceleration response time constant [s] (default 0.3)")
+    p.add_argument("--drag", type=float, default=None, help="linear drag [1/s] (0: double integrator)")
     p.add_argument("--guid-timeout", type=float, default=None,
                    help="brake when setpoints stop for this long [s] (default 3, PX4 flavour 1)")
-    p.add_argument("--accel-max", type=float, default=5.0, help="acceleration limit [m/s^2]")
+    p.add_argument("--accel-max", type=float, default=None, help="acceleration limit [m/s^2] (default 5)")
     p.add_argument("--refuse-arm", action="store_true", help="fault: always refuse arming")
     p.add_argument("--reject-guided", action="store_true", help="fault: refuse GUIDED/OFFBOARD")
     p.add_argument("--ignore-commands", action="store_true", help="fault: never send COMMAND_ACK")
@@ -69,13 +81,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def build_server(args) -> VehicleServer:
     listen = args.listen or f"tcpin:127.0.0.1:{5760 + 10 * args.instance}"
     sysid = args.sysid if args.sysid is not None else args.instance + 1
-    mp = dict(tau=args.tau, drag=args.drag, accel_max_xy=args.accel_max, accel_max_z=args.accel_max)
-    if args.guid_timeout is not None:
-        mp["guid_timeout"] = args.guid_timeout
-    opt = ServerOptions(autopilot=args.autopilot, ekf_ready_delay=args.ekf_delay,
-                        refuse_arm=args.refuse_arm, reject_guided=args.reject_guided,
-                        ignore_commands=args.ignore_commands, silence_after=args.silence_after,
-                        model=ModelParams(**mp), verbose=args.verbose)
+    explicit = {k: v for k, v in (("tau", args.tau), ("drag", args.drag), ("accel_max_xy", args.accel_max),
+                                  ("accel_max_z", args.accel_max), ("guid_timeout", args.guid_timeout))
+                if v is not None}
+    faults = dict(refuse_arm=args.refuse_arm, reject_guided=args.reject_guided,
+                  ignore_commands=args.ignore_commands, silence_after=args.silence_after,
+                  verbose=args.verbose)
+    if args.profile:
+        from isac_ota.vehicle_profile import ProfileError, load
+
+        try:
+            prof = load(args.profile)
+        except ProfileError as exc:
+            raise SystemExit(f"isac-ota vehicle: {exc}")
+        ekf = args.ekf_delay if args.ekf_delay is not None else (None if args.boot == "autopilot" else 1.0)
+        opt = ServerOptions.from_profile(prof, boot=args.boot, ekf_delay=ekf, **faults)
+        if args.autopilot:
+            opt.autopilot = args.autopilot
+        opt.model = dataclasses.replace(opt.model, **explicit)
+    else:
+        mp = dict(tau=0.3, drag=0.0, accel_max_xy=5.0, accel_max_z=5.0)
+        mp.update(explicit)
+        opt = ServerOptions(autopilot=args.autopilot or "ardupilot",
+                            ekf_ready_delay=1.0 if args.ekf_delay is None else args.ekf_delay,
+                            model=ModelParams(**mp), **faults)
     return VehicleServer(listen, sysid=sysid, home=args.home, lockstep=args.lockstep, options=opt)
 
 
@@ -169,7 +198,7 @@ def run(args) -> int:
         url = srv.url
     except ValueError:
         url = "(see --listen)"
-    print(f"vehicle sysid {srv.sysid} ({args.autopilot}{', lockstep' if args.lockstep else ''}) "
+    print(f"vehicle sysid {srv.sysid} ({srv.opt.autopilot}{', profile ' + args.profile if args.profile else ''}{', lockstep' if args.lockstep else ''}) "
           f"serving MAVLink on {srv.listen}; agent connection string: {url}; home {tuple(float(x) for x in srv.home)}",
           file=sys.stderr, flush=True)
     try:

@@ -5,14 +5,14 @@ from isac_ota.fleet import homes, lockstep, sysid
 
 
 def server_options(scenario, **faults):
-    """ServerOptions of the built-in vehicle from ``scenario.vehicle`` (plus fault flags)."""
-    from .model import ModelParams
+    """ServerOptions of the built-in vehicle from ``scenario.vehicle`` (profile, boot, EKF delay;
+    plus fault flags)."""
+    from isac_ota.vehicle_profile import load
+
     from .server import ServerOptions
 
     vc = scenario.vehicle
-    mp = ModelParams(tau=vc.tau, drag=vc.drag, accel_max_xy=vc.accel_max, accel_max_z=vc.accel_max,
-                     vel_max_xy=vc.speed_max, vel_max_up=vc.climb_max, vel_max_down=vc.climb_max)
-    return ServerOptions(ekf_ready_delay=vc.ekf_delay_s, model=mp, **faults)
+    return ServerOptions.from_profile(load(vc.profile), boot=vc.boot, ekf_delay=vc.ekf_delay_s, **faults)
 
 
 def host_servers(scenario, ids, listen: str = "tcpin:127.0.0.1:0", faults: dict | None = None) -> list:

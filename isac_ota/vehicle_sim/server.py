@@ -24,6 +24,22 @@ It serves MAVLink on a pymavlink connection string (``tcpin:127.0.0.1:5760``, ``
 * LOCAL_POSITION_NED streamed at the requested interval (off until requested, like the agent expects to
   have to request it), plus after every lockstep step.
 
+* REQUEST_DATA_STREAM answered as ArduPilot does (no ACK; rate 0 or start_stop 0 stops):
+  MAV_DATA_STREAM_POSITION -> LOCAL_POSITION_NED + GLOBAL_POSITION_INT, EXTENDED_STATUS -> SYS_STATUS,
+  ALL -> both, so a stock ground station sees the vehicle without SET_MESSAGE_INTERVAL.
+
+Autopilot boot behaviour (each switchable in :class:`ServerOptions`; ``ServerOptions.from_profile``
+with boot="autopilot" sets them as the profile's autopilot does; default off = the simple boot):
+``boot_on_connect`` (the boot clock starts when a client first speaks, like SITL), ``mode_reset_at_ready``
+(ArduCopter accepts GUIDED early, then resets to STABILIZE at "ArduPilot Ready", ``ready_delay``),
+``guided_needs_position`` ("Mode change to GUIDED failed: requires position" until the EKF uses GPS),
+``arm_in_stabilize`` (pre-arm checks pass at ``arm_delay``; STABILIZE arms without position),
+``position_after_ekf`` (no LOCAL_POSITION_NED / HOME_POSITION / GLOBAL_POSITION_INT before the EKF uses
+GPS at ``ekf_ready_delay``), ``disarm_delay`` (auto-disarm on the ground, "Disarming motors"),
+``sys_status`` (SYS_STATUS at 1 Hz unrequested; ArduPilot SERIAL0: off), ``boot_texts`` (ArduPilot's
+boot STATUSTEXTs with their severities).  PX4 (``autopilot="px4"``): OFFBOARD only after setpoints
+streamed, offboard loss -> AUTO_RTL (the model's timeout_action "rtl"), AUTO LOITER / RTL / LAND modes.
+
 Fault injection (:class:`ServerOptions`): ``no_heartbeat`` (never sends anything at all),
 ``ignore_commands`` (heartbeats but never an ACK), ``silence_after`` (all output stops after T s:
 heartbeat loss), ``refuse_arm``, ``reject_guided`` (GUIDED / OFFBOARD DENIED).
@@ -50,8 +66,12 @@ EARTH_R = 6378137.0
 MAV_CMD_USER_1 = 31010
 ARDU_GUIDED, ARDU_LAND, ARDU_BRAKE, ARDU_STABILIZE = 4, 9, 17, 0
 PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_SUB_LOITER = 4, 6, 3
+PX4_SUB_RTL, PX4_SUB_LAND = 5, 6
 PX4_HOLD = (PX4_MAIN_AUTO << 16) | (PX4_SUB_LOITER << 24)
+PX4_RTL = (PX4_MAIN_AUTO << 16) | (PX4_SUB_RTL << 24)
+PX4_LAND = (PX4_MAIN_AUTO << 16) | (PX4_SUB_LAND << 24)
 PX4_OFFBOARD = PX4_MAIN_OFFBOARD << 16
+MSG_SYS_STATUS, MSG_GLOBAL_POSITION_INT = 1, 33
 
 
 @dataclass
@@ -66,6 +86,42 @@ class ServerOptions:
     heartbeat_hz: float = 1.0
     model: ModelParams = field(default_factory=ModelParams)
     verbose: bool = False
+    # autopilot boot behaviour (all off: the simple boot)
+    boot_on_connect: bool = False          # boot clock starts when a client first speaks (SITL)
+    mode_reset_at_ready: bool = False      # ArduCopter: mode -> STABILIZE at "ArduPilot Ready"
+    ready_delay: float = 2.35              # boot clock s of "ArduPilot Ready"
+    guided_needs_position: bool = False    # GUIDED / BRAKE FAILED ("requires position") before the EKF
+    arm_in_stabilize: bool = False         # pre-arm passes at arm_delay; STABILIZE arms without position
+    arm_delay: float = 22.0                # boot clock s at which the pre-arm checks pass
+    position_after_ekf: bool = False       # no position messages before the EKF uses GPS
+    disarm_delay: float = 0.0              # armed on the ground this long -> disarm (0: never)
+    sys_status: bool = True                # SYS_STATUS at 1 Hz without being asked
+    boot_texts: bool = False               # ArduPilot's boot STATUSTEXTs
+
+    @classmethod
+    def from_profile(cls, profile, boot: str = "simple", ekf_delay: float | None = None,
+                     **kw) -> "ServerOptions":
+        """Options of a built-in vehicle of ``profile`` (isac_ota.vehicle_profile.VehicleProfile).
+
+        boot "simple": arming refused for ekf_delay s, position from boot, SYS_STATUS (the boot
+        before profiles).  boot "autopilot": the profile's autopilot boot; the profile's boot times
+        scale so that the EKF is ready at ekf_delay s (None: the profile's real time)."""
+        if boot not in ("simple", "autopilot"):
+            raise ValueError(f"boot must be 'simple' or 'autopilot', not {boot!r}")
+        opt = dict(autopilot=profile.autopilot, model=profile.model_params())
+        t_ekf = profile.boot_position_s if ekf_delay is None else float(ekf_delay)
+        opt["ekf_ready_delay"] = t_ekf
+        if boot == "autopilot":
+            scale = t_ekf / profile.boot_position_s if profile.boot_position_s > 0 else 0.0
+            ap = profile.autopilot == "ardupilot"
+            opt.update(boot_on_connect=True, position_after_ekf=True,
+                       disarm_delay=profile.disarm_delay_s, sys_status=profile.sys_status)
+            if ap:
+                opt.update(mode_reset_at_ready=True, ready_delay=profile.boot_ready_s * scale,
+                           guided_needs_position=True, arm_in_stabilize=True,
+                           arm_delay=profile.boot_arm_s * scale, boot_texts=True)
+        opt.update(kw)
+        return cls(**opt)
 
 
 def enu_home_to_latlon(home_enu) -> tuple[float, float, float]:
@@ -114,6 +170,12 @@ class VehicleServer:
         self._last_step_seq: float | None = None
         self.steps = 0
         self._peer_seen = False
+        self._boot_t0: float | None = None if self.opt.boot_on_connect else self._t0
+        self._ready_done = False
+        self._ekf_announced = False
+        self._ground_armed_since: float | None = None
+        self._requested: set[int] = set()           # streams asked for (SYS_STATUS via data streams)
+        self.texts: list[tuple[int, str]] = []      # (severity, text) sent
         self.received: list = []                    # every message received (for tests/debugging)
         self.acks: list[tuple[int, int]] = []       # (command, result) sent
 
@@ -136,6 +198,8 @@ class VehicleServer:
 
     def start(self) -> "VehicleServer":
         self._t0 = time.monotonic()
+        if not self.opt.boot_on_connect:
+            self._boot_t0 = self._t0
         self._thread = threading.Thread(target=self.serve_forever, name=f"vehicle-{self.sysid}",
                                         daemon=True)
         self._thread.start()
@@ -172,8 +236,22 @@ class VehicleServer:
         o = self.opt
         return o.no_heartbeat or (o.silence_after is not None and self._elapsed() > o.silence_after)
 
+    def boot_elapsed(self) -> float:
+        """Seconds on the boot clock (0 until a client spoke, with boot_on_connect)."""
+        return 0.0 if self._boot_t0 is None else time.monotonic() - self._boot_t0
+
     def _ekf_ready(self) -> bool:
+        if self.opt.boot_on_connect:
+            return self._boot_t0 is not None and self.boot_elapsed() >= self.opt.ekf_ready_delay
         return self._elapsed() >= self.opt.ekf_ready_delay
+
+    def _prearm_ready(self) -> bool:
+        if self.opt.arm_in_stabilize:
+            return self._boot_t0 is not None and self.boot_elapsed() >= self.opt.arm_delay
+        return self._ekf_ready()
+
+    def _has_position(self) -> bool:
+        return not self.opt.position_after_ekf or self._ekf_ready()
 
     def _send(self, msg) -> None:
         if self._silent():
@@ -189,6 +267,8 @@ class VehicleServer:
             command, result, 0, 0, m.get_srcSystem(), m.get_srcComponent()))
 
     def _statustext(self, text: str, severity=mavlink.MAV_SEVERITY_WARNING) -> None:
+        self.texts.append((int(severity), text))
+        del self.texts[:-200]
         self._send(mavlink.MAVLink_statustext_message(severity, text.encode()[:50]))
 
     def _time_boot_ms(self) -> int:
@@ -214,16 +294,30 @@ class VehicleServer:
 
     def _send_sys_status(self) -> None:
         bit = mavlink.MAV_SYS_STATUS_PREARM_CHECK
-        health = bit if (self._ekf_ready() and not self.opt.refuse_arm) else 0
+        health = bit if (self._prearm_ready() and not self.opt.refuse_arm) else 0
         self._send(mavlink.MAVLink_sys_status_message(bit, bit, health, 0, 12600, -1, -1,
                                                       0, 0, 0, 0, 0, 0))
 
     def _send_local_position(self) -> None:
+        if not self._has_position():           # ArduPilot: no local position before the EKF origin
+            return
         m = self.model
         self._send(mavlink.MAVLink_local_position_ned_message(
             self._time_boot_ms(), *(float(x) for x in m.p), *(float(x) for x in m.v)))
 
+    def _send_global_position(self) -> None:
+        if not self._has_position():
+            return
+        m = self.model
+        lat, lon, alt = enu_home_to_latlon(self.home + np.array([m.p[1], m.p[0], -m.p[2]]))
+        cms = [int(round(float(x) * 100)) for x in m.v]
+        self._send(mavlink.MAVLink_global_position_int_message(
+            self._time_boot_ms(), int(lat * 1e7), int(lon * 1e7), int(alt * 1000),
+            int(round(-float(m.p[2]) * 1000)), *cms, 65535))
+
     def _send_home(self) -> None:
+        if not self._has_position():           # home is set with the EKF origin
+            return
         lat, lon, alt = enu_home_to_latlon(self.home)
         self._send(mavlink.MAVLink_home_position_message(
             int(lat * 1e7), int(lon * 1e7), int(alt * 1000), 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0],
@@ -231,7 +325,13 @@ class VehicleServer:
 
     _SENDERS = {mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "_send_local_position",
                 mavlink.MAVLINK_MSG_ID_HOME_POSITION: "_send_home",
-                mavlink.MAVLINK_MSG_ID_HEARTBEAT: "_send_heartbeat"}
+                mavlink.MAVLINK_MSG_ID_HEARTBEAT: "_send_heartbeat",
+                MSG_SYS_STATUS: "_send_sys_status",
+                MSG_GLOBAL_POSITION_INT: "_send_global_position"}
+    # ArduPilot's data streams (GCS_MAVLink: STREAM_POSITION, STREAM_EXTENDED_STATUS) we can fill
+    _DATA_STREAMS = {mavlink.MAV_DATA_STREAM_POSITION: (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                                                        MSG_GLOBAL_POSITION_INT),
+                     mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: (MSG_SYS_STATUS,)}
 
     # ---- incoming -----------------------------------------------------------------------------
     def _for_me(self, m) -> bool:
@@ -244,6 +344,12 @@ class VehicleServer:
             return
         if not self._peer_seen:             # a new client: greet it at once instead of within 1 s
             self._peer_seen = True
+            if self._boot_t0 is None:       # SITL starts simulating when its client connects
+                self._boot_t0 = time.monotonic()
+                if self.opt.boot_texts:
+                    for text in ("ArduCopter V4.7.0-dev (built-in vehicle)", "Frame: QUAD/X",
+                                 "EKF3 IMU0 initialised", "EKF3 IMU1 initialised"):
+                        self._statustext(text, mavlink.MAV_SEVERITY_INFO)
             self._send_heartbeat()
         self.received.append(m)
         if len(self.received) > 10000:
@@ -254,12 +360,27 @@ class VehicleServer:
             self._command(m)
         elif t == "SET_POSITION_TARGET_LOCAL_NED" and self._for_me(m):
             self._setpoint(m)
+        elif t == "REQUEST_DATA_STREAM" and self._for_me(m):
+            self._data_stream(m)
         elif t == "SET_MODE" and self._for_me(m):
             if self.opt.ignore_commands:
                 return
             res = self._set_mode(int(m.base_mode), float(m.custom_mode), 0.0)
             self._ack(m, mavlink.MAV_CMD_DO_SET_MODE, res)
             self._send_heartbeat()
+
+    def _data_stream(self, m) -> None:
+        """ArduPilot: set the stream's rate (Hz); start_stop 0 or rate 0 stops it; no ACK."""
+        sid = int(m.req_stream_id)
+        ids = (sorted({i for v in self._DATA_STREAMS.values() for i in v})
+               if sid == mavlink.MAV_DATA_STREAM_ALL else self._DATA_STREAMS.get(sid, ()))
+        hz = float(m.req_message_rate) if int(m.start_stop) else 0.0
+        for mid in ids:
+            if hz <= 0:
+                self._intervals.pop(mid, None)
+            else:
+                self._intervals[mid] = 1.0 / hz
+                self._next_send[mid] = 0.0
 
     def _command(self, m) -> None:
         c = int(m.command)
@@ -312,7 +433,12 @@ class VehicleServer:
             if main != PX4_MAIN_OFFBOARD:
                 if main == PX4_MAIN_AUTO:
                     self.custom_mode = (main << 16) | (sub << 24)
-                    m.set_target(vel=np.zeros(3))
+                    if sub == PX4_SUB_RTL and m.armed:
+                        m.rtl()
+                    elif sub == PX4_SUB_LAND and m.armed:
+                        m.land()
+                    else:
+                        m.set_target(vel=np.zeros(3))
                     return R.MAV_RESULT_ACCEPTED
                 return R.MAV_RESULT_DENIED
             if self.opt.reject_guided:
@@ -326,6 +452,15 @@ class VehicleServer:
             self.custom_mode = PX4_OFFBOARD
             return R.MAV_RESULT_ACCEPTED
         mode = int(p2)
+        names = {ARDU_GUIDED: "GUIDED", ARDU_BRAKE: "BRAKE"}
+        if (mode in names and self.opt.guided_needs_position and not self._ekf_ready()
+                and (not self.opt.mode_reset_at_ready or self._ready_done)):
+            self._statustext(f"Mode change to {names[mode]} failed: requires position")
+            return R.MAV_RESULT_FAILED
+        if mode == ARDU_STABILIZE and self.opt.arm_in_stabilize:
+            self.custom_mode = mode
+            m.clear_target()
+            return R.MAV_RESULT_ACCEPTED
         if mode == ARDU_GUIDED:
             if self.opt.reject_guided:
                 self._statustext("Flight mode change failed")
@@ -348,6 +483,8 @@ class VehicleServer:
         if not arm:
             if not m.on_ground and not force:
                 return R.MAV_RESULT_FAILED
+            if m.armed and self.opt.boot_texts:
+                self._statustext("Disarming motors", mavlink.MAV_SEVERITY_INFO)
             m.armed = False
             m.clear_target()
             return R.MAV_RESULT_ACCEPTED
@@ -356,6 +493,23 @@ class VehicleServer:
         if self.opt.refuse_arm:
             self._statustext("PreArm: fault injected (refuse_arm)")
             return R.MAV_RESULT_FAILED
+        if self.opt.arm_in_stabilize and not self.px4:
+            # ArduCopter: pre-arm checks (MAV_RESULT_FAILED + CRITICAL texts) until they pass; then
+            # STABILIZE arms without a position, GUIDED / BRAKE need one
+            if not self._prearm_ready():
+                self._statustext("PreArm: AHRS: waiting for home", mavlink.MAV_SEVERITY_CRITICAL)
+                return R.MAV_RESULT_FAILED
+            if self.custom_mode not in (ARDU_STABILIZE, ARDU_GUIDED, ARDU_BRAKE):
+                self._statustext("Arm: Mode not armable", mavlink.MAV_SEVERITY_CRITICAL)
+                return R.MAV_RESULT_FAILED
+            if self.custom_mode != ARDU_STABILIZE and not self._ekf_ready():
+                self._statustext("Arm: Mode requires position", mavlink.MAV_SEVERITY_CRITICAL)
+                return R.MAV_RESULT_FAILED
+            m.armed = True
+            m.clear_target()
+            self._ground_armed_since = time.monotonic()
+            self._statustext("Arming motors", mavlink.MAV_SEVERITY_INFO)
+            return R.MAV_RESULT_ACCEPTED
         if not self._ekf_ready():
             left = self.opt.ekf_ready_delay - self._elapsed()
             self._statustext(f"PreArm: EKF3 waiting for GPS ({left:.0f}s)")
@@ -365,6 +519,7 @@ class VehicleServer:
             return R.MAV_RESULT_FAILED
         m.armed = True
         m.clear_target()
+        self._ground_armed_since = time.monotonic()
         if self.px4 and self.custom_mode == PX4_OFFBOARD and self._last_setpoint is not None:
             self._apply_setpoint(self._last_setpoint)
         self._statustext("Arming motors", mavlink.MAV_SEVERITY_INFO)
@@ -431,10 +586,12 @@ class VehicleServer:
 
     def _periodic(self, now: float) -> None:
         el = now - self._t0
+        self._boot_events(now)
         if el >= self._next_hb:
             self._next_hb = el + 1.0 / self.opt.heartbeat_hz
             self._send_heartbeat()
-            self._send_sys_status()
+            if self.opt.sys_status and MSG_SYS_STATUS not in self._intervals:
+                self._send_sys_status()
         for mid, iv in list(self._intervals.items()):
             if el >= self._next_send.get(mid, 0.0):
                 self._next_send[mid] = el + iv
@@ -445,6 +602,48 @@ class VehicleServer:
                 and m.target is not None):
             m.armed = False
             m.clear_target()
+
+    def _boot_events(self, now: float) -> None:
+        o, m = self.opt, self.model
+        if self._boot_t0 is not None:
+            b = now - self._boot_t0
+            if o.mode_reset_at_ready and not self._ready_done and b >= o.ready_delay:
+                self._ready_done = True
+                if not self.px4:
+                    self.custom_mode = ARDU_STABILIZE      # the initial mode is applied at ready
+                self._statustext("ArduPilot Ready", mavlink.MAV_SEVERITY_INFO)
+                self._send_heartbeat()
+            if o.position_after_ekf and not self._ekf_announced and self._ekf_ready():
+                self._ekf_announced = True
+                if o.boot_texts:
+                    for text in ("EKF3 IMU0 origin set", "EKF3 IMU1 origin set", "EKF3 IMU0 is using GPS",
+                                 "EKF3 IMU1 is using GPS"):
+                        self._statustext(text, mavlink.MAV_SEVERITY_INFO)
+        # auto-disarm: armed, on the ground and not taking off for disarm_delay (DISARM_DELAY)
+        if o.disarm_delay > 0 and m.armed:
+            if not m.on_ground or self._lifting():
+                self._ground_armed_since = None
+            elif self._ground_armed_since is None:
+                self._ground_armed_since = now
+            elif now - self._ground_armed_since >= o.disarm_delay:
+                m.armed = False
+                m.clear_target()
+                self._ground_armed_since = None
+                self._statustext("Disarming motors", mavlink.MAV_SEVERITY_INFO)
+                self._send_heartbeat()
+        # PX4: offboard loss -> the model flies RTL: report the mode
+        if self.px4 and m.failsafe == "rtl" and self.custom_mode == PX4_OFFBOARD:
+            self.custom_mode = PX4_RTL
+            self._statustext("Failsafe activated: no offboard signal, RTL", mavlink.MAV_SEVERITY_CRITICAL)
+            self._send_heartbeat()
+
+    def _lifting(self) -> bool:
+        tgt = self.model.target
+        if tgt is None:
+            return False
+        return bool((tgt.pos is not None and tgt.pos[2] < self.model.p[2] - 0.05)
+                    or (tgt.vel is not None and tgt.vel[2] < 0)
+                    or (tgt.acc is not None and tgt.acc[2] < 0))
 
     def _wait_s(self, now: float) -> float:
         """How long the loop may wait for a message: until the next periodic send is due (heartbeat,
