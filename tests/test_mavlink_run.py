@@ -23,7 +23,11 @@ pytestmark = pytest.mark.timeout(180)
 # docs/results.md: measured |final_builtin - final_integrator| = 0.0029 at N=10, K=600, seed 1
 FINAL_ABS_TOL = 0.01          # m or m/s, mean |x - x_ref| over the swarm at the last period
 MEAN_REL_TOL = 0.05           # mean state error over the run, relative
-SMALL = ["--uavs", "4", "--antennas", "16", "--set", "radar.music_grid=256", "--periods", "300"]
+# vehicle.profile=ideal: these tests compare against the ideal double integrator / check that the
+# swarm keeps converging around a faulty vehicle; the default arducopter profile converges slower
+# (issue 12, the agent side's convergence work) and is exercised by test_default_profile_run_n4
+IDEAL = ["--set", "vehicle.profile=ideal"]
+SMALL = ["--uavs", "4", "--antennas", "16", "--set", "radar.music_grid=256", "--periods", "300", *IDEAL]
 
 
 def run(tmp_path, name, *extra, record=False):
@@ -39,7 +43,7 @@ def run(tmp_path, name, *extra, record=False):
 
 
 def test_builtin_vehicles_match_the_double_integrator_n10(tmp_path):
-    k = ["--uavs", "10", "--periods", "600", "--seed", "1"]
+    k = ["--uavs", "10", "--periods", "600", "--seed", "1", *IDEAL]
     si, xi, _ = run(tmp_path, "integrator", *k, "--vehicle", "integrator")
     sb, xb, _ = run(tmp_path, "builtin", *k, record=True)          # the default backend
     assert sb["vehicle"] == "builtin" and si["vehicle"] == "integrator"
@@ -91,3 +95,17 @@ def test_vehicle_restart_mid_run_rejoins(tmp_path):
     assert np.linalg.norm(x[-1, 1, 3:] - x[k_back, 1, 3:]) > 0 or np.linalg.norm(x[-1, 1, :3] - x[k_back, 1, :3]) > 0.01
     final, first = _tracking(x, 600)
     assert np.all(np.isfinite(final)) and np.all(final < first), final   # the rejoined UAV is controlled again
+
+
+@pytest.mark.parametrize("profile", ["arducopter", "px4"])
+def test_profile_runs_end_to_end(tmp_path, profile):
+    """The default run (arducopter profile) and the px4 profile (PX4 protocol: OFFBOARD bring-up)
+    start at the simulator's initial state and finish with every process healthy; the profile's
+    dynamics make the tracking worse than the ideal vehicle's, but it stays bounded."""
+    extra = [] if profile == "arducopter" else ["--set", f"vehicle.profile={profile}"]
+    s, x, _ = run(tmp_path, profile, "--uavs", "4", "--antennas", "16", "--set", "radar.music_grid=256",
+                  "--periods", "200", *extra)
+    assert s["vehicle"] == "builtin" and s["vehicle_events"] == [] and s["uavs_gone"] == []
+    x0 = initial_state(Scenario().with_overrides({"swarm.uavs": 4}))
+    assert np.max(np.abs(x[0] - x0)) <= 0.06
+    assert np.all(np.isfinite(x)) and s["final_state_error"] < s["state_error"][0]
