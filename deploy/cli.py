@@ -25,6 +25,7 @@ COMMANDS = {
     "agent": ("uav_agent.main", "a UAV agent process (one UAV or a range)"),
     "record": ("isac_ota.recorder.run", "record every frame of a run to MCAP"),
     "vehicle": ("isac_ota.vehicle_sim.cli", "the built-in MAVLink vehicle (ArduCopter GUIDED subset)"),
+    "vehicle-id": ("uav_agent.vehicle_id", "identify a MAVLink vehicle's acceleration response, write a vehicle profile"),
     "figures": ("isac_ota.analysis.figures", "regenerate the paper's Figs. 3 to 9"),
     "replay": ("isac_ota.analysis.replay", "publish a recorded log back onto Zenoh"),
     "rerun-bs": ("isac_ota.analysis.rerun_bs", "re-run the BS algorithm on a log's recorded inputs"),

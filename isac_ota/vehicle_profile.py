@@ -367,9 +367,10 @@ def simulate_axis(t, a_sp, seg, gain, drag, bias, delay, tau, jerk, accel_max, v
     return v
 
 
-def _normal_sums(t, a_sp, v, seg, D, Tau, J, A, bias: bool):
+def _normal_sums(t, a_sp, v, seg, D, Tau, J, A, bias: bool, skip: int = 0):
     """Sums of the integrated regression v(t)-v(t0) = gain*U - drag*V (+ bias*(t-t0)) for every
-    candidate: M (C, k, k), b (C, k), y'y.  Nothing of size T x C is stored."""
+    candidate: M (C, k, k), b (C, k), y'y.  Nothing of size T x C is stored.  The first ``skip``
+    samples of a segment only feed the shaping (input history), not the regression."""
     k = 3 if bias else 2
     C = D.size
     M = np.zeros((C, k, k))
@@ -383,9 +384,12 @@ def _normal_sums(t, a_sp, v, seg, D, Tau, J, A, bias: bool):
         h = float(np.median(np.diff(ts)))
         U = np.zeros(C)
         Vi = 0.0
+        j0 = min(skip, len(idx) - 3)
         for j, u in enumerate(_shaped(a_sp[idx], h, D, Tau, J, A)):
-            y = vs[j] - vs[0]
-            cols = [U, np.full(C, -Vi)] + ([np.full(C, ts[j] - ts[0])] if bias else [])
+            if j < j0:
+                continue
+            y = vs[j] - vs[j0]
+            cols = [U, np.full(C, -Vi)] + ([np.full(C, ts[j] - ts[j0])] if bias else [])
             for p in range(k):
                 b[:, p] += cols[p] * y
                 for q in range(p, k):
@@ -413,8 +417,8 @@ def _solve(M, b, yy, n):
     return x, np.sqrt(np.maximum(sse, 0.0) / max(n, 1))
 
 
-def fit_axis(t, a_sp, v, seg, *, bias=False, delays=None, taus=None, jerks=None, accel_maxs=None
-             ) -> AxisFit:
+def fit_axis(t, a_sp, v, seg, *, bias=False, delays=None, taus=None, jerks=None, accel_maxs=None,
+             skip_s: float = 0.0) -> AxisFit:
     """Fit v' = gain * shape(a_sp) - drag * v (+ bias) to measured velocities of one axis.
 
     t, a_sp, v: (T,) samples (time s, commanded and measured); seg: (T,) segment number (each
@@ -422,13 +426,18 @@ def fit_axis(t, a_sp, v, seg, *, bias=False, delays=None, taus=None, jerks=None,
     internal acceleration from 0).  A grid over (delay, tau, jerk, accel_max), refined once
     around the best point; for each candidate gain, drag (and bias) by linear least squares on
     the integrated equation  v(t) - v(t0) = gain int(u) - drag int(v) + bias (t - t0);
-    the smallest residual wins.  Samples at a speed limit must be removed by the caller."""
+    the smallest residual wins.  Samples at a speed limit must be removed by the caller.
+    skip_s: the first seconds of each segment are input history only (the autopilot's dead time
+    still holds what it was doing before the segment).  A fitted accel_max is kept only if it
+    clips the shaped command by more than 10 % (else it is reported unobserved, inf)."""
     t, a_sp, v, seg = (np.asarray(x, float) for x in (t, a_sp, v, seg))
     if not (len(t) == len(a_sp) == len(v) == len(seg)) or len(t) < 10:
         raise ValueError("fit_axis needs t, a_sp, v, seg of the same length (>= 10 samples)")
     if not np.all(np.isfinite(np.concatenate([t, a_sp, v]))):
         raise ValueError("fit_axis: non-finite samples")
     amax = float(np.max(np.abs(a_sp))) or 1.0
+    h0 = float(np.median(np.diff(t))) if len(t) > 1 else 0.02
+    skip = int(round(skip_s / h0)) if skip_s > 0 else 0
     delays = np.arange(0.0, 0.52, 0.04) if delays is None else np.asarray(delays, float)
     taus = np.array([0.0, 0.05, 0.1, 0.2, 0.3, 0.45]) if taus is None else np.asarray(taus, float)
     jerks = np.array([1.0, 2.0, 3.0, 4.0, 5.0, 7.0, 10.0, 15.0, 25.0, INF]) if jerks is None \
@@ -438,7 +447,7 @@ def fit_axis(t, a_sp, v, seg, *, bias=False, delays=None, taus=None, jerks=None,
 
     def search(ds, ts_, js, as_):
         D, Tau, J, A = (x.ravel() for x in np.meshgrid(ds, ts_, js, as_, indexing="ij"))
-        M, b, yy = _normal_sums(t, a_sp, v, seg, D, Tau, J, A, bias)
+        M, b, yy = _normal_sums(t, a_sp, v, seg, D, Tau, J, A, bias, skip)
         x, res = _solve(M, b, yy, len(t))
         i = int(np.argmin(res))
         return D[i], Tau[i], J[i], A[i], x[i], res[i]
@@ -450,7 +459,13 @@ def fit_axis(t, a_sp, v, seg, *, bias=False, delays=None, taus=None, jerks=None,
     js = np.array([INF]) if np.isinf(j) else j * np.array([0.8, 0.87, 0.93, 1.0, 1.07, 1.15, 1.25])
     js = np.append(js, INF) if np.isfinite(j) and j >= 20 else js
     as_ = np.array([INF, 0.9 * amax]) if np.isinf(a) else a * np.array([0.9, 0.95, 1.0, 1.05, 1.1])
-    d, ta, j, a, x, _ = search(np.unique(ds), np.unique(ts_), js, as_)
+    d, ta, j, a, x, res = search(np.unique(ds), np.unique(ts_), js, as_)
+    if np.isfinite(a):
+        # a clip that barely bites is the ramp's / lag's doing, not a limit: refit without it
+        peak = float(np.max(np.abs(np.concatenate([shape(a_sp[seg == s], h0, d, ta, j, INF)[:, 0]
+                                                   for s in np.unique(seg)]))))
+        if a > 0.9 * peak:
+            d, ta, j, a, x, res = search(np.unique(ds), np.unique(ts_), js, np.array([INF]))
     gain, drag = float(x[0]), float(x[1])
     bias_v = float(x[2]) if bias else 0.0
     vsim = simulate_axis(t, a_sp, seg, gain, drag, bias_v, d, ta, j, a, v0=v)
