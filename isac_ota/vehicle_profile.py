@@ -119,23 +119,6 @@ class VehicleProfile:
         """The tilt that accel_max_xy corresponds to (a = g tan(tilt))."""
         return math.degrees(math.atan(self.accel_max_xy / G))
 
-    def model_params(self):
-        """isac_ota.vehicle_sim.model.ModelParams of this profile (lazy import: keeps layers one way)."""
-        from isac_ota.vehicle_sim.model import ModelParams
-
-        return ModelParams(tau=self.tau, drag=self.drag, drag_z=self.drag_z, gain=self.gain,
-                           gain_z=self.gain_z, delay=self.delay, jerk_max_xy=self.jerk_max_xy,
-                           jerk_max_z=self.jerk_max_z, climb_bias=self.climb_bias,
-                           accel_max_xy=self.accel_max_xy, accel_max_z=self.accel_max_z,
-                           vel_max_xy=self.speed_max_xy, vel_max_up=self.climb_max,
-                           vel_max_down=self.descent_max, kp_pos=self.kp_pos, kv=self.kv,
-                           guid_timeout=self.setpoint_timeout,
-                           timeout_position=self.timeout_action == "rtl",
-                           timeout_action=self.timeout_action, brake_accel=self.brake_accel,
-                           rtl_alt=self.rtl_alt, land_speed=self.land_speed,
-                           # the ideal profile keeps the pre-profile model bit for bit
-                           limit_accel_at_speed=self.name != "ideal")
-
     def replace(self, **kw) -> "VehicleProfile":
         return dataclasses.replace(self, **kw).validate()
 
@@ -215,7 +198,8 @@ def load(spec: str) -> VehicleProfile:
 
 def from_dict(data: dict, source: str = "<dict>") -> VehicleProfile:
     """A profile from a dict (a TOML file's tables [profile], [response], [limits], [autopilot],
-    [boot], [notes] or a flat dict of the fields)."""
+    [boot], [notes] or a flat dict of the fields).  Fields not given come from ``base`` (a built-in
+    profile name, e.g. base = "px4") or else from the ideal profile."""
     if not isinstance(data, dict):
         raise ProfileError(f"{source}: a profile must be a table")
     flat: dict = {}
@@ -224,12 +208,15 @@ def from_dict(data: dict, source: str = "<dict>") -> VehicleProfile:
             flat.update(v)
         else:
             flat[k] = v
+    base_name = flat.pop("base", None)
+    if base_name is not None and base_name not in BUILTIN:
+        raise ProfileError(f"{source}: base = {base_name!r}; choose one of {', '.join(BUILTIN)}")
     names_ = {f.name: f for f in dataclasses.fields(VehicleProfile)}
     unknown = sorted(set(flat) - set(names_))
     if unknown:
         raise ProfileError(f"{source}: unknown profile key(s) {', '.join(unknown)}; known: "
                            f"{', '.join(sorted(names_))}")
-    base = BUILTIN.get(flat.get("base", ""), VehicleProfile())
+    base = BUILTIN[base_name] if base_name else VehicleProfile()
     kw = {}
     for k, v in flat.items():
         f = names_[k]

@@ -15,7 +15,7 @@ DT = 0.02          # the agent's control period: setpoints streamed at 50 Hz
 
 
 def flying(profile: str, alt: float = 20.0) -> PointMass:
-    m = PointMass(params=vp.load(profile).model_params())
+    m = PointMass(params=ModelParams.from_profile(vp.load(profile)))
     m.armed = True
     m.p = np.array([0.0, 0.0, -alt])
     return m
@@ -123,7 +123,7 @@ def test_px4_offboard_loss_rtl():
 def test_ideal_profile_is_the_pre_profile_model_bit_for_bit():
     old = ModelParams(tau=0.3, drag=0.0, accel_max_xy=100.0, accel_max_z=100.0, vel_max_xy=50.0,
                       vel_max_up=10.0, vel_max_down=10.0)      # what fleet.py built before profiles
-    a, b = PointMass(params=old), PointMass(params=vp.load("ideal").model_params())
+    a, b = PointMass(params=old), PointMass(params=ModelParams.from_profile(vp.load("ideal")))
     for m in (a, b):
         m.armed = True
         m.takeoff(3.0)
@@ -161,6 +161,13 @@ def test_toml_round_trip_and_errors(tmp_path):
         vp.load(str(bad))
     with pytest.raises(vp.ProfileError, match="unknown vehicle profile"):
         vp.load("ardupilot")
+    part = tmp_path / "part.toml"                          # a partial profile on a built-in base
+    part.write_text('base = "px4"\n[response]\ndrag = 0.5\n')
+    p = vp.load(str(part))
+    assert p.drag == 0.5 and p.delay == 0.24 and p.autopilot == "px4" and p.name == "part"
+    part.write_text('base = "nope"\n')
+    with pytest.raises(vp.ProfileError, match="base"):
+        vp.load(str(part))
     with pytest.raises(vp.ProfileError, match="cannot read"):
         vp.load(str(tmp_path / "missing.toml"))
 
@@ -199,3 +206,27 @@ def test_fit_axis_recovers_a_known_response():
     v[3] = np.nan
     with pytest.raises(ValueError):
         vp.fit_axis(t, a_sp, v, seg)
+
+
+def test_vehicle_cli_profile_and_boot():
+    import argparse
+
+    from isac_ota.vehicle_sim import cli
+    p = argparse.ArgumentParser()
+    cli.add_arguments(p)
+    srv = cli.build_server(p.parse_args(["--listen", "tcpin:127.0.0.1:0", "--profile", "px4"]))
+    try:
+        assert srv.px4 and srv.model.params.delay == 0.24 and srv.opt.ekf_ready_delay == 1.0
+        assert not srv.opt.position_after_ekf
+    finally:
+        srv.close()
+    srv = cli.build_server(p.parse_args(["--listen", "tcpin:127.0.0.1:0", "--profile", "arducopter", "--boot",
+                                         "autopilot", "--tau", "0.1"]))
+    try:
+        assert not srv.px4 and srv.opt.ekf_ready_delay == 41.0 and srv.opt.ready_delay == 2.35
+        assert srv.opt.mode_reset_at_ready and not srv.opt.sys_status
+        assert srv.model.params.tau == 0.1 and srv.model.params.jerk_max_xy == 3.9
+    finally:
+        srv.close()
+    with pytest.raises(SystemExit, match="unknown vehicle profile"):
+        cli.build_server(p.parse_args(["--profile", "nope"]))

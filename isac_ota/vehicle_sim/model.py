@@ -63,6 +63,19 @@ class ModelParams:
     rtl_alt: float = 30.0            # RTL: climb to this height above home first [m]
     land_speed: float = 0.7          # RTL / land descent rate [m/s]
 
+    @classmethod
+    def from_profile(cls, p) -> "ModelParams":
+        """The model parameters of a vehicle profile (isac_ota.vehicle_profile.VehicleProfile)."""
+        return cls(tau=p.tau, drag=p.drag, drag_z=p.drag_z, gain=p.gain, gain_z=p.gain_z, delay=p.delay,
+                   jerk_max_xy=p.jerk_max_xy, jerk_max_z=p.jerk_max_z, climb_bias=p.climb_bias,
+                   accel_max_xy=p.accel_max_xy, accel_max_z=p.accel_max_z, vel_max_xy=p.speed_max_xy,
+                   vel_max_up=p.climb_max, vel_max_down=p.descent_max, kp_pos=p.kp_pos, kv=p.kv,
+                   guid_timeout=p.setpoint_timeout, timeout_position=p.timeout_action == "rtl",
+                   timeout_action=p.timeout_action, brake_accel=p.brake_accel, rtl_alt=p.rtl_alt,
+                   land_speed=p.land_speed,
+                   # the ideal profile keeps the pre-profile model bit for bit
+                   limit_accel_at_speed=p.name != "ideal")
+
     @property
     def plain(self) -> bool:
         """True when only the pre-profile physics is in play (kept bit-identical)."""

@@ -108,7 +108,7 @@ class ServerOptions:
         scale so that the EKF is ready at ekf_delay s (None: the profile's real time)."""
         if boot not in ("simple", "autopilot"):
             raise ValueError(f"boot must be 'simple' or 'autopilot', not {boot!r}")
-        opt = dict(autopilot=profile.autopilot, model=profile.model_params())
+        opt = dict(autopilot=profile.autopilot, model=ModelParams.from_profile(profile))
         t_ekf = profile.boot_position_s if ekf_delay is None else float(ekf_delay)
         opt["ekf_ready_delay"] = t_ekf
         if boot == "autopilot":
