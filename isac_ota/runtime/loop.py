@@ -70,6 +70,8 @@ class ProcessLoop:
     The loop exits on STOP, on SIGTERM/SIGINT, or ``idle_exit_s`` after the core is done
     without a STOP (so an orphaned process never lingers)."""
 
+    MAX_ROUNDS = 16   # drains handled back to back before the deadlines get their turn
+
     def __init__(self, bus: Bus, core, *, on_config=None, idle_exit_s: float = 60.0,
                  start_timeout_s: float = 600.0):
 
@@ -83,6 +85,7 @@ class ProcessLoop:
         self.stop = False
         self.stopped_by = ""
         self.errors = 0
+        self.handled = 0   # decoded frames handed to the core (or CONTROL): = bus.received at the end
         self.timing = LoopTiming()
 
     def _push(self, outs) -> None:
@@ -157,12 +160,16 @@ class ProcessLoop:
             if not frames and wake >= now and t_in - wake > 0.002:   # woke up late: the OS did not schedule us
                 tm.event("oversleep", wake, t_in - wake)
             rounds = 0
-            while frames and rounds < 16:   # bounded: a flood must not starve the deadlines
+            while frames:
                 rounds += 1
                 self._handle(frames)
                 # frames that came in while these were handled (e.g. during the air's channel
-                # draw) arrived before the deadline poll() is about to enforce: handle them first
-                frames = self.bus.drain(0.0) if not self.bus.inbox.empty() else []
+                # draw) arrived before the deadline poll() is about to enforce: handle them first,
+                # but at most MAX_ROUNDS drains (a flood must not starve the deadlines); what is
+                # still queued then stays in the inbox, undecoded, for the next turn
+                if rounds >= self.MAX_ROUNDS or self.bus.inbox.empty():
+                    break
+                frames = self.bus.drain(0.0)
             now = time.time()
             c0 = time.perf_counter()
             self._push(self.core.poll(now))
@@ -188,6 +195,7 @@ class ProcessLoop:
         if True:
             tm = self.timing
             for f in frames:
+                self.handled += 1
                 now = time.time()
                 c0 = time.perf_counter()
                 try:

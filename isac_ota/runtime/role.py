@@ -90,6 +90,10 @@ def finish(bus, core, loop, rc: int) -> int:
     report = {"final": True, "stats": stats, "rejects": bus.rejects.as_dict(),
               "rejects_total": bus.rejects.total, "errors": loop.errors, "stopped_by": loop.stopped_by,
               "received": bus.received, "sent": bus.sent,
+              # decoded frames vs those the loop handed to the core: a gap is a frame dropped unhandled;
+              # frames still queued (undecoded) when the process stopped are counted apart
+              "handled": getattr(loop, "handled", None), "unhandled": bus.received - getattr(loop, "handled", 0),
+              "queued_at_exit": bus.inbox.qsize() if hasattr(bus, "inbox") else None,
               "loop": loop.timing.report() if hasattr(loop, "timing") else {}, "t0": getattr(core, "t0", None)}
     try:
         period = min(int(getattr(core, "k", 0)), 10_000_000)
