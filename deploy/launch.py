@@ -185,7 +185,7 @@ def run(args) -> int:
             probe = subprocess.Popen([sys.executable, "-m", "isac_ota.runtime.platform_probe", "--out", probe_path],
                                      stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                      stderr=subprocess.DEVNULL, start_new_session=True)
-        time.sleep(0.5)  # let gossip finish meshing the peers
+        routes_s = wait_routes(bus, _senders(expected), start_timeout)
         t_start_wall = time.time()
         t0_ns = int((t_start_wall + (RT_LEAD_S if em.clock == "realtime" else 0.0)) * 1e9)
         start = Control(run_id, 0, 0, "launcher", time.time_ns(), Command.START, K - 1, {"t0_ns": t0_ns})
@@ -241,7 +241,7 @@ def run(args) -> int:
     if probe is not None:
         summary.update(platform_summary(summary, probe_path, t0_ns / 1e9, sc.swarm.dt, t_end_wall - t_start_wall))
     summary.update({"mcap": out, "run": run_id, "clock": em.clock, "exit_codes": codes,
-                    "wall_s": t_end_wall - t_start_wall, "launch_s": t_start_wall - t_launch,
+                    "wall_s": t_end_wall - t_start_wall, "launch_s": t_start_wall - t_launch, "routes_s": routes_s,
                     "logs": tmp if args.keep_logs else None})
     if args.states_out:
         np.save(args.states_out, col.states)
@@ -316,6 +316,55 @@ def _wait_alive(bus, children, expected, timeout, run_id, prefix) -> None:
                 f"{c.name} rc={c.proc.returncode}" for c in dead) + "\n" + dead[0].tail())
         time.sleep(0.2)
     raise RuntimeError(f"not alive after {timeout:.0f} s: {sorted(expected - seen)}")
+
+
+def _senders(expected) -> set:
+    """The Bus senders among the liveliness names 'role/ident' (the recorder has its own session)."""
+    return {ident for name in expected for role, ident in [name.split("/", 1)] if role != "recorder"}
+
+
+def wait_routes(bus, senders: set, timeout: float, round_s: float = 0.25) -> float:
+    """Block until every process in ``senders`` and the launcher hear each other on the run's keys
+    (``Bus.mesh_join``: one round = a nonce; each process says whom it heard in it); returns the
+    seconds it took.  RuntimeError after ``timeout`` naming the routes still missing."""
+    import queue as _queue
+
+    need = set(senders) | {bus.sender}
+    inbox: _queue.SimpleQueue = _queue.SimpleQueue()
+    sub = bus.session.declare_subscriber(bus.mesh_key("heard", "*"),
+                                         lambda s: inbox.put(s.payload.to_bytes()))
+    if getattr(bus, "mesh_state", None) is None:
+        bus.mesh_join()
+    t_begin = time.time()
+    nonce, heard = 0, {}
+    try:
+        while time.time() - t_begin < timeout:
+            nonce += 1
+            heard = {}
+            bus.session.put(bus.mesh_key("round", bus.sender), str(nonce))
+            t_round = time.time() + round_s
+            round_s = min(2.0, 1.5 * round_s)   # a loaded machine: give later rounds longer
+            while time.time() < t_round:
+                try:
+                    msg = json.loads(inbox.get(timeout=0.02))
+                    if msg.get("nonce") == nonce and msg.get("from") in need:   # heard lists only grow
+                        heard[msg["from"]] = heard.get(msg["from"], set()) | set(msg.get("heard", []))
+                except _queue.Empty:
+                    pass
+                except (ValueError, TypeError, AttributeError):   # not our JSON: ignore
+                    pass
+                mine = bus.mesh_state
+                heard[bus.sender] = set(mine["heard"]) if mine["nonce"] == nonce else set()
+                if all(need <= heard.get(p, set()) for p in need):
+                    return time.time() - t_begin
+    finally:
+        try:
+            sub.undeclare()
+        except Exception:
+            pass
+    missing = sorted(f"{a} <- {b}" for a in need for b in need - heard.get(a, set()))
+    raise RuntimeError(f"not every process hears every other after {timeout:.0f} s: "
+                       f"{', '.join(missing[:12])}{' ...' if len(missing) > 12 else ''}")
 
 
 def _stop(bus, children, run_id, col, grace: float = 15.0) -> dict:
@@ -490,6 +539,10 @@ class Collector:
         out["rejects"] = {p: v.get("rejects_total", 0) for p, v in self.finals.items()}
         out["rejects_by_process"] = {p: v.get("rejects", {}) for p, v in self.finals.items()}
         out["process_errors"] = {p: v.get("errors", 0) for p, v in self.finals.items()}
+        # frames each process decoded / handed to its core / still queued when it stopped (finish())
+        out["frames"] = {p: {"received": v.get("received"), "handled": v.get("handled"),
+                             "queued_at_exit": v.get("queued_at_exit")} for p, v in self.finals.items()}
+        out["frames_unhandled"] = int(sum(v.get("unhandled") or 0 for v in self.finals.values()))
         out["vehicle"] = self.sc.vehicle.backend
         out["vehicle_events"] = self.vehicle_events
         out["uavs_gone"] = sorted({n for v in self.finals.values() for n in v.get("stats", {}).get("uavs_gone", [])})

@@ -203,6 +203,62 @@ class Bus:
     # -- liveliness ---------------------------------------------------------------------------
     def alive(self, role: str, ident: str) -> None:
         self._token = self.session.liveliness().declare_token(keys.alive(self.run, role, ident, self.prefix))
+        self.mesh_join()
+
+    # -- start-up route check -----------------------------------------------------------------
+    def mesh_key(self, what: str, sender: str) -> str:
+        """``<prefix>/<run>/alive/mesh-<what>/<sender>``: under ``alive/`` (not frames; the recorder and
+        the decoders ignore the branch) so the check adds nothing to the log."""
+        if sender == "*":
+            return keys.alive(self.run, f"mesh-{what}", "x", self.prefix)[:-1] + "*"
+        return keys.alive(self.run, f"mesh-{what}", sender, self.prefix)
+
+    def mesh_join(self) -> None:
+        """Take part in the launcher's route check (``deploy/launch.py``, ``wait_routes``).  Liveliness
+        only says a process exists; a frame published before a peer's subscription has reached the
+        publisher is dropped without a trace (a whole lockstep period lost at start-up).  So: on the
+        launcher's ``mesh-round`` (a nonce) every process publishes ``mesh-hello/<self>``; on every
+        hello it hears it publishes ``mesh-heard/<self>`` = the processes it heard in that round.
+        These subscriptions are declared after the role's own (declarations travel in order), so a
+        hello from A heard by B proves B's frames reach A's earlier subscriptions too."""
+        import threading
+
+        lock = threading.Lock()
+        state = {"nonce": -1, "heard": set()}
+        me = self.sender
+        session = self.session
+        hello_key, heard_key = self.mesh_key("hello", me), self.mesh_key("heard", me)
+        self.mesh_state = state
+
+        def nonce_of(sample) -> int:
+            return int(sample.payload.to_bytes().decode())
+
+        def on_round(sample):
+            try:
+                n = nonce_of(sample)
+                with lock:
+                    if n > state["nonce"]:
+                        state["nonce"], state["heard"] = n, {me}
+                session.put(hello_key, str(n))
+            except Exception:   # never raise into zenoh; the launcher repeats the round
+                pass
+
+        def on_hello(sample):
+            try:
+                n, sender = nonce_of(sample), str(sample.key_expr).rsplit("/", 1)[1]
+                with lock:
+                    if n < state["nonce"]:
+                        return
+                    if n > state["nonce"]:   # a peer's hello came before the launcher's round
+                        state["nonce"], state["heard"] = n, {me}
+                    state["heard"].add(sender)
+                    msg = json.dumps({"nonce": n, "from": me, "heard": sorted(state["heard"])})
+                session.put(heard_key, msg)
+            except Exception:
+                pass
+
+        self._subs.append(session.declare_subscriber(self.mesh_key("hello", "*"), on_hello))
+        self._subs.append(session.declare_subscriber(self.mesh_key("round", "*"), on_round))
 
     def alive_list(self, timeout: float = 1.0) -> list[str]:
         out = []
