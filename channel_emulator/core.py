@@ -101,7 +101,7 @@ class AirCore:
         self.ul_links = [f"ul/{n}" for n in range(self.N)]
         self.dl_links = [f"dl/{n}" for n in range(self.N)]
         self.stats = {"ul_lost_slots": 0, "ul_uav_lost": 0, "ul_missing": 0, "dl_lost": 0,
-                      "late": 0, "periods_ul": 0, "periods_dl": 0, "dl_without_channel": 0}
+                      "late": 0, "periods_ul": 0, "periods_dl": 0, "dl_without_channel": 0, "outside_run": 0}
 
     # -- run control --------------------------------------------------------------------------
     started = True   # the air reacts to frames from the start; START only sets the schedule
@@ -143,6 +143,12 @@ class AirCore:
     def on_frame(self, f, now: float) -> list:
         kind = f.KIND
         if kind == Kind.CONTROL:
+            return []
+        if not 0 <= f.period < self.sc.swarm.periods:
+            # the agents' final POSE(K) is the state after the run's last period, not a period of
+            # the air's: it must not open one (a phantom channel draw, BS_RX and markers)
+            if kind not in (Kind.POSE, Kind.POSE_BATCH):
+                self.stats["outside_run"] += 1
             return []
         p = self._period(f.period, now)
         if p is None:   # a batch's samples count one each, as the frames they replace

@@ -137,6 +137,29 @@ def test_air_slot_loss_latency_and_timeout():
     assert air.on_frame(fr.UplinkTx("r", 0, 5, "agent", 0, 1j, 1), 11.1) == [] and air.stats["late"] == 1
 
 
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_air_final_pose_does_not_open_period_K(clock):
+    """The agents' last POSE carries period K (the state after period K - 1): the air draws no
+    channel for it, opens no period, sends nothing, and its period counts stay K (issue 14 §3)."""
+    sc = small(**{"emulation.clock": clock})
+    K = sc.swarm.periods
+    air = AirCore(sc, "r")
+    air.start(0.0, 0.0)
+    x, ref, tx, radar = _uplink_inputs(sc, K - 1)
+    out = _feed_uplink(air, sc, K - 1, x, ref, tx, radar)
+    assert any(f.KIND == Kind.CHANNEL_STATE and f.period == K - 1 for _, f in out)
+    out = []
+    for n in range(sc.swarm.uavs):
+        out += air.on_frame(fr.Pose("r", K, 0, "agent", 0, n, x[n], ref.x[K][n]), 0.0)
+    assert out == [] and K not in air.periods
+    for now in (0.0, K * sc.swarm.dt + 1.0, 1e6):   # no deadline of a period K ever fires
+        assert all(f.period < K for _, f in air.poll(now))
+    assert K not in air.periods and air.stats["periods_ul"] == 1 and air.stats["outside_run"] == 0
+    # any other frame beyond the run is counted and dropped
+    assert air.on_frame(fr.UplinkTx("r", K, 0, "agent", 0, 1j, 0), 0.0) == []
+    assert air.stats["outside_run"] == 1 and K not in air.periods
+
+
 def test_air_downlink_loss_and_marker():
     sc = small(**{"emulation.dl_loss": 0.4, "downlink.mode": "ideal"})
     x, ref, tx, radar = _uplink_inputs(sc, 0)
