@@ -196,11 +196,15 @@ def run(args) -> int:
         stall = args.stall_timeout or (3 * em.phase_timeout_s + 10.0)
         last_progress = time.time()
         last_start = time.time()
+        bar = progress_bar(K, em.clock, quiet=args.json)
         while not col.complete():
             for f in bus.drain(0.05):
                 if col.add(f):
                     last_progress = time.time()
             now = time.time()
+            if bar is not None:
+                bar.update(col.progress() + 1 - bar.n)
+                bar.set_postfix_str(col.misses_so_far(), refresh=False)
             if not col.begun() and now - last_start > 1.0:
                 start.t_send_ns = time.time_ns()
                 bus.put(start)   # repeated until every agent has begun (processes ignore duplicates)
@@ -212,6 +216,8 @@ def run(args) -> int:
                 raise RuntimeError("process(es) exited early: " + ", ".join(
                     f"{c.name} rc={c.proc.returncode}" for c in dead) + "\n" + dead[0].tail())
         t_end_wall = time.time()
+        if bar is not None:
+            bar.close()
     except KeyboardInterrupt:
         print("isac-ota run: interrupted, stopping the processes", file=sys.stderr)
         rc = 130
@@ -221,6 +227,8 @@ def run(args) -> int:
         rc = 1
         col = locals().get("col")
     finally:
+        if locals().get("bar") is not None:
+            bar.close()
         probe = locals().get("probe")
         if probe is not None and probe.poll() is None:
             probe.terminate()
@@ -240,7 +248,7 @@ def run(args) -> int:
     summary = col.summary()
     if probe is not None:
         summary.update(platform_summary(summary, probe_path, t0_ns / 1e9, sc.swarm.dt, t_end_wall - t_start_wall))
-    summary.update({"mcap": out, "run": run_id, "clock": em.clock, "exit_codes": codes,
+    summary.update({"mcap": out, "foxglove": bool(out) and not getattr(args, "no_foxglove", False), "run": run_id, "clock": em.clock, "exit_codes": codes,
                     "wall_s": t_end_wall - t_start_wall, "launch_s": t_start_wall - t_launch, "routes_s": routes_s,
                     "logs": tmp if args.keep_logs else None})
     if args.states_out:
@@ -260,6 +268,22 @@ def run(args) -> int:
     else:
         _print_summary(summary)
     return rc
+
+
+def progress_bar(periods: int, clock: str, quiet: bool = False):
+    """A tqdm bar on stderr (periods done, misses so far, ETA) when both stdout and stderr are a
+    terminal and the output is not --json; None otherwise (logs and pipes get nothing extra)."""
+    if quiet or not (sys.stdout.isatty() and sys.stderr.isatty()):
+        return None
+    from tqdm import tqdm
+
+    try:   # a terminal that reports no size (0 x 0: some ptys) would get no bar at all
+        sized = min(os.get_terminal_size(sys.stderr.fileno())) > 0
+    except OSError:
+        sized = False
+    return tqdm(total=periods, desc=f"{clock} periods", unit="period", file=sys.stderr, leave=False,
+                dynamic_ncols=sized, ncols=None if sized else 100, nrows=None if sized else 24,
+                mininterval=0.25, postfix="deadline misses bs 0 agents 0")
 
 
 def platform_summary(summary: dict, probe_path: str, t0: float, dt: float, seconds: float) -> dict:
@@ -473,6 +497,10 @@ class Collector:
             print(f"isac-ota run: {f.sender}: {f.message} (period {k})", file=sys.stderr, flush=True)
         return False
 
+    def misses_so_far(self) -> str:
+        bs = sum(1 for x in self.bs_diag.values() if x.deadline_miss)
+        return f"deadline misses bs {bs} agents {len(self.agent_miss_k)}"
+
     def begun(self) -> bool:
         return bool(self.have[0].all())
 
@@ -504,6 +532,9 @@ class Collector:
             "state_error": state_error,
             "mean_abs_state_error": float(np.mean(state_error)),
             "final_state_error": float(state_error[-1]),
+            # the same mean, split by unit: position entries (m) and velocity entries (m/s)
+            "mean_abs_position_error_m": float(np.mean(np.abs(e[:, :, :3]))),
+            "mean_abs_velocity_error_mps": float(np.mean(np.abs(e[:, :, 3:]))),
         }
         if self.alpha_ul:
             out["sensing_error_ul_rad"] = float(np.mean([abs(a - self.alpha_true) for a in self.alpha_ul.values()]))
@@ -553,13 +584,20 @@ class Collector:
 def _print_summary(s: dict) -> None:
     print(f"controller {s['controller']}  clock {s['clock']}  run {s['run']}")
     print(f"uavs {s['uavs']}  antennas {s['antennas']}  periods {s['periods']}")
-    print(f"mean |x - x_ref|     {s['mean_abs_state_error']:.6g}")
-    print(f"final |x - x_ref|    {s['final_state_error']:.6g}")
+    # state_error: mean over UAVs and the 6 state entries of |x - x_ref| (3 positions in m and
+    # 3 velocities in m/s averaged together), per period; split by unit on the next line
+    print(f"state error          mean {s['mean_abs_state_error']:.4g}, final {s['final_state_error']:.4g}  "
+          "(|x - x_ref| averaged over UAVs and the 6 state entries: m and m/s mixed)")
+    if "mean_abs_position_error_m" in s:
+        print(f"  by unit            position {s['mean_abs_position_error_m']:.4g} m, "
+              f"velocity {s['mean_abs_velocity_error_mps']:.4g} m/s  (mean |x - x_ref| per entry)")
     for key, label in (("sensing_error_ul_rad", "uplink sensing error"), ("sensing_error_dl_rad", "downlink sensing error")):
         if key in s:
             print(f"{label:<20} {s[key]:.4g} rad")
     print(f"lost uplink slots    {s['lost_slots']}   lost downlink samples {s['dl_lost_samples']}")
     print(f"deadline misses      {s['deadline_misses']} (bs {s['deadline_misses_bs']}, agents {s['deadline_misses_agents']})")
+    if s.get("frames_unhandled"):
+        print(f"frames unhandled     {s['frames_unhandled']} (received but never handled: {s.get('frames')})")
     if s.get("downlink_time_limited"):
         print(f"downlink time-limited {s['downlink_time_limited']} periods (the solver's deadline: best feasible point sent)")
     if "platform_stalls" in s:
@@ -567,10 +605,22 @@ def _print_summary(s: dict) -> None:
         print(f"platform stalls      {ps['stalls_gt5ms']} > 5 ms, {ps['stalls_gt20ms']} > 20 ms (worst {ps['worst_ms']} ms): "
               f"they explain {s['deadline_misses_bs_explained']} of the BS's {s['deadline_misses_bs']} misses")
     if s["period_latency_ms_p50"] is not None:
-        print(f"period latency       p50 {s['period_latency_ms_p50']:.2f} ms  p99 {s['period_latency_ms_p99']:.2f} ms")
+        if s["clock"] == "realtime":
+            what = "period start to control applied at the agents"
+        else:   # lockstep: no schedule, the figure is how fast the processes go round
+            what = "lockstep: uplink sent to control applied, as fast as the processes go; not a deadline figure"
+        print(f"period latency       p50 {s['period_latency_ms_p50']:.2f} ms  p99 {s['period_latency_ms_p99']:.2f} ms  ({what})")
     print(f"wall time            {s['wall_s']:.2f} s  ({s['periods'] / max(s['wall_s'], 1e-9):.1f} periods/s)")
     print(f"vehicles             {s.get('vehicle')}  events {s.get('vehicle_events') or 'none'}"
           + (f"  gone at the end: {s['uavs_gone']}" if s.get("uavs_gone") else ""))
-    print(f"exit codes           {s['exit_codes']}")
+    bad = {k: v for k, v in (s.get("exit_codes") or {}).items() if v != 0}
+    if bad:
+        print(f"exit codes           {bad} (non-zero; the others exited 0)")
     if s["mcap"]:
         print(f"mcap                 {s['mcap']}")
+        print(f"next                 isac-ota analyze {s['mcap']}   (plots, HTML report)")
+        if s.get("foxglove"):
+            print(f"                     or open {s['mcap']} in Foxglove (scene on /foxglove/swarm)")
+        else:
+            print(f"                     or isac-ota analyze {s['mcap']} --no-plots --foxglove FOX.mcap, "
+                  "then open FOX.mcap in Foxglove")
