@@ -182,7 +182,11 @@ def run(args) -> int:
             # the platform's own freezes, measured beside the run, so the summary can tell the misses
             # a frozen VM explains from those the emulation causes
             probe_path = os.path.join(tmp, "stalls.txt")
-            probe = subprocess.Popen([sys.executable, "-m", "isac_ota.runtime.platform_probe", "--out", probe_path],
+            # ... and the CPU time of every process of the run, so a "stall" that is the run's own load
+            # (more runnable threads than cores) is not put on the platform
+            pids = ",".join(f"{c.name}={c.proc.pid}" for c in [*children, *vehicle_hosts]) + f",launcher={os.getpid()}"
+            probe = subprocess.Popen([sys.executable, "-m", "isac_ota.runtime.platform_probe", "--out", probe_path,
+                                      "--pids", pids, "--cpu-out", os.path.join(tmp, "cpu.txt")],
                                      stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                      stderr=subprocess.DEVNULL, start_new_session=True)
         routes_s = wait_routes(bus, _senders(expected), start_timeout)
@@ -247,7 +251,8 @@ def run(args) -> int:
         return rc
     summary = col.summary()
     if probe is not None:
-        summary.update(platform_summary(summary, probe_path, t0_ns / 1e9, sc.swarm.dt, t_end_wall - t_start_wall))
+        summary.update(platform_summary(summary, probe_path, t0_ns / 1e9, sc.swarm.dt, t_end_wall - t_start_wall,
+                                        cpu_path=os.path.join(tmp, "cpu.txt"), periods=K))
     summary.update({"mcap": out, "foxglove": bool(out) and not getattr(args, "no_foxglove", False), "run": run_id, "clock": em.clock, "exit_codes": codes,
                     "wall_s": t_end_wall - t_start_wall, "launch_s": t_start_wall - t_launch, "routes_s": routes_s,
                     "logs": tmp if args.keep_logs else None})
@@ -286,15 +291,29 @@ def progress_bar(periods: int, clock: str, quiet: bool = False):
                 mininterval=0.25, postfix="deadline misses bs 0 agents 0")
 
 
-def platform_summary(summary: dict, probe_path: str, t0: float, dt: float, seconds: float) -> dict:
+def platform_summary(summary: dict, probe_path: str, t0: float, dt: float, seconds: float,
+                     cpu_path: str | None = None, periods: int = 0) -> dict:
     """The run's platform stalls and which BS deadline misses they explain (``platform_probe``)."""
-    from isac_ota.runtime.platform_probe import attribute_misses, read_events, stats
+    from isac_ota.runtime.platform_probe import RUN_BUSY, attribute_misses, cpu_between, read_cpu, read_events, stats
 
     events = read_events(probe_path)
-    explained, unexplained = attribute_misses(summary.get("deadline_miss_periods_bs", []), t0, dt, events)
-    return {"platform_stalls": stats(events, seconds),
-            "deadline_misses_bs_explained": len(explained),
-            "deadline_miss_periods_bs_unexplained": unexplained}
+    misses = summary.get("deadline_miss_periods_bs", [])
+    cpu = read_cpu(cpu_path) if cpu_path else None
+    if cpu is not None and len(cpu[1]) < 2:
+        cpu = None
+    explained, unexplained = attribute_misses(misses, t0, dt, events, cpu=cpu)
+    out = {"platform_stalls": stats(events, seconds),
+           "deadline_misses_bs_explained": len(explained),
+           "deadline_miss_periods_bs_unexplained": unexplained,
+           # the same misses put on the platform by the stalls alone (the run's own load not checked)
+           "deadline_misses_bs_explained_stalls_only": len(attribute_misses(misses, t0, dt, events)[0]),
+           "run_busy_limit": RUN_BUSY if cpu is not None else None}
+    if cpu is not None and periods:
+        lo, hi = t0, t0 + periods * dt
+        used = cpu_between(cpu, lo, hi)
+        out["cpu_ms_per_period"] = {n: round(1e3 * float(v) / periods, 3) for n, v in zip(cpu[0], used)}
+        out["run_cpu_share"] = round(float(used.sum()) / ((os.cpu_count() or 1) * (hi - lo)), 3)
+    return out
 
 
 def _start_vehicle_hosts(sc, args, scen_path, tmp, hosts: list, timeout: float = 30.0) -> dict | None:
@@ -602,8 +621,15 @@ def _print_summary(s: dict) -> None:
         print(f"downlink time-limited {s['downlink_time_limited']} periods (the solver's deadline: best feasible point sent)")
     if "platform_stalls" in s:
         ps = s["platform_stalls"]
-        print(f"platform stalls      {ps['stalls_gt5ms']} > 5 ms, {ps['stalls_gt20ms']} > 20 ms (worst {ps['worst_ms']} ms): "
-              f"they explain {s['deadline_misses_bs_explained']} of the BS's {s['deadline_misses_bs']} misses")
+        print(f"platform stalls      {ps['stalls_gt5ms']} > 5 ms, {ps['stalls_gt20ms']} > 20 ms (worst {ps['worst_ms']} ms)")
+        own = (f"; {s['deadline_misses_bs_explained_stalls_only'] - s['deadline_misses_bs_explained']} more "
+               f"coincide with a stall while the run itself kept >= {100 * s['run_busy_limit']:.0f} % of the cores "
+               "busy (its own load, not the platform)") if s.get("run_busy_limit") else ""
+        print(f"  BS misses          {s['deadline_misses_bs']}: {len(s['deadline_miss_periods_bs_unexplained'])} "
+              f"not explained, {s['deadline_misses_bs_explained']} explained by platform stalls{own}")
+        if s.get("cpu_ms_per_period"):
+            print("  CPU ms per period  " + ", ".join(f"{k} {v:.2f}" for k, v in s["cpu_ms_per_period"].items())
+                  + f"  (the run used {100 * s['run_cpu_share']:.0f} % of {os.cpu_count()} cores)")
     if s["period_latency_ms_p50"] is not None:
         if s["clock"] == "realtime":
             what = "period start to control applied at the agents"

@@ -3,6 +3,9 @@ import subprocess
 import sys
 import time
 
+import numpy as np
+import pytest
+
 from isac_ota.runtime.platform_probe import attribute_misses, probe, read_events, stats
 
 
@@ -51,8 +54,48 @@ def test_probe_sees_a_busy_stall():
 def test_probe_process_writes_and_stops(tmp_path):
     out = tmp_path / "s.txt"
     p = subprocess.Popen([sys.executable, "-m", "isac_ota.runtime.platform_probe", "--out", str(out)])
-    time.sleep(0.5)
+    t_end = time.time() + 20.0   # a loaded machine takes seconds to start Python: wait for the probe
+    while not out.exists() and time.time() < t_end:
+        time.sleep(0.05)
+    time.sleep(0.3)
     p.terminate()
     assert p.wait(5) == 0
     assert out.exists()
     assert all(ms > 5.0 for _, ms in read_events(str(out)))
+
+
+def test_cpu_samples_and_own_load_is_not_a_platform_stall(tmp_path):
+    """The CPU sampler sees a busy process use ~1 core; a miss during a stall is put on the platform
+    only while the run's own CPU use was below RUN_BUSY of the cores."""
+    from isac_ota.runtime.platform_probe import RUN_BUSY, cpu_between, read_cpu, run_busy_share
+
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    out, cpu_out = tmp_path / "s.txt", tmp_path / "cpu.txt"
+    try:
+        p = subprocess.Popen([sys.executable, "-m", "isac_ota.runtime.platform_probe", "--out", str(out),
+                              "--pids", f"busy={busy.pid}", "--cpu-out", str(cpu_out), "--seconds", "1.5"])
+        assert p.wait(20) == 0
+    finally:
+        busy.kill()
+        busy.wait()
+    cpu = read_cpu(str(cpu_out))
+    assert cpu[0] == ["busy", "probe"] and len(cpu[1]) > 20
+    lo, hi = cpu[1][0] + 0.2, cpu[1][-1]
+    used = cpu_between(cpu, lo, hi)
+    # at most one core (a loaded machine gives it less; the counters are in 10 ms clock ticks)
+    assert 0.0 < used[0] <= 1.05 * (hi - lo) + 0.02
+    assert np.all(np.diff(cpu[2], axis=0) >= 0)                  # cumulative
+
+    # synthetic: 2 processes; in [0, 1] s the run uses 0.2 of 2 cores, in [1, 2] s all of them
+    names, t = ["a", "b"], np.linspace(0.0, 2.0, 201)
+    ca = np.where(t <= 1.0, 0.2 * t, 0.2 + (t - 1.0))
+    cb = np.where(t <= 1.0, 0.2 * t, 0.2 + (t - 1.0))
+    syn = (names, t, np.column_stack([ca, cb]))
+    assert run_busy_share(syn, 0.0, 1.0, cpus=2) == pytest.approx(0.2)
+    assert run_busy_share(syn, 1.0, 2.0, cpus=2) == pytest.approx(1.0)
+    dt, t0 = 0.1, 0.0
+    events = [(0.45, 30.0), (1.45, 30.0)]    # one stall in each half
+    explained, unexplained = attribute_misses([5, 15], t0, dt, events, cpu=syn, cpus=2)
+    assert explained == [5] and unexplained == [15]          # the second is the run's own load
+    assert attribute_misses([5, 15], t0, dt, events)[0] == [5, 15]   # stalls alone would excuse both
+    assert RUN_BUSY < 1.0

@@ -7,21 +7,62 @@ process: it sleeps ``--tick-ms`` at a time and writes every wake-up more than ``
 line ``<wall time s> <lateness ms>`` (flushed at once, so the launcher can read it at any time).
 ``attribute_misses`` then splits the run's deadline misses into those a stall explains and the rest.
 
-    python -m isac_ota.runtime.platform_probe --out stalls.txt [--seconds 5]
+A late wake-up is also what the run's own load looks like: with more runnable threads than cores the
+probe waits its turn too.  So the probe also samples, every ``--cpu-ms``, the CPU time (utime + stime
+of /proc/<pid>/stat: every thread of the process, in clock ticks) of the run's processes (``--pids
+name=pid,...``) into ``--cpu-out``; a miss is put on the platform only when the run's own CPU use over
+the miss's window was below ``RUN_BUSY`` of the machine's capacity (cores x window).
+
+    python -m isac_ota.runtime.platform_probe --out stalls.txt [--seconds 5] [--pids bs=123,air=124 --cpu-out cpu.txt]
 """
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import time
 
 LATE_MS = 5.0
+RUN_BUSY = 0.9   # the run's own CPU use at or above this share of the cores: a stall is its own load
+CLK_TCK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
 
 
-def probe(seconds: float, tick_s: float = 0.001, late_ms: float = LATE_MS, out=None) -> list:
+def proc_cpu_s(pid: int) -> float | None:
+    """utime + stime of process ``pid`` (all its threads) in seconds, or None when it is gone."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as fh:
+            fields = fh.read().rsplit(b")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / CLK_TCK   # fields 14, 15 of proc(5)
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+class CpuSampler:
+    """Writes ``<wall time s> <cpu s of process 1> ...`` lines (a gone process keeps its last value)
+    after a ``# name1 name2 ...`` header."""
+
+    def __init__(self, pids: dict, out):
+        self.names, self.pids = list(pids), [int(v) for v in pids.values()]
+        self.last = [0.0] * len(self.pids)
+        self.out = out
+        out.write("# " + " ".join(self.names) + "\n")
+
+    def sample(self) -> None:
+        t = time.time()
+        for i, pid in enumerate(self.pids):
+            v = proc_cpu_s(pid)
+            if v is not None:
+                self.last[i] = v
+        self.out.write(f"{t:.6f} " + " ".join(f"{v:.2f}" for v in self.last) + "\n")
+        self.out.flush()
+
+
+def probe(seconds: float, tick_s: float = 0.001, late_ms: float = LATE_MS, out=None,
+          cpu: CpuSampler | None = None, cpu_every_s: float = 0.01) -> list:
     """Sleep ``tick_s`` at a time for ``seconds`` (forever when <= 0, until SIGTERM); returns (and
-    writes to ``out``) ``[(wall time s, lateness ms), ...]`` for wake-ups more than ``late_ms`` late."""
+    writes to ``out``) ``[(wall time s, lateness ms), ...]`` for wake-ups more than ``late_ms`` late.
+    With ``cpu``, samples the run's processes' CPU time every ``cpu_every_s`` too."""
     stop = []
     if seconds <= 0:
         try:
@@ -30,8 +71,13 @@ def probe(seconds: float, tick_s: float = 0.001, late_ms: float = LATE_MS, out=N
             pass
     events = []
     t_end = time.perf_counter() + seconds if seconds > 0 else float("inf")
+    next_cpu = 0.0
     while not stop and time.perf_counter() < t_end:
         t = time.perf_counter()
+        if cpu is not None and t >= next_cpu:
+            next_cpu = t + cpu_every_s
+            cpu.sample()
+            t = time.perf_counter()
         time.sleep(tick_s)
         late = 1e3 * (time.perf_counter() - t - tick_s)
         if late > late_ms:
@@ -71,16 +117,60 @@ def read_events(path: str) -> list:
     return events
 
 
+def read_cpu(path: str):
+    """(names, times (T,), cumulative cpu s (T, P)) from a ``CpuSampler`` file; torn lines ignored."""
+    import numpy as np
+
+    names, rows = [], []
+    try:
+        with open(path) as fh:
+            for line in fh:
+                if line.startswith("#"):
+                    names = line[1:].split()
+                    continue
+                parts = line.split()
+                if names and len(parts) == len(names) + 1:
+                    try:
+                        rows.append([float(x) for x in parts])
+                    except ValueError:
+                        pass
+    except FileNotFoundError:
+        pass
+    a = np.array(rows, float).reshape(-1, len(names) + 1)
+    return names, a[:, 0], a[:, 1:]
+
+
+def cpu_between(cpu, lo: float, hi: float):
+    """CPU seconds each process used in [lo, hi] (the cumulative samples interpolated at both ends)."""
+    import numpy as np
+
+    names, t, c = cpu
+    if len(t) < 2:
+        return np.zeros(len(names))
+    return np.array([np.interp(hi, t, c[:, i]) - np.interp(lo, t, c[:, i]) for i in range(len(names))])
+
+
+def run_busy_share(cpu, lo: float, hi: float, cpus: int | None = None) -> float:
+    """The run's own CPU use over [lo, hi] as a share of the machine's capacity (cores x span)."""
+    cpus = cpus or os.cpu_count() or 1
+    return float(cpu_between(cpu, lo, hi).sum()) / (cpus * max(hi - lo, 1e-9))
+
+
 def attribute_misses(miss_periods, t0: float, dt: float, events: list, before: int = 2, after: int = 1,
-                     min_ms: float = LATE_MS) -> tuple[list, list]:
+                     min_ms: float = LATE_MS, cpu=None, cpus: int | None = None,
+                     busy: float = RUN_BUSY) -> tuple[list, list]:
     """Split missed periods k into (explained, unexplained): explained when a platform stall longer
     than ``min_ms`` overlaps [t0 + (k - before) dt, t0 + (k + after) dt] (a stall late in period
-    k - 2 can still push period k's downlink past its deadline; one in k + 1 cannot matter)."""
+    k - 2 can still push period k's downlink past its deadline; one in k + 1 cannot matter) and,
+    given the run's CPU samples ``cpu`` (``read_cpu``), the run itself used less than ``busy`` of
+    the ``cpus`` cores over that window (else the "stall" is the run's own load: unexplained)."""
     spans = sorted((t, t + ms / 1e3) for t, ms in events if ms > min_ms)
     explained, unexplained = [], []
     for k in miss_periods:
         lo, hi = t0 + (k - before) * dt, t0 + (k + after) * dt
         hit = any(a < hi and b > lo for a, b in spans)
+        if hit and cpu is not None and run_busy_share(cpu, lo, hi, cpus) >= busy:
+            hit = False
         (explained if hit else unexplained).append(k)
     return explained, unexplained
 
@@ -91,15 +181,29 @@ def main(argv=None) -> int:
     p.add_argument("--seconds", type=float, default=0.0, help="probe length (0: until SIGTERM)")
     p.add_argument("--tick-ms", type=float, default=1.0)
     p.add_argument("--late-ms", type=float, default=LATE_MS)
+    p.add_argument("--pids", default="", metavar="NAME=PID,...", help="processes whose CPU time to sample")
+    p.add_argument("--cpu-out", help="file for the CPU samples (with --pids)")
+    p.add_argument("--cpu-ms", type=float, default=10.0, help="CPU sampling interval")
     a = p.parse_args(argv)
-    if a.tick_ms <= 0 or a.late_ms <= 0:
-        p.error("--tick-ms and --late-ms must be > 0")
-    fh = open(a.out, "w") if a.out else sys.stdout
+    if a.tick_ms <= 0 or a.late_ms <= 0 or a.cpu_ms <= 0:
+        p.error("--tick-ms, --late-ms and --cpu-ms must be > 0")
     try:
-        probe(a.seconds, a.tick_ms / 1e3, a.late_ms, fh)
+        pids = {k: int(v) for k, v in (x.split("=", 1) for x in a.pids.split(",") if x)}
+    except ValueError:
+        p.error(f"--pids {a.pids!r}: want NAME=PID,...")
+    if pids and not a.cpu_out:
+        p.error("--pids needs --cpu-out")
+    if pids:
+        pids["probe"] = os.getpid()   # the probe is part of the run's load too
+    fh = open(a.out, "w") if a.out else sys.stdout
+    cfh = open(a.cpu_out, "w") if pids else None
+    try:
+        probe(a.seconds, a.tick_ms / 1e3, a.late_ms, fh, CpuSampler(pids, cfh) if pids else None, a.cpu_ms / 1e3)
     finally:
         if a.out:
             fh.close()
+        if cfh is not None:
+            cfh.close()
     return 0
 
 
