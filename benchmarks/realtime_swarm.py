@@ -15,6 +15,14 @@ counting wake-ups more than 5 ms late.  On a Firecracker VM (this machine) the v
 10-70 ms a few times a second even idle; each such stall costs one to three 20 ms periods whatever
 the code does, so the deadline misses have a floor set by the machine, not by the emulation.
 
+``--case full`` runs the full default stack instead: ``isac-ota run --clock realtime`` with nothing
+stripped (built-in MAVLink vehicles in their own processes, 10 UAVs per agent process, the recorder
+with its Foxglove channels, the SCA downlink), and adds a CPU table: CPU ms per period of each kind of
+process (fleet, agent, air, BS, recorder, launcher, probe), from the run's own probe (utime + stime of
+/proc/<pid>/stat over the run's periods).
+
+    python benchmarks/realtime_swarm.py --case full --uavs 50 --periods 3000 [--before REV]
+
 Last recorded figures: benchmarks/realtime_swarm_results.txt (table) and .json (every run).
 """
 from __future__ import annotations
@@ -28,11 +36,19 @@ import tempfile
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-DOWNLINKS = {"ideal": ["--downlink", "ideal"], "sca": ["--downlink", "sca", "--downlink-solver", "fast"]}
-ROWS = ["deadline_misses", "deadline_misses_bs", "bs_misses_not_stall", "platform_stalls_gt20ms",
+DOWNLINKS = {"ideal": ["--downlink", "ideal"], "sca": ["--downlink", "sca", "--downlink-solver", "fast"],
+             "default": []}
+CPU_GROUPS = ("fleet", "agent", "air", "bs", "recorder", "launcher", "probe")
+ROWS = ["deadline_misses", "deadline_misses_bs", "bs_misses_not_stall", "bs_misses_not_stall_cpu_unchecked",
+        "bs_misses_pct_no_stall20", "platform_stalls_gt20ms",
         "deadline_misses_agents", "skipped_bs", "lost_slots",
         "dl_lost_samples", "late_frames_air", "period_latency_ms_p50", "period_latency_ms_p99",
-        "bs_solve_ms", "downlink_time_limited", "exit_ok"]
+        "bs_solve_ms", "downlink_time_limited", "run_cpu_share", "exit_ok"]
+
+
+def cpu_group(name: str) -> str:
+    """The CPU table's row of a process name of the run (vehicles-0-9 -> fleet, agent-0-9 -> agent)."""
+    return {"vehicles": "fleet"}.get(name.split("-")[0], name.split("-")[0])
 
 
 def probe(seconds: float) -> dict:
@@ -54,6 +70,9 @@ def main(argv=None) -> int:
     p.add_argument("--downlinks", default="ideal,sca", help="comma list: ideal, sca (SCA, fast solver)")
     p.add_argument("--dt", type=float, default=0.02)
     p.add_argument("--vehicle", default="integrator", choices=("integrator", "builtin"))
+    p.add_argument("--case", default="matrix", choices=("matrix", "full"),
+                   help="matrix: the stripped configuration per N and downlink; full: the default stack "
+                        "(builtin vehicles, recorder + Foxglove, SCA, 10 UAVs per agent process)")
     p.add_argument("--before", metavar="REV", help="also run git revision REV (e.g. HEAD) and compare")
     p.add_argument("--after-exclude", metavar="PATHS",
                    help="run 'after' on HEAD plus the working tree's changes except these comma-separated "
@@ -68,6 +87,8 @@ def main(argv=None) -> int:
     if args.before:
         trees.insert(0, ("before", export(args.before)))
     results = []
+    if args.case == "full":
+        args.downlinks, args.vehicle = "default", "builtin"
     for n in [int(x) for x in args.uavs.split(",")]:
         for dl in args.downlinks.split(","):
             for label, tree in trees:
@@ -77,7 +98,8 @@ def main(argv=None) -> int:
                 print(f"  {label:<6} N={n:<3} {dl:<5} misses {r['deadline_misses']} lost {r['lost_slots']} "
                       f"p50 {r['period_latency_ms_p50']} p99 {r['period_latency_ms_p99']}", file=sys.stderr)
     out = {"platform": plat, "periods": args.periods, "dt_ms": 1e3 * args.dt, "cpus": os.cpu_count(),
-           "vehicle": args.vehicle, "runs": results}
+           "vehicle": args.vehicle, "case": args.case, "load_before": os.getloadavg(), "runs": results,
+           "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
     if args.save:
         with open(args.save, "w") as fh:
             json.dump(out, fh, indent=1)
@@ -126,19 +148,41 @@ def print_table(out: dict, labels: list) -> None:
                 v = by.get((n, dl, lab), {}).get(k)
                 line += f"{(round(v, 2) if isinstance(v, float) else v)!s:>14}"
         print(line)
+    if any(r.get("cpu_ms") for r in out["runs"]):
+        print("CPU ms per period (utime + stime over the run's periods; the capacity is "
+              f"{out['cpus']} x {out['dt_ms']:.0f} = {out['cpus'] * out['dt_ms']:.0f} ms)")
+        for g in (*CPU_GROUPS, "total"):
+            line = f"  {g:<22}"
+            for n, dl in cols:
+                for lab in labels:
+                    v = (by.get((n, dl, lab), {}).get("cpu_ms") or {}).get(g)
+                    line += f"{'' if v is None else round(v, 2)!s:>14}"
+            print(line)
 
 
 def run_one(args, n: int, dl: str, tree: str, extra) -> dict:
-    cmd = [sys.executable, "-m", "deploy.cli", "run", "--clock", "realtime", "--json", "--no-record",
-           "--uavs", str(n), "--periods", str(args.periods), "--antennas", str(args.antennas),
-           "--agents-per-process", str(args.agents_per_process), *DOWNLINKS[dl], "--vehicle", args.vehicle,
-           "--set", f"swarm.dt={args.dt}", *extra]
+    common = ["--uavs", str(n), "--periods", str(args.periods), "--antennas", str(args.antennas),
+              "--set", f"swarm.dt={args.dt}"]
+    mcap = None
+    if args.case == "full":   # nothing stripped: the launcher's defaults
+        mcap = os.path.join(tempfile.mkdtemp(prefix="isac-bench-"), "run.mcap")
+        cmd = [sys.executable, "-m", "deploy.cli", "run", "--clock", "realtime", "--json", "--out", mcap,
+               *common, *extra]
+    else:
+        cmd = [sys.executable, "-m", "deploy.cli", "run", "--clock", "realtime", "--json", "--no-record",
+               *common, "--agents-per-process", str(args.agents_per_process), *DOWNLINKS[dl],
+               "--vehicle", args.vehicle, *extra]
     env = dict(os.environ)
     env["PYTHONPATH"] = tree + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     t0 = time.time()
+    load0 = os.getloadavg()
     r = subprocess.run(cmd, cwd=tree, capture_output=True, text=True, env=env)
     res = {"uavs": n, "downlink": dl, "periods": args.periods, "dt_ms": 1e3 * args.dt, "exit_ok": False,
-           "total_wall_s": round(time.time() - t0, 1)}
+           "total_wall_s": round(time.time() - t0, 1), "load_before": load0, "load_after": os.getloadavg()}
+    if mcap:
+        res["mcap_bytes"] = os.path.getsize(mcap) if os.path.exists(mcap) else None
+        if os.path.exists(mcap):
+            os.remove(mcap)
     try:
         s = json.loads(r.stdout.strip().splitlines()[-1])
     except (IndexError, ValueError):
@@ -162,9 +206,22 @@ def run_one(args, n: int, dl: str, tree: str, extra) -> dict:
         "miss_periods_bs_not_stall": s.get("deadline_miss_periods_bs_unexplained"),
         "platform_stalls_gt20ms": s.get("platform_stalls", {}).get("stalls_gt20ms"),
         "platform_stalls": s.get("platform_stalls"),
+        "bs_misses_not_stall_cpu_unchecked": (s["deadline_misses_bs"] - s["deadline_misses_bs_explained_stalls_only"]
+                                 if "deadline_misses_bs_explained_stalls_only" in s else None),
         "mean_abs_state_error": s["mean_abs_state_error"], "run_wall_s": s["wall_s"],
-        "process_errors": bs_final,
+        "process_errors": bs_final, "run_cpu_share": s.get("run_cpu_share"),
+        "cpu_ms_per_process": s.get("cpu_ms_per_period"),
     })
+    # the target's figure: BS misses in periods whose window saw no platform stall > 20 ms
+    if "platform_stalls" in s and s.get("deadline_miss_periods_bs") is not None:
+        res["bs_misses_pct_no_stall20"] = round(100.0 * len(s.get("deadline_miss_periods_bs_no_stall20", [])) /
+                                                max(1, s.get("periods_no_stall20") or args.periods), 2)
+    if s.get("cpu_ms_per_period"):
+        cpu: dict = {}
+        for name, ms in s["cpu_ms_per_period"].items():
+            cpu[cpu_group(name)] = cpu.get(cpu_group(name), 0.0) + ms
+        cpu["total"] = sum(s["cpu_ms_per_period"].values())
+        res["cpu_ms"] = cpu
     return res
 
 

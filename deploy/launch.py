@@ -308,6 +308,10 @@ def platform_summary(summary: dict, probe_path: str, t0: float, dt: float, secon
            # the same misses put on the platform by the stalls alone (the run's own load not checked)
            "deadline_misses_bs_explained_stalls_only": len(attribute_misses(misses, t0, dt, events)[0]),
            "run_busy_limit": RUN_BUSY if cpu is not None else None}
+    if periods:   # the target's denominator: periods whose window saw no stall > 20 ms
+        calm = attribute_misses(range(periods), t0, dt, events, min_ms=20.0)[1]
+        out["periods_no_stall20"] = len(calm)
+        out["deadline_miss_periods_bs_no_stall20"] = attribute_misses(misses, t0, dt, events, min_ms=20.0)[1]
     if cpu is not None and periods:
         lo, hi = t0, t0 + periods * dt
         used = cpu_between(cpu, lo, hi)

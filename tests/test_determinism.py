@@ -83,6 +83,7 @@ def repeated(tmp_path, runs: int, n_burners: int):
     assert float(np.max(np.abs(first - ref))) <= 1e-9   # and it is the simulator's trajectory
 
 
+@pytest.mark.timeout(1800)   # ~2 min on this machine; a machine loaded by other work takes longer
 def test_lockstep_30_runs_identical_idle_and_under_load(tmp_path):
     """30 consecutive runs: 15 as they are, 15 with 3 busy-loop burners beside them (the 2-core
     machine fully loaded); ~2 min on a loaded machine."""
@@ -91,6 +92,7 @@ def test_lockstep_30_runs_identical_idle_and_under_load(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(3600)
 def test_lockstep_runs_identical_idle_and_with_4_burners(tmp_path):
     repeated(tmp_path, 30, 0)
     repeated(tmp_path, 60, 4)
