@@ -113,6 +113,10 @@ def test_realtime_n10_summary(tmp_path):
     unexplained = s["deadline_miss_periods_bs_unexplained"]
     assert set(unexplained) <= set(s["deadline_miss_periods_bs"])
     assert s["deadline_misses_bs_explained"] + len(unexplained) == s["deadline_misses_bs"]
+    # the CPU check only ever takes misses away from the platform; every process was sampled
+    assert s["deadline_misses_bs_explained"] <= s["deadline_misses_bs_explained_stalls_only"] <= s["deadline_misses_bs"]
+    assert {"air", "bs", "agent-0-9", "launcher", "probe"} <= set(s["cpu_ms_per_period"])
+    assert all(v >= 0 for v in s["cpu_ms_per_period"].values()) and 0 < s["run_cpu_share"] <= 1.05
     print(f"\nrealtime N=10 K={K}: misses {s['deadline_misses']} (bs {s['deadline_misses_bs']}, skipped "
           f"{s['bs_skipped']}), lost slots {s['lost_slots']}, p50 {p50:.1f} ms p99 {p99:.1f} ms")
 
