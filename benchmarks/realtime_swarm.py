@@ -137,22 +137,22 @@ def print_table(out: dict, labels: list) -> None:
           + (f"  platform: {pl['late_wakeups_gt5ms_per_s']}/s idle wake-ups >5 ms late, "
              f"{pl['late_wakeups_gt20ms']} >20 ms, worst {pl['worst_ms']} ms in {pl['seconds']:.0f} s" if pl else ""))
     cols = sorted({(r["uavs"], r["downlink"]) for r in out["runs"]}, key=lambda c: (c[0], c[1] != "ideal"))
-    head = f"{'':<24}" + "".join(f"{f'N={n} {dl}':>{14 * len(labels)}}" for n, dl in cols)
+    head = f"{'':<34}" + "".join(f"{f'N={n} {dl}':>{14 * len(labels)}}" for n, dl in cols)
     print(head)
-    print(f"{'':<24}" + "".join(f"{lab:>14}" for _ in cols for lab in labels))
+    print(f"{'':<34}" + "".join(f"{lab:>14}" for _ in cols for lab in labels))
     by = {(r["uavs"], r["downlink"], r["tree"]): r for r in out["runs"]}
     for k in ROWS:
-        line = f"{k:<24}"
+        line = f"{k:<34}"
         for n, dl in cols:
             for lab in labels:
                 v = by.get((n, dl, lab), {}).get(k)
                 line += f"{(round(v, 2) if isinstance(v, float) else v)!s:>14}"
         print(line)
     if any(r.get("cpu_ms") for r in out["runs"]):
-        print("CPU ms per period (utime + stime over the run's periods; the capacity is "
+        print("CPU ms per period (utime + stime from period 0 to the last POSE, per period; the capacity is "
               f"{out['cpus']} x {out['dt_ms']:.0f} = {out['cpus'] * out['dt_ms']:.0f} ms)")
         for g in (*CPU_GROUPS, "total"):
-            line = f"  {g:<22}"
+            line = f"  {g:<32}"
             for n, dl in cols:
                 for lab in labels:
                     v = (by.get((n, dl, lab), {}).get("cpu_ms") or {}).get(g)

@@ -74,21 +74,17 @@ def measure(sc, frames, chunk_size: int, compression: str, foxglove: bool, perio
     rec._q.put(None)          # the writer thread is not used here: this loop is it
     rec._thread.join()
     rec._thread = None
-    flush_s = 0.0
     c0 = time.process_time()
     for _, key, data in frames:
         rec._record(key, data, time.time_ns())
     c1 = time.process_time()
-    f0 = time.process_time()
-    rec._writer.flush() if hasattr(rec._writer, "flush") else None
-    flush_s += time.process_time() - f0
-    rec.close()
+    rec.close()   # the last chunk, the summary and the footer: once per run
     c2 = time.process_time()
     size = os.path.getsize(path)
     os.remove(path)
     os.rmdir(tmp)
     return {"chunk_kib": chunk_size // 1024, "compression": compression, "foxglove": foxglove,
-            "cpu_ms_per_period": 1e3 * (c2 - c0) / periods, "us_per_frame": 1e6 * (c1 - c0) / len(frames),
+            "cpu_ms_per_period": 1e3 * (c1 - c0) / periods, "us_per_frame": 1e6 * (c1 - c0) / len(frames),
             "close_ms": 1e3 * (c2 - c1), "kib_per_period": size / 1024 / periods, "messages": rec.messages,
             "rejects": rec.rejects.total}
 
@@ -99,6 +95,8 @@ def main(argv=None) -> int:
     p.add_argument("--antennas", type=int, default=60)
     p.add_argument("--periods", type=int, default=20)
     p.add_argument("--repeat", type=int, default=3, help="best of")
+    p.add_argument("--replay", type=int, default=10, help="feed the captured periods this many times")
+    p.add_argument("--foxglove", default="False,True", help="comma list: without / with the Foxglove channels")
     p.add_argument("--chunks", default="64,256,1024,4096", help="chunk sizes, KiB")
     p.add_argument("--compressions", default="zstd,lz4,none")
     p.add_argument("--frames-cache", metavar="FILE.pkl", help="keep the captured frames here (and reuse them)")
@@ -119,18 +117,19 @@ def main(argv=None) -> int:
             import pickle
             with open(cache, "wb") as fh:
                 pickle.dump(frames, fh)
+    frames = frames * a.replay   # the same periods again: a longer stream, steadier figures
     kinds: dict = {}
     for _, key, data in frames:
         kinds[key.split("/")[2]] = kinds.get(key.split("/")[2], 0) + len(data)
     print(f"# {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}  load {os.getloadavg()[0]:.1f}  "
-          f"N={a.uavs} antennas={a.antennas} K={a.periods}: {len(frames)} frames "
-          f"({len(frames) / a.periods:.0f}/period, {sum(kinds.values()) / 1024 / a.periods:.0f} KiB/period; "
+          f"N={a.uavs} antennas={a.antennas} K={a.periods} x {a.replay}: {len(frames)} frames "
+          f"({len(frames) / a.periods / a.replay:.0f}/period, {sum(kinds.values()) / 1024 / a.periods / a.replay:.0f} KiB/period; "
           f"captured in {time.time() - t:.1f} s)")
     print(f"{'chunk KiB':>9} {'compr':>5} {'fox':>4} {'CPU ms/period':>13} {'us/frame':>9} {'close ms':>8} {'KiB/period':>10}")
-    for fox in (False, True):
+    for fox in (x.strip() == "True" for x in a.foxglove.split(",")):
         for comp in a.compressions.split(","):
             for ck in (int(x) for x in a.chunks.split(",")):
-                best = min((measure(sc, frames, ck * 1024, comp, fox, a.periods) for _ in range(a.repeat)),
+                best = min((measure(sc, frames, ck * 1024, comp, fox, a.periods * a.replay) for _ in range(a.repeat)),
                            key=lambda r: r["cpu_ms_per_period"])
                 assert best["rejects"] == 0 and best["messages"] == len(frames)
                 print(f"{ck:>9} {comp:>5} {str(fox):>4} {best['cpu_ms_per_period']:>13.2f} "

@@ -252,7 +252,7 @@ def run(args) -> int:
     summary = col.summary()
     if probe is not None:
         summary.update(platform_summary(summary, probe_path, t0_ns / 1e9, sc.swarm.dt, t_end_wall - t_start_wall,
-                                        cpu_path=os.path.join(tmp, "cpu.txt"), periods=K))
+                                        cpu_path=os.path.join(tmp, "cpu.txt"), periods=K, t_end=t_end_wall))
     summary.update({"mcap": out, "foxglove": bool(out) and not getattr(args, "no_foxglove", False), "run": run_id, "clock": em.clock, "exit_codes": codes,
                     "wall_s": t_end_wall - t_start_wall, "launch_s": t_start_wall - t_launch, "routes_s": routes_s,
                     "logs": tmp if args.keep_logs else None})
@@ -292,7 +292,7 @@ def progress_bar(periods: int, clock: str, quiet: bool = False):
 
 
 def platform_summary(summary: dict, probe_path: str, t0: float, dt: float, seconds: float,
-                     cpu_path: str | None = None, periods: int = 0) -> dict:
+                     cpu_path: str | None = None, periods: int = 0, t_end: float | None = None) -> dict:
     """The run's platform stalls and which BS deadline misses they explain (``platform_probe``)."""
     from isac_ota.runtime.platform_probe import RUN_BUSY, attribute_misses, cpu_between, read_cpu, read_events, stats
 
@@ -312,8 +312,8 @@ def platform_summary(summary: dict, probe_path: str, t0: float, dt: float, secon
         calm = attribute_misses(range(periods), t0, dt, events, min_ms=20.0)[1]
         out["periods_no_stall20"] = len(calm)
         out["deadline_miss_periods_bs_no_stall20"] = attribute_misses(misses, t0, dt, events, min_ms=20.0)[1]
-    if cpu is not None and periods:
-        lo, hi = t0, t0 + periods * dt
+    if cpu is not None and periods:   # from period 0 to the last final POSE (a run that fell behind took longer)
+        lo, hi = t0, max(t0 + periods * dt, t_end or 0.0)
         used = cpu_between(cpu, lo, hi)
         out["cpu_ms_per_period"] = {n: round(1e3 * float(v) / periods, 3) for n, v in zip(cpu[0], used)}
         out["run_cpu_share"] = round(float(used.sum()) / ((os.cpu_count() or 1) * (hi - lo)), 3)
