@@ -182,10 +182,14 @@ def run(args) -> int:
             # the platform's own freezes, measured beside the run, so the summary can tell the misses
             # a frozen VM explains from those the emulation causes
             probe_path = os.path.join(tmp, "stalls.txt")
-            probe = subprocess.Popen([sys.executable, "-m", "isac_ota.runtime.platform_probe", "--out", probe_path],
+            # ... and the CPU time of every process of the run, so a "stall" that is the run's own load
+            # (more runnable threads than cores) is not put on the platform
+            pids = ",".join(f"{c.name}={c.proc.pid}" for c in [*children, *vehicle_hosts]) + f",launcher={os.getpid()}"
+            probe = subprocess.Popen([sys.executable, "-m", "isac_ota.runtime.platform_probe", "--out", probe_path,
+                                      "--pids", pids, "--cpu-out", os.path.join(tmp, "cpu.txt")],
                                      stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                      stderr=subprocess.DEVNULL, start_new_session=True)
-        time.sleep(0.5)  # let gossip finish meshing the peers
+        routes_s = wait_routes(bus, _senders(expected), start_timeout)
         t_start_wall = time.time()
         t0_ns = int((t_start_wall + (RT_LEAD_S if em.clock == "realtime" else 0.0)) * 1e9)
         start = Control(run_id, 0, 0, "launcher", time.time_ns(), Command.START, K - 1, {"t0_ns": t0_ns})
@@ -196,11 +200,15 @@ def run(args) -> int:
         stall = args.stall_timeout or (3 * em.phase_timeout_s + 10.0)
         last_progress = time.time()
         last_start = time.time()
+        bar = progress_bar(K, em.clock, quiet=args.json)
         while not col.complete():
             for f in bus.drain(0.05):
                 if col.add(f):
                     last_progress = time.time()
             now = time.time()
+            if bar is not None:
+                bar.update(col.progress() + 1 - bar.n)
+                bar.set_postfix_str(col.misses_so_far(), refresh=False)
             if not col.begun() and now - last_start > 1.0:
                 start.t_send_ns = time.time_ns()
                 bus.put(start)   # repeated until every agent has begun (processes ignore duplicates)
@@ -212,6 +220,8 @@ def run(args) -> int:
                 raise RuntimeError("process(es) exited early: " + ", ".join(
                     f"{c.name} rc={c.proc.returncode}" for c in dead) + "\n" + dead[0].tail())
         t_end_wall = time.time()
+        if bar is not None:
+            bar.close()
     except KeyboardInterrupt:
         print("isac-ota run: interrupted, stopping the processes", file=sys.stderr)
         rc = 130
@@ -221,6 +231,8 @@ def run(args) -> int:
         rc = 1
         col = locals().get("col")
     finally:
+        if locals().get("bar") is not None:
+            bar.close()
         probe = locals().get("probe")
         if probe is not None and probe.poll() is None:
             probe.terminate()
@@ -239,9 +251,10 @@ def run(args) -> int:
         return rc
     summary = col.summary()
     if probe is not None:
-        summary.update(platform_summary(summary, probe_path, t0_ns / 1e9, sc.swarm.dt, t_end_wall - t_start_wall))
-    summary.update({"mcap": out, "run": run_id, "clock": em.clock, "exit_codes": codes,
-                    "wall_s": t_end_wall - t_start_wall, "launch_s": t_start_wall - t_launch,
+        summary.update(platform_summary(summary, probe_path, t0_ns / 1e9, sc.swarm.dt, t_end_wall - t_start_wall,
+                                        cpu_path=os.path.join(tmp, "cpu.txt"), periods=K, t_end=t_end_wall))
+    summary.update({"mcap": out, "foxglove": bool(out) and not getattr(args, "no_foxglove", False), "run": run_id, "clock": em.clock, "exit_codes": codes,
+                    "wall_s": t_end_wall - t_start_wall, "launch_s": t_start_wall - t_launch, "routes_s": routes_s,
                     "logs": tmp if args.keep_logs else None})
     if args.states_out:
         np.save(args.states_out, col.states)
@@ -262,15 +275,49 @@ def run(args) -> int:
     return rc
 
 
-def platform_summary(summary: dict, probe_path: str, t0: float, dt: float, seconds: float) -> dict:
+def progress_bar(periods: int, clock: str, quiet: bool = False):
+    """A tqdm bar on stderr (periods done, misses so far, ETA) when both stdout and stderr are a
+    terminal and the output is not --json; None otherwise (logs and pipes get nothing extra)."""
+    if quiet or not (sys.stdout.isatty() and sys.stderr.isatty()):
+        return None
+    from tqdm import tqdm
+
+    try:   # a terminal that reports no size (0 x 0: some ptys) would get no bar at all
+        sized = min(os.get_terminal_size(sys.stderr.fileno())) > 0
+    except OSError:
+        sized = False
+    return tqdm(total=periods, desc=f"{clock} periods", unit="period", file=sys.stderr, leave=False,
+                dynamic_ncols=sized, ncols=None if sized else 100, nrows=None if sized else 24,
+                mininterval=0.25, postfix="deadline misses bs 0 agents 0")
+
+
+def platform_summary(summary: dict, probe_path: str, t0: float, dt: float, seconds: float,
+                     cpu_path: str | None = None, periods: int = 0, t_end: float | None = None) -> dict:
     """The run's platform stalls and which BS deadline misses they explain (``platform_probe``)."""
-    from isac_ota.runtime.platform_probe import attribute_misses, read_events, stats
+    from isac_ota.runtime.platform_probe import RUN_BUSY, attribute_misses, cpu_between, read_cpu, read_events, stats
 
     events = read_events(probe_path)
-    explained, unexplained = attribute_misses(summary.get("deadline_miss_periods_bs", []), t0, dt, events)
-    return {"platform_stalls": stats(events, seconds),
-            "deadline_misses_bs_explained": len(explained),
-            "deadline_miss_periods_bs_unexplained": unexplained}
+    misses = summary.get("deadline_miss_periods_bs", [])
+    cpu = read_cpu(cpu_path) if cpu_path else None
+    if cpu is not None and len(cpu[1]) < 2:
+        cpu = None
+    explained, unexplained = attribute_misses(misses, t0, dt, events, cpu=cpu)
+    out = {"platform_stalls": stats(events, seconds),
+           "deadline_misses_bs_explained": len(explained),
+           "deadline_miss_periods_bs_unexplained": unexplained,
+           # the same misses put on the platform by the stalls alone (the run's own load not checked)
+           "deadline_misses_bs_explained_stalls_only": len(attribute_misses(misses, t0, dt, events)[0]),
+           "run_busy_limit": RUN_BUSY if cpu is not None else None}
+    if periods:   # the target's denominator: periods whose window saw no stall > 20 ms
+        calm = attribute_misses(range(periods), t0, dt, events, min_ms=20.0)[1]
+        out["periods_no_stall20"] = len(calm)
+        out["deadline_miss_periods_bs_no_stall20"] = attribute_misses(misses, t0, dt, events, min_ms=20.0)[1]
+    if cpu is not None and periods:   # from period 0 to the last final POSE (a run that fell behind took longer)
+        lo, hi = t0, max(t0 + periods * dt, t_end or 0.0)
+        used = cpu_between(cpu, lo, hi)
+        out["cpu_ms_per_period"] = {n: round(1e3 * float(v) / periods, 3) for n, v in zip(cpu[0], used)}
+        out["run_cpu_share"] = round(float(used.sum()) / ((os.cpu_count() or 1) * (hi - lo)), 3)
+    return out
 
 
 def _start_vehicle_hosts(sc, args, scen_path, tmp, hosts: list, timeout: float = 30.0) -> dict | None:
@@ -316,6 +363,55 @@ def _wait_alive(bus, children, expected, timeout, run_id, prefix) -> None:
                 f"{c.name} rc={c.proc.returncode}" for c in dead) + "\n" + dead[0].tail())
         time.sleep(0.2)
     raise RuntimeError(f"not alive after {timeout:.0f} s: {sorted(expected - seen)}")
+
+
+def _senders(expected) -> set:
+    """The Bus senders among the liveliness names 'role/ident' (the recorder has its own session)."""
+    return {ident for name in expected for role, ident in [name.split("/", 1)] if role != "recorder"}
+
+
+def wait_routes(bus, senders: set, timeout: float, round_s: float = 0.25) -> float:
+    """Block until every process in ``senders`` and the launcher hear each other on the run's keys
+    (``Bus.mesh_join``: one round = a nonce; each process says whom it heard in it); returns the
+    seconds it took.  RuntimeError after ``timeout`` naming the routes still missing."""
+    import queue as _queue
+
+    need = set(senders) | {bus.sender}
+    inbox: _queue.SimpleQueue = _queue.SimpleQueue()
+    sub = bus.session.declare_subscriber(bus.mesh_key("heard", "*"),
+                                         lambda s: inbox.put(s.payload.to_bytes()))
+    if getattr(bus, "mesh_state", None) is None:
+        bus.mesh_join()
+    t_begin = time.time()
+    nonce, heard = 0, {}
+    try:
+        while time.time() - t_begin < timeout:
+            nonce += 1
+            heard = {}
+            bus.session.put(bus.mesh_key("round", bus.sender), str(nonce))
+            t_round = time.time() + round_s
+            round_s = min(2.0, 1.5 * round_s)   # a loaded machine: give later rounds longer
+            while time.time() < t_round:
+                try:
+                    msg = json.loads(inbox.get(timeout=0.02))
+                    if msg.get("nonce") == nonce and msg.get("from") in need:   # heard lists only grow
+                        heard[msg["from"]] = heard.get(msg["from"], set()) | set(msg.get("heard", []))
+                except _queue.Empty:
+                    pass
+                except (ValueError, TypeError, AttributeError):   # not our JSON: ignore
+                    pass
+                mine = bus.mesh_state
+                heard[bus.sender] = set(mine["heard"]) if mine["nonce"] == nonce else set()
+                if all(need <= heard.get(p, set()) for p in need):
+                    return time.time() - t_begin
+    finally:
+        try:
+            sub.undeclare()
+        except Exception:
+            pass
+    missing = sorted(f"{a} <- {b}" for a in need for b in need - heard.get(a, set()))
+    raise RuntimeError(f"not every process hears every other after {timeout:.0f} s: "
+                       f"{', '.join(missing[:12])}{' ...' if len(missing) > 12 else ''}")
 
 
 def _stop(bus, children, run_id, col, grace: float = 15.0) -> dict:
@@ -424,6 +520,10 @@ class Collector:
             print(f"isac-ota run: {f.sender}: {f.message} (period {k})", file=sys.stderr, flush=True)
         return False
 
+    def misses_so_far(self) -> str:
+        bs = sum(1 for x in self.bs_diag.values() if x.deadline_miss)
+        return f"deadline misses bs {bs} agents {len(self.agent_miss_k)}"
+
     def begun(self) -> bool:
         return bool(self.have[0].all())
 
@@ -455,6 +555,9 @@ class Collector:
             "state_error": state_error,
             "mean_abs_state_error": float(np.mean(state_error)),
             "final_state_error": float(state_error[-1]),
+            # the same mean, split by unit: position entries (m) and velocity entries (m/s)
+            "mean_abs_position_error_m": float(np.mean(np.abs(e[:, :, :3]))),
+            "mean_abs_velocity_error_mps": float(np.mean(np.abs(e[:, :, 3:]))),
         }
         if self.alpha_ul:
             out["sensing_error_ul_rad"] = float(np.mean([abs(a - self.alpha_true) for a in self.alpha_ul.values()]))
@@ -490,6 +593,10 @@ class Collector:
         out["rejects"] = {p: v.get("rejects_total", 0) for p, v in self.finals.items()}
         out["rejects_by_process"] = {p: v.get("rejects", {}) for p, v in self.finals.items()}
         out["process_errors"] = {p: v.get("errors", 0) for p, v in self.finals.items()}
+        # frames each process decoded / handed to its core / still queued when it stopped (finish())
+        out["frames"] = {p: {"received": v.get("received"), "handled": v.get("handled"),
+                             "queued_at_exit": v.get("queued_at_exit")} for p, v in self.finals.items()}
+        out["frames_unhandled"] = int(sum(v.get("unhandled") or 0 for v in self.finals.values()))
         out["vehicle"] = self.sc.vehicle.backend
         out["vehicle_events"] = self.vehicle_events
         out["uavs_gone"] = sorted({n for v in self.finals.values() for n in v.get("stats", {}).get("uavs_gone", [])})
@@ -500,24 +607,50 @@ class Collector:
 def _print_summary(s: dict) -> None:
     print(f"controller {s['controller']}  clock {s['clock']}  run {s['run']}")
     print(f"uavs {s['uavs']}  antennas {s['antennas']}  periods {s['periods']}")
-    print(f"mean |x - x_ref|     {s['mean_abs_state_error']:.6g}")
-    print(f"final |x - x_ref|    {s['final_state_error']:.6g}")
+    # state_error: mean over UAVs and the 6 state entries of |x - x_ref| (3 positions in m and
+    # 3 velocities in m/s averaged together), per period; split by unit on the next line
+    print(f"state error          mean {s['mean_abs_state_error']:.4g}, final {s['final_state_error']:.4g}  "
+          "(|x - x_ref| averaged over UAVs and the 6 state entries: m and m/s mixed)")
+    if "mean_abs_position_error_m" in s:
+        print(f"  by unit            position {s['mean_abs_position_error_m']:.4g} m, "
+              f"velocity {s['mean_abs_velocity_error_mps']:.4g} m/s  (mean |x - x_ref| per entry)")
     for key, label in (("sensing_error_ul_rad", "uplink sensing error"), ("sensing_error_dl_rad", "downlink sensing error")):
         if key in s:
             print(f"{label:<20} {s[key]:.4g} rad")
     print(f"lost uplink slots    {s['lost_slots']}   lost downlink samples {s['dl_lost_samples']}")
     print(f"deadline misses      {s['deadline_misses']} (bs {s['deadline_misses_bs']}, agents {s['deadline_misses_agents']})")
+    if s.get("frames_unhandled"):
+        print(f"frames unhandled     {s['frames_unhandled']} (received but never handled: {s.get('frames')})")
     if s.get("downlink_time_limited"):
         print(f"downlink time-limited {s['downlink_time_limited']} periods (the solver's deadline: best feasible point sent)")
     if "platform_stalls" in s:
         ps = s["platform_stalls"]
-        print(f"platform stalls      {ps['stalls_gt5ms']} > 5 ms, {ps['stalls_gt20ms']} > 20 ms (worst {ps['worst_ms']} ms): "
-              f"they explain {s['deadline_misses_bs_explained']} of the BS's {s['deadline_misses_bs']} misses")
+        print(f"platform stalls      {ps['stalls_gt5ms']} > 5 ms, {ps['stalls_gt20ms']} > 20 ms (worst {ps['worst_ms']} ms)")
+        own = (f"; {s['deadline_misses_bs_explained_stalls_only'] - s['deadline_misses_bs_explained']} more "
+               f"coincide with a stall while the run itself kept >= {100 * s['run_busy_limit']:.0f} % of the cores "
+               "busy (its own load, not the platform)") if s.get("run_busy_limit") else ""
+        print(f"  BS misses          {s['deadline_misses_bs']}: {len(s['deadline_miss_periods_bs_unexplained'])} "
+              f"not explained, {s['deadline_misses_bs_explained']} explained by platform stalls{own}")
+        if s.get("cpu_ms_per_period"):
+            print("  CPU ms per period  " + ", ".join(f"{k} {v:.2f}" for k, v in s["cpu_ms_per_period"].items())
+                  + f"  (the run used {100 * s['run_cpu_share']:.0f} % of {os.cpu_count()} cores)")
     if s["period_latency_ms_p50"] is not None:
-        print(f"period latency       p50 {s['period_latency_ms_p50']:.2f} ms  p99 {s['period_latency_ms_p99']:.2f} ms")
+        if s["clock"] == "realtime":
+            what = "period start to control applied at the agents"
+        else:   # lockstep: no schedule, the figure is how fast the processes go round
+            what = "lockstep: uplink sent to control applied, as fast as the processes go; not a deadline figure"
+        print(f"period latency       p50 {s['period_latency_ms_p50']:.2f} ms  p99 {s['period_latency_ms_p99']:.2f} ms  ({what})")
     print(f"wall time            {s['wall_s']:.2f} s  ({s['periods'] / max(s['wall_s'], 1e-9):.1f} periods/s)")
     print(f"vehicles             {s.get('vehicle')}  events {s.get('vehicle_events') or 'none'}"
           + (f"  gone at the end: {s['uavs_gone']}" if s.get("uavs_gone") else ""))
-    print(f"exit codes           {s['exit_codes']}")
+    bad = {k: v for k, v in (s.get("exit_codes") or {}).items() if v != 0}
+    if bad:
+        print(f"exit codes           {bad} (non-zero; the others exited 0)")
     if s["mcap"]:
         print(f"mcap                 {s['mcap']}")
+        print(f"next                 isac-ota analyze {s['mcap']}   (plots, HTML report)")
+        if s.get("foxglove"):
+            print(f"                     or open {s['mcap']} in Foxglove (scene on /foxglove/swarm)")
+        else:
+            print(f"                     or isac-ota analyze {s['mcap']} --no-plots --foxglove FOX.mcap, "
+                  "then open FOX.mcap in Foxglove")
