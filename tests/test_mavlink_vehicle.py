@@ -158,7 +158,7 @@ def test_ekf_wait_then_timeout_is_clear(cleanup):
 
 def test_rejected_mode(cleanup):
     srv = server("udpin:127.0.0.1:0", reject_guided=True)
-    v = agent(srv)
+    v = agent(srv, mode_retry_s=1.0)
     cleanup += [srv, v]
     t0 = time.monotonic()
     with pytest.raises(CommandRefused) as ei:
@@ -254,18 +254,105 @@ def test_vehicle_restart_reconnect_rearm_rejoin(listen, cleanup):
     assert v.state()[4] > 0.1                   # control flows to the new vehicle
 
 
-def test_keepalive_and_guid_timeout_brake(cleanup):
+def test_keepalive_then_stale_hold_and_guid_timeout_brake(cleanup):
+    """The keep-alive renews a fresh command past GUID_TIMEOUT; a command older than stale_after is
+    replaced by a zero-velocity hold (a stalled agent never keeps accelerating the vehicle)."""
+    log = []
     srv = server("udpin:127.0.0.1:0", model={"guid_timeout": 0.6})
-    v = agent(srv, keepalive=0.2, settle_time=0.3)
+    v = agent(srv, keepalive=0.2, settle_time=0.3, stale_after=1.0, log=log)
     cleanup.append(srv)
     v.start(timeout=20)
     v.command_accel([0.3, 0.0, 0.0])           # commanded once, then the agent is idle
-    time.sleep(1.5)
+    time.sleep(0.8)
     assert not srv.model.braking, "keep-alive must re-send the setpoint before GUID_TIMEOUT"
     assert srv.model.target.acc is not None and abs(srv.model.target.acc[1] - 0.3) < 1e-6
+    assert wait_for(lambda: srv.model.target.acc is None and srv.model.target.vel is not None, 1.5)
+    assert v.stats["stale_holds"] == 1 and any("no command for" in s for s in log)
+    assert wait_for(lambda: np.linalg.norm(srv.model.v) < 0.05, 5.0)
     v.close()                                  # setpoints stop -> the vehicle brakes by itself
     assert wait_for(lambda: srv.model.braking, 3.0)
-    assert wait_for(lambda: np.linalg.norm(srv.model.v) < 0.05, 5.0)
+
+
+def test_stalled_agent_does_not_keep_accelerating(cleanup):
+    """Issue 12: one +1 m/s^2 command and 5 s of silence added 4.8 m/s. Now at most a * stale_after
+    (0.5 s) plus the lag, then the vehicle is braked to a stop."""
+    srv = server("tcpin:127.0.0.1:0")
+    v = agent(srv, settle_time=0.3)
+    cleanup += [srv, v]
+    v.start(timeout=20)
+    v.command_accel([0.0, 1.0, 0.0])
+    peak, t_end = 0.0, time.monotonic() + 5.0
+    while time.monotonic() < t_end:
+        peak = max(peak, float(np.linalg.norm(srv.model.v)))
+        time.sleep(0.02)
+    assert peak < 0.8, peak                    # 1 m/s^2 * 0.5 s, less the 0.3 s lag
+    assert np.linalg.norm(srv.model.v) < 0.05
+    assert v.stats["stale_holds"] == 1
+    v.command_accel([0.0, 0.5, 0.0])           # a fresh command resumes control
+    assert wait_for(lambda: srv.model.target.acc is not None, 1.0)
+
+
+def test_velaccel_integrates_elapsed_time_not_calls(cleanup):
+    """Issue 12: velaccel added a * control_period per call (50 Hz calls, period 0.1: +1 m/s^2 for 3 s
+    gave 8 m/s). v_ref now integrates over the time elapsed: ~3 m/s, and the vehicle follows."""
+    srv = server("tcpin:127.0.0.1:0")
+    v = agent(srv, setpoint_mode="velaccel", control_period=0.1, settle_time=0.3)
+    cleanup += [srv, v]
+    v.start(timeout=20)
+    vy0 = v.state()[4]
+    t_end = time.monotonic() + 3.0
+    while time.monotonic() < t_end:
+        v.command_accel([0.0, 1.0, 0.0])
+        time.sleep(0.02)
+    vref_north = v._v_ref[0]                   # NED x = north
+    assert 2.7 < vref_north - vy0 < 3.3, vref_north
+    t_end = time.monotonic() + 1.0
+    while time.monotonic() < t_end:
+        v.command_accel([0.0, 0.0, 0.0])
+        time.sleep(0.02)
+    assert 2.6 < v.state()[4] - vy0 < 3.3, v.state()
+    assert abs(v.state()[5]) < 0.2           # v_ref starts from the measured velocity (settled within 0.15)
+    v.hold()
+
+
+def test_velaccel_anti_windup_under_saturation(cleanup):
+    """A vehicle that can do 1 m/s^2 asked for 5 m/s^2: v_ref stays within velaccel_window of the
+    measured velocity (PX4: 194 vs 8 m/s at N=3 before), then the vehicle stops when asked."""
+    srv = server("tcpin:127.0.0.1:0", lockstep=True, model={"accel_max_xy": 1.0})
+    v = agent(srv, setpoint_mode="velaccel", velaccel_window=0.8)
+    cleanup += [srv, v]
+    v.start(timeout=20)
+    for _ in range(150):                       # 3 s at 50 Hz
+        v.command_accel([5.0, 0.0, 0.0])
+        v.step(0.02)
+        assert np.linalg.norm(v._v_ref - v._vel_ned) <= 0.8 + 1e-9
+    ve = v.state()[3]
+    assert 2.0 < ve < 3.5, ve                  # ~1 m/s^2 for 3 s, less the lag
+    assert v.stats["velaccel_anchored"] > 50
+    for _ in range(50):                        # -5 m/s^2: v_ref was never far ahead, so it brakes at once
+        v.command_accel([-5.0, 0.0, 0.0])      # (unanchored, v_ref would be ~15 m/s and keep it going)
+        v.step(0.02)
+    # 1 s at -1 m/s^2 through the 0.3 s lag: -0.42 m/s (unanchored: still accelerating for ~2 s)
+    assert v.state()[3] < ve - 0.3, (v.state()[3], ve)
+
+
+def test_accel_and_speed_clipping_counted(cleanup):
+    srv = server("tcpin:127.0.0.1:0", lockstep=True)
+    v = agent(srv, accel_limit=(2.0, 1.0), speed_limit=(1.5, 1.0, 1.0))
+    cleanup += [srv, v]
+    v.start(timeout=20)
+    v.command_accel([3.0, 4.0, 0.5])           # |a_xy| = 5 > 2 -> (1.2, 1.6)
+    assert srv.received and v._setpoint[3] == pytest.approx([1.6, 1.2, -0.5])
+    assert v.stats["clipped_accel"] == 1 and v.stats["clipped_speed"] == 0
+    for _ in range(200):
+        v.command_accel([2.0, 0.0, 0.0])
+        v.step(0.02)
+    # never pushed beyond the speed limit; the 0.3 s acceleration lag overshoots by ~2 * 0.3 m/s
+    # (unclipped: 2 m/s^2 for 4 s = 8 m/s)
+    assert abs(v.state()[3]) < 1.5 + 0.7
+    assert v.stats["clipped_speed"] > 50
+    with pytest.raises(ValueError):
+        v.command_accel([np.nan, 0, 0])
 
 
 def test_server_protocol_answers(cleanup):

@@ -9,9 +9,19 @@
 Connection strings are pymavlink's (``tcp:host:port``, ``udpin:0.0.0.0:14540`` / ``udp:...`` to listen,
 ``udpout:host:port`` to send first) plus ``serial:/dev/ttyUSB0:57600`` (or ``/dev/ttyUSB0,57600``).
 
-Threads: a reader (dispatches HEARTBEAT, LOCAL_POSITION_NED, COMMAND_ACK, STATUSTEXT, SYS_STATUS) and a
-keeper (GCS heartbeat at 1 Hz; re-sends the current setpoint when nothing was sent for ``keepalive``
-seconds, so ArduCopter's GUID_TIMEOUT / PX4's offboard loss never fires while the agent is alive).
+Threads: a reader (dispatches HEARTBEAT, LOCAL_POSITION_NED, COMMAND_ACK, STATUSTEXT, SYS_STATUS,
+PARAM_VALUE) and a keeper (GCS heartbeat at 1 Hz; re-sends the current setpoint when nothing was sent
+for ``keepalive`` seconds, so ArduCopter's GUID_TIMEOUT / PX4's offboard loss never fires while the
+agent is alive; but an acceleration / velocity setpoint that the agent has not renewed for
+``stale_after`` seconds is replaced by a zero-velocity hold, so a stalled agent never keeps
+accelerating a vehicle).
+
+Bring-up (``start`` / ``recover``), the same for ArduPilot and PX4 (docs/sitl.md): position first
+(LOCAL_POSITION_NED flows only once the EKF has a position), then the mode (GUIDED / OFFBOARD,
+confirmed from HEARTBEAT, retried while refused for ``mode_retry_s``), the mode checked again before
+every arming attempt and before takeoff (ArduCopter resets to STABILIZE at "ArduPilot Ready"),
+"armed" confirmed from HEARTBEAT, and the whole sequence re-run when the vehicle disarms on the
+ground (ArduCopter DISARM_DELAY) or leaves the mode before it is airborne.
 """
 from __future__ import annotations
 
@@ -35,11 +45,17 @@ TYPE_MASK_VEL = 0b110111000111          # 3527: velocity only (hold/brake: v = 0
 TYPE_MASK_POS = 0b110111111000          # 3576: position only (takeoff/start point/rejoin)
 
 MAV_CMD_USER_1 = 31010                  # lockstep step of the built-in vehicle (param1 = dt)
-ARDU_GUIDED = 4
-PX4_MAIN_OFFBOARD = 6
+ARDU_GUIDED, ARDU_LAND, ARDU_BRAKE = 4, 9, 17
+PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD = 4, 6
+PX4_SUB_LOITER, PX4_SUB_LAND = 3, 6         # AUTO sub modes: LOITER is QGroundControl's "Hold"
+G = 9.80665
 
 ARDUPILOT = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
 PX4 = mavlink.MAV_AUTOPILOT_PX4
+
+
+class _Restart(VehicleError):
+    """The vehicle left the state the start sequence had reached (disarmed, mode changed): run it again."""
 
 
 def _stderr(text: str) -> None:
@@ -60,8 +76,16 @@ class MavlinkOptions:
     arm_retry_period: float = 1.0
     stream_hz: float = 20.0                 # LOCAL_POSITION_NED rate requested
     keepalive: float | None = None          # re-send period of the current setpoint (None: 0.5 s AP, 0.1 s PX4)
+    stale_after: float = 0.5                # s without a fresh command_accel -> zero-velocity hold (real time)
     setpoint_mode: str = "accel"            # "accel" (type_mask 3135) or "velaccel" (3079)
-    control_period: float = 0.1             # s, integrates the velocity reference in "velaccel" mode
+    control_period: float = 0.1             # s, nominal command period (first velaccel interval, pacing)
+    velaccel_window: float = 1.0            # m/s, velaccel: |v_ref - v_measured| bound (anti-windup)
+    accel_limit: tuple | None = None        # (xy, z) m/s^2 achievable: commands are clipped and counted
+    speed_limit: tuple | None = None        # (xy, up, down) m/s: no acceleration pushes beyond them
+    read_limits: bool = False               # read the limits from the autopilot's parameters at start
+    mode_retry_s: float = 4.0               # a refused mode change is retried this long
+    pace: bool = False                      # step() paces to the wall clock (external vehicle, lockstep clock)
+    on_exit: str = "hold"                   # hand_back(): "hold" (AP BRAKE, PX4 HOLD) or "land"
     lockstep: bool = False                  # vehicle advances only on step() (built-in vehicle)
     lockstep_dt: float = 0.05               # step used while waiting during start()/recover()
     position_tolerance: float = 0.25        # m, arrival at the start point
@@ -86,6 +110,8 @@ class MavlinkVehicle:
         self.opt = options or MavlinkOptions()
         if self.opt.setpoint_mode not in ("accel", "velaccel"):
             raise ValueError("setpoint_mode must be 'accel' or 'velaccel'")
+        if self.opt.on_exit not in ("hold", "land"):
+            raise ValueError("on_exit must be 'hold' or 'land'")
         self._want_sysid = sysid
         self.sysid: int | None = sysid
         self.compid: int | None = self.opt.compid
@@ -109,13 +135,24 @@ class MavlinkVehicle:
         self._last_flying_pos: np.ndarray | None = None
         self._acks: list[tuple[int, int, float]] = []
         self._last_text = ""
+        self._texts_shown: dict[str, float] = {}
         self._prearm_ok: bool | None = None
+        self._params: dict[str, float] = {}
         # setpoint
         self._setpoint: tuple | None = None     # (type_mask, pos, vel, acc) NED
         self._last_sp_send = -1e9
+        self._last_cmd = -1e9                   # monotonic time of the last command_accel / hold
         self._v_ref: np.ndarray | None = None
+        self._a_prev: np.ndarray | None = None  # the acceleration commanded since _t_ref (velaccel)
+        self._t_ref: float | None = None
+        self._vclock = 0.0                      # lockstep: vehicle time advanced by step() [s]
+        self._pace_next: float | None = None
         self._step_seq = 0
         self._holding = False
+        self.accel_limit = None if self.opt.accel_limit is None else tuple(float(x) for x in self.opt.accel_limit)
+        self.speed_limit = None if self.opt.speed_limit is None else tuple(float(x) for x in self.opt.speed_limit)
+        self.stats = {"commands": 0, "clipped_accel": 0, "clipped_speed": 0, "stale_holds": 0,
+                      "velaccel_anchored": 0}
         self._threads: list[threading.Thread] = []
 
     # ================================================================ public API (Vehicle)
@@ -131,35 +168,109 @@ class MavlinkVehicle:
             return frames.local_ned_to_swarm_state(self._pos_ned, self._vel_ned, self.offset)
 
     def command_accel(self, a) -> None:
-        a_ned = frames.enu_to_ned(np.asarray(a, dtype=float).reshape(3))
+        a_ned = self._clip(frames.enu_to_ned(np.asarray(a, dtype=float).reshape(3)))
+        self.stats["commands"] += 1
         if self._holding:
             self._progress(f"{self._who()}: control resumed")
             self._holding = False
+        self._last_cmd = time.monotonic()
         if self.opt.setpoint_mode == "velaccel":
-            with self._cv:
-                if self._v_ref is None:
-                    self._v_ref = self._vel_ned.copy() if self._vel_ned is not None else np.zeros(3)
-                v_ref = self._v_ref.copy()
-                self._v_ref = self._v_ref + a_ned * self.opt.control_period
-            self._set_setpoint(TYPE_MASK_VEL_ACCEL, vel=v_ref, acc=a_ned)
+            self._set_setpoint(TYPE_MASK_VEL_ACCEL, vel=self._velocity_reference(a_ned), acc=a_ned)
         else:
             self._set_setpoint(TYPE_MASK_ACCEL, acc=a_ned)
+
+    def _clock(self) -> float:
+        """The vehicle's time: lockstep, the sum of the steps taken; otherwise the wall clock."""
+        return self._vclock if self.opt.lockstep else time.monotonic()
+
+    def _velocity_reference(self, a_ned: np.ndarray) -> np.ndarray:
+        """velaccel: v_ref integrates the commanded accelerations over the time that actually elapsed
+        between commands, anchored within ``velaccel_window`` of the measured velocity (anti-windup: a
+        vehicle that cannot follow, saturated or speed-limited, is never asked for a velocity that runs
+        away from its own) and within the speed limit."""
+        now = self._clock()
+        with self._cv:
+            v_meas = self._vel_ned.copy() if self._vel_ned is not None else np.zeros(3)
+        if self._v_ref is None or self._t_ref is None:
+            v_ref = v_meas
+        else:
+            elapsed = min(max(now - self._t_ref, 0.0), 5.0 * self.opt.control_period + 0.5)
+            v_ref = self._v_ref + self._a_prev * elapsed
+            d = v_ref - v_meas
+            w = self.opt.velaccel_window
+            n = float(np.linalg.norm(d))
+            if n > w:
+                v_ref = v_meas + d * (w / n)
+                self.stats["velaccel_anchored"] += 1
+        if self.speed_limit is not None:
+            sxy, up, down = self.speed_limit
+            h = float(np.hypot(v_ref[0], v_ref[1]))
+            if h > sxy:
+                v_ref = v_ref.copy()
+                v_ref[:2] *= sxy / h
+            v_ref[2] = min(max(v_ref[2], -up), down)      # NED: negative = up
+        self._v_ref, self._a_prev, self._t_ref = v_ref, a_ned, now
+        return v_ref
+
+    def _clip(self, a_ned: np.ndarray) -> np.ndarray:
+        """The acceleration the vehicle can achieve: |a_xy| <= accel_limit[0], |a_z| <= accel_limit[1],
+        and no component that would push beyond the speed limit; each clip is counted."""
+        if not np.all(np.isfinite(a_ned)):
+            raise ValueError(f"non-finite acceleration command {a_ned}")
+        out = a_ned
+        if self.accel_limit is not None:
+            axy, az = self.accel_limit
+            h = float(np.hypot(out[0], out[1]))
+            if h > axy * (1 + 1e-9) or abs(out[2]) > az * (1 + 1e-9):
+                out = out.copy()
+                if h > axy:
+                    out[:2] *= axy / h
+                out[2] = min(max(out[2], -az), az)
+                self.stats["clipped_accel"] += 1
+        if self.speed_limit is not None and self._vel_ned is not None:
+            sxy, up, down = self.speed_limit
+            v = self._vel_ned
+            clipped = False
+            h = float(np.hypot(v[0], v[1]))
+            if h >= sxy and h > 0:
+                along = (out[0] * v[0] + out[1] * v[1]) / h
+                if along > 0:            # pushing faster along the velocity: keep only the turn / brake
+                    out = out.copy()
+                    out[:2] -= along * v[:2] / h
+                    clipped = True
+            if (v[2] <= -up and out[2] < 0) or (v[2] >= down and out[2] > 0):
+                out = out.copy()
+                out[2] = 0.0
+                clipped = True
+            if clipped:
+                self.stats["clipped_speed"] += 1
+        return out
 
     def hold(self) -> None:
         """Brake: zero-velocity setpoint (ArduCopter/PX4 stop and hover), re-sent by the keep-alive."""
         if not self._holding:
             self._progress(f"{self._who()}: HOLD (zero velocity)")
         self._holding = True
-        self._v_ref = None
+        self._last_cmd = time.monotonic()
+        self._v_ref = self._t_ref = None
         self._set_setpoint(TYPE_MASK_VEL, vel=np.zeros(3))
 
     def step(self, dt: float) -> None:
-        """Lockstep only: re-send the current setpoint, then MAV_CMD_USER_1(dt) and wait for its ACK."""
+        """Lockstep: re-send the current setpoint, then MAV_CMD_USER_1(dt) and wait for its ACK.
+        A vehicle on its own wall clock with ``pace``: wait until dt of wall time has passed since
+        the previous step (the lockstep emulation then runs no faster than the autopilot)."""
         if not self.opt.lockstep:
+            if self.opt.pace:
+                now = time.monotonic()
+                if self._pace_next is not None and now < self._pace_next:
+                    time.sleep(self._pace_next - now)
+                    now = self._pace_next
+                self._pace_next = now + float(dt)
             return
         self._step_seq += 1
         self._send_setpoint()
         self.command(MAV_CMD_USER_1, float(dt), float(self._step_seq))
+        self._vclock += float(dt)
 
     def healthy(self) -> bool:
         """Heartbeat within heartbeat_timeout, link up, and (once started) armed in GUIDED/OFFBOARD."""
@@ -171,6 +282,50 @@ class MavlinkVehicle:
             if self._started and not (self._armed and self._mode_ok()):
                 return False
         return True
+
+    def hand_back(self, how: str | None = None, timeout: float = 5.0) -> str:
+        """End of run / Ctrl-C / abort: leave an airborne vehicle in a mode that needs no GCS.
+
+        hold: ArduPilot BRAKE (falls back to a GUIDED position hold if BRAKE is refused), PX4 HOLD
+        (AUTO.LOITER); land: ArduPilot LAND, PX4 AUTO.LAND.  Returns what was done (for the log)."""
+        how = how or self.opt.on_exit
+        if self._link is None or self._link_down or self.autopilot is None:
+            return "no link"
+        with self._cv:
+            armed = self._armed
+        if not armed:
+            return "not armed"
+        deadline = time.monotonic() + timeout
+        px4 = self.autopilot == PX4
+        if px4:
+            p2, p3 = PX4_MAIN_AUTO, (PX4_SUB_LAND if how == "land" else PX4_SUB_LOITER)
+            want = (p2 << 16) | (p3 << 24)
+            name = "AUTO.LAND" if how == "land" else "HOLD"
+        else:
+            p2, p3 = (ARDU_LAND if how == "land" else ARDU_BRAKE), 0
+            want = p2
+            name = "LAND" if how == "land" else "BRAKE"
+        self._started = False
+        try:
+            self.command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, p2, p3,
+                         retries=1)
+            while self._custom_mode != want and time.monotonic() < deadline and not self._link_down:
+                with self._cv:
+                    self._cv.wait(0.05)
+            if self._custom_mode == want:
+                with self._send_lock:
+                    self._setpoint = None          # the autopilot flies its own mode now
+                self._progress(f"{self._who()}: handed back in {name}")
+                return name
+            raise VehicleError(f"HEARTBEAT still shows custom_mode {self._custom_mode}")
+        except VehicleError as exc:
+            if how == "hold" and not px4 and self._pos_ned is not None:
+                # GUIDED position target: no GUID_TIMEOUT for position, the copter holds there
+                self._set_setpoint(TYPE_MASK_POS, pos=self._pos_ned.copy())
+                self._progress(f"{self._who()}: {name} refused ({exc}); holding position in GUIDED")
+                return "GUIDED hold"
+            self._progress(f"{self._who()}: hand-back to {name} failed: {exc}")
+            return "failed"
 
     def close(self) -> None:
         self._closed = True
@@ -198,7 +353,7 @@ class MavlinkVehicle:
                        f"{np.round(frames.local_ned_to_swarm_position(target, self.offset), 2)})")
         self._started = False
         self._setpoint = None
-        self._v_ref = None
+        self._v_ref = self._t_ref = None
         self._close_link()
         with self._cv:
             self._last_hb = -1e9
@@ -354,6 +509,16 @@ class MavlinkVehicle:
             if now >= next_hb:
                 next_hb = now + 1.0
                 self._send_gcs_heartbeat()
+            sp = self._setpoint
+            if (sp is not None and sp[0] in (TYPE_MASK_ACCEL, TYPE_MASK_VEL_ACCEL) and not self.opt.lockstep
+                    and now - self._last_cmd > self.opt.stale_after):
+                # the agent stopped commanding (stalled loop, lost process): never keep accelerating
+                self.stats["stale_holds"] += 1
+                self._progress(f"{self._who()}: no command for {now - self._last_cmd:.2f} s "
+                               f"(> {self.opt.stale_after:g} s): HOLD (zero velocity)")
+                self._holding = True
+                self._v_ref = self._t_ref = None
+                self._set_setpoint(TYPE_MASK_VEL, vel=np.zeros(3))
             ka = self.opt.keepalive or (0.1 if self.autopilot == PX4 else 0.5)
             if self._setpoint is not None and now - self._last_sp_send >= ka:
                 self._send_setpoint()
@@ -398,8 +563,20 @@ class MavlinkVehicle:
                     self._cv.notify_all()
             elif t == "STATUSTEXT":
                 self._last_text = m.text
-                if m.severity <= mavlink.MAV_SEVERITY_WARNING or m.text.startswith(("PreArm", "Arm")):
-                    self._progress(f"{self._who()}: {m.text}")
+                # every warning or worse, and the informational texts about arming, modes and the EKF
+                # (ArduCopter's "Disarming motors" is INFO); a repeated text at most every 10 s
+                if m.severity <= mavlink.MAV_SEVERITY_WARNING or m.text.startswith(
+                        ("PreArm", "Arm", "Disarm", "Mode", "Flight mode", "EKF", "ArduPilot Ready",
+                         "Takeoff", "Land", "Failsafe", "Offboard", "Switching")):
+                    now = time.monotonic()
+                    if now - self._texts_shown.get(m.text, -1e9) >= 10.0:
+                        self._texts_shown[m.text] = now
+                        sev = enum_name("MAV_SEVERITY", m.severity).replace("MAV_SEVERITY_", "")
+                        self._progress(f"{self._who()}: [{sev}] {m.text}")
+            elif t == "PARAM_VALUE":
+                name = m.param_id.rstrip("\x00") if isinstance(m.param_id, str) else str(m.param_id)
+                self._params[name] = float(m.param_value)
+                self._cv.notify_all()
             elif t == "SYS_STATUS":
                 bit = mavlink.MAV_SYS_STATUS_PREARM_CHECK
                 if m.onboard_control_sensors_present & bit:
@@ -463,7 +640,8 @@ class MavlinkVehicle:
     def _advance(self, deadline: float, what: str) -> None:
         if time.monotonic() > deadline:
             raise VehicleTimeout(f"{self._who()}: timed out {what}")
-        if self._link_down or time.monotonic() - self._last_hb > self.opt.heartbeat_timeout:
+        # twice the in-flight bound: a late heartbeat on a loaded machine must not abort a bring-up
+        if self._link_down or time.monotonic() - self._last_hb > 2 * self.opt.heartbeat_timeout:
             raise VehicleTimeout(f"{self._who()}: lost heartbeat/link while {what}")
         if self.opt.lockstep:
             self.step(self.opt.lockstep_dt)
@@ -471,66 +649,166 @@ class MavlinkVehicle:
             time.sleep(0.05)
 
     def _wait_position(self, deadline: float) -> None:
+        t0 = time.monotonic()
+        next_report = t0 + 5.0
         while self._pos_ned is None:
-            self._advance(deadline, "waiting for LOCAL_POSITION_NED (is the EKF origin set?)")
+            self._advance(deadline, "waiting for LOCAL_POSITION_NED (EKF position not ready yet; "
+                                    "ArduCopter SITL needs ~40 s after boot)")
+            if time.monotonic() > next_report:
+                next_report = time.monotonic() + 5.0
+                self._progress(f"{self._who()}: waiting for a position (EKF), "
+                               f"{time.monotonic() - t0:.0f} s")
 
+    # ---------------------------------------------------------------- limits from parameters
+    _AP_PARAMS = ("ANGLE_MAX", "WPNAV_ACCEL", "WPNAV_SPEED", "WPNAV_SPEED_UP", "WPNAV_SPEED_DN",
+                  "WPNAV_ACCEL_Z")
+    _PX4_PARAMS = ("MPC_TILTMAX_AIR", "MPC_XY_VEL_MAX", "MPC_Z_VEL_MAX_UP", "MPC_Z_VEL_MAX_DN",
+                   "MPC_ACC_UP_MAX", "MPC_ACC_DOWN_MAX")
+
+    def read_limits(self, timeout: float = 2.0) -> bool:
+        """Achievable acceleration / speed from the autopilot's parameters (PARAM_REQUEST_READ).
+
+        ArduPilot: a_xy = min(g tan(ANGLE_MAX), WPNAV_ACCEL), a_z = WPNAV_ACCEL_Z, speeds WPNAV_SPEED,
+        WPNAV_SPEED_UP / _DN (cm, cdeg).  PX4: a_xy = g tan(MPC_TILTMAX_AIR), a_z = min(MPC_ACC_UP_MAX,
+        MPC_ACC_DOWN_MAX), speeds MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP / _DN.  False (limits unchanged)
+        when the vehicle does not answer."""
+        names = self._PX4_PARAMS if self.autopilot == PX4 else self._AP_PARAMS
+        for nm in names:
+            self._send(mavlink.MAVLink_param_request_read_message(
+                self.sysid or 0, self.compid or 0, nm.encode(), -1))
+        t_end = time.monotonic() + timeout
+        with self._cv:
+            while not all(nm in self._params for nm in names) and time.monotonic() < t_end:
+                self._cv.wait(0.05)
+            p = dict(self._params)
+        if not any(nm in p for nm in names):
+            self._progress(f"{self._who()}: no PARAM_VALUE for {', '.join(names)}: limits "
+                           f"{'not known, commands not clipped' if self.accel_limit is None else 'as configured'}")
+            return False
+        if self.autopilot == PX4:
+            axy = G * np.tan(np.radians(p.get("MPC_TILTMAX_AIR", 45.0)))
+            az = min(p.get("MPC_ACC_UP_MAX", 4.0), p.get("MPC_ACC_DOWN_MAX", 3.0))
+            spd = (p.get("MPC_XY_VEL_MAX", 12.0), p.get("MPC_Z_VEL_MAX_UP", 3.0), p.get("MPC_Z_VEL_MAX_DN", 1.5))
+        else:
+            axy = min(G * np.tan(np.radians(p.get("ANGLE_MAX", 3000.0) / 100.0)), p.get("WPNAV_ACCEL", 250.0) / 100.0)
+            az = p.get("WPNAV_ACCEL_Z", 100.0) / 100.0
+            spd = (p.get("WPNAV_SPEED", 1000.0) / 100.0, p.get("WPNAV_SPEED_UP", 250.0) / 100.0,
+                   p.get("WPNAV_SPEED_DN", 150.0) / 100.0)
+        self.accel_limit = (float(axy), float(az))
+        self.speed_limit = tuple(float(x) for x in spd)
+        self._progress(f"{self._who()}: limits from parameters: |a_xy| <= {axy:.2f}, |a_z| <= {az:.2f} m/s^2, "
+                       f"speed {spd[0]:.1f} m/s, up {spd[1]:.1f}, down {spd[2]:.1f} m/s")
+        return True
+
+    # ---------------------------------------------------------------- bring-up
     def _bring_up(self, deadline: float, target: np.ndarray) -> None:
         hz = max(self.opt.stream_hz, 1.0)
         self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
                      1e6 / hz)
-        if self.autopilot == PX4:
-            self._bring_up_px4(deadline, target)
-        else:
-            self._bring_up_ardupilot(deadline, target)
-        self._fly_to(deadline, target)
+        self._wait_position(deadline)          # position first: no mode / arming before the EKF has one
+        if self.opt.read_limits:
+            self.read_limits()
+        for attempt in range(1, 6):
+            try:
+                if self.autopilot == PX4:
+                    self._bring_up_px4(deadline, target)
+                else:
+                    self._bring_up_ardupilot(deadline, target)
+                self._fly_to(deadline, target)
+                break
+            except _Restart as exc:
+                if attempt == 5 or time.monotonic() > deadline:
+                    raise VehicleError(f"{self._who()}: start sequence failed 5 times, last: {exc}") from None
+                self._progress(f"{self._who()}: {exc}; start sequence again (attempt {attempt + 1})")
         self._holding = False
         self._started = True
         self._progress(f"{self._who()}: ready at {np.round(self.state()[:3], 2)} (swarm frame)")
 
-    def _set_mode_checked(self, deadline: float, p2: float, p3: float = 0.0) -> None:
-        self.command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, p2, p3)
-        t_end = min(deadline, time.monotonic() + 3.0)
-        while not self._mode_ok():
-            if time.monotonic() > t_end:
-                raise VehicleError(f"{self._who()}: mode change ACCEPTED but HEARTBEAT still shows "
+    def _mode_label(self) -> str:
+        return "OFFBOARD" if self.autopilot == PX4 else "GUIDED"
+
+    def _check_still(self, what: str, armed: bool = True) -> None:
+        """The state reached so far still holds (HEARTBEAT): mode, and armed if ``armed``."""
+        if not self._mode_ok():
+            raise _Restart(f"mode is custom_mode {self._custom_mode}, not {self._mode_label()}, {what}")
+        if armed and not self._armed:
+            raise _Restart(f"disarmed {what}")
+
+    def _ensure_mode(self, deadline: float) -> None:
+        """GUIDED / OFFBOARD, confirmed from HEARTBEAT; a refusal is retried for ``mode_retry_s``
+        (ArduCopter: "requires position" right after the EKF starts)."""
+        if self._mode_ok():
+            return
+        p2 = PX4_MAIN_OFFBOARD if self.autopilot == PX4 else ARDU_GUIDED
+        label = self._mode_label()
+        t0 = time.monotonic()
+        t_end = min(deadline, t0 + self.opt.mode_retry_s)
+        told = False
+        while True:
+            try:
+                self.command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, p2, 0.0)
+            except CommandRefused as e:
+                if time.monotonic() >= t_end:
+                    raise CommandRefused(f"MAV_CMD_DO_SET_MODE {label} refused by {self._who()} for "
+                                         f"{time.monotonic() - t0:.1f}s: {e.result_name}"
+                                         + (f" (last STATUSTEXT: {self._last_text!r})" if self._last_text else ""),
+                                         command=e.command, result=e.result, result_name=e.result_name) from None
+                if not told:
+                    told = True
+                    self._progress(f"{self._who()}: {label} refused ({e.result_name}"
+                                   + (f", {self._last_text!r}" if self._last_text else "") + "), retrying")
+                t_retry = time.monotonic() + 0.5
+                while time.monotonic() < t_retry:
+                    self._advance(deadline, f"retrying {label}")
+                continue
+            t_conf = min(deadline, time.monotonic() + 3.0)
+            while not self._mode_ok() and time.monotonic() < t_conf:
+                self._advance(deadline, f"waiting for HEARTBEAT to show {label}")
+            if self._mode_ok():
+                self._progress(f"{self._who()}: {label}")
+                return
+            if time.monotonic() >= t_end:
+                raise VehicleError(f"{self._who()}: {label} ACCEPTED but HEARTBEAT still shows "
                                    f"custom_mode {self._custom_mode}")
-            self._advance(deadline, "waiting for the mode change")
 
     def _already_flying(self) -> bool:
         return self._armed and self._pos_ned is not None and -self._pos_ned[2] > 0.5
 
     def _bring_up_ardupilot(self, deadline: float, target: np.ndarray) -> None:
-        self._set_mode_checked(deadline, ARDU_GUIDED)
-        self._progress(f"{self._who()}: GUIDED")
+        self._ensure_mode(deadline)
         if self._already_flying():
             self._progress(f"{self._who()}: already armed and airborne, skipping takeoff")
             return
-        self._arm(deadline)
-        self._wait_position(deadline)
         alt = -float(target[2])
         if alt < 0.5:
             raise VehicleError(f"{self._who()}: start point {alt:.2f} m above home is too low to fly")
-        self.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), 0, 0, alt)
+        self._arm(deadline)
+        self._check_still("before takeoff")
+        try:
+            self.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), 0, 0, alt)
+        except CommandRefused:
+            self._check_still("when NAV_TAKEOFF was refused")
+            raise
         self._progress(f"{self._who()}: taking off to {alt:.1f} m")
         self._wait_altitude(deadline, alt)
 
     def _bring_up_px4(self, deadline: float, target: np.ndarray) -> None:
-        self._wait_position(deadline)
         if not self._already_flying():
-            climb = np.array([self._pos_ned[0], self._pos_ned[1], target[2]])
-            self._set_setpoint(TYPE_MASK_POS, pos=climb)   # keeper streams it (> 2 Hz)
-            t_end = time.monotonic() + 1.2
-            while time.monotonic() < t_end:
-                self._advance(deadline, "streaming setpoints before OFFBOARD")
+            if not self._mode_ok():
+                climb = np.array([self._pos_ned[0], self._pos_ned[1], target[2]])
+                self._set_setpoint(TYPE_MASK_POS, pos=climb)   # keeper streams it (> 2 Hz)
+                t_end = time.monotonic() + 1.2
+                while time.monotonic() < t_end:
+                    self._advance(deadline, "streaming setpoints before OFFBOARD")
         else:
             self._set_setpoint(TYPE_MASK_POS, pos=self._pos_ned.copy())
-        self._set_mode_checked(deadline, PX4_MAIN_OFFBOARD)
-        self._progress(f"{self._who()}: OFFBOARD")
+        self._ensure_mode(deadline)
         if not self._already_flying():
             self._arm(deadline)
             self._wait_altitude(deadline, -float(target[2]))
 
     def _arm(self, deadline: float) -> None:
+        """Arm, the mode checked before every attempt, "armed" confirmed from HEARTBEAT."""
         if self._armed:
             return
         t_end = deadline if self.opt.arm_timeout is None else min(deadline,
@@ -539,16 +817,20 @@ class MavlinkVehicle:
         next_report = 0.0
         last: CommandRefused | None = None
         while True:
+            self._check_still("before arming", armed=False)
             now = time.monotonic()
             if self._prearm_ok is False and now < t_end:
                 msg = "waiting for pre-arm checks / EKF"
             else:
                 try:
                     self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, retries=1)
-                    with self._cv:
-                        self._armed = True      # the next HEARTBEAT confirms it
-                    self._progress(f"{self._who()}: armed after {now - t0:.1f}s")
-                    return
+                    t_conf = min(deadline, time.monotonic() + 3.0)
+                    while not self._armed and time.monotonic() < t_conf:
+                        self._advance(deadline, "waiting for HEARTBEAT to show armed")
+                    if self._armed:
+                        self._progress(f"{self._who()}: armed after {time.monotonic() - t0:.1f}s")
+                        return
+                    msg = "arming ACCEPTED but HEARTBEAT not armed"
                 except CommandRefused as e:
                     last = e
                     msg = f"arming refused ({e.result_name})"
@@ -569,13 +851,12 @@ class MavlinkVehicle:
                                f"(limit {t_end - t0:.0f}s)")
             t_retry = min(t_end, now + self.opt.arm_retry_period)
             while time.monotonic() < t_retry:
-                if self._link_down:
-                    raise VehicleTimeout(f"{self._who()}: link lost while waiting to arm")
-                time.sleep(0.05)
+                self._advance(deadline, "waiting to arm")
 
     def _wait_altitude(self, deadline: float, alt: float) -> None:
         next_report = time.monotonic() + 2.0
         while self._pos_ned is None or -self._pos_ned[2] < 0.9 * alt:
+            self._check_still(f"while climbing to {alt:.1f} m")
             self._advance(deadline, f"climbing to {alt:.1f} m")
             if time.monotonic() > next_report and self._pos_ned is not None:
                 next_report = time.monotonic() + 2.0
@@ -601,4 +882,5 @@ class MavlinkVehicle:
                     return
             else:
                 settled_since = None
+            self._check_still("while flying to the start point")
             self._advance(deadline, f"flying to the start point (still {err:.1f} m away)")
