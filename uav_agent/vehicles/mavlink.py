@@ -787,6 +787,10 @@ class MavlinkVehicle:
         try:
             self.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), 0, 0, alt)
         except CommandRefused:
+            # refused because it disarmed (DISARM_DELAY) or left GUIDED? the next HEARTBEAT says
+            t_hb, t_end = self._last_hb, time.monotonic() + 2.5
+            while self._last_hb == t_hb and time.monotonic() < t_end:
+                self._advance(deadline, "waiting for HEARTBEAT after a refused NAV_TAKEOFF")
             self._check_still("when NAV_TAKEOFF was refused")
             raise
         self._progress(f"{self._who()}: taking off to {alt:.1f} m")
