@@ -494,6 +494,10 @@ class Collector:
         out["vehicle_events"] = self.vehicle_events
         out["uavs_gone"] = sorted({n for v in self.finals.values() for n in v.get("stats", {}).get("uavs_gone", [])})
         out["uavs_rejoined"] = sorted({n for _, n, what in self.vehicle_events if what == "rejoined"})
+        # commands the agents clipped to each vehicle's achievable acceleration / speed (vehicle.limits)
+        clipped = {int(n): int(c) for v in self.finals.values() for n, c in v.get("stats", {}).get("clipped", {}).items()}
+        out["clipped_commands"] = {str(n): clipped[n] for n in sorted(clipped)}
+        out["clipped_commands_total"] = int(sum(clipped.values()))
         return out
 
 
@@ -518,6 +522,10 @@ def _print_summary(s: dict) -> None:
     print(f"wall time            {s['wall_s']:.2f} s  ({s['periods'] / max(s['wall_s'], 1e-9):.1f} periods/s)")
     print(f"vehicles             {s.get('vehicle')}  events {s.get('vehicle_events') or 'none'}"
           + (f"  gone at the end: {s['uavs_gone']}" if s.get("uavs_gone") else ""))
+    if s.get("clipped_commands_total"):
+        worst = max(s["clipped_commands"].items(), key=lambda kv: kv[1])
+        print(f"clipped commands     {s['clipped_commands_total']} of {s['uavs'] * s['periods']} (to the vehicles' "
+              f"achievable acceleration / speed; most: UAV {worst[0]} {worst[1]})")
     print(f"exit codes           {s['exit_codes']}")
     if s["mcap"]:
         print(f"mcap                 {s['mcap']}")

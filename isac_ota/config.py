@@ -170,12 +170,19 @@ class VehicleConfig:
     setpoint_mode: str = _f("accel", choices=("accel", "velaccel"), doc="accel: type_mask 3135 (acceleration only); velaccel: 3079 (integrated velocity + acceleration, against drag / GUID_OPTIONS=48)")
     heartbeat_timeout_s: float = _f(3.0, lo=0.0, lo_open=True, hi=600.0, doc="a vehicle without HEARTBEAT for this long is gone (its UAV's liveliness token alive/uav/<n> is dropped)")
     command_timeout_s: float = _f(0.0, lo=0.0, hi=60.0, doc="COMMAND_ACK wait per attempt; 0: auto (builtin 0.25 s, mavlink 1 s)")
-    recover_timeout_s: float = _f(30.0, lo=0.0, lo_open=True, hi=3600.0, doc="a gone vehicle: one reconnect / re-arm / rejoin attempt (retried until the run ends)")
+    recover_timeout_s: float = _f(90.0, lo=0.0, lo_open=True, hi=3600.0, doc="a gone vehicle: one reconnect / wait for position / re-arm / rejoin attempt (retried until the run ends); above ArduCopter's ~41 s EKF wait after a restart")
     profile: str = _f("arducopter",
                       doc="builtin: how the built-in vehicles respond and boot: arducopter (ArduCopter 4.7 SITL as measured: jerk-limited ramp 3.9 m/s^3, 45 deg tilt, 10.2 m/s), px4 (PX4 SIH OFFBOARD: 0.89 a_sp(t - 0.24 s) - 0.75 v, climb bias, RTL on offboard loss), ideal (first-order lag 0.3 s, no drag, wide limits: the model before profiles), or the path of a TOML profile (isac-ota vehicle-id writes one); docs/model.md 'Built-in vehicle profiles'")
     boot: str = _f("simple", choices=("simple", "autopilot"),
                    doc="builtin: simple: arming refused for ekf_delay_s, then GUIDED/OFFBOARD, arm, take off (position streamed from boot, SYS_STATUS sent); autopilot: the profile's autopilot boot as measured (ArduCopter: GUIDED accepted early then reset to STABILIZE at 'ArduPilot Ready', arming allowed in STABILIZE without position, LOCAL_POSITION_NED and GUIDED only once the EKF uses GPS at ekf_delay_s, auto-disarm after DISARM_DELAY 10 s on the ground, no SYS_STATUS unless requested); the profile's other boot times scale with ekf_delay_s")
     ekf_delay_s: float = _f(0.5, lo=0.0, hi=600.0, doc="builtin: the EKF is ready (arming accepted; boot = autopilot: position available) this long after boot (real ArduCopter SITL: 41 s)")
+    # the agent's side (uav_agent/vehicles/mavlink.py, docs/sitl.md)
+    limits: str = _f("auto", choices=("auto", "none"),
+                     doc="achievable acceleration / speed the agent clips commands to (and counts, per UAV): auto: builtin: the profile's; mavlink: read from the autopilot (ArduPilot ANGLE_MAX, WPNAV_ACCEL, WPNAV_SPEED*; PX4 MPC_TILTMAX_AIR, MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_*); none: commands sent as computed")
+    velaccel_window: float = _f(1.0, lo=0.0, lo_open=True, hi=100.0, doc="setpoint_mode velaccel: the velocity reference stays within this many m/s of the measured velocity (anti-windup under saturation)")
+    stale_s: float = _f(0.5, lo=0.0, lo_open=True, hi=60.0, doc="real time: an acceleration / velocity setpoint the agent has not renewed for this long is replaced by a zero-velocity hold (a stalled agent never keeps accelerating a vehicle; the keep-alive re-sends a fresh one)")
+    on_exit: str = _f("hold", choices=("hold", "land"), doc="end of run, Ctrl-C, abort: every airborne vehicle is handed back in hold (ArduPilot BRAKE, else GUIDED position hold; PX4 HOLD) or land (ArduPilot LAND, PX4 AUTO.LAND)")
+    external_lockstep: str = _f("refuse", choices=("refuse", "pace"), doc="backend mavlink with clock lockstep (the autopilot runs on its own wall clock): refuse (use --clock realtime), or pace every period to at least dt of wall time")
 
 
 @dataclass(frozen=True)
@@ -259,6 +266,12 @@ class Scenario:
                               f"got {self.uplink.sensing_dim}")
         if tuple(self.channel.bs_position[:2]) == tuple(self.radar.object_position[:2]):
             raise ConfigError("radar.object_position must not lie on the BS's vertical (its angle is undefined)")
+        if (self.vehicle.backend == "mavlink" and self.emulation.clock == "lockstep"
+                and self.vehicle.external_lockstep == "refuse"):
+            raise ConfigError("vehicle.backend = 'mavlink' with emulation.clock = 'lockstep': an external autopilot "
+                              "flies on its own wall clock while lockstep periods run as fast as the machine "
+                              "allows (10-19 ms instead of dt); use --clock realtime, or --set "
+                              "vehicle.external_lockstep=pace to pace each period to dt of wall time")
         from isac_ota.vehicle_profile import ProfileError, load
 
         try:

@@ -247,7 +247,8 @@ class AgentCore:
                     lost_slots_total=self.stats["dl_lost"], deadline_miss=bool(timed_out),
                     deadline_misses_total=self.stats["deadline_misses"],
                     extra={"uavs": [self.uavs[0], self.uavs[-1]], "failsafe": failsafe,
-                           "failsafe_total": self.stats["failsafe"], "a_missing": a is None})
+                           "failsafe_total": self.stats["failsafe"], "a_missing": a is None,
+                           "clipped_total": self.clipped_total()})
         self.dl = None
         out = [(now, diag)]
         if self.realtime and k + 1 <= self.K and now < self._start_time(k + 1):
@@ -256,6 +257,13 @@ class AgentCore:
             # draws the channels of k + 1 in the idle rest of this period, off the next one's uplink
             return out + self._poses(k + 1, now)
         return out + self._begin(k + 1, now)
+
+    def clipped_total(self) -> int:
+        """Commands clipped to the vehicles' achievable acceleration / speed, all hosted UAVs."""
+        return int(sum(getattr(self.vehicles[n], "clipped", 0) for n in self.uavs))
+
+    def clipped_per_uav(self) -> dict:
+        return {str(n): int(getattr(self.vehicles[n], "clipped", 0)) for n in self.uavs}
 
     # -- time ---------------------------------------------------------------------------------
     def poll(self, now: float) -> list:

@@ -36,6 +36,18 @@ def add_arguments(p):
                         "vehicle.connection for mavlink; the launcher passes its vehicle hosts' URLs)")
 
 
+def _hand_back(ident: str, vehicles: dict, how: str) -> dict:
+    """Every airborne vehicle holds or lands (vehicle.on_exit) before the link closes: a closed link
+    alone leaves PX4 to lose offboard and fly RTL, ArduCopter to brake on GUID_TIMEOUT in GUIDED."""
+    from uav_agent.vehicles import fleet
+
+    done = fleet.hand_back_all(vehicles, how)
+    what = sorted(set(done.values()))
+    print(f"{ident}: vehicles handed back ({how}): " + ", ".join(
+        f"{sum(1 for x in done.values() if x == w)} {w}" for w in what), file=sys.stderr, flush=True)
+    return {str(n): w for n, w in done.items()}
+
+
 def run(args) -> int:
     from isac_ota.config import ConfigError
     from isac_ota.protocol.frames import Log
@@ -65,6 +77,7 @@ def run(args) -> int:
     bus.subscribe(keys.dl_rxb(r, ident, pre))   # UAV_RX_BATCH (emulation.batch)
     vehicles, servers, tokens = {}, [], {}
     sup = None
+    handed = False
     backend = sc.vehicle.backend
     progress = (lambda s: print(s, file=sys.stderr, flush=True)) if backend == "mavlink" else log.info
     try:
@@ -109,11 +122,19 @@ def run(args) -> int:
         loop = ProcessLoop(bus, core)
         rc = loop.run()
         core.stats.update({**sup.stats, "uavs_gone": sorted(sup.gone),
-                           "vehicle_events": [[round(t, 3), n, what] for t, n, what in sup.events]})
+                           "vehicle_events": [[round(t, 3), n, what] for t, n, what in sup.events],
+                           "clipped": core.clipped_per_uav(),
+                           "stale_holds": int(sum(v.stats.get("stale_holds", 0) for v in vehicles.values()
+                                                  if hasattr(v, "stats")))})
+        if backend != "integrator":          # before the final DIAG: the summary lists what was done
+            core.stats["handed_back"] = _hand_back(ident, vehicles, sc.vehicle.on_exit)
+            handed = True
         return finish(bus, core, loop, rc)
     finally:
         if sup is not None:
             sup.close()
+        if not handed and backend != "integrator" and vehicles:   # Ctrl-C, abort, start failure
+            _hand_back(ident, vehicles, sc.vehicle.on_exit)
         for tok in tokens.values():
             try:
                 tok.undeclare()

@@ -148,5 +148,10 @@ class SupervisedVehicle:
     def healthy(self) -> bool:
         return self.n not in self.sup.gone
 
+    @property
+    def clipped(self) -> int:
+        """Commands the vehicle clipped to its limits (0 for backends without limits)."""
+        return int(getattr(self.vehicle, "clipped", 0))
+
     def close(self) -> None:
         self.vehicle.close()

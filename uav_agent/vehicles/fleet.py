@@ -9,21 +9,62 @@ from isac_ota.config import ConfigError
 from isac_ota.fleet import command_timeout, connection, homes, lockstep, start_points, sysid
 
 
+def vehicle_limits(scenario) -> tuple[tuple | None, tuple | None, bool]:
+    """(accel_limit (xy, z), speed_limit (xy, up, down), read_from_autopilot) by ``vehicle.limits``:
+    builtin: the profile's; mavlink: read from the autopilot's parameters at start."""
+    vc = scenario.vehicle
+    if vc.limits == "none":
+        return None, None, False
+    if vc.backend == "mavlink":
+        return None, None, True
+    from isac_ota.vehicle_profile import load
+
+    p = load(vc.profile)
+    return (p.accel_max_xy, p.accel_max_z), (p.speed_max_xy, p.climb_max, p.descent_max), False
+
+
 def mavlink_options(scenario, i: int, *, lockstep: bool, progress=None):
     from .mavlink import MavlinkOptions
 
     vc = scenario.vehicle
+    acc, spd, read = vehicle_limits(scenario)
     return MavlinkOptions(start_point=tuple(float(x) for x in start_points(scenario)[i]),
                           takeoff_alt=vc.takeoff_alt,
                           heartbeat_timeout=vc.heartbeat_timeout_s,
                           command_timeout=command_timeout(scenario),
                           setpoint_mode=vc.setpoint_mode,
                           control_period=scenario.swarm.dt,
+                          velaccel_window=vc.velaccel_window,
+                          stale_after=vc.stale_s,
+                          accel_limit=acc, speed_limit=spd, read_limits=read,
+                          on_exit=vc.on_exit,
+                          pace=(vc.backend == "mavlink" and scenario.emulation.clock == "lockstep"),
                           stream_hz=float(min(100.0, max(20.0, 1.0 / scenario.swarm.dt))),
                           lockstep=lockstep,
                           position_tolerance=vc.start_tolerance,
                           speed_tolerance=vc.start_tolerance,
                           progress=progress)
+
+
+def hand_back_all(vehicles: dict, how: str, timeout: float = 5.0) -> dict:
+    """End of run / Ctrl-C / abort: every vehicle that can (MavlinkVehicle) is put in hold or land,
+    in parallel; {uav: what was done}."""
+    done: dict = {}
+
+    def one(n, v):
+        try:
+            done[n] = v.hand_back(how, timeout=timeout)
+        except Exception as exc:   # noqa: BLE001 - reported, never raised at shutdown
+            done[n] = f"failed: {exc}"
+
+    threads = [threading.Thread(target=one, args=(n, v), daemon=True, name=f"handback-{n}")
+               for n, v in vehicles.items() if hasattr(v, "hand_back")]
+    for t in threads:
+        t.start()
+    t_end = time.monotonic() + timeout + 2.0
+    for t in threads:
+        t.join(max(0.0, t_end - time.monotonic()))
+    return done
 
 
 def make_vehicles(scenario, ids, backend: str | None = None, urls: list[str] | None = None,

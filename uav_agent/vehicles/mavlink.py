@@ -151,8 +151,8 @@ class MavlinkVehicle:
         self._holding = False
         self.accel_limit = None if self.opt.accel_limit is None else tuple(float(x) for x in self.opt.accel_limit)
         self.speed_limit = None if self.opt.speed_limit is None else tuple(float(x) for x in self.opt.speed_limit)
-        self.stats = {"commands": 0, "clipped_accel": 0, "clipped_speed": 0, "stale_holds": 0,
-                      "velaccel_anchored": 0}
+        self.stats = {"commands": 0, "clipped": 0, "clipped_accel": 0, "clipped_speed": 0,
+                      "stale_holds": 0, "velaccel_anchored": 0}
         self._threads: list[threading.Thread] = []
 
     # ================================================================ public API (Vehicle)
@@ -212,6 +212,11 @@ class MavlinkVehicle:
         self._v_ref, self._a_prev, self._t_ref = v_ref, a_ned, now
         return v_ref
 
+    @property
+    def clipped(self) -> int:
+        """Commands clipped so far (acceleration or speed limit)."""
+        return self.stats["clipped"]
+
     def _clip(self, a_ned: np.ndarray) -> np.ndarray:
         """The acceleration the vehicle can achieve: |a_xy| <= accel_limit[0], |a_z| <= accel_limit[1],
         and no component that would push beyond the speed limit; each clip is counted."""
@@ -244,6 +249,8 @@ class MavlinkVehicle:
                 clipped = True
             if clipped:
                 self.stats["clipped_speed"] += 1
+        if out is not a_ned:
+            self.stats["clipped"] += 1
         return out
 
     def hold(self) -> None:
