@@ -85,6 +85,15 @@ def agent(srv, log, **opt):
     return MavlinkVehicle(srv.url, sysid=1, options=MavlinkOptions(**o))
 
 
+def wait_for(pred, timeout, period=0.05):
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if pred():
+            return True
+        time.sleep(period)
+    return pred()
+
+
 @pytest.fixture
 def cleanup():
     items = []
@@ -168,3 +177,137 @@ def test_restart_rejoins_first_try_within_ekf_ready_plus_margin(cleanup):
     assert srv2.model.armed and srv2.custom_mode == ARDU_GUIDED and srv2.arm_modes == [ARDU_GUIDED]
     assert took < srv2.pos_at + 8.0, took
     assert any("rejoined" in s for s in log)
+
+
+# ---------------------------------------------------------------- the built-in profiles' own autopilot boot
+@pytest.mark.parametrize("name", ["arducopter", "px4"])
+def test_profile_autopilot_boot(name, cleanup):
+    """The built-in vehicle with vehicle.boot = autopilot (the vehicle engineer's switches), EKF at 2 s."""
+    from isac_ota.vehicle_profile import load
+    from isac_ota.vehicle_sim.server import PX4_OFFBOARD
+
+    log = []
+    srv = VehicleServer("tcpin:127.0.0.1:0", sysid=1, options=ServerOptions.from_profile(
+        load(name), boot="autopilot", ekf_delay=2.0)).start()
+    v = agent(srv, log, settle_time=0.5, position_tolerance=0.3, speed_tolerance=0.2)
+    cleanup += [srv, v]
+    t0 = time.monotonic()
+    v.start(timeout=40)
+    took = time.monotonic() - t0
+    assert srv.model.armed and srv.custom_mode == (PX4_OFFBOARD if name == "px4" else ARDU_GUIDED)
+    assert took < 2.0 + 15.0, took
+    assert v.healthy()
+
+
+# ---------------------------------------------------------------- hand back
+@pytest.mark.parametrize("autopilot,how,mode", [("ardupilot", "hold", 17), ("ardupilot", "land", 9),
+                                                ("px4", "hold", (4 << 16) | (3 << 24)),
+                                                ("px4", "land", (4 << 16) | (6 << 24))])
+def test_hand_back_hold_or_land(autopilot, how, mode, cleanup):
+    log = []
+    srv = VehicleServer("tcpin:127.0.0.1:0", sysid=1, options=ServerOptions(
+        autopilot=autopilot, ekf_ready_delay=0.2, model=ModelParams(vel_max_up=4.0, accel_max_z=8.0))).start()
+    v = agent(srv, log)
+    cleanup += [srv, v]
+    v.start(timeout=30)
+    for _ in range(10):
+        v.command_accel([1.0, 0.0, 0.0])
+        time.sleep(0.05)
+    what = v.hand_back(how)
+    assert srv.custom_mode == mode, (what, srv.custom_mode)
+    assert v._setpoint is None                     # the agent no longer streams setpoints
+    assert any("handed back" in s for s in log)
+    if how == "hold":
+        assert wait_for(lambda: np.linalg.norm(srv.model.v[:2]) < 0.1, 5.0)
+        z = srv.model.p[2]
+        time.sleep(1.5)                            # the link is still open but silent: it keeps holding
+        assert abs(srv.model.p[2] - z) < 0.2
+    v.close()
+
+
+def test_hand_back_when_brake_refused_holds_position_in_guided(cleanup):
+    log = []
+
+    class NoBrake(VehicleServer):
+        def _set_mode(self, base_mode, p2, p3):
+            if int(p2) == 17:
+                return mavlink.MAV_RESULT_DENIED
+            return super()._set_mode(base_mode, p2, p3)
+
+    srv = NoBrake("tcpin:127.0.0.1:0", sysid=1, options=ServerOptions(
+        ekf_ready_delay=0.2, model=ModelParams(vel_max_up=4.0, accel_max_z=8.0))).start()
+    v = agent(srv, log)
+    cleanup += [srv, v]
+    v.start(timeout=30)
+    assert v.hand_back("hold") == "GUIDED hold"
+    assert srv.custom_mode == ARDU_GUIDED and srv.model.target.pos is not None
+
+
+def test_hand_back_of_a_disarmed_vehicle_does_nothing(cleanup):
+    srv = VehicleServer("tcpin:127.0.0.1:0", sysid=1, options=ServerOptions(ekf_ready_delay=0.2)).start()
+    v = agent(srv, [])
+    cleanup += [srv, v]
+    v._connect(time.monotonic() + 5)
+    assert v.hand_back() == "not armed" and not srv.model.armed
+
+
+# ---------------------------------------------------------------- limits from the autopilot's parameters
+class WithParams(VehicleServer):
+    PARAMS = {"ardupilot": {"ANGLE_MAX": 3000.0, "WPNAV_ACCEL": 250.0, "WPNAV_SPEED": 1000.0,
+                            "WPNAV_SPEED_UP": 250.0, "WPNAV_SPEED_DN": 150.0, "WPNAV_ACCEL_Z": 100.0},
+              "px4": {"MPC_TILTMAX_AIR": 45.0, "MPC_XY_VEL_MAX": 12.0, "MPC_Z_VEL_MAX_UP": 3.0,
+                      "MPC_Z_VEL_MAX_DN": 1.5, "MPC_ACC_UP_MAX": 4.0, "MPC_ACC_DOWN_MAX": 3.0}}
+
+    def handle(self, m):
+        if m.get_type() == "PARAM_REQUEST_READ":
+            name = m.param_id.rstrip("\x00")
+            table = self.PARAMS[self.opt.autopilot]
+            if name in table:
+                self._send(mavlink.MAVLink_param_value_message(
+                    name.encode(), table[name], mavlink.MAV_PARAM_TYPE_REAL32, len(table), 0))
+            return
+        super().handle(m)
+
+
+@pytest.mark.parametrize("autopilot,acc,spd", [("ardupilot", (2.5, 1.0), (10.0, 2.5, 1.5)),
+                                               ("px4", (9.80665, 3.0), (12.0, 3.0, 1.5))])
+def test_limits_read_from_parameters(autopilot, acc, spd, cleanup):
+    log = []
+    srv = WithParams("tcpin:127.0.0.1:0", sysid=1, options=ServerOptions(
+        autopilot=autopilot, ekf_ready_delay=0.2, model=ModelParams(vel_max_up=4.0, accel_max_z=8.0))).start()
+    v = agent(srv, log, read_limits=True)
+    cleanup += [srv, v]
+    v.start(timeout=30)
+    assert v.accel_limit == pytest.approx(acc) and v.speed_limit == pytest.approx(spd)
+    v.command_accel([30.0, 0.0, 0.0])
+    assert v.clipped == 1 and v._setpoint[3] == pytest.approx([0.0, acc[0], 0.0])
+
+
+def test_limits_unanswered_parameters_are_reported(cleanup):
+    log = []
+    srv = VehicleServer("tcpin:127.0.0.1:0", sysid=1, options=ServerOptions(ekf_ready_delay=0.2)).start()
+    v = agent(srv, log)
+    cleanup += [srv, v]
+    v._connect(time.monotonic() + 5)
+    assert v.read_limits(timeout=0.5) is False and v.accel_limit is None
+    assert any("no PARAM_VALUE" in s for s in log)
+
+
+# ---------------------------------------------------------------- lockstep clock with an external autopilot
+def test_lockstep_with_external_autopilot_is_refused_or_paced(cleanup):
+    from isac_ota.config import ConfigError, Scenario
+
+    with pytest.raises(ConfigError, match="--clock realtime"):
+        Scenario().with_overrides({"vehicle.backend": "mavlink"})
+    sc = Scenario().with_overrides({"vehicle.backend": "mavlink", "vehicle.external_lockstep": "pace"})
+    from uav_agent.vehicles.fleet import mavlink_options
+    assert mavlink_options(sc, 0, lockstep=False).pace
+    Scenario().with_overrides({"vehicle.backend": "mavlink", "emulation.clock": "realtime"})
+    # pacing: 20 steps of 50 ms take >= 0.95 s of wall time
+    srv = VehicleServer("tcpin:127.0.0.1:0", sysid=1, options=ServerOptions(ekf_ready_delay=0.2)).start()
+    v = MavlinkVehicle(srv.url, options=MavlinkOptions(pace=True, progress=lambda s: None))
+    cleanup += [srv, v]
+    t0 = time.monotonic()
+    for _ in range(21):
+        v.step(0.05)
+    assert 0.95 <= time.monotonic() - t0 < 2.0
