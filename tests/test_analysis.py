@@ -380,3 +380,32 @@ def test_isac_ota_run_log_analysed(tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
     assert json.loads(r.stdout)["reproduced"]
+
+
+def test_commanded_vs_achieved_acceleration_series(tmp_path):
+    """POSE k+1 carries the u applied over k -> k+1: the achieved |dv/dt| is compared with it; a vehicle
+    that achieves half of every command shows half."""
+    from isac_ota.analysis.analyze import RunAnalysis
+    from isac_ota.analysis.report import plot_acceleration
+    from isac_ota.config import Scenario
+    from isac_ota.protocol.frames import Pose
+
+    sc = Scenario().with_overrides({"swarm.uavs": 1, "swarm.periods": 50})
+    ra = RunAnalysis(sc.to_dict(), "half")
+
+    class M:
+        def __init__(self, f):
+            self.frame, self.kind, self.log_time_ns = f, f.KIND, 1
+
+    v = np.zeros(3)
+    for k in range(51):
+        u = np.array([2.0, 0.0, 0.0]) if k else None
+        if k:
+            v = v + 0.5 * u * sc.swarm.dt
+        x = np.concatenate([np.zeros(3), v])
+        ra.add(M(Pose("r", k, 0, "agent-0", 0, 0, x, np.zeros(6), u)))
+    ra.finish()
+    _, cmd, _, _ = ra.acc_cmd.arrays()
+    _, ach, _, _ = ra.acc_ach.arrays()
+    assert len(cmd) == 50 and np.allclose(cmd, 2.0) and np.allclose(ach, 1.0)
+    assert plot_acceleration([ra], str(tmp_path)).endswith("acceleration.png")

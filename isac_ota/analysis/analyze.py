@@ -234,6 +234,10 @@ class RunAnalysis:
         self.uav_sum: dict[int, list] = {}       # uav -> [sum err, count, last err]
         self.paths: dict[int, Trace] = {}
         self.pose_periods = 0
+        # commanded acceleration |u| (POSE k+1 carries the u applied over k -> k+1) vs achieved |dv/dt|
+        self.acc_cmd = Series()
+        self.acc_ach = Series()
+        self._last_v: dict[int, tuple] = {}
         self.final_error_after = None
         self.uavs_seen: set = set()
         # SENSING
@@ -314,6 +318,12 @@ class RunAnalysis:
             return
         per[n] = (float(np.mean(e)), float(np.linalg.norm((np.asarray(f.state) - np.asarray(f.reference))[:3])), e)
         self.uavs_seen.add(n)
+        v = np.asarray(f.state[3:6], float)
+        prev = self._last_v.get(n)
+        if prev is not None and prev[0] == k - 1 and f.control is not None:
+            self.acc_cmd.add(k, float(np.linalg.norm(f.control)))
+            self.acc_ach.add(k, float(np.linalg.norm(v - prev[1])) / self.dt)
+        self._last_v[n] = (k, v)
         tr = self.paths.get(n)
         if tr is None:
             tr = self.paths[n] = Trace()

@@ -8,7 +8,7 @@ import os
 
 import numpy as np
 
-PLOTS = ("state_error", "paths", "sensing", "spectra", "snr", "losses", "timing")
+PLOTS = ("state_error", "paths", "acceleration", "sensing", "spectra", "snr", "losses", "timing")
 
 
 def _plt():
@@ -53,6 +53,28 @@ def plot_state_error(runs, out_dir):
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     return _save(fig, out_dir, "state_error")
+
+
+def plot_acceleration(runs, out_dir):
+    """Commanded |u| (what the BS asked, before the agent's clipping) vs achieved |dv/dt| of the vehicles,
+    swarm mean with the min-max band: where they part, the vehicle cannot follow (limits, lag)."""
+    if not any(len(ra.acc_cmd) for ra in runs):
+        return None
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(9, 4.0))
+    for i, ra in enumerate(runs):
+        tag = "" if len(runs) == 1 else f"{ra.label} "
+        for series, what, ls in ((ra.acc_cmd, "commanded |u|", "-"), (ra.acc_ach, "achieved |dv/dt|", "--")):
+            k, mean, lo, hi = series.arrays()
+            line = _band(ax, ra.t(k), mean, lo, hi, tag + what, color=f"C{2 * i + (ls == '--')}")
+            line.set_linestyle(ls)
+    ax.set_yscale("symlog", linthresh=0.01)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("acceleration (m/s^2)")
+    ax.set_title("Commanded vs achieved acceleration")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, out_dir, "acceleration")
 
 
 def plot_paths(runs, out_dir):
