@@ -498,6 +498,8 @@ class Collector:
         clipped = {int(n): int(c) for v in self.finals.values() for n, c in v.get("stats", {}).get("clipped", {}).items()}
         out["clipped_commands"] = {str(n): clipped[n] for n in sorted(clipped)}
         out["clipped_commands_total"] = int(sum(clipped.values()))
+        out["vehicles_handed_back"] = {n: w for v in self.finals.values()
+                                       for n, w in v.get("stats", {}).get("handed_back", {}).items()}
         return out
 
 

@@ -109,3 +109,7 @@ def test_profile_runs_end_to_end(tmp_path, profile):
     x0 = initial_state(Scenario().with_overrides({"swarm.uavs": 4}))
     assert np.max(np.abs(x[0] - x0)) <= 0.06
     assert np.all(np.isfinite(x)) and s["final_state_error"] < s["state_error"][0]
+    # the paper's gains ask more than a quadrotor can do: the agent clips to the profile's limits and
+    # counts it per UAV; at the end every vehicle is handed back (vehicle.on_exit = hold)
+    assert s["clipped_commands_total"] > 0 and set(s["clipped_commands"]) <= {"0", "1", "2", "3"}
+    assert s["vehicles_handed_back"] == {str(n): ("HOLD" if profile == "px4" else "BRAKE") for n in range(4)}
