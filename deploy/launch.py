@@ -85,7 +85,39 @@ def build_scenario(args):
     sc = sc.with_overrides(ov)
     from isac_ota.runtime.role import check_controller
     check_controller(sc, "run")
+    check_capacity(sc, getattr(args, "agents_per_process", 10))
     return sc
+
+
+PROCESS_MB = 75.0   # resident size of one role process (Python + numpy + zenoh; the fault campaign's
+                    # measure of an agent process): what N / --agents-per-process processes need
+
+
+def mem_available_mb() -> float | None:
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def check_capacity(sc, agents_per_process: int, available_mb: float | None = None) -> None:
+    """Refuse a run this machine cannot start: the agent processes (and, for built-in vehicles,
+    as many vehicle hosts) plus air, BS and recorder at ``PROCESS_MB`` each against MemAvailable."""
+    from isac_ota.config import ConfigError
+
+    n_agents = len(agent_ranges(sc.swarm.uavs, agents_per_process))
+    n_proc = n_agents * (2 if sc.vehicle.backend == "builtin" else 1) + 3
+    need = n_proc * PROCESS_MB
+    have = mem_available_mb() if available_mb is None else available_mb
+    if have is not None and need > have:
+        raise ConfigError(
+            f"swarm.uavs = {sc.swarm.uavs} with --agents-per-process {agents_per_process} starts {n_proc} "
+            f"processes of ~{PROCESS_MB:.0f} MB = {need:.0f} MB, but this machine has {have:.0f} MB available; "
+            f"host more UAVs per agent process (--agents-per-process) or run fewer UAVs")
 
 
 RT_LEAD_S = 3.0   # realtime: period 0 starts this long after START; the Zenoh peers are still meshing

@@ -9,7 +9,9 @@ object and never re-validate.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from typing import Any, get_type_hints
@@ -117,6 +119,15 @@ class ControllerConfig:
     mpc_accel_max: float = _f(10.0, lo=0.0, lo_open=True, hi=1e4, doc="MPC |acceleration| bound m/s^2")
 
 
+# per-link impairment keys (channel_emulator/impairments.py LinkParams; "latency" = latency_ms):
+# name -> (lo, hi) or choices
+LINK_KEYS = {"loss": (0.0, 1.0), "latency_ms": (0.0, 60000.0), "latency": (0.0, 60000.0),
+             "jitter_ms": (0.0, 60000.0), "model": ("bernoulli", "gilbert-elliott"), "p_gb": (0.0, 1.0),
+             "p_bg": (0.0, 1.0), "loss_bad": (0.0, 1.0), "loss_good": (0.0, 1.0)}
+_LINK_RE = re.compile(r"^(ul|echo|(ul|dl)/(0|[1-9][0-9]{0,8}))$")
+_KEY_CHUNK = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")   # protocol/keys.py ids: no '*', '$', '?', '#'
+
+
 @dataclass(frozen=True)
 class EmulationConfig:
     """The distributed emulation: clock, air impairments, Zenoh. Owned by the process layer."""
@@ -132,13 +143,13 @@ class EmulationConfig:
     ge_loss_good: float = _f(0.0, lo=0.0, hi=1.0, doc="Gilbert-Elliott loss probability in the good state")
     latency_ms: float = _f(0.0, lo=0.0, hi=60000.0, doc="fixed one-way latency added by the air, ms")
     jitter_ms: float = _f(0.0, lo=0.0, hi=60000.0, doc="uniform latency jitter added by the air, ms")
-    prefix: str = _f("isac", doc="Zenoh key prefix")
+    prefix: str = _f("isac", doc="Zenoh key prefix: '/'-separated chunks of A-Z a-z 0-9 _ . - (no wildcards)")
     zenoh_mode: str = _f("peer", choices=("peer", "client"), doc="Zenoh session mode")
     zenoh_connect: str = _f("", doc="comma-separated Zenoh endpoints to connect to, e.g. tcp/10.0.0.2:7447")
     zenoh_listen: str = _f("", doc="comma-separated Zenoh endpoints to listen on")
     ul_uav_loss: float = _f(0.0, lo=0.0, hi=1.0,
                             doc="per-UAV uplink transmission loss (the sample drops out of the superposition; counted by the air). ul_loss is the BS's loss of a whole received slot")
-    link_overrides: str = _f("", doc='per-link impairments as JSON, e.g. {"dl/3": {"loss": 0.5, "latency_ms": 2}}; links: ul, ul/<n>, dl/<n>, echo')
+    link_overrides: str = _f("", doc='per-link impairments, a TOML table, e.g. [emulation.link_overrides] "dl/3" = {loss = 0.5, latency_ms = 2}; links: ul, ul/<n>, dl/<n>, echo; keys: ' + ", ".join(LINK_KEYS) + ' (the JSON string form is deprecated, still read; stored as canonical JSON)')
     rt_ul_close: float = _f(0.45, lo=0.0, lo_open=True, hi=1.0, doc="realtime: the air closes the uplink at this fraction of dt")
     rt_bs_deadline: float = _f(0.55, lo=0.0, lo_open=True, hi=1.0, doc="realtime: the BS stops waiting for uplink slots at this fraction of dt")
     rt_dl_deadline: float = _f(0.85, lo=0.0, lo_open=True, hi=1.0, doc="realtime: DL_TX sent after this fraction of dt is a deadline miss")
@@ -162,7 +173,7 @@ class VehicleConfig:
     homes: str = _f("start", choices=("start", "line", "list"),
                     doc="swarm-frame home (local origin) of each vehicle: start: under the UAV's start point (x0, y0, init_z - takeoff_alt); line: (i*home_spacing, 0, -takeoff_alt) (SITL homes ~home_spacing m apart eastwards); list: vehicle.home_list")
     home_spacing: float = _f(10.0, lo=0.0, hi=1e5, doc="homes = line: east spacing of the homes m")
-    home_list: str = _f("", doc="homes = list: JSON [[east, north, up], ...] swarm-frame home of every UAV (N entries)")
+    home_list: str = _f("", doc="homes = list: [[east, north, up], ...] swarm-frame home of every UAV (N entries), a TOML list (the JSON string form is deprecated, still read; stored as canonical JSON)")
     takeoff_alt: float = _f(2.0, lo=0.5, hi=1e4,
                             doc="height of the swarm frame's z = 0 plane above the vehicles' homes (start/line homes lie at z = -takeoff_alt), so the paper's initial altitude init_z = 0 is flyable; every vehicle takes off and flies to its start point = isac_ota.reference.initial_state, the simulator's initial state")
     start_timeout_s: float = _f(60.0, lo=0.0, lo_open=True, hi=3600.0, doc="per vehicle: connect, arm, take off, reach the start point (ArduCopter SITL: 120, its EKF needs ~40 s)")
@@ -225,6 +236,9 @@ class Scenario:
                 data = tomllib.load(fh)
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+        except UnicodeDecodeError as exc:   # TOML is UTF-8 (a Latin-1 file, a binary)
+            raise ConfigError(f"{path}: not valid TOML: not UTF-8 text (byte {exc.start}: "
+                              f"{exc.object[exc.start:exc.start + 1]!r})") from None
         except OSError as exc:
             raise ConfigError(f"cannot read scenario {path}: {exc.strerror}") from None
         return cls.from_dict(data)
@@ -260,6 +274,16 @@ class Scenario:
                               f"got {self.uplink.sensing_dim}")
         if tuple(self.channel.bs_position[:2]) == tuple(self.radar.object_position[:2]):
             raise ConfigError("radar.object_position must not lie on the BS's vertical (its angle is undefined)")
+        N = self.swarm.uavs
+        for link in json.loads(self.emulation.link_overrides or "{}"):
+            if "/" in link and int(link.split("/")[1]) >= N:
+                raise ConfigError(f"emulation.link_overrides: link {link!r} names UAV "
+                                  f"{link.split('/')[1]}, but swarm.uavs = {N} (UAVs 0..{N - 1})")
+        if self.vehicle.homes == "list":
+            n_homes = len(json.loads(self.vehicle.home_list or "[]"))
+            if n_homes != N:
+                raise ConfigError(f"vehicle.home_list holds {n_homes} homes; vehicle.homes = 'list' needs "
+                                  f"one [east, north, up] per UAV (swarm.uavs = {N})")
 
     # -- derived quantities -------------------------------------------------------------------
     @property
@@ -287,6 +311,9 @@ def _coerce(f: dataclasses.Field, value, name: str):
     meta = f.metadata
     default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
     rule = _describe(meta)
+    special = _SPECIAL.get(name)
+    if special is not None:
+        return special(value, name)
     try:
         if isinstance(default, bool):
             if isinstance(value, str):
@@ -330,6 +357,81 @@ def _coerce(f: dataclasses.Field, value, name: str):
             if hi is not None and v > hi:
                 raise ConfigError(f"{name} = {value!r} is out of range: must be {rule}")
     return value
+
+
+def _json_form(value, name: str):
+    """A native TOML table / list, or (deprecated) the same as a JSON string."""
+    if isinstance(value, str):
+        if not value.strip():
+            return None
+        try:
+            return json.loads(value)
+        except ValueError as exc:
+            raise ConfigError(f"{name} = {value!r} is not valid JSON ({exc}); write it as a native TOML "
+                              "table / list instead") from None
+    return value
+
+
+def _link_overrides(value, name: str) -> str:
+    """emulation.link_overrides -> canonical JSON of {link: {key: value}}, every key and range checked
+    here (the air reads it as is)."""
+    v = _json_form(value, name)
+    if v is None or v == {}:
+        return ""
+    if not isinstance(v, dict):
+        raise ConfigError(f"{name} must be a table of links, got {type(v).__name__}")
+    out = {}
+    for link, params in v.items():
+        if not isinstance(link, str) or not _LINK_RE.match(link):
+            raise ConfigError(f"{name}: unknown link {link!r}; links are ul, echo, ul/<n>, dl/<n>")
+        if not isinstance(params, dict):
+            raise ConfigError(f"{name}.{link} must be a table of {', '.join(LINK_KEYS)}, got {params!r}")
+        p = {}
+        for k, x in params.items():
+            rule = LINK_KEYS.get(k)
+            if rule is None:
+                raise ConfigError(f"{name}.{link} has unknown key {k!r}; known: {', '.join(LINK_KEYS)}")
+            if isinstance(rule[0], str):
+                if x not in rule:
+                    raise ConfigError(f"{name}.{link}.{k} = {x!r} is not allowed; choose one of {', '.join(rule)}")
+            else:
+                if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+                    raise ConfigError(f"{name}.{link}.{k} = {x!r} must be a finite number in [{rule[0]:g}, {rule[1]:g}]")
+                if not rule[0] <= x <= rule[1]:
+                    raise ConfigError(f"{name}.{link}.{k} = {x!r} is out of range: must be in [{rule[0]:g}, {rule[1]:g}]")
+                x = float(x)
+            p["latency_ms" if k == "latency" else k] = x
+        out[link] = p
+    return json.dumps(out, sort_keys=True)
+
+
+def _home_list(value, name: str) -> str:
+    """vehicle.home_list -> canonical JSON of [[east, north, up], ...] (the count is checked against N
+    in Scenario.validate)."""
+    v = _json_form(value, name)
+    if v is None or v == []:
+        return ""
+    if not isinstance(v, (list, tuple)):
+        raise ConfigError(f"{name} must be a list of [east, north, up], got {type(v).__name__}")
+    out = []
+    for i, h in enumerate(v):
+        if (not isinstance(h, (list, tuple)) or len(h) != 3
+                or any(isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) for x in h)):
+            raise ConfigError(f"{name}[{i}] = {h!r} must be 3 finite numbers [east, north, up]")
+        out.append([float(x) for x in h])
+    return json.dumps(out)
+
+
+def _prefix(value, name: str) -> str:
+    v = str(value)
+    if not v or any(not _KEY_CHUNK.match(c) for c in v.split("/")):
+        raise ConfigError(f"{name} = {v!r} must be '/'-separated chunks of 1..64 of A-Z a-z 0-9 _ . - "
+                          "(no Zenoh wildcards '*' / '**', no '$', '?', '#', no empty chunk)")
+    return v
+
+
+_SPECIAL = {"emulation.link_overrides": _link_overrides, "vehicle.home_list": _home_list,
+            "emulation.prefix": _prefix}
 
 
 def _describe(meta) -> str:
