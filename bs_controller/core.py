@@ -19,7 +19,7 @@ import numpy as np
 
 from isac_ota import controller as ctl
 from isac_ota.math.channels import Channels
-from isac_ota.protocol.frames import BsRadarTx, Diag, DlTx, DlTxBatch, Sensing
+from isac_ota.protocol.frames import PERIOD_LOOKAHEAD, BsRadarTx, Diag, DlTx, DlTxBatch, Sensing
 from isac_ota.protocol.schema import Kind
 
 UL, DL = ctl.UL_SLOTS, ctl.DL_SLOTS
@@ -69,8 +69,10 @@ class BSCore:
         self.early: dict[int, _Up] = {}
         self.echoes: dict[int, _Echo] = {}
         self.prev_csi = None
+        # late: real late frames; late_markers: the air's end-of-phase DIAG for a period the BS had
+        # already closed with every slot in (normal, ~1 per period); rejected_window: absurd periods
         self.stats = {"lost_slots": 0, "deadline_misses": 0, "csi_missing": 0, "skipped": 0,
-                      "late": 0, "periods": 0}
+                      "late": 0, "late_markers": 0, "rejected_window": 0, "periods": 0, "joined_at": 0}
         self.done = False
         self.batch = bool(getattr(self.em, "batch", False))   # DL_TX_BATCH instead of 3 DL_TX
         self._sense_jobs: list = []   # uplink sensing (MUSIC) of periods whose DL_TX already went out
@@ -79,12 +81,17 @@ class BSCore:
     def _start_time(self, k) -> float:
         return self.t0 + k * self.dt
 
-    def start(self, now: float, t0: float | None = None) -> list:
+    def start(self, now: float, t0: float | None = None, config: dict | None = None) -> list:
+        """START; a late joiner (a restarted BS) gets the period the run is at in ``config['k']`` and
+        opens that one (the periods before it are the launcher's to count, not replayed here)."""
         if self.started:
             return []
         self.started = True
         self.t0 = t0 if t0 is not None else now
-        return self._open(0, now)
+        k = (config or {}).get("k", 0)
+        k = k if isinstance(k, int) and 0 <= k < self.K else 0
+        self.stats["joined_at"] = k
+        return self._open(k, now)
 
     def _open(self, k: int, now: float) -> list:
         self.next_k = k
@@ -131,12 +138,22 @@ class BSCore:
         return e.opened + self.em.phase_timeout_s
 
     # -- input --------------------------------------------------------------------------------
-    def _up_for(self, k: int, now: float) -> _Up | None:
+    def _up_for(self, k: int, now: float, marker: bool = False) -> _Up | None:
         if self.up is not None and self.up.k == k:
             return self.up
-        if k >= (self.up.k + 1 if self.up is not None else self.next_k) and k < self.K:
+        nxt = self.up.k + 1 if self.up is not None else self.next_k
+        if nxt <= k < self.K:
+            ahead = nxt
+            if self.realtime and self.t0 is not None:
+                ahead = max(ahead, int((now - self.t0) // self.dt))
+            if k > ahead + PERIOD_LOOKAHEAD:   # absurd: no state for it
+                self.stats["rejected_window"] += 1
+                return None
             return self.early.setdefault(k, _Up(k, now))
-        self.stats["late"] += 1
+        if k >= self.K:
+            self.stats["rejected_window"] += 1
+        else:
+            self.stats["late_markers" if marker else "late"] += 1
         return None
 
     def on_frame(self, f, now: float) -> list:
@@ -160,7 +177,7 @@ class BSCore:
         elif kind == Kind.DIAG and f.sender == "air":
             phase = f.extra.get("phase")
             if phase == "ul":
-                u = self._up_for(f.period, now)
+                u = self._up_for(f.period, now, marker=True)
                 if u is not None:
                     u.air_closed = True
                     u.expect = tuple(int(t) for t in f.extra.get("sent", range(UL)))

@@ -31,7 +31,8 @@ import numpy as np
 
 from isac_ota import controller as ctl
 from isac_ota.math.channels import draw_channels
-from isac_ota.protocol.frames import BsRx, BsRxBatch, ChannelState, Diag, Echo, UavRx, UavRxBatch
+from isac_ota.protocol.frames import (PERIOD_LOOKAHEAD, BsRx, BsRxBatch, ChannelState, Diag, Echo, UavRx,
+                                      UavRxBatch)
 from isac_ota.protocol.schema import Kind
 from isac_ota.reference import initial_state
 
@@ -100,15 +101,54 @@ class AirCore:
         self.batched = np.zeros(self.N, bool)     # UAV n is hosted by a batched agent
         self.ul_links = [f"ul/{n}" for n in range(self.N)]
         self.dl_links = [f"dl/{n}" for n in range(self.N)]
+        self.K = scenario.swarm.periods
+        self.low = 0                           # the first period not finished (the run's window starts here)
+        self.owner: list | None = None         # the run's roster: UAV n -> the agent process hosting it
         self.stats = {"ul_lost_slots": 0, "ul_uav_lost": 0, "ul_missing": 0, "dl_lost": 0,
-                      "late": 0, "periods_ul": 0, "periods_dl": 0, "dl_without_channel": 0}
+                      "late": 0, "periods_ul": 0, "periods_dl": 0, "dl_without_channel": 0,
+                      "rejected_window": 0, "rejected_roster": 0}
 
     # -- run control --------------------------------------------------------------------------
     started = True   # the air reacts to frames from the start; START only sets the schedule
 
-    def start(self, now: float, t0: float | None = None) -> list:
+    def start(self, now: float, t0: float | None = None, config: dict | None = None) -> list:
+        """START: the schedule origin t0; from the launcher also the roster ({agent process: [lo, hi]})
+        and, for a restarted air, the period the run is at (``k``): its window starts there."""
         self.t0 = now if t0 is None else t0
+        config = config or {}
+        if config.get("roster"):
+            self.set_roster(config["roster"])
+        k = config.get("k")
+        if isinstance(k, int) and 0 <= k <= self.K and k > self.low:
+            self.low = self.floor = k
         return []
+
+    def set_roster(self, roster: dict) -> None:
+        owner = [None] * self.N
+        for proc, (lo, hi) in roster.items():
+            for n in range(max(0, int(lo)), min(self.N - 1, int(hi)) + 1):
+                owner[n] = str(proc)
+        self.owner = owner
+
+    def _in_window(self, k: int, now: float) -> bool:
+        """Frames of periods beyond K or far ahead of the run (lockstep: of the first unfinished
+        period; real time: of the schedule) are absurd: rejected, counted, no state moves."""
+        if k >= self.K:
+            return False
+        ahead = self.low
+        if self.realtime and self.t0 is not None:
+            ahead = max(ahead, int((now - self.t0) // self.dt))
+        return k <= ahead + PERIOD_LOOKAHEAD
+
+    def _sender_ok(self, f) -> bool:
+        """With a roster: a UAV's frames only from the agent process hosting it."""
+        if self.owner is None:
+            return True
+        if f.KIND in (Kind.POSE, Kind.UPLINK_TX):
+            return 0 <= f.uav < self.N and self.owner[f.uav] == f.sender
+        if f.KIND in (Kind.POSE_BATCH, Kind.UPLINK_BATCH):
+            return all(0 <= n < self.N and self.owner[n] == f.sender for n in f.uavs.tolist())
+        return True
 
     @property
     def done(self) -> bool:
@@ -143,6 +183,13 @@ class AirCore:
     def on_frame(self, f, now: float) -> list:
         kind = f.KIND
         if kind == Kind.CONTROL:
+            return []
+        if not self._in_window(f.period, now):
+            if not (f.period == self.K and kind in (Kind.POSE, Kind.POSE_BATCH)):   # final POSE (K): not ours
+                self.stats["rejected_window"] += 1
+            return []
+        if not self._sender_ok(f):
+            self.stats["rejected_roster"] += 1
             return []
         p = self._period(f.period, now)
         if p is None:   # a batch's samples count one each, as the frames they replace
@@ -348,6 +395,9 @@ class AirCore:
 
     def _close_dl_marker(self, p: _Period, now: float) -> list:
         p.dl_done = True
+        self.finished.add(p.k)   # the window moves on at once, not at the next poll
+        while self.low in self.finished:
+            self.low += 1
         self.stats["dl_lost"] += p.dl_lost
         self.stats["periods_dl"] += 1
         extra = {"phase": "dl", "dl_lost": p.dl_lost, "lost": p.dl_lost_pairs,
@@ -369,8 +419,10 @@ class AirCore:
         for k in [k for k, p in self.periods.items() if p.dl_done]:
             del self.periods[k]
             self.finished.add(k)
-        if len(self.finished) > 256:
-            self.floor = max(self.finished) - 128
+        while self.low in self.finished:
+            self.low += 1
+        if len(self.finished) > 256:   # forget old periods: the floor follows the run, not the largest seen
+            self.floor = max(self.floor, self.low - 128)
             self.finished = {k for k in self.finished if k >= self.floor}
         return out
 

@@ -36,8 +36,10 @@ def run(args) -> int:
     try:
         core = AirCore(sc, r, "air")
 
-        def on_config(cfg):
-            core.imp.update(cfg.get("emulation", cfg))
+        from isac_ota.config import check_emulation_change
+
+        def on_config(cfg):   # checked like the scenario: a bad value is refused (and counted), never applied
+            core.imp.update(check_emulation_change(sc, cfg.get("emulation", cfg)))
 
         warm_up_role(sc, "air", getattr(args, "warm_up", None))      # real time: first-call costs before t0, not in period 0
         bus.alive("air", "air")

@@ -296,6 +296,30 @@ class Scenario:
         return 10.0 ** (self.downlink.gamma_snr_db / 10.0)
 
 
+RUNTIME_EMULATION_KEYS = ("ul_loss", "dl_loss", "ul_uav_loss", "latency_ms", "jitter_ms", "loss_model",
+                          "ge_p_good_bad", "ge_p_bad_good", "ge_loss_bad", "ge_loss_good")
+
+
+def check_emulation_change(scenario: "Scenario", changes) -> dict:
+    """A CONTROL CONFIG's run-time change of the air's impairments (``{"ul_loss": 0.2, "links":
+    {"dl/3": {"loss": 1}}}``), checked with the scenario's own rules; returns it coerced, or raises
+    ConfigError (the air then rejects the whole frame and counts it)."""
+    if not isinstance(changes, dict) or not changes:
+        raise ConfigError(f"CONFIG: expected a non-empty table of emulation changes, got {changes!r}")
+    unknown = sorted(set(changes) - set(RUNTIME_EMULATION_KEYS) - {"links"})
+    if unknown:
+        raise ConfigError(f"CONFIG: cannot change {', '.join(unknown)} at run time; "
+                          f"allowed: {', '.join(RUNTIME_EMULATION_KEYS)}, links")
+    flat = {f"emulation.{k}": v for k, v in changes.items() if k != "links"}
+    if "links" in changes:
+        flat["emulation.link_overrides"] = changes["links"]
+    sc = scenario.with_overrides(flat)
+    out = {k: getattr(sc.emulation, k) for k in changes if k != "links"}
+    if "links" in changes:
+        out["links"] = json.loads(sc.emulation.link_overrides or "{}")
+    return out
+
+
 def _build(cls, data: dict, prefix: str):
     names = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - set(names))

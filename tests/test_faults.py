@@ -71,3 +71,170 @@ def test_run_refuses_what_the_machine_cannot_start():
     assert "MB available" in str(exc.value) and "--agents-per-process" in str(exc.value)
     check_capacity(Scenario(), 10, available_mb=20000.0)     # the default run fits
     check_capacity(sc, 10000, available_mb=20000.0)          # all in one process fits
+
+
+# -- hostile or absurd frames ------------------------------------------------------------------------
+
+import numpy as np  # noqa: E402
+
+from isac_ota.protocol import frames as fr  # noqa: E402
+from isac_ota.protocol.schema import Kind  # noqa: E402
+
+
+def _small(**ov):
+    base = {"swarm.uavs": 4, "bs.antennas_rx": 8, "bs.antennas_tx": 8, "downlink.mode": "ideal",
+            "vehicle.backend": "integrator", "swarm.periods": 40}
+    base.update(ov)
+    return Scenario().with_overrides(base)
+
+
+def _run_cores(sc, groups, inject=(), roster=None, start_config=None):
+    """Air, BS and agents in memory on a fake clock (10 ms a step; every core polled every step),
+    with ``inject`` = [(period, frame for the air)] hostile frames, each sent once the air is at that period."""
+    from bs_controller.core import BSCore
+    from channel_emulator.core import AirCore
+    from isac_ota.protocol import keys
+    from isac_ota.reference import initial_state
+    from isac_ota.runtime.bus import dims_of
+    from uav_agent.agent import AgentCore
+    from uav_agent.vehicles.integrator import IntegratorVehicle
+
+    N, K = sc.swarm.uavs, sc.swarm.periods
+    x0 = initial_state(sc)
+    air, bs = AirCore(sc, "r"), BSCore(sc, "r")
+    agents = [AgentCore(sc, "r", list(range(lo, hi + 1)),
+                        {n: IntegratorVehicle(x0[n], sc.swarm.dt) for n in range(lo, hi + 1)}, f"agent-{lo}-{hi}")
+              for lo, hi in groups]
+    dims = dims_of(sc)
+    q = []
+    have = np.zeros((K + 1, N), bool)
+
+    def emit(outs):
+        for _, f in outs:
+            d = dims["DL_TX"] if f.KIND in (Kind.DL_TX, Kind.DL_TX_BATCH) else dims["default"]
+            q.append((keys.key_for(f), fr.decode(keys.key_for(f), fr.encode(f), dims=d)))
+
+    cfg = dict(start_config or {})
+    if roster:
+        cfg["roster"] = roster
+    emit(air.start(0.0, 0.0, cfg))
+    emit(bs.start(0.0, 0.0, cfg))
+    for a in agents:
+        emit(a.start(0.0, 0.0, cfg))
+    inject = sorted(inject, key=lambda x: x[0])
+    for step in range(20 * K + 2000):
+        now = 0.01 * step
+        while q:
+            while inject and inject[0][0] <= air.low:
+                q.insert(0, (None, inject.pop(0)[1]))
+            key, f = q.pop(0)
+            if f is None:
+                continue
+            k = f.KIND
+            if k == Kind.POSE_BATCH and key is not None:   # the agents' own
+                have[f.period, f.uavs] = True
+            if k in (Kind.POSE, Kind.POSE_BATCH, Kind.UPLINK_TX, Kind.UPLINK_BATCH, Kind.BS_RADAR_TX,
+                     Kind.DL_TX, Kind.DL_TX_BATCH):
+                emit(air.on_frame(f, now))
+            if k in (Kind.CHANNEL_STATE, Kind.BS_RX, Kind.BS_RX_BATCH, Kind.ECHO) or (k == Kind.DIAG and f.sender == "air"):
+                emit(bs.on_frame(f, now))
+            for a in agents:
+                if k == Kind.UAV_RX_BATCH and key.rsplit("/", 1)[-1] != a.sender:
+                    continue
+                if k in (Kind.UAV_RX, Kind.DL_TX, Kind.UAV_RX_BATCH) or (k == Kind.DIAG and f.sender == "air"):
+                    emit(a.on_frame(f, now))
+        for c in (air, bs, *agents):
+            emit(c.poll(now))
+        if all(a.done for a in agents) and not inject:
+            break
+    return have, air, bs, agents
+
+
+def _pose_batch(k, uavs, sender):
+    n = len(uavs)
+    return fr.PoseBatch("r", k, 0, sender, 0, np.array(uavs, np.int64), np.zeros((n, 6)), np.zeros((n, 6)))
+
+
+def test_a_pose_batch_far_ahead_moves_no_state():
+    """One POSE_BATCH with period 9,999,999 (and ones just inside K but far ahead): rejected and
+    counted; the run completes (was: the air's window floor followed the largest period seen and
+    it rejected every frame after ~256 periods, a zombie run)."""
+    sc = _small(**{"swarm.periods": 300, "emulation.phase_timeout_s": 0.5})
+    bad = [(3, _pose_batch(9_999_999, [0, 1, 2, 3], "agent-0-3")), (5, _pose_batch(299, [0, 1, 2, 3], "agent-0-3")),
+           (7, _pose_batch(200, [0, 1, 2, 3], "agent-0-3")), (9, _pose_batch(2**32 - 1, [0], "agent-0-3"))]
+    have, air, bs, agents = _run_cores(sc, [(0, 3)], inject=bad)
+    assert have.all(), f"periods without POSE: {np.nonzero(~have.all(axis=1))[0][:10]}"
+    assert all(a.done for a in agents)
+    assert air.stats["rejected_window"] == 4
+    assert air.stats["periods_dl"] == 300
+    assert bs.stats["late"] == 0 and bs.stats["skipped"] == 0
+
+
+def test_bs_late_counts_end_of_phase_markers_apart():
+    """A clean run: the air's 'ul' marker after a complete uplink is normal, not late (was: 100-450
+    'late' per clean run hid the real ones)."""
+    sc = _small()
+    have, air, bs, agents = _run_cores(sc, [(0, 3)])
+    assert have.all()
+    assert bs.stats["late"] == 0
+    assert bs.stats["late_markers"] == sc.swarm.periods
+
+
+def test_air_roster_rejects_frames_for_a_uav_from_another_sender():
+    """Duplicate UAV ids from two senders: with the run's roster (from START) the air takes UAV n's
+    frames only from the agent process hosting it (was: the first arrival)."""
+    sc = _small()
+    roster = {"agent-0-1": [0, 1], "agent-2-3": [2, 3]}
+    evil = [(s, _pose_batch(k, [2, 3], "agent-0-1")) for s, k in ((0, 0), (1, 1), (2, 2))]
+    evil += [(3, fr.UplinkBatch("r", 2, 0, "intruder", 0, np.array([0, 1]), np.ones((2, 6), np.complex64)))]
+    have, air, bs, agents = _run_cores(sc, [(0, 1), (2, 3)], inject=evil, roster=roster)
+    assert all(a.done for a in agents)
+    assert air.stats["rejected_roster"] == 4
+    # without a roster (roles started on their own) the air cannot tell: the old behaviour
+    have, air, bs, agents = _run_cores(sc, [(0, 1), (2, 3)], inject=evil)
+    assert air.stats["rejected_roster"] == 0
+
+
+def test_oversized_channel_state_rejected_by_size_before_parsing():
+    """A well-formed CHANNEL_STATE far larger than the run's dims is refused on its length (was:
+    a full protobuf parse of 200 MB first)."""
+    dims = fr.Dims(50, 60, 60)
+    big = fr.ChannelState("r", 0, 0, "air", 0, np.zeros((60, 20000), np.complex64), np.zeros((20000, 60), np.complex64),
+                          np.zeros((60, 60), np.complex64))
+    data = fr.encode(big, validate=False)
+    assert len(data) > 19_000_000
+    with pytest.raises(fr.FrameError) as exc:
+        fr.decode(Kind.CHANNEL_STATE, data, dims=dims)
+    assert exc.value.reason == "size" and "bytes >" in exc.value.detail
+    # every frame of a real run at these dims, in complex128 with every field, fits its bound
+    ok = fr.ChannelState("r", 0, 0, "air", 0, np.zeros((60, 50), complex), np.zeros((50, 60), complex),
+                         np.zeros((60, 60), complex))
+    assert fr.decode(Kind.CHANNEL_STATE, fr.encode(ok), dims=dims).h_ul.shape == (60, 50)
+    for f in (fr.UplinkBatch("r", 0, 0, "a", 0, np.arange(50), np.ones((50, 6), complex)),
+              fr.PoseBatch("r", 0, 0, "a", 0, np.arange(50), np.ones((50, 6)), np.ones((50, 6)), np.ones((50, 3))),
+              fr.DlTxBatch("r", 0, 0, "bs", 0, np.ones((60, 3), complex), np.ones(3, complex)),
+              fr.BsRxBatch("r", 0, 0, "air", 0, np.arange(6), np.ones((60, 6), complex))):
+        assert fr.decode(f.KIND, fr.encode(f), dims=dims) is not None
+
+
+def test_control_config_checked_with_the_scenario_rules():
+    from isac_ota.config import check_emulation_change
+    sc = _small()
+    assert check_emulation_change(sc, {"ul_loss": 0.2, "links": {"dl/1": {"loss": 1}}}) == \
+        {"ul_loss": 0.2, "links": {"dl/1": {"loss": 1.0}}}
+    for bad, needle in (({"ul_loss": 7}, "out of range"), ({"links": {"dl/0": {"loss": "x"}}}, "finite number"),
+                        ({"links": {"dl/9": {"loss": 1}}}, "names UAV 9"), ({"periods": 1}, "cannot change periods"),
+                        ({}, "non-empty")):
+        with pytest.raises(ConfigError, match=needle):
+            check_emulation_change(sc, bad)
+
+
+def test_control_config_only_from_the_launcher():
+    from isac_ota.protocol.frames import Command, Control
+    from isac_ota.runtime.loop import ProcessLoop
+    applied = []
+    loop = ProcessLoop(bus=None, core=None, on_config=applied.append)
+    loop._control(Control("r", 0, 0, "agent-0-9", 0, Command.CONFIG, 0, {"ul_loss": 1, "dl_loss": 1}), 0.0)
+    assert applied == [] and loop.config_rejected == 1
+    loop._control(Control("r", 0, 0, "launcher", 0, Command.CONFIG, 0, {"ul_loss": 0.1}), 0.0)
+    assert applied == [{"ul_loss": 0.1}]

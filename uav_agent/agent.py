@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from isac_ota import controller as ctl
-from isac_ota.protocol.frames import Diag, Pose, PoseBatch, UplinkBatch, UplinkTx
+from isac_ota.protocol.frames import PERIOD_LOOKAHEAD, Diag, Pose, PoseBatch, UplinkBatch, UplinkTx
 from isac_ota.protocol.schema import Kind
 from isac_ota.reference import make_reference
 
@@ -59,19 +59,32 @@ class AgentCore:
         self.last_control = {}
         self.last_u = {n: None for n in self.uavs}
         self.done = False
-        self.stats = {"dl_lost": 0, "deadline_misses": 0, "failsafe": 0, "late": 0, "periods": 0}
+        self.stats = {"dl_lost": 0, "deadline_misses": 0, "failsafe": 0, "late": 0, "periods": 0,
+                      "rejected_window": 0, "joined_at": 0, "controlled": 0}
         self.latency_ms: list[float] = []
         self.batch = bool(getattr(self.em, "batch", False))   # POSE_BATCH / UPLINK_BATCH out
         self._uav_arr = np.array(self.uavs, np.int64)
         self._pose_sent = -1   # the last period whose POSE went out
 
-    def start(self, now: float, t0: float | None = None) -> list:
+    def start(self, now: float, t0: float | None = None, config: dict | None = None) -> list:
+        """START; a late joiner (a restarted agent) gets the period the run is at in ``config['k']``
+        and begins there (real time: at the next period start of the schedule)."""
         if self.started:
             return []
         self.started = True
         self.t0 = now if t0 is None else t0
         for n in self.uavs:
             self.last_control[n] = max(now, self.t0)
+        k = (config or {}).get("k", 0)
+        k = k if isinstance(k, int) and 0 <= k <= self.K else 0
+        if self.realtime and now >= self.t0 + self.dt:
+            k = max(k, int((now - self.t0) // self.dt) + 1)
+        if k > 0:
+            self.stats["joined_at"] = k = min(k, self.K)
+            if self.realtime and now < self._start_time(k):
+                self.k = k        # begun by poll() at the period start
+                return []
+            return self._begin(k, now)
         if self.realtime and now < self.t0:
             # POSE (0) now, not at the period start: the air draws period 0's channels and the BS
             # has its CHANNEL_STATE before t0, as for every later period (sent after the last apply)
@@ -191,8 +204,15 @@ class AgentCore:
         if self.dl is not None and f.period == self.dl.k:
             self._store(f)
             return self._try_apply(now)
-        if f.period > (self.dl.k if self.dl is not None else self.k - 1) and f.period < self.K:
+        cur = self.dl.k if self.dl is not None else self.k - 1
+        if cur < f.period < self.K:
+            if f.period > cur + 1 + PERIOD_LOOKAHEAD:   # absurd: kept nowhere
+                self.stats["rejected_window"] += 1
+                return []
             self.pending.setdefault(f.period, []).append(f)
+            return []
+        if f.period >= self.K:
+            self.stats["rejected_window"] += 1
             return []
         if kind == Kind.UAV_RX:
             self.stats["late"] += 1
@@ -223,6 +243,7 @@ class AgentCore:
         for i, n in enumerate(self.uavs):
             v = self.vehicles[n]
             if a is not None and d.have[i].any():
+                self.stats["controlled"] += 1   # (UAV, period)s with control applied: 0 = the loop never closed
                 aa = np.where(np.isnan(a), 0, a)  # a slot whose scaling never came gives no control
                 aa = aa.real if not np.any(aa.imag) else aa
                 u = ctl.uav_acceleration(d.z[i], aa) + self.ref.a[k][n]

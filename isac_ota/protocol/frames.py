@@ -52,6 +52,8 @@ MAX_UAVS = 10_000  # scenario swarm.uavs upper bound
 MAX_ANTENNAS = 4096  # scenario bs.antennas_* upper bound
 MAX_GRID = 10_000_000  # scenario radar.music_grid upper bound
 MAX_TEXT = 65_536  # characters in a log message / JSON field
+PERIOD_LOOKAHEAD = 8  # a role accepts frames at most this many periods ahead of where the run is
+                      # (its window: a frame for period 9,999,999 must not move any state)
 ID_RE = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")  # run and sender ids (one key chunk)
 _LITTLE = sys.byteorder == "little"
 _GOOD_IDS: set = set()  # ids already matched (a run has few); bounded below
@@ -459,6 +461,28 @@ def peek_header(data: bytes):
     return h
 
 
+_ENVELOPE = _MAX_HEADER + 256   # header, shapes, tags, scalars, CRC trailer: generous
+
+
+def max_bytes(kind: Kind, dims: Dims | None) -> int | None:
+    """The largest encoding of ``kind`` a run of ``dims`` can produce (complex128 samples, every
+    optional field set), or None when it does not depend on the dims or they are unknown."""
+    if dims is None:
+        return None
+    n, nr, nt = dims
+    c, f = 16, 9   # bytes per complex128 sample; per packed double (with slack)
+    per = {Kind.CHANNEL_STATE: None if None in (nr, n, nt) else (nr * n + n * nt + nr * nt) * c,
+           Kind.BS_RX: None if nr is None else nr * c, Kind.ECHO: None if nr is None else nr * c,
+           Kind.BS_RADAR_TX: None if nt is None else nt * c, Kind.DL_TX: None if nt is None else nt * c,
+           Kind.BS_RX_BATCH: None if nr is None else nr * UL_SLOTS * c + 64,
+           Kind.DL_TX_BATCH: None if nt is None else nt * DL_SLOTS * c + DL_SLOTS * c,
+           Kind.UPLINK_BATCH: None if n is None else n * (UL_SLOTS * c + 5),
+           Kind.UAV_RX_BATCH: None if n is None else n * (DL_SLOTS * c + 5 + DL_SLOTS) + DL_SLOTS * c + 64,
+           Kind.POSE_BATCH: None if n is None else n * (15 * f + 5)}
+    b = per.get(kind)
+    return None if b is None else b + _ENVELOPE
+
+
 def decode(kind_or_key, data, *, dims: Dims | None = None, prefix: str | None = None) -> Frame:
     """Validate ``data`` completely and return its frame object, or raise ``FrameError(reason)``.
 
@@ -489,6 +513,9 @@ def decode(kind_or_key, data, *, dims: Dims | None = None, prefix: str | None = 
         if h.kind != kind:
             got = Kind(h.kind).name if h.kind in Kind._value2member_map_ else str(h.kind)
             raise FrameError("kind", f"frame is {got}, expected {kind.name}")
+        limit = max_bytes(kind, dims)
+        if limit is not None and len(data) > limit:   # before the CRC and the parse: a 200 MB frame costs nothing
+            raise FrameError("size", f"{len(data)} bytes > {limit} for {kind.name} at the run's dims {tuple(dims)}")
         if len(data) < _TRAILER_LEN or data[-_TRAILER_LEN:-4] != _TRAILER_TAG:
             raise FrameError("truncated", "no CRC trailer")
         body = data[:-_TRAILER_LEN]

@@ -8,6 +8,9 @@ from isac_ota.runtime.bus import Bus
 
 log = logging.getLogger("isac_ota.bus")
 
+CONFIG_SENDER = "launcher"   # the only sender whose CONTROL CONFIG a role applies (not authenticated:
+                             # with message signing, the launcher's key)
+
 
 def quiet_gc() -> None:
     """Keep the cyclic GC off the period: collect once, then freeze everything alive (the imports,
@@ -66,7 +69,8 @@ class ProcessLoop:
     the core's (due, frame) outputs in (due, insertion) order.  CONTROL frames: START (config
     ``t0_ns`` for the realtime schedule), STOP (exit), CONFIG (``on_config(dict)``).
 
-    ``core`` provides start(now, t0), on_frame(f, now), poll(now), next_deadline(), done.
+    ``core`` provides start(now, t0, config), on_frame(f, now), poll(now), next_deadline(), done
+    (config: the START's, e.g. the roster and, for a late joiner, the period ``k`` the run is at).
     The loop exits on STOP, on SIGTERM/SIGINT, or ``idle_exit_s`` after the core is done
     without a STOP (so an orphaned process never lingers)."""
 
@@ -83,6 +87,7 @@ class ProcessLoop:
         self.stop = False
         self.stopped_by = ""
         self.errors = 0
+        self.config_rejected = 0   # CONTROL CONFIG frames refused (bad values, or not from the launcher)
         self.timing = LoopTiming()
 
     def _push(self, outs) -> None:
@@ -107,16 +112,20 @@ class ProcessLoop:
             t0 = None
             if f.config and "t0_ns" in f.config:
                 t0 = float(f.config["t0_ns"]) / 1e9
-            self._push(self.core.start(now, t0))
+            self._push(self.core.start(now, t0, f.config or {}))
         elif f.command == Command.STOP:
             self.stop = True
             self.stopped_by = "STOP"
         elif f.command == Command.CONFIG and self.on_config is not None and f.config:
+            if f.sender != CONFIG_SENDER:   # run-time changes come from the run's launcher only
+                log.warning("CONFIG from %r rejected (only %r changes a run)", f.sender, CONFIG_SENDER)
+                self.config_rejected += 1
+                return
             try:
                 self.on_config(f.config)
             except Exception as exc:  # a bad run-time change must not kill the process
                 log.warning("CONFIG rejected: %s", exc)
-                self.errors += 1
+                self.config_rejected += 1
 
     def run(self) -> int:
         import signal

@@ -89,6 +89,7 @@ def finish(bus, core, loop, rc: int) -> int:
     stats = dict(core.stats)
     report = {"final": True, "stats": stats, "rejects": bus.rejects.as_dict(),
               "rejects_total": bus.rejects.total, "errors": loop.errors, "stopped_by": loop.stopped_by,
+              "config_rejected": getattr(loop, "config_rejected", 0),
               "received": bus.received, "sent": bus.sent,
               "loop": loop.timing.report() if hasattr(loop, "timing") else {}, "t0": getattr(core, "t0", None)}
     try:
