@@ -7,7 +7,15 @@ to it and listens on 127.0.0.1:0; gossip meshes them; multicast scouting is off)
 liveliness tokens, sends CONTROL START, collects POSE / DIAG / SENSING until the final POSE (K)
 of every UAV, sends CONTROL STOP, waits for the children to exit (killing any that hang), and
 prints a summary (``--json``: the keys of ``simulate --json`` plus mcap, lost_slots,
-deadline_misses, period_latency_ms_p50/p99).  Ctrl-C stops everything cleanly.
+deadline_misses, period_latency_ms_p50/p99).  Ctrl-C and SIGTERM stop everything cleanly (the
+recorder closes its file with a footer) and print what ran.
+
+Faults: a role killed mid-run (by a signal) may be started again by hand (``isac-ota bs --run ID
+--scenario-json ... --connect ...``): it gets the run's START from the launcher's ``start``
+queryable (t0, the roster, the period ``k`` the run is at) and rejoins; the outage is counted in the
+summary (``role_outages``).  A role gone (dead or its liveliness token lost) longer than
+``--role-gone-timeout`` ends the run with exit 1; so does a run in which no control ever reached a
+UAV.  The recorder's write error (a full disk) stops the run unless ``--on-record-error continue``.
 """
 from __future__ import annotations
 
@@ -43,6 +51,11 @@ def add_arguments(p):
     g.add_argument("--states-out", metavar="FILE.npy", help="write the (K+1, N, 6) state trajectory from the POSE frames")
     g.add_argument("--start-timeout", type=float, default=60.0, metavar="S", help="wait this long for every process to be alive")
     g.add_argument("--stall-timeout", type=float, default=None, metavar="S", help="abort when no period completes for S (default: 3 phase timeouts + 10 s)")
+    g.add_argument("--role-gone-timeout", type=float, default=30.0, metavar="S",
+                   help="end the run when a role is gone (killed, or its liveliness token lost) this long "
+                        "without rejoining (default 30 s)")
+    g.add_argument("--on-record-error", choices=("stop", "continue"), default="stop",
+                   help="the recorder cannot write (a full disk): stop the run (default) or go on unrecorded")
     g.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     g.add_argument("--log-level", default="WARNING", help="children's log level")
     g.add_argument("--keep-logs", action="store_true", help="keep the children's stderr logs")
@@ -130,15 +143,26 @@ def agent_ranges(n: int, per: int) -> list[tuple[int, int]]:
     return [(lo, min(n, lo + per) - 1) for lo in range(0, n, per)]
 
 
+class Terminated(Exception):
+    """SIGTERM to the launcher: stop as on Ctrl-C."""
+
+
 class Child:
-    def __init__(self, name: str, argv: list[str], logdir: str):
+    def __init__(self, name: str, argv: list[str], logdir: str, alive_id: str | None = None):
         self.name = name
+        self.alive_id = alive_id      # its liveliness token alive/<role>/<id>, when it has one
+        self.gone_since: float | None = None
+        self.gone_period = -1
+        self.replaced = False         # killed, and a role started by hand took its place
+        self.saw_down = False
         self.log_path = os.path.join(logdir, f"{name}.log")
         self.log = open(self.log_path, "wb")
         env = dict(os.environ)
         env.setdefault("PYTHONUNBUFFERED", "1")
         for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
             env.setdefault(var, "1")   # one BLAS thread per process: N processes share few cores
+        from isac_ota.runtime.role import LAUNCHER_ENV
+        env[LAUNCHER_ENV] = str(os.getpid())   # the child stops when this launcher is gone
         self.proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", *argv], stdout=self.log,
                                      stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                      start_new_session=True, env=env)
@@ -160,6 +184,12 @@ def run(args) -> int:
     N, K, em = sc.swarm.uavs, sc.swarm.periods, sc.emulation
     run_id = args.run_id or f"r{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
     out = None if args.no_record else os.path.abspath(args.out or f"run-{run_id}.mcap")
+    if out and os.path.exists(out):   # never overwrite a log
+        print(f"isac-ota run: {out} exists: refusing to overwrite a log (choose another --out)", file=sys.stderr)
+        return 2
+    from isac_ota.runtime.budget import budget_warnings
+    for w in budget_warnings(sc):
+        print(f"isac-ota run: warning: {w}", file=sys.stderr, flush=True)
     tmp = tempfile.mkdtemp(prefix=f"isac-{run_id}-")
     scen_path = os.path.join(tmp, "scenario.json")
     with open(scen_path, "w") as fh:
@@ -172,6 +202,29 @@ def run(args) -> int:
         hub_listen, child_connect = hub, hub
     bus = Bus(sc, run_id, "launcher", listen=hub_listen, connect=args.connect)
     pre = em.prefix
+    ranges = agent_ranges(N, args.agents_per_process)
+    roster = {(f"agent-{lo}" if lo == hi else f"agent-{lo}-{hi}"): [lo, hi] for lo, hi in ranges}
+    state: dict = {"start": None, "col": None}   # what the START queryable answers a late joiner with
+
+    def answer_start():
+        st, col_ = state["start"], state["col"]
+        if st is None:
+            return None
+        k = col_.frontier() if col_ is not None else 0
+        return Control(run_id, 0, 0, "launcher", time.time_ns(), Command.START, K - 1, {**st.config, "k": k})
+
+    bus.serve_start(answer_start)
+    alive_now: set = set()
+    _watch_alive(bus, run_id, pre, alive_now)
+    prev_term = signal.getsignal(signal.SIGTERM)
+
+    def _on_term(signum, frame):
+        raise Terminated()
+
+    try:
+        signal.signal(signal.SIGTERM, _on_term)
+    except ValueError:   # not the main thread
+        pass
     for k in (keys.pose_all(run_id, pre), keys.pose_batch_all(run_id, pre), f"{keys.root(run_id, pre)}/diag/*",
               keys.sense(run_id, pre), f"{keys.root(run_id, pre)}/log/*"):
         bus.subscribe(k)
@@ -194,15 +247,15 @@ def run(args) -> int:
                 rec += ["--foxglove"]
             if not args.connect:
                 rec += ["--listen", f"tcp/{LOOPBACK}:0"]
-            children.append(Child("recorder", rec, tmp))
+            children.append(Child("recorder", rec, tmp, "recorder/0"))
             expected.add("recorder/0")
-        children.append(Child("air", ["channel", *common], tmp))
-        children.append(Child("bs", ["bs", *common], tmp))
+        children.append(Child("air", ["channel", *common], tmp, "air/air"))
+        children.append(Child("bs", ["bs", *common], tmp, "bs/bs"))
         vurls = _start_vehicle_hosts(sc, args, scen_path, tmp, vehicle_hosts)
-        for lo, hi in agent_ranges(N, args.agents_per_process):
+        for lo, hi in ranges:
             ident = f"agent-{lo}" if lo == hi else f"agent-{lo}-{hi}"
             va = ["--vehicle-urls", ",".join(vurls[n] for n in range(lo, hi + 1))] if vurls else []
-            children.append(Child(ident, ["agent", *common, "--ids", f"{lo}-{hi}", *va], tmp))
+            children.append(Child(ident, ["agent", *common, "--ids", f"{lo}-{hi}", *va], tmp, f"agent/{ident}"))
             expected.add(f"agent/{ident}")
 
         start_timeout = args.start_timeout
@@ -220,9 +273,11 @@ def run(args) -> int:
         time.sleep(0.5)  # let gossip finish meshing the peers
         t_start_wall = time.time()
         t0_ns = int((t_start_wall + (RT_LEAD_S if em.clock == "realtime" else 0.0)) * 1e9)
-        start = Control(run_id, 0, 0, "launcher", time.time_ns(), Command.START, K - 1, {"t0_ns": t0_ns})
-        bus.put(start)
+        start = Control(run_id, 0, 0, "launcher", time.time_ns(), Command.START, K - 1,
+                        {"t0_ns": t0_ns, "roster": roster})
         col = Collector(sc)
+        state["col"], state["start"] = col, start
+        bus.put(start)
         from isac_ota.runtime.loop import quiet_gc
         quiet_gc()
         stall = args.stall_timeout or (3 * em.phase_timeout_s + 10.0)
@@ -239,14 +294,15 @@ def run(args) -> int:
                 last_start = now
             if now - last_progress > stall:
                 raise RuntimeError(f"no progress for {stall:.0f} s (period {col.progress()} of {K})")
-            dead = [c for c in children if c.proc.poll() is not None]
-            if dead:
-                raise RuntimeError("process(es) exited early: " + ", ".join(
-                    f"{c.name} rc={c.proc.returncode}" for c in dead) + "\n" + dead[0].tail())
+            _check_roles(children, alive_now, col, now, args.role_gone_timeout)
+            if col.record_error and args.on_record_error == "stop":
+                raise RuntimeError(f"{col.record_error}: stopping the run (--on-record-error continue goes on "
+                                   "unrecorded)")
         t_end_wall = time.time()
-    except KeyboardInterrupt:
-        print("isac-ota run: interrupted, stopping the processes", file=sys.stderr)
-        rc = 130
+    except (KeyboardInterrupt, Terminated) as exc:
+        how = "terminated (SIGTERM)" if isinstance(exc, Terminated) else "interrupted"
+        print(f"isac-ota run: {how}, stopping the processes", file=sys.stderr)
+        rc = 143 if isinstance(exc, Terminated) else 130
         col = locals().get("col")
     except RuntimeError as exc:
         print(f"isac-ota run: {exc}", file=sys.stderr)
@@ -264,12 +320,19 @@ def run(args) -> int:
             except subprocess.TimeoutExpired:
                 probe.kill()
     bus.close()
+    try:
+        signal.signal(signal.SIGTERM, prev_term)
+    except (ValueError, TypeError):
+        pass
     if rc:
         for c in children:
-            if c.proc.returncode not in (0, None):
+            if c.proc.returncode not in (0, None) and rc not in (130, 143):
                 print(f"--- {c.name} (rc={c.proc.returncode}) ---\n{c.tail()}", file=sys.stderr)
+        _print_what_ran(locals().get("col"), children, out, K, args.json)
         return rc
     summary = col.summary()
+    summary["role_outages"] = col.outages
+    summary["not_recorded"] = col.not_recorded()
     if probe is not None:
         summary.update(platform_summary(summary, probe_path, t0_ns / 1e9, sc.swarm.dt, t_end_wall - t_start_wall))
     summary.update({"mcap": out, "run": run_id, "clock": em.clock, "exit_codes": codes,
@@ -277,12 +340,22 @@ def run(args) -> int:
                     "logs": tmp if args.keep_logs else None})
     if args.states_out:
         np.save(args.states_out, col.states)
-    bad = {k: v for k, v in codes.items() if v != 0}
+    replaced = {c.name for c in children if c.replaced}   # killed on purpose, its stand-in finished the run
+    bad = {k: v for k, v in codes.items() if v != 0 and k not in replaced}
     if bad:
         for c in children:
             if codes.get(c.name) not in (0,):
                 print(f"--- {c.name} (rc={codes.get(c.name)}) ---\n{c.tail()}", file=sys.stderr)
         rc = 1
+    if summary.get("periods_with_control") == 0:
+        print(f"isac-ota run: no control ever reached a UAV: every downlink sample of the {K} periods was lost "
+              f"or late ({summary['dl_lost_samples']} lost). In real time check the latency budget "
+              "(docs/architecture.md)", file=sys.stderr)
+        rc = 1
+    if summary.get("not_recorded"):
+        print(f"isac-ota run: {summary['not_recorded']} frames were not recorded "
+              f"({summary.get('record_error') or 'recorder write error'})", file=sys.stderr)
+        rc = rc or 1
     if not args.keep_logs:
         import shutil
         shutil.rmtree(tmp, ignore_errors=True)
@@ -332,6 +405,81 @@ def _start_vehicle_hosts(sc, args, scen_path, tmp, hosts: list, timeout: float =
             raise RuntimeError(f"vehicle hosts not serving after {timeout:.0f} s: {files}")
         time.sleep(0.05)
     return urls
+
+
+def _watch_alive(bus, run_id: str, prefix: str, alive_now: set) -> None:
+    """Keep ``alive_now`` = the run's live tokens (``<role>/<id>``), from a liveliness subscriber."""
+    import zenoh
+
+    from isac_ota.protocol import keys
+
+    root = f"{prefix}/{run_id}/alive/"
+
+    def cb(sample):
+        try:
+            k = str(sample.key_expr)[len(root):]
+            if sample.kind == zenoh.SampleKind.DELETE:
+                alive_now.discard(k)
+            else:
+                alive_now.add(k)
+        except Exception:   # never raise into zenoh
+            pass
+
+    bus._subs.append(bus.session.liveliness().declare_subscriber(keys.alive_all(run_id, prefix=prefix), cb,
+                                                                 history=True))
+
+
+def _check_roles(children, alive_now: set, col, now: float, bound: float) -> None:
+    """A child that exited by itself ends the run at once (as before); one killed by a signal, or
+    whose liveliness token is gone, has ``bound`` s to come back (a role started by hand with the
+    same id): then its outage is counted, else the run ends."""
+    for c in children:
+        rc = c.proc.poll()
+        if rc is not None and rc >= 0 and not c.replaced:
+            raise RuntimeError(f"process {c.name} exited early rc={rc}\n{c.tail()}")
+        if c.alive_id is None:
+            continue
+        up = c.alive_id in alive_now
+        if c.gone_since is not None and not up:
+            c.saw_down = True   # the old token is gone: a token from now on is the stand-in's
+        if c.gone_since is None and (not up or (rc is not None and not c.replaced)):
+            c.gone_since, c.gone_period, c.saw_down = now, col.frontier(), not up
+            why = f"killed (signal {-rc})" if rc is not None else "liveliness token lost"
+            print(f"isac-ota run: {c.name} {why} at period {c.gone_period}; waiting up to {bound:.0f} s for it "
+                  "to rejoin (start it again with the same id)", file=sys.stderr, flush=True)
+        elif c.gone_since is not None and up and c.saw_down:
+            if rc is not None:
+                c.replaced = True
+            back = col.frontier()
+            col.outages.append({"role": c.name, "gone_period": c.gone_period, "back_period": back,
+                                "gone_s": round(now - c.gone_since, 2)})
+            print(f"isac-ota run: {c.name} back at period {back} after {now - c.gone_since:.1f} s",
+                  file=sys.stderr, flush=True)
+            c.gone_since = None
+        elif c.gone_since is not None and now - c.gone_since > bound:
+            raise RuntimeError(f"{c.name} gone for {bound:.0f} s since period {c.gone_period} (of {col.K}): "
+                               f"ending the run (--role-gone-timeout)")
+
+
+def _print_what_ran(col, children, out, K: int, as_json: bool) -> None:
+    """After an interrupt or an error: what ran, so nothing ends in silence."""
+    done = col.progress() + 1 if col is not None else 0
+    info = {"interrupted": True, "periods_done": done, "periods": K, "mcap": out,
+            "role_outages": col.outages if col is not None else [],
+            "not_recorded": col.not_recorded() if col is not None else 0,
+            "exit_codes": {c.name: c.proc.returncode for c in children}}
+    if col is not None and done:
+        info["dl_lost_samples"] = int(sum(col.agent_lost.values()))
+        info["periods_with_control"] = len(col.controlled)
+    if as_json:
+        json.dump(info, sys.stdout)
+        sys.stdout.write("\n")
+        return
+    print(f"isac-ota run: ran {done} of {K} periods"
+          + (f", {info['periods_with_control']} with control" if "periods_with_control" in info else "")
+          + (f"; {info['not_recorded']} frames not recorded" if info["not_recorded"] else "")
+          + (f"; log {out}" if out else ""), file=sys.stderr)
+    print(f"isac-ota run: exit codes {info['exit_codes']}", file=sys.stderr)
 
 
 def _wait_alive(bus, children, expected, timeout, run_id, prefix) -> None:
@@ -416,6 +564,10 @@ class Collector:
         self.air_diag: dict = {}
         self.ideal = sc.downlink.mode == "ideal"
         self.vehicle_events: list = []   # [period, uav, 'gone' | 'rejoined'] from the agents' LOG frames
+        self.top = -1                    # the latest period any BS / agent DIAG reported
+        self.controlled: set = set()     # periods in which control reached at least one UAV
+        self.outages: list = []          # roles gone and back (launch._check_roles)
+        self.record_error: str | None = None   # the recorder's write error (its LOG frame), at once
 
     def add(self, f) -> bool:
         from isac_ota.protocol.schema import Kind
@@ -442,7 +594,12 @@ class Collector:
                 self.finals[f.sender] = f.extra
             elif f.sender == "bs":
                 self.bs_diag[k] = f
+                self.top = max(self.top, k)
             elif f.sender.startswith("agent"):
+                self.top = max(self.top, k)
+                lo, hi = (f.extra.get("uavs") or [0, -1])[:2]
+                if not f.extra.get("a_missing") and f.lost_slots < 3 * (int(hi) - int(lo) + 1):
+                    self.controlled.add(k)
                 self.agent_lat[k] = max(self.agent_lat.get(k, 0.0), f.t_period_ms)
                 if f.deadline_miss:
                     self.agent_miss_k[k] = self.agent_miss_k.get(k, 0) + 1
@@ -450,6 +607,10 @@ class Collector:
                 self.agent_lost[f.sender] = f.lost_slots_total
             elif f.sender == "air":
                 self.air_diag[f.extra.get("phase")] = f
+        elif f.KIND == Kind.LOG and f.sender == "recorder" and f.message.startswith("recorder: cannot write"):
+            if self.record_error is None:
+                self.record_error = f.message
+                print(f"isac-ota run: {f.message}", file=sys.stderr, flush=True)
         elif f.KIND == Kind.LOG and f.message.startswith("UAV ") and f.message.endswith(("gone", "rejoined")):
             _, uav, what = f.message.split(" ", 2)
             self.vehicle_events.append([int(k), int(uav), what])
@@ -458,6 +619,14 @@ class Collector:
 
     def begun(self) -> bool:
         return bool(self.have[0].all())
+
+    def frontier(self) -> int:
+        """The period the run is at (a late joiner starts there): after the latest reported one."""
+        return min(self.K, max(self.top + 1, self.progress(), 0))
+
+    def not_recorded(self) -> int:
+        st = self.finals.get("recorder", {}).get("stats", {})
+        return int(st.get("not_recorded", 0) or 0)
 
     def progress(self) -> int:
         full = np.nonzero(self.have.all(axis=1))[0]
@@ -526,6 +695,9 @@ class Collector:
         out["vehicle_events"] = self.vehicle_events
         out["uavs_gone"] = sorted({n for v in self.finals.values() for n in v.get("stats", {}).get("uavs_gone", [])})
         out["uavs_rejoined"] = sorted({n for _, n, what in self.vehicle_events if what == "rejoined"})
+        out["periods_with_control"] = len(self.controlled)
+        rs = self.finals.get("recorder", {}).get("stats", {})
+        out["record_error"] = self.record_error or rs.get("write_error")
         return out
 
 

@@ -16,6 +16,8 @@ key (after ``<prefix>/<run>/``)    kind            published by
 ``ctl/<target>``                   CONTROL         the launcher; target 'all', a role or a process
 ``log/<process>``                  LOG             process <process> (= the frame's sender)
 ``alive/<role>/<id>``              (liveliness)    every process: a Zenoh liveliness token
+``start``                          (queryable)     the launcher: a get returns the run's START CONTROL
+                                                   frame (t0, roster, the period ``k`` the run is at)
 ``ul/txb/<process>``               UPLINK_BATCH    agent process <process> (= the frame's sender)
 ``ul/rxb``                         BS_RX_BATCH     the air, to the BS
 ``dl/txb``                         DL_TX_BATCH     the BS
@@ -165,6 +167,11 @@ def log(run, process, prefix=DEFAULT_PREFIX) -> str:
 def alive(run, role, ident, prefix=DEFAULT_PREFIX) -> str:
     """Liveliness token key ``<prefix>/<run>/alive/<role>/<id>``."""
     return f"{root(run, prefix)}/alive/{_id('role', role)}/{_id('id', ident)}"
+
+
+def start_request(run, prefix=DEFAULT_PREFIX) -> str:
+    """The launcher's queryable: a late joiner gets the run's START here (no frame is published on it)."""
+    return f"{root(run, prefix)}/start"
 
 
 def alive_all(run, role: str | None = None, prefix=DEFAULT_PREFIX) -> str:

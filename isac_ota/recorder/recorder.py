@@ -20,7 +20,12 @@
   ``foxglove.SceneUpdate`` in the frame ``swarm``, ``foxglove.PosesInFrame``, LOG frames as
   ``foxglove.Log``, per-UAV error / BS SNR as JSON; see ``isac_ota/analysis/foxglove.py``); off by default;
 * a CONTROL STOP frame on ``ctl/all`` or ``ctl/recorder`` (or ``ctl/<process id>``) requests a stop
-  (after ``linger`` s, for late frames): ``wait()`` returns; the owner then calls ``close()``.
+  (after ``linger`` s, for late frames): ``wait()`` returns; the owner then calls ``close()``;
+* never overwrites: ``start()`` refuses an existing file (``FileExistsError``);
+* a write error (ENOSPC: a full disk) is said at once: logged, on stderr and as a LOG frame
+  ``log/recorder`` (level ERROR, message ``recorder: cannot write ...``); from then on the frames
+  are counted as ``not_recorded`` (in the final DIAG ``diag/recorder`` the recorder publishes at
+  close, and in ``summary()``), not silently dropped.
 
 The Zenoh callback only queues ``(key, bytes, receive time)``; a writer thread owns the MCAP writer.
 """
@@ -94,10 +99,16 @@ class Recorder:
         self.foxglove = foxglove
         self._fox = None          # (FoxgloveDeriver, FoxgloveWriter) once the file is open
         self.foxglove_messages = 0
+        self.write_error: str | None = None   # the first OSError writing the file (ENOSPC, EIO)
+        self.not_recorded = 0                 # frames received but not in the file after that error
 
     # -- lifecycle -------------------------------------------------------------------------------
     def start(self) -> "Recorder":
-        self._file = open(self.path, "wb")
+        try:   # never overwrite a log: a restarted recorder with the same --out must not erase the run
+            self._file = open(self.path, "xb")
+        except FileExistsError:
+            raise FileExistsError(f"{self.path} exists: refusing to overwrite a log (choose another --out, "
+                                  "or move the old one away)") from None
         self._writer = Writer(self._file, chunk_size=self.chunk_size, compression=self.compression)
         self._channels = McapChannels(self._writer, self.prefix)
         self._writer.start(profile="", library=LIBRARY)
@@ -172,25 +183,53 @@ class Recorder:
                 item = ()
             if item is None:
                 return
+            if item and self.write_error is not None:   # the file is dead: count, do not pretend
+                self.not_recorded += 1
+                item = ()
             if item:
                 self.queue_max = max(self.queue_max, self._q.qsize() + 1)
                 try:
                     dirty |= self._record(*item)
+                except OSError as exc:
+                    self._write_failed(exc)
+                    self.not_recorded += 1
                 except Exception:
                     log.exception("recording a frame on %s", item[0])
             now = time.monotonic()
-            if dirty and now - last_flush >= self.flush_interval:
-                self._writer.flush()
+            if dirty and now - last_flush >= self.flush_interval and self.write_error is None:
+                try:
+                    self._writer.flush()
+                except OSError as exc:   # the frames of the unwritten chunk are lost with it
+                    self._write_failed(exc)
                 self.flushes += 1
                 last_flush, dirty = now, False
             elif not dirty and now - last_flush >= self.flush_interval:
                 last_flush = now
             if self._stop_at is not None and now >= self._stop_at and not self.stop_requested.is_set():
-                if dirty:
-                    self._writer.flush()
+                if dirty and self.write_error is None:
+                    try:
+                        self._writer.flush()
+                    except OSError as exc:
+                        self._write_failed(exc)
                     self.flushes += 1
                     last_flush, dirty = now, False
                 self.stop_requested.set()
+
+    def _write_failed(self, exc: OSError) -> None:
+        """Say it at once (log, stderr, a LOG frame on the run): the run's owner decides to go on."""
+        if self.write_error is not None:
+            return
+        self.write_error = f"{type(exc).__name__}: {exc}"
+        msg = f"recorder: cannot write {self.path}: {self.write_error}; frames from now on are not recorded"
+        log.error("%s", msg)
+        import sys
+        print(msg, file=sys.stderr, flush=True)
+        try:
+            from isac_ota.protocol.frames import Log, encode
+            self.session.put(keys.log(self.run, "recorder", self.prefix),
+                             encode(Log(self.run, 0, 0, "recorder", time.time_ns(), logging.ERROR, msg, "recorder")))
+        except Exception:   # reporting must not kill the writer thread
+            log.exception("LOG frame")
 
     def _record(self, key: str, data: bytes, recv_ns: int) -> bool:
         try:
@@ -233,6 +272,31 @@ class Recorder:
         self._config_written = True
 
     def _finish(self) -> None:
+        try:
+            self._finish_file()
+        except OSError as exc:
+            self._write_failed(exc)
+            try:
+                self._file.close()
+            except OSError:
+                pass
+            self._writer = None
+        self._publish_final()
+
+    def _publish_final(self) -> None:
+        """The recorder's final DIAG (``diag/recorder``, extra.final): what it recorded and what not."""
+        try:
+            from isac_ota.protocol.frames import Diag, encode
+            stats = {"messages": self.messages, "not_recorded": self.not_recorded, "write_error": self.write_error,
+                     "path": self.path}
+            self.session.put(keys.diag(self.run, "recorder", self.prefix),
+                             encode(Diag(self.run, 0, 0, "recorder", time.time_ns(),
+                                         extra={"final": True, "stats": stats, "rejects": self.rejects.as_dict(),
+                                                "rejects_total": self.rejects.total})))
+        except Exception:   # the session may be closed already
+            pass
+
+    def _finish_file(self) -> None:
         w = self._writer
         if w is None:
             return
@@ -250,6 +314,7 @@ class Recorder:
             "queue_max": str(self.queue_max), "started_ns": str(self._started_ns),
             "stopped_ns": str(time.time_ns()), "stop_reason": self._stop_reason or "closed",
             "counts_json": json.dumps(dict(self.counts), sort_keys=True),
+            "not_recorded": str(self.not_recorded), "write_error": self.write_error or "",
             **({"foxglove_messages": str(self.foxglove_messages)} if self.foxglove else {})})
         w.finish()
         self._file.close()
@@ -259,4 +324,5 @@ class Recorder:
     def summary(self) -> dict:
         return {"path": self.path, "messages": self.messages, "channels": len(self._channels),
                 "counts": dict(self.counts), "rejects": self.rejects.as_dict(),
-                "rejects_total": self.rejects.total, "queue_max": self.queue_max}
+                "rejects_total": self.rejects.total, "queue_max": self.queue_max,
+                "not_recorded": self.not_recorded, "write_error": self.write_error}

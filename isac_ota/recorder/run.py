@@ -1,7 +1,9 @@
 """The recorder process: ``isac-ota record --run RUN --out LOG.mcap [...]`` or ``python -m isac_ota.recorder.run``.
 
-Exit: 0 after a clean stop (SIGINT, SIGTERM, a CONTROL STOP frame, or ``--duration`` elapsed) with a
-complete MCAP file; 2 on a usage / configuration error.
+Exit: 0 after a clean stop (SIGINT, SIGTERM, a CONTROL STOP frame, ``--duration`` elapsed, or -
+started by ``isac-ota run`` - its launcher gone) with a complete MCAP file; 2 on a usage /
+configuration error or an existing ``--out`` (a log is never overwritten); 5 when writing the
+file failed (a full disk: said at once, the frames after it counted as not recorded).
 """
 from __future__ import annotations
 
@@ -88,19 +90,34 @@ def run(args) -> int:
                        foxglove=getattr(args, "foxglove", False))
         try:
             rec.start()
+        except FileExistsError as exc:
+            print(f"isac-ota record: {exc}", file=sys.stderr)
+            return 2
         except OSError as exc:
             print(f"isac-ota record: cannot write {args.out}: {exc}", file=sys.stderr)
             return 2
+        from isac_ota.runtime.role import launcher_gone
+
         deadline = None if args.duration is None else time.monotonic() + args.duration
+        next_check = time.monotonic() + 1.0
         try:
             while not stop.is_set() and not rec.stop_requested.is_set():
-                if deadline is not None and time.monotonic() >= deadline:
+                now = time.monotonic()
+                if deadline is not None and now >= deadline:
                     break
+                if now >= next_check:   # a child of `isac-ota run` stops with its launcher
+                    next_check = now + 1.0
+                    if launcher_gone():
+                        log.warning("launcher gone: stopping")
+                        break
                 stop.wait(0.05)
         finally:
             rec.close()
         print(json.dumps({"mcap": args.out, "messages": rec.messages, "channels": len(rec.counts),
-                          "rejects": rec.rejects.total}), flush=True)
+                          "rejects": rec.rejects.total, "not_recorded": rec.not_recorded,
+                          "write_error": rec.write_error}), flush=True)
+        if rec.write_error:
+            return 5
     finally:
         session.close()
         for s, h in old.items():

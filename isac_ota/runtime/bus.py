@@ -200,6 +200,36 @@ class Bus:
     def put_raw(self, key: str, data: bytes) -> None:
         self.session.put(key, data)
 
+    # -- the run's START, on request (late joiners) --------------------------------------------
+    def serve_start(self, answer) -> None:
+        """Launcher: answer gets on ``<prefix>/<run>/start`` with ``answer()`` (the START CONTROL
+        frame, or None before the run started: no reply)."""
+        key = keys.start_request(self.run, self.prefix)
+
+        def on_query(query):
+            try:
+                f = answer()
+                if f is not None:
+                    query.reply(key, encode(f, validate=False))
+            except Exception:   # never raise into zenoh
+                log.exception("START request")
+
+        self._subs.append(self.session.declare_queryable(key, on_query))
+
+    def request_start(self, timeout: float = 2.0):
+        """The run's START (a Control frame) from the launcher, or None (not started yet, no launcher)."""
+        from isac_ota.protocol.schema import Kind as _K
+
+        for reply in self.session.get(keys.start_request(self.run, self.prefix), timeout=timeout):
+            try:
+                data = reply.ok.payload.to_bytes()
+            except Exception:   # an error reply
+                continue
+            f = self.rejects.decode(_K.CONTROL, data, key=keys.start_request(self.run, self.prefix))
+            if f is not None and f.run == self.run:
+                return f
+        return None
+
     # -- liveliness ---------------------------------------------------------------------------
     def alive(self, role: str, ident: str) -> None:
         self._token = self.session.liveliness().declare_token(keys.alive(self.run, role, ident, self.prefix))

@@ -87,6 +87,7 @@ class ProcessLoop:
         self.stop = False
         self.stopped_by = ""
         self.errors = 0
+        self.got_start = False
         self.config_rejected = 0   # CONTROL CONFIG frames refused (bad values, or not from the launcher)
         self.timing = LoopTiming()
 
@@ -105,10 +106,28 @@ class ProcessLoop:
             frame.t_send_ns = time.time_ns()
             self.bus.put(frame)
 
+    def _ask_start(self, now: float) -> None:
+        """The run's START from the launcher's ``start`` queryable (docs/protocol.md), if it was sent
+        already: what a role (re)started mid-run needs (t0, roster, the period the run is at)."""
+        ask = getattr(self.bus, "request_start", None)
+        if ask is None:
+            return
+        try:
+            f = ask()
+        except Exception:   # noqa: BLE001 - no launcher (a role started alone): wait for START
+            log.debug("START request failed", exc_info=True)
+            return
+        if f is not None:
+            log.warning("joined a running run: START (period %s) from the launcher", (f.config or {}).get("k"))
+            self._control(f, now)
+
     def _control(self, f, now: float) -> None:
         from isac_ota.protocol.frames import Command
 
         if f.command == Command.START:
+            if self.got_start:   # the broadcast repeats; a late joiner may hear both
+                return
+            self.got_start = True
             t0 = None
             if f.config and "t0_ns" in f.config:
                 t0 = float(f.config["t0_ns"]) / 1e9
@@ -140,19 +159,20 @@ class ProcessLoop:
             except ValueError:  # not the main thread (tests)
                 pass
 
-        import os
+        from isac_ota.runtime.role import launcher_gone
 
         t_begin = time.time()
         done_at = None
-        ppid = os.getppid()
         next_parent_check = t_begin + 1.0
         tm = self.timing
+        self._ask_start(time.time())   # a late joiner (a restarted role) gets the run's START now
+        next_ask = t_begin + 2.0
         quiet_gc()
         while not self.stop:
             now = time.time()
             if now >= next_parent_check:   # orphaned (the launcher was killed): stop
                 next_parent_check = now + 1.0
-                if ppid != 1 and os.getppid() != ppid:
+                if launcher_gone():   # a launcher's child only: a role started alone has none
                     self.stopped_by = "orphaned"
                     break
             wake = now + 0.05
@@ -185,6 +205,9 @@ class ProcessLoop:
                 if now - done_at > self.idle_exit_s:
                     self.stopped_by = "idle"
                     break
+            if not self.got_start and now >= next_ask:
+                next_ask = now + 2.0
+                self._ask_start(now)
             if not getattr(self.core, "started", True) and now - t_begin > self.start_timeout_s:
                 self.stopped_by = "no START"
                 return 3

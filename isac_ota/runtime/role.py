@@ -7,6 +7,20 @@ import logging
 import sys
 
 
+LAUNCHER_ENV = "ISAC_OTA_LAUNCHER_PID"   # set by `isac-ota run` on its children (deploy/launch.py)
+
+
+def launcher_gone() -> bool:
+    """A child of `isac-ota run` whose launcher is gone (its parent changed): it must stop.  A role
+    started on its own (ssh, a script that exits) has no launcher and is never 'orphaned'."""
+    import os
+
+    pid = os.environ.get(LAUNCHER_ENV)
+    if not pid or not pid.isdigit():
+        return False
+    return os.getppid() != int(pid)
+
+
 def role_arguments(p) -> None:
     """Options every role shares: run id, endpoints, the scenario as a JSON file."""
     g = p.add_argument_group("emulation")

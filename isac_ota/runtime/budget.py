@@ -1,0 +1,57 @@
+"""The latency budget of a real-time period (docs/architecture.md, "Latency budget"), from the
+``emulation.rt_*`` fractions of dt: how long each hop of the loop may take before its frames miss
+the deadline that waits for them.
+
+Within period k (times as fractions of dt from the period start t0 + k dt):
+
+* the agents spread their 6 uplink slots over the first ``rt_ul_close / 2``; the air closes the
+  uplink at ``rt_ul_close``: the last slot's agent -> air hop has ``rt_ul_close (1 - 5/12)``;
+* the air's BS_RX must reach the BS by ``rt_bs_deadline``: air -> BS has ``rt_bs_deadline - rt_ul_close``;
+* the BS solves until ``rt_dl_deadline - rt_solve_margin`` and must send by ``rt_dl_deadline``;
+* DL_TX (BS -> air) and UAV_RX (air -> agent) must be in by ``rt_apply``: the two hops share
+  ``rt_apply - rt_dl_deadline`` when the BS sends at its deadline, and the air closes the downlink
+  at ``(rt_dl_deadline + rt_apply) / 2``.
+
+A one-way delay beyond a hop's budget loses that hop's frames every period: with 10 ms between
+hosts at dt = 20 ms no control ever arrives (the fault campaign: 6000 of 6000 downlink samples lost).
+"""
+from __future__ import annotations
+
+UL_SLOTS = 6
+
+
+def latency_budget(sc) -> dict:
+    """Per-hop one-way budgets in ms (and the whole loop's round trip) at the scenario's dt."""
+    em, dt_ms = sc.emulation, 1e3 * sc.swarm.dt
+    last_ul = (UL_SLOTS - 1) * em.rt_ul_close / (2 * UL_SLOTS)
+    hops = {
+        "agent_to_air": (em.rt_ul_close - last_ul) * dt_ms,
+        "air_to_bs": (em.rt_bs_deadline - em.rt_ul_close) * dt_ms,
+        "bs_solve": (em.rt_dl_deadline - em.rt_solve_margin - em.rt_bs_deadline) * dt_ms,
+        "bs_to_air_to_agent": (em.rt_apply - em.rt_dl_deadline) * dt_ms,
+    }
+    # the loop's four network hops with a solve of zero: what a round trip agent -> BS -> agent may take
+    hops["round_trip"] = (em.rt_apply - last_ul) * dt_ms
+    return {k: round(v, 3) for k, v in hops.items()}
+
+
+def budget_warnings(sc, round_trip_ms: float | None = None) -> list[str]:
+    """Warnings for a real-time run whose configured (air latency) or measured round trip exceeds
+    the budget; empty when it fits (or in lockstep, which waits for every frame)."""
+    if sc.emulation.clock != "realtime":
+        return []
+    b = latency_budget(sc)
+    em = sc.emulation
+    out = []
+    one_way = em.latency_ms + em.jitter_ms   # the air adds it to BS_RX, UAV_RX and ECHO
+    if one_way > b["air_to_bs"]:
+        out.append(f"emulation.latency_ms + jitter_ms = {one_way:g} ms one way > the {b['air_to_bs']:g} ms the "
+                   f"air -> BS hop has at dt = {1e3 * sc.swarm.dt:g} ms (rt_bs_deadline - rt_ul_close): "
+                   "the BS will miss its uplink every period")
+    if one_way > b["bs_to_air_to_agent"]:
+        out.append(f"emulation.latency_ms + jitter_ms = {one_way:g} ms > the {b['bs_to_air_to_agent']:g} ms "
+                   "BS -> air -> agent has (rt_apply - rt_dl_deadline): downlink samples will arrive after the apply")
+    if round_trip_ms is not None and round_trip_ms > b["round_trip"]:
+        out.append(f"measured round trip {round_trip_ms:.1f} ms > the period's budget {b['round_trip']:g} ms "
+                   "(docs/architecture.md, latency budget): expect no control to arrive")
+    return out
