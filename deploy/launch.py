@@ -352,6 +352,10 @@ def run(args) -> int:
               f"or late ({summary['dl_lost_samples']} lost). In real time check the latency budget "
               "(docs/architecture.md)", file=sys.stderr)
         rc = 1
+    total_dl = 3 * N * K
+    if summary.get("periods_with_control") and summary["dl_lost_samples"] > total_dl // 2:
+        print(f"isac-ota run: warning: {summary['dl_lost_samples']} of {total_dl} downlink samples lost or late; "
+              f"control reached the UAVs in {summary['periods_with_control']} of {K} periods", file=sys.stderr)
     if summary.get("not_recorded"):
         print(f"isac-ota run: {summary['not_recorded']} frames were not recorded "
               f"({summary.get('record_error') or 'recorder write error'})", file=sys.stderr)
@@ -474,7 +478,6 @@ def _print_what_ran(col, children, out, K: int, as_json: bool) -> None:
     if as_json:
         json.dump(info, sys.stdout)
         sys.stdout.write("\n")
-        return
     print(f"isac-ota run: ran {done} of {K} periods"
           + (f", {info['periods_with_control']} with control" if "periods_with_control" in info else "")
           + (f"; {info['not_recorded']} frames not recorded" if info["not_recorded"] else "")
