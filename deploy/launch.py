@@ -521,6 +521,8 @@ def _stop(bus, children, run_id, col, grace: float = 15.0) -> dict:
         live = [c for c in children if c.proc.poll() is None]
         if not live:
             break
+        if sig == signal.SIGTERM and any(c.name == "recorder" for c in live):
+            wait = 30.0   # the recorder writes what it has queued and the footer: a KILL would lose both
         for c in live:
             try:
                 os.killpg(c.proc.pid, sig)

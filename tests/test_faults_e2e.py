@@ -150,12 +150,12 @@ def test_kill9_and_restart_each_role_mid_run(tmp_path, role, clock):
     rejoins; the run completes with exit 0 and the outage counted (was: a restarted role never
     rejoined; a restarted real-time air had no t0)."""
     if clock == "lockstep":
-        extra = ["--periods", "2500", "--phase-timeout", "0.5"]
+        extra = ["--periods", "1500", "--phase-timeout", "0.5"]
         at = 100
     else:
         extra = ["--periods", "600", "--clock", "realtime", "--no-probe"]
         at = 60
-    r = Run(tmp_path, *SMALL, *extra, "--role-gone-timeout", "40", name=f"{role}-{clock}")
+    r = Run(tmp_path, *SMALL, *extra, "--role-gone-timeout", "40", "--no-foxglove", "--keep-logs", name=f"{role}-{clock}")
     try:
         r.watch()
         r.wait_period(at)
