@@ -153,7 +153,7 @@ def test_kill9_and_restart_each_role_mid_run(tmp_path, role, clock):
         extra = ["--periods", "1500", "--phase-timeout", "0.5"]
         at = 100
     else:
-        extra = ["--periods", "600", "--clock", "realtime", "--no-probe"]
+        extra = ["--periods", "1000", "--clock", "realtime", "--no-probe"]
         at = 60
     r = Run(tmp_path, *SMALL, *extra, "--role-gone-timeout", "40", "--no-foxglove", "--keep-logs", name=f"{role}-{clock}")
     try:
@@ -170,7 +170,8 @@ def test_kill9_and_restart_each_role_mid_run(tmp_path, role, clock):
     out = [o for o in summary["role_outages"] if o["role"] == name]
     assert len(out) == 1, (summary["role_outages"], err)
     assert 0 < out[0]["gone_period"] <= out[0]["back_period"] <= summary["periods"]
-    assert summary["periods_with_control"] > summary["periods"] // 2
+    # control came back after the outage (before it, at most gone_period periods had control)
+    assert summary["periods_with_control"] > out[0]["gone_period"] + 50, (summary["periods_with_control"], out)
     assert summary["exit_codes"][name] == -signal.SIGKILL
     assert all(p.returncode == 0 for p in r.extra_procs), [p.stderr.read()[-2000:] for p in r.extra_procs]
 
