@@ -238,3 +238,60 @@ def test_control_config_only_from_the_launcher():
     assert applied == [] and loop.config_rejected == 1
     loop._control(Control("r", 0, 0, "launcher", 0, Command.CONFIG, 0, {"ul_loss": 0.1}), 0.0)
     assert applied == [{"ul_loss": 0.1}]
+
+
+# -- nothing lost in silence ---------------------------------------------------------------------------
+
+def test_recorder_write_error_said_at_once(tmp_path):
+    """ENOSPC in the writer thread (injected): the recorder says so at once, as a LOG frame on the
+    run (and stderr), and counts every later frame as not recorded (was: the writer thread died at
+    the first error, the liveliness token stayed up, the error appeared only at the end)."""
+    import errno
+    import threading
+    import time
+
+    import zenoh
+
+    from isac_ota.protocol import keys
+    from isac_ota.protocol.frames import UplinkTx, decode, encode
+    from isac_ota.recorder.recorder import Recorder
+    from zenoh_helpers import free_port, zconf
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    pub = zenoh.open(zconf(listen=ep))
+    sub = zenoh.open(zconf(connect=ep))
+    logs, got = [], threading.Event()
+
+    def on_log(sample):
+        logs.append(decode(str(sample.key_expr), sample.payload.to_bytes()))
+        got.set()
+
+    watcher = pub.declare_subscriber(keys.log("r", "recorder"), on_log)
+    rec = Recorder(sub, "r", str(tmp_path / "x.mcap"), flush_interval=0.05).start()
+    try:
+        time.sleep(1.0)
+        calls = [0]
+        real = rec._writer.add_message
+
+        def add_message(**kw):
+            calls[0] += 1
+            if calls[0] > 20:
+                raise OSError(errno.ENOSPC, "No space left on device")
+            return real(**kw)
+
+        rec._writer.add_message = add_message
+        for i in range(100):
+            pub.put(keys.ul_tx("r", 0), encode(UplinkTx("r", i, 0, "agent-0", 1, 1j, 0)))
+        assert got.wait(10.0), "no LOG frame"
+        assert "recorder: cannot write" in logs[0].message and "No space left" in logs[0].message
+        assert rec.write_error and "No space left" in rec.write_error
+        t_end = time.time() + 10
+        while rec.messages + rec.not_recorded < 100 and time.time() < t_end:
+            time.sleep(0.05)
+        assert rec.messages == 20 and rec.not_recorded >= 80   # 80 frames (+ its own LOG frame)
+    finally:
+        rec.close()
+        watcher.undeclare()
+        sub.close()
+        pub.close()
+    assert rec.summary()["not_recorded"] in (80, 81)

@@ -243,10 +243,10 @@ class Recorder:
         if frame is None:
             return False
         cid = self._channels.id(key, info)
-        self.counts[key] += 1
-        self.messages += 1
         self._writer.add_message(channel_id=cid, log_time=recv_ns, data=data,
-                                 publish_time=frame.t_send_ns, sequence=self.counts[key])
+                                 publish_time=frame.t_send_ns, sequence=self.counts[key] + 1)
+        self.counts[key] += 1   # counted once written (a write error counts it as not recorded)
+        self.messages += 1
         if info.kind == Kind.CONTROL:
             self._on_control(frame, info)
         if self._fox is not None:
