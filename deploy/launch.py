@@ -241,8 +241,11 @@ def run(args) -> int:
     rc = 0
     try:
         if out:
+            # --linger: the recorder outlives the STOP until the launcher ends it (SIGTERM) after the
+            # other roles exited, so their final DIAGs (published after STOP) are in the log
             rec = ["record", "--run", run_id, "--out", out, "--prefix", pre, "--connect", child_connect,
-                   "--no-multicast", "--config", scen_path, "--id", "0", "--log-level", args.log_level]
+                   "--no-multicast", "--config", scen_path, "--id", "0", "--log-level", args.log_level,
+                   "--linger", "60"]
             if not getattr(args, "no_foxglove", False):
                 rec += ["--foxglove"]
             if not args.connect:
@@ -510,13 +513,21 @@ def _stop(bus, children, run_id, col, grace: float = 15.0) -> dict:
     except Exception:
         pass
     t_end = time.time() + grace
-    while time.time() < t_end and any(c.proc.poll() is None for c in children):
+    roles = [c for c in children if c.name != "recorder"]   # the recorder last: it records their final DIAGs
+    while time.time() < t_end and any(c.proc.poll() is None for c in roles):
         try:
             for f in bus.drain(0.05):
                 if col is not None:
                     col.add(f)
         except Exception:
             time.sleep(0.05)
+    if len(roles) < len(children) and bus is not None:
+        try:   # the last final DIAGs on their way to the recorder
+            for f in bus.drain(0.5):
+                if col is not None:
+                    col.add(f)
+        except Exception:
+            pass
     for sig, wait in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
         live = [c for c in children if c.proc.poll() is None]
         if not live:

@@ -251,6 +251,9 @@ def synth_run(scenario, path, run: str = "synth", *, lost=(), t0_ns: int = 1_700
     if log_lines:
         emit(Log(run, K, 0, "bs", 0, logging.INFO, f"{K} periods done", "bs_controller"))
         emit(Log(run, K, 0, "air", 0, logging.WARNING, f"{ul_lost_total} uplink slots lost", "channel_emulator"))
+    for proc in ("air", "bs", *sorted(set(agent_of.values()))):   # every process's final DIAG, as a real run's
+        emit(Diag(run, K, 0, proc, 0, extra={"final": True, "stats": {}, "rejects": {}, "rejects_total": 0,
+                                             "errors": 0, "stopped_by": "STOP"}))
     w.close()
     summary = {"controller": sc.controller.kind, "uavs": N, "antennas": sc.bs.antennas_rx, "periods": K,
                "state_error": state_error, "mean_abs_state_error": float(np.mean(state_error)),

@@ -295,3 +295,46 @@ def test_recorder_write_error_said_at_once(tmp_path):
         sub.close()
         pub.close()
     assert rec.summary()["not_recorded"] in (80, 81)
+
+
+def test_analyze_flags_an_incomplete_run(tmp_path, capsys):
+    """`analyze` says 'N periods, 0 lost' only of a whole run: a log with periods missing against K,
+    a process's final DIAG missing, or no footer is flagged and exits 1 (was: '0 lost', exit 0,
+    of a log whose periods 0-114 were overwritten)."""
+    from deploy.cli import main
+    from deploy.synth import LogWriter, synth_run
+    from isac_ota.mcaplog.read import LogReader
+
+    sc = _small(**{"swarm.periods": 30})
+    whole = tmp_path / "whole.mcap"
+    synth_run(sc, whole, "r", agents_per_process=2)
+    assert main(["analyze", str(whole), "--out", str(tmp_path / "a0"), "--no-plots"]) == 0
+    assert "INCOMPLETE" not in capsys.readouterr().out
+
+    def rewrite(path, keep, footer=True):
+        w = LogWriter(path, "r", sc.to_dict())
+        for m in LogReader(whole):
+            if keep(m):
+                w.write_raw(m.topic, m.data, m.log_time_ns, m.publish_time_ns)
+        if footer:
+            w.close()
+        else:
+            w.writer.flush() if hasattr(w.writer, "flush") else None
+            w._fh.flush()
+        return path
+
+    cases = {
+        "periods": (lambda m: m.frame.period >= 10 or m.kind not in (Kind.POSE, Kind.DIAG), True,
+                    "10 of 30 periods without every UAV's POSE"),
+        "finals": (lambda m: not (m.kind == Kind.DIAG and m.frame.sender == "bs" and m.frame.extra.get("final")), True,
+                   "no final DIAG from bs"),
+        "footer": (lambda m: True, False, "no footer"),
+    }
+    for name, (keep, footer, needle) in cases.items():
+        p = rewrite(tmp_path / f"{name}.mcap", keep, footer)
+        rc = main(["analyze", str(p), "--out", str(tmp_path / name), "--no-plots"])
+        cap = capsys.readouterr()
+        assert rc == 1, (name, cap.err)
+        assert needle in cap.err and "INCOMPLETE" in cap.out, (name, cap.err, cap.out)
+        s = json.load(open(tmp_path / name / "summary.json"))
+        assert s["completeness"]["complete"] is False

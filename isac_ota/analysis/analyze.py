@@ -234,6 +234,8 @@ class RunAnalysis:
         self.uav_sum: dict[int, list] = {}       # uav -> [sum err, count, last err]
         self.paths: dict[int, Trace] = {}
         self.pose_periods = 0
+        self.periods_full = 0     # periods < K with every UAV's POSE
+        self.diag_senders: set = set()
         self.final_error_after = None
         self.uavs_seen: set = set()
         # SENSING
@@ -328,6 +330,8 @@ class RunAnalysis:
         if not per:
             return
         self.pose_periods += 1
+        if self.N is not None and len(per) >= self.N and (self.K is None or k < self.K):
+            self.periods_full += 1
         for n, (err, _, _) in per.items():
             s = self.uav_err.get(n)
             if s is None:
@@ -377,6 +381,7 @@ class RunAnalysis:
 
     def _diag(self, f) -> None:
         k, s = f.period, f.sender
+        self.diag_senders.add(s)
         if f.extra.get("final"):
             self.finals[s] = f.extra
             return
@@ -489,6 +494,31 @@ class RunAnalysis:
         return out
 
 
+def completeness(ra: RunAnalysis, reader) -> dict:
+    """Is the log a whole run?  Its footer, every period (against K) with every UAV's POSE and a BS
+    DIAG, the final POSE (K), and the final DIAG of every process that reported.  ``complete`` is
+    True only when nothing is missing: 'N periods, 0 lost' is then what the run was."""
+    issues = []
+    if not reader.complete:
+        issues.append("no footer (the recorder did not close the file: killed, or its disk full)")
+    K = ra.K
+    if K is None:
+        issues.append("no run_config: periods cannot be checked against K")
+    else:
+        if ra.periods_full < K:
+            issues.append(f"{K - ra.periods_full} of {K} periods without every UAV's POSE")
+        if ra.bs_periods < K:
+            issues.append(f"{K - ra.bs_periods} of {K} periods without a BS DIAG")
+        if ra.final_error_after is None:
+            issues.append(f"no final POSE (period {K})")
+    expect = {s for s in ra.diag_senders if s in ("air", "bs") or s.startswith("agent")}
+    missing = sorted(expect - set(ra.finals))
+    if missing:
+        issues.append(f"no final DIAG from {', '.join(missing)} (stopped without closing)")
+    return {"complete": not issues, "issues": issues, "periods_expected": K, "periods_full": ra.periods_full,
+            "bs_periods": ra.bs_periods, "finals_missing": missing, "footer": bool(reader.complete)}
+
+
 def analyze_log(path: str, label: str = "", skip_corrupt: bool = False):
     """(RunAnalysis, LogReader) of one log, in one streaming pass."""
     from isac_ota.mcaplog.read import LogReader
@@ -520,6 +550,10 @@ def run(args) -> int:
         s = ra.summary()
         s["log"] = path
         s["integrity"] = damage(reader)
+        s["completeness"] = completeness(ra, reader)
+        if not s["completeness"]["complete"]:
+            warn(f"isac-ota analyze: {path}: incomplete run: " + "; ".join(s["completeness"]["issues"]))
+            damaged = True
         runs.append(ra)
         summaries.append(s)
     out_dir = args.out or (os.path.splitext(os.path.basename(args.logs[0]))[0] + "-analysis")
@@ -539,6 +573,8 @@ def run(args) -> int:
         sys.stdout.write("\n")
     else:
         for s in summaries:
+            if not s["completeness"]["complete"]:
+                print(f"{s['label']}: INCOMPLETE run ({'; '.join(s['completeness']['issues'])})")
             print(f"{s['label']}: {s['periods']} periods, N={s['uavs']}, mean |x - x_ref| "
                   f"{s.get('mean_abs_state_error', float('nan')):.6g}, final {s.get('final_state_error', float('nan')):.6g}, "
                   f"lost slots {s['lost_slots']}, deadline misses {s['deadline_misses']}")
