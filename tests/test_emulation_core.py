@@ -154,10 +154,10 @@ def test_air_final_pose_does_not_open_period_K(clock):
     assert out == [] and K not in air.periods
     for now in (0.0, K * sc.swarm.dt + 1.0, 1e6):   # no deadline of a period K ever fires
         assert all(f.period < K for _, f in air.poll(now))
-    assert K not in air.periods and air.stats["periods_ul"] == 1 and air.stats["outside_run"] == 0
+    assert K not in air.periods and air.stats["periods_ul"] == 1 and air.stats["rejected_window"] == 0
     # any other frame beyond the run is counted and dropped
     assert air.on_frame(fr.UplinkTx("r", K, 0, "agent", 0, 1j, 0), 0.0) == []
-    assert air.stats["outside_run"] == 1 and K not in air.periods
+    assert air.stats["rejected_window"] == 1 and K not in air.periods
 
 
 def test_air_downlink_loss_and_marker():

@@ -8,6 +8,9 @@ from isac_ota.runtime.bus import Bus
 
 log = logging.getLogger("isac_ota.bus")
 
+CONFIG_SENDER = "launcher"   # the only sender whose CONTROL CONFIG a role applies (not authenticated:
+                             # with message signing, the launcher's key)
+
 
 def quiet_gc() -> None:
     """Keep the cyclic GC off the period: collect once, then freeze everything alive (the imports,
@@ -66,7 +69,8 @@ class ProcessLoop:
     the core's (due, frame) outputs in (due, insertion) order.  CONTROL frames: START (config
     ``t0_ns`` for the realtime schedule), STOP (exit), CONFIG (``on_config(dict)``).
 
-    ``core`` provides start(now, t0), on_frame(f, now), poll(now), next_deadline(), done.
+    ``core`` provides start(now, t0, config), on_frame(f, now), poll(now), next_deadline(), done
+    (config: the START's, e.g. the roster and, for a late joiner, the period ``k`` the run is at).
     The loop exits on STOP, on SIGTERM/SIGINT, or ``idle_exit_s`` after the core is done
     without a STOP (so an orphaned process never lingers)."""
 
@@ -86,6 +90,8 @@ class ProcessLoop:
         self.stopped_by = ""
         self.errors = 0
         self.handled = 0   # decoded frames handed to the core (or CONTROL): = bus.received at the end
+        self.got_start = False
+        self.config_rejected = 0   # CONTROL CONFIG frames refused (bad values, or not from the launcher)
         self.timing = LoopTiming()
 
     def _push(self, outs) -> None:
@@ -103,23 +109,45 @@ class ProcessLoop:
             frame.t_send_ns = time.time_ns()
             self.bus.put(frame)
 
+    def _ask_start(self, now: float) -> None:
+        """The run's START from the launcher's ``start`` queryable (docs/protocol.md), if it was sent
+        already: what a role (re)started mid-run needs (t0, roster, the period the run is at)."""
+        ask = getattr(self.bus, "request_start", None)
+        if ask is None:
+            return
+        try:
+            f = ask()
+        except Exception:   # noqa: BLE001 - no launcher (a role started alone): wait for START
+            log.debug("START request failed", exc_info=True)
+            return
+        if f is not None:
+            log.warning("joined a running run: START (period %s) from the launcher", (f.config or {}).get("k"))
+            self._control(f, now)
+
     def _control(self, f, now: float) -> None:
         from isac_ota.protocol.frames import Command
 
         if f.command == Command.START:
+            if self.got_start:   # the broadcast repeats; a late joiner may hear both
+                return
+            self.got_start = True
             t0 = None
             if f.config and "t0_ns" in f.config:
                 t0 = float(f.config["t0_ns"]) / 1e9
-            self._push(self.core.start(now, t0))
+            self._push(self.core.start(now, t0, f.config or {}))
         elif f.command == Command.STOP:
             self.stop = True
             self.stopped_by = "STOP"
         elif f.command == Command.CONFIG and self.on_config is not None and f.config:
+            if f.sender != CONFIG_SENDER:   # run-time changes come from the run's launcher only
+                log.warning("CONFIG from %r rejected (only %r changes a run)", f.sender, CONFIG_SENDER)
+                self.config_rejected += 1
+                return
             try:
                 self.on_config(f.config)
             except Exception as exc:  # a bad run-time change must not kill the process
                 log.warning("CONFIG rejected: %s", exc)
-                self.errors += 1
+                self.config_rejected += 1
 
     def run(self) -> int:
         import signal
@@ -134,19 +162,20 @@ class ProcessLoop:
             except ValueError:  # not the main thread (tests)
                 pass
 
-        import os
+        from isac_ota.runtime.role import launcher_gone
 
         t_begin = time.time()
         done_at = None
-        ppid = os.getppid()
         next_parent_check = t_begin + 1.0
         tm = self.timing
+        self._ask_start(time.time())   # a late joiner (a restarted role) gets the run's START now
+        next_ask = t_begin + 2.0
         quiet_gc()
         while not self.stop:
             now = time.time()
             if now >= next_parent_check:   # orphaned (the launcher was killed): stop
                 next_parent_check = now + 1.0
-                if ppid != 1 and os.getppid() != ppid:
+                if launcher_gone():   # a launcher's child only: a role started alone has none
                     self.stopped_by = "orphaned"
                     break
             wake = now + 0.05
@@ -183,6 +212,9 @@ class ProcessLoop:
                 if now - done_at > self.idle_exit_s:
                     self.stopped_by = "idle"
                     break
+            if not self.got_start and now >= next_ask:
+                next_ask = now + 2.0
+                self._ask_start(now)
             if not getattr(self.core, "started", True) and now - t_begin > self.start_timeout_s:
                 self.stopped_by = "no START"
                 return 3
