@@ -265,8 +265,8 @@ def test_replay_rewrites_the_run_and_keeps_timing(lockstep, tmp_path):
     assert r.complete and r.rejects.total == 0 and rec.rejects.total == 0
     orig = [m for m in read_log(src)[0] if m.kind in (Kind.POSE, Kind.SENSING)]
     assert len(msgs) == len(orig) == stats["published"]
-    got = sorted((m.topic, m.frame.period, getattr(m.frame, "uav", -1)) for m in msgs)
-    want = sorted((m.topic.replace(f"isac/{RUN}/", "isac/copy-1/"), m.frame.period, getattr(m.frame, "uav", -1))
+    got = sorted((m.key, m.frame.period, getattr(m.frame, "uav", -1)) for m in msgs)
+    want = sorted((m.key.replace(f"isac/{RUN}/", "isac/copy-1/"), m.frame.period, getattr(m.frame, "uav", -1))
                   for m in orig)
     assert got == want
     for m in msgs:

@@ -16,6 +16,7 @@ from mcap.stream_reader import StreamReader
 from mcap_protobuf.decoder import DecoderFactory
 
 from isac_ota.protocol import Command, Control, Kind, Log, UplinkTx, encode, keys, seal, to_message
+from isac_ota.mcaplog.channels import key_of_topic
 from isac_ota.mcaplog.read import LogError, LogReader, read_log, summarize
 from isac_ota.recorder.recorder import Recorder
 
@@ -106,13 +107,16 @@ def test_recorder_records_every_kind_and_counts_rejects(pub, endpoint, tmp_path)
     with open(out, "rb") as fh:
         reader = make_reader(fh)
         summ = reader.get_summary()
-        topics = {ch.topic: ch for ch in summ.channels.values()}
+        # topic = the key without <prefix>/<run> (stable across runs); the run id is channel metadata
+        topics = {key_of_topic(ch.topic, ch.metadata): ch for ch in summ.channels.values()}
         assert set(topics) == set(counts)
+        assert all(ch.topic.startswith("/") and RUN not in ch.topic for ch in summ.channels.values())
+        assert {ch.metadata["run"] for ch in summ.channels.values()} == {RUN}
         for ch in summ.channels.values():
             schema = summ.schemas[ch.schema_id]
             assert schema.encoding == "protobuf" and schema.name.startswith("isac_ota.v1.") and schema.data
             assert ch.message_encoding == "protobuf" and ch.metadata["protocol_version"] == "1"
-            assert summ.statistics.channel_message_counts[ch.id] == counts[ch.topic]
+            assert summ.statistics.channel_message_counts[ch.id] == counts[key_of_topic(ch.topic, ch.metadata)]
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
     assert json.loads(meta["run_config"]["json"]) == scenario
     assert json.loads(meta["rejects"]["json"]) == expected_rejects
@@ -129,7 +133,7 @@ def test_recorder_records_every_kind_and_counts_rejects(pub, endpoint, tmp_path)
     assert r.complete and r.error is None and r.rejects.total == 0
     got = {}
     for m in msgs:
-        got[m.topic] = got.get(m.topic, 0) + 1
+        got[m.key] = got.get(m.key, 0) + 1
         assert m.frame is not None and m.frame.KIND == m.kind and m.publish_time_ns == m.frame.t_send_ns
     assert got == counts
     ul = [m.frame for m in msgs if m.kind == Kind.UPLINK_TX]
@@ -164,7 +168,7 @@ def test_recorder_process_clean_stop_on_sigterm(pub, endpoint, tmp_path):
     assert proc.returncode == 0, stderr
     assert json.loads(stdout.strip().splitlines()[-1])["messages"] == 201
     s = summarize(out)
-    assert s["complete"] and s["messages"] == 201 and s["counts"][keys.log(RUN, "bs")] == 1
+    assert s["complete"] and s["messages"] == 201 and s["counts"]["/log/bs"] == 1
 
 
 def test_sigkilled_recorder_leaves_a_readable_file(pub, endpoint, tmp_path):

@@ -1,8 +1,13 @@
 """``isac-ota analyze LOG --foxglove OUT.mcap``: a copy of a log with the Foxglove channels of
-``isac_ota.mcaplog.foxglove`` added (the channels are listed there)."""
+``isac_ota.mcaplog.foxglove`` added (the channels are listed there).  A log that already has them
+(``isac-ota run`` records them) gets them derived afresh, once: the old ones are not copied."""
 from __future__ import annotations
 
-from isac_ota.mcaplog.foxglove import FoxgloveDeriver, FoxgloveWriter
+from isac_ota.mcaplog.foxglove import TOPICS, FoxgloveDeriver, FoxgloveWriter
+
+
+def _derived(ch) -> bool:
+    return ch.metadata.get("derived") == "foxglove" or ch.topic in TOPICS
 
 
 def convert(src: str, dst: str, *, skip_corrupt: bool = False) -> int:
@@ -30,6 +35,8 @@ def convert(src: str, dst: str, *, skip_corrupt: bool = False) -> int:
                 w.add_metadata(name, md)
                 meta_done.add(name)
         ch = reader.channels[m.channel_id]
+        if _derived(ch):   # derived again below, from the frames
+            continue
         cid = channels.get(m.channel_id)
         if cid is None:
             sc = reader.schemas.get(ch.schema_id)

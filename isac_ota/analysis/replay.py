@@ -143,10 +143,10 @@ def replay(session, path: str, *, speed: float = 1.0, fast: bool = False, topics
     last_lt = None
     try:
         for m in reader:
-            if match is not None and not match(m.topic):
+            if match is not None and not match(m.key or m.topic):
                 skipped += 1
                 continue
-            if m.kind is None:
+            if m.kind is None or not m.key:
                 skipped += 1
                 continue
             if t_log0 is None:
@@ -160,9 +160,9 @@ def replay(session, path: str, *, speed: float = 1.0, fast: bool = False, topics
                     time.sleep(target - now)
                 else:
                     max_lag = max(max_lag, now - target)
-            key = keymap.get(m.topic)
+            key = keymap.get(m.key)
             if key is None:
-                key = keymap[m.topic] = retarget(m.topic, new_run, prefix) if new_run else m.topic
+                key = keymap[m.key] = retarget(m.key, new_run, prefix) if new_run else m.key
             data = m.data
             if new_run or restamp:
                 data = rewrite(m.kind, data, new_run, time.time_ns() if restamp else None)
@@ -264,7 +264,7 @@ def _log_run(path: str, prefix: str) -> str | None:
         return meta["run"]
     for m in LogReader(path, decode=False):
         try:
-            return keys.parse_key(m.topic, prefix).run
+            return keys.parse_key(m.key or m.topic, prefix).run
         except ValueError:
             continue
     return None

@@ -1,9 +1,12 @@
 """Foxglove-native channels derived from a run's frames (for the 3D, Plot and Log panels).
 
 ``FoxgloveDeriver`` turns protocol frames into Foxglove messages; ``FoxgloveWriter`` registers
-their schemas/channels on an MCAP writer and writes them.  Used live by the recorder
-(``Recorder(..., foxglove=True)``) and offline by ``isac_ota.analysis.foxglove.convert(log, out)``
-(``isac-ota analyze LOG --foxglove OUT.mcap``: a copy of the log with the channels added).
+their schemas/channels on an MCAP writer and writes them.  Used by the recorder
+(``Recorder(..., foxglove=True)``; ``isac-ota run`` records them unless ``--no-foxglove``), by the
+live view (``isac_ota.foxglove_live``: the same messages on a Foxglove WebSocket server) and offline by
+``isac_ota.analysis.foxglove.convert(log, out)`` (``isac-ota analyze LOG --foxglove OUT.mcap``).
+Poses come from POSE (per UAV) and POSE_BATCH (per agent process: the default, ``emulation.batch``)
+frames alike.  Every numeric field a person plots is a JSON number (units in the field name).
 
 Channels (all in the coordinate frame ``swarm``, declared on ``/tf`` as a child of ``world``):
 
@@ -11,18 +14,22 @@ Channels (all in the coordinate frame ``swarm``, declared on ``/tf`` as a child 
 topic                    schema (encoding)           content
 =======================  ==========================  ===========================================
 ``/tf``                  foxglove.FrameTransforms    ``world`` -> ``swarm`` (identity), at start
-``/foxglove/swarm``      foxglove.SceneUpdate        per POSE: entity ``uav/<n>`` (sphere at the
-                                                     UAV, cube at its reference, error line);
-                                                     at start: ``bs`` (cube) and ``object``
+``/foxglove/swarm``      foxglove.SceneUpdate        per POSE / POSE_BATCH: entity ``uav/<n>``
+                                                     (sphere at the UAV, cube at its reference,
+                                                     error line); at start: ``bs`` and ``object``
 ``/foxglove/poses``      foxglove.PosesInFrame       per period: every UAV's position
 ``/foxglove/references`` foxglove.PosesInFrame       per period: every UAV's reference position
 ``/foxglove/log``        foxglove.Log                every LOG frame (name = sending process)
-``/foxglove/metrics``    JSON (jsonschema)           per period: ``mean_error``, ``errors[n]``,
-                                                     ``pos_error_m[n]`` (plottable per UAV)
-``/foxglove/bs``         JSON (jsonschema)           per BS DIAG: ``snr_db``, ``lost_slots``,
-                                                     ``deadline_miss``, ``t_*_ms``
-``/foxglove/sensing``    JSON (jsonschema)           per SENSING: ``alpha_ul``, ``alpha_dl``,
-                                                     ``snr_db``, ``alpha_true``, errors
+``/foxglove/metrics``    JSON (jsonschema)           per period: ``state_error`` (the summary's),
+                                                     ``mean_pos_error_m``, ``uav[n]`` = {``state_error``,
+                                                     ``pos_error_m``, ``speed_mps``, ``accel_mps2``,
+                                                     ``ax/ay/az_mps2``, ``x/y/z_m``}; ``errors[n]``
+``/foxglove/bs``         JSON (jsonschema)           per BS DIAG: ``snr_db`` (null for a skipped
+                                                     period), ``lost_slots``, ``deadline_miss``,
+                                                     ``t_*_ms``, ``solver_status``
+``/foxglove/sensing``    JSON (jsonschema)           per SENSING: ``alpha_ul_deg``, ``alpha_dl_deg``,
+                                                     ``alpha_true_deg``, ``error_ul_deg``,
+                                                     ``error_dl_deg``, ``snr_db`` (and in rad)
 =======================  ==========================  ===========================================
 """
 from __future__ import annotations
@@ -44,21 +51,32 @@ TOPIC_BS = "/foxglove/bs"
 TOPIC_SENSING = "/foxglove/sensing"
 SCHEMAS = {TOPIC_TF: "foxglove.FrameTransforms", TOPIC_SCENE: "foxglove.SceneUpdate",
            TOPIC_POSES: "foxglove.PosesInFrame", TOPIC_REFS: "foxglove.PosesInFrame", TOPIC_LOG: "foxglove.Log"}
+_NUM = {"type": ["number", "null"]}
+_UAV_ITEM = {"type": "object", "properties": {
+    "id": {"type": "integer"}, "state_error": _NUM, "pos_error_m": _NUM, "speed_mps": _NUM,
+    "accel_mps2": _NUM, "ax_mps2": _NUM, "ay_mps2": _NUM, "az_mps2": _NUM,
+    "x_m": _NUM, "y_m": _NUM, "z_m": _NUM}}
 _JSON_SCHEMAS = {
     TOPIC_METRICS: {"type": "object", "properties": {
-        "period": {"type": "integer"}, "time_s": {"type": "number"}, "mean_error": {"type": "number"},
-        "errors": {"type": "array", "items": {"type": "number"}},
-        "pos_error_m": {"type": "array", "items": {"type": "number"}}}},
+        "period": {"type": "integer"}, "time_s": {"type": "number"}, "state_error": {"type": "number"},
+        "mean_error": {"type": "number"}, "mean_pos_error_m": {"type": "number"},
+        "max_pos_error_m": {"type": "number"}, "mean_accel_mps2": _NUM,
+        "uav": {"type": "array", "items": _UAV_ITEM},
+        "errors": {"type": "array", "items": _NUM}, "pos_error_m": {"type": "array", "items": _NUM}}},
     TOPIC_BS: {"type": "object", "properties": {
-        "period": {"type": "integer"}, "snr_db": {"type": "number"}, "lost_slots": {"type": "integer"},
-        "lost_slots_total": {"type": "integer"}, "deadline_miss": {"type": "boolean"},
-        "t_uplink_ms": {"type": "number"}, "t_sensing_ms": {"type": "number"}, "t_solve_ms": {"type": "number"},
-        "t_period_ms": {"type": "number"}, "solver_status": {"type": "string"}}},
+        "period": {"type": "integer"}, "time_s": {"type": "number"}, "snr_db": _NUM,
+        "lost_slots": {"type": "integer"}, "lost_slots_total": {"type": "integer"},
+        "deadline_miss": {"type": "boolean"}, "deadline_misses_total": {"type": "integer"},
+        "skipped": {"type": "boolean"}, "t_uplink_ms": _NUM, "t_sensing_ms": _NUM, "t_solve_ms": _NUM,
+        "t_downlink_ms": _NUM, "t_period_ms": _NUM, "solver_status": {"type": "string"},
+        "solver_iterations": {"type": "integer"}}},
     TOPIC_SENSING: {"type": "object", "properties": {
-        "period": {"type": "integer"}, "alpha_ul": {"type": "number"}, "alpha_dl": {"type": "number"},
-        "snr_db": {"type": "number"}, "alpha_true": {"type": "number"}, "error_ul": {"type": "number"},
-        "error_dl": {"type": "number"}}},
+        "period": {"type": "integer"}, "time_s": {"type": "number"}, "snr_db": _NUM,
+        "alpha_ul": _NUM, "alpha_dl": _NUM, "alpha_true": _NUM, "error_ul": _NUM, "error_dl": _NUM,
+        "alpha_ul_deg": _NUM, "alpha_dl_deg": _NUM, "alpha_true_deg": _NUM, "error_ul_deg": _NUM,
+        "error_dl_deg": _NUM}},
 }
+TOPICS = (TOPIC_TF, TOPIC_SCENE, TOPIC_POSES, TOPIC_REFS, TOPIC_LOG, TOPIC_METRICS, TOPIC_BS, TOPIC_SENSING)
 _LEVELS = ((40, 4), (30, 3), (20, 2), (10, 1))  # python logging level -> foxglove.Log.Level (>=50: FATAL)
 
 
@@ -157,7 +175,10 @@ class FoxgloveDeriver:
         out = [] if self.started else self.start(t_ns)
         k = f.KIND
         if k == Kind.POSE:
-            out += self._pose(f, t_ns)
+            out += self._poses(f.period, [(f.uav, f.state, f.reference, f.control)], t_ns)
+        elif k == Kind.POSE_BATCH:
+            ctl = f.controls if f.controls is not None and len(f.controls) else [None] * len(f.uavs)
+            out += self._poses(f.period, list(zip((int(n) for n in f.uavs), f.states, f.references, ctl)), t_ns)
         elif k == Kind.LOG:
             m = self.pb["foxglove.Log"]()
             _stamp(m.timestamp, f.t_send_ns or t_ns)
@@ -165,37 +186,61 @@ class FoxgloveDeriver:
             m.file, m.line = f.file, int(f.line)
             out.append((TOPIC_LOG, m, t_ns))
         elif k == Kind.DIAG and f.sender == "bs" and not f.extra.get("final"):
-            out.append((TOPIC_BS, {"period": f.period, "snr_db": f.snr_db, "lost_slots": f.lost_slots,
-                                   "lost_slots_total": f.lost_slots_total, "deadline_miss": f.deadline_miss,
-                                   "t_uplink_ms": f.t_uplink_ms, "t_sensing_ms": f.t_sensing_ms,
-                                   "t_solve_ms": f.t_solve_ms, "t_period_ms": f.t_period_ms,
-                                   "solver_status": f.solver_status}, t_ns))
+            skipped = f.solver_status == "skipped"   # a period the BS did not run: no SNR, no timings
+            out.append((TOPIC_BS, {
+                "period": f.period, "time_s": f.period * self.dt, "snr_db": None if skipped else f.snr_db,
+                "lost_slots": f.lost_slots, "lost_slots_total": f.lost_slots_total,
+                "deadline_miss": f.deadline_miss, "deadline_misses_total": f.deadline_misses_total,
+                "skipped": skipped, "solver_status": f.solver_status, "solver_iterations": f.solver_iterations,
+                **{n: (None if skipped else getattr(f, n)) for n in
+                   ("t_uplink_ms", "t_sensing_ms", "t_solve_ms", "t_downlink_ms", "t_period_ms")}}, t_ns))
         elif k == Kind.SENSING:
-            d = {"period": f.period, "alpha_ul": f.alpha_ul, "alpha_dl": f.alpha_dl, "snr_db": f.snr_db}
+            dl = f.alpha_dl if f.alpha_dl >= 0 else None   # alpha_dl < 0: no downlink estimate
+            d = {"period": f.period, "time_s": f.period * self.dt, "snr_db": f.snr_db,
+                 "alpha_ul": f.alpha_ul, "alpha_dl": dl}
             if self.alpha_true is not None:
                 d["alpha_true"] = self.alpha_true
                 d["error_ul"] = abs(f.alpha_ul - self.alpha_true)
-                if f.alpha_dl >= 0:
-                    d["error_dl"] = abs(f.alpha_dl - self.alpha_true)
+                d["error_dl"] = abs(dl - self.alpha_true) if dl is not None else None
+            for name in ("alpha_ul", "alpha_dl", "alpha_true", "error_ul", "error_dl"):
+                if d.get(name) is not None:
+                    d[name + "_deg"] = math.degrees(d[name])
             out.append((TOPIC_SENSING, d, t_ns))
         return out
 
-    def _pose(self, f, t_ns: int) -> list:
-        n, k = f.uav, f.period
-        x, r = np.asarray(f.state, float), np.asarray(f.reference, float)
+    def _poses(self, k: int, items, t_ns: int) -> list:
+        """items: (uav, state (6,), reference (6,), control (3,) or None) of period k."""
         su = self.pb["foxglove.SceneUpdate"]()
+        per = self.open.setdefault(k, {})
+        for n, x, r, u in items:
+            x, r = np.asarray(x, float), np.asarray(r, float)
+            if x.shape != (6,) or r.shape != (6,):
+                continue
+            u = None if u is None or np.size(u) != 3 else np.asarray(u, float)
+            self._entity(su, n, k, x, r, t_ns)
+            per[n] = (x, r, u, t_ns)
+        out = [(TOPIC_SCENE, su, t_ns)] if su.entities else []
+        if self.N is not None and len(per) >= self.N:
+            out += self._close(k)
+        if k > self.max_k:
+            self.max_k = k
+            for j in [j for j in self.open if j < k - 1]:
+                out += self._close(j)
+        return out
+
+    def _entity(self, su, n: int, k: int, x, r, t_ns: int) -> None:
         e = su.entities.add()
         _stamp(e.timestamp, t_ns)
         e.frame_id, e.id, e.frame_locked = self.frame_id, f"uav/{n}", True
         kv = e.metadata.add()
         kv.key, kv.value = "period", str(k)
         s = e.spheres.add()
-        s.pose.position.x, s.pose.position.y, s.pose.position.z = x[:3]
+        s.pose.position.x, s.pose.position.y, s.pose.position.z = (float(v) for v in x[:3])
         s.pose.orientation.w = 1.0
         s.size.x = s.size.y = s.size.z = 1.5
         _color(s.color, n)
         c = e.cubes.add()
-        c.pose.position.x, c.pose.position.y, c.pose.position.z = r[:3]
+        c.pose.position.x, c.pose.position.y, c.pose.position.z = (float(v) for v in r[:3])
         c.pose.orientation.w = 1.0
         c.size.x = c.size.y = c.size.z = 0.6
         _color(c.color, n, 0.4)
@@ -207,21 +252,12 @@ class FoxgloveDeriver:
             q = ln.points.add()
             q.x, q.y, q.z = (float(v) for v in p)
         _color(ln.color, n, 0.6)
-        out = [(TOPIC_SCENE, su, t_ns)]
-        self.open.setdefault(k, {})[n] = (x, r, t_ns)
-        if self.N is not None and len(self.open[k]) >= self.N:
-            out += self._close(k)
-        if k > self.max_k:
-            self.max_k = k
-            for j in [j for j in self.open if j < k - 1]:
-                out += self._close(j)
-        return out
 
     def _close(self, k: int) -> list:
         per = self.open.pop(k, None)
         if not per:
             return []
-        t_ns = max(v[2] for v in per.values())
+        t_ns = max(v[3] for v in per.values())
         out = []
         for topic, idx in ((TOPIC_POSES, 0), (TOPIC_REFS, 1)):
             m = self.pb["foxglove.PosesInFrame"]()
@@ -233,14 +269,28 @@ class FoxgloveDeriver:
                 p.orientation.w = 1.0
             out.append((topic, m, t_ns))
         size = max(per) + 1
-        errs = [None] * size
-        pos = [None] * size
-        for n, (x, r, _) in per.items():
-            errs[n] = float(np.mean(np.abs(x - r)))
-            pos[n] = float(np.linalg.norm((x - r)[:3]))
+        errs: list = [None] * size
+        pos: list = [None] * size
+        uavs: list = [{"id": n} for n in range(size)]
+        acc = []
+        for n, (x, r, u, _) in per.items():
+            d = x - r
+            errs[n] = float(np.mean(np.abs(d)))      # the summary's state error, per UAV
+            pos[n] = float(np.linalg.norm(d[:3]))
+            row = {"id": n, "state_error": errs[n], "pos_error_m": pos[n], "speed_mps": float(np.linalg.norm(x[3:])),
+                   "x_m": float(x[0]), "y_m": float(x[1]), "z_m": float(x[2])}
+            if u is not None:
+                row.update(ax_mps2=float(u[0]), ay_mps2=float(u[1]), az_mps2=float(u[2]),
+                           accel_mps2=float(np.linalg.norm(u)))
+                acc.append(row["accel_mps2"])
+            uavs[n] = row
         vals = [v for v in errs if v is not None]
-        out.append((TOPIC_METRICS, {"period": k, "time_s": k * self.dt, "mean_error": float(np.mean(vals)),
-                                    "errors": errs, "pos_error_m": pos}, t_ns))
+        pvals = [v for v in pos if v is not None]
+        mean = float(np.mean(vals))
+        out.append((TOPIC_METRICS, {"period": k, "time_s": k * self.dt, "state_error": mean, "mean_error": mean,
+                                    "mean_pos_error_m": float(np.mean(pvals)), "max_pos_error_m": float(max(pvals)),
+                                    "mean_accel_mps2": float(np.mean(acc)) if acc else None,
+                                    "uav": uavs, "errors": errs, "pos_error_m": pos}, t_ns))
         return out
 
     def flush(self) -> list:
@@ -256,6 +306,7 @@ class FoxgloveWriter:
     def __init__(self, writer):
         self.w = writer
         self.channels: dict[str, int] = {}
+        self.schemas: dict[str, int] = {}   # schema name -> id (PosesInFrame serves two topics)
         self.seq: dict[str, int] = {}
         self.messages = 0
 
@@ -270,8 +321,11 @@ class FoxgloveWriter:
                                           metadata={"derived": "foxglove"})
         else:
             from mcap_protobuf.schema import build_file_descriptor_set
-            sid = self.w.register_schema(name=msg.DESCRIPTOR.full_name, encoding="protobuf",
-                                         data=build_file_descriptor_set(type(msg)).SerializeToString())
+            sid = self.schemas.get(msg.DESCRIPTOR.full_name)
+            if sid is None:
+                sid = self.schemas[msg.DESCRIPTOR.full_name] = self.w.register_schema(
+                    name=msg.DESCRIPTOR.full_name, encoding="protobuf",
+                    data=build_file_descriptor_set(type(msg)).SerializeToString())
             cid = self.w.register_channel(topic=topic, message_encoding="protobuf", schema_id=sid,
                                           metadata={"derived": "foxglove", "frame_id": FRAME_ID})
         self.channels[topic] = cid
@@ -295,5 +349,10 @@ def _nan_safe(o):
     return None
 
 
-def _clean(d: dict) -> dict:
-    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
+def _clean(d):
+    """NaN / inf -> null (JSON has neither), recursively."""
+    if isinstance(d, dict):
+        return {k: _clean(v) for k, v in d.items()}
+    if isinstance(d, list):
+        return [_clean(v) for v in d]
+    return None if isinstance(d, float) and not math.isfinite(d) else d

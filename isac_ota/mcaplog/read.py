@@ -25,6 +25,7 @@ from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkInde
                           Message, MessageIndex, Metadata, MetadataIndex, Schema, Statistics, SummaryOffset)
 from mcap.stream_reader import breakup_chunk
 
+from isac_ota.mcaplog.channels import key_of_topic
 from isac_ota.protocol import Frame, FrameError, Kind, RejectCounter, decode, keys, kind_of_schema
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -48,7 +49,7 @@ class LogError(Exception):
 
 @dataclass
 class LogMessage:
-    topic: str
+    topic: str                  # the MCAP topic (``/diag/bs``; older logs: the whole key)
     kind: Kind | None
     log_time_ns: int
     publish_time_ns: int
@@ -57,6 +58,7 @@ class LogMessage:
     frame: Frame | None         # decoded frame (None when decode=False or the frame is invalid)
     channel_id: int
     offset: int                 # file offset of the record (chunk) holding the message
+    key: str = ""               # the Zenoh key it was recorded from (``isac/<run>/diag/bs``); "" if none
 
 
 class LogReader:
@@ -88,6 +90,7 @@ class LogReader:
         self.orphans = 0
         self.rejects = RejectCounter("read", log_first=3)
         self._kinds: dict[int, Kind | None] = {}
+        self._keys: dict[int, str] = {}
 
     @property
     def truncated(self) -> bool:
@@ -167,7 +170,7 @@ class LogReader:
             if ch is None:  # its channel record was lost (only in a damaged file)
                 self.orphans += 1
                 return None
-            if self.topics is not None and ch.topic not in self.topics:
+            if self.topics is not None and ch.topic not in self.topics and self._keys.get(rec.channel_id) not in self.topics:
                 return None
             kind = self._kinds.get(rec.channel_id)
             if self.kinds is not None and kind not in self.kinds:
@@ -180,14 +183,17 @@ class LogReader:
                     self.rejects.count_error(exc, ch.topic)
                     return None
             return LogMessage(ch.topic, kind, rec.log_time, rec.publish_time, rec.sequence, rec.data, frame,
-                              rec.channel_id, offset)
+                              rec.channel_id, offset, self._keys.get(rec.channel_id, ""))
         if isinstance(rec, Schema):
             self.schemas[rec.id] = rec
         elif isinstance(rec, Channel):
             self.channels[rec.id] = rec
             schema = self.schemas.get(rec.schema_id)
             kind = kind_of_schema(schema.name) if schema is not None else None
-            self._kinds[rec.id] = kind if kind is not None else keys.kind_of_key(rec.topic, self.prefix)
+            key = key_of_topic(rec.topic, rec.metadata)
+            prefix = rec.metadata.get("prefix") or self.prefix
+            self._kinds[rec.id] = kind if kind is not None else keys.kind_of_key(key, prefix)
+            self._keys[rec.id] = key if self._kinds[rec.id] is not None else ""
         elif isinstance(rec, Metadata):
             self.metadata[rec.name] = dict(rec.metadata)
         elif isinstance(rec, Header):
