@@ -302,7 +302,7 @@ def test_replay_cli_runs(lockstep, tmp_path):
 # Foxglove channels
 # ------------------------------------------------------------------------------------------------
 
-def _check_foxglove(path, n_uavs, periods):
+def _check_foxglove(path, n_uavs, periods, logs=True):
     from mcap.reader import make_reader
     from mcap_protobuf.decoder import DecoderFactory
     from foxglove_schemas_protobuf.Log_pb2 import Log
@@ -321,7 +321,7 @@ def _check_foxglove(path, n_uavs, periods):
             if ch.topic.startswith("/"):
                 seen[ch.topic].append((schema.name, schema.encoding, ch.message_encoding, msg.data))
     for topic, name in fx.SCHEMAS.items():
-        assert topic in seen, topic
+        assert topic in seen or not logs and topic == fx.TOPIC_LOG, topic
         for sname, enc, menc, data in seen[topic]:
             assert sname == name and enc == "protobuf" and menc == "protobuf"
     scene = [SceneUpdate.FromString(d) for *_, d in seen[fx.TOPIC_SCENE]]
@@ -332,10 +332,22 @@ def _check_foxglove(path, n_uavs, periods):
     assert len(poses) == periods + 1 and all(len(p.poses) == n_uavs and p.frame_id == "swarm" for p in poses)
     tf = FrameTransforms.FromString(seen[fx.TOPIC_TF][0][3]).transforms[0]
     assert (tf.parent_frame_id, tf.child_frame_id) == ("world", "swarm")
-    logs = [Log.FromString(d) for *_, d in seen[fx.TOPIC_LOG]]
-    assert logs and {lg.name for lg in logs} >= {"bs", "air"} and any(lg.level == Log.WARNING for lg in logs)
+    if logs:
+        lines = [Log.FromString(d) for *_, d in seen[fx.TOPIC_LOG]]
+        assert lines and {lg.name for lg in lines} >= {"bs", "air"} and any(lg.level == Log.WARNING for lg in lines)
     metrics = [json.loads(d) for *_, d in seen[fx.TOPIC_METRICS]]
     assert len(metrics) == periods + 1 and len(metrics[0]["errors"]) == n_uavs
+    # what a person plots is a number: per-UAV acceleration (every pose after the first carries the
+    # control it flew), position error, SNR and the sensing angle in degrees
+    assert "accel_mps2" not in metrics[0]["uav"][0]
+    for m in metrics[1:]:
+        assert [u["id"] for u in m["uav"]] == list(range(n_uavs))
+        assert all(isinstance(u["accel_mps2"], float) and isinstance(u["pos_error_m"], float) for u in m["uav"])
+        assert m["state_error"] == pytest.approx(np.mean([u["state_error"] for u in m["uav"]]))
+    bs = [json.loads(d) for *_, d in seen[fx.TOPIC_BS]]
+    assert len(bs) == periods and all(isinstance(b["snr_db"], float) for b in bs)
+    sens = [json.loads(d) for *_, d in seen[fx.TOPIC_SENSING]]
+    assert len(sens) == periods and all(0 <= s["alpha_ul_deg"] <= 180 and s["error_ul_deg"] < 5 for s in sens)
     assert all(menc == "json" for _, _, menc, _ in seen[fx.TOPIC_METRICS])
     return metrics
 
@@ -380,3 +392,64 @@ def test_isac_ota_run_log_analysed(tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
     assert json.loads(r.stdout)["reproduced"]
+    # the default run is batched (POSE_BATCH): its recorded Foxglove channels have every UAV and period
+    assert {m.kind for m in LogReader(out, decode=False) if m.kind is not None} >= {Kind.POSE_BATCH}
+    _check_foxglove(out, 4, 30, logs=False)
+    # converting a log that has them already writes each derived channel once
+    conv = tmp_path / "conv.mcap"
+    c = subprocess.run([sys.executable, "-m", "deploy.cli", "analyze", str(out), "--no-plots", "--foxglove", str(conv)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert c.returncode == 0, c.stderr
+    _check_foxglove(conv, 4, 30, logs=False)
+    from mcap.reader import make_reader
+    for path in (out, conv):
+        with open(path, "rb") as fh:
+            summ = make_reader(fh).get_summary()
+        topics = [ch.topic for ch in summ.channels.values()]
+        assert len(topics) == len(set(topics)), path
+        names = [sc.name for sc in summ.schemas.values()]
+        assert len(names) == len(set(names)), path
+        assert all(t.startswith("/") for t in topics) and not any(run_summary["run"] in t for t in topics)
+    assert _counts(conv) == _counts(out)
+
+
+def _counts(path):
+    d = defaultdict(int)
+    for m in LogReader(path, decode=False):
+        d[m.topic] += 1
+    return dict(d)
+
+
+def test_foxglove_pose_batch_derives_as_the_per_uav_poses(lockstep):
+    """A POSE_BATCH frame gives the same scene, poses and metrics as its POSE frames."""
+    from isac_ota.mcaplog.foxglove import FoxgloveDeriver
+    from isac_ota.protocol.frames import PoseBatch
+
+    path, _, sc = lockstep
+    poses = [m.frame for m in LogReader(path, kinds=[Kind.POSE])]
+    by_k = defaultdict(list)
+    for f in poses:
+        by_k[f.period].append(f)
+    a, b = FoxgloveDeriver(sc.to_dict()), FoxgloveDeriver(sc.to_dict())
+    out_a, out_b = [], []
+    for k in sorted(by_k):
+        fs = sorted(by_k[k], key=lambda f: f.uav)
+        for f in fs:
+            out_a += a.on_frame(f, 1000 + k)
+        half = len(fs) // 2   # two agent processes
+        for part in (fs[:half], fs[half:]):
+            pb = PoseBatch(RUN, k, 0, "agent-x", 0, np.array([f.uav for f in part]), np.array([f.state for f in part]),
+                           np.array([f.reference for f in part]),
+                           None if part[0].control is None else np.array([f.control for f in part]))
+            out_b += b.on_frame(pb, 1000 + k)
+    out_a += a.flush()
+    out_b += b.flush()
+
+    def by_topic(items, topic):
+        return [m for t, m, _ in items if t == topic]
+
+    for topic in ("/foxglove/metrics", "/foxglove/poses", "/foxglove/references"):
+        assert by_topic(out_a, topic) == by_topic(out_b, topic) and len(by_topic(out_a, topic)) == K + 1, topic
+    ents = lambda items: sorted((e.id, e.metadata[0].value, e.spheres[0].pose.position.x)  # noqa: E731
+                                for s in by_topic(items, "/foxglove/swarm") for e in s.entities if e.id.startswith("uav"))
+    assert ents(out_a) == ents(out_b) and len(ents(out_a)) == N * (K + 1)
