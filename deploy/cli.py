@@ -24,6 +24,7 @@ COMMANDS = {
     "channel": ("channel_emulator.main", "the channel emulator process (the air)"),
     "agent": ("uav_agent.main", "a UAV agent process (one UAV or a range)"),
     "record": ("isac_ota.recorder.run", "record every frame of a run to MCAP"),
+    "foxglove-live": ("isac_ota.foxglove_live.run", "serve a running run to Foxglove over its WebSocket protocol"),
     "vehicle": ("isac_ota.vehicle_sim.cli", "the built-in MAVLink vehicle (ArduCopter GUIDED subset)"),
     "figures": ("isac_ota.analysis.figures", "regenerate the paper's Figs. 3 to 9"),
     "replay": ("isac_ota.analysis.replay", "publish a recorded log back onto Zenoh"),

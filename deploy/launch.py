@@ -47,6 +47,9 @@ def add_arguments(p):
     g.add_argument("--log-level", default="WARNING", help="children's log level")
     g.add_argument("--keep-logs", action="store_true", help="keep the children's stderr logs")
     g.add_argument("--no-foxglove", action="store_true", help="record without the derived Foxglove channels")
+    g.add_argument("--foxglove-live", nargs="?", type=int, const=8765, default=None, metavar="PORT",
+                   help="serve the run live to Foxglove on ws://127.0.0.1:PORT (Foxglove WebSocket protocol; "
+                        "PORT defaults to 8765)")
     g.add_argument("--no-probe", action="store_true",
                    help="realtime: do not run the platform stall probe beside the run (isac_ota/runtime/platform_probe.py)")
     v = p.add_argument_group("vehicles")
@@ -164,6 +167,13 @@ def run(args) -> int:
                 rec += ["--listen", f"tcp/{LOOPBACK}:0"]
             children.append(Child("recorder", rec, tmp))
             expected.add("recorder/0")
+        if args.foxglove_live is not None:
+            fx = ["foxglove-live", "--run", run_id, "--port", str(args.foxglove_live), "--prefix", pre,
+                  "--connect", child_connect, "--no-multicast", "--config", scen_path, "--log-level", args.log_level]
+            if not args.connect:
+                fx += ["--listen", f"tcp/{LOOPBACK}:0"]
+            children.append(Child("foxglove", fx, tmp))
+            expected.add("foxglove/0")
         children.append(Child("air", ["channel", *common], tmp))
         children.append(Child("bs", ["bs", *common], tmp))
         vurls = _start_vehicle_hosts(sc, args, scen_path, tmp, vehicle_hosts)

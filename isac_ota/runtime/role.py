@@ -7,6 +7,16 @@ import logging
 import sys
 
 
+def endpoint_list(text: str) -> list[str]:
+    """An option value of Zenoh endpoints: ``tcp/127.0.0.1:7447,tcp/10.0.0.2:7447`` -> a list.  Every
+    ``--connect`` / ``--listen`` takes a comma list and may be repeated (``action="extend"``)."""
+    eps = [e.strip() for e in str(text).split(",") if e.strip()]
+    if not eps:
+        import argparse
+        raise argparse.ArgumentTypeError(f"no endpoint in {text!r}")
+    return eps
+
+
 def role_arguments(p) -> None:
     """Options every role shares: run id, endpoints, the scenario as a JSON file."""
     g = p.add_argument_group("emulation")

@@ -43,3 +43,15 @@ def scenario_from_args(args) -> Scenario:
         k, v = item.split("=", 1)
         ov[k.strip()] = v.strip()
     return base.with_overrides(ov)
+
+
+def load_scenario_file(path: str | None) -> dict | None:
+    """A scenario file (``.json``, else TOML) as a validated dict; None for no path."""
+    if not path:
+        return None
+    if str(path).endswith(".json"):
+        import json
+
+        with open(path) as fh:
+            return Scenario.from_dict(json.load(fh)).to_dict()
+    return Scenario.from_toml(path).to_dict()
