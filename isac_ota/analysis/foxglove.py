@@ -58,3 +58,57 @@ def convert(src: str, dst: str, *, skip_corrupt: bool = False) -> int:
     w.finish()
     fh.close()
     return fw.messages
+
+
+# -- the layout shipped as docs/foxglove-layout.json ---------------------------------------------
+
+LAYOUT_FILE = "docs/foxglove-layout.json"
+
+
+def layout():
+    """The Foxglove layout for a run (a log with the derived channels, or ``--foxglove-live``): the 3D
+    swarm (UAV spheres, reference cubes, BS, sensed object) beside plots of position error,
+    acceleration, sensing angle and SNR per UAV / period, and the processes' log.  Built with the
+    official ``foxglove.layouts`` types; every topic and field it names is in a default run's log
+    (``tests/test_foxglove_layout.py`` checks).  Regenerate: ``python -m isac_ota.analysis.foxglove``."""
+    import foxglove.layouts as fl
+
+    def plot(title, ylabel, series, legend=True):
+        return fl.PlotPanel(title=title, config=fl.PlotConfig(
+            paths=[fl.PlotSeries(value=v, label=lab, enabled=True, timestamp_method="receiveTime",
+                                 **({"array_expansion": "byIndex"} if "[:]" in v else {})) for v, lab in series],
+            y_axis_label=ylabel, x_axis_label="time (receive time, s)", show_legend=legend,
+            legend_display="top", show_x_axis_labels=True, show_y_axis_labels=True))
+
+    three_d = fl.ThreeDeePanel(title="swarm (UAV spheres, reference cubes, BS grey, object red)", config=fl.ThreeDeeConfig(
+        follow_tf="swarm", follow_mode="follow-none",
+        camera_state=fl.ThreeDeeCameraState(distance=160.0, perspective=True, phi=55.0, theta_offset=45.0,
+                                            target=(50.0, 50.0, 5.0), fovy=45.0, near=0.5, far=5000.0),
+        topics={"/foxglove/swarm": fl.BaseRendererSceneUpdateTopicSettings(visible=True)}))
+    plots = fl.SplitContainer(direction="column", items=[
+        fl.SplitItem(content=plot("position error per UAV", "|p - p_ref| (m)", [
+            ("/foxglove/metrics.uav[:].pos_error_m", "UAV"), ("/foxglove/metrics.mean_pos_error_m", "mean")])),
+        fl.SplitItem(content=plot("acceleration per UAV", "|u| (m/s²)", [
+            ("/foxglove/metrics.uav[:].accel_mps2", "UAV")])),
+        fl.SplitItem(content=plot("sensing angle", "alpha (deg)", [
+            ("/foxglove/sensing.alpha_ul_deg", "uplink"), ("/foxglove/sensing.alpha_dl_deg", "downlink"),
+            ("/foxglove/sensing.alpha_true_deg", "true")])),
+        fl.SplitItem(content=plot("sensing SNR at the BS", "SNR (dB)", [("/foxglove/bs.snr_db", "achieved")])),
+    ])
+    logs = fl.LogPanel(title="process logs", config=fl.LogConfig(topic_to_render="/foxglove/log", show_name=True))
+    return fl.Layout(content=fl.SplitContainer(direction="row", items=[
+        fl.SplitItem(proportion=3, content=fl.SplitContainer(direction="column", items=[
+            fl.SplitItem(proportion=4, content=three_d), fl.SplitItem(proportion=1, content=logs)])),
+        fl.SplitItem(proportion=2, content=plots)]))
+
+
+def layout_json() -> str:
+    import json
+
+    return json.dumps(json.loads(layout().to_json()), indent=2, ensure_ascii=False) + "\n"
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.stdout.write(layout_json())
