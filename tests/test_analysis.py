@@ -453,3 +453,85 @@ def test_foxglove_pose_batch_derives_as_the_per_uav_poses(lockstep):
     ents = lambda items: sorted((e.id, e.metadata[0].value, e.spheres[0].pose.position.x)  # noqa: E731
                                 for s in by_topic(items, "/foxglove/swarm") for e in s.entities if e.id.startswith("uav"))
     assert ents(out_a) == ents(out_b) and len(ents(out_a)) == N * (K + 1)
+
+
+# ------------------------------------------------------------------------------------------------
+# the report, as a researcher reads it
+# ------------------------------------------------------------------------------------------------
+
+def test_analyze_json_no_plots_writes_nothing_but_stdout(lockstep, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    rc, out, err = run_cli(capsys, "analyze", str(lockstep[0]), "--json", "--no-plots")
+    assert rc == 0, err
+    assert json.loads(out)["periods"] == K and err == ""
+    assert list(tmp_path.iterdir()) == []
+
+
+def _figures(runs, monkeypatch, tmp_path):
+    """Every figure the report draws, with its axes, before it is saved."""
+    from isac_ota.analysis import report
+
+    figs = {}
+    real = report._save
+
+    def keep(fig, out_dir, name, runs=()):
+        figs[name] = fig
+        fig.canvas.draw()
+        figs[name + ":text"] = [(a.get_xlabel(), a.get_ylabel(), a.get_title(), a.get_legend_handles_labels()[1],
+                                 a.get_window_extent(), a.title.get_window_extent()) for a in fig.axes
+                                if a.get_label() != "<colorbar>"]
+        return real(fig, out_dir, name, runs)
+
+    monkeypatch.setattr(report, "_save", keep)
+    for name in report.PLOTS:
+        getattr(report, f"plot_{name}")(runs, str(tmp_path))
+    return figs
+
+
+def test_report_axes_have_units_short_legends_no_overlapping_titles(lockstep, lossy, tmp_path, monkeypatch):
+    import re
+
+    from isac_ota.analysis.analyze import analyze_log
+
+    runs = [analyze_log(str(p), label)[0] for p, label in ((lockstep[0], "clean"), (lossy[0], "lossy"))]
+    figs = _figures(runs, monkeypatch, tmp_path)
+    assert {n for n in figs if ":" not in n} >= {"state_error", "paths", "accel", "sensing", "losses", "timing"}
+    unit = re.compile(r"\((m|m/s|m, m/s|s|ms|deg|dB|m/s²|[^)]*ms)\)|count")
+    for name in [n for n in figs if n.endswith(":text")]:
+        for xl, yl, title, labels, box, tbox in figs[name]:
+            assert unit.search(yl), (name, yl)
+            if xl:
+                assert unit.search(xl), (name, xl)
+            assert all(len(lab) <= 45 for lab in labels), (name, labels)
+        # titles inside their figure row do not run into one another
+        boxes = [tb for *_, tb in figs[name] if tb.width > 0]
+        for i, a in enumerate(boxes):
+            for b in boxes[i + 1:]:
+                assert not a.overlaps(b), name
+
+
+def test_report_skipped_periods_are_gaps_and_the_scenario_is_shown(lockstep, tmp_path, capsys):
+    """A real-time BS that skips a period reports no SNR for it: the report shows a gap, not 0 dB."""
+    from isac_ota.analysis.analyze import RunAnalysis
+    from isac_ota.analysis.report import write_report
+    from isac_ota.mcaplog.read import LogMessage
+    from isac_ota.protocol import Diag
+
+    sc = scenario(**{"downlink.mode": "sca", "emulation.clock": "realtime", "emulation.ul_loss": 0.1})
+    ra = RunAnalysis(sc.to_dict(), "rt")
+    for k in range(10):
+        skipped = k in (4, 5)
+        f = Diag(RUN, k, 0, "bs", 1, snr_db=0.0 if skipped else 25.0 + k, deadline_miss=skipped,
+                 solver_status="skipped" if skipped else "optimal", t_period_ms=0.0 if skipped else 12.0)
+        ra.add(LogMessage("/diag/bs", Kind.DIAG, 1 + k, 1, k, b"", f, 0, 0))
+    ra.finish()
+    k, mean, _, _ = ra.bs_snr.gapped()
+    assert np.nanmin(mean) == 25.0 and np.isnan(mean).sum() == 1 and ra.bs_skipped == 2
+    assert ra.bs_t["bs_period"].stats()["median"] == 12.0   # a skipped period is not a 0 ms period
+    s = ra.summary()
+    s.update(log="x", integrity={"complete": True, "corrupt_chunks": [], "error": None})
+    assert s["bs"]["skipped_periods"] == 2
+    html = open(write_report([ra], [s], str(tmp_path))).read()
+    for text in ("realtime, dt = 20 ms", "Nr = 16, Nt = 16", "gamma_SNR", "20 dB", "UL slot 0.1", "builtin",
+                 "BS periods skipped"):
+        assert text in html, text

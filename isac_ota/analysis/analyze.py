@@ -102,6 +102,20 @@ class Series:
     def __len__(self) -> int:
         return len(self.b)
 
+    def gapped(self):
+        """``arrays()`` with a NaN row wherever buckets are missing (periods with no value, e.g. the
+        BS's skipped real-time periods), so a line plot shows a gap instead of bridging it."""
+        k, mean, lo, hi = self.arrays()
+        if len(k) < 2:
+            return k, mean, lo, hi
+        idx = np.array(sorted(self.b))
+        cut = np.nonzero(np.diff(idx) > 1)[0] + 1
+        if not len(cut):
+            return k, mean, lo, hi
+        gap_k = (idx[cut] - 1) * self.width + (self.width - 1) / 2.0
+        ins = lambda a, v: np.insert(a, cut, v)  # noqa: E731
+        return ins(k, gap_k), ins(mean, np.nan), ins(lo, np.nan), ins(hi, np.nan)
+
     def arrays(self):
         """(period of bucket start + half width, mean, min, max) as numpy arrays."""
         idx = sorted(self.b)
@@ -233,6 +247,7 @@ class RunAnalysis:
         self.uav_err: dict[int, Series] = {}
         self.uav_sum: dict[int, list] = {}       # uav -> [sum err, count, last err]
         self.paths: dict[int, Trace] = {}
+        self.accel = Series()                    # |u| (m/s^2) over the UAVs, per period
         self.pose_periods = 0
         self.final_error_after = None
         self.uavs_seen: set = set()
@@ -255,6 +270,7 @@ class RunAnalysis:
         self.bs_miss = Series()
         self.bs_last = None
         self.bs_periods = 0
+        self.bs_skipped = 0
         self.solver_status: Counter = Counter()
         self.air_ul_lost = Series()
         self.air_dl_lost = Series()
@@ -318,6 +334,8 @@ class RunAnalysis:
         if tr is None:
             tr = self.paths[n] = Trace()
         tr.add(k, float(f.state[0]), float(f.state[1]), float(f.reference[0]), float(f.reference[1]))
+        if f.control is not None and np.size(f.control) == 3:
+            self.accel.add(k, float(np.linalg.norm(f.control)))
         if k > self.max_pose_k:
             self.max_pose_k = k
             for j in [j for j in self.open if j < k - LAG]:
@@ -391,15 +409,18 @@ class RunAnalysis:
         if s == "bs":
             self.bs_periods += 1
             self.bs_last = f
+            self.bs_lost.add(k, f.lost_slots)
+            self.bs_miss.add(k, float(f.deadline_miss))
+            self.solver_status[f.solver_status or "?"] += 1
+            if f.solver_status == "skipped":   # not run (real time, behind schedule): no SNR, no timings
+                self.bs_skipped += 1
+                return
             for name, v in (("uplink", f.t_uplink_ms), ("sensing", f.t_sensing_ms), ("downlink", f.t_solve_ms),
                             ("bs_period", f.t_period_ms)):
                 self.bs_t[name].add(v)
                 self.bs_series[name].add(k, v)
             if f.snr_db != NO_ESTIMATE:
                 self.bs_snr.add(k, f.snr_db)
-            self.bs_lost.add(k, f.lost_slots)
-            self.bs_miss.add(k, float(f.deadline_miss))
-            self.solver_status[f.solver_status or "?"] += 1
         elif s.startswith("agent"):
             if k in self.agent_lat:
                 self.agent_lat[k] = max(self.agent_lat[k], f.t_period_ms)
@@ -431,6 +452,39 @@ class RunAnalysis:
     # -- output -----------------------------------------------------------------------------
     def t(self, k):
         return np.asarray(k, float) * self.dt
+
+    def scenario_rows(self) -> list[tuple[str, str]]:
+        """What a reader of a figure needs to know about the run (for the report)."""
+        sc = self.sc
+        if sc is None:
+            return [("scenario", "not in the log")]
+        em, dl = sc.emulation, sc.downlink
+        loss = [f"{n} {v:g}" for n, v in (("UL slot", em.ul_loss), ("UL per UAV", em.ul_uav_loss),
+                                          ("DL", em.dl_loss)) if v]
+        lat = f"{em.latency_ms:g} ± {em.jitter_ms:g} ms" if em.latency_ms or em.jitter_ms else "none added"
+        return [("clock", f"{em.clock}, dt = {1e3 * sc.swarm.dt:g} ms"),
+                ("UAVs N", str(sc.swarm.uavs)),
+                ("BS antennas", f"Nr = {sc.bs.antennas_rx}, Nt = {sc.bs.antennas_tx}"),
+                ("controller", sc.controller.kind),
+                ("vehicle", sc.vehicle.backend),
+                ("downlink", f"{dl.mode}" + (f" ({dl.solver} solver)" if dl.mode == "sca" else "")),
+                ("gamma_SNR", f"{dl.gamma_snr_db:g} dB" if dl.mode == "sca" else "- (ideal downlink)"),
+                ("loss", (", ".join(loss) + f" ({em.loss_model})") if loss else "none"),
+                ("air latency", lat),
+                ("reference", sc.reference.kind),
+                ("periods K", str(sc.swarm.periods)),
+                ("seed", str(sc.seed))]
+
+    def scenario_short(self) -> str:
+        """One line for a figure caption: clock, N, antennas, downlink, gamma_SNR, loss."""
+        sc = self.sc
+        if sc is None:
+            return ""
+        em, dl = sc.emulation, sc.downlink
+        loss = max(em.ul_loss, em.dl_loss, em.ul_uav_loss)
+        return (f"{em.clock}, N = {sc.swarm.uavs}, Nr = Nt = {sc.bs.antennas_rx}, {sc.vehicle.backend} vehicle, "
+                f"{dl.mode} downlink" + (f", γ_SNR = {dl.gamma_snr_db:g} dB" if dl.mode == "sca" else "")
+                + (f", loss ≤ {loss:g}" if loss else ", no loss"))
 
     def summary(self) -> dict:
         sc = self.sc
@@ -475,7 +529,8 @@ class RunAnalysis:
                           "error_ul": self.err_ul.stats(), "error_dl": self.err_dl.stats(),
                           "snr_db": self.snr_all.stats(), "gamma_snr_db": self.gamma_snr_db,
                           "spectra": bool(self.wf_ul.rows or self.wf_dl.rows)}
-        out["bs"] = {"periods": self.bs_periods, "solver_status": dict(self.solver_status),
+        out["bs"] = {"periods": self.bs_periods, "skipped_periods": self.bs_skipped,
+                     "solver_status": dict(self.solver_status),
                      "timings_ms": {n: s.stats() for n, s in self.bs_t.items() if s.n}}
         out["processes"] = {s: {n: v.stats() for n, v in d.items()} for s, d in sorted(self.proc_timing.items())}
         out["finals"] = {s: {k: v for k, v in e.items() if k in ("stats", "rejects_total", "errors", "stopped_by")}
@@ -522,11 +577,14 @@ def run(args) -> int:
         s["integrity"] = damage(reader)
         runs.append(ra)
         summaries.append(s)
-    out_dir = args.out or (os.path.splitext(os.path.basename(args.logs[0]))[0] + "-analysis")
-    os.makedirs(out_dir, exist_ok=True)
     doc = summaries[0] if len(summaries) == 1 else {"runs": summaries}
-    with open(os.path.join(out_dir, "summary.json"), "w") as fh:
-        json.dump(doc, fh, indent=1, default=json_default)
+    # --json --no-plots (without --out) is a query: it writes nothing but stdout
+    files = not (args.json and args.no_plots and not args.out)
+    out_dir = args.out or (os.path.splitext(os.path.basename(args.logs[0]))[0] + "-analysis")
+    if files:
+        os.makedirs(out_dir, exist_ok=True)
+        with open(os.path.join(out_dir, "summary.json"), "w") as fh:
+            json.dump(doc, fh, indent=1, default=json_default)
     if not args.no_plots:
         from .report import write_report
         write_report(runs, summaries, out_dir)
@@ -542,5 +600,6 @@ def run(args) -> int:
             print(f"{s['label']}: {s['periods']} periods, N={s['uavs']}, mean |x - x_ref| "
                   f"{s.get('mean_abs_state_error', float('nan')):.6g}, final {s.get('final_state_error', float('nan')):.6g}, "
                   f"lost slots {s['lost_slots']}, deadline misses {s['deadline_misses']}")
-        print(f"wrote {out_dir}/summary.json" + ("" if args.no_plots else f", {out_dir}/report.html"))
+        if files:
+            print(f"wrote {out_dir}/summary.json" + ("" if args.no_plots else f", {out_dir}/report.html"))
     return 1 if damaged else 0
