@@ -46,15 +46,27 @@ def _host_vehicles(sc, ids) -> list:
     return host_servers(sc, ids)
 
 
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+        return version("isac-ota-hil")
+    except Exception:  # not installed (run from a source tree)
+        return "unknown"
+
+
 def build_parser(argv=None) -> tuple[argparse.ArgumentParser, object]:
+    from isac_ota.runtime.role import HelpFormatter
+
     parser = argparse.ArgumentParser(prog="isac-ota", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"isac-ota {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     wanted = None
     if argv:
         wanted = next((a for a in argv if not a.startswith("-")), None)
     module = None
     for name, (modname, help_) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_, description=help_)
+        p = sub.add_parser(name, help=help_, description=help_,
+                           formatter_class=HelpFormatter)
         if name == wanted:
             module = importlib.import_module(modname)
             module.add_arguments(p)
@@ -75,13 +87,28 @@ def main(argv=None) -> int:
     args.warm_up = _warm_up
     args.host_vehicles = _host_vehicles
     try:
-        return int(args._module.run(args) or 0)
+        rc = int(args._module.run(args) or 0)
+        sys.stdout.flush()
+        return rc
+    except BrokenPipeError:
+        return _closed_pipe()
     except ConfigError as exc:
         print(f"isac-ota {args.command}: configuration error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"isac-ota {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+def _closed_pipe() -> int:
+    """The reader went away (``isac-ota config | head``): stop quietly, as a Unix tool killed by
+    SIGPIPE does (exit 141), without a traceback or a second error when Python flushes stdout."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
+    return 141
 
 
 if __name__ == "__main__":

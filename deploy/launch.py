@@ -11,6 +11,7 @@ deadline_misses, period_latency_ms_p50/p99).  Ctrl-C stops everything cleanly.
 """
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import signal
@@ -21,6 +22,7 @@ import time
 
 import numpy as np
 
+from isac_ota.runtime.role import endpoint_list
 from isac_ota.runtime.scenario_args import add_scenario_arguments, scenario_from_args
 
 
@@ -37,9 +39,12 @@ def add_arguments(p):
     g.add_argument("--jitter-ms", type=float, metavar="MS", help="uniform latency jitter")
     g.add_argument("--phase-timeout", type=float, metavar="S", help="lockstep phase timeout")
     g.add_argument("--agents-per-process", type=int, default=10, metavar="M", help="UAVs hosted per agent process")
-    g.add_argument("--run-id", metavar="ID", help="run id (default: generated)")
-    g.add_argument("--connect", metavar="ENDPOINTS", help="Zenoh endpoints for every process (multi-host)")
-    g.add_argument("--listen", metavar="ENDPOINTS", help="the launcher's listen endpoint (default tcp/127.0.0.1:<free>)")
+    g.add_argument("--run", dest="run_id", metavar="ID", help="run id (default: generated, r<date>-<time>-<pid>)")
+    g.add_argument("--run-id", dest="run_id", help=argparse.SUPPRESS)   # the old spelling
+    g.add_argument("--connect", type=endpoint_list, action="extend", metavar="ENDPOINTS",
+                   help="Zenoh endpoints for every process, comma-separated (repeatable; multi-host)")
+    g.add_argument("--listen", type=endpoint_list, action="extend", metavar="ENDPOINTS",
+                   help="the launcher's listen endpoints, comma-separated (default tcp/127.0.0.1:<free>)")
     g.add_argument("--states-out", metavar="FILE.npy", help="write the (K+1, N, 6) state trajectory from the POSE frames")
     g.add_argument("--start-timeout", type=float, default=60.0, metavar="S", help="wait this long for every process to be alive")
     g.add_argument("--stall-timeout", type=float, default=None, metavar="S", help="abort when no period completes for S (default: 3 phase timeouts + 10 s)")
@@ -137,9 +142,9 @@ def run(args) -> int:
         json.dump(sc.to_dict(), fh)
 
     if args.connect:
-        hub_listen, child_connect = args.listen, args.connect
+        hub_listen, child_connect = args.listen, ",".join(args.connect)
     else:
-        hub = args.listen or f"tcp/{LOOPBACK}:{free_port()}"
+        hub = ",".join(args.listen) if args.listen else f"tcp/{LOOPBACK}:{free_port()}"
         hub_listen, child_connect = hub, hub
     bus = Bus(sc, run_id, "launcher", listen=hub_listen, connect=args.connect)
     pre = em.prefix

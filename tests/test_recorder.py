@@ -168,12 +168,15 @@ def test_recorder_process_clean_stop_on_sigterm(pub, endpoint, tmp_path):
     assert proc.returncode == 0, stderr
     assert json.loads(stdout.strip().splitlines()[-1])["messages"] == 201
     s = summarize(out)
-    assert s["complete"] and s["messages"] == 201 and s["counts"]["/log/bs"] == 1
+    # the protocol frames, plus the Foxglove channels the recorder derives by default (/tf at the
+    # first frame, the LOG frame on /foxglove/log)
+    assert s["complete"] and s["counts"]["/log/bs"] == 1 and s["counts"]["/foxglove/log"] == 1
+    assert s["messages"] == 201 + s["counts"]["/tf"] + s["counts"]["/foxglove/log"] + s["counts"].get("/foxglove/swarm", 0)
 
 
 def test_sigkilled_recorder_leaves_a_readable_file(pub, endpoint, tmp_path):
     out = tmp_path / "killed.mcap"
-    proc = _start_recorder(endpoint, out, "--flush-interval", "0.2")
+    proc = _start_recorder(endpoint, out, "--flush-interval", "0.2", "--no-foxglove")
     try:
         wait_alive(pub, keys.alive(RUN, "recorder", "0"))
         _uplinks(pub, 0, 300)  # batch A: flushed before the kill

@@ -50,8 +50,10 @@ def add_arguments(p) -> None:
     p.add_argument("logs", nargs="+", metavar="LOG.mcap", help="one log, or several to overlay")
     p.add_argument("--out", metavar="DIR", help="output directory (default: <first log>-analysis)")
     p.add_argument("--json", action="store_true", help="print the JSON summary on stdout")
-    p.add_argument("--no-plots", action="store_true", help="summary.json only (no PNG / HTML)")
-    p.add_argument("--label", action="append", default=[], help="legend label per log (repeatable)")
+    p.add_argument("--no-plots", action="store_true",
+                   help="summary.json only, no PNG / HTML (with --json and no --out: nothing written, stdout only)")
+    p.add_argument("--label", action="append", default=[],
+                   help="short legend label per log, in order (repeatable; default: the file name)")
     p.add_argument("--skip-corrupt", action="store_true", help="skip damaged chunks and go on")
     p.add_argument("--foxglove", metavar="OUT.mcap",
                    help="also write a copy of the (first) log with Foxglove channels added (isac_ota.analysis.foxglove)")
@@ -563,7 +565,7 @@ def run(args) -> int:
 
     runs, summaries, damaged = [], [], False
     for i, path in enumerate(args.logs):
-        label = args.label[i] if i < len(args.label) else os.path.basename(path)
+        label = args.label[i] if i < len(args.label) else os.path.splitext(os.path.basename(path))[0]
         try:
             ra, reader = analyze_log(path, label, args.skip_corrupt)
         except (LogError, OSError) as exc:

@@ -55,16 +55,11 @@ def _known(d: dict) -> dict:
 
 
 def parse_sets(items) -> dict:
-    """['bs.antennas_rx=16', ...] -> {'bs.antennas_rx': '16'} (values coerced by the Scenario)."""
-    from isac_ota.config import ConfigError
+    """['bs.antennas_rx=16', ...] -> {'bs.antennas_rx': '16'} (values coerced by the Scenario; lists
+    as TOML or JSON): the same parsing as every other command's ``--set``."""
+    from isac_ota.runtime.scenario_args import parse_sets as parse
 
-    out = {}
-    for item in items or []:
-        if "=" not in item:
-            raise ConfigError(f"--set expects KEY=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        out[k.strip()] = v.strip()
-    return out
+    return parse(items)
 
 
 def load_config_file(path: str) -> dict:

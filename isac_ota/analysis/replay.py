@@ -22,6 +22,7 @@ A damaged or truncated log is replayed up to the damage (stderr names the offset
 """
 from __future__ import annotations
 
+import argparse
 import fnmatch
 import sys
 import time
@@ -32,28 +33,31 @@ _TRAILER = 6
 
 
 def add_arguments(p) -> None:
-    p.add_argument("log", metavar="LOG.mcap")
+    from isac_ota.runtime.role import connect_arguments, multicast_arguments
+
+    p.add_argument("log", metavar="LOG.mcap", help="the log to publish")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--speed", type=float, default=1.0, metavar="X", help="time scale (default 1: real time)")
+    g.add_argument("--speed", type=float, default=1.0, metavar="X", help="time scale (1: real time)")
     g.add_argument("--fast", action="store_true", help="as fast as possible (no pacing)")
     p.add_argument("--topics", action="append", default=[], metavar="PATTERN",
                    help="only topics matching this glob (whole key or the part after <prefix>/<run>/)")
     p.add_argument("--kinds", default="", metavar="K1,K2", help="only these kinds, e.g. POSE,SENSING,DIAG")
     p.add_argument("--no-control", action="store_true", help="do not replay CONTROL frames")
-    p.add_argument("--run", dest="new_run", metavar="NEWRUN", help="publish under this run id instead")
-    p.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="the log's key prefix (default isac)")
+    p.add_argument("--run", dest="new_run", metavar="ID", help="publish under this run id instead of the log's")
+    p.add_argument("--run-id", dest="new_run", help=argparse.SUPPRESS)
+    p.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="the log's key prefix")
     p.add_argument("--restamp", action="store_true", help="set every frame's t_send_ns to the replay time")
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="Zenoh endpoint to connect to")
-    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="Zenoh endpoint to listen on")
-    p.add_argument("--no-multicast", action="store_true", help="disable Zenoh multicast scouting")
+    connect_arguments(p)
+    multicast_arguments(p)
     p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config file")
     p.add_argument("--wait", action="append", default=[], metavar="ROLE",
                    help="wait for a live process of this role in the target run before starting")
-    p.add_argument("--wait-timeout", type=float, default=30.0, metavar="S")
+    p.add_argument("--wait-timeout", type=float, default=30.0, metavar="S",
+                   help="give up (exit 1) when a --wait role is not alive after S seconds")
     p.add_argument("--id", dest="ident", default="0", help="replay id in alive/replay/<id>")
     p.add_argument("--linger", type=float, default=0.5, metavar="S", help="keep the session open after the last frame")
     p.add_argument("--skip-corrupt", action="store_true", help="skip damaged chunks and go on")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
 
 def _matcher(patterns, prefix: str):
@@ -193,7 +197,7 @@ def run(args) -> int:
     import zenoh
 
     from isac_ota.mcaplog.read import LogError
-    from isac_ota.runtime.bus import zenoh_config
+    from isac_ota.runtime.role import session_config
 
     from .logmeta import damage_message, warn
 
@@ -213,8 +217,7 @@ def run(args) -> int:
         print(f"isac-ota replay: {exc}", file=sys.stderr)
         return 2
     try:
-        session = zenoh.open(zenoh_config(args.connect, args.listen, not args.no_multicast,
-                                          config_file=args.zenoh_config))
+        session = zenoh.open(session_config(args))
     except Exception as exc:
         print(f"isac-ota replay: cannot open Zenoh session: {exc}", file=sys.stderr)
         return 2

@@ -58,15 +58,16 @@ class _Period:
 
 
 def add_arguments(p) -> None:
-    p.add_argument("log", metavar="LOG.mcap")
+    p.add_argument("log", metavar="LOG.mcap", help="the log whose BS inputs are re-run")
     p.add_argument("--config", metavar="FILE", help="scenario TOML/JSON replacing the log's run_config")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario field, e.g. --set downlink.gamma_snr_db=30 (repeatable)")
+                   help="override a scenario field, e.g. --set downlink.gamma_snr_db=30 or a list "
+                        "--set radar.object_position=[10,12,1] (repeatable)")
     p.add_argument("--echo", choices=("auto", "recorded", "emulated"), default="auto",
                    help="downlink echo for sensing: the recorded one, or emulated from G for the changed "
                         "BS's transmission (auto: recorded iff the configuration is unchanged)")
-    p.add_argument("--tol", type=float, default=0.0, help="a difference above this is a divergence (default 0: exact)")
-    p.add_argument("--bs-sender", default="bs", help="sender id of the BS process (default bs)")
+    p.add_argument("--tol", type=float, default=0.0, help="a difference above this is a divergence (0: exact)")
+    p.add_argument("--bs-sender", default="bs", help="sender id of the BS process")
     p.add_argument("--periods", type=int, default=None, metavar="K", help="stop after K periods")
     p.add_argument("--skip-corrupt", action="store_true", help="skip damaged chunks and go on")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")

@@ -15,25 +15,23 @@ import threading
 import time
 
 from isac_ota.protocol import Command, Kind, keys
-from isac_ota.runtime.bus import zenoh_config
+from isac_ota.runtime.role import session_config
 
 log = logging.getLogger("foxglove_live")
 DEFAULT_PORT = 8765   # Foxglove's default for a WebSocket connection
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from isac_ota.runtime.role import endpoint_list
+    from isac_ota.runtime.role import connect_arguments, multicast_arguments
 
-    p.add_argument("--run", required=True, metavar="ID", help="run id (the <run> of the key space)")
+    p.add_argument("--run", metavar="ID", help="run id (the <run> of the key space; required)")
     p.add_argument("--run-id", dest="run", help=argparse.SUPPRESS)
     p.add_argument("--host", default="127.0.0.1", help="address the WebSocket server binds (loopback by default)")
     p.add_argument("--port", type=int, default=DEFAULT_PORT, help="WebSocket port (0: any free port)")
     p.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="key prefix")
-    p.add_argument("--connect", type=endpoint_list, action="extend", default=[], metavar="ENDPOINTS",
-                   help="Zenoh endpoints to connect to, comma-separated (repeatable)")
-    p.add_argument("--listen", type=endpoint_list, action="extend", default=[], metavar="ENDPOINTS",
-                   help="Zenoh endpoints to listen on, comma-separated (repeatable)")
-    p.add_argument("--no-multicast", action="store_true", help="disable Zenoh multicast scouting")
+    connect_arguments(p)
+    multicast_arguments(p)
+    p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config file")
     p.add_argument("--config", metavar="FILE", help="scenario (TOML or JSON): places the BS and the sensed object")
     p.add_argument("--id", dest="ident", default="0", help="id in alive/foxglove/<id>")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
@@ -46,6 +44,9 @@ def run(args) -> int:
     from isac_ota.config import ConfigError
     from isac_ota.runtime.scenario_args import load_scenario_file
 
+    if not args.run:   # checked here, not by argparse, so the hidden --run-id spelling also counts
+        print("isac-ota foxglove-live: --run ID is required", file=sys.stderr)
+        return 2
     try:
         keys.root(args.run, args.prefix)
         scenario = load_scenario_file(args.config)
@@ -59,7 +60,7 @@ def run(args) -> int:
     stop = threading.Event()
     old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        session = zenoh.open(zenoh_config(args.connect, args.listen, not args.no_multicast))
+        session = zenoh.open(session_config(args))
     except Exception as exc:  # bad endpoint, port in use
         print(f"isac-ota foxglove-live: cannot open Zenoh session: {exc}", file=sys.stderr)
         return 2
@@ -103,8 +104,10 @@ def run(args) -> int:
 
 
 def main(argv=None) -> int:
+    from isac_ota.runtime.role import HelpFormatter
+
     parser = argparse.ArgumentParser(prog="isac-ota foxglove-live", description=__doc__.splitlines()[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                     formatter_class=HelpFormatter)
     add_arguments(parser)
     return run(parser.parse_args(argv))
 

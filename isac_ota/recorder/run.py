@@ -14,41 +14,44 @@ import threading
 import time
 
 from isac_ota.protocol import keys
-from isac_ota.runtime.bus import zenoh_config
+from isac_ota.runtime.role import session_config
 
 log = logging.getLogger("recorder")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--run", required=True, help="run id (the <run> of the key space)")
-    parser.add_argument("--out", required=True, help="MCAP file to write")
-    parser.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="key prefix (default: isac)")
-    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                        help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                        help="Zenoh endpoint to listen on (repeatable)")
-    parser.add_argument("--no-multicast", action="store_true", help="disable Zenoh multicast scouting")
+    from isac_ota.runtime.role import connect_arguments, multicast_arguments
+
+    parser.add_argument("--run", metavar="ID", help="run id (the <run> of the key space; required)")
+    parser.add_argument("--run-id", dest="run", help=argparse.SUPPRESS)
+    parser.add_argument("--out", required=True, metavar="LOG.mcap", help="MCAP file to write")
+    parser.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="key prefix")
+    connect_arguments(parser)
+    multicast_arguments(parser)
     parser.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config file")
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     parser.add_argument("--config", default=None, metavar="FILE",
                         help="scenario (TOML or JSON) to store as the run_config metadata")
     parser.add_argument("--id", dest="ident", default="0", help="recorder id in alive/recorder/<id>")
     parser.add_argument("--flush-interval", type=float, default=0.5, metavar="S",
-                        help="cut and flush a chunk at least this often (default 0.5 s)")
-    parser.add_argument("--chunk-size", type=int, default=256 * 1024, metavar="BYTES")
-    parser.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd")
+                        help="cut and flush a chunk at least this often (seconds)")
+    parser.add_argument("--chunk-size", type=int, default=256 * 1024, metavar="BYTES",
+                        help="cut a chunk at this many bytes")
+    parser.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd",
+                        help="chunk compression")
     parser.add_argument("--linger", type=float, default=0.2, metavar="S",
-                        help="keep recording this long after a CONTROL STOP (default 0.2 s)")
-    parser.add_argument("--foxglove", action="store_true",
-                        help="also write Foxglove-native channels derived from the frames (scene, poses, "
-                             "logs, per-UAV error; see analysis/foxglove.py)")
-    parser.add_argument("--log-level", default="INFO")
+                        help="keep recording this long after a CONTROL STOP (seconds)")
+    parser.add_argument("--no-foxglove", dest="foxglove", action="store_false",
+                        help="leave out the Foxglove channels derived from the frames (scene, poses, logs, "
+                             "per-UAV error; isac_ota/mcaplog/foxglove.py), as `isac-ota run --no-foxglove`")
+    parser.add_argument("--foxglove", dest="foxglove", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--log-level", default="INFO", help="Python logging level")
 
 
 def _load_scenario(path: str | None):
     if not path:
         return None
-    if path.endswith(".json"):
+    if path.endswith(".json"):   # as given (the launcher's scenario.json), not re-validated
         with open(path) as fh:
             return json.load(fh)
     from isac_ota.config import Scenario
@@ -58,6 +61,9 @@ def _load_scenario(path: str | None):
 def run(args) -> int:
     logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
                         format="%(asctime)s recorder %(levelname)s %(message)s")
+    if not args.run:   # checked here, not by argparse, so the hidden --run-id spelling also counts
+        print("isac-ota record: --run ID is required", file=sys.stderr)
+        return 2
     try:
         keys.root(args.run, args.prefix)
         scenario = _load_scenario(args.config)
@@ -76,8 +82,7 @@ def run(args) -> int:
 
     old = {s: signal.signal(s, _signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        session = zenoh.open(zenoh_config(args.connect, args.listen, not args.no_multicast,
-                                          config_file=args.zenoh_config))
+        session = zenoh.open(session_config(args))
     except Exception as exc:  # zenoh.ZError: bad endpoint, port in use
         print(f"isac-ota record: cannot open Zenoh session: {exc}", file=sys.stderr)
         return 2
@@ -109,7 +114,10 @@ def run(args) -> int:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="isac-ota record", description="record a run to MCAP")
+    from isac_ota.runtime.role import HelpFormatter
+
+    parser = argparse.ArgumentParser(prog="isac-ota record", description="record a run to MCAP",
+                                     formatter_class=HelpFormatter)
     add_arguments(parser)
     return run(parser.parse_args(argv))
 

@@ -2,9 +2,22 @@
 the checks before it starts, the warm-up, and the final DIAG it publishes when it stops."""
 from __future__ import annotations
 
+import argparse
 import json
 import logging
 import sys
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """``--help`` shows each option's default, except where there is nothing to show: no default
+    (None: the scenario's value applies), an on/off flag, or a help text that already names it."""
+
+    def _get_help_string(self, action):
+        h = action.help or ""
+        if (action.default is None or isinstance(action.default, bool) or action.default == []
+                or action.default is argparse.SUPPRESS or "default" in h or action.nargs == 0):
+            return h
+        return super()._get_help_string(action)
 
 
 def endpoint_list(text: str) -> list[str]:
@@ -21,11 +34,35 @@ def role_arguments(p) -> None:
     """Options every role shares: run id, endpoints, the scenario as a JSON file."""
     g = p.add_argument_group("emulation")
     g.add_argument("--run", default="run", metavar="ID", help="run id (key space <prefix>/<run>/...)")
+    g.add_argument("--run-id", dest="run", help=argparse.SUPPRESS)   # the old spelling of `isac-ota run`
     g.add_argument("--scenario-json", metavar="FILE", help="the whole scenario as JSON (the launcher writes it)")
-    g.add_argument("--connect", metavar="ENDPOINTS", help="comma-separated Zenoh endpoints to connect to")
-    g.add_argument("--listen", metavar="ENDPOINTS", help="comma-separated Zenoh endpoints to listen on")
-    g.add_argument("--clock", choices=("lockstep", "realtime"), help="clock mode")
-    g.add_argument("--log-level", default="WARNING")
+    connect_arguments(g)
+    g.add_argument("--clock", choices=("lockstep", "realtime"), help="clock mode (default: the scenario's)")
+    g.add_argument("--log-level", default="WARNING", help="Python logging level of this process")
+
+
+def connect_arguments(g, listen_help: str = "Zenoh endpoints to listen on, comma-separated (repeatable; "
+                                           "default tcp/127.0.0.1:0)") -> None:
+    """``--connect`` / ``--listen``: the same words on every command (a comma list, repeatable)."""
+    g.add_argument("--connect", type=endpoint_list, action="extend", default=None, metavar="ENDPOINTS",
+                   help="Zenoh endpoints to connect to, comma-separated, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    g.add_argument("--listen", type=endpoint_list, action="extend", default=None, metavar="ENDPOINTS",
+                   help=listen_help)
+
+
+def multicast_arguments(parser) -> None:
+    """Zenoh multicast scouting: off unless asked for (loopback only by default, like the roles)."""
+    parser.add_argument("--multicast", action="store_true",
+                        help="enable Zenoh multicast scouting (finds peers on the LAN without --connect)")
+    parser.add_argument("--no-multicast", dest="multicast", action="store_false", help=argparse.SUPPRESS)
+
+
+def session_config(args):
+    """The Zenoh config of record / replay: the endpoints given, else listening on loopback only."""
+    from isac_ota.runtime.bus import LOOPBACK, zenoh_config
+
+    listen = args.listen or ([] if args.connect or args.multicast or args.zenoh_config else [f"tcp/{LOOPBACK}:0"])
+    return zenoh_config(args.connect or [], listen, args.multicast, config_file=args.zenoh_config)
 
 
 def role_scenario(args):

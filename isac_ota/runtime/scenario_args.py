@@ -7,19 +7,22 @@ from isac_ota.config import ConfigError, Scenario
 
 
 def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
+    d = Scenario()
     g = p.add_argument_group("scenario")
     g.add_argument("--config", metavar="FILE", help="scenario TOML (defaults: the paper's Table I)")
-    g.add_argument("--controller", choices=("isac-ota", "lqr", "txpower-ota", "mpc"))
-    g.add_argument("--uavs", type=int, metavar="N", help="number of UAVs")
-    g.add_argument("--antennas", type=int, metavar="M", help="BS antennas, Nt = Nr = M")
-    g.add_argument("--periods", type=int, metavar="K", help="control periods")
-    g.add_argument("--downlink", choices=("sca", "ideal"), help="downlink mode")
-    g.add_argument("--downlink-solver", choices=("cvxpy", "fast"), help="P2-2 solver")
-    g.add_argument("--gamma-snr-db", type=float, metavar="X", help="minimum sensing SNR in dB")
-    g.add_argument("--reference", choices=("formation", "paths"), help="reference trajectories")
-    g.add_argument("--seed", type=int, metavar="S")
+    g.add_argument("--controller", choices=("isac-ota", "lqr", "txpower-ota", "mpc"),
+                   help="controller (default: the scenario's, isac-ota; `run` and the roles take isac-ota only)")
+    g.add_argument("--uavs", type=int, metavar="N", help=f"number of UAVs (default: the scenario's, {d.swarm.uavs})")
+    g.add_argument("--antennas", type=int, metavar="M", help=f"BS antennas, Nt = Nr = M (default: the scenario's, {d.bs.antennas_rx})")
+    g.add_argument("--periods", type=int, metavar="K", help=f"control periods (default: the scenario's, {d.swarm.periods} = {d.swarm.periods * d.swarm.dt:g} s)")
+    g.add_argument("--downlink", choices=("sca", "ideal"), help=f"downlink mode (default: the scenario's, {d.downlink.mode})")
+    g.add_argument("--downlink-solver", choices=("cvxpy", "fast"), help=f"P2-2 solver (default: the scenario's, {d.downlink.solver})")
+    g.add_argument("--gamma-snr-db", type=float, metavar="X", help=f"minimum sensing SNR gamma_SNR in dB (default: the scenario's, {d.downlink.gamma_snr_db:g})")
+    g.add_argument("--reference", choices=("formation", "paths"), help=f"reference trajectories (default: the scenario's, {d.reference.kind})")
+    g.add_argument("--seed", type=int, metavar="S", help="master seed of every random draw (default: the scenario's, 1)")
     g.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="any scenario field, e.g. --set channel.nlos=static (repeatable)")
+                   help="any scenario field, e.g. --set channel.nlos=static or --set swarm.init_xy_range=[10,20] "
+                        "(a list as TOML or JSON; repeatable; `isac-ota config` lists the fields)")
 
 
 def scenario_from_args(args) -> Scenario:
@@ -37,12 +40,38 @@ def scenario_from_args(args) -> Scenario:
         "reference.kind": getattr(args, "reference", None),
         "seed": getattr(args, "seed", None),
     }
-    for item in getattr(args, "set", []) or []:
+    ov.update(parse_sets(getattr(args, "set", []) or []))
+    return base.with_overrides(ov)
+
+
+def parse_set_value(text: str):
+    """A ``--set`` value: a list written as TOML or JSON (``[10, 20]``, the syntax ``config --toml``
+    prints) becomes a list; anything else stays a string, coerced by the Scenario field."""
+    t = text.strip()
+    if t[:1] in "[{":
+        import json
+        import tomllib
+
+        try:
+            return json.loads(t)
+        except ValueError:
+            pass
+        try:
+            return tomllib.loads(f"v = {t}")["v"]
+        except tomllib.TOMLDecodeError:
+            raise ConfigError(f"--set value {text!r} is neither a TOML nor a JSON list") from None
+    return t
+
+
+def parse_sets(items) -> dict:
+    """['bs.antennas_rx=16', 'swarm.init_xy_range=[10,20]'] -> {'bs.antennas_rx': '16', ...: [10, 20]}."""
+    out = {}
+    for item in items or []:
         if "=" not in item:
             raise ConfigError(f"--set expects KEY=VALUE, got {item!r}")
         k, v = item.split("=", 1)
-        ov[k.strip()] = v.strip()
-    return base.with_overrides(ov)
+        out[k.strip()] = parse_set_value(v)
+    return out
 
 
 def load_scenario_file(path: str | None) -> dict | None:

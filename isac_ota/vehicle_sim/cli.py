@@ -50,7 +50,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ignore-commands", action="store_true", help="fault: never send COMMAND_ACK")
     p.add_argument("--silence-after", type=float, default=None,
                    help="fault: stop all output (heartbeat loss) after this many seconds")
-    p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument("-v", "--verbose", action="store_true", help="log every MAVLink message")
     h = p.add_argument_group("host mode (--fleet): several vehicles of a scenario in one process")
     h.add_argument("--fleet", action="store_true",
                    help="serve one built-in vehicle per UAV of --ids, configured from the scenario's "
