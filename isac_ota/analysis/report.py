@@ -132,7 +132,8 @@ def plot_accel(runs, out_dir):
               color=f"C{i}")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("commanded acceleration |u| (m/s²)")
-    ax.set_title("Acceleration applied by the UAVs")
+    ax.set_yscale("log")
+    ax.set_title("Commanded acceleration (the control u each UAV received)")
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best")
     return _save(fig, out_dir, "accel", runs)
@@ -196,7 +197,7 @@ def plot_snr(runs, out_dir):
         k, mean, lo, hi = s.gapped()
         what = "achieved"
         if ra.bs_skipped:
-            what += f" (gaps: {ra.bs_skipped} skipped periods)"
+            what += f" (gaps: {ra.bs_skipped} skipped)"
         _band(ax, ra.t(k), mean, lo, hi, _lab(ra, runs, what), color=f"C{i}")
         if ra.gamma_snr_db is not None:
             gammas.add(ra.gamma_snr_db)
