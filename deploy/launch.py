@@ -19,6 +19,7 @@ UAV.  The recorder's write error (a full disk) stops the run unless ``--on-recor
 """
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import signal
@@ -29,6 +30,7 @@ import time
 
 import numpy as np
 
+from isac_ota.runtime.role import endpoint_list
 from isac_ota.runtime.scenario_args import add_scenario_arguments, scenario_from_args
 
 
@@ -45,9 +47,12 @@ def add_arguments(p):
     g.add_argument("--jitter-ms", type=float, metavar="MS", help="uniform latency jitter")
     g.add_argument("--phase-timeout", type=float, metavar="S", help="lockstep phase timeout")
     g.add_argument("--agents-per-process", type=int, default=10, metavar="M", help="UAVs hosted per agent process")
-    g.add_argument("--run-id", metavar="ID", help="run id (default: generated)")
-    g.add_argument("--connect", metavar="ENDPOINTS", help="Zenoh endpoints for every process (multi-host)")
-    g.add_argument("--listen", metavar="ENDPOINTS", help="the launcher's listen endpoint (default tcp/127.0.0.1:<free>)")
+    g.add_argument("--run", dest="run_id", metavar="ID", help="run id (default: generated, r<date>-<time>-<pid>)")
+    g.add_argument("--run-id", dest="run_id", help=argparse.SUPPRESS)   # the old spelling
+    g.add_argument("--connect", type=endpoint_list, action="extend", metavar="ENDPOINTS",
+                   help="Zenoh endpoints for every process, comma-separated (repeatable; multi-host)")
+    g.add_argument("--listen", type=endpoint_list, action="extend", metavar="ENDPOINTS",
+                   help="the launcher's listen endpoints, comma-separated (default tcp/127.0.0.1:<free>)")
     g.add_argument("--states-out", metavar="FILE.npy", help="write the (K+1, N, 6) state trajectory from the POSE frames")
     g.add_argument("--start-timeout", type=float, default=60.0, metavar="S", help="wait this long for every process to be alive")
     g.add_argument("--stall-timeout", type=float, default=None, metavar="S", help="abort when no period completes for S (default: 3 phase timeouts + 10 s)")
@@ -60,6 +65,9 @@ def add_arguments(p):
     g.add_argument("--log-level", default="WARNING", help="children's log level")
     g.add_argument("--keep-logs", action="store_true", help="keep the children's stderr logs")
     g.add_argument("--no-foxglove", action="store_true", help="record without the derived Foxglove channels")
+    g.add_argument("--foxglove-live", nargs="?", type=int, const=8765, default=None, metavar="PORT",
+                   help="serve the run live to Foxglove on ws://127.0.0.1:PORT (Foxglove WebSocket protocol; "
+                        "PORT defaults to 8765)")
     g.add_argument("--no-probe", action="store_true",
                    help="realtime: do not run the platform stall probe beside the run (isac_ota/runtime/platform_probe.py)")
     v = p.add_argument_group("vehicles")
@@ -196,9 +204,9 @@ def run(args) -> int:
         json.dump(sc.to_dict(), fh)
 
     if args.connect:
-        hub_listen, child_connect = args.listen, args.connect
+        hub_listen, child_connect = args.listen, ",".join(args.connect)
     else:
-        hub = args.listen or f"tcp/{LOOPBACK}:{free_port()}"
+        hub = ",".join(args.listen) if args.listen else f"tcp/{LOOPBACK}:{free_port()}"
         hub_listen, child_connect = hub, hub
     bus = Bus(sc, run_id, "launcher", listen=hub_listen, connect=args.connect)
     pre = em.prefix
@@ -252,6 +260,13 @@ def run(args) -> int:
                 rec += ["--listen", f"tcp/{LOOPBACK}:0"]
             children.append(Child("recorder", rec, tmp, "recorder/0"))
             expected.add("recorder/0")
+        if args.foxglove_live is not None:
+            fx = ["foxglove-live", "--run", run_id, "--port", str(args.foxglove_live), "--prefix", pre,
+                  "--connect", child_connect, "--no-multicast", "--config", scen_path, "--log-level", args.log_level]
+            if not args.connect:
+                fx += ["--listen", f"tcp/{LOOPBACK}:0"]
+            children.append(Child("foxglove", fx, tmp, "foxglove/0"))
+            expected.add("foxglove/0")
         children.append(Child("air", ["channel", *common], tmp, "air/air"))
         children.append(Child("bs", ["bs", *common], tmp, "bs/bs"))
         vurls = _start_vehicle_hosts(sc, args, scen_path, tmp, vehicle_hosts)

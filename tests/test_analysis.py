@@ -265,8 +265,8 @@ def test_replay_rewrites_the_run_and_keeps_timing(lockstep, tmp_path):
     assert r.complete and r.rejects.total == 0 and rec.rejects.total == 0
     orig = [m for m in read_log(src)[0] if m.kind in (Kind.POSE, Kind.SENSING)]
     assert len(msgs) == len(orig) == stats["published"]
-    got = sorted((m.topic, m.frame.period, getattr(m.frame, "uav", -1)) for m in msgs)
-    want = sorted((m.topic.replace(f"isac/{RUN}/", "isac/copy-1/"), m.frame.period, getattr(m.frame, "uav", -1))
+    got = sorted((m.key, m.frame.period, getattr(m.frame, "uav", -1)) for m in msgs)
+    want = sorted((m.key.replace(f"isac/{RUN}/", "isac/copy-1/"), m.frame.period, getattr(m.frame, "uav", -1))
                   for m in orig)
     assert got == want
     for m in msgs:
@@ -302,7 +302,7 @@ def test_replay_cli_runs(lockstep, tmp_path):
 # Foxglove channels
 # ------------------------------------------------------------------------------------------------
 
-def _check_foxglove(path, n_uavs, periods):
+def _check_foxglove(path, n_uavs, periods, logs=True):
     from mcap.reader import make_reader
     from mcap_protobuf.decoder import DecoderFactory
     from foxglove_schemas_protobuf.Log_pb2 import Log
@@ -321,7 +321,7 @@ def _check_foxglove(path, n_uavs, periods):
             if ch.topic.startswith("/"):
                 seen[ch.topic].append((schema.name, schema.encoding, ch.message_encoding, msg.data))
     for topic, name in fx.SCHEMAS.items():
-        assert topic in seen, topic
+        assert topic in seen or not logs and topic == fx.TOPIC_LOG, topic
         for sname, enc, menc, data in seen[topic]:
             assert sname == name and enc == "protobuf" and menc == "protobuf"
     scene = [SceneUpdate.FromString(d) for *_, d in seen[fx.TOPIC_SCENE]]
@@ -332,10 +332,22 @@ def _check_foxglove(path, n_uavs, periods):
     assert len(poses) == periods + 1 and all(len(p.poses) == n_uavs and p.frame_id == "swarm" for p in poses)
     tf = FrameTransforms.FromString(seen[fx.TOPIC_TF][0][3]).transforms[0]
     assert (tf.parent_frame_id, tf.child_frame_id) == ("world", "swarm")
-    logs = [Log.FromString(d) for *_, d in seen[fx.TOPIC_LOG]]
-    assert logs and {lg.name for lg in logs} >= {"bs", "air"} and any(lg.level == Log.WARNING for lg in logs)
+    if logs:
+        lines = [Log.FromString(d) for *_, d in seen[fx.TOPIC_LOG]]
+        assert lines and {lg.name for lg in lines} >= {"bs", "air"} and any(lg.level == Log.WARNING for lg in lines)
     metrics = [json.loads(d) for *_, d in seen[fx.TOPIC_METRICS]]
     assert len(metrics) == periods + 1 and len(metrics[0]["errors"]) == n_uavs
+    # what a person plots is a number: per-UAV acceleration (every pose after the first carries the
+    # control it flew), position error, SNR and the sensing angle in degrees
+    assert "accel_mps2" not in metrics[0]["uav"][0]
+    for m in metrics[1:]:
+        assert [u["id"] for u in m["uav"]] == list(range(n_uavs))
+        assert all(isinstance(u["accel_mps2"], float) and isinstance(u["pos_error_m"], float) for u in m["uav"])
+        assert m["state_error"] == pytest.approx(np.mean([u["state_error"] for u in m["uav"]]))
+    bs = [json.loads(d) for *_, d in seen[fx.TOPIC_BS]]
+    assert len(bs) == periods and all(isinstance(b["snr_db"], float) for b in bs)
+    sens = [json.loads(d) for *_, d in seen[fx.TOPIC_SENSING]]
+    assert len(sens) == periods and all(0 <= s["alpha_ul_deg"] <= 180 and s["error_ul_deg"] < 5 for s in sens)
     assert all(menc == "json" for _, _, menc, _ in seen[fx.TOPIC_METRICS])
     return metrics
 
@@ -398,11 +410,13 @@ def test_analysis_skips_periods_without_an_uplink_estimate():
     ra.finish()
     assert ra.summary()["sensing_error_ul_rad"] == pytest.approx(2e-3)
     assert ra.sensing_periods == 3
+
+
 def test_commanded_vs_achieved_acceleration_series(tmp_path):
     """POSE k+1 carries the u applied over k -> k+1: the achieved |dv/dt| is compared with it; a vehicle
     that achieves half of every command shows half."""
     from isac_ota.analysis.analyze import RunAnalysis
-    from isac_ota.analysis.report import plot_acceleration
+    from isac_ota.analysis.report import plot_accel
     from isac_ota.config import Scenario
     from isac_ota.protocol.frames import Pose
 
@@ -424,4 +438,147 @@ def test_commanded_vs_achieved_acceleration_series(tmp_path):
     _, cmd, _, _ = ra.acc_cmd.arrays()
     _, ach, _, _ = ra.acc_ach.arrays()
     assert len(cmd) == 50 and np.allclose(cmd, 2.0) and np.allclose(ach, 1.0)
-    assert plot_acceleration([ra], str(tmp_path)).endswith("acceleration.png")
+    assert plot_accel([ra], str(tmp_path)).endswith("accel.png")
+    # the default run is batched (POSE_BATCH): its recorded Foxglove channels have every UAV and period
+    assert {m.kind for m in LogReader(out, decode=False) if m.kind is not None} >= {Kind.POSE_BATCH}
+    _check_foxglove(out, 4, 30, logs=False)
+    # converting a log that has them already writes each derived channel once
+    conv = tmp_path / "conv.mcap"
+    c = subprocess.run([sys.executable, "-m", "deploy.cli", "analyze", str(out), "--no-plots", "--foxglove", str(conv)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert c.returncode == 0, c.stderr
+    _check_foxglove(conv, 4, 30, logs=False)
+    from mcap.reader import make_reader
+    for path in (out, conv):
+        with open(path, "rb") as fh:
+            summ = make_reader(fh).get_summary()
+        topics = [ch.topic for ch in summ.channels.values()]
+        assert len(topics) == len(set(topics)), path
+        names = [sc.name for sc in summ.schemas.values()]
+        assert len(names) == len(set(names)), path
+        assert all(t.startswith("/") for t in topics) and not any(run_summary["run"] in t for t in topics)
+    assert _counts(conv) == _counts(out)
+
+
+def _counts(path):
+    d = defaultdict(int)
+    for m in LogReader(path, decode=False):
+        d[m.topic] += 1
+    return dict(d)
+
+
+def test_foxglove_pose_batch_derives_as_the_per_uav_poses(lockstep):
+    """A POSE_BATCH frame gives the same scene, poses and metrics as its POSE frames."""
+    from isac_ota.mcaplog.foxglove import FoxgloveDeriver
+    from isac_ota.protocol.frames import PoseBatch
+
+    path, _, sc = lockstep
+    poses = [m.frame for m in LogReader(path, kinds=[Kind.POSE])]
+    by_k = defaultdict(list)
+    for f in poses:
+        by_k[f.period].append(f)
+    a, b = FoxgloveDeriver(sc.to_dict()), FoxgloveDeriver(sc.to_dict())
+    out_a, out_b = [], []
+    for k in sorted(by_k):
+        fs = sorted(by_k[k], key=lambda f: f.uav)
+        for f in fs:
+            out_a += a.on_frame(f, 1000 + k)
+        half = len(fs) // 2   # two agent processes
+        for part in (fs[:half], fs[half:]):
+            pb = PoseBatch(RUN, k, 0, "agent-x", 0, np.array([f.uav for f in part]), np.array([f.state for f in part]),
+                           np.array([f.reference for f in part]),
+                           None if part[0].control is None else np.array([f.control for f in part]))
+            out_b += b.on_frame(pb, 1000 + k)
+    out_a += a.flush()
+    out_b += b.flush()
+
+    def by_topic(items, topic):
+        return [m for t, m, _ in items if t == topic]
+
+    for topic in ("/foxglove/metrics", "/foxglove/poses", "/foxglove/references"):
+        assert by_topic(out_a, topic) == by_topic(out_b, topic) and len(by_topic(out_a, topic)) == K + 1, topic
+    ents = lambda items: sorted((e.id, e.metadata[0].value, e.spheres[0].pose.position.x)  # noqa: E731
+                                for s in by_topic(items, "/foxglove/swarm") for e in s.entities if e.id.startswith("uav"))
+    assert ents(out_a) == ents(out_b) and len(ents(out_a)) == N * (K + 1)
+
+
+# ------------------------------------------------------------------------------------------------
+# the report, as a researcher reads it
+# ------------------------------------------------------------------------------------------------
+
+def test_analyze_json_no_plots_writes_nothing_but_stdout(lockstep, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    rc, out, err = run_cli(capsys, "analyze", str(lockstep[0]), "--json", "--no-plots")
+    assert rc == 0, err
+    assert json.loads(out)["periods"] == K and err == ""
+    assert list(tmp_path.iterdir()) == []
+
+
+def _figures(runs, monkeypatch, tmp_path):
+    """Every figure the report draws, with its axes, before it is saved."""
+    from isac_ota.analysis import report
+
+    figs = {}
+    real = report._save
+
+    def keep(fig, out_dir, name, runs=()):
+        figs[name] = fig
+        fig.canvas.draw()
+        figs[name + ":text"] = [(a.get_xlabel(), a.get_ylabel(), a.get_title(), a.get_legend_handles_labels()[1],
+                                 a.get_window_extent(), a.title.get_window_extent()) for a in fig.axes
+                                if a.get_label() != "<colorbar>"]
+        return real(fig, out_dir, name, runs)
+
+    monkeypatch.setattr(report, "_save", keep)
+    for name in report.PLOTS:
+        getattr(report, f"plot_{name}")(runs, str(tmp_path))
+    return figs
+
+
+def test_report_axes_have_units_short_legends_no_overlapping_titles(lockstep, lossy, tmp_path, monkeypatch):
+    import re
+
+    from isac_ota.analysis.analyze import analyze_log
+
+    runs = [analyze_log(str(p), label)[0] for p, label in ((lockstep[0], "clean"), (lossy[0], "lossy"))]
+    figs = _figures(runs, monkeypatch, tmp_path)
+    assert {n for n in figs if ":" not in n} >= {"state_error", "paths", "accel", "sensing", "losses", "timing"}
+    unit = re.compile(r"\((m|m/s|m, m/s|s|ms|deg|dB|m/s²|[^)]*ms)\)|count")
+    for name in [n for n in figs if n.endswith(":text")]:
+        for xl, yl, title, labels, box, tbox in figs[name]:
+            assert unit.search(yl), (name, yl)
+            if xl:
+                assert unit.search(xl), (name, xl)
+            assert all(len(lab) <= 45 for lab in labels), (name, labels)
+        # titles inside their figure row do not run into one another
+        boxes = [tb for *_, tb in figs[name] if tb.width > 0]
+        for i, a in enumerate(boxes):
+            for b in boxes[i + 1:]:
+                assert not a.overlaps(b), name
+
+
+def test_report_skipped_periods_are_gaps_and_the_scenario_is_shown(lockstep, tmp_path, capsys):
+    """A real-time BS that skips a period reports no SNR for it: the report shows a gap, not 0 dB."""
+    from isac_ota.analysis.analyze import RunAnalysis
+    from isac_ota.analysis.report import write_report
+    from isac_ota.mcaplog.read import LogMessage
+    from isac_ota.protocol import Diag
+
+    sc = scenario(**{"downlink.mode": "sca", "emulation.clock": "realtime", "emulation.ul_loss": 0.1})
+    ra = RunAnalysis(sc.to_dict(), "rt")
+    for k in range(10):
+        skipped = k in (4, 5)
+        f = Diag(RUN, k, 0, "bs", 1, snr_db=0.0 if skipped else 25.0 + k, deadline_miss=skipped,
+                 solver_status="skipped" if skipped else "optimal", t_period_ms=0.0 if skipped else 12.0)
+        ra.add(LogMessage("/diag/bs", Kind.DIAG, 1 + k, 1, k, b"", f, 0, 0))
+    ra.finish()
+    k, mean, _, _ = ra.bs_snr.gapped()
+    assert np.nanmin(mean) == 25.0 and np.isnan(mean).sum() == 1 and ra.bs_skipped == 2
+    assert ra.bs_t["bs_period"].stats()["median"] == 12.0   # a skipped period is not a 0 ms period
+    s = ra.summary()
+    s.update(log="x", integrity={"complete": True, "corrupt_chunks": [], "error": None})
+    assert s["bs"]["skipped_periods"] == 2
+    html = open(write_report([ra], [s], str(tmp_path))).read()
+    for text in ("realtime, dt = 20 ms", "Nr = 16, Nt = 16", "gamma_SNR", "20 dB", "UL slot 0.1", "builtin",
+                 "BS periods skipped"):
+        assert text in html, text
