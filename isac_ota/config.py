@@ -136,6 +136,11 @@ class EmulationConfig:
     zenoh_mode: str = _f("peer", choices=("peer", "client"), doc="Zenoh session mode")
     zenoh_connect: str = _f("", doc="comma-separated Zenoh endpoints to connect to, e.g. tcp/10.0.0.2:7447")
     zenoh_listen: str = _f("", doc="comma-separated Zenoh endpoints to listen on")
+    zenoh_config_file: str = _f("", doc="a Zenoh JSON5 config file every process of the run starts from (explicit endpoints and the TLS fields still apply)")
+    tls_ca: str = _f("", doc="TLS: the CA certificate (PEM) every Zenoh link is verified against; empty: no TLS (docs/security.md)")
+    tls_cert: str = _f("", doc="mutual TLS: each process's certificate (PEM); {name} is the process (bs, air, agent-0-4, launcher, recorder), e.g. certs/{name}.pem")
+    tls_key: str = _f("", doc="mutual TLS: each process's private key (PEM), e.g. certs/{name}.key")
+    clock_offset_max_ms: float = _f(2.0, lo=0.0, lo_open=True, hi=1e6, doc="realtime: the run refuses to start when a role's measured clock offset to the coordinator exceeds this (NTP on a LAN keeps well under 1 ms)")
     ul_uav_loss: float = _f(0.0, lo=0.0, hi=1.0,
                             doc="per-UAV uplink transmission loss (the sample drops out of the superposition; counted by the air). ul_loss is the BS's loss of a whole received slot")
     link_overrides: str = _f("", doc='per-link impairments as JSON, e.g. {"dl/3": {"loss": 0.5, "latency_ms": 2}}; links: ul, ul/<n>, dl/<n>, echo')

@@ -27,6 +27,7 @@ import sys
 import time
 
 from isac_ota.protocol import Kind, keys, message_class, seal
+from isac_ota.runtime.session import add_session_arguments
 
 _TRAILER = 6
 
@@ -45,7 +46,7 @@ def add_arguments(p) -> None:
     p.add_argument("--restamp", action="store_true", help="set every frame's t_send_ns to the replay time")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="Zenoh endpoint to connect to")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="Zenoh endpoint to listen on")
-    p.add_argument("--no-multicast", action="store_true", help="disable Zenoh multicast scouting")
+    add_session_arguments(p)
     p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config file")
     p.add_argument("--wait", action="append", default=[], metavar="ROLE",
                    help="wait for a live process of this role in the target run before starting")
@@ -193,7 +194,7 @@ def run(args) -> int:
     import zenoh
 
     from isac_ota.mcaplog.read import LogError
-    from isac_ota.runtime.bus import zenoh_config
+    from isac_ota.runtime.session import config_from_args
 
     from .logmeta import damage_message, warn
 
@@ -213,8 +214,7 @@ def run(args) -> int:
         print(f"isac-ota replay: {exc}", file=sys.stderr)
         return 2
     try:
-        session = zenoh.open(zenoh_config(args.connect, args.listen, not args.no_multicast,
-                                          config_file=args.zenoh_config))
+        session = zenoh.open(config_from_args(args, "replay"))
     except Exception as exc:
         print(f"isac-ota replay: cannot open Zenoh session: {exc}", file=sys.stderr)
         return 2

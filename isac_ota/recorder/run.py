@@ -14,7 +14,7 @@ import threading
 import time
 
 from isac_ota.protocol import keys
-from isac_ota.runtime.bus import zenoh_config
+from isac_ota.runtime.session import add_session_arguments, config_from_args
 
 log = logging.getLogger("recorder")
 
@@ -27,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
     parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                         help="Zenoh endpoint to listen on (repeatable)")
-    parser.add_argument("--no-multicast", action="store_true", help="disable Zenoh multicast scouting")
+    add_session_arguments(parser)
     parser.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config file")
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     parser.add_argument("--config", default=None, metavar="FILE",
@@ -76,8 +76,8 @@ def run(args) -> int:
 
     old = {s: signal.signal(s, _signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        session = zenoh.open(zenoh_config(args.connect, args.listen, not args.no_multicast,
-                                          config_file=args.zenoh_config))
+        em = (scenario or {}).get("emulation") if isinstance(scenario, dict) else None
+        session = zenoh.open(config_from_args(args, "recorder", em))
     except Exception as exc:  # zenoh.ZError: bad endpoint, port in use
         print(f"isac-ota record: cannot open Zenoh session: {exc}", file=sys.stderr)
         return 2

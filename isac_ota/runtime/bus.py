@@ -41,50 +41,28 @@ def free_port(host: str = LOOPBACK) -> int:
         return s.getsockname()[1]
 
 
-def _endpoints(value) -> list[str]:
-    if not value:
-        return []
-    if isinstance(value, (list, tuple)):
-        return [str(v).strip() for v in value if str(v).strip()]
-    return [v.strip() for v in str(value).split(",") if v.strip()]
-
-
-def make_config(emulation, listen=None, connect=None):
+def make_config(emulation, listen=None, connect=None, name: str = ""):
     """zenoh.Config from EmulationConfig; ``listen``/``connect`` (str or list) override it.
-    Without any listen endpoint a process listens on tcp/127.0.0.1:0 (loopback only)."""
+    Without any listen endpoint a peer listens on tcp/127.0.0.1:0 (loopback only).  One helper for
+    every command: ``isac_ota.runtime.session``."""
+    from isac_ota.runtime.session import emulation_config
+
+    return emulation_config(emulation, listen, connect, name=name)
+
+
+def zenoh_config(connect=(), listen=(), multicast: bool = False, mode: str = "peer", config_file: str | None = None,
+                 tls: dict | None = None):
+    """A Zenoh config for the commands without a scenario (record, replay): the same loopback-only,
+    multicast-off defaults as the roles (``session.build_config``); multicast scouting only on request."""
+    from isac_ota.runtime.session import build_config
+
+    return build_config(mode, listen, connect, multicast=multicast, config_file=config_file, tls=tls)
+
+
+def open_session(emulation, listen=None, connect=None, name: str = ""):
     import zenoh
 
-    listen_eps = _endpoints(listen) or _endpoints(emulation.zenoh_listen)
-    connect_eps = _endpoints(connect) or _endpoints(emulation.zenoh_connect)
-    if not listen_eps and emulation.zenoh_mode == "peer":
-        listen_eps = [f"tcp/{LOOPBACK}:0"]
-    c = zenoh.Config()
-    c.insert_json5("mode", json.dumps(emulation.zenoh_mode))
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("listen/endpoints", json.dumps(listen_eps))
-    c.insert_json5("connect/endpoints", json.dumps(connect_eps))
-    return c
-
-
-def zenoh_config(connect=(), listen=(), multicast: bool = True, mode: str = "peer", config_file: str | None = None):
-    """A Zenoh config: peer mode, default settings, optional endpoints; multicast scouting on unless
-    disabled (tests and multi-host runs with explicit endpoints disable it)."""
-    import zenoh
-    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
-    if connect:
-        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    if listen:
-        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    if not multicast:
-        conf.insert_json5("scouting/multicast/enabled", "false")
-    return conf
-
-
-def open_session(emulation, listen=None, connect=None):
-    import zenoh
-
-    return zenoh.open(make_config(emulation, listen, connect))
+    return zenoh.open(make_config(emulation, listen, connect, name=name))
 
 
 def dims_of(scenario, ideal_downlink: bool | None = None) -> dict:
@@ -105,7 +83,7 @@ class Bus:
         self.run = run
         self.prefix = em.prefix
         self.sender = sender
-        self.session = session or open_session(em, listen, connect)
+        self.session = session or open_session(em, listen, connect, name=sender)
         self._own_session = session is None
         self.inbox: queue.Queue = queue.Queue()
         self.rejects = RejectCounter(name or sender)
