@@ -30,6 +30,10 @@ COMMANDS = {
     "rerun-bs": ("isac_ota.analysis.rerun_bs", "re-run the BS algorithm on a log's recorded inputs"),
     "analyze": ("isac_ota.analysis.analyze", "plots, HTML report and JSON summary of MCAP logs"),
     "config": ("deploy.config_cmd", "print the scenario fields, defaults and allowed ranges"),
+    "host": ("deploy.host", "start one host's roles of a multi-host deployment (topology TOML)"),
+    "start": ("deploy.coordinator", "coordinate a multi-host run: START, collect, STOP, summary (starts no role)"),
+    "router": ("deploy.router", "the Zenoh router the hosts meet at (Python router, or zenohd)"),
+    "certs": ("deploy.security", "make a test CA and per-process certificates for mutual TLS"),
 }
 
 

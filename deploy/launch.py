@@ -140,6 +140,8 @@ def run(args) -> int:
         hub_listen, child_connect = hub, hub
     bus = Bus(sc, run_id, "launcher", listen=hub_listen, connect=args.connect)
     pre = em.prefix
+    from isac_ota.runtime.clocksync import ClockService, scenario_sha
+    ClockService(bus.session, run_id, pre, scenario_sha(sc))   # the roles' clock offsets (their final DIAG)
     for k in (keys.pose_all(run_id, pre), keys.pose_batch_all(run_id, pre), f"{keys.root(run_id, pre)}/diag/*",
               keys.sense(run_id, pre), f"{keys.root(run_id, pre)}/log/*"):
         bus.subscribe(k)

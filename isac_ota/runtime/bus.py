@@ -95,6 +95,8 @@ class Bus:
         self._dims = dims_of(scenario)
         self.sent = 0
         self.received = 0
+        self.closed = False
+        self.clock = None   # this process's clock offset to the coordinator (runtime/clocksync.py)
 
     # -- receive ------------------------------------------------------------------------------
     def subscribe(self, key_expr: str) -> None:
@@ -181,6 +183,9 @@ class Bus:
     # -- liveliness ---------------------------------------------------------------------------
     def alive(self, role: str, ident: str) -> None:
         self._token = self.session.liveliness().declare_token(keys.alive(self.run, role, ident, self.prefix))
+        from isac_ota.runtime.clocksync import sync_in_background
+
+        sync_in_background(self, self.sender)
 
     def alive_list(self, timeout: float = 1.0) -> list[str]:
         out = []
@@ -192,6 +197,7 @@ class Bus:
         return out
 
     def close(self) -> None:
+        self.closed = True
         for obj in [self._token, *self._subs, *self._pubs.values()]:
             if obj is None:
                 continue

@@ -90,7 +90,8 @@ def finish(bus, core, loop, rc: int) -> int:
     report = {"final": True, "stats": stats, "rejects": bus.rejects.as_dict(),
               "rejects_total": bus.rejects.total, "errors": loop.errors, "stopped_by": loop.stopped_by,
               "received": bus.received, "sent": bus.sent,
-              "loop": loop.timing.report() if hasattr(loop, "timing") else {}, "t0": getattr(core, "t0", None)}
+              "loop": loop.timing.report() if hasattr(loop, "timing") else {}, "t0": getattr(core, "t0", None),
+              "clock": getattr(bus, "clock", None)}
     try:
         period = min(int(getattr(core, "k", 0)), 10_000_000)
         bus.put(Diag(bus.run, period, 0, bus.sender, 0, extra=report))

@@ -81,6 +81,9 @@ def build_config(mode: str = "peer", listen=None, connect=None, *, multicast: bo
                                                       [f"tcp/{LOOPBACK}:7447" if mode == "router" else DEFAULT_LISTEN]))
     if connect_eps:
         c.insert_json5("connect/endpoints", json.dumps(connect_eps))
+    if mode == "client" and not from_file("connect/timeout_ms"):
+        # a host's roles may start before the router: keep trying for a minute, then fail loudly
+        c.insert_json5("connect/timeout_ms", json.dumps(60000))
     if tls:
         for k, v in tls.items():
             c.insert_json5(f"transport/link/tls/{k}", json.dumps(v))

@@ -1,0 +1,142 @@
+"""`isac-ota start --topology T`: the coordinator of a multi-host run; it starts no role.
+
+Connects to the topology's router (client mode, its own certificate ``launcher`` when the run is
+secured), answers the roles' clock queries (isac_ota/runtime/clocksync.py), waits until every role of
+the topology is alive and has reported its clock offset, refuses to start (and stops the roles) when
+a role runs another scenario or, in real time, when an offset exceeds ``emulation.clock_offset_max_ms``,
+then sends CONTROL START, collects POSE / DIAG / SENSING until the last period as `isac-ota run` does,
+sends STOP and prints the same summary (plus each role's clock offset).
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+import numpy as np
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--topology", required=True, metavar="T.toml")
+    p.add_argument("--run-id", metavar="ID", help="override the topology's run id")
+    p.add_argument("--start-timeout", type=float, default=120.0, metavar="S",
+                   help="wait this long for every role to be alive and clocked")
+    p.add_argument("--stall-timeout", type=float, default=None, metavar="S",
+                   help="abort when no period completes for S (default: 3 phase timeouts + 10 s)")
+    p.add_argument("--states-out", metavar="FILE.npy", help="write the (K+1, N, 6) state trajectory")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.add_argument("--log-level", default="WARNING")
+
+
+def run(args) -> int:
+    from deploy.launch import RT_LEAD_S, Collector, _print_summary
+    from deploy.topology import Deployment
+    from isac_ota.protocol import keys
+    from isac_ota.protocol.frames import Command, Control
+    from isac_ota.runtime.bus import Bus
+    from isac_ota.runtime.clocksync import ClockService, scenario_sha
+    from isac_ota.runtime.role import setup_logging
+
+    setup_logging(args.log_level)
+    dep = Deployment.load(args.topology)
+    if args.run_id:
+        dep.run = args.run_id
+    sc = dep.scenario()
+    from isac_ota.runtime.role import check_controller
+    check_controller(sc, "start")
+    run_id, em, K = dep.run, sc.emulation, sc.swarm.periods
+    realtime = em.clock == "realtime"
+    try:
+        bus = Bus(sc, run_id, "launcher")
+    except Exception as exc:   # router unreachable, bad certificate
+        print(f"isac-ota start: cannot reach the router {dep.router}: {exc}", file=sys.stderr)
+        return 2
+    pre = em.prefix
+    sha = scenario_sha(sc)
+    clock = ClockService(bus.session, run_id, pre, sha)
+    for k in (keys.pose_all(run_id, pre), keys.pose_batch_all(run_id, pre), f"{keys.root(run_id, pre)}/diag/*",
+              keys.sense(run_id, pre), f"{keys.root(run_id, pre)}/log/*"):
+        bus.subscribe(k)
+    expected, clocked = dep.expected_alive(), dep.clocked()
+    rc, col, t_start, t_end = 0, None, None, None
+    try:
+        problems = _wait_ready(bus, clock, expected, clocked, args.start_timeout, run_id, pre, em, sha, realtime)
+        if problems:
+            print("isac-ota start: refusing to start run " + run_id + ":\n  " + "\n  ".join(problems), file=sys.stderr)
+            rc = 2
+            return rc
+        time.sleep(0.5)
+        t_start = time.time()
+        t0_ns = int((t_start + (RT_LEAD_S if realtime else 0.0)) * 1e9)
+        start = Control(run_id, 0, 0, "launcher", time.time_ns(), Command.START, K - 1, {"t0_ns": t0_ns})
+        bus.put(start)
+        col = Collector(sc)
+        stall = args.stall_timeout or (3 * em.phase_timeout_s + 10.0)
+        last_progress = last_start = time.time()
+        while not col.complete():
+            for f in bus.drain(0.05):
+                if col.add(f):
+                    last_progress = time.time()
+            now = time.time()
+            if not col.begun() and now - last_start > 1.0:
+                start.t_send_ns = time.time_ns()
+                bus.put(start)   # repeated until every agent has begun (processes ignore duplicates)
+                last_start = now
+            if now - last_progress > stall:
+                raise RuntimeError(f"no progress for {stall:.0f} s (period {col.progress()} of {K}); alive now: "
+                                   f"{sorted(_alive(bus, run_id, pre))}")
+        t_end = time.time()
+    except RuntimeError as exc:
+        print(f"isac-ota start: {exc}", file=sys.stderr)
+        rc = 1
+    except KeyboardInterrupt:
+        print("isac-ota start: interrupted, stopping the run", file=sys.stderr)
+        rc = 130
+    finally:
+        bus.put(Control(run_id, 0, 0, "launcher", time.time_ns(), Command.STOP))
+        finals_from = {"air", "bs"} | {n for n in clocked if n.startswith("agent")}
+        t_wait = time.time() + 10.0
+        while time.time() < t_wait and col is not None and not finals_from <= set(col.finals):
+            for f in bus.drain(0.05):
+                col.add(f)
+        clock.close()
+        bus.close()
+    if rc:
+        return rc
+    s = col.summary()
+    s.update({"mcap": None, "run": run_id, "clock": em.clock, "exit_codes": {},
+              "wall_s": t_end - t_start, "launch_s": 0.0, "logs": None,
+              "clock_offsets_ms": {n: r.get("offset_ms") for n, r in sorted(clock.reports.items())},
+              "clock_delays_ms": {n: r.get("delay_ms") for n, r in sorted(clock.reports.items())},
+              "finals_missing": sorted(finals_from - set(col.finals))})
+    if args.states_out:
+        np.save(args.states_out, col.states)
+    if args.json:
+        json.dump(s, sys.stdout)
+        sys.stdout.write("\n")
+    else:
+        _print_summary(s)
+        print("clock offsets ms     " + ", ".join(f"{n} {v:+.3f}" for n, v in s["clock_offsets_ms"].items()))
+    return 0
+
+
+def _alive(bus, run_id, prefix) -> set:
+    root = f"{prefix}/{run_id}/alive/"
+    return {k[len(root):] for k in bus.alive_list(timeout=0.5) if k.startswith(root)}
+
+
+def _wait_ready(bus, clock, expected, clocked, timeout, run_id, prefix, em, sha, realtime) -> list[str]:
+    """Wait for every liveliness token and every clock report; the reasons not to start (clocksync.check)."""
+    from isac_ota.runtime.clocksync import check
+
+    t_end = time.time() + timeout
+    seen: set = set()
+    while time.time() < t_end:
+        seen = _alive(bus, run_id, prefix)
+        if expected <= seen and clocked <= set(clock.reports):
+            return check(clock.reports, clocked, em.clock_offset_max_ms, sha, realtime)
+        time.sleep(0.2)
+    missing = sorted(expected - seen)
+    unclocked = sorted(clocked - set(clock.reports))
+    return [f"after {timeout:.0f} s: not alive: {missing or 'none'}; no clock report from: {unclocked or 'none'} "
+            "(is every host started, and does it reach the router?)"]

@@ -1,0 +1,118 @@
+"""`isac-ota host --topology T --name H`: start exactly host H's roles of a deployment and wait.
+
+Each role is its own process (``python -m deploy.cli <role> ...``, as `isac-ota run` starts them), in
+Zenoh client mode to the topology's router; a ``router`` role starts first.  The host returns when its
+roles have exited (after the coordinator's STOP), with the first non-zero exit code; SIGINT / SIGTERM
+stop its processes.  A host with only the router runs until it is signalled.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import tempfile
+import time
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--topology", required=True, metavar="T.toml")
+    p.add_argument("--name", required=True, metavar="HOST", help="which [[host]] of the topology this is")
+    p.add_argument("--run-id", metavar="ID", help="override the topology's run id")
+    p.add_argument("--out-dir", default=".", metavar="DIR", help="where the recorder writes <run>.mcap")
+    p.add_argument("--log-level", default="WARNING")
+    p.add_argument("--logs", metavar="DIR", help="keep the processes' logs here (default: a temporary directory)")
+
+
+def run(args) -> int:
+    from deploy.launch import Child
+    from deploy.topology import agent_ident, Deployment
+
+    dep = Deployment.load(args.topology)
+    if args.run_id:
+        dep.run = args.run_id
+    host = dep.host(args.name)
+    sc = dep.scenario()
+    logdir = args.logs or tempfile.mkdtemp(prefix=f"isac-{dep.run}-{host.name}-")
+    os.makedirs(logdir, exist_ok=True)
+    scen_path = os.path.join(logdir, "scenario.json")
+    with open(scen_path, "w") as fh:
+        json.dump(sc.to_dict(), fh)
+    common = ["--run", dep.run, "--scenario-json", scen_path, "--log-level", args.log_level]
+    children, vehicles, router = [], [], None
+    stop = {"sig": None}
+
+    def _sig(signum, _frame):
+        stop["sig"] = signum
+
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, _sig)
+    try:
+        if "router" in host.roles:
+            router = Child("router", ["router", "--topology", dep.path], logdir)
+            time.sleep(1.0)
+            if router.proc.poll() is not None:
+                print(f"isac-ota host {host.name}: the router exited rc={router.proc.returncode}\n{router.tail()}",
+                      file=sys.stderr)
+                return 1
+        if "recorder" in host.roles:
+            out = os.path.abspath(os.path.join(args.out_dir, f"{dep.run}.mcap"))
+            children.append(Child("recorder", ["record", "--run", dep.run, "--out", out, "--prefix", sc.emulation.prefix,
+                                               "--config", scen_path, "--id", "0", "--log-level", args.log_level],
+                                  logdir))
+        for r in ("air", "bs"):
+            if r in host.roles:
+                children.append(Child(r, ["channel" if r == "air" else "bs", *common], logdir))
+        for lo, hi in host.agents():
+            ident = agent_ident(lo, hi)
+            va = []
+            if sc.vehicle.backend == "builtin":   # the agent's vehicles, beside it on loopback
+                urls = _start_vehicles(scen_path, lo, hi, logdir, vehicles)
+                va = ["--vehicle-urls", ",".join(urls[n] for n in range(lo, hi + 1))]
+            children.append(Child(ident, ["agent", *common, "--ids", f"{lo}-{hi}", *va], logdir))
+        print(f"isac-ota host {host.name}: run {dep.run}: started {', '.join(c.name for c in children) or 'no roles'}"
+              + (" + router" if router else "") + f" (logs {logdir})", file=sys.stderr, flush=True)
+        rc = 0
+        while stop["sig"] is None:
+            if children and all(c.proc.poll() is not None for c in children):
+                break
+            if router is not None and router.proc.poll() is not None:
+                print(f"isac-ota host {host.name}: the router exited rc={router.proc.returncode}", file=sys.stderr)
+                rc = 1
+                break
+            time.sleep(0.2)
+        if stop["sig"] is not None:
+            print(f"isac-ota host {host.name}: {signal.Signals(stop['sig']).name}: stopping", file=sys.stderr)
+            rc = 130
+    finally:
+        from deploy.launch import _stop
+
+        codes = _stop(None, children, dep.run, None, grace=0.0 if stop["sig"] else 5.0)
+        if router is not None:
+            time.sleep(0.0 if stop["sig"] else 1.0)   # the other hosts' last DIAGs still pass through it
+        _stop(None, vehicles + ([router] if router else []), dep.run, None, grace=0.0)
+    bad = {n: c for n, c in codes.items() if c not in (0,)}
+    for c in children:
+        if codes.get(c.name) not in (0,):
+            print(f"--- {host.name}/{c.name} (rc={codes.get(c.name)}) ---\n{c.tail()}", file=sys.stderr)
+    print(json.dumps({"host": host.name, "run": dep.run, "exit_codes": codes}), flush=True)
+    return rc or (1 if bad else 0)
+
+
+def _start_vehicles(scen_path, lo, hi, logdir, hosts: list, timeout: float = 30.0) -> dict:
+    from deploy.launch import Child
+
+    path = os.path.join(logdir, f"vehicles-{lo}-{hi}.json")
+    c = Child(f"vehicles-{lo}-{hi}", ["vehicle", "--fleet", "--scenario-json", scen_path, "--ids", f"{lo}-{hi}",
+                                      "--urls-out", path], logdir)
+    hosts.append(c)
+    t_end = time.time() + timeout
+    while not os.path.exists(path):
+        if c.proc.poll() is not None:
+            raise RuntimeError(f"vehicle host {c.name} exited rc={c.proc.returncode}\n{c.tail()}")
+        if time.time() > t_end:
+            raise RuntimeError(f"vehicle host {c.name} not serving after {timeout:.0f} s")
+        time.sleep(0.05)
+    time.sleep(0.05)
+    with open(path) as fh:
+        return {int(k): v for k, v in json.load(fh).items()}
