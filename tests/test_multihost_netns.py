@@ -1,0 +1,111 @@
+"""Several "hosts" (network namespaces on an emulated Ethernet, tests/netns.py) running one deployment.
+
+The coordinator on h0 (10.77.0.1), the router with air + BS + recorder on h1 (10.77.0.2: the BS and
+the air then talk on the host, only the agents' frames cross the network), agents 0-4 on h2, agents
+5-9 on h3; every link through the test suite's own AF_PACKET hub (delay, jitter, loss per frame and
+direction).  Skipped, with the reason, where namespaces cannot be made (not root, no iproute2)."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import netns
+from multihost_helpers import ROOT, lab_spawn, run_deployment, write_topology
+from isac_ota.config import Scenario
+from isac_ota.sim import simulate
+
+_WHY = netns.can_create()
+pytestmark = pytest.mark.skipif(bool(_WHY), reason=_WHY or "")
+
+N, K = 10, 60
+SC = {"swarm.uavs": N, "swarm.periods": K, "downlink.mode": "ideal", "vehicle.backend": "integrator", "seed": 3}
+ROUTER = ["tcp/10.77.0.2:7447"]
+HOSTS = [("h1", "10.77.0.2", ["router", "air", "bs", "recorder"]),
+         ("h2", "10.77.0.3", ["agent:0-4"]), ("h3", "10.77.0.4", ["agent:5-9"])]
+
+
+@pytest.fixture(scope="module")
+def reference():
+    return simulate(Scenario().with_overrides(SC), progress=False)
+
+
+def _run(tmp_path, delay_ms=0.0, jitter_ms=0.0, loss=0.0, extra=None, timeout=400):
+    lab = netns.Lab(4, delay_ms=delay_ms, jitter_ms=jitter_ms, loss=loss, seed=7)
+    try:
+        rtt = lab.rtt_ms(2, 0, count=5)
+        topo = write_topology(tmp_path / "topo.toml", "ns1", ROUTER, HOSTS, {**SC, **(extra or {})})
+        rc, s, states, logs, host_rc = run_deployment(topo, tmp_path, [h for h, _, _ in HOSTS], lab_spawn(lab),
+                                                      timeout=timeout, router_host="h1")
+    finally:
+        lab.close()
+    assert not [ns for ns in lab.hosts if ns in subprocess.run(["ip", "netns", "list"], capture_output=True,
+                                                               text=True).stdout]
+    assert rc == 0 and s is not None, "\n".join(f"--- {k}\n{v[-3000:]}" for k, v in logs.items())
+    assert all(c == 0 for h, c in host_rc.items() if h != "h1"), host_rc   # h1's router: stopped by the test
+    return s, states, rtt
+
+
+def test_lockstep_over_four_hosts_is_simulate_bit_for_bit(tmp_path, reference):
+    """lockstep over hosts == single host == `simulate`, exactly (integrator vehicles)."""
+    s, states, rtt = _run(tmp_path)
+    single = tmp_path / "single.npy"
+    p = subprocess.run([sys.executable, "-m", "deploy.cli", "run", "--json", "--no-record", "--states-out", str(single),
+                        "--uavs", str(N), "--periods", str(K), "--downlink", "ideal", "--vehicle", "integrator",
+                        "--seed", "3", "--agents-per-process", "5"], cwd=ROOT, capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    one = np.load(single)
+    print(f"\n4 namespaces, bare hub (RTT {rtt:.2f} ms): wall {s['wall_s']:.1f} s; max |multi - simulate| = "
+          f"{np.max(np.abs(states - reference.states)):.3g}, max |multi - single| = {np.max(np.abs(states - one)):.3g}; "
+          f"clock offsets {s['clock_offsets_ms']}")
+    assert np.array_equal(states, reference.states)
+    assert np.array_equal(states, one)
+    assert s["lost_slots"] == 0 and s["deadline_misses"] == 0 and not s["finals_missing"]
+    assert set(s["clock_offsets_ms"]) == {"air", "bs", "agent-0-4", "agent-5-9"}
+    assert all(abs(v) < 5.0 for v in s["clock_offsets_ms"].values())   # one kernel clock: only the path's asymmetry
+    assert os.path.getsize(tmp_path / "ns1.mcap") > 0
+
+
+def test_lockstep_unchanged_by_delay_and_loss(tmp_path, reference):
+    """10 ms each way + 5 % frame loss on every link: TCP retransmits, lockstep waits; the same
+    trajectory, bit for bit, only slower."""
+    s, states, rtt = _run(tmp_path, delay_ms=10.0, jitter_ms=1.0, loss=0.05,
+                          extra={"emulation.phase_timeout_s": 30.0})
+    print(f"\n10 ms + U(0,1) ms each way, 5 % loss (RTT {rtt:.1f} ms): wall {s['wall_s']:.1f} s for {K} periods; "
+          f"max |multi - simulate| = {np.max(np.abs(states - reference.states)):.3g}")
+    assert rtt > 19.0
+    assert np.array_equal(states, reference.states)
+    assert s["lost_slots"] == 0 and s["state_error"] == reference.summary()["state_error"]
+
+
+def test_realtime_over_lossy_links_reports_what_it_lost(tmp_path):
+    """Real time (dt = 50 ms; 20 ms of it the agents' round trip) over 10 ms + 1 % loss: the run finishes and its counts are consistent."""
+    s, states, rtt = _run(tmp_path, delay_ms=10.0, jitter_ms=2.0, loss=0.01,
+                          extra={"emulation.clock": "realtime", "swarm.dt": 0.05, "swarm.periods": 60})
+    print(f"\nrealtime dt=50 ms over 10 ms + 1 % loss: misses {s['deadline_misses']} (bs {s['deadline_misses_bs']}), "
+          f"lost slots {s['lost_slots']}, dl lost {s['dl_lost_samples']}, offsets {s['clock_offsets_ms']}")
+    assert s["clock"] == "realtime"
+    assert s["deadline_misses"] == s["deadline_misses_bs"] + s["deadline_misses_agents"]
+    assert 0 <= s["lost_slots"] <= 6 * 60 and np.all(np.isfinite(states))
+    assert s["air"]["periods_ul"] >= 60   # the air may open one more period before the STOP reaches it
+
+
+def test_realtime_refused_when_an_offset_exceeds_the_bound(tmp_path):
+    """A bound no real path can meet (1 ns): the coordinator refuses with the offsets, and every host's
+    roles stop (the STOP it sends) instead of waiting for a START."""
+    lab = netns.Lab(4, seed=7)
+    try:
+        topo = write_topology(tmp_path / "topo.toml", "ns2", ROUTER, HOSTS,
+                              {**SC, "emulation.clock": "realtime", "emulation.clock_offset_max_ms": 1e-6})
+        rc, s, _, logs, host_rc = run_deployment(topo, tmp_path, [h for h, _, _ in HOSTS], lab_spawn(lab), timeout=120,
+                                                 router_host="h1")
+    finally:
+        lab.close()
+    assert rc == 2 and s is None
+    assert "refusing to start" in logs["start"] and "exceeds emulation.clock_offset_max_ms" in logs["start"]
+    assert all(c == 0 for h, c in host_rc.items()), host_rc   # they exited on the STOP, not killed
