@@ -59,6 +59,7 @@ def run(args) -> int:
         bus.subscribe(k)
     expected, clocked = dep.expected_alive(), dep.clocked()
     rc, col, t_start, t_end = 0, None, None, None
+    t_begin = time.time()
     try:
         problems = _wait_ready(bus, clock, expected, clocked, args.start_timeout, run_id, pre, em, sha, realtime)
         if problems:
@@ -95,7 +96,8 @@ def run(args) -> int:
     finally:
         bus.put(Control(run_id, 0, 0, "launcher", time.time_ns(), Command.STOP))
         finals_from = {"air", "bs"} | {n for n in clocked if n.startswith("agent")}
-        t_wait = time.time() + 10.0
+        t_stop = time.time()
+        t_wait = t_stop + 10.0
         while time.time() < t_wait and col is not None and not finals_from <= set(col.finals):
             for f in bus.drain(0.05):
                 col.add(f)
@@ -105,10 +107,10 @@ def run(args) -> int:
         return rc
     s = col.summary()
     s.update({"mcap": None, "run": run_id, "clock": em.clock, "exit_codes": {},
-              "wall_s": t_end - t_start, "launch_s": 0.0, "logs": None,
+              "wall_s": t_end - t_start, "launch_s": t_start - t_begin, "logs": None,
               "clock_offsets_ms": {n: r.get("offset_ms") for n, r in sorted(clock.reports.items())},
               "clock_delays_ms": {n: r.get("delay_ms") for n, r in sorted(clock.reports.items())},
-              "finals_missing": sorted(finals_from - set(col.finals))})
+              "finals_missing": sorted(finals_from - set(col.finals)), "stop_s": time.time() - t_stop})
     if args.states_out:
         np.save(args.states_out, col.states)
     if args.json:

@@ -50,7 +50,9 @@ def run(args) -> int:
     try:
         if "router" in host.roles:
             router = Child("router", ["router", "--topology", dep.path], logdir)
-            time.sleep(1.0)
+            t_end = time.time() + 30.0   # up when it says so (its roles would only time out connecting)
+            while router.proc.poll() is None and "isac-ota router:" not in router.tail() and time.time() < t_end:
+                time.sleep(0.1)
             if router.proc.poll() is not None:
                 print(f"isac-ota host {host.name}: the router exited rc={router.proc.returncode}\n{router.tail()}",
                       file=sys.stderr)

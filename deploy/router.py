@@ -21,6 +21,9 @@ import threading
 import time
 
 
+ACL_LOG = "zenoh::net::routing::interceptor::access_control=trace,warn"
+
+
 def add_arguments(p) -> None:
     p.add_argument("--topology", metavar="T.toml", help="take endpoints, TLS and access control from a deployment")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
@@ -30,6 +33,9 @@ def add_arguments(p) -> None:
     p.add_argument("--tls-key", metavar="PEM")
     p.add_argument("--no-mtls", action="store_true", help="TLS without client certificates (not with access control)")
     p.add_argument("--access-control", action="store_true", help="with --topology: per-process publish rules")
+    p.add_argument("--log-denials", action="store_true",
+                   help="log every access-control decision (zenoh's trace level: 'unauthorized' lines are the "
+                        "refused frames; costs one log line per routed message)")
     p.add_argument("--zenohd", action="store_true", help="run the official zenohd (on PATH) instead of the Python router")
     p.add_argument("--config-out", metavar="FILE", help="write the router's JSON5 config here and exit")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
@@ -63,6 +69,7 @@ def config_from_args(args) -> dict:
         if args.access_control or dep.tls.get("access_control"):
             acl = access_control(dep.senders(), run=dep.run)
         args.zenohd = args.zenohd or dep.zenohd
+        args.log_denials = args.log_denials or bool(dep.tls.get("log_denials"))
     elif args.access_control:
         from isac_ota.config import ConfigError
         raise ConfigError("--access-control needs --topology (the processes and their keys)")
@@ -93,6 +100,7 @@ def run(args) -> int:
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, lambda *_: stop.set())
     eps = ", ".join(conf["listen"]["endpoints"])
+    log_spec = ACL_LOG if args.log_denials else "warn"
     if args.zenohd:
         exe = shutil.which("zenohd")
         if exe is None:
@@ -102,7 +110,8 @@ def run(args) -> int:
         fd, path = tempfile.mkstemp(prefix="zenohd-", suffix=".json5")
         with os.fdopen(fd, "w") as fh:
             json.dump(conf, fh)
-        proc = subprocess.Popen([exe, "-c", path], stdin=subprocess.DEVNULL)
+        proc = subprocess.Popen([exe, "-c", path], stdin=subprocess.DEVNULL,
+                                env=dict(os.environ, RUST_LOG=os.environ.get("RUST_LOG", log_spec)))
         print(f"isac-ota router: zenohd pid {proc.pid} on {eps}", file=sys.stderr, flush=True)
         t_end = None if args.duration is None else time.time() + args.duration
         try:
@@ -121,6 +130,9 @@ def run(args) -> int:
                     proc.kill()
             os.remove(path)
         return 0
+    import zenoh
+
+    zenoh.init_log_from_env_or(log_spec)
     try:
         session = open_python_router(conf)
     except Exception as exc:   # bad endpoint, port in use, unreadable certificate

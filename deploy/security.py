@@ -80,10 +80,13 @@ def access_control(names, run: str = "*", prefix: str = keys.DEFAULT_PREFIX) -> 
 
 # ---------------------------------------------------------------------------------- certificates
 
-def make_certs(out: str, names, days: int = 30, ca_name: str = "isac-ota test CA") -> dict:
-    """A test CA and one certificate + key per name (CN = name, SAN = name, localhost, 127.0.0.1)
-    under ``out``: ca.pem, ca.key, <name>.pem, <name>.key.  The openssl command-line tool (the
-    `cryptography` package is not in this project's dependencies)."""
+def make_certs(out: str, names, days: int = 30, ca_name: str = "isac-ota test CA", sans: dict | None = None) -> dict:
+    """A test CA and one certificate + key per name (CN = name, SAN = name, localhost, 127.0.0.1 and
+    ``sans[name]``: the addresses a client dials, for the router) under ``out``: ca.pem, ca.key,
+    <name>.pem, <name>.key.  The openssl command-line tool (the `cryptography` package is not in this
+    project's dependencies)."""
+    import ipaddress
+
     if shutil.which("openssl") is None:
         raise RuntimeError("the openssl command is needed (apt-get install openssl)")
     os.makedirs(out, exist_ok=True)
@@ -102,7 +105,13 @@ def make_certs(out: str, names, days: int = 30, ca_name: str = "isac-ota test CA
         key, csr, pem = (os.path.join(out, f"{n}.{ext}") for ext in ("key", "csr", "pem"))
         ext = os.path.join(out, f"{n}.ext")
         with open(ext, "w") as fh:
-            fh.write(f"subjectAltName=DNS:{n},DNS:localhost,IP:127.0.0.1\n"
+            alt = [f"DNS:{n}", "DNS:localhost", "IP:127.0.0.1"]
+            for a in (sans or {}).get(n, []):
+                try:
+                    alt.append(f"IP:{ipaddress.ip_address(a)}")
+                except ValueError:
+                    alt.append(f"DNS:{a}")
+            fh.write(f"subjectAltName={','.join(dict.fromkeys(alt))}\n"
                      "basicConstraints=CA:FALSE\nkeyUsage=digitalSignature,keyEncipherment\n"
                      "extendedKeyUsage=serverAuth,clientAuth\n")
         sh("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes", "-keyout", key,
@@ -117,6 +126,13 @@ def make_certs(out: str, names, days: int = 30, ca_name: str = "isac-ota test CA
     return made
 
 
+def _endpoint_host(ep: str) -> str:
+    """tls/10.0.0.1:7447 -> 10.0.0.1 ([v6] too)."""
+    addr = ep.split("/", 1)[-1].split("#")[0]
+    host = addr.rsplit(":", 1)[0]
+    return host.strip("[]")
+
+
 def add_arguments(p) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="directory for ca.pem and <name>.pem/.key")
     p.add_argument("--topology", metavar="T.toml", help="one certificate per process of this deployment (+ router)")
@@ -127,15 +143,18 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     names = [n.strip() for n in args.names.split(",") if n.strip()]
+    sans: dict = {}
     if args.topology:
         from deploy.topology import Deployment
 
-        names += sorted(Deployment.load(args.topology).senders()) + ["router"]
+        dep = Deployment.load(args.topology)
+        names += sorted(dep.senders()) + ["router"]
+        sans["router"] = [_endpoint_host(e) for e in dep.router + dep.router_listen]
     if not names:
         names = ["launcher", "air", "bs", "recorder", "router", "agent-0-9"]
     names = sorted(set(names))
     try:
-        made = make_certs(args.out, names, days=args.days)
+        made = make_certs(args.out, names, days=args.days, sans=sans)
     except RuntimeError as exc:
         print(f"isac-ota certs: {exc}", file=sys.stderr)
         return 1

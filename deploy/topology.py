@@ -221,7 +221,7 @@ class Deployment:
         out = {}
         for h in self.hosts:
             for r in h.roles:
-                if r.startswith("agent:"):
+                if r.startswith("agent:") or r == "router":   # the router is infrastructure, no sender
                     continue
                 out[r] = h.name
             for lo, hi in h.agents():

@@ -50,12 +50,13 @@ def run_deployment(topo: str, tmp, host_names, spawn, timeout: float = 300.0, ro
     states = os.path.join(str(tmp), "states.npy")
     try:
         procs[router_host] = spawn(router_host, py + ["host", "--topology", topo, "--name", router_host,
-                                                      "--out-dir", str(tmp)],
+                                                      "--out-dir", str(tmp), "--logs", os.path.join(str(tmp), router_host)],
                                    os.path.join(str(tmp), f"{router_host}.log"))
         time.sleep(1.5)
         for h in host_names:
             if h != router_host:
-                procs[h] = spawn(h, py + ["host", "--topology", topo, "--name", h, "--out-dir", str(tmp)],
+                procs[h] = spawn(h, py + ["host", "--topology", topo, "--name", h, "--out-dir", str(tmp),
+                                          "--logs", os.path.join(str(tmp), h)],
                                  os.path.join(str(tmp), f"{h}.log"))
         out = os.path.join(str(tmp), "start.json")
         t0 = time.time()

@@ -35,9 +35,13 @@ def _expand(path: str, name: str) -> str:
     return os.path.abspath(os.path.expanduser(path.replace("{name}", name))) if path else ""
 
 
-def tls_settings(ca: str = "", cert: str = "", key: str = "", name: str = "", mtls: bool = True) -> dict:
+def tls_settings(ca: str = "", cert: str = "", key: str = "", name: str = "", mtls: bool = True,
+                 verify_name: bool = True) -> dict:
     """The ``transport/link/tls`` block: the CA every side verifies against, and this process's
-    certificate and key (used both to listen and to connect; with ``mtls`` the listener demands one)."""
+    certificate and key (used both to listen and to connect; with ``mtls`` the listener demands one).
+    ``verify_name``: a client checks that the router's certificate names the address it dialled (so
+    another certificate of the same CA cannot pose as the router; `isac-ota certs --topology` puts
+    the router's addresses in its certificate)."""
     ca, cert, key = _expand(ca, name), _expand(cert, name), _expand(key, name)
     for what, p in (("CA", ca), ("certificate", cert), ("key", key)):
         if p and not os.path.isfile(p):
@@ -48,7 +52,7 @@ def tls_settings(ca: str = "", cert: str = "", key: str = "", name: str = "", mt
         raise ConfigError("TLS: give both a certificate and its key, or neither")
     if mtls and not cert:
         raise ConfigError("mutual TLS needs this process's certificate and key (emulation.tls_cert / tls_key)")
-    out = {"root_ca_certificate": ca, "enable_mtls": bool(mtls), "verify_name_on_connect": False}
+    out = {"root_ca_certificate": ca, "enable_mtls": bool(mtls), "verify_name_on_connect": bool(verify_name)}
     if cert:
         out.update({"listen_certificate": cert, "listen_private_key": key,
                     "connect_certificate": cert, "connect_private_key": key})
