@@ -75,8 +75,7 @@ def build_config(mode: str = "peer", listen=None, connect=None, *, multicast: bo
 
     listen_eps, connect_eps = endpoints(listen), endpoints(connect)
     c.insert_json5("mode", json.dumps(mode))
-    if not multicast or not config_file:
-        c.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
+    c.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))   # on only when asked for
     if listen_eps:
         c.insert_json5("listen/endpoints", json.dumps(listen_eps))
     elif not from_file("listen/endpoints"):
