@@ -28,12 +28,13 @@ import sys
 import time
 
 from isac_ota.protocol import Kind, keys, message_class, seal
+from isac_ota.runtime.session import add_session_arguments
 
 _TRAILER = 6
 
 
 def add_arguments(p) -> None:
-    from isac_ota.runtime.role import connect_arguments, multicast_arguments
+    from isac_ota.runtime.role import connect_arguments
 
     p.add_argument("log", metavar="LOG.mcap", help="the log to publish")
     g = p.add_mutually_exclusive_group()
@@ -48,7 +49,7 @@ def add_arguments(p) -> None:
     p.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="the log's key prefix")
     p.add_argument("--restamp", action="store_true", help="set every frame's t_send_ns to the replay time")
     connect_arguments(p)
-    multicast_arguments(p)
+    add_session_arguments(p)
     p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config file")
     p.add_argument("--wait", action="append", default=[], metavar="ROLE",
                    help="wait for a live process of this role in the target run before starting")
@@ -197,7 +198,7 @@ def run(args) -> int:
     import zenoh
 
     from isac_ota.mcaplog.read import LogError
-    from isac_ota.runtime.role import session_config
+    from isac_ota.runtime.session import config_from_args
 
     from .logmeta import damage_message, warn
 
@@ -217,7 +218,7 @@ def run(args) -> int:
         print(f"isac-ota replay: {exc}", file=sys.stderr)
         return 2
     try:
-        session = zenoh.open(session_config(args))
+        session = zenoh.open(config_from_args(args, "replay"))
     except Exception as exc:
         print(f"isac-ota replay: cannot open Zenoh session: {exc}", file=sys.stderr)
         return 2

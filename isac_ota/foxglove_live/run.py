@@ -15,14 +15,14 @@ import threading
 import time
 
 from isac_ota.protocol import Command, Kind, keys
-from isac_ota.runtime.role import session_config
+from isac_ota.runtime.session import add_session_arguments, config_from_args
 
 log = logging.getLogger("foxglove_live")
 DEFAULT_PORT = 8765   # Foxglove's default for a WebSocket connection
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from isac_ota.runtime.role import connect_arguments, multicast_arguments
+    from isac_ota.runtime.role import connect_arguments
 
     p.add_argument("--run", metavar="ID", help="run id (the <run> of the key space; required)")
     p.add_argument("--run-id", dest="run", help=argparse.SUPPRESS)
@@ -30,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=int, default=DEFAULT_PORT, help="WebSocket port (0: any free port)")
     p.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="key prefix")
     connect_arguments(p)
-    multicast_arguments(p)
+    add_session_arguments(p)
     p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config file")
     p.add_argument("--config", metavar="FILE", help="scenario (TOML or JSON): places the BS and the sensed object")
     p.add_argument("--id", dest="ident", default="0", help="id in alive/foxglove/<id>")
@@ -60,7 +60,7 @@ def run(args) -> int:
     stop = threading.Event()
     old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        session = zenoh.open(session_config(args))
+        session = zenoh.open(config_from_args(args, "foxglove"))
     except Exception as exc:  # bad endpoint, port in use
         print(f"isac-ota foxglove-live: cannot open Zenoh session: {exc}", file=sys.stderr)
         return 2

@@ -16,20 +16,20 @@ import threading
 import time
 
 from isac_ota.protocol import keys
-from isac_ota.runtime.role import session_config
+from isac_ota.runtime.session import add_session_arguments, config_from_args
 
 log = logging.getLogger("recorder")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from isac_ota.runtime.role import connect_arguments, multicast_arguments
+    from isac_ota.runtime.role import connect_arguments
 
     parser.add_argument("--run", metavar="ID", help="run id (the <run> of the key space; required)")
     parser.add_argument("--run-id", dest="run", help=argparse.SUPPRESS)
     parser.add_argument("--out", required=True, metavar="LOG.mcap", help="MCAP file to write")
     parser.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="key prefix")
     connect_arguments(parser)
-    multicast_arguments(parser)
+    add_session_arguments(parser)
     parser.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config file")
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     parser.add_argument("--config", default=None, metavar="FILE",
@@ -84,7 +84,8 @@ def run(args) -> int:
 
     old = {s: signal.signal(s, _signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        session = zenoh.open(session_config(args))
+        em = (scenario or {}).get("emulation") if isinstance(scenario, dict) else None
+        session = zenoh.open(config_from_args(args, "recorder", em))
     except Exception as exc:  # zenoh.ZError: bad endpoint, port in use
         print(f"isac-ota record: cannot open Zenoh session: {exc}", file=sys.stderr)
         return 2

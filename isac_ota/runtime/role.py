@@ -62,21 +62,6 @@ def connect_arguments(g, listen_help: str = "Zenoh endpoints to listen on, comma
                    help=listen_help)
 
 
-def multicast_arguments(parser) -> None:
-    """Zenoh multicast scouting: off unless asked for (loopback only by default, like the roles)."""
-    parser.add_argument("--multicast", action="store_true",
-                        help="enable Zenoh multicast scouting (finds peers on the LAN without --connect)")
-    parser.add_argument("--no-multicast", dest="multicast", action="store_false", help=argparse.SUPPRESS)
-
-
-def session_config(args):
-    """The Zenoh config of record / replay: the endpoints given, else listening on loopback only."""
-    from isac_ota.runtime.bus import LOOPBACK, zenoh_config
-
-    listen = args.listen or ([] if args.connect or args.multicast or args.zenoh_config else [f"tcp/{LOOPBACK}:0"])
-    return zenoh_config(args.connect or [], listen, args.multicast, config_file=args.zenoh_config)
-
-
 def role_scenario(args):
     """The scenario of a role: --scenario-json (from the launcher) or the usual scenario flags."""
     from isac_ota.config import Scenario
@@ -154,7 +139,8 @@ def finish(bus, core, loop, rc: int) -> int:
               # frames still queued (undecoded) when the process stopped are counted apart
               "handled": getattr(loop, "handled", None), "unhandled": bus.received - getattr(loop, "handled", 0),
               "queued_at_exit": bus.inbox.qsize() if hasattr(bus, "inbox") else None,
-              "loop": loop.timing.report() if hasattr(loop, "timing") else {}, "t0": getattr(core, "t0", None)}
+              "loop": loop.timing.report() if hasattr(loop, "timing") else {}, "t0": getattr(core, "t0", None),
+              "clock": getattr(bus, "clock", None)}
     try:
         period = min(int(getattr(core, "k", 0)), 10_000_000)
         bus.put(Diag(bus.run, period, 0, bus.sender, 0, extra=report))
