@@ -392,6 +392,25 @@ def test_isac_ota_run_log_analysed(tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
     assert json.loads(r.stdout)["reproduced"]
+    # the default run is batched (POSE_BATCH): its recorded Foxglove channels have every UAV and period
+    assert {m.kind for m in LogReader(out, decode=False) if m.kind is not None} >= {Kind.POSE_BATCH}
+    _check_foxglove(out, 4, 30, logs=False)
+    # converting a log that has them already writes each derived channel once
+    conv = tmp_path / "conv.mcap"
+    c = subprocess.run([sys.executable, "-m", "deploy.cli", "analyze", str(out), "--no-plots", "--foxglove", str(conv)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert c.returncode == 0, c.stderr
+    _check_foxglove(conv, 4, 30, logs=False)
+    from mcap.reader import make_reader
+    for path in (out, conv):
+        with open(path, "rb") as fh:
+            summ = make_reader(fh).get_summary()
+        topics = [ch.topic for ch in summ.channels.values()]
+        assert len(topics) == len(set(topics)), path
+        names = [sc.name for sc in summ.schemas.values()]
+        assert len(names) == len(set(names)), path
+        assert all(t.startswith("/") for t in topics) and not any(run_summary["run"] in t for t in topics)
+    assert _counts(conv) == _counts(out)
 
 
 def test_analysis_skips_periods_without_an_uplink_estimate():
@@ -439,25 +458,6 @@ def test_commanded_vs_achieved_acceleration_series(tmp_path):
     _, ach, _, _ = ra.acc_ach.arrays()
     assert len(cmd) == 50 and np.allclose(cmd, 2.0) and np.allclose(ach, 1.0)
     assert plot_accel([ra], str(tmp_path)).endswith("accel.png")
-    # the default run is batched (POSE_BATCH): its recorded Foxglove channels have every UAV and period
-    assert {m.kind for m in LogReader(out, decode=False) if m.kind is not None} >= {Kind.POSE_BATCH}
-    _check_foxglove(out, 4, 30, logs=False)
-    # converting a log that has them already writes each derived channel once
-    conv = tmp_path / "conv.mcap"
-    c = subprocess.run([sys.executable, "-m", "deploy.cli", "analyze", str(out), "--no-plots", "--foxglove", str(conv)],
-                       cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert c.returncode == 0, c.stderr
-    _check_foxglove(conv, 4, 30, logs=False)
-    from mcap.reader import make_reader
-    for path in (out, conv):
-        with open(path, "rb") as fh:
-            summ = make_reader(fh).get_summary()
-        topics = [ch.topic for ch in summ.channels.values()]
-        assert len(topics) == len(set(topics)), path
-        names = [sc.name for sc in summ.schemas.values()]
-        assert len(names) == len(set(names)), path
-        assert all(t.startswith("/") for t in topics) and not any(run_summary["run"] in t for t in topics)
-    assert _counts(conv) == _counts(out)
 
 
 def _counts(path):
