@@ -9,6 +9,8 @@ sends STOP and prints the same summary (plus each role's clock offset).
 """
 from __future__ import annotations
 
+import argparse
+
 import json
 import sys
 import time
@@ -17,15 +19,16 @@ import numpy as np
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--topology", required=True, metavar="T.toml")
-    p.add_argument("--run-id", metavar="ID", help="override the topology's run id")
+    p.add_argument("--topology", required=True, metavar="T.toml", help="the deployment: hosts, their roles, the Zenoh router (docs/architecture.md)")
+    p.add_argument("--run", dest="run_id", metavar="ID", help="override the topology's run id")
+    p.add_argument("--run-id", dest="run_id", help=argparse.SUPPRESS)
     p.add_argument("--start-timeout", type=float, default=120.0, metavar="S",
                    help="wait this long for every role to be alive and clocked")
     p.add_argument("--stall-timeout", type=float, default=None, metavar="S",
                    help="abort when no period completes for S (default: 3 phase timeouts + 10 s)")
     p.add_argument("--states-out", metavar="FILE.npy", help="write the (K+1, N, 6) state trajectory")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    p.add_argument("--log-level", default="WARNING")
+    p.add_argument("--log-level", default="WARNING", help="log level of the started processes")
 
 
 def run(args) -> int:

@@ -7,6 +7,8 @@ stop its processes.  A host with only the router runs until it is signalled.
 """
 from __future__ import annotations
 
+import argparse
+
 import json
 import os
 import signal
@@ -16,11 +18,12 @@ import time
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--topology", required=True, metavar="T.toml")
+    p.add_argument("--topology", required=True, metavar="T.toml", help="the deployment: hosts, their roles, the Zenoh router (docs/architecture.md)")
     p.add_argument("--name", required=True, metavar="HOST", help="which [[host]] of the topology this is")
-    p.add_argument("--run-id", metavar="ID", help="override the topology's run id")
+    p.add_argument("--run", dest="run_id", metavar="ID", help="override the topology's run id")
+    p.add_argument("--run-id", dest="run_id", help=argparse.SUPPRESS)
     p.add_argument("--out-dir", default=".", metavar="DIR", help="where the recorder writes <run>.mcap")
-    p.add_argument("--log-level", default="WARNING")
+    p.add_argument("--log-level", default="WARNING", help="log level of the started processes")
     p.add_argument("--logs", metavar="DIR", help="keep the processes' logs here (default: a temporary directory)")
 
 

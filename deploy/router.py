@@ -28,9 +28,9 @@ def add_arguments(p) -> None:
     p.add_argument("--topology", metavar="T.toml", help="take endpoints, TLS and access control from a deployment")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="listen endpoint (repeatable; default tcp/127.0.0.1:7447, or the topology's router_listen)")
-    p.add_argument("--tls-ca", metavar="PEM")
+    p.add_argument("--tls-ca", metavar="PEM", help="TLS: the CA certificate the clients' certificates are checked against")
     p.add_argument("--tls-cert", metavar="PEM", help="the router's certificate")
-    p.add_argument("--tls-key", metavar="PEM")
+    p.add_argument("--tls-key", metavar="PEM", help="the router's private key")
     p.add_argument("--no-mtls", action="store_true", help="TLS without client certificates (not with access control)")
     p.add_argument("--access-control", action="store_true", help="with --topology: per-process publish rules")
     p.add_argument("--log-denials", action="store_true",

@@ -138,7 +138,7 @@ def add_arguments(p) -> None:
     p.add_argument("--topology", metavar="T.toml", help="one certificate per process of this deployment (+ router)")
     p.add_argument("--names", default="", metavar="A,B,...",
                    help="certificate names (default with no topology: launcher,air,bs,recorder,router,agent-0-9)")
-    p.add_argument("--days", type=int, default=30)
+    p.add_argument("--days", type=int, default=30, help="validity of the certificates in days")
 
 
 def run(args) -> int:
