@@ -40,6 +40,12 @@ def run_gamma(scenario) -> float:
     return ctl.uplink_gamma(scenario, initial_state(scenario) - make_reference(scenario, 1).x[0])
 
 
+def _power_field(p: float) -> dict:
+    """DIAG extra ``dl_power_w_max``: the period's largest expected per-antenna transmit power, W
+    (absent for the ideal downlink, which transmits nothing physical)."""
+    return {"dl_power_w_max": float(p)} if math.isfinite(p) else {}
+
+
 @dataclass
 class _Up:
     k: int
@@ -285,7 +291,8 @@ class BSCore:
                               deadline_miss=bool(miss), deadline_misses_total=miss_tot,
                               solver_status=status, solver_iterations=iters, objective=obj,
                               extra={"csi_missing_total": self.stats["csi_missing"],
-                                     "timed_out": bool(timed_out)})))
+                                     "timed_out": bool(timed_out),
+                                     **_power_field(down.dl_power_w_max)})))
             if self.ideal:
                 out.append((now, Sensing(self.run, k, 0, self.sender, 0, float(up.alpha_ul), NO_ESTIMATE,
                                          NO_ESTIMATE)))

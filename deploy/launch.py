@@ -463,6 +463,9 @@ class Collector:
         if self.snr:
             out["min_sensing_snr_db"] = float(min(self.snr.values()))
         d = [x for x in self.bs_diag.values() if x.solver_status not in ("skipped", "failed")]
+        pw = [x.extra["dl_power_w_max"] for x in d if "dl_power_w_max" in x.extra]
+        if pw:
+            out["dl_power_w_max"] = float(max(pw))
         out["timings_ms"] = {}
         if d:
             out["timings_ms"] = {"uplink": float(np.median([x.t_uplink_ms for x in d])),

@@ -102,8 +102,8 @@ class DownlinkConfig:
     mode: str = _f("sca", choices=("sca", "ideal"), doc="sca: Algorithm 2; ideal: u delivered exactly")
     solver: str = _f("fast", choices=("fast", "cvxpy"), doc="P2-2 solver: fast (dual interior point) or cvxpy (the reference)")
     gamma_snr_db: float = _f(20.0, lo=-100.0, hi=200.0, doc="gamma_SNR dB (paper: 10..70)")
-    power_form: str = _f("normalised", choices=("normalised", "per-slot", "printed"),
-                         doc="per-antenna power (NOTES 10): normalised: u[t] scaled to unit power (scale known to the UAVs) under the paper's row-norm constraint; per-slot: actual |[W u[t]]_m|^2+|v_m|^2; printed: row norm on the raw u")
+    power_form: str = _f("per-slot", choices=("normalised", "per-slot", "printed"),
+                         doc="per-antenna power (NOTES 10): per-slot (default): what each antenna actually radiates in each slot, |[W u[t]]_m|^2+|v_m|^2 <= P_BS; normalised: u[t] scaled to unit power (scale known to the UAVs) under the paper's row-norm constraint (exceeds P_BS in what is radiated, see docs/model.md); printed: row norm on the raw u")
     snr_noise: str = _f("Nr", choices=("Nr", "printed"), doc="SNR denominator Nr sigma^2 (NOTES 9) or N sigma^2 as printed")
     taylor: str = _f("corrected", choices=("corrected", "printed"), doc="SCA minoriser (NOTES 11)")
     sca_max_iter: int = _f(20, lo=1, hi=1000, doc="SCA iteration cap")

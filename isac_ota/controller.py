@@ -123,6 +123,7 @@ class DownlinkResult:
     scale: np.ndarray             # (3,) what each UAV multiplies slot t by: a, or a s_t (normalised form)
     solution: object | None       # DownlinkSolution (None for the ideal downlink)
     t_solve_ms: float = 0.0
+    dl_power_w_max: float = float("nan")   # max expected per-antenna power of the 3 slots, W (nan: ideal)
 
 
 @dataclass
@@ -209,7 +210,8 @@ class BSController:
         t1 = time.perf_counter()
         self.warm = sol
         zeta = sol.zeta(u_slots, s)
-        return DownlinkResult(wire(zeta), float(sol.a), np.asarray(sol.uav_scale, float), sol, 1e3 * (t1 - t0))
+        return DownlinkResult(wire(zeta), float(sol.a), np.asarray(sol.uav_scale, float), sol, 1e3 * (t1 - t0),
+                              sol.dl_power_w_max(u_slots))
 
     def sense_downlink(self, echo: np.ndarray) -> mu.MusicResult:
         """MUSIC on the 3 downlink echo snapshots, a = psi(alpha, Nr)."""

@@ -33,6 +33,7 @@ class SimResult:
     alpha_dl: list = field(default_factory=list)
     alpha_true: float = float("nan")
     snr_db: list = field(default_factory=list)         # min achieved downlink sensing SNR per period
+    dl_power_w: list = field(default_factory=list)     # per period: max expected per-antenna DL power, W
     timings_ms: dict = field(default_factory=dict)
     spectra: dict = field(default_factory=dict)        # last MUSIC spectra (grid, ul, dl)
 
@@ -52,6 +53,8 @@ class SimResult:
             out["sensing_error_dl_rad"] = float(np.mean(np.abs(np.array(self.alpha_dl) - self.alpha_true)))
         if self.snr_db:
             out["min_sensing_snr_db"] = float(np.min(self.snr_db))
+        if self.dl_power_w:
+            out["dl_power_w_max"] = float(np.max(self.dl_power_w))
         out["timings_ms"] = {k: float(np.median(v)) for k, v in self.timings_ms.items() if v}
         return out
 
@@ -148,6 +151,7 @@ def _isac_period(scenario, bs: ctl.BSController, ch, e, k, gamma, res: SimResult
         res.spectra["dl"] = dres.spectrum_db
         if down.solution is not None:
             res.snr_db.append(float(10 * np.log10(np.min(down.solution.snr))))
+            res.dl_power_w.append(float(down.dl_power_w_max))
     res.spectra["grid"] = bs.grid
     res.spectra["ul"] = up.spectrum_db
     return np.stack([ctl.uav_acceleration(Z[n], down.scale) for n in range(N)])

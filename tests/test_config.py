@@ -18,7 +18,7 @@ def test_defaults_are_table_one():
     assert math.isclose(s.sigma2, 1e-11)
     # the corrected readings are the defaults
     assert s.channel.angle_convention == "corrected" and s.uplink.w_form == "corrected"
-    assert s.radar.beta_mode == "amplitude" and s.downlink.power_form == "normalised"
+    assert s.radar.beta_mode == "amplitude" and s.downlink.power_form == "per-slot"
     assert s.downlink.snr_noise == "Nr" and s.downlink.taylor == "corrected"
 
 

@@ -114,7 +114,7 @@ def test_p21_dual_and_sca_fallback_agree(monkeypatch):
     """With the P2-1 dual switched off the fast path is the SCA (Algorithm 2); both reach the same
     optimum within 1e-4 (the SCA from above)."""
     u, H, G = instance(10, 12, 11)
-    cfg = DownlinkConfig(solver="fast", sca_max_iter=200, sca_tol=1e-9)
+    cfg = DownlinkConfig(solver="fast", power_form="normalised", sca_max_iter=200, sca_tol=1e-9)
     gamma = 10 ** ((cap_db(u, G, cfg) - 3.0) / 10)
     p21 = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg)
     monkeypatch.setattr(dl, "_P21_DUAL", False)
@@ -130,7 +130,7 @@ def test_p21_dual_warm_start_skips_step0():
     """After two SNR-active periods the next one goes straight to the P2-1 dual from the last
     multipliers (no step 0) and reaches the cold-start optimum."""
     u, H, G = instance(10, 12, 11)
-    cfg = DownlinkConfig(solver="fast")
+    cfg = DownlinkConfig(solver="fast", power_form="normalised")
     gamma = 10 ** ((cap_db(u, G, cfg) - 3.0) / 10)
     rng = np.random.default_rng(3)
     warm = None
@@ -213,20 +213,94 @@ def test_infeasible_gamma_raises_with_cap():
     check_feasible(sol, u, 0.98 * lo, "normalised")
 
 
-def test_per_slot_routes_to_reference():
-    u, H, G = instance(4, 6, 5)
+@pytest.mark.parametrize("N,Nt,seed,margin_db", [(6, 10, 0, 60.0), (6, 10, 1, 10.0), (8, 12, 2, 8.0), (8, 10, 13, 1.0)])
+def test_per_slot_fast_matches_cvxpy(N, Nt, seed, margin_db):
+    """Per-slot power (the default): the fast path (SNR-free dual, P2-1's own dual with 3 Nt + 3
+    multipliers, else the SCA from its best point) is feasible to 1e-9 and within 1e-4 of (or below)
+    the cvxpy reference.  (Measured, not tested: on (10, 12, 11, 3 dB) and (12, 16, 12, 12 dB) the
+    uncertified periods' SCA ends 3e-3 above the reference's, a different local optimum.)"""
+    u, H, G = instance(N, Nt, seed)
+    gamma = 10 ** ((cap_db(u, G, DownlinkConfig(power_form="per-slot")) - margin_db) / 10)
+    ref, fast = pair(u, H, G, gamma, "per-slot")
+    for sol in (ref, fast):
+        check_feasible(sol, u, gamma, "per-slot", tol=1e-9)
+    assert fast.solver == "fast" and fast.method in ("snr-free", "p21-dual", "sca")
+    if fast.method in ("snr-free", "p21-dual"):
+        assert fast.gap <= 1e-6 and fast.objective * (1 - fast.gap) <= ref.objective * (1 + 1e-7)
+    assert fast.objective <= ref.objective * (1 + 1e-4)
+
+
+def test_per_slot_reduction_equals_the_literal_problem():
+    """The reduced P2-2 in X = W us^T (downlink_slot.cvxpy_p22) has the optimum of the literal P2-2 in W."""
+    from isac_ota.math import downlink_slot as dsl
+
+    u, H, G = instance(5, 8, 4)
+    cfg = DownlinkConfig(solver="cvxpy", power_form="per-slot")
+    gamma = 10 ** ((cap_db(u, G, cfg) - 6.0) / 10)
+    d = dl._prepare(u, H, G, SIGMA2, gamma, 1.0, cfg)
+    sd = dsl.SlotData(d)
+    W0, v0, a0 = dl._initial_point(d)
+    Wl, vl, al = dl._repair(d, *dl._cvxpy_p22(d, W0, v0, a0))
+    Xr, vr, ar = dsl.cvxpy_p22(sd, W0 @ d.us.T, v0)
+    fl, fr = dl._objective(d, Wl, vl, al), sd.objective(Xr, vr, ar)
+    assert abs(fl - fr) <= 1e-5 * fl
+    # the W of the reduced point carries its slots and has its objective
+    Wr = sd.W_of(Xr)
+    assert np.allclose(Wr @ d.us.T, Xr, atol=1e-12 * np.abs(Xr).max())
+    assert dl._objective(d, Wr, vr, ar) == pytest.approx(fr, rel=1e-10)
+
+
+def test_per_slot_dual_derivatives():
+    """SlotData: the gradient (-p, |c|^2) and Hessian of -phi match finite differences."""
+    from isac_ota.math import downlink_slot as dsl
+
+    u, H, G = instance(5, 8, 7)
+    d = dl._prepare(u, H, G, SIGMA2, 1e5, 1.0, DownlinkConfig(power_form="per-slot"))
+    sd = dsl.SlotData(d)
+    rng = np.random.default_rng(0)
+    z = 1e-2 + np.abs(rng.standard_normal(sd.P + 3)) * 1e-2
+    z[sd.P:] *= 1e-3
+    ev = sd.complete(sd.domain(z.copy()))
+
+    def phi(z):
+        return sd.phi(sd.complete(sd.domain(z.copy()), hess=False))
+
+    def grad(z):
+        return sd.complete(sd.domain(z.copy()))["grad"]
+
+    n, h = z.size, 1e-7
+    I = np.eye(n)
+    gn = np.array([(phi(z + h * I[i]) - phi(z - h * I[i])) / (2 * h) for i in range(n)])
+    assert np.abs(-gn - ev["grad"]).max() <= 1e-6 * np.abs(gn).max()
+    Hn = np.column_stack([(grad(z + h * I[i]) - grad(z - h * I[i])) / (2 * h) for i in range(n)])
+    assert np.abs(Hn - ev["H"]).max() <= 1e-5 * np.abs(Hn).max()
+
+
+def test_per_slot_deadline_returns_a_feasible_point():
+    u, H, G = instance(10, 12, 11)
+    cfg = DownlinkConfig(power_form="per-slot")
+    gamma = 10 ** ((cap_db(u, G, cfg) - 3.0) / 10)
+    import time
+    sol = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg, deadline=time.perf_counter() + 1e-4)
+    assert sol.status in ("time-limit", "optimal")
+    check_feasible(sol, u, gamma, "per-slot", tol=1e-9)
+
+
+def test_rank_deficient_slots_use_the_literal_reference():
+    u, H, G = instance(2, 6, 5)            # N = 2 < 3 slots: us us^T singular, no reduction
     sol = dl.solve_downlink(u, H, G, SIGMA2, 10.0, 1.0, DownlinkConfig(solver="fast", power_form="per-slot",
                                                                        sca_max_iter=3))
     assert sol.solver == "cvxpy"
     check_feasible(sol, u, 10.0, "per-slot")
+    u, H, G = instance(4, 6, 5)
     sol = dl.solve_downlink(u, H, G, SIGMA2, 10.0, 1.0, DownlinkConfig(solver="cvxpy", taylor="printed",
-                                                                       snr_noise="printed", sca_max_iter=3))
+                                                                       snr_noise="printed", sca_max_iter=3,
+                                                                       power_form="normalised"))
     assert sol.status in ("optimal", "max_iter", "snr-violated")
-
 
 def test_warm_start_reuses_multipliers():
     u, H, G = instance(6, 10, 8)
-    cfg = DownlinkConfig(solver="fast")
+    cfg = DownlinkConfig(solver="fast", power_form="normalised")
     a = dl.solve_downlink(u, H, G, SIGMA2, 100.0, 1.0, cfg)
     b = dl.solve_downlink(u * 1.01, H, G, SIGMA2, 100.0, 1.0, cfg, warm=a)
     assert "z_free" in a._warm and b.gap <= 1e-6

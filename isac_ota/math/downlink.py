@@ -143,6 +143,16 @@ class DownlinkSolution:
         u = np.asarray(u_slots, float) / self.slot_scale[:, None]
         return self.W_T @ u.T + np.outer(self.v, np.asarray(s))
 
+    def slot_power(self, u_slots: np.ndarray) -> np.ndarray:
+        """(Nt, 3) expected per-antenna power of the transmitted slots, W: |[W_T u~[t]/s_t]_m|^2 + |v_m|^2
+        (E|s[t]|^2 = 1, the radar symbol independent of the data), whatever ``power_form`` constrained."""
+        X = self.W_T @ (np.asarray(u_slots, float) / self.slot_scale[:, None]).T
+        return np.abs(X) ** 2 + (np.abs(self.v) ** 2)[:, None]
+
+    def dl_power_w_max(self, u_slots: np.ndarray) -> float:
+        """max over antennas and slots of ``slot_power``: what the BS radiates at most, W (vs P_BS)."""
+        return float(np.max(self.slot_power(u_slots)))
+
     @property
     def uav_scale(self) -> np.ndarray:
         """(3,) the UAVs' receive scaling per slot: u_t^(n) = uav_scale[t] z_t^(n) (= a s_t)."""
@@ -1229,10 +1239,14 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm=None,
     d = _prepare(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg)
     _check_cap(d, cfg, u_slots, G, sigma2)
     solver = cfg.solver
-    if solver == "fast" and d.form != "rows":
-        solver = "cvxpy"          # per-slot power rows: no dual fast path, the reference solver is used
     ws = warm._warm if (warm is not None and getattr(warm, "_warm", None) is not None
                         and warm._warm.get("shape") == (d.Nt, d.N) and warm._warm.get("form") == d.form) else None
+    if d.form == "slot":
+        out = _solve_per_slot(d, cfg, G, t_start, ws, deadline, solver)
+        if out is not None:
+            return out
+        # the slots' symbols are linearly dependent (e.g. N < 3): the literal cvxpy statement in W
+        solver = "cvxpy"
     # the generic initial point is only needed by the cvxpy path and the SCA fallback (0.4 ms at N=50)
     hist: list = []
     W = v = a = None
@@ -1380,6 +1394,7 @@ _BLOW = 1.5
 # an Nt x Nt inverse per iteration (60 dB replay: median 16.0 -> 13.4 ms, the same certified periods;
 # the certificate does not depend on it)
 _GV_HESS = 1e-3
+_SLOT_WARM_P21 = False
 
 
 def _steer_point(d: _Data, Wf, vf):
@@ -1510,7 +1525,7 @@ def _finish(d: _Data, W, v, a, hist, it, solver, status, G, t_start, info=None, 
     w = {"W": W, "v": v, "shape": (d.Nt, d.N), "form": d.form, "snr_active": active,
          # consecutive SNR-active periods: from 2 on the next period skips step 0 (see solve_downlink)
          "active_run": (ws.get("active_run", 0) + 1 if ws is not None else 1) if active else 0}
-    for key in ("z_free", "z_sca", "z_nc", "tau_nc"):   # dual warm starts: keep the last known multipliers
+    for key in ("z_free", "z_sca", "z_nc", "tau_nc", "z_slot_free", "z_slot", "tau_slot", "z_slot_sca"):   # dual warm starts: keep the last known multipliers
         val = info.get(key)
         if val is None and ws is not None:
             val = ws.get(key)
@@ -1518,3 +1533,98 @@ def _finish(d: _Data, W, v, a, hist, it, solver, status, G, t_start, info=None, 
             w[key] = val
     sol._warm = w
     return sol
+
+
+def _solve_per_slot(d: _Data, cfg, G, t_start, ws, deadline, solver):
+    """P2-1 with the per-slot power rows (``downlink_slot``): the reduced problem in X = W us^T.
+
+    fast: the SNR-free dual (3 Nt multipliers); if its optimum meets the true SNR it is optimal
+    ('snr-free').  Otherwise P2-1's own dual from those multipliers (or, after two SNR-active periods,
+    from last period's); a relative gap <= 1e-6 is a certified optimum ('p21-dual').  An uncertified
+    period returns the best feasible point found when a deadline is set ('time-limit'), else runs the
+    SCA (Algorithm 2) with cvxpy in the reduced variables from it ('sca', at most cfg.sca_max_iter
+    P2-2 solves).  cvxpy: step 0 and the SCA in the reduced variables.  None when the reduction does
+    not apply (rank(us) < 3)."""
+    from isac_ota.math import downlink_slot as dsl
+
+    sd = dsl.SlotData(d)
+    if not sd.ok:
+        return None
+    sc = d.obj_scale
+    info: dict = {"gap": float("nan"), "ipm_iters": 0}
+    zero = np.zeros(d.Nt, complex)
+
+    def done(X, v, a, hist, it, status, method):
+        info["method"] = method
+        return _finish(d, sd.W_of(X), v, a, [sc * h for h in hist], it, solver, status, G, t_start, info, ws)
+
+    def snr_ok(X, v, a):
+        return np.min(sd.snr_terms(X, v)) >= d.q * a * (1 + 1e-9)
+
+    def initial():
+        W0, v0, _ = _initial_point(d)
+        X0 = W0 @ d.us.T
+        return X0, v0, float(np.max(sd.power(X0, v0)))
+
+    cands = []          # feasible points (X, v, a, f): the answer of an uncertified, deadline-bound period
+
+    def offer(X, v, a):
+        if X is not None and snr_ok(X, v, a):
+            cands.append((X, v, a, sd.objective(X, v, a)))
+
+    def best():
+        if not cands:
+            offer(*initial())
+        return min(cands, key=lambda c: c[3])
+
+    if solver == "cvxpy":
+        X0, v0, a0 = initial()
+        f0 = sd.objective(X0, v0, a0)
+        res = dsl.cvxpy_p22(sd, X0, v0, snr_rows=False)
+        if res is not None and snr_ok(*res) and sd.objective(*res) <= f0 * (1 + 1e-9):
+            return done(*res, [f0, sd.objective(*res)], 1, "optimal", "snr-free")
+        start = (X0, v0, a0, f0)
+        if res is not None:
+            st = sd.steer(res[0], res[1])
+            if st[0] is not None and sd.objective(*st) < f0:
+                start = (*st, sd.objective(*st))
+        X, v, a, hist, it, status = dsl.cvxpy_sca(sd, *start[:3], cfg.sca_tol, cfg.sca_max_iter)
+        return done(X, v, a, hist, it, status, "sca")
+
+    z_act = None if ws is None else ws.get("z_slot")
+    if _SLOT_WARM_P21 and z_act is not None and z_act.size == sd.P + 3 and ws.get("active_run", 0) >= 2:
+        z0, tau0 = z_act, ws.get("tau_slot")
+    else:
+        fr = dsl.free_ipm(sd, z0=None if ws is None else ws.get("z_slot_free"), deadline=deadline)
+        if fr is None:
+            z0, tau0 = None, None
+        else:
+            Xf, af, inf = fr
+            info["z_slot_free"] = inf["z"]
+            info["ipm_iters"] += inf["iters"]
+            info["gap"] = inf["gap"]
+            if snr_ok(Xf, zero, af) and inf["gap"] <= dsl._ACCEPT and not inf["interrupted"]:
+                return done(Xf, zero, af, [sd.objective(Xf, zero, af)], 1, "optimal", "snr-free")
+            st = sd.steer(Xf, zero)
+            offer(*st)
+            z0, tau0 = np.concatenate([inf["z"], np.zeros(3)]), None
+    if deadline is None or time.perf_counter() < deadline:
+        res = dsl.slot_ipm(sd, z0=z0, tau0=tau0, deadline=deadline)
+        if res is not None:
+            X, v, a, inf = res
+            info["z_slot"], info["tau_slot"] = inf["z"], inf["tau"]
+            info["ipm_iters"] += inf["iters"]
+            offer(X, v, a)
+            if -1e-9 <= inf["gap"] <= dsl._ACCEPT and snr_ok(X, v, a):
+                info["gap"] = inf["gap"]
+                return done(X, v, a, [sd.objective(X, v, a)], 1, "optimal", "p21-dual")
+    X, v, a, f = best()
+    if deadline is not None and time.perf_counter() >= deadline:
+        return done(X, v, a, [f], 0, "time-limit", "time-limit")
+    # uncertified (P2-1's Lagrangian relaxation not tight, or its dual optimum on the W-domain edge):
+    # Algorithm 2 from the best feasible point, every P2-2 through its own dual
+    X, v, a, hist, it, status, z, n = dsl.fast_sca(sd, X, v, a, cfg.sca_tol, cfg.sca_max_iter, deadline,
+                                                   None if ws is None else ws.get("z_slot_sca"))
+    info["z_slot_sca"] = z
+    info["ipm_iters"] += n
+    return done(X, v, a, hist, it, status, "sca")
