@@ -13,6 +13,11 @@ costs ~10x.  The script pins BLAS to one thread unless --blas-threads says other
 
     .venv/bin/python benchmarks/bs_period.py [--periods 300] [--cvxpy 4] [--gammas 20,50,60]
     .venv/bin/python benchmarks/bs_period.py --sweep 10,25,50,100,200 --periods 40 --cvxpy 0
+    .venv/bin/python benchmarks/bs_period.py --uavs 256 --antennas 266 --gammas 20 --periods 5 --cvxpy 0
+
+The default power form is the per-slot one (what each antenna radiates, the config default); the column
+'P max W' is the largest expected per-antenna power of any transmitted slot (dl_power_w_max) over the
+run, against P_BS = 1 W.  'peak MiB' is the process's peak resident memory after the case.
 """
 from __future__ import annotations
 
@@ -34,6 +39,7 @@ def _pin_blas(argv):
 
 _pin_blas(sys.argv)
 
+import resource  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -63,9 +69,10 @@ def run(scenario, periods, n_cvxpy, label):
     bs = ctl.BSController(scenario, N)
     gamma_ul = ctl.uplink_gamma(scenario, x - ref.x[0])
     gamma, p_bs, form = scenario.gamma_snr, scenario.bs.p_bs, scenario.downlink.power_form
-    t_up, t_dn, t_bs, t_cpu, viol, screened, ipm, sca, p21 = [], [], [], [], [], [], [], [], []
+    t_up, t_dn, t_bs, t_cpu, viol, screened, ipm, sca, p21, pw = [], [], [], [], [], [], [], [], [], []
     samples = set(np.linspace(periods // 4, periods - 1, n_cvxpy).astype(int).tolist()) if n_cvxpy else set()
     saved = []
+    meth = []
     for k in range(periods):
         e = x - ref.x[k]
         ch = draw_channels(scenario, x[:, :3], k)
@@ -92,7 +99,9 @@ def run(scenario, periods, n_cvxpy, label):
         sol = down.solution
         u_slots = np.asarray(up.u, float).T
         viol.append(violation(sol, u_slots, gamma, p_bs, form))
+        pw.append(down.dl_power_w_max)
         screened.append(getattr(sol, "method", "") == "snr-free")
+        meth.append(getattr(sol, "method", ""))
         p21.append(getattr(sol, "method", "") == "p21-dual")
         ipm.append(sol.ipm_iterations)
         sca.append(sol.iterations)
@@ -100,13 +109,15 @@ def run(scenario, periods, n_cvxpy, label):
             saved.append((k, u_slots, csi.H_dl.astype(np.complex128), csi.G.astype(np.complex128), sol))
         dn = ctl.downlink_noise(scenario, k, N)
         Z = np.column_stack([ctl.air_downlink_slot(ch.H_dl, down.zeta[:, t], dn[:, t]) for t in range(ctl.DL_SLOTS)])
-        u_rx = np.stack([ctl.uav_acceleration(Z[n], down.a) for n in range(N)])
+        u_rx = np.stack([ctl.uav_acceleration(Z[n], down.scale) for n in range(N)])
         x = step(x, u_rx + ref.a[k], sw.dt)
     err = float(np.mean(np.abs(x - ref.x[periods])))
     out = dict(label=label, t_up=np.array(t_up), t_dn=np.array(t_dn), t_bs=np.array(t_bs), t_cpu=np.array(t_cpu),
                viol=max(viol),
                screened=float(np.mean(screened)), p21=float(np.mean(p21)), ipm=np.median(ipm), sca=np.median(sca), final_err=err,
-               gaps=[], t_ref=[], t_fast_ref=[], ref_viol=0.0)
+               gaps=[], t_ref=[], t_fast_ref=[], ref_viol=0.0, pmax=max(pw),
+               methods={m: int(np.sum([x == m for x in meth])) for m in set(meth)},
+               rss=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
     cfg_ref = scenario.downlink.__class__(**{**scenario.downlink.__dict__, "solver": "cvxpy"})
     for k, u_slots, H, G, sol in saved:
         t0 = time.perf_counter()
@@ -131,7 +142,7 @@ def main():
     ap.add_argument("--antennas", type=int, default=60, help="Nt = Nr")
     ap.add_argument("--sweep", default="", help="comma-separated N (= Nt = Nr unless --antennas-ratio) to sweep")
     ap.add_argument("--antennas-ratio", type=float, default=1.2, help="sweep: Nt = Nr = round(ratio N)")
-    ap.add_argument("--power-form", default="normalised", choices=("normalised", "printed", "per-slot"))
+    ap.add_argument("--power-form", default="per-slot", choices=("normalised", "printed", "per-slot"))
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--blas-threads", default="1")
     args = ap.parse_args()
@@ -160,12 +171,12 @@ def main():
                 print_row(r)
     print()
     print(f"{'case':26s} {'BS period ms':>17s} {'uplink ms':>16s} {'downlink ms':>16s} {'screen':>6s} "
-          f"{'P2-1':>5s} {'SCA':>4s} {'IPM':>4s} {'dl cpu':>7s} {'viol':>8s} | {'cvxpy ms':>9s} {'ratio':>8s} {'max|gap|':>9s} {'ref viol':>8s}")
+          f"{'P2-1':>5s} {'SCA':>4s} {'IPM':>4s} {'dl cpu':>7s} {'viol':>8s} {'P max W':>8s} {'peak MiB':>8s} | {'cvxpy ms':>9s} {'ratio':>8s} {'max|gap|':>9s} {'ref viol':>8s}")
     print(f"{'':26s} {'median':>8s} {'p99':>8s} {'median':>8s} {'p99':>7s} {'median':>8s} {'p99':>7s}")
     for r in rows:
         line = (f"{r['label']:26s} {np.median(r['t_bs']):8.2f} {pct(r['t_bs'], 99):8.2f} {np.median(r['t_up']):8.2f} "
                 f"{pct(r['t_up'], 99):7.2f} {np.median(r['t_dn']):8.2f} {pct(r['t_dn'], 99):7.2f} "
-                f"{100 * r['screened']:5.0f}% {100 * r['p21']:4.0f}% {r['sca']:4.0f} {r['ipm']:4.0f} {np.median(r['t_cpu']):7.2f} {r['viol']:8.1e} |")
+                f"{100 * r['screened']:5.0f}% {100 * r['p21']:4.0f}% {r['sca']:4.0f} {r['ipm']:4.0f} {np.median(r['t_cpu']):7.2f} {r['viol']:8.1e} {r['pmax']:8.4f} {r['rss']:8.0f} |")
         if r["t_ref"]:
             ratio = np.median(r["t_ref"]) / np.median(r["t_fast_ref"])
             line += (f" {np.median(r['t_ref']):9.0f} {ratio:7.0f}x {np.max(np.abs(r['gaps'])):9.1e} "
@@ -180,7 +191,8 @@ def main():
 def print_row(r):
     print(f"{r['label']}: BS period median {np.median(r['t_bs']):.2f} ms p99 {pct(r['t_bs'], 99):.2f} ms "
           f"(uplink {np.median(r['t_up']):.2f}, downlink {np.median(r['t_dn']):.2f}); screened "
-          f"{100 * r['screened']:.0f}%; P2-1 dual {100 * r['p21']:.0f}%; worst violation {r['viol']:.1e}; final mean |error| {r['final_err']:.3g}"
+          f"{100 * r['screened']:.0f}%; P2-1 dual {100 * r['p21']:.0f}%; methods {r['methods']}; worst violation {r['viol']:.1e}; "
+          f"P max {r['pmax']:.4f} W; final mean |error| {r['final_err']:.3g}; peak RSS {r['rss']:.0f} MiB"
           + (f"; cvxpy {np.median(r['t_ref']):.0f} ms, gaps {['%+.1e' % g for g in r['gaps']]}" if r["t_ref"] else ""),
           flush=True)
 

@@ -12,11 +12,11 @@ paper's change of variables (com_variables) W~ = a W_T, v~ = a v, a~ = a^2, prob
 with D = Nr sigma^2 (``snr_noise='Nr'``, NOTES 9) or N sigma^2 (``'printed'``).  The per-antenna
 power row is, by ``power_form``:
 
-* ``'per-slot'``: |[W~ u~[t]]_m|^2 + |v~_m|^2 <= a~ P_BS for every antenna m and slot t,
-  i.e. the power actually radiated in each slot.
+* ``'per-slot'`` (default): |[W~ u~[t]]_m|^2 + |v~_m|^2 <= a~ P_BS for every antenna m and slot t,
+  i.e. the power actually radiated in each slot (solved by ``downlink_slot``, see there).
 * ``'printed'``: ||[W~]_{m,:}||^2 + |v~_m|^2 <= a~ P_BS on the raw u~ (as printed; it treats u~[t]
   as unit power although ||u||^2 is 1e3..1e4, so the radiated power exceeds P_BS).
-* ``'normalised'`` (default): the BS sends the unit-power symbols ubar[t] = u~[t] / s_t with
+* ``'normalised'``: the BS sends the unit-power symbols ubar[t] = u~[t] / s_t with
   s_t = ||u~[t]|| / sqrt(N) (so ||ubar[t]||^2 = N) and the paper's row ||[W~]_m||^2 + |v~_m|^2 <= a~ P_BS
   applies to them (expected per-antenna power for unit-power symbols).  P2-1 is solved with ubar in
   place of u~ (its first weight is then ||ubar||^2/3 = N).  The s_t are known to the UAVs:
@@ -66,8 +66,9 @@ multipliers mu plus 3 SNR multipliers nu with one equality (stationarity in a~),
 primal-dual (Mehrotra) interior-point method whose every iteration costs one (two when v != 0)
 Nt x Nt Hermitian inverse and an (Nt+3) x (Nt+3) Cholesky; it stops on a relative duality gap of
 1e-7 (primal point recovered exactly feasible) and warm-starts from the previous period's
-multipliers.  The fast path covers the row power forms ('normalised', 'printed'); 'per-slot' is
-routed to cvxpy and ``DownlinkSolution.solver`` says 'cvxpy'.
+multipliers.  This and what follows is the row power forms' path ('normalised', 'printed'); the
+per-slot form has its own duals in ``downlink_slot`` (3 Nt power multipliers on the reduced problem in
+X = W u~^T) and ``_solve_per_slot`` orchestrates them.
 
 Both solvers first solve the SNR-free problem (no sensing rows, v = 0: per-antenna-power
 regularised zero forcing); when it meets the true SNR it is optimal for P2-1 and the SCA stops after
@@ -110,8 +111,6 @@ import scipy.linalg as sla
 
 __all__ = ["DownlinkSolution", "DownlinkInfeasible", "solve_downlink", "snr_cap", "p21_objective"]
 
-
-_DEBUG = False
 
 
 class DownlinkInfeasible(ValueError):
@@ -645,8 +644,6 @@ def _dual_ipm(d: _Data, dual: _Dual, x0, z0=None, tol=1e-7, max_iter=60, deadlin
             interrupted = True  # under a deadline: the caller checks the point's true SNR
             break
         fscale = nu0 * ap if fp is None else fp      # nu0 a <= f: a conservative scale
-        if _DEBUG:
-            print(f"  ipm it {it} k={k} gap {gap / fscale:.2e} zmin {z.min():.2e} smin {s.min():.2e} y {y:.4e} a {ap:.4e} moved {moved:.2e}")
         if gap <= tol * fscale:
             break
         stall = stall + 1 if (gap > 0.5 * best_gap and gap < 1e-4 * fscale) else 0
@@ -681,8 +678,6 @@ def _dual_ipm(d: _Data, dual: _Dual, x0, z0=None, tol=1e-7, max_iter=60, deadlin
         rc = z * s + dz * ds - sigma * mu_c
         dz, ds, dy = solve(rc)
         alpha = min(1.0, 0.99 * _max_step_all((z, dz), (s, ds)))
-        if _DEBUG:
-            print(f"     sigma {sigma:.2e} alpha {alpha:.3f} |rd| {np.abs(rd).max():.2e}")
         zn = z + alpha * dz
         corr = (nu0 - float(E @ zn)) / Nt      # keep E^T z = nu0 exactly (rounding)
         if np.min(zn[:Nt]) + corr > 0:
@@ -704,10 +699,6 @@ def _max_step_all(*pairs) -> float:
     if not neg.any():
         return np.inf
     return float(np.min(x[neg] / -dx[neg]))
-
-
-def _objective_sc(d: _Data, W, v, a) -> float:
-    return _objective(d, W, v, a)
 
 
 def _fast_p22(d: _Data, W0, v0, a0, cache: dict, z0=None, tol=1e-7):
@@ -1096,10 +1087,6 @@ def _nc_ipm(d: _Data, cache: dict, z0, tol=1e-7, max_iter=80, tau0=None):
             fp = _objective(d, *cand)
             if best is None or fp < best[3]:
                 best = (cand[0], cand[1], cand[2], fp, z.copy(), tau)
-        if _DEBUG:
-            print(f"  nc it {it} f {best[3] if best else np.nan:.8e} phi {ev.get('phi', np.nan):.8e} gap "
-                  f"{(best[3] - phib) / best[3] if best else np.nan:.2e} y {y:.4e} a {ap:.4e} tau {tau:.3e} gv {gval:.3e} "
-                  f"lam {z[Nt:]} feas {feas}")
         if best is not None and best[3] - phib <= tol * abs(best[3]):
             break
         # the W-domain boundary (beta lam_max(L M L) -> 1; x*(z) blows up, a >> y): the P2-1 dual
@@ -1157,8 +1144,6 @@ def _nc_ipm(d: _Data, cache: dict, z0, tol=1e-7, max_iter=80, tau0=None):
             alpha *= 0.5
         if en is None:
             break
-        if _DEBUG:
-            print(f"     alpha {alpha:.3f} sigma {sigma:.2e} al_aff {al:.3f}")
         z, s, tau, y, ev = zn, s + alpha * ds, tau + alpha * dtau, y + alpha * dy, en
         sg += alpha * dsg
     if best is None:
@@ -1324,8 +1309,8 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm=None,
     status = "max_iter"
     it = 0
     z_sca = None if ws is None else ws.get("z_sca")
-    tol = cfg.sca_tol if _FAST_SCA_TOL is None or solver != "fast" else min(cfg.sca_tol, _FAST_SCA_TOL)
-    max_iter = cfg.sca_max_iter if _FAST_SCA_MIN_ITER is None or solver != "fast" else max(cfg.sca_max_iter, _FAST_SCA_MIN_ITER)
+    tol = cfg.sca_tol
+    max_iter = cfg.sca_max_iter
     n_ipm = info.get("ipm_iters", 0)
     if solver == "fast" and d.taylor == "corrected" and _ANDERSON:
         W, v, a, it, status, z_sca = _fast_sca(d, W, v, a, hist, tol, max_iter, cache, z_sca, info)
@@ -1373,10 +1358,6 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm=None,
     return _finish(d, W, v, a, hist, it, solver, status, G, t_start, info, ws)
 
 
-# Optional tighter stop for the fast SCA (None: the configured cfg.sca_tol / cfg.sca_max_iter, the same
-# rule as the cvxpy reference).  E.g. 1e-7 / 100 reach the SCA limit, at 5 to 10x the cost.
-_FAST_SCA_TOL = None
-_FAST_SCA_MIN_ITER = None
 _ANDERSON = True          # fast SCA: Anderson-accelerated linearisation points (see _fast_sca)
 # fast solver, taylor='corrected': solve P2-1 through its own Lagrange dual (``_nc_ipm``, certified
 # global optimum when the gap closes); the SCA (Algorithm 2) is the fallback.  False: the SCA only.
