@@ -105,11 +105,31 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from enum import StrEnum
 
 import numpy as np
 import scipy.linalg as sla
 
-__all__ = ["DownlinkSolution", "DownlinkInfeasible", "solve_downlink", "snr_cap", "p21_objective"]
+__all__ = ["DownlinkSolution", "DownlinkInfeasible", "Status", "Method", "solve_downlink", "snr_cap",
+           "p21_objective"]
+
+
+class Status(StrEnum):
+    """How a solve ended (str-valued: logs, DIAG and comparisons with the plain strings read the same)."""
+    OPTIMAL = "optimal"                    # certified (snr-free, p21-dual) or the SCA's stop rule met
+    MAX_ITER = "max_iter"                  # the SCA ran cfg.sca_max_iter iterations
+    TIME_LIMIT = "time-limit"              # the deadline passed: the best feasible point found
+    SNR_VIOLATED = "snr-violated"          # taylor='printed' (not a minoriser) left an SNR row short
+    SOLVER_FAILED = "solver-failed"        # a P2-2 solve failed after the first SCA step
+    INFEASIBLE_FALLBACK = "infeasible-fallback"   # the first P2-2 solve failed: the start point
+
+
+class Method(StrEnum):
+    """What produced the point: step 0, P2-1's own dual, Algorithm 2, or the deadline's best point."""
+    SNR_FREE = "snr-free"
+    P21_DUAL = "p21-dual"
+    SCA = "sca"
+    TIME_LIMIT = "time-limit"
 
 
 
@@ -127,12 +147,12 @@ class DownlinkSolution:
     snr: np.ndarray = None   # (3,) achieved sensing SNR per downlink slot (linear)
     iterations: int = 0
     solver: str = "cvxpy"
-    status: str = "optimal"
+    status: Status = Status.OPTIMAL
     max_power: float = 0.0   # W, max over antennas (and slots) of the constrained per-antenna power
     slot_scale: np.ndarray = None  # (3,) s_t: 1 except for power_form='normalised' (W_T acts on u~[t]/s_t)
     gap: float = float("nan")      # fast solver: relative duality gap of the last convex solve
     ipm_iterations: int = 0        # fast solver: interior-point iterations over the whole solve
-    method: str = "sca"            # 'snr-free' (step 0 optimal), 'p21-dual' (P2-1's dual, certified), 'sca
+    method: Method = Method.SCA    # snr-free (step 0 optimal), p21-dual (P2-1's dual, certified), sca, time-limit
     solve_ms: float = 0.0
     # internal: scaled SCA point for warm starts
     _warm: dict | None = field(default=None, repr=False)
@@ -1496,9 +1516,9 @@ def _finish(d: _Data, W, v, a, hist, it, solver, status, G, t_start, info=None, 
         status = "snr-violated"
     info = info or {}
     sol = DownlinkSolution(W_T=W_T, v=v_T, a=aa, objective=hist[-1], objective_history=list(hist),
-                           snr=snr, iterations=it, solver=solver, status=status, max_power=maxp,
+                           snr=snr, iterations=it, solver=solver, status=Status(status), max_power=maxp,
                            slot_scale=d.slot_scale.copy(), gap=float(info.get("gap", float("nan"))),
-                           ipm_iterations=int(info.get("ipm_iters", 0)), method=info.get("method", "sca"),
+                           ipm_iterations=int(info.get("ipm_iters", 0)), method=Method(info.get("method", "sca")),
                            solve_ms=1e3 * (time.perf_counter() - t_start))
     # SNR-active: the sensing row shaped this period's solution (the SCA's iterates end strictly
     # inside the row, so its periods count too; only a step-0 (SNR-free) optimum is not)
