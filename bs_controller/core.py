@@ -32,6 +32,12 @@ def _angle(alpha: float) -> float:
     return float(alpha) if math.isfinite(alpha) else NO_ESTIMATE
 
 
+def _power_field(p: float) -> dict:
+    """DIAG extra ``dl_power_w_max``: the period's largest expected per-antenna transmit power, W
+    (absent for the ideal downlink, which transmits nothing physical)."""
+    return {"dl_power_w_max": float(p)} if math.isfinite(p) else {}
+
+
 @dataclass
 class _Up:
     k: int
@@ -294,7 +300,8 @@ class BSCore:
                               deadline_miss=bool(miss), deadline_misses_total=miss_tot,
                               solver_status=status, solver_iterations=iters, objective=obj,
                               extra={"csi_missing_total": self.stats["csi_missing"],
-                                     "timed_out": bool(timed_out)})))
+                                     "timed_out": bool(timed_out),
+                                     **_power_field(down.dl_power_w_max)})))
             if self.ideal:
                 out.append((now, Sensing(self.run, k, 0, self.sender, 0, _angle(up.alpha_ul), NO_ESTIMATE,
                                          NO_ESTIMATE)))

@@ -33,6 +33,7 @@ class SimResult:
     alpha_dl: list = field(default_factory=list)
     alpha_true: float = float("nan")
     snr_db: list = field(default_factory=list)         # min achieved downlink sensing SNR per period
+    dl_power_w: list = field(default_factory=list)     # per period: max expected per-antenna DL power, W
     timings_ms: dict = field(default_factory=dict)
     spectra: dict = field(default_factory=dict)        # last MUSIC spectra (grid, ul, dl) in dB
     downlink_methods: dict = field(default_factory=dict)  # periods per downlink method (what solved them)
@@ -58,6 +59,8 @@ class SimResult:
             out["min_sensing_snr_db"] = float(np.min(self.snr_db))
         if self.downlink_methods:
             out["downlink_methods"] = dict(sorted(self.downlink_methods.items()))
+        if self.dl_power_w:
+            out["dl_power_w_max"] = float(np.max(self.dl_power_w))
         out["timings_ms"] = {k: float(np.median(v)) for k, v in self.timings_ms.items() if v}
         return out
 
@@ -165,6 +168,7 @@ def _isac_period(scenario, bs: ctl.BSController, ch, e, k, gamma, res: SimResult
             if getattr(sol, "solver", "fast") != "fast":
                 how += f" ({sol.solver})"
             res.downlink_methods[how] = res.downlink_methods.get(how, 0) + 1
+            res.dl_power_w.append(float(down.dl_power_w_max))
     res.spectra["grid"] = bs.grid
     if up.music is not None:
         res.spectra["ul"] = up.music

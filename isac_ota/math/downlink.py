@@ -12,11 +12,11 @@ paper's change of variables (com_variables) W~ = a W_T, v~ = a v, a~ = a^2, prob
 with D = Nr sigma^2 (``snr_noise='Nr'``, NOTES 9) or N sigma^2 (``'printed'``).  The per-antenna
 power row is, by ``power_form``:
 
-* ``'per-slot'``: |[W~ u~[t]]_m|^2 + |v~_m|^2 <= a~ P_BS for every antenna m and slot t,
-  i.e. the power actually radiated in each slot.
+* ``'per-slot'`` (default): |[W~ u~[t]]_m|^2 + |v~_m|^2 <= a~ P_BS for every antenna m and slot t,
+  i.e. the power actually radiated in each slot (solved by ``downlink_slot``, see there).
 * ``'printed'``: ||[W~]_{m,:}||^2 + |v~_m|^2 <= a~ P_BS on the raw u~ (as printed; it treats u~[t]
   as unit power although ||u||^2 is 1e3..1e4, so the radiated power exceeds P_BS).
-* ``'normalised'`` (default): the BS sends the unit-power symbols ubar[t] = u~[t] / s_t with
+* ``'normalised'``: the BS sends the unit-power symbols ubar[t] = u~[t] / s_t with
   s_t = ||u~[t]|| / sqrt(N) (so ||ubar[t]||^2 = N) and the paper's row ||[W~]_m||^2 + |v~_m|^2 <= a~ P_BS
   applies to them (expected per-antenna power for unit-power symbols).  P2-1 is solved with ubar in
   place of u~ (its first weight is then ||ubar||^2/3 = N).  The s_t are known to the UAVs:
@@ -66,8 +66,9 @@ multipliers mu plus 3 SNR multipliers nu with one equality (stationarity in a~),
 primal-dual (Mehrotra) interior-point method whose every iteration costs one (two when v != 0)
 Nt x Nt Hermitian inverse and an (Nt+3) x (Nt+3) Cholesky; it stops on a relative duality gap of
 1e-7 (primal point recovered exactly feasible) and warm-starts from the previous period's
-multipliers.  The fast path covers the row power forms ('normalised', 'printed'); 'per-slot' is
-routed to cvxpy and ``DownlinkSolution.solver`` says 'cvxpy'.
+multipliers.  This and what follows is the row power forms' path ('normalised', 'printed'); the
+per-slot form has its own duals in ``downlink_slot`` (3 Nt power multipliers on the reduced problem in
+X = W u~^T) and ``_solve_per_slot`` orchestrates them.
 
 Both solvers first solve the SNR-free problem (no sensing rows, v = 0: per-antenna-power
 regularised zero forcing); when it meets the true SNR it is optimal for P2-1 and the SCA stops after
@@ -104,14 +105,32 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from enum import StrEnum
 
 import numpy as np
 import scipy.linalg as sla
 
-__all__ = ["DownlinkSolution", "DownlinkInfeasible", "solve_downlink", "snr_cap", "p21_objective"]
+__all__ = ["DownlinkSolution", "DownlinkInfeasible", "Status", "Method", "solve_downlink", "snr_cap",
+           "p21_objective"]
 
 
-_DEBUG = False
+class Status(StrEnum):
+    """How a solve ended (str-valued: logs, DIAG and comparisons with the plain strings read the same)."""
+    OPTIMAL = "optimal"                    # certified (snr-free, p21-dual) or the SCA's stop rule met
+    MAX_ITER = "max_iter"                  # the SCA ran cfg.sca_max_iter iterations
+    TIME_LIMIT = "time-limit"              # the deadline passed: the best feasible point found
+    SNR_VIOLATED = "snr-violated"          # taylor='printed' (not a minoriser) left an SNR row short
+    SOLVER_FAILED = "solver-failed"        # a P2-2 solve failed after the first SCA step
+    INFEASIBLE_FALLBACK = "infeasible-fallback"   # the first P2-2 solve failed: the start point
+
+
+class Method(StrEnum):
+    """What produced the point: step 0, P2-1's own dual, Algorithm 2, or the deadline's best point."""
+    SNR_FREE = "snr-free"
+    P21_DUAL = "p21-dual"
+    SCA = "sca"
+    TIME_LIMIT = "time-limit"
+
 
 
 class DownlinkInfeasible(ValueError):
@@ -128,12 +147,12 @@ class DownlinkSolution:
     snr: np.ndarray = None   # (3,) achieved sensing SNR per downlink slot (linear)
     iterations: int = 0
     solver: str = "cvxpy"
-    status: str = "optimal"
+    status: Status = Status.OPTIMAL
     max_power: float = 0.0   # W, max over antennas (and slots) of the constrained per-antenna power
     slot_scale: np.ndarray = None  # (3,) s_t: 1 except for power_form='normalised' (W_T acts on u~[t]/s_t)
     gap: float = float("nan")      # fast solver: relative duality gap of the last convex solve
     ipm_iterations: int = 0        # fast solver: interior-point iterations over the whole solve
-    method: str = "sca"            # 'snr-free' (step 0 optimal), 'p21-dual' (P2-1's dual, certified), 'sca
+    method: Method = Method.SCA    # snr-free (step 0 optimal), p21-dual (P2-1's dual, certified), sca, time-limit
     solve_ms: float = 0.0
     # internal: scaled SCA point for warm starts
     _warm: dict | None = field(default=None, repr=False)
@@ -142,6 +161,16 @@ class DownlinkSolution:
         """(Nt, 3) transmitted samples zeta[t] = W_T u~[t]/s_t + v s[t] (s_t = slot_scale)."""
         u = np.asarray(u_slots, float) / self.slot_scale[:, None]
         return self.W_T @ u.T + np.outer(self.v, np.asarray(s))
+
+    def slot_power(self, u_slots: np.ndarray) -> np.ndarray:
+        """(Nt, 3) expected per-antenna power of the transmitted slots, W: |[W_T u~[t]/s_t]_m|^2 + |v_m|^2
+        (E|s[t]|^2 = 1, the radar symbol independent of the data), whatever ``power_form`` constrained."""
+        X = self.W_T @ (np.asarray(u_slots, float) / self.slot_scale[:, None]).T
+        return np.abs(X) ** 2 + (np.abs(self.v) ** 2)[:, None]
+
+    def dl_power_w_max(self, u_slots: np.ndarray) -> float:
+        """max over antennas and slots of ``slot_power``: what the BS radiates at most, W (vs P_BS)."""
+        return float(np.max(self.slot_power(u_slots)))
 
     @property
     def uav_scale(self) -> np.ndarray:
@@ -635,8 +664,6 @@ def _dual_ipm(d: _Data, dual: _Dual, x0, z0=None, tol=1e-7, max_iter=60, deadlin
             interrupted = True  # under a deadline: the caller checks the point's true SNR
             break
         fscale = nu0 * ap if fp is None else fp      # nu0 a <= f: a conservative scale
-        if _DEBUG:
-            print(f"  ipm it {it} k={k} gap {gap / fscale:.2e} zmin {z.min():.2e} smin {s.min():.2e} y {y:.4e} a {ap:.4e} moved {moved:.2e}")
         if gap <= tol * fscale:
             break
         stall = stall + 1 if (gap > 0.5 * best_gap and gap < 1e-4 * fscale) else 0
@@ -671,8 +698,6 @@ def _dual_ipm(d: _Data, dual: _Dual, x0, z0=None, tol=1e-7, max_iter=60, deadlin
         rc = z * s + dz * ds - sigma * mu_c
         dz, ds, dy = solve(rc)
         alpha = min(1.0, 0.99 * _max_step_all((z, dz), (s, ds)))
-        if _DEBUG:
-            print(f"     sigma {sigma:.2e} alpha {alpha:.3f} |rd| {np.abs(rd).max():.2e}")
         zn = z + alpha * dz
         corr = (nu0 - float(E @ zn)) / Nt      # keep E^T z = nu0 exactly (rounding)
         if np.min(zn[:Nt]) + corr > 0:
@@ -694,10 +719,6 @@ def _max_step_all(*pairs) -> float:
     if not neg.any():
         return np.inf
     return float(np.min(x[neg] / -dx[neg]))
-
-
-def _objective_sc(d: _Data, W, v, a) -> float:
-    return _objective(d, W, v, a)
 
 
 def _fast_p22(d: _Data, W0, v0, a0, cache: dict, z0=None, tol=1e-7):
@@ -1086,10 +1107,6 @@ def _nc_ipm(d: _Data, cache: dict, z0, tol=1e-7, max_iter=80, tau0=None):
             fp = _objective(d, *cand)
             if best is None or fp < best[3]:
                 best = (cand[0], cand[1], cand[2], fp, z.copy(), tau)
-        if _DEBUG:
-            print(f"  nc it {it} f {best[3] if best else np.nan:.8e} phi {ev.get('phi', np.nan):.8e} gap "
-                  f"{(best[3] - phib) / best[3] if best else np.nan:.2e} y {y:.4e} a {ap:.4e} tau {tau:.3e} gv {gval:.3e} "
-                  f"lam {z[Nt:]} feas {feas}")
         if best is not None and best[3] - phib <= tol * abs(best[3]):
             break
         # the W-domain boundary (beta lam_max(L M L) -> 1; x*(z) blows up, a >> y): the P2-1 dual
@@ -1147,8 +1164,6 @@ def _nc_ipm(d: _Data, cache: dict, z0, tol=1e-7, max_iter=80, tau0=None):
             alpha *= 0.5
         if en is None:
             break
-        if _DEBUG:
-            print(f"     alpha {alpha:.3f} sigma {sigma:.2e} al_aff {al:.3f}")
         z, s, tau, y, ev = zn, s + alpha * ds, tau + alpha * dtau, y + alpha * dy, en
         sg += alpha * dsg
     if best is None:
@@ -1229,10 +1244,14 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm=None,
     d = _prepare(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg)
     _check_cap(d, cfg, u_slots, G, sigma2)
     solver = cfg.solver
-    if solver == "fast" and d.form != "rows":
-        solver = "cvxpy"          # per-slot power rows: no dual fast path, the reference solver is used
     ws = warm._warm if (warm is not None and getattr(warm, "_warm", None) is not None
                         and warm._warm.get("shape") == (d.Nt, d.N) and warm._warm.get("form") == d.form) else None
+    if d.form == "slot":
+        out = _solve_per_slot(d, cfg, G, t_start, ws, deadline, solver)
+        if out is not None:
+            return out
+        # the slots' symbols are linearly dependent (e.g. N < 3): the literal cvxpy statement in W
+        solver = "cvxpy"
     # the generic initial point is only needed by the cvxpy path and the SCA fallback (0.4 ms at N=50)
     hist: list = []
     W = v = a = None
@@ -1310,8 +1329,8 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm=None,
     status = "max_iter"
     it = 0
     z_sca = None if ws is None else ws.get("z_sca")
-    tol = cfg.sca_tol if _FAST_SCA_TOL is None or solver != "fast" else min(cfg.sca_tol, _FAST_SCA_TOL)
-    max_iter = cfg.sca_max_iter if _FAST_SCA_MIN_ITER is None or solver != "fast" else max(cfg.sca_max_iter, _FAST_SCA_MIN_ITER)
+    tol = cfg.sca_tol
+    max_iter = cfg.sca_max_iter
     n_ipm = info.get("ipm_iters", 0)
     if solver == "fast" and d.taylor == "corrected" and _ANDERSON:
         W, v, a, it, status, z_sca = _fast_sca(d, W, v, a, hist, tol, max_iter, cache, z_sca, info)
@@ -1359,10 +1378,6 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm=None,
     return _finish(d, W, v, a, hist, it, solver, status, G, t_start, info, ws)
 
 
-# Optional tighter stop for the fast SCA (None: the configured cfg.sca_tol / cfg.sca_max_iter, the same
-# rule as the cvxpy reference).  E.g. 1e-7 / 100 reach the SCA limit, at 5 to 10x the cost.
-_FAST_SCA_TOL = None
-_FAST_SCA_MIN_ITER = None
 _ANDERSON = True          # fast SCA: Anderson-accelerated linearisation points (see _fast_sca)
 # fast solver, taylor='corrected': solve P2-1 through its own Lagrange dual (``_nc_ipm``, certified
 # global optimum when the gap closes); the SCA (Algorithm 2) is the fallback.  False: the SCA only.
@@ -1380,6 +1395,7 @@ _BLOW = 1.5
 # an Nt x Nt inverse per iteration (60 dB replay: median 16.0 -> 13.4 ms, the same certified periods;
 # the certificate does not depend on it)
 _GV_HESS = 1e-3
+_SLOT_WARM_P21 = False
 
 
 def _steer_point(d: _Data, Wf, vf):
@@ -1500,9 +1516,9 @@ def _finish(d: _Data, W, v, a, hist, it, solver, status, G, t_start, info=None, 
         status = "snr-violated"
     info = info or {}
     sol = DownlinkSolution(W_T=W_T, v=v_T, a=aa, objective=hist[-1], objective_history=list(hist),
-                           snr=snr, iterations=it, solver=solver, status=status, max_power=maxp,
+                           snr=snr, iterations=it, solver=solver, status=Status(status), max_power=maxp,
                            slot_scale=d.slot_scale.copy(), gap=float(info.get("gap", float("nan"))),
-                           ipm_iterations=int(info.get("ipm_iters", 0)), method=info.get("method", "sca"),
+                           ipm_iterations=int(info.get("ipm_iters", 0)), method=Method(info.get("method", "sca")),
                            solve_ms=1e3 * (time.perf_counter() - t_start))
     # SNR-active: the sensing row shaped this period's solution (the SCA's iterates end strictly
     # inside the row, so its periods count too; only a step-0 (SNR-free) optimum is not)
@@ -1510,7 +1526,7 @@ def _finish(d: _Data, W, v, a, hist, it, solver, status, G, t_start, info=None, 
     w = {"W": W, "v": v, "shape": (d.Nt, d.N), "form": d.form, "snr_active": active,
          # consecutive SNR-active periods: from 2 on the next period skips step 0 (see solve_downlink)
          "active_run": (ws.get("active_run", 0) + 1 if ws is not None else 1) if active else 0}
-    for key in ("z_free", "z_sca", "z_nc", "tau_nc"):   # dual warm starts: keep the last known multipliers
+    for key in ("z_free", "z_sca", "z_nc", "tau_nc", "z_slot_free", "z_slot", "tau_slot", "z_slot_sca"):   # dual warm starts: keep the last known multipliers
         val = info.get(key)
         if val is None and ws is not None:
             val = ws.get(key)
@@ -1518,3 +1534,98 @@ def _finish(d: _Data, W, v, a, hist, it, solver, status, G, t_start, info=None, 
             w[key] = val
     sol._warm = w
     return sol
+
+
+def _solve_per_slot(d: _Data, cfg, G, t_start, ws, deadline, solver):
+    """P2-1 with the per-slot power rows (``downlink_slot``): the reduced problem in X = W us^T.
+
+    fast: the SNR-free dual (3 Nt multipliers); if its optimum meets the true SNR it is optimal
+    ('snr-free').  Otherwise P2-1's own dual from those multipliers (or, after two SNR-active periods,
+    from last period's); a relative gap <= 1e-6 is a certified optimum ('p21-dual').  An uncertified
+    period returns the best feasible point found when a deadline is set ('time-limit'), else runs the
+    SCA (Algorithm 2) with cvxpy in the reduced variables from it ('sca', at most cfg.sca_max_iter
+    P2-2 solves).  cvxpy: step 0 and the SCA in the reduced variables.  None when the reduction does
+    not apply (rank(us) < 3)."""
+    from isac_ota.math import downlink_slot as dsl
+
+    sd = dsl.SlotData(d)
+    if not sd.ok:
+        return None
+    sc = d.obj_scale
+    info: dict = {"gap": float("nan"), "ipm_iters": 0}
+    zero = np.zeros(d.Nt, complex)
+
+    def done(X, v, a, hist, it, status, method):
+        info["method"] = method
+        return _finish(d, sd.W_of(X), v, a, [sc * h for h in hist], it, solver, status, G, t_start, info, ws)
+
+    def snr_ok(X, v, a):
+        return np.min(sd.snr_terms(X, v)) >= d.q * a * (1 + 1e-9)
+
+    def initial():
+        W0, v0, _ = _initial_point(d)
+        X0 = W0 @ d.us.T
+        return X0, v0, float(np.max(sd.power(X0, v0)))
+
+    cands = []          # feasible points (X, v, a, f): the answer of an uncertified, deadline-bound period
+
+    def offer(X, v, a):
+        if X is not None and snr_ok(X, v, a):
+            cands.append((X, v, a, sd.objective(X, v, a)))
+
+    def best():
+        if not cands:
+            offer(*initial())
+        return min(cands, key=lambda c: c[3])
+
+    if solver == "cvxpy":
+        X0, v0, a0 = initial()
+        f0 = sd.objective(X0, v0, a0)
+        res = dsl.cvxpy_p22(sd, X0, v0, snr_rows=False)
+        if res is not None and snr_ok(*res) and sd.objective(*res) <= f0 * (1 + 1e-9):
+            return done(*res, [f0, sd.objective(*res)], 1, "optimal", "snr-free")
+        start = (X0, v0, a0, f0)
+        if res is not None:
+            st = sd.steer(res[0], res[1])
+            if st[0] is not None and sd.objective(*st) < f0:
+                start = (*st, sd.objective(*st))
+        X, v, a, hist, it, status = dsl.cvxpy_sca(sd, *start[:3], cfg.sca_tol, cfg.sca_max_iter)
+        return done(X, v, a, hist, it, status, "sca")
+
+    z_act = None if ws is None else ws.get("z_slot")
+    if _SLOT_WARM_P21 and z_act is not None and z_act.size == sd.P + 3 and ws.get("active_run", 0) >= 2:
+        z0, tau0 = z_act, ws.get("tau_slot")
+    else:
+        fr = dsl.free_ipm(sd, z0=None if ws is None else ws.get("z_slot_free"), deadline=deadline)
+        if fr is None:
+            z0, tau0 = None, None
+        else:
+            Xf, af, inf = fr
+            info["z_slot_free"] = inf["z"]
+            info["ipm_iters"] += inf["iters"]
+            info["gap"] = inf["gap"]
+            if snr_ok(Xf, zero, af) and inf["gap"] <= dsl._ACCEPT and not inf["interrupted"]:
+                return done(Xf, zero, af, [sd.objective(Xf, zero, af)], 1, "optimal", "snr-free")
+            st = sd.steer(Xf, zero)
+            offer(*st)
+            z0, tau0 = np.concatenate([inf["z"], np.zeros(3)]), None
+    if deadline is None or time.perf_counter() < deadline:
+        res = dsl.slot_ipm(sd, z0=z0, tau0=tau0, deadline=deadline)
+        if res is not None:
+            X, v, a, inf = res
+            info["z_slot"], info["tau_slot"] = inf["z"], inf["tau"]
+            info["ipm_iters"] += inf["iters"]
+            offer(X, v, a)
+            if -1e-9 <= inf["gap"] <= dsl._ACCEPT and snr_ok(X, v, a):
+                info["gap"] = inf["gap"]
+                return done(X, v, a, [sd.objective(X, v, a)], 1, "optimal", "p21-dual")
+    X, v, a, f = best()
+    if deadline is not None and time.perf_counter() >= deadline:
+        return done(X, v, a, [f], 0, "time-limit", "time-limit")
+    # uncertified (P2-1's Lagrangian relaxation not tight, or its dual optimum on the W-domain edge):
+    # Algorithm 2 from the best feasible point, every P2-2 through its own dual
+    X, v, a, hist, it, status, z, n = dsl.fast_sca(sd, X, v, a, cfg.sca_tol, cfg.sca_max_iter, deadline,
+                                                   None if ws is None else ws.get("z_slot_sca"))
+    info["z_slot_sca"] = z
+    info["ipm_iters"] += n
+    return done(X, v, a, hist, it, status, "sca")
