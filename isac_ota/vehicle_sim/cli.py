@@ -72,6 +72,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     h.add_argument("--host", default="127.0.0.1", help="host mode: address to listen on (port: free)")
     h.add_argument("--urls-out", metavar="FILE",
                    help="host mode: write {uav: agent connection string} JSON here once serving")
+    h.add_argument("--threads", action="store_true",
+                   help="host mode: one thread per vehicle (before issue 14) instead of one event loop "
+                        "stepping every vehicle together (fleetloop.py)")
     h.add_argument("--fault", action="append", default=[], metavar="KIND:UAV:T",
                    help="host mode fault drill (repeatable): silence:UAV:T (heartbeat loss) or "
                         "restart:UAV:T (reboot on the same port, on the ground), at T s of that "
@@ -148,14 +151,19 @@ def run_fleet(args) -> int:
             signal.signal(sig, lambda *_: stop.set())
         except ValueError:
             pass
-    servers = dict(zip(ids, fleet.host_servers(sc, ids, listen=f"tcpin:{args.host}:0")))
+    from .fleetloop import FleetLoop
+
+    use_loop = not getattr(args, "threads", False)
+    servers = dict(zip(ids, fleet.host_servers(sc, ids, listen=f"tcpin:{args.host}:0", start=not use_loop)))
+    loop = FleetLoop(list(servers.values())).start() if use_loop else None
     urls = {str(n): s.url for n, s in servers.items()}
     if args.urls_out:
         tmp = args.urls_out + ".tmp"
         with open(tmp, "w") as fh:
             json.dump(urls, fh)
         os.replace(tmp, args.urls_out)
-    print(f"vehicle host: {len(servers)} built-in vehicle(s) ({'lockstep' if swarm.lockstep(sc) else 'real time'}) "
+    print(f"vehicle host: {len(servers)} built-in vehicle(s) ({'lockstep' if swarm.lockstep(sc) else 'real time'}, "
+          f"{'one event loop' if use_loop else 'a thread each'}) "
           f"{json.dumps(urls)}", file=sys.stderr, flush=True)
     try:
         while not stop.wait(0.02):
@@ -171,13 +179,23 @@ def run_fleet(args) -> int:
                           file=sys.stderr, flush=True)
                 else:
                     host, port = srv.address
-                    srv.close()
-                    servers[n] = VehicleServer(f"tcpin:{host}:{port}", sysid=srv.sysid, home=srv.home,
-                                               lockstep=srv.lockstep,
-                                               options=fleet.server_options(sc)).start()
+
+                    def reboot(srv=srv, host=host, port=port):
+                        if loop is not None:
+                            loop.remove(srv)
+                        srv.close()
+                        new = VehicleServer(f"tcpin:{host}:{port}", sysid=srv.sysid, home=srv.home,
+                                            lockstep=srv.lockstep, options=fleet.server_options(sc))
+                        if loop is not None:
+                            loop.add(new)
+                            return new
+                        return new.start()
+                    servers[n] = loop.call(reboot) if loop is not None else reboot()
                     print(f"vehicle host: UAV {n} (sysid {srv.sysid}) restarted at t={t:.2f} s on "
                           f"{host}:{port}", file=sys.stderr, flush=True)
     finally:
+        if loop is not None:
+            loop.close()
         for srv in servers.values():
             srv.close()
     return 0

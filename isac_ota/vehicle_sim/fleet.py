@@ -15,14 +15,17 @@ def server_options(scenario, **faults):
     return ServerOptions.from_profile(load(vc.profile), boot=vc.boot, ekf_delay=vc.ekf_delay_s, **faults)
 
 
-def host_servers(scenario, ids, listen: str = "tcpin:127.0.0.1:0", faults: dict | None = None) -> list:
-    """Start one built-in VehicleServer per UAV id on free loopback ports (lockstep per the clock)."""
+def host_servers(scenario, ids, listen: str = "tcpin:127.0.0.1:0", faults: dict | None = None,
+                 start: bool = True) -> list:
+    """One built-in VehicleServer per UAV id on free loopback ports (lockstep per the clock), each
+    started in its own thread (start=False: constructed only, for a FleetLoop to serve)."""
     from .server import VehicleServer
 
     h = homes(scenario)
     out = []
     for n in ids:
         opt = server_options(scenario, **((faults or {}).get(n, {})))
-        out.append(VehicleServer(listen, sysid=sysid(scenario, n) or n + 1, home=h[n],
-                                 lockstep=lockstep(scenario), options=opt).start())
+        srv = VehicleServer(listen, sysid=sysid(scenario, n) or n + 1, home=h[n],
+                            lockstep=lockstep(scenario), options=opt)
+        out.append(srv.start() if start else srv)
     return out

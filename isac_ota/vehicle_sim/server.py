@@ -196,10 +196,15 @@ class VehicleServer:
             return f"udpout:{host}:{port}"
         raise ValueError(f"no agent url for {self.listen}")
 
-    def start(self) -> "VehicleServer":
+    def prepare(self) -> None:
+        """Start the clocks (what start() does before its thread; a FleetLoop serves it instead)."""
         self._t0 = time.monotonic()
+        self._next_hb = 0.0
         if not self.opt.boot_on_connect:
             self._boot_t0 = self._t0
+
+    def start(self) -> "VehicleServer":
+        self.prepare()
         self._thread = threading.Thread(target=self.serve_forever, name=f"vehicle-{self.sysid}",
                                         daemon=True)
         self._thread.start()

@@ -1,0 +1,250 @@
+"""One event loop for a fleet of built-in vehicles: one selector over every vehicle's socket, no thread
+per vehicle, and the real-time physics of every vehicle in the common flight case stepped in one
+vectorised numpy call (issue 14 section 1).
+
+Each vehicle is still a :class:`~isac_ota.vehicle_sim.server.VehicleServer` (same protocol code, same
+bytes on the wire); only who runs it changes: :class:`FleetLoop` instead of one ``serve_forever``
+thread each.  Physics: every real-time vehicle is advanced to the same ``now`` at each wake-up (before
+the messages that woke the loop are handled, as the threaded server does: a vehicle flies on the old
+command until the new one arrives).  :func:`step_batch` steps, together, the vehicles that are armed,
+airborne (no ground contact possible within the step), under an acceleration-only target that cannot
+time out within the step, without dead time, with equal parameters; the rest step one by one
+(:meth:`PointMass.step`).  The batch uses the same substeps and formulas as the scalar model; results
+agree to rounding (np.hypot vs math.hypot), tested against it.  Lockstep vehicles step on their own
+MAV_CMD_USER_1 as before.
+"""
+from __future__ import annotations
+
+import math
+import selectors
+import threading
+import time
+
+import numpy as np
+
+from .model import PointMass
+
+
+def _eligible(m: PointMass, dt: float) -> bool:
+    P, tgt = m.params, m.target
+    if not m.armed or tgt is None or tgt.pos is not None or tgt.vel is not None or tgt.acc is None:
+        return False
+    if m.braking or m.rtl_phase is not None or P.delay > 0.0:
+        return False
+    if m.t + dt - tgt.t > P.guid_timeout - 1e-9:        # may time out within the step
+        return False
+    return m.p[2] + max(P.vel_max_down, 0.0) * dt < -0.05   # no ground contact within the step
+
+
+def step_batch(models: list[PointMass], dt: float) -> int:
+    """Advance every model by dt; the eligible ones of a shared parameter set in one vectorised
+    integration.  Returns how many were batched."""
+    if dt <= 0 or not models:
+        return 0
+    groups: dict[tuple, list[PointMass]] = {}
+    for m in models:
+        if _eligible(m, dt):
+            groups.setdefault(tuple(vars(m.params).values()), []).append(m)
+        else:
+            m.step(dt)
+    batched = 0
+    for group in groups.values():
+        if len(group) == 1:
+            group[0].step(dt)
+            continue
+        _integrate(group, dt)
+        batched += len(group)
+    return batched
+
+
+def _integrate(group: list[PointMass], dt: float) -> None:
+    P = group[0].params
+    n = max(1, int(math.ceil(dt / P.substep - 1e-9)))
+    h = dt / n
+    p = np.array([m.p for m in group])
+    v = np.array([m.v for m in group])
+    a = np.array([m.a for m in group])
+    r = np.array([m.r for m in group])
+    acc = np.array([m.target.acc for m in group], dtype=float)
+    # the commanded acceleration of an acceleration-only target is constant over the step
+    nxy = np.hypot(acc[:, 0], acc[:, 1])
+    sc = np.where(nxy > P.accel_max_xy, P.accel_max_xy / np.where(nxy > 0, nxy, 1.0), 1.0)
+    a_cmd = acc.copy()
+    a_cmd[:, :2] *= sc[:, None]
+    a_cmd[:, 2] = np.clip(a_cmd[:, 2], -P.accel_max_z, P.accel_max_z)
+    k = 1.0 - math.exp(-h / P.tau) if P.tau > 0 else 1.0
+    ramp = P.jerk_max_xy < math.inf or P.jerk_max_z < math.inf
+    gz = P.gain if P.gain_z is None else P.gain_z
+    dz = P.drag if P.drag_z is None else P.drag_z
+    for _ in range(n):
+        x = a_cmd
+        if ramp:
+            d = x - r
+            dn = np.hypot(d[:, 0], d[:, 1])
+            step = P.jerk_max_xy * h
+            f = np.where(dn <= step, 1.0, step / np.where(dn > 0, dn, 1.0))
+            r = r.copy()
+            r[:, :2] += d[:, :2] * f[:, None]
+            r[:, 2] += np.clip(d[:, 2], -P.jerk_max_z * h, P.jerk_max_z * h)
+            x = r
+        a = a + (x - a) * k
+        if P.plain:
+            a_net = a - P.drag * v
+        else:
+            a_net = np.empty_like(a)
+            a_net[:, :2] = P.gain * a[:, :2] - P.drag * v[:, :2]
+            a_net[:, 2] = gz * a[:, 2] - dz * v[:, 2] - P.climb_bias
+        v_free = v + a_net * h
+        v = v_free.copy()
+        vn = np.hypot(v[:, 0], v[:, 1])
+        over = vn > P.vel_max_xy
+        if np.any(over):
+            v[over, :2] *= (P.vel_max_xy / vn[over])[:, None]
+        v[:, 2] = np.clip(v[:, 2], -P.vel_max_up, P.vel_max_down)
+        if P.limit_accel_at_speed:
+            hit = over & (vn > 0)
+            if np.any(hit):
+                u = v[hit, :2] / np.hypot(v[hit, 0], v[hit, 1])[:, None]
+                for arr in (a, r):
+                    c = np.einsum("ij,ij->i", arr[hit, :2], u)
+                    arr[hit, :2] -= np.maximum(c, 0.0)[:, None] * u
+            zhit = v_free[:, 2] != v[:, 2]
+            if np.any(zhit):
+                for arr in (a, r):
+                    same = zhit & (arr[:, 2] * v[:, 2] > 0)
+                    arr[same, 2] = 0.0
+        p = p + v * h
+    for i, m in enumerate(group):
+        m.p, m.v, m.a, m.r = p[i].copy(), v[i].copy(), a[i].copy(), r[i].copy()
+        for _ in range(n):
+            m.t += h
+
+
+class FleetLoop:
+    """Serve many VehicleServers (constructed, not started) from one thread and one selector."""
+
+    def __init__(self, servers):
+        self.servers = list(servers)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.wakeups = 0
+        self.batched = 0
+        self._ops: list = []                 # (fn, done event, [result]) run by the loop thread
+        self._ops_lock = threading.Lock()
+
+    def start(self) -> "FleetLoop":
+        for s in self.servers:
+            s.prepare()
+        self._thread = threading.Thread(target=self.run, name="vehicle-fleet", daemon=True)
+        self._thread.start()
+        return self
+
+    def call(self, fn, timeout: float = 10.0):
+        """Run fn() in the loop thread between two iterations (e.g. restart a vehicle: close it and
+        serve a new one on its port); returns its result, raises its exception."""
+        if self._thread is None or not self._thread.is_alive():
+            return fn()
+        done, box = threading.Event(), []
+        with self._ops_lock:
+            self._ops.append((fn, done, box))
+        if not done.wait(timeout):
+            raise TimeoutError("fleet loop did not run the call")
+        if box and isinstance(box[0], BaseException):
+            raise box[0]
+        return box[0] if box else None
+
+    def add(self, srv) -> None:
+        """Serve one more (started clocks); loop thread only (use call())."""
+        srv.prepare()
+        self.servers.append(srv)
+
+    def remove(self, srv) -> None:
+        """Stop serving srv (the caller closes it); loop thread only (use call())."""
+        if srv in self.servers:
+            self.servers.remove(srv)
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=3.0)
+        for s in self.servers:
+            s.close()
+
+    def run(self) -> None:
+        sel = selectors.DefaultSelector()
+        fds: dict = {}                       # server -> registered fd
+
+        def register(s):
+            fd = s.conn.fd
+            if fds.get(s) == fd:
+                return
+            if s in fds:
+                try:
+                    sel.unregister(fds.pop(s))
+                except (KeyError, ValueError, OSError):
+                    pass
+            try:
+                sel.register(fd, selectors.EVENT_READ, s)
+                fds[s] = fd
+            except (ValueError, OSError):
+                pass
+
+        for s in self.servers:
+            register(s)
+        last = time.monotonic()
+        next_eof = 0.0
+        while not self._stop.is_set():
+            with self._ops_lock:
+                ops, self._ops = self._ops, []
+            for fn, done, box in ops:
+                try:
+                    box.append(fn())
+                except BaseException as e:   # noqa: BLE001 - handed to the caller
+                    box.append(e)
+                done.set()
+            if ops:
+                for s in [s for s in fds if s not in self.servers]:
+                    try:
+                        sel.unregister(fds.pop(s))
+                    except (KeyError, ValueError, OSError):
+                        pass
+                for s in self.servers:
+                    register(s)
+            now = time.monotonic()
+            wait = min([s._wait_s(now) for s in self.servers] or [0.05])
+            try:
+                events = sel.select(wait)
+            except OSError:
+                events = []
+            self.wakeups += 1
+            now = time.monotonic()
+            dt = min(now - last, 0.2)
+            last = now
+            rt = [s for s in self.servers if not s.lockstep]
+            for s in rt:
+                s._lock.acquire()
+            try:
+                self.batched += step_batch([s.model for s in rt], dt)
+            finally:
+                for s in rt:
+                    s._lock.release()
+            for key, _ in events:
+                s = key.data
+                try:
+                    msg = s.conn.recv_match(blocking=False)
+                    while msg is not None:
+                        with s._lock:
+                            s.handle(msg)
+                        msg = s.conn.recv_match(blocking=False)
+                except (OSError, ValueError) as e:
+                    s._log(f"recv error: {e}")
+            for s in self.servers:
+                with s._lock:
+                    s._periodic(now)
+            if now >= next_eof:
+                next_eof = now + 0.1
+                for s in self.servers:
+                    s._check_tcp_eof()
+            for s in self.servers:
+                register(s)                  # tcpin: the fd changes on accept / hang-up
+        sel.close()
