@@ -91,7 +91,12 @@ def measure(n: int, seconds: float, profile: str, threads: bool, dt: float = 0.0
         for v in vs:
             v.close()
         proc.terminate()
-        proc.wait(10)
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            print("vehicle host did not stop within 30 s of SIGTERM: killed", file=sys.stderr)
+            proc.kill()
+            proc.wait()
 
 
 def main(argv=None) -> int:
