@@ -621,8 +621,8 @@ class VehicleServer:
             if o.position_after_ekf and not self._ekf_announced and self._ekf_ready():
                 self._ekf_announced = True
                 if o.boot_texts:
-                    for text in ("EKF3 IMU0 origin set", "EKF3 IMU1 origin set", "EKF3 IMU0 is using GPS",
-                                 "EKF3 IMU1 is using GPS"):
+                    for text in ("EKF3 IMU1 origin set", "EKF3 IMU0 origin set", "EKF3 IMU1 is using GPS",
+                                 "EKF3 IMU0 is using GPS"):     # the last text the refusal showed
                         self._statustext(text, mavlink.MAV_SEVERITY_INFO)
         # auto-disarm: armed, on the ground and not taking off for disarm_delay (DISARM_DELAY)
         if o.disarm_delay > 0 and m.armed:
