@@ -210,14 +210,16 @@ def test_nothing_listening(cleanup):
 @pytest.mark.parametrize("listen", ["tcpin:127.0.0.1:0", "udpin:127.0.0.1:0"])
 def test_heartbeat_loss_mid_flight(listen, cleanup):
     srv = server(listen, lockstep=True)
-    v = agent(srv, heartbeat_timeout=1.0, command_timeout=0.2, command_retries=0)
+    v = agent(srv, heartbeat_timeout=1.0)
     cleanup += [srv, v]
     v.start(timeout=20)
+    v.opt.command_timeout, v.opt.command_retries = 0.2, 0   # short, after the start (a loaded machine)
     assert v.healthy()
     srv.go_silent()
     t0 = time.monotonic()
     assert wait_for(lambda: not v.healthy(), 3.0)
-    assert 0.5 < time.monotonic() - t0 < 3.0
+    # heartbeat_timeout after the last heartbeat (1 Hz, late ones on a loaded machine): <= 1 s after
+    assert time.monotonic() - t0 < 3.0
     with pytest.raises(VehicleTimeout):        # lockstep step gets no ACK: clear, bounded error
         v.step(0.1)
     v.hold()                                   # the failsafe path must not raise either

@@ -126,6 +126,7 @@ class MavlinkVehicle:
         self._t0 = time.monotonic()
         # vehicle state seen by the reader
         self._last_hb = -1e9
+        self._last_rx = -1e9                    # any message from the vehicle (bring-up liveness)
         self._armed = False
         self._custom_mode = -1
         self._pos_ned: np.ndarray | None = None
@@ -363,7 +364,7 @@ class MavlinkVehicle:
         self._v_ref = self._t_ref = None
         self._close_link()
         with self._cv:
-            self._last_hb = -1e9
+            self._last_hb = self._last_rx = -1e9
             self._pos_ned = self._vel_ned = None
         self._connect(deadline)
         self._bring_up(deadline, target)
@@ -529,7 +530,15 @@ class MavlinkVehicle:
             ka = self.opt.keepalive or (0.1 if self.autopilot == PX4 else 0.5)
             if self._setpoint is not None and now - self._last_sp_send >= ka:
                 self._send_setpoint()
-            time.sleep(0.02)
+            # sleep until the next thing is due (heartbeat, keep-alive, stale bound), at most 0.1 s
+            # (a setpoint set meanwhile is sent by its setter): a fixed 20 ms poll woke 50 keepers
+            # 2500 times a second in a swarm agent, mostly for nothing
+            due = next_hb
+            if self._setpoint is not None:
+                due = min(due, self._last_sp_send + ka)
+                if self._setpoint[0] in (TYPE_MASK_ACCEL, TYPE_MASK_VEL_ACCEL) and not self.opt.lockstep:
+                    due = min(due, self._last_cmd + self.opt.stale_after + 1e-3)
+            time.sleep(min(0.1, max(0.005, due - time.monotonic())))
 
     def _dispatch(self, m) -> None:
         t = m.get_type()
@@ -554,6 +563,7 @@ class MavlinkVehicle:
                 return
             if self.sysid is not None and src != self.sysid:
                 return
+            self._last_rx = time.monotonic()
             if t == "LOCAL_POSITION_NED":
                 self._pos_ned = np.array([m.x, m.y, m.z], dtype=float)
                 self._vel_ned = np.array([m.vx, m.vy, m.vz], dtype=float)
@@ -647,8 +657,10 @@ class MavlinkVehicle:
     def _advance(self, deadline: float, what: str) -> None:
         if time.monotonic() > deadline:
             raise VehicleTimeout(f"{self._who()}: timed out {what}")
-        # twice the in-flight bound: a late heartbeat on a loaded machine must not abort a bring-up
-        if self._link_down or time.monotonic() - self._last_hb > 2 * self.opt.heartbeat_timeout:
+        # twice the in-flight bound, and any message counts (a lockstep vehicle answers every step while
+        # its wall-clock heartbeat is late on a loaded machine): a busy vehicle must not abort a bring-up
+        if self._link_down or (time.monotonic() - max(self._last_hb, self._last_rx)
+                               > 2 * self.opt.heartbeat_timeout):
             raise VehicleTimeout(f"{self._who()}: lost heartbeat/link while {what}")
         if self.opt.lockstep:
             self.step(self.opt.lockstep_dt)
