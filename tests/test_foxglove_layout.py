@@ -82,3 +82,15 @@ def test_layout_topics_and_fields_exist_in_a_default_run(default_run):
     # the Log panel's topic has messages when a process logged a warning (none in a clean run)
     log = next(p for p in panels if p["panelType"] == "Log")["config"]["topicToRender"]
     assert log == "/foxglove/log"
+
+
+def test_analysis_md_names_topics_a_default_run_has(default_run):
+    """Every topic docs/analysis.md's Foxglove section names (a path like `/foxglove/bs.snr_db` or a
+    protocol topic like `/diag/bs`) is in a default run's log."""
+    text = (ROOT / "docs" / "analysis.md").read_text()
+    section = text[text.index("## Opening a log in Foxglove"):text.index("## Testing and synthetic logs")]
+    topics = {m.topic for m in LogReader(default_run, decode=False)}
+    named = set(re.findall(r"`(/[a-z][a-z0-9_/\-]*)(?:\.[^`]*)?`", section))
+    assert {"/foxglove/swarm", "/foxglove/metrics", "/foxglove/bs", "/diag/bs", "/poseb/agent-0-3"} <= named
+    missing = named - topics - {"/foxglove/log"}   # LOG frames: only a run with warnings has them
+    assert not missing, missing

@@ -240,3 +240,25 @@ def test_reader_reports_corruption_offset(pub, endpoint, tmp_path):
     junk.write_bytes(b"definitely not mcap")
     with pytest.raises(LogError):
         read_log(junk)
+
+
+def test_reader_reads_logs_whose_topic_is_the_whole_key(tmp_path):
+    """Logs written before the topics lost the run id (topic = Zenoh key) read the same."""
+    from mcap.writer import Writer
+
+    from isac_ota.protocol import file_descriptor_set, schema_name
+
+    out = tmp_path / "old.mcap"
+    f = Log(RUN, 3, 0, "bs", 5, 30, "old")
+    key = keys.log(RUN, "bs")
+    with open(out, "wb") as fh:
+        w = Writer(fh)
+        w.start()
+        sid = w.register_schema(name=schema_name(Kind.LOG), encoding="protobuf", data=file_descriptor_set())
+        cid = w.register_channel(topic=key, message_encoding="protobuf", schema_id=sid,
+                                 metadata={"kind": "LOG", "run": RUN, "prefix": "isac"})
+        w.add_message(channel_id=cid, log_time=10, publish_time=5, data=encode(f), sequence=1)
+        w.finish()
+    (m,), r = read_log(out)
+    assert r.complete and m.topic == key and m.key == key and m.kind == Kind.LOG and m.frame == f
+    assert [x.key for x in LogReader(out, topics=[key])] == [key]
