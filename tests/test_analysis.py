@@ -397,7 +397,8 @@ def test_isac_ota_run_log_analysed(tmp_path):
     _check_foxglove(out, 4, 30, logs=False)
     # converting a log that has them already writes each derived channel once
     conv = tmp_path / "conv.mcap"
-    c = subprocess.run([sys.executable, "-m", "deploy.cli", "analyze", str(out), "--no-plots", "--foxglove", str(conv)],
+    c = subprocess.run([sys.executable, "-m", "deploy.cli", "analyze", str(out), "--no-plots", "--foxglove", str(conv),
+                        "--out", str(tmp_path / "c")],
                        cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert c.returncode == 0, c.stderr
     _check_foxglove(conv, 4, 30, logs=False)

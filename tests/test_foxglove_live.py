@@ -45,6 +45,8 @@ async def _collect(port, topics, until, timeout=30.0):
                 msg = await asyncio.wait_for(ws.recv(), timeout=0.5)
             except asyncio.TimeoutError:
                 continue
+            except websockets.ConnectionClosed:   # the server stopped (the run ended)
+                break
             if isinstance(msg, str):
                 m = json.loads(msg)
                 if m.get("op") == "advertise":
@@ -131,8 +133,9 @@ def test_isac_ota_run_foxglove_live(tmp_path):
     from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", "--uavs", "3", "--periods", "400",
-                             "--clock", "lockstep", "--downlink", "ideal", "--antennas", "8",
+    # real time (dt = 20 ms, 6 s): a viewer connects while it runs, as a person would
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", "--uavs", "3", "--periods", "300",
+                             "--clock", "realtime", "--downlink", "ideal", "--antennas", "8", "--vehicle", "integrator",
                              "--set", "radar.music_grid=128", "--no-record", "--foxglove-live", str(port), "--json"],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -142,7 +145,7 @@ def test_isac_ota_run_foxglove_live(tmp_path):
     finally:
         proc.kill()
     assert proc.returncode == 0, err[-2000:]
-    assert json.loads(out.strip().splitlines()[-1])["periods"] == 400
+    assert json.loads(out.strip().splitlines()[-1])["periods"] == 300
     periods = [json.loads(d)["period"] for d in got["/foxglove/metrics"]]
     assert len(periods) >= 20 and periods == sorted(periods)
     ids = {e.id for d in got["/foxglove/swarm"] for e in SceneUpdate.FromString(d).entities}

@@ -33,7 +33,7 @@ _TRAILER = 6
 
 
 def add_arguments(p) -> None:
-    from isac_ota.runtime.role import connect_arguments, multicast_arguments
+    from isac_ota.runtime.role import ZENOH_LISTEN, connect_arguments, multicast_arguments
 
     p.add_argument("log", metavar="LOG.mcap", help="the log to publish")
     g = p.add_mutually_exclusive_group()
@@ -47,7 +47,7 @@ def add_arguments(p) -> None:
     p.add_argument("--run-id", dest="new_run", help=argparse.SUPPRESS)
     p.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="the log's key prefix")
     p.add_argument("--restamp", action="store_true", help="set every frame's t_send_ns to the replay time")
-    connect_arguments(p)
+    connect_arguments(p, ZENOH_LISTEN)
     multicast_arguments(p)
     p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config file")
     p.add_argument("--wait", action="append", default=[], metavar="ROLE",

@@ -21,7 +21,7 @@ import time
 
 import zenoh
 
-from isac_ota.mcaplog.foxglove import _JSON_SCHEMAS, SCHEMAS, TOPICS, FoxgloveDeriver, _clean, _nan_safe
+from isac_ota.mcaplog.foxglove import _JSON_SCHEMAS, SCHEMAS, TOPICS, FoxgloveDeriver, to_bytes
 from isac_ota.protocol import RejectCounter, keys
 
 log = logging.getLogger("foxglove_live")
@@ -93,11 +93,7 @@ class LiveView:
 
     def send(self, items) -> None:
         for topic, msg, t_ns in items:
-            if isinstance(msg, dict):
-                data = json.dumps(_clean(msg), allow_nan=False, default=_nan_safe).encode()
-            else:
-                data = msg.SerializeToString()
-            self._channel(topic, msg).log(data, log_time=int(t_ns))
+            self._channel(topic, msg).log(to_bytes(msg), log_time=int(t_ns))
             self.messages += 1
 
     def _loop(self) -> None:

@@ -22,14 +22,14 @@ DEFAULT_PORT = 8765   # Foxglove's default for a WebSocket connection
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from isac_ota.runtime.role import connect_arguments, multicast_arguments
+    from isac_ota.runtime.role import ZENOH_LISTEN, connect_arguments, multicast_arguments
 
     p.add_argument("--run", metavar="ID", help="run id (the <run> of the key space; required)")
     p.add_argument("--run-id", dest="run", help=argparse.SUPPRESS)
     p.add_argument("--host", default="127.0.0.1", help="address the WebSocket server binds (loopback by default)")
     p.add_argument("--port", type=int, default=DEFAULT_PORT, help="WebSocket port (0: any free port)")
     p.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="key prefix")
-    connect_arguments(p)
+    connect_arguments(p, ZENOH_LISTEN)
     multicast_arguments(p)
     p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config file")
     p.add_argument("--config", metavar="FILE", help="scenario (TOML or JSON): places the BS and the sensed object")

@@ -34,6 +34,7 @@ topic                    schema (encoding)           content
 """
 from __future__ import annotations
 
+import functools
 import json
 import math
 
@@ -93,10 +94,15 @@ def _stamp(msg_ts, t_ns: int) -> None:
     msg_ts.seconds, msg_ts.nanos = divmod(int(t_ns), 1_000_000_000)
 
 
-def _color(c, i: int, alpha: float = 1.0) -> None:
+@functools.lru_cache(maxsize=4096)
+def _rgb(i: int) -> tuple:
     import colorsys
-    r, g, b = colorsys.hsv_to_rgb((i * 0.618034) % 1.0, 0.75, 0.95)
-    c.r, c.g, c.b, c.a = r, g, b, alpha
+    return colorsys.hsv_to_rgb((i * 0.618034) % 1.0, 0.75, 0.95)
+
+
+def _color(c, i: int, alpha: float = 1.0) -> None:
+    c.r, c.g, c.b = _rgb(i)
+    c.a = alpha
 
 
 def _level(py_level: int) -> int:
@@ -272,21 +278,26 @@ class FoxgloveDeriver:
         errs: list = [None] * size
         pos: list = [None] * size
         uavs: list = [{"id": n} for n in range(size)]
+        ns = sorted(per)
+        x = np.stack([per[n][0] for n in ns])
+        d = x - np.stack([per[n][1] for n in ns])
+        e_state = np.mean(np.abs(d), axis=1).tolist()        # the summary's state error, per UAV
+        e_pos = np.sqrt(np.sum(d[:, :3] ** 2, axis=1)).tolist()
+        speed = np.sqrt(np.sum(x[:, 3:] ** 2, axis=1)).tolist()
+        xl = x[:, :3].tolist()
         acc = []
-        for n, (x, r, u, _) in per.items():
-            d = x - r
-            errs[n] = float(np.mean(np.abs(d)))      # the summary's state error, per UAV
-            pos[n] = float(np.linalg.norm(d[:3]))
-            row = {"id": n, "state_error": errs[n], "pos_error_m": pos[n], "speed_mps": float(np.linalg.norm(x[3:])),
-                   "x_m": float(x[0]), "y_m": float(x[1]), "z_m": float(x[2])}
+        for i, n in enumerate(ns):
+            errs[n], pos[n] = e_state[i], e_pos[i]
+            row = {"id": n, "state_error": e_state[i], "pos_error_m": e_pos[i], "speed_mps": speed[i],
+                   "x_m": xl[i][0], "y_m": xl[i][1], "z_m": xl[i][2]}
+            u = per[n][2]
             if u is not None:
-                row.update(ax_mps2=float(u[0]), ay_mps2=float(u[1]), az_mps2=float(u[2]),
-                           accel_mps2=float(np.linalg.norm(u)))
+                ux, uy, uz = (float(v) for v in u)
+                row.update(ax_mps2=ux, ay_mps2=uy, az_mps2=uz, accel_mps2=math.sqrt(ux * ux + uy * uy + uz * uz))
                 acc.append(row["accel_mps2"])
             uavs[n] = row
-        vals = [v for v in errs if v is not None]
-        pvals = [v for v in pos if v is not None]
-        mean = float(np.mean(vals))
+        pvals = e_pos
+        mean = float(np.mean(np.abs(d)))
         out.append((TOPIC_METRICS, {"period": k, "time_s": k * self.dt, "state_error": mean, "mean_error": mean,
                                     "mean_pos_error_m": float(np.mean(pvals)), "max_pos_error_m": float(max(pvals)),
                                     "mean_accel_mps2": float(np.mean(acc)) if acc else None,
@@ -333,11 +344,8 @@ class FoxgloveWriter:
 
     def write(self, items) -> int:
         for topic, msg, t_ns in items:
-            if isinstance(msg, dict):
-                msg = _clean(msg)
             cid = self._channel(topic, msg)
-            data = (json.dumps(msg, allow_nan=False, default=_nan_safe).encode() if isinstance(msg, dict)
-                    else msg.SerializeToString())
+            data = to_bytes(msg)
             n = self.seq.get(topic, 0) + 1
             self.seq[topic] = n
             self.w.add_message(channel_id=cid, log_time=int(t_ns), publish_time=int(t_ns), data=data, sequence=n)
@@ -347,6 +355,16 @@ class FoxgloveWriter:
 
 def _nan_safe(o):
     return None
+
+
+def to_bytes(msg) -> bytes:
+    """A derived message's bytes: protobuf serialized, or JSON (NaN / inf as null: JSON has neither)."""
+    if not isinstance(msg, dict):
+        return msg.SerializeToString()
+    try:
+        return json.dumps(msg, allow_nan=False, default=_nan_safe).encode()
+    except ValueError:   # a non-finite number somewhere: the slow path
+        return json.dumps(_clean(msg), allow_nan=False, default=_nan_safe).encode()
 
 
 def _clean(d):

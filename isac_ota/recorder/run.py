@@ -20,13 +20,13 @@ log = logging.getLogger("recorder")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from isac_ota.runtime.role import connect_arguments, multicast_arguments
+    from isac_ota.runtime.role import ZENOH_LISTEN, connect_arguments, multicast_arguments
 
     parser.add_argument("--run", metavar="ID", help="run id (the <run> of the key space; required)")
     parser.add_argument("--run-id", dest="run", help=argparse.SUPPRESS)
     parser.add_argument("--out", required=True, metavar="LOG.mcap", help="MCAP file to write")
     parser.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="key prefix")
-    connect_arguments(parser)
+    connect_arguments(parser, ZENOH_LISTEN)
     multicast_arguments(parser)
     parser.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config file")
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")

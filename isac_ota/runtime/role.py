@@ -50,19 +50,22 @@ def connect_arguments(g, listen_help: str = "Zenoh endpoints to listen on, comma
                    help=listen_help)
 
 
+ZENOH_LISTEN = "Zenoh endpoints to listen on, comma-separated (repeatable; default: Zenoh's own)"
+
+
 def multicast_arguments(parser) -> None:
-    """Zenoh multicast scouting: off unless asked for (loopback only by default, like the roles)."""
-    parser.add_argument("--multicast", action="store_true",
-                        help="enable Zenoh multicast scouting (finds peers on the LAN without --connect)")
-    parser.add_argument("--no-multicast", dest="multicast", action="store_false", help=argparse.SUPPRESS)
+    """Zenoh multicast scouting (how record / replay / foxglove-live find a run's peers on this host
+    without endpoints): on unless ``--no-multicast``."""
+    parser.add_argument("--no-multicast", dest="multicast", action="store_false",
+                        help="disable Zenoh multicast scouting (then give --connect or --listen)")
+    parser.add_argument("--multicast", dest="multicast", action="store_true", help=argparse.SUPPRESS)
 
 
 def session_config(args):
-    """The Zenoh config of record / replay: the endpoints given, else listening on loopback only."""
-    from isac_ota.runtime.bus import LOOPBACK, zenoh_config
+    """The Zenoh config of record / replay / foxglove-live: Zenoh's defaults plus the endpoints given."""
+    from isac_ota.runtime.bus import zenoh_config
 
-    listen = args.listen or ([] if args.connect or args.multicast or args.zenoh_config else [f"tcp/{LOOPBACK}:0"])
-    return zenoh_config(args.connect or [], listen, args.multicast, config_file=args.zenoh_config)
+    return zenoh_config(args.connect or [], args.listen or [], args.multicast, config_file=args.zenoh_config)
 
 
 def role_scenario(args):
