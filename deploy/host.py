@@ -47,6 +47,7 @@ def run(args) -> int:
 
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, _sig)
+    rc = 0
     try:
         if "router" in host.roles:
             router = Child("router", ["router", "--topology", dep.path], logdir)
@@ -86,6 +87,9 @@ def run(args) -> int:
         if stop["sig"] is not None:
             print(f"isac-ota host {host.name}: {signal.Signals(stop['sig']).name}: stopping", file=sys.stderr)
             rc = 130
+    except RuntimeError as exc:   # a vehicle host that did not come up
+        print(f"isac-ota host {host.name}: {exc}", file=sys.stderr)
+        rc = 1
     finally:
         from deploy.launch import _stop
 
