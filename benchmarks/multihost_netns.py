@@ -31,12 +31,14 @@ import netns  # noqa: E402
 from multihost_helpers import lab_spawn, run_deployment, write_topology  # noqa: E402
 
 
-def one(tmp: Path, n: int, k: int, dt: float, clock: str, delay: float, jitter: float, loss: float) -> dict:
+def one(tmp: Path, n: int, k: int, dt: float, clock: str, delay: float, jitter: float, loss: float,
+        offset_bound_ms: float = 20.0) -> dict:
     half = n // 2
     hosts = [("h1", "10.77.0.2", ["router", "air", "bs"]), ("h2", "10.77.0.3", [f"agent:0-{half - 1}"]),
              ("h3", "10.77.0.4", [f"agent:{half}-{n - 1}"])]
     sc = {"swarm.uavs": n, "swarm.periods": k, "downlink.mode": "ideal", "vehicle.backend": "integrator",
-          "seed": 3, "swarm.dt": dt, "emulation.clock": clock, "emulation.phase_timeout_s": 60.0}
+          "seed": 3, "swarm.dt": dt, "emulation.clock": clock, "emulation.phase_timeout_s": 60.0,
+          "emulation.clock_offset_max_ms": offset_bound_ms}
     tmp.mkdir(parents=True, exist_ok=True)
     lab = netns.Lab(4, delay_ms=delay, jitter_ms=jitter, loss=loss, seed=11)
     try:
@@ -76,6 +78,9 @@ def main() -> int:
     ap.add_argument("--losses", type=float, nargs="+", default=[0.0, 0.01, 0.05])
     ap.add_argument("--jitter-frac", type=float, default=0.2, help="jitter = this fraction of the delay")
     ap.add_argument("--lockstep", action="store_true", help="also one lockstep row per delay (5 %% loss)")
+    ap.add_argument("--offset-bound-ms", type=float, default=20.0,
+                    help="emulation.clock_offset_max_ms: one kernel clock here, but the measurement's error grows "
+                         "with the jitter's asymmetry (30 ms + U(0, 6) ms links: over the 2 ms default)")
     ap.add_argument("--out", default=None)
     ap.add_argument("--tmp", default="/tmp/isac-multihost-bench")
     a = ap.parse_args()
@@ -93,7 +98,7 @@ def main() -> int:
     print(f"{'clock':9} {'dt':>4} {'delay':>5} {'jit':>4} {'loss':>5} {'rtt':>6} {'missBS':>6} {'missAg':>6} "
           f"{'lostUL':>6} {'lostDL':>6} {'final':>8} {'wall':>6} {'load':>5}")
     for i, (clock, dt, d, j, l) in enumerate(cfgs):
-        r = one(Path(a.tmp) / f"c{i}", a.uavs, a.periods, dt, clock, d, j, l)
+        r = one(Path(a.tmp) / f"c{i}", a.uavs, a.periods, dt, clock, d, j, l, a.offset_bound_ms)
         rows.append(r)
         if "error" in r:
             print(f"{clock:9} {r['dt_ms']:4.0f} {d:5.0f} {j:4.1f} {l:5.2f} {r['rtt_ms']:6.1f}  failed rc={r['rc']}")

@@ -67,7 +67,8 @@ def test_lockstep_over_four_hosts_is_simulate_bit_for_bit(tmp_path, reference):
     assert np.array_equal(states, one)
     assert s["lost_slots"] == 0 and s["deadline_misses"] == 0 and not s["finals_missing"]
     assert set(s["clock_offsets_ms"]) == {"air", "bs", "agent-0-4", "agent-5-9"}
-    assert all(abs(v) < 5.0 for v in s["clock_offsets_ms"].values())   # one kernel clock: only the path's asymmetry
+    for n, v in s["clock_offsets_ms"].items():   # one kernel clock: the true offset is 0, the estimate's error
+        assert abs(v) <= s["clock_delays_ms"][n] / 2 + 0.05, (n, v)   # at most half the round trip
     assert os.path.getsize(tmp_path / "ns1.mcap") > 0
 
 
