@@ -71,6 +71,7 @@ def run(args) -> int:
         t0_ns = int((t_start + (RT_LEAD_S if realtime else 0.0)) * 1e9)
         start = Control(run_id, 0, 0, "launcher", time.time_ns(), Command.START, K - 1, {"t0_ns": t0_ns})
         bus.put(start)
+        print(f"isac-ota start: START sent, run {run_id}, {K} periods ({em.clock})", file=sys.stderr, flush=True)
         col = Collector(sc)
         stall = args.stall_timeout or (3 * em.phase_timeout_s + 10.0)
         last_progress = last_start = time.time()
@@ -84,8 +85,10 @@ def run(args) -> int:
                 bus.put(start)   # repeated until every agent has begun (processes ignore duplicates)
                 last_start = now
             if now - last_progress > stall:
-                raise RuntimeError(f"no progress for {stall:.0f} s (period {col.progress()} of {K}); alive now: "
-                                   f"{sorted(_alive(bus, run_id, pre))}")
+                gone = sorted(expected - _alive(bus, run_id, pre))
+                raise RuntimeError(f"no progress for {stall:.0f} s (period {col.progress()} of {K}); "
+                                   + (f"gone: {gone} (their host stopped or lost the router)" if gone else
+                                      "every role is still alive (a frame lost for good, or a stuck role)"))
         t_end = time.time()
     except RuntimeError as exc:
         print(f"isac-ota start: {exc}", file=sys.stderr)

@@ -110,3 +110,51 @@ def test_realtime_refused_when_an_offset_exceeds_the_bound(tmp_path):
     assert rc == 2 and s is None
     assert "refusing to start" in logs["start"] and "exceeds emulation.clock_offset_max_ms" in logs["start"]
     assert all(c == 0 for h, c in host_rc.items()), host_rc   # they exited on the STOP, not killed
+
+
+def _watch_then(logs_path, action, after_s: float):
+    """Run ``action`` ``after_s`` after the coordinator says START sent (a thread)."""
+    import threading
+    import time
+
+    def work():
+        t_end = time.time() + 300
+        while time.time() < t_end:
+            try:
+                if "START sent" in open(logs_path, errors="replace").read():
+                    break
+            except OSError:
+                pass
+            time.sleep(0.05)
+        time.sleep(after_s)
+        action()
+
+    t = threading.Thread(target=work, daemon=True)
+    t.start()
+    return t
+
+
+def test_a_host_stopped_mid_run_stops_the_run_with_its_roles_named(tmp_path):
+    """h3's host (agents 5-9) is stopped mid-run: lockstep cannot go on; the coordinator stops the run
+    and names the roles that are gone, instead of hanging."""
+    import signal
+
+    lab = netns.Lab(4, delay_ms=2.0, seed=7)
+    procs = {}
+
+    def spawn(host, argv, log_path):
+        p = lab_spawn(lab)(host, argv, log_path)
+        procs[host] = p
+        return p
+
+    try:
+        topo = write_topology(tmp_path / "topo.toml", "ns4", ROUTER, HOSTS,
+                              {**SC, "swarm.periods": 2000, "emulation.phase_timeout_s": 2.0})
+        t = _watch_then(str(tmp_path / "start.json"), lambda: os.killpg(procs["h3"].pid, signal.SIGTERM), 1.0)
+        rc, s, _, logs, _ = run_deployment(topo, tmp_path, [h for h, _, _ in HOSTS], spawn, timeout=200,
+                                           router_host="h1", start_extra=["--stall-timeout", "8"])
+        t.join(10)
+    finally:
+        lab.close()
+    assert rc == 1 and s is None
+    assert "no progress for 8 s" in logs["start"] and "gone: ['agent/agent-5-9']" in logs["start"], logs["start"]
