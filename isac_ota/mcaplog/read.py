@@ -17,7 +17,7 @@ import io
 import os
 import struct
 from dataclasses import dataclass
-from typing import Iterator
+from typing import Any, Iterator
 
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
@@ -29,7 +29,7 @@ from isac_ota.mcaplog.channels import key_of_topic
 from isac_ota.protocol import Frame, FrameError, Kind, RejectCounter, decode, keys, kind_of_schema
 
 MAGIC = b"\x89MCAP0\r\n"
-_READERS = {
+_READERS: dict[int, Any] = {
     Opcode.ATTACHMENT: Attachment.read, Opcode.ATTACHMENT_INDEX: AttachmentIndex.read,
     Opcode.CHANNEL: Channel.read, Opcode.CHUNK: Chunk.read, Opcode.CHUNK_INDEX: ChunkIndex.read,
     Opcode.DATA_END: DataEnd.read, Opcode.FOOTER: Footer.read, Opcode.HEADER: Header.read,

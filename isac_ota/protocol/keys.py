@@ -232,12 +232,12 @@ class KeyInfo:
     ident: str | None = None      # alive
 
 
-_FIXED = {("ul", "rx"): Kind.BS_RX, ("ul", "radar"): Kind.BS_RADAR_TX, ("dl", "tx"): Kind.DL_TX,
+_FIXED: dict[tuple, Kind] = {("ul", "rx"): Kind.BS_RX, ("ul", "radar"): Kind.BS_RADAR_TX, ("dl", "tx"): Kind.DL_TX,
           ("dl", "echo"): Kind.ECHO, ("csi",): Kind.CHANNEL_STATE, ("sense",): Kind.SENSING,
           ("ul", "rxb"): Kind.BS_RX_BATCH, ("dl", "txb"): Kind.DL_TX_BATCH}
-_SENDER_KEYS = {("ul", "txb"): Kind.UPLINK_BATCH, ("poseb",): Kind.POSE_BATCH}  # <process> = sender
-_TARGET_KEYS = {("dl", "rxb"): Kind.UAV_RX_BATCH}                               # <process> = recipient
-_UAV_KEYS = {("ul", "tx"): Kind.UPLINK_TX, ("dl", "rx"): Kind.UAV_RX, ("pose",): Kind.POSE}
+_SENDER_KEYS: dict[tuple, Kind] = {("ul", "txb"): Kind.UPLINK_BATCH, ("poseb",): Kind.POSE_BATCH}  # <process> = sender
+_TARGET_KEYS: dict[tuple, Kind] = {("dl", "rxb"): Kind.UAV_RX_BATCH}                               # <process> = recipient
+_UAV_KEYS: dict[tuple, Kind] = {("ul", "tx"): Kind.UPLINK_TX, ("dl", "rx"): Kind.UAV_RX, ("pose",): Kind.POSE}
 
 
 def parse_key(key: str, prefix: str = DEFAULT_PREFIX) -> KeyInfo:

@@ -18,6 +18,7 @@ import logging
 import queue
 import socket
 import time
+from typing import Any
 
 from isac_ota.protocol import keys
 from isac_ota.protocol.frames import Dims, encode
@@ -87,9 +88,9 @@ class Bus:
         self._own_session = session is None
         self.inbox: queue.Queue = queue.Queue()
         self.rejects = RejectCounter(name or sender)
-        self._subs = []
-        self._pubs: dict[str, object] = {}
-        self._pub_cache: dict[tuple, object] = {}
+        self._subs: list = []
+        self._pubs: dict[str, Any] = {}
+        self._pub_cache: dict[tuple, Any] = {}
         self.realtime = em.clock == "realtime"
         self._token = None
         self._dims = dims_of(scenario)

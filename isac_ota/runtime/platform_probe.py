@@ -165,7 +165,8 @@ def attribute_misses(miss_periods, t0: float, dt: float, events: list, before: i
     given the run's CPU samples ``cpu`` (``read_cpu``), the run itself used less than ``busy`` of
     the ``cpus`` cores over that window (else the "stall" is the run's own load: unexplained)."""
     spans = sorted((t, t + ms / 1e3) for t, ms in events if ms > min_ms)
-    explained, unexplained = [], []
+    explained: list = []
+    unexplained: list = []
     for k in miss_periods:
         lo, hi = t0 + (k - before) * dt, t0 + (k + after) * dt
         hit = any(a < hi and b > lo for a, b in spans)
