@@ -13,9 +13,13 @@
 * metadata ``run_config`` (``{"json": <scenario JSON>, "run": ..., "prefix": ...}``) is written at
   start when a scenario is given, else from the first CONTROL frame carrying a config;
   ``recorder_stats`` and ``rejects`` are written at close;
-* chunks (zstd) are cut at ``chunk_size`` bytes and at least every ``flush_interval`` seconds and
+* chunks (lz4, 1 MiB) are cut at ``chunk_size`` bytes and at least every ``flush_interval`` seconds and
   flushed to the OS, so a SIGKILLed recorder leaves a file readable up to its last flush
-  (``isac_ota.mcaplog.read`` reads such a file);
+  (``isac_ota.mcaplog.read`` reads such a file).  Chosen by measurement (benchmarks/recorder_cost.py,
+  N=50, 60 antennas, Foxglove channels on, 2026-12-15): lz4 + 1 MiB costs ~1.2 ms CPU per period
+  (~60 us a frame, 20 frames a period), zstd + 256 KiB ~3.3 ms, for 68 vs 63 KiB a period on disk
+  (none: 99 KiB); the 0.5 s flush cuts a chunk every ~25 periods, so 1 MiB chunks fill ~2 times
+  between flushes;
 * ``foxglove=True`` also writes Foxglove-native channels derived from the frames (the swarm as a
   ``foxglove.SceneUpdate`` in the frame ``swarm``, ``foxglove.PosesInFrame``, LOG frames as
   ``foxglove.Log``, per-UAV error / BS SNR as JSON; see ``isac_ota/analysis/foxglove.py``); off by default;
@@ -57,7 +61,7 @@ class Recorder:
 
     def __init__(self, session, run: str, path: str, scenario_dict: dict | None = None, *,
                  prefix: str = keys.DEFAULT_PREFIX, ident: str = "0", flush_interval: float = 0.5,
-                 chunk_size: int = 256 * 1024, compression: str = "zstd", linger: float = 0.2,
+                 chunk_size: int = 1024 * 1024, compression: str = "lz4", linger: float = 0.2,
                  dims: Dims | None = None, liveliness: bool = True, foxglove: bool = False):
         self.session = session
         self.run = run

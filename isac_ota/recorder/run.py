@@ -35,8 +35,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--id", dest="ident", default="0", help="recorder id in alive/recorder/<id>")
     parser.add_argument("--flush-interval", type=float, default=0.5, metavar="S",
                         help="cut and flush a chunk at least this often (default 0.5 s)")
-    parser.add_argument("--chunk-size", type=int, default=256 * 1024, metavar="BYTES")
-    parser.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd")
+    parser.add_argument("--chunk-size", type=int, default=1024 * 1024, metavar="BYTES",
+                        help="MCAP chunk size (default 1 MiB; benchmarks/recorder_cost.py)")
+    parser.add_argument("--compression", choices=("zstd", "lz4", "none"), default="lz4",
+                        help="chunk compression (default lz4: a third of zstd's CPU for ~8 %% more bytes)")
     parser.add_argument("--linger", type=float, default=0.2, metavar="S",
                         help="keep recording this long after a CONTROL STOP (default 0.2 s)")
     parser.add_argument("--foxglove", action="store_true",
