@@ -36,11 +36,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="scenario (TOML or JSON) to store as the run_config metadata")
     parser.add_argument("--id", dest="ident", default="0", help="recorder id in alive/recorder/<id>")
     parser.add_argument("--flush-interval", type=float, default=0.5, metavar="S",
-                        help="cut and flush a chunk at least this often (seconds)")
-    parser.add_argument("--chunk-size", type=int, default=256 * 1024, metavar="BYTES",
-                        help="cut a chunk at this many bytes")
-    parser.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd",
-                        help="chunk compression")
+                        help="cut and flush a chunk at least this often (default 0.5 s)")
+    parser.add_argument("--chunk-size", type=int, default=1024 * 1024, metavar="BYTES",
+                        help="MCAP chunk size (default 1 MiB; benchmarks/recorder_cost.py)")
+    parser.add_argument("--compression", choices=("zstd", "lz4", "none"), default="lz4",
+                        help="chunk compression (default lz4: a third of zstd's CPU for ~8 %% more bytes)")
     parser.add_argument("--linger", type=float, default=0.2, metavar="S",
                         help="keep recording this long after a CONTROL STOP (seconds)")
     parser.add_argument("--no-foxglove", dest="foxglove", action="store_false",
