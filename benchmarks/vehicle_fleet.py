@@ -1,7 +1,7 @@
 """CPU of the built-in vehicle host per control period: one thread per vehicle vs one event loop.
 
-Starts `isac-ota vehicle --fleet` (real time, N vehicles of --profile) once with --threads (the
-host before issue 14) and once with the default one-loop host (isac_ota/vehicle_sim/fleetloop.py),
+Starts `isac-ota vehicle --fleet` (real time, N vehicles of --profile) once with --threads (one thread
+per vehicle, the default) and once with --loop (one event loop, isac_ota/vehicle_sim/fleetloop.py),
 brings every vehicle up with MavlinkVehicle (as the agent does), streams acceleration setpoints to all
 of them at 1/dt Hz for --seconds, and reads the host process' CPU (user + system, /proc) over that
 window.  Prints CPU ms per control period (dt = 20 ms) for both and the ratio; the machine's load
@@ -43,7 +43,7 @@ def measure(n: int, seconds: float, profile: str, threads: bool, dt: float = 0.0
     with open(scen, "w") as fh:
         json.dump(sc.to_dict(), fh)
     cmd = [sys.executable, "-m", "deploy.cli", "vehicle", "--fleet", "--scenario-json", scen,
-           "--ids", f"0-{n - 1}", "--urls-out", urls] + (["--threads"] if threads else [])
+           "--ids", f"0-{n - 1}", "--urls-out", urls] + (["--threads"] if threads else ["--loop"])
     proc = subprocess.Popen(cmd, cwd=ROOT, stderr=subprocess.DEVNULL)
     vs = []
     try:

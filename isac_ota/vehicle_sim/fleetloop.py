@@ -4,7 +4,10 @@ vectorised numpy call (issue 14 section 1).
 
 Each vehicle is still a :class:`~isac_ota.vehicle_sim.server.VehicleServer` (same protocol code, same
 bytes on the wire); only who runs it changes: :class:`FleetLoop` instead of one ``serve_forever``
-thread each.  Physics: every real-time vehicle is advanced to the same ``now`` at each wake-up (before
+thread each.  Opt-in (`isac-ota vehicle --fleet --loop`): at N=50 it used half the CPU of the threaded
+host (benchmarks/vehicle_fleet_results.txt), but under a load average of 45-60 (7 sessions on 2 cores)
+its one thread lost lockstep ACKs where the 0.25 s command timeout applies; re-measure idle, then make
+it the default.  Physics: every real-time vehicle is advanced to the same ``now`` at each wake-up (before
 the messages that woke the loop are handled, as the threaded server does: a vehicle flies on the old
 command until the new one arrives).  :func:`step_batch` steps, together, the vehicles that are armed,
 airborne (no ground contact possible within the step), under an acceleration-only target that cannot
