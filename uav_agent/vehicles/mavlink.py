@@ -281,11 +281,15 @@ class MavlinkVehicle:
         self._vclock += float(dt)
 
     def healthy(self) -> bool:
-        """Heartbeat within heartbeat_timeout, link up, and (once started) armed in GUIDED/OFFBOARD."""
+        """A message within heartbeat_timeout, link up, and (once started) armed in GUIDED/OFFBOARD.
+
+        Any message counts, not only HEARTBEAT: a lockstep vehicle answers every step while its 1 Hz
+        wall-clock heartbeat comes late on a loaded machine (N=50 runs at load 30 declared UAVs gone
+        that were flying); a silent or closed link still stops everything within the bound."""
         if self._closed or self._link is None or self._link_down:
             return False
         with self._cv:
-            if time.monotonic() - self._last_hb > self.opt.heartbeat_timeout:
+            if time.monotonic() - max(self._last_hb, self._last_rx) > self.opt.heartbeat_timeout:
                 return False
             if self._started and not (self._armed and self._mode_ok()):
                 return False
