@@ -295,6 +295,8 @@ def run(args) -> int:
                 start.t_send_ns = time.time_ns()
                 bus.put(start)   # repeated until every agent has begun (processes ignore duplicates)
                 last_start = now
+            if any(c.gone_since is not None for c in children):
+                last_progress = now   # a role is gone: its bound (--role-gone-timeout) applies, not the stall
             if now - last_progress > stall:
                 raise RuntimeError(f"no progress for {stall:.0f} s (period {col.progress()} of {K})")
             _check_roles(children, alive_now, col, now, args.role_gone_timeout)

@@ -153,7 +153,7 @@ def test_kill9_and_restart_each_role_mid_run(tmp_path, role, clock):
         extra = ["--periods", "1500", "--phase-timeout", "0.5"]
         at = 100
     else:
-        extra = ["--periods", "1000", "--clock", "realtime", "--no-probe"]
+        extra = ["--periods", "1500", "--clock", "realtime", "--no-probe"]   # 30 s: a restart takes 3-25 s here
         at = 60
     r = Run(tmp_path, *SMALL, *extra, "--role-gone-timeout", "40", "--no-foxglove", "--keep-logs", name=f"{role}-{clock}")
     try:
@@ -336,3 +336,18 @@ def test_realtime_over_a_slow_link_is_flagged(tmp_path):
     assert rc == 1, err
     assert summary["periods_with_control"] == 0
     assert "no control ever reached a UAV" in err
+
+
+def test_a_clean_runs_log_is_complete(tmp_path):
+    """A clean `isac-ota run`: `analyze` finds every period and every process's final DIAG in the log
+    (found by the campaign's completeness check: the recorder stopped 0.2 s after CONTROL STOP, before
+    the roles published their final DIAGs, so no real log had them)."""
+    out = tmp_path / "clean.mcap"
+    p = subprocess.run([sys.executable, "-m", "deploy.cli", "run", *SMALL, "--periods", "30", "--out", str(out)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr[-3000:]
+    a = subprocess.run([sys.executable, "-m", "deploy.cli", "analyze", str(out), "--out", str(tmp_path / "a"),
+                        "--no-plots", "--json"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert a.returncode == 0, a.stderr[-3000:]
+    c = json.loads(a.stdout.strip().splitlines()[-1])["completeness"]
+    assert c["complete"] and c["finals_missing"] == [] and c["periods_full"] == 30, c

@@ -119,9 +119,19 @@ def run(args) -> int:
         if rec.write_error:
             return 5
     finally:
-        session.close()
+        # the file is complete: a Zenoh session that does not close (seen on a machine at load ~40:
+        # the recorder SIGKILLed 30 s after writing its footer) must not cost the exit code
+        closer = threading.Thread(target=session.close, name="zenoh-close", daemon=True)
+        closer.start()
+        closer.join(5.0)
         for s, h in old.items():
             signal.signal(s, h)
+        if closer.is_alive():
+            log.warning("Zenoh session did not close in 5 s; exiting without it")
+            import os
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(5 if getattr(locals().get("rec"), "write_error", None) else 0)
     return 0
 
 
