@@ -77,7 +77,7 @@ class AgentCore:
             self.last_control[n] = max(now, self.t0)
         k = (config or {}).get("k", 0)
         k = k if isinstance(k, int) and 0 <= k <= self.K else 0
-        if self.realtime and now >= self.t0 + self.dt:
+        if "k" in (config or {}) and self.realtime and now >= self.t0 + self.dt:   # a late joiner
             k = max(k, int((now - self.t0) // self.dt) + 1)
         if k > 0:
             self.stats["joined_at"] = k = min(k, self.K)
