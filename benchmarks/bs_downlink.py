@@ -61,7 +61,6 @@ def main():
     for gdb in [float(g) for g in args.gammas.split(",")]:
         gamma = 10 ** (gdb / 10)
         times, viol, iters, gaps, ctimes = [], [], [], [], []
-        warm = None
         for k in range(args.instances):
             u, H, G = instance(args.N, args.Nt, args.Nt, 1000 * int(gdb) + k)
             t0 = time.perf_counter()

@@ -245,7 +245,7 @@ def run(args) -> int:
         common += ["--listen", f"tcp/{LOOPBACK}:0"]
     children: list[Child] = []
     vehicle_hosts: list[Child] = []   # built-in vehicles: stopped after the Zenoh roles
-    expected = {f"air/air", "bs/bs"}
+    expected = {"air/air", "bs/bs"}
     t_launch = time.time()
     summary: dict = {}
     rc = 0
@@ -571,8 +571,8 @@ def _wait_alive(bus, children, expected, timeout, run_id, prefix) -> None:
 
 
 def _senders(expected) -> set:
-    """The Bus senders among the liveliness names 'role/ident' (the recorder has its own session)."""
-    return {ident for name in expected for role, ident in [name.split("/", 1)] if role != "recorder"}
+    """The Bus senders among the liveliness names 'role/ident' (the recorder and foxglove-live have their own sessions)."""
+    return {ident for name in expected for role, ident in [name.split("/", 1)] if role not in ("recorder", "foxglove")}
 
 
 def wait_routes(bus, senders: set, timeout: float, round_s: float = 0.25) -> float:

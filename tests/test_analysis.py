@@ -13,7 +13,7 @@ import zenoh
 from deploy.synth import synth_run
 from deploy.cli import main as cli
 from isac_ota.config import Scenario
-from isac_ota.protocol import Kind, decode, keys
+from isac_ota.protocol import Kind, keys
 from isac_ota.sim import simulate
 from isac_ota.mcaplog.read import LogReader, read_log
 from isac_ota.recorder.recorder import Recorder
@@ -312,8 +312,6 @@ def _check_foxglove(path, n_uavs, periods, logs=True):
 
     from isac_ota.mcaplog import foxglove as fx
 
-    cls = {"foxglove.SceneUpdate": SceneUpdate, "foxglove.PosesInFrame": PosesInFrame, "foxglove.Log": Log,
-           "foxglove.FrameTransforms": FrameTransforms}
     seen = defaultdict(list)
     with open(path, "rb") as fh:
         reader = make_reader(fh, decoder_factories=[DecoderFactory()])

@@ -1,7 +1,6 @@
 """The CLI as a person uses it: one option vocabulary, --version, help for every option with its
 default, lists in --set, a closed pipe."""
 import argparse
-import importlib
 import subprocess
 import sys
 from pathlib import Path

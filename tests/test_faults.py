@@ -3,7 +3,6 @@
 Several-host cases (network namespaces) are done on loopback here: a role is killed and started
 again by hand on the same machine, and slow links are the air's own latency impairment."""
 import json
-import os
 
 import pytest
 

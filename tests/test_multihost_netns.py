@@ -6,7 +6,6 @@ the air then talk on the host, only the agents' frames cross the network), agent
 direction).  Skipped, with the reason, where namespaces cannot be made (not root, no iproute2)."""
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys

@@ -3,7 +3,6 @@ working directory): every line not marked ``# [long]`` must exit 0.  The long on
 explicitly by that marker (the main job, the 50-UAV real-time case, the paper's figures)."""
 import os
 import re
-import shlex
 import subprocess
 import sys
 from pathlib import Path

@@ -6,7 +6,6 @@ agent's uplink during the run: the router drops every one of them (0 frames reac
 log), the run is the simulator's bit for bit.  The same intruder on the unsecured deployment stops it."""
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import subprocess

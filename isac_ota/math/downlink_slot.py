@@ -53,7 +53,7 @@ class SlotData:
 
     def __init__(self, d):
         self.d = d
-        N, Nt = d.N, d.Nt
+        _N, Nt = d.N, d.Nt
         us = d.us
         M = us @ us.T
         self.ok = False
@@ -661,7 +661,6 @@ def p22_ipm(sd: SlotData, X0, v0, a0, z0=None, deadline=None, tol=_TOL, max_iter
         Xp, vp = ev["X"], ev["v"]
         ap = float(np.max(ev["p"]))
         lv = ev["l"]
-        moved = 0.0
         if np.min(lv) < q * ap:
             # x*(z) a little short of a linearised SNR row: the candidates are the point of the segment
             # to (X0, v0) where the rows hold, and x*(z) steered onto the TRUE rows (what the SCA
@@ -680,7 +679,6 @@ def p22_ipm(sd: SlotData, X0, v0, a0, z0=None, deadline=None, tol=_TOL, max_iter
             if st[0] is not None:
                 cands.append((*st, sd.objective(*st)))
             Xp, vp, ap, fp = min(cands, key=lambda c: c[3])
-            moved = 1.0
             phi = sd.objective(ev["X"], ev["v"], 0.0) + float(z[:P] @ ev["p"]) - float(z[P:] @ lv)
             gap = fp - phi
         else:

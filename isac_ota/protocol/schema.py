@@ -292,7 +292,7 @@ def file_descriptor_set() -> bytes:
 
 def proto_source() -> str:
     """The schema as ``.proto`` text (for docs and for users of other languages)."""
-    out = [f'syntax = "proto3";', f"package {PACKAGE};", ""]
+    out = ['syntax = "proto3";', f"package {PACKAGE};", ""]
     for ename, values in _ENUMS.items():
         out.append(f"enum {ename} {{")
         out += [f"  {v} = {n};" for v, n in values]
