@@ -314,7 +314,7 @@ def test_analyze_flags_an_incomplete_run(tmp_path, capsys):
         w = LogWriter(path, "r", sc.to_dict())
         for m in LogReader(whole):
             if keep(m):
-                w.write_raw(m.topic, m.data, m.log_time_ns, m.publish_time_ns)
+                w.write_raw(m.key, m.data, m.log_time_ns, m.publish_time_ns)
         if footer:
             w.close()
         else:
