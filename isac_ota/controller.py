@@ -266,8 +266,3 @@ class BSController:
         if echo.ndim != 2 or echo.shape[1] < self.scenario.radar.min_snapshots:
             return None
         return self._music(echo.astype(np.complex128), None, True)
-
-
-def ideal_downlink_rx(zeta: np.ndarray) -> np.ndarray:
-    """In the ideal downlink the BS's 'transmission' is u itself, (N, 3), delivered exactly."""
-    return zeta

@@ -224,21 +224,20 @@ class ProcessLoop:
     def _handle(self, frames) -> None:
         from isac_ota.protocol.schema import Kind
 
-        if True:
-            tm = self.timing
-            for f in frames:
-                self.handled += 1
-                now = time.time()
-                c0 = time.perf_counter()
-                try:
-                    if f.KIND == Kind.CONTROL:
-                        self._control(f, now)
-                    else:
-                        self._push(self.core.on_frame(f, now))
-                except Exception:
-                    self.errors += 1
-                    log.exception("frame %s period %s slot %s failed", f.KIND.name, f.period, f.slot)
-                c1 = time.perf_counter()
-                self._flush(now)
-                tm.add(f.KIND.name, c1 - c0, now)
-                tm.add("flush", time.perf_counter() - c1, now)
+        tm = self.timing
+        for f in frames:
+            self.handled += 1
+            now = time.time()
+            c0 = time.perf_counter()
+            try:
+                if f.KIND == Kind.CONTROL:
+                    self._control(f, now)
+                else:
+                    self._push(self.core.on_frame(f, now))
+            except Exception:
+                self.errors += 1
+                log.exception("frame %s period %s slot %s failed", f.KIND.name, f.period, f.slot)
+            c1 = time.perf_counter()
+            self._flush(now)
+            tm.add(f.KIND.name, c1 - c0, now)
+            tm.add("flush", time.perf_counter() - c1, now)
