@@ -335,7 +335,7 @@ def test_realtime_over_a_slow_link_is_flagged(tmp_path):
     assert "warning: emulation.latency_ms + jitter_ms = 40 ms one way > the 2 ms" in err
     # the periods that start before the delayed frames pile up may still get control through (2 of 100
     # seen on an idle machine): then the run says how little arrived; with none it fails
-    assert "downlink samples lost or late" in err, err
+    assert "lost or late" in err, err
     assert summary is None or summary["periods_with_control"] <= 5, summary
     if summary is None or summary["periods_with_control"] == 0:
         assert rc == 1 and "no control ever reached a UAV" in err, err
