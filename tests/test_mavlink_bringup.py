@@ -85,13 +85,7 @@ def agent(srv, log, **opt):
     return MavlinkVehicle(srv.url, sysid=1, options=MavlinkOptions(**o))
 
 
-def wait_for(pred, timeout, period=0.05):
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        if pred():
-            return True
-        time.sleep(period)
-    return pred()
+from waiting import wait_for  # noqa: E402
 
 
 @pytest.fixture

@@ -36,13 +36,7 @@ def cleanup():
         x.close()
 
 
-def wait_for(pred, timeout, period=0.05):
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        if pred():
-            return True
-        time.sleep(period)
-    return pred()
+from waiting import wait_for  # noqa: E402
 
 
 def test_ardupilot_start_sequence_realtime(cleanup):

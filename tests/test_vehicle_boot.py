@@ -86,13 +86,11 @@ class Client:
         self.link.close()
 
 
-def wait_for(pred, timeout, period=0.02):
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        if pred():
-            return True
-        time.sleep(period)
-    return pred()
+from functools import partial  # noqa: E402
+
+from waiting import wait_for as _wait_for  # noqa: E402
+
+wait_for = partial(_wait_for, period=0.02)
 
 
 def ardupilot(lockstep=False, **kw):
