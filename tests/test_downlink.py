@@ -416,3 +416,45 @@ def test_deadline_stops_the_sca_with_a_feasible_iterate(monkeypatch):
         assert full.objective * (1 - 1e-9) <= part.objective
         seen.append(part.objective)
     assert seen[-1] < seen[0]          # a later deadline gets further
+
+
+def test_per_slot_ridge_is_the_dual_point_at_uniform_multipliers():
+    # the real-time cheap start: x*(mu) at mu = c (lam = 0) from Nt 3 x 3 solves equals the full
+    # (3 Nt) evaluation of the SNR-free dual at that point
+    from isac_ota.math import downlink_slot as dsl
+    u, H, G = instance(10, 12, 11)
+    cfg = DownlinkConfig(power_form="per-slot")
+    d = dl._prepare(u, H, G, SIGMA2, 10.0, 1.0, cfg)
+    sd = dsl.SlotData(d)
+    for c in (0.1 * d.nu / sd.P, d.nu / sd.P, 10 * d.nu / sd.P):
+        ev = sd.complete(sd.domain(np.concatenate([np.full(sd.P, c), np.zeros(3)])), hess=False)
+        assert np.allclose(sd.ridge(c), ev["X"], rtol=1e-9, atol=1e-12 * np.abs(ev["X"]).max())
+
+
+def test_per_slot_deadline_point_is_near_the_optimum():
+    # a deadline that leaves no interior-point iteration still sends a good precoder (the ridge
+    # points), not the generic initial point (~1e3 x the optimum's objective at N = 10)
+    import time
+    u, H, G = instance(10, 16, 3)
+    cfg = DownlinkConfig(power_form="per-slot")
+    gamma = 10 ** ((cap_db(u, G, cfg) - 30.0) / 10)
+    full = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg)
+    part = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg, deadline=time.perf_counter() - 1.0)
+    check_feasible(part, u, gamma, "per-slot", tol=1e-9)
+    assert part.status == "time-limit"
+    assert full.objective * (1 - 1e-9) <= part.objective <= 3 * full.objective   # measured 1.6 x
+
+
+def test_per_slot_loops_stop_before_an_iteration_that_would_miss_the_deadline(monkeypatch):
+    # the loops predict the next iteration's cost: with one iteration estimated at 5 ms and 3 ms
+    # left, none starts (the old check, 'deadline passed', started one and overran by ~5 ms)
+    from isac_ota.math import downlink_slot as dsl
+    u, H, G = instance(10, 12, 11)
+    d = dl._prepare(u, H, G, SIGMA2, 10.0, 1.0, DownlinkConfig(power_form="per-slot"))
+    sd = dsl.SlotData(d)
+    monkeypatch.setitem(dsl._ITER_S, sd.P, 5e-3)
+    now = time_now = dsl.time.perf_counter()
+    assert dsl.free_ipm(sd, deadline=now + 3e-3) is None
+    assert dsl.slot_ipm(sd, deadline=dsl.time.perf_counter() + 3e-3) is None
+    res = dsl.free_ipm(sd, deadline=time_now + 100.0)
+    assert res is not None and res[2]["gap"] <= dsl._ACCEPT

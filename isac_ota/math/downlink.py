@@ -1592,6 +1592,17 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws, deadline, solver):
         X, v, a, hist, it, status = dsl.cvxpy_sca(sd, *start[:3], cfg.sca_tol, cfg.sca_max_iter)
         return done(X, v, a, hist, it, status, "sca")
 
+    if deadline is not None:
+        # real time: cheap feasible points first (regularised zero forcing at uniform multipliers, ~0.1 ms
+        # each), so a period whose budget ends before the first interior-point iteration still sends a
+        # good precoder (the generic initial point is ~1e3 x the optimum's objective at N = 10, 20 dB)
+        c0 = d.nu / sd.P
+        for c in (0.1 * c0, c0, 10 * c0):
+            Xr = sd.ridge(c)
+            if snr_ok(Xr, zero, float(np.max(sd.power(Xr, zero)))):
+                offer(*sd.best_scale(Xr, zero, float(np.max(sd.power(Xr, zero)))))
+            else:
+                offer(*sd.steer(Xr, zero))
     z_act = None if ws is None else ws.get("z_slot")
     if _SLOT_WARM_P21 and z_act is not None and z_act.size == sd.P + 3 and ws.get("active_run", 0) >= 2:
         z0, tau0 = z_act, ws.get("tau_slot")
@@ -1620,7 +1631,7 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws, deadline, solver):
                 info["gap"] = inf["gap"]
                 return done(X, v, a, [sd.objective(X, v, a)], 1, "optimal", "p21-dual")
     X, v, a, f = best()
-    if deadline is not None and time.perf_counter() >= deadline:
+    if not dsl._fits(deadline, sd.P, 3.0):      # an SCA step is a few interior-point iterations
         return done(X, v, a, [f], 0, "time-limit", "time-limit")
     # uncertified (P2-1's Lagrangian relaxation not tight, or its dual optimum on the W-domain edge):
     # Algorithm 2 from the best feasible point, every P2-2 through its own dual

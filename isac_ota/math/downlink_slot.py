@@ -44,6 +44,25 @@ _MAX_ITER = 60        # interior-point iteration bound (a period's work is bound
 _M0 = 0.9             # start off the W-domain edge (as downlink._M0)
 _BLOW = 1.5           # line search: halve a step whose x*(z) has a power row above _BLOW x the level
 
+# Real time: a loop stops when the NEXT iteration would end past the deadline (not when the deadline has
+# passed: one iteration is ~5 ms at Nt = 60, a quarter of a period).  Per 3 Nt, a running estimate of one
+# iteration's wall time, carried across solves so the first iteration of a period is predicted too.
+_ITER_S: dict = {}
+_SAFETY = 1.25
+
+
+def _note_iter(P: int, seconds: float) -> None:
+    old = _ITER_S.get(P)
+    _ITER_S[P] = seconds if old is None else 0.7 * old + 0.3 * seconds
+
+
+def _fits(deadline, P: int, n_iter: float = 1.0) -> bool:
+    """True when ``n_iter`` more iterations (of the estimated cost for this size) end before ``deadline``."""
+    if deadline is None:
+        return True
+    return time.perf_counter() + _SAFETY * n_iter * _ITER_S.get(P, 0.0) <= deadline
+
+
 _potrf, _potri, _potrs = sla.lapack.get_lapack_funcs(("potrf", "potri", "potrs"), (np.zeros(1, complex),))
 _dpotrf, _dpotrs = sla.lapack.get_lapack_funcs(("potrf", "potrs"), (np.zeros(1),))
 
@@ -66,8 +85,6 @@ class SlotData:
         self.Gi = 0.5 * (Gi + Gi.T)
         Hs = d.Hs
         self.A = Hs.conj().T @ Hs
-        self.NK = d.N * np.kron(self.A, self.Gi)                    # N kron(A, M^-1), antenna-major
-        self.B = np.kron(d.b.reshape(-1, 1), np.eye(3))             # (3 Nt, 3)
         # x*(z) is solved in the eigenbasis of A (x = kron(V, I_3) x'): there the N A part is exactly
         # zero on A's null space (Nt - N dimensions per slot), so a slot whose power rows are all
         # inactive (mu -> 0) is factored at its own scale, not at eps ||N A|| (measured: x*(z) off by
@@ -75,9 +92,14 @@ class SlotData:
         sig, V = np.linalg.eigh(self.A)
         sig = np.where(sig > 1e-12 * max(sig[-1], 1e-300), sig, 0.0)
         self.V, self.Vh = V, V.conj().T
-        self.NKp = (d.N * np.kron(np.diag(sig), self.Gi)).astype(complex)
+        self.Nsig = d.N * sig
+        NKp = np.zeros((Nt, 3, Nt, 3), complex)          # N kron(diag(sig), M^-1): 3 x 3 blocks
+        NKp[np.arange(Nt), :, np.arange(Nt), :] = self.Nsig[:, None, None] * self.Gi[None]
+        self.NKp = NKp.reshape(3 * Nt, 3 * Nt)
         self.gp = d.N * (self.Vh @ (Hs.conj().T @ (us.T @ self.Gi))).reshape(-1)
-        self.Bp = np.kron((self.Vh @ d.b).reshape(-1, 1), np.eye(3))
+        Bp = np.zeros((Nt, 3, 3), complex)               # kron(V^H b, I_3)
+        Bp[:, np.arange(3), np.arange(3)] = (self.Vh @ d.b)[:, None]
+        self.Bp = Bp.reshape(3 * Nt, 3)
         self.BpH = self.Bp.conj().T
         self.P = 3 * Nt
         self.E = np.concatenate([np.ones(self.P), -d.q * np.ones(3)])
@@ -170,6 +192,15 @@ class SlotData:
         Xs = X + beta * d.b[:, None] * e[None, :]
         a = float(np.max(self.power(Xs, v)))
         return self.best_scale(Xs, v, a)
+
+    def ridge(self, c: float):
+        """x*(mu) of the SNR-free dual at uniform multipliers mu = c (a regularised zero forcing of the slot
+        transmissions): in A's eigenbasis K' is block diagonal, N sig_i M^-1 + c I per eigenvalue, so it
+        costs Nt 3 x 3 solves instead of a (3 Nt) factorisation.  Returns X (Nt x 3)."""
+        Nt = self.d.Nt
+        blocks = self.Nsig[:, None, None] * self.Gi[None] + c * np.eye(3)[None]
+        xp = np.linalg.solve(blocks.astype(complex), self.gp.reshape(Nt, 3, 1))[..., 0]
+        return self.V @ xp
 
     def feasible(self, X, v, a) -> bool:
         return bool(np.min(self.snr_terms(X, v)) >= self.d.q * a * (1 + 1e-9)
@@ -307,9 +338,14 @@ def slot_ipm(sd: SlotData, z0=None, tau0=None, deadline=None, tol=_TOL, max_iter
     z = np.maximum(np.asarray(z0, float), 0.0) if z0 is not None and len(z0) == n else zu.copy()
     z = 0.95 * z + 0.05 * zu
     z[:P] *= (nu0 + d.q * float(z[P:].sum())) / float(z[:P].sum())
+    if not _fits(deadline, P):
+        return None
+    t_it = time.perf_counter()
     ev = sd.domain(z)
     k = 0
     while (ev is None or sd.margin > _M0) and k < 30:
+        if not _fits(deadline, P, 0.5):
+            return None
         z[P:] *= min(0.9, _M0 / max(getattr(sd, "margin", 2.0), 1e-300))
         z[:P] *= (nu0 + d.q * float(z[P:].sum())) / float(z[:P].sum())
         ev = sd.domain(z)
@@ -318,6 +354,8 @@ def slot_ipm(sd: SlotData, z0=None, tau0=None, deadline=None, tol=_TOL, max_iter
         ev = sd.complete(ev)
     if ev is None:
         return None
+    if k == 0:
+        _note_iter(P, time.perf_counter() - t_it)
 
     def gv_parts(ev):
         ay = np.abs(ev["y"]) ** 2
@@ -348,7 +386,8 @@ def slot_ipm(sd: SlotData, z0=None, tau0=None, deadline=None, tol=_TOL, max_iter
     sg = gval
     interrupted = False
     for it in range(1, max_iter + 1):
-        if deadline is not None and time.perf_counter() >= deadline:
+        t_it = time.perf_counter()
+        if not _fits(deadline, P):
             interrupted = True
             vv = math.sqrt(max(tau, 0.0)) * ev["y"] / ev["fv"]
             cand = sd.steer(ev["X"], vv)
@@ -415,6 +454,9 @@ def slot_ipm(sd: SlotData, z0=None, tau0=None, deadline=None, tol=_TOL, max_iter
         alpha = min(1.0, 0.99 * _max_step((z, dz), (s, ds), (ts, dts)))
         en = None
         for _ in range(30):
+            if not _fits(deadline, P, 0.5):      # a trial point costs about half an iteration
+                interrupted = True
+                break
             zn = z + alpha * dz
             zn[:P] += (nu0 - float(E @ zn)) / P
             if np.min(zn) > 0:
@@ -430,6 +472,7 @@ def slot_ipm(sd: SlotData, z0=None, tau0=None, deadline=None, tol=_TOL, max_iter
             break
         z, s, tau, y, ev = zn, s + alpha * ds, tau + alpha * dtau, y + alpha * dy, en
         sg += alpha * dsg
+        _note_iter(P, time.perf_counter() - t_it)
     if best is None or best[3] - phib > _ACCEPT * abs(best[3]):
         # no certificate (typically the dual optimum on the W-domain edge, where Q is singular): the
         # last iterate steered onto the SNR is a feasible candidate too
@@ -457,14 +500,18 @@ def free_ipm(sd: SlotData, z0=None, deadline=None, tol=_TOL, max_iter=_MAX_ITER)
     zu = np.full(P, nu0 / P)
     z = zu.copy() if z0 is None or len(z0) != P else 0.95 * np.maximum(np.asarray(z0, float), 0.0) + 0.05 * zu
     z *= nu0 / z.sum()
+    if not _fits(deadline, P):
+        return None
 
     def evaluate(z):
         dm = sd.domain(np.concatenate([z, lam0]))
         return None if dm is None else sd.complete(dm)
 
+    t_it = time.perf_counter()
     ev = evaluate(z)
     if ev is None:
         return None
+    _note_iter(P, time.perf_counter() - t_it)
     E = np.ones(P)
     a = float(np.max(ev["p"]))
     y = a
@@ -479,9 +526,10 @@ def free_ipm(sd: SlotData, z0=None, deadline=None, tol=_TOL, max_iter=_MAX_ITER)
             best = (ev["X"], ap, z.copy(), gap)
         if gap <= tol * nu0 * ap:          # nu a <= f: a conservative scale
             break
-        if deadline is not None and time.perf_counter() >= deadline:
+        if not _fits(deadline, P):
             interrupted = True
             break
+        t_it = time.perf_counter()
         H = ev["H"][:P, :P]
         g = -ev["p"]
         rd = g - s + y * E
@@ -511,6 +559,7 @@ def free_ipm(sd: SlotData, z0=None, deadline=None, tol=_TOL, max_iter=_MAX_ITER)
         if en is None:
             break
         z, s, y, ev = zn, s + alpha * ds, y + alpha * dy, en
+        _note_iter(P, time.perf_counter() - t_it)
     X, a, zb, gap = best
     f = sd.objective(X, np.zeros(d.Nt, complex), a)
     return X, a, dict(z=zb, gap=gap / max(abs(f), 1e-300), iters=it, f=f, interrupted=interrupted)
@@ -648,9 +697,13 @@ def p22_ipm(sd: SlotData, X0, v0, a0, z0=None, deadline=None, tol=_TOL, max_iter
     z[:P] += (nu0 - float(E @ z)) / P
     if np.min(z[:P]) <= 0:
         z = zu.copy()
+    if not _fits(deadline, P):
+        return None
+    t_it = time.perf_counter()
     ev = _p22_eval(sd, z, lin)
     if ev is None:
         return None
+    _note_iter(P, time.perf_counter() - t_it)
     y = float(np.max(ev["p"]))
     g = np.concatenate([-ev["p"], ev["l"]])
     s = np.maximum(y * E - g, 1e-3 * max(abs(y), 1e-300))
@@ -689,9 +742,10 @@ def p22_ipm(sd: SlotData, X0, v0, a0, z0=None, deadline=None, tol=_TOL, max_iter
         fscale = nu0 * ap if fp is None else fp
         if gap <= tol * fscale:
             break
-        if deadline is not None and time.perf_counter() >= deadline:
+        if not _fits(deadline, P):
             interrupted = True
             break
+        t_it = time.perf_counter()
         H = ev["H"]
         g = np.concatenate([-ev["p"], lv])
         rd = g - s + y * E
@@ -726,6 +780,7 @@ def p22_ipm(sd: SlotData, X0, v0, a0, z0=None, deadline=None, tol=_TOL, max_iter
         # together, seen at 1e-50, and the method stalls); the dual residual absorbs the lift
         sn = np.maximum(sn, 1e-3 * float(zn @ sn) / n / zn)
         z, s, y, ev = zn, sn, y + alpha * dy, en
+        _note_iter(P, time.perf_counter() - t_it)
     Xp, vp, ap, fp, zb, gap = best
     if fp is None:
         fp = sd.objective(Xp, vp, ap)
@@ -742,7 +797,7 @@ def fast_sca(sd: SlotData, X, v, a, tol: float, max_iter: int, deadline=None, z0
     ipm_tol = 1e-4
     z = z0
     for it in range(1, max_iter + 1):
-        if deadline is not None and time.perf_counter() >= deadline:
+        if not _fits(deadline, sd.P, 2.0):
             status, it = "time-limit", it - 1
             break
         res = p22_ipm(sd, X, v, a, z0=z, deadline=deadline, tol=ipm_tol)
