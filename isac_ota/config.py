@@ -191,7 +191,7 @@ class VehicleConfig:
     start_tolerance: float = _f(0.05, lo=0.0, lo_open=True, hi=100.0, doc="at the start point: within this many m and m/s for 1 s (vehicle time); SITL: 0.25")
     setpoint_mode: str = _f("accel", choices=("accel", "velaccel"), doc="accel: type_mask 3135 (acceleration only); velaccel: 3079 (integrated velocity + acceleration, against drag / GUID_OPTIONS=48)")
     heartbeat_timeout_s: float = _f(3.0, lo=0.0, lo_open=True, hi=600.0, doc="a vehicle without HEARTBEAT (or any other message) for this long is gone (its UAV's liveliness token alive/uav/<n> is dropped)")
-    command_timeout_s: float = _f(0.0, lo=0.0, hi=60.0, doc="COMMAND_ACK wait per attempt; 0: auto (builtin 0.25 s, mavlink 1 s)")
+    command_timeout_s: float = _f(0.0, lo=0.0, hi=60.0, doc="COMMAND_ACK wait per attempt; 0: auto (1 s)")
     recover_timeout_s: float = _f(90.0, lo=0.0, lo_open=True, hi=3600.0, doc="a gone vehicle: one reconnect / wait for position / re-arm / rejoin attempt (retried until the run ends); above ArduCopter's ~41 s EKF wait after a restart")
     profile: str = _f("arducopter",
                       doc="builtin: how the built-in vehicles respond and boot: arducopter (ArduCopter 4.7 SITL as measured: jerk-limited ramp 3.9 m/s^3, 45 deg tilt, 10.2 m/s), px4 (PX4 SIH OFFBOARD: 0.89 a_sp(t - 0.24 s) - 0.75 v, climb bias, RTL on offboard loss), ideal (first-order lag 0.3 s, no drag, wide limits: the model before profiles), or the path of a TOML profile (isac-ota vehicle-id writes one); docs/model.md 'Built-in vehicle profiles'")

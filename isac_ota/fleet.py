@@ -73,7 +73,7 @@ def command_timeout(scenario) -> float:
     vc = scenario.vehicle
     if vc.command_timeout_s > 0:
         return vc.command_timeout_s
-    return 0.25 if vc.backend == "builtin" else 1.0
+    return 1.0   # builtin too: an ACK over loopback TCP takes ms, but a loaded 2-core host can delay it ~1 s
 
 
 def lockstep(scenario) -> bool:
