@@ -372,7 +372,7 @@ class AirCore:
                     p.rx_dl[n, t] = True
                     p.due_dl[n] = max(p.due_dl[n], due)
                 else:
-                    out.append((due, UavRx(self.run, k, t, self.sender, 0, complex(z[n]), n)))
+                    out.append((due, UavRx(self.run, k, t, self.sender, 0, complex(z[n]), n, complex(f.a))))
             if not self.ideal and not self.imp.lost("echo", k, t):
                 echo = ctl.air_echo_slot(p.ch.G, zeta, ctl.echo_noise(self.sc, k)[:, t])
                 due = now + self.imp.delay_s("echo", k, t)

@@ -288,11 +288,12 @@ def test_agent_failsafe_and_missing_samples():
     ag = AgentCore(sc, "r", ids, veh, "agent-1-2")
     out = ag.start(0.0)
     assert sum(f.KIND == Kind.POSE for _, f in out) == 2 and sum(f.KIND == Kind.UPLINK_TX for _, f in out) == 12
-    # period 0: a and 2 of 6 samples, then the air's marker says UAV 2 slot 1 was lost
-    for t in range(3):   # the scaling a comes per slot
-        ag.on_frame(fr.DlTx("r", 0, t, "bs", 0, np.zeros(4, np.complex64), 1.0), 0.1)
+    # period 0: 5 of 6 samples (each with its slot's scaling a, through the air), then the air's marker
+    # says UAV 2 slot 1 was lost; a DL_TX straight from the BS is not the agents' business (ignored)
+    for t in range(3):
+        ag.on_frame(fr.DlTx("r", 0, t, "bs", 0, np.zeros(4, np.complex64), 7.0), 0.1)
     for n, t in ((1, 0), (1, 1), (1, 2), (2, 0), (2, 2)):
-        ag.on_frame(fr.UavRx("r", 0, t, "air", 0, 1.0 + 0j, n), 0.1)
+        ag.on_frame(fr.UavRx("r", 0, t, "air", 0, 1.0 + 0j, n, 1.0 + 0j), 0.1)
     out = ag.on_frame(fr.Diag("r", 0, 0, "air", 0, extra={"phase": "dl", "lost": [[2, 1]], "slots": [0, 1, 2]}), 0.1)
     diag = [f for _, f in out if f.KIND == Kind.DIAG][0]
     assert diag.lost_slots == 1 and not diag.deadline_miss and ag.k == 1

@@ -33,7 +33,7 @@ def samples():
         BsRx(RUN, 3, 0, "air", t, c(NR)),
         BsRadarTx(RUN, 3, 1, "bs", t, c(NT), beam_angle=0.7853981633974483),
         DlTx(RUN, 3, 2, "bs", t, c(NT), a=0.125 + 2.5j),
-        UavRx(RUN, 3, 1, "air", t, complex(np.complex64(-3 + 4j)), 3),
+        UavRx(RUN, 3, 1, "air", t, complex(np.complex64(-3 + 4j)), 3, 0.25 - 1.5j),
         Echo(RUN, 3, 0, "air", t, c(NR)),
         ChannelState(RUN, 3, 0, "air", t, c((NR, N)), c((N, NT)), c((NR, NT)), csi_error_std=0.05),
         Pose(RUN, 3, 0, "agent-0", t, 1, np.arange(6.0) * 1.1, np.arange(6.0) * -0.3, np.array([0.1, 0.2, 0.3])),

@@ -3,8 +3,8 @@
 Per period k, for every hosted UAV n: read the state x from its vehicle, publish POSE (k, n)
 (ground truth and reference), transmit its 6 uplink samples ``uav_uplink_samples(e = x - x_ref)``
 as UPLINK_TX (k, 0..5, n) (lockstep: at once; realtime: on the slot schedule inside the uplink
-window); collect its 3 downlink samples UAV_RX (k, 0..2, n) and the BS's receive scaling a (from
-the DL_TX frames, which every agent also hears); the downlink closes when everything is in, at the
+window); collect its 3 downlink samples UAV_RX (k, 0..2, n), each with its slot's receive scaling a
+(through the air, like the samples); the downlink closes when everything is in, at the
 air's end-of-downlink DIAG (extra.phase = 'dl'), or at the deadline (lockstep: phase_timeout_s
 after the period began; realtime: t0 + (k + rt_apply) dt).  Then u = Re{a z} (a lost sample
 counts as z = 0, counted) plus the reference feed-forward a_ref[k], ``vehicle.command_accel(u)``,
@@ -177,10 +177,9 @@ class AgentCore:
             if i is not None and not d.have[i, f.slot]:
                 d.z[i, f.slot] = f.sample
                 d.have[i, f.slot] = True
-        elif f.KIND == Kind.DL_TX:
-            if d.a is None:
-                d.a = np.full(DL, np.nan, complex)
-            d.a[f.slot] = f.a
+                if d.a is None:
+                    d.a = np.full(DL, np.nan, complex)
+                d.a[f.slot] = f.a
         elif f.KIND == Kind.DIAG:
             d.air_closed = True
             # what the air will not deliver: lost samples and slots the BS never sent
@@ -196,7 +195,7 @@ class AgentCore:
 
     def on_frame(self, f, now: float) -> list:
         kind = f.KIND
-        if kind not in (Kind.UAV_RX, Kind.DL_TX, Kind.UAV_RX_BATCH) and not (kind == Kind.DIAG and f.sender == "air"
+        if kind not in (Kind.UAV_RX, Kind.UAV_RX_BATCH) and not (kind == Kind.DIAG and f.sender == "air"
                                                           and f.extra.get("phase") == "dl"):
             return []
         if kind == Kind.UAV_RX and f.uav not in self.idx:
@@ -224,8 +223,7 @@ class AgentCore:
         d = self.dl
         if d is None:
             return []
-        # complete: every sample the air delivers is in, and the scaling a of every slot they are in
-        # (DL_TX frames come per slot and Zenoh does not order them against UAV_RX)
+        # complete: every sample the air delivers is in, and with it the scaling a of every slot it is in
         complete = d.a is not None and (
             (bool(d.have.all()) and not np.isnan(d.a).any()) or
             (d.air_closed and bool(np.all(d.have | ~d.expect))

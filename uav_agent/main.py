@@ -72,7 +72,7 @@ def run(args) -> int:
     r, pre = args.run, sc.emulation.prefix
     for n in ids:
         bus.subscribe(keys.dl_rx(r, n, pre))
-    for k in (keys.dl_tx(r, pre), keys.diag(r, "air", pre), keys.ctl_all(r, pre)):
+    for k in (keys.diag(r, "air", pre), keys.ctl_all(r, pre)):
         bus.subscribe(k)
     bus.subscribe(keys.dl_rxb(r, ident, pre))   # UAV_RX_BATCH (emulation.batch)
     vehicles, servers, tokens = {}, [], {}

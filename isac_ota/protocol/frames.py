@@ -154,10 +154,12 @@ class DlTx(Frame):
 
 @dataclass(eq=False)
 class UavRx(Frame):
-    """One UAV's received downlink sample z[t] for slot t."""
+    """One UAV's received downlink sample z[t] for slot t and the slot's receive scaling a, both as the
+    air delivers them (the agent takes a from here, not from the BS's DL_TX: one path, through the air)."""
     KIND: ClassVar[Kind] = Kind.UAV_RX
     sample: complex
     uav: int
+    a: complex = 0j
 
 
 @dataclass(eq=False)
@@ -337,6 +339,9 @@ def to_message(frame: Frame, *, dtype=np.complex64, version: int = PROTOCOL_VERS
     if kind in (Kind.UPLINK_TX, Kind.UAV_RX):
         m.uav = int(frame.uav)
         _put_array(m.samples, np.array([frame.sample]), st)
+        if kind == Kind.UAV_RX:
+            a = complex(frame.a)
+            m.a_re, m.a_im = a.real, a.imag
     elif kind in (Kind.BS_RX, Kind.ECHO):
         _put_array(m.samples, frame.samples, st)
     elif kind == Kind.BS_RADAR_TX:
@@ -647,6 +652,9 @@ def _check(kind: Kind, m, dims: Dims | None, keyinfo) -> Frame:
         re_, im_ = struct.unpack(fmt, a.data)
         if not (math.isfinite(re_) and math.isfinite(im_)):
             raise FrameError("nan", "samples has non-finite samples")
+        if kind == Kind.UAV_RX:
+            _finite("a", m.a_re, m.a_im)
+            return UavRx(*env, complex(re_, im_), int(m.uav), complex(m.a_re, m.a_im), seq=seq)
         return FRAME_CLASSES[kind](*env, complex(re_, im_), int(m.uav), seq=seq)
     if kind in (Kind.BS_RX, Kind.ECHO):
         return FRAME_CLASSES[kind](*env, _array("samples", m.samples, 1, (d.nr,)), seq=seq)

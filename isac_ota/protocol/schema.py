@@ -131,6 +131,8 @@ _MESSAGES: dict[str, tuple[str, list]] = {
         _HEADER_FIELD,
         ("uav", 2, "uint32", False, "UAV index n (0-based)"),
         ("samples", 3, "msg:ComplexArray", False, "shape [1]: z[t]"),
+        ("a_re", 4, "double", False, "the slot's receive scaling a (real part), as the air delivers it"),
+        ("a_im", 5, "double", False, "the slot's receive scaling a (imaginary part)"),
     ]),
     "Echo": ("The downlink radar echo at the BS for downlink slot t.", [
         _HEADER_FIELD,

@@ -74,8 +74,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="host mode: write {uav: agent connection string} JSON here once serving")
     h.add_argument("--loop", action="store_true",
                    help="host mode: one event loop stepping every vehicle together (fleetloop.py; half "
-                        "the CPU at N=50, benchmarks/vehicle_fleet.py) instead of one thread per vehicle")
-    h.add_argument("--threads", action="store_true", help="host mode: one thread per vehicle (the default)")
+                        "the CPU at N=50, benchmarks/vehicle_fleet.py; the default)")
+    h.add_argument("--threads", action="store_true", help="host mode: one thread per vehicle (before the loop)")
     h.add_argument("--fault", action="append", default=[], metavar="KIND:UAV:T",
                    help="host mode fault drill (repeatable): silence:UAV:T (heartbeat loss) or "
                         "restart:UAV:T (reboot on the same port, on the ground), at T s of that "
@@ -154,9 +154,9 @@ def run_fleet(args) -> int:
             pass
     from .fleetloop import FleetLoop
 
-    # one thread per vehicle stays the default until the loop is measured on an idle machine: under a
-    # load average of 45-60 the single loop thread lost lockstep ACKs (0.25 s timeout) in the suite
-    use_loop = bool(getattr(args, "loop", False)) and not getattr(args, "threads", False)
+    # one event loop is the default (half the CPU of a thread per vehicle at N = 50); it lost lockstep
+    # ACKs at load 45-60 only with the old 0.25 s ACK wait (now 1 s, isac_ota.fleet.command_timeout)
+    use_loop = not getattr(args, "threads", False)
     servers = dict(zip(ids, fleet.host_servers(sc, ids, listen=f"tcpin:{args.host}:0", start=not use_loop)))
     loop = FleetLoop(list(servers.values())).start() if use_loop else None
     urls = {str(n): s.url for n, s in servers.items()}
