@@ -22,6 +22,7 @@ from isac_ota import controller as ctl
 from isac_ota.math.channels import Channels
 from isac_ota.protocol.frames import PERIOD_LOOKAHEAD, BsRadarTx, Diag, DlTx, DlTxBatch, Sensing
 from isac_ota.protocol.schema import Kind
+from isac_ota.runtime.schedule import Schedule
 
 UL, DL = ctl.UL_SLOTS, ctl.DL_SLOTS
 NO_ESTIMATE = -1.0  # alpha_ul / alpha_dl / snr_db sentinel in SENSING when there is no estimate
@@ -90,8 +91,12 @@ class BSCore:
         self._sense_jobs: list = []   # uplink sensing (MUSIC) of periods whose DL_TX already went out
 
     # -- schedule -----------------------------------------------------------------------------
+    @property
+    def sched(self) -> Schedule:
+        return Schedule(self.t0, self.dt, self.em)
+
     def _start_time(self, k) -> float:
-        return self.t0 + k * self.dt
+        return self.sched.start(k)
 
     def start(self, now: float, t0: float | None = None, config: dict | None = None) -> list:
         """START; a late joiner (a restarted BS) gets the period the run is at in ``config['k']`` and
@@ -116,7 +121,7 @@ class BSCore:
         out: list = []
         if self.realtime:   # behind the schedule (a stall): periods whose uplink deadline passed are
             # skipped, not worked off one by one late (every one a miss and the agents already past it)
-            while k < self.K - 1 and now >= self._start_time(k) + self.em.rt_bs_deadline * self.dt:
+            while k < self.K - 1 and now >= self.sched.bs_deadline(k):
                 out += self._skip(k, now, "behind schedule")
                 k += 1
             self.next_k = k
@@ -141,12 +146,12 @@ class BSCore:
 
     def ul_deadline(self) -> float:
         if self.realtime:
-            return self._start_time(self.up.k) + self.em.rt_bs_deadline * self.dt
+            return self.sched.bs_deadline(self.up.k)
         return self.up.opened + self.em.phase_timeout_s
 
     def echo_deadline(self, e: _Echo) -> float:
         if self.realtime:
-            return self._start_time(e.k) + self.dt
+            return self.sched.echo_end(e.k)
         return e.opened + self.em.phase_timeout_s
 
     # -- input --------------------------------------------------------------------------------
@@ -157,7 +162,7 @@ class BSCore:
         if nxt <= k < self.K:
             ahead = nxt
             if self.realtime and self.t0 is not None:
-                ahead = max(ahead, int((now - self.t0) // self.dt))
+                ahead = max(ahead, self.sched.period_at(now))
             if k > ahead + PERIOD_LOOKAHEAD:   # absurd: no state for it
                 self.stats["rejected_window"] += 1
                 return None
@@ -244,7 +249,7 @@ class BSCore:
         self.stats["lost_slots"] += up.lost_slots
         deadline = None
         if self.realtime:   # the solver must leave time to send before the DL_TX deadline
-            deadline = w0 + (self._start_time(k) + (self.em.rt_dl_deadline - self.em.rt_solve_margin) * self.dt - now)
+            deadline = w0 + (self.sched.solver_stop(k) - now)
         try:
             down = self.bs.downlink(k, csi, up.u, deadline=deadline)
         except ValueError as exc:   # DownlinkInfeasible and friends: no DL this period, counted
@@ -264,7 +269,7 @@ class BSCore:
         sent = now + (w1 - w0)
         miss = timed_out
         if self.realtime:
-            miss = miss or sent > self._start_time(k) + self.em.rt_dl_deadline * self.dt
+            miss = miss or sent > self.sched.dl_deadline(k)
         self.stats["deadline_misses"] += int(miss)
         self.stats["periods"] += 1
         snr = NO_ESTIMATE

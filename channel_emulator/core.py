@@ -35,6 +35,7 @@ from isac_ota.protocol.frames import (PERIOD_LOOKAHEAD, BsRx, BsRxBatch, Channel
                                       UavRxBatch)
 from isac_ota.protocol.schema import Kind
 from isac_ota.reference import initial_state
+from isac_ota.runtime.schedule import Schedule
 
 from .impairments import Impairments
 
@@ -156,16 +157,16 @@ class AirCore:
 
     # -- schedule ---------------------------------------------------------------------------
     def _start(self, k: int) -> float | None:
-        return None if self.t0 is None else self.t0 + k * self.dt
+        return None if self.t0 is None else Schedule(self.t0, self.dt, self.em).start(k)
 
     def ul_deadline(self, p: _Period) -> float:
         if self.realtime and self.t0 is not None:
-            return self._start(p.k) + self.em.rt_ul_close * self.dt
+            return Schedule(self.t0, self.dt, self.em).ul_close(p.k)
         return p.opened + self.em.phase_timeout_s
 
     def dl_deadline(self, p: _Period) -> float:
         if self.realtime and self.t0 is not None:
-            return self._start(p.k) + 0.5 * (self.em.rt_dl_deadline + self.em.rt_apply) * self.dt
+            return Schedule(self.t0, self.dt, self.em).dl_close(p.k)
         return p.ul_done_at + self.em.phase_timeout_s
 
     def _period(self, k: int, now: float) -> _Period | None:

@@ -21,6 +21,7 @@ from isac_ota import controller as ctl
 from isac_ota.protocol.frames import PERIOD_LOOKAHEAD, Diag, Pose, PoseBatch, UplinkBatch, UplinkTx
 from isac_ota.protocol.schema import Kind
 from isac_ota.reference import make_reference
+from isac_ota.runtime.schedule import Schedule
 
 
 UL, DL = ctl.UL_SLOTS, ctl.DL_SLOTS
@@ -78,7 +79,7 @@ class AgentCore:
         k = (config or {}).get("k", 0)
         k = k if isinstance(k, int) and 0 <= k <= self.K else 0
         if "k" in (config or {}) and self.realtime and now >= self.t0 + self.dt:   # a late joiner
-            k = max(k, int((now - self.t0) // self.dt) + 1)
+            k = max(k, self.sched.period_at(now) + 1)
         if k > 0:
             self.stats["joined_at"] = k = min(k, self.K)
             if self.realtime and now < self._start_time(k):
@@ -91,8 +92,12 @@ class AgentCore:
             return self._poses(0, now)
         return self._begin(0, now)
 
+    @property
+    def sched(self) -> Schedule:
+        return Schedule(self.t0, self.dt, self.em)
+
     def _start_time(self, k: int) -> float:
-        return self.t0 + k * self.dt
+        return self.sched.start(k)
 
     # -- period -------------------------------------------------------------------------------
     def _begin(self, k: int, now: float) -> list:
@@ -106,14 +111,14 @@ class AgentCore:
             self.done = True
             return out
         base = self._start_time(k) if self.realtime else now
-        spacing = self.em.rt_ul_close * self.dt / (2 * UL) if self.realtime else 0.0
         if self.batch:   # all 6 slots of all hosted UAVs in one UPLINK_BATCH at the period start
             out.append((max(now, base), self._uplink_batch(k)))
         for n in ([] if self.batch else self.uavs):
             e = self.vehicles[n].state() - self.ref.x[k][n]
             s = ctl.uav_uplink_samples(self.sc, n, k, e, self.gamma)
             for t in range(UL):
-                out.append((max(now, base + t * spacing), UplinkTx(self.run, k, t, self.sender, 0, complex(s[t]), n)))
+                at = self.sched.uplink_slot(k, t) if self.realtime else now
+                out.append((max(now, at), UplinkTx(self.run, k, t, self.sender, 0, complex(s[t]), n)))
         m = len(self.uavs)
         self.dl = _Dl(k, base if self.realtime else now, np.zeros((m, DL), complex), np.zeros((m, DL), bool))
         for f in self.pending.pop(k, []):
@@ -134,7 +139,7 @@ class AgentCore:
 
     def deadline(self) -> float:
         if self.realtime:
-            return self._start_time(self.dl.k) + self.em.rt_apply * self.dt
+            return self.sched.apply(self.dl.k)
         return self.dl.opened + self.em.phase_timeout_s
 
     def _pose_batch(self, k: int) -> PoseBatch:
