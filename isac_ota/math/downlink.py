@@ -1396,6 +1396,7 @@ _BLOW = 1.5
 # the certificate does not depend on it)
 _GV_HESS = 1e-3
 _SLOT_WARM_P21 = False
+_SLOT_RELAX = True        # per-slot SNR-free step through the one-slot relaxations first (downlink_slot.free_relaxed)
 
 
 def _steer_point(d: _Data, Wf, vf):
@@ -1596,8 +1597,25 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws, deadline, solver):
     if _SLOT_WARM_P21 and z_act is not None and z_act.size == sd.P + 3 and ws.get("active_run", 0) >= 2:
         z0, tau0 = z_act, ws.get("tau_slot")
     else:
-        fr = dsl.free_ipm(sd, z0=None if ws is None else ws.get("z_slot_free"), deadline=deadline)
-        if fr is None:
+        # the one-slot relaxations first (Nt x Nt systems, ~10 iterations): usually tight, and then
+        # certified directly or, with an SNR row short, the start of P2-1's dual; else the full dual
+        rl = dsl.free_relaxed(sd, deadline=deadline) if _SLOT_RELAX else None
+        if rl is not None:
+            info["ipm_iters"] += rl["iters"]
+        if rl is not None and rl["power_ok"]:
+            Xf, af = rl["X"], rl["a"]
+            info["z_slot_free"] = rl["z"]
+            info["gap"] = rl["gap"]
+            if rl["snr_ok"] and snr_ok(Xf, zero, af) and rl["gap"] <= dsl._ACCEPT:
+                return done(Xf, zero, af, [sd.objective(Xf, zero, af)], 1, "optimal", "snr-free")
+            offer(*sd.steer(Xf, zero))
+            z0, tau0 = np.concatenate([rl["z"], np.zeros(3)]), None
+            fr = False
+        else:
+            fr = dsl.free_ipm(sd, z0=None if ws is None else ws.get("z_slot_free"), deadline=deadline)
+        if fr is False:
+            pass
+        elif fr is None:
             z0, tau0 = None, None
         else:
             Xf, af, inf = fr

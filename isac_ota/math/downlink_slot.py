@@ -74,6 +74,7 @@ class SlotData:
         # 1e-4 relative and phi above feasible objectives in the original basis)
         sig, V = np.linalg.eigh(self.A)
         sig = np.where(sig > 1e-12 * max(sig[-1], 1e-300), sig, 0.0)
+        self.sig = sig
         self.V, self.Vh = V, V.conj().T
         self.NKp = (d.N * np.kron(np.diag(sig), self.Gi)).astype(complex)
         self.gp = d.N * (self.Vh @ (Hs.conj().T @ (us.T @ self.Gi))).reshape(-1)
@@ -768,3 +769,264 @@ def fast_sca(sd: SlotData, X, v, a, tol: float, max_iter: int, deadline=None, z0
             break
         ipm_tol = max(1e-7, min(ipm_tol, 1e-2 * rel))
     return X, v, a, hist, it, status, z, n_ipm
+
+
+# -- the one-slot relaxation of the SNR-free problem ------------------------------------------------
+class OneSlot:
+    """The SNR-free problem with the power rows of ONE slot t only (a relaxation: its dual value
+    lower-bounds the full problem).  Order the slots (t, s1, s2), M = C C^T (Cholesky in that order),
+    Y = X C^-T: the objective N ||Hs Y - Ub^T||^2 is separable in the columns of Y and X_t = C_00 Y_0
+    involves Y_0 only, so the relaxation is an Nt-multiplier problem in x = X_t with
+    K = (N / C_00^2) A + diag(mu) (Nt x Nt, solved in A's eigenbasis), while Y_1, Y_2 sit at any
+    minimiser of their terms: Hs^+ Ub_j plus an arbitrary part in Hs's null space.  ``complete`` uses
+    that freedom to meet the other slots' rows; when it does at the relaxation's a, the point is
+    feasible for the full problem with the relaxation's objective: the relaxed gap certifies it."""
+
+    def __init__(self, sd: SlotData, t: int):
+        d = sd.d
+        self.sd, self.t = sd, t
+        self.perm = [t] + [s for s in range(3) if s != t]
+        usp = d.us[self.perm]
+        self.Cp = np.linalg.cholesky(usp @ usp.T)
+        Ubp = sla.solve_triangular(self.Cp, usp, lower=True)
+        c = float(self.Cp[0, 0])
+        self.sig_q = d.N / c ** 2 * sd.sig                               # eigenvalues of the quadratic
+        self.gp = (d.N / c) * (sd.Vh @ (d.Hs.conj().T @ Ubp[0]))      # linear term, A's eigenbasis
+        pos = sd.sig > 0
+        # Y_j's minimisers (j = 1, 2): Hs^+ ub_j (min norm) + Vn c_j, Vn = Hs's null space
+        HsU = sd.Vh[pos] @ (d.Hs.conj().T @ Ubp[1:].T)                 # (r, 2)
+        self.Yzf = sd.V[:, pos] @ (HsU / sd.sig[pos][:, None])        # (Nt, 2)
+        self.Vn = sd.V[:, ~pos]
+        self.c0 = c
+
+    def evaluate(self, mu):
+        sd = self.sd
+        if np.min(mu) <= 0:
+            return None
+        K = (sd.Vh * mu[None, :]) @ sd.V
+        K[sd.dv] += self.sig_q
+        cK, info = _potrf(K, lower=False, clean=False, overwrite_a=True)
+        if info != 0:
+            return None
+        x = sd.V @ _potrs(cK, self.gp, lower=False)[0]
+        p = x.real ** 2 + x.imag ** 2
+        Kpi = _herm_upper(_potri(cK, lower=False, overwrite_c=False)[0])
+        Ki = sd.V @ Kpi @ sd.Vh
+        H = 2 * np.real(x.conj()[:, None] * Ki * x[None, :])
+        return dict(x=x, p=p, H=H)
+
+    def slots(self, x, C1, C2):
+        """The full X (Nt x 3, original slot order) from x = X_t and null-space parts C1, C2."""
+        Cp = self.Cp
+        Y0 = x / self.c0
+        Y1 = self.Yzf[:, 0] + self.Vn @ C1
+        Y2 = self.Yzf[:, 1] + self.Vn @ C2
+        X = np.empty((x.size, 3), complex)
+        X[:, self.perm[0]] = x
+        X[:, self.perm[1]] = Cp[1, 0] * Y0 + Cp[1, 1] * Y1
+        X[:, self.perm[2]] = Cp[2, 0] * Y0 + Cp[2, 1] * Y1 + Cp[2, 2] * Y2
+        return X
+
+    def complete(self, x, a, q=None, max_newton=80):
+        """Null-space parts (C1, C2) of Y_1, Y_2 (the objective does not see them) such that the other
+        two slots' power rows hold at a and, with ``q``, every slot's SNR row |b^H X_s|^2 >= q a (slot
+        t's own is fixed by x; the others through the convex restriction Re(conj(e_s) b^H X_s) >=
+        sqrt(q a), e_s the phase at C = 0).  Phase I by a barrier method on  min tau  s.t.
+        g_i(C) <= tau  (rows normalised: |e_m|^2 / a - 1 and 1 - Re(.)/sqrt(q a)), stopping as soon as
+        every row holds.  Returns (X, ok, smax): the full X (original slot order), whether all the
+        rows asked for hold, and the largest power row over the other two slots."""
+        d = self.sd.d
+        Cp, Vn_ = self.Cp, self.Vn
+        Nt, k = x.size, Vn_.shape[1]
+        Y0 = x / self.c0
+        r = np.concatenate([Cp[1, 0] * Y0 + Cp[1, 1] * self.Yzf[:, 0],
+                            Cp[2, 0] * Y0 + Cp[2, 1] * self.Yzf[:, 0] + Cp[2, 2] * self.Yzf[:, 1]])
+        snr_rows = q is not None
+        if snr_rows:
+            bH = d.b.conj()
+            c_own = complex(bH @ x)
+            if abs(c_own) ** 2 < q * a * (1 + 1e-8):
+                X = self.slots(x, np.zeros(k, complex), np.zeros(k, complex))
+                return X, False, float(np.max(np.abs(r) ** 2))
+            rb = np.array([bH @ r[:Nt], bH @ r[Nt:]])                # b^H X_s at C = 0, s = s1, s2
+            ph = np.where(np.abs(rb) > 0, rb / np.maximum(np.abs(rb), 1e-300), 1.0)
+            sq = math.sqrt(q * a) * (1 + 1e-8)
+        n = 2 * k
+        B = np.zeros((2 * Nt, n), complex)
+        if k:
+            B[:Nt, :k] = Cp[1, 1] * Vn_
+            B[Nt:, :k] = Cp[2, 1] * Vn_
+            B[Nt:, k:] = Cp[2, 2] * Vn_
+        if snr_rows:
+            Lc = (ph.conj()[:, None] * (bH @ B.reshape(2, Nt, n).transpose(1, 0, 2).reshape(Nt, 2 * n)
+                                        ).reshape(2, n)) / sq if k else np.zeros((2, 0), complex)
+            l0 = np.real(ph.conj() * rb) / sq
+        th = np.zeros(n, complex)
+
+        def rows(th):
+            e = r + B @ th
+            gp = (e.real ** 2 + e.imag ** 2) / a - 1.0
+            if not snr_rows:
+                return e, gp
+            return e, np.concatenate([gp, 1.0 - (l0 + np.real(Lc @ th))])
+
+        e, g = rows(th)
+        best = (float(np.max(g)), th.copy())
+        if best[0] > 0 and k:
+            tau = best[0] + 0.1 * max(1.0, abs(best[0]))
+            R = g.size
+            tb = R / 0.05                                # barrier weight: tau - tau* ~ R / tb
+            Bc = B.conj()
+            for _ in range(max_newton):
+                f = tau - g
+                w = 1.0 / f
+                ge = Bc * e[:, None]
+                gr = (2.0 / a) * np.concatenate([ge.real, ge.imag], axis=1)      # grad of power rows
+                if snr_rows:
+                    gr = np.concatenate([gr, -np.concatenate([Lc.real, -Lc.imag], axis=1)])
+                wp = w[:2 * Nt]
+                S = (B.conj().T * ((2.0 / a) * wp)[None, :]) @ B
+                Hm = np.empty((2 * n + 1, 2 * n + 1))
+                Hm[:2 * n, :2 * n] = np.block([[S.real, -S.imag], [S.imag, S.real]]) + (gr.T * w ** 2) @ gr
+                ht = -(gr.T @ (w ** 2))
+                Hm[:2 * n, 2 * n] = ht
+                Hm[2 * n, :2 * n] = ht
+                Hm[2 * n, 2 * n] = float(np.sum(w ** 2))
+                gv = np.concatenate([gr.T @ w, [tb - float(np.sum(w))]])
+                try:
+                    step = -np.linalg.solve(Hm, gv)
+                except np.linalg.LinAlgError:
+                    break
+                dth = step[:n] + 1j * step[n:2 * n]
+                dtau = float(step[2 * n])
+                dec = float(-gv @ step)
+                F0 = tb * tau - float(np.sum(np.log(f)))
+                al = 1.0
+                for _ls in range(40):
+                    thn, taun = th + al * dth, tau + al * dtau
+                    en, gn = rows(thn)
+                    fn = taun - gn
+                    if np.min(fn) > 0 and tb * taun - float(np.sum(np.log(fn))) <= F0 - 0.25 * al * dec:
+                        break
+                    al *= 0.5
+                else:
+                    break
+                th, tau, e, g = thn, taun, en, gn
+                gm = float(np.max(g))
+                if gm < best[0]:
+                    best = (gm, th.copy())
+                if gm <= 0:
+                    break
+                if dec < 0.1:                                # centred: tighten the barrier
+                    if R / tb < 1e-10 or tau - R / tb > 1e-3:
+                        break                                # (min tau >= tau - R / tb > 0: infeasible)
+                    tb *= 8.0
+        th = best[1]
+        X = self.slots(x, th[:k], th[k:])
+        smax = float(np.max(np.abs(X[:, self.perm[1:]]) ** 2))
+        ok = smax <= a
+        if snr_rows:
+            ok = ok and bool(np.min(np.abs(bH @ X) ** 2) >= q * a * (1 + 1e-9))
+        return X, ok, smax
+
+
+def one_slot_ipm(os1: OneSlot, nu0: float, tol=_TOL, max_iter=_MAX_ITER, deadline=None):
+    """Maximise the one-slot relaxation's dual (Nt multipliers, sum(mu) = nu): the Mehrotra loop of
+    ``free_ipm`` on Nt x Nt systems.  (x, a, mu, gap, lower bound, iterations) of the best point."""
+    Nt = os1.sd.d.Nt
+    z = np.full(Nt, nu0 / Nt)
+    ev = os1.evaluate(z)
+    if ev is None:
+        return None
+    E = np.ones(Nt)
+    a = float(np.max(ev["p"]))
+    y = a
+    s = np.maximum(y - ev["p"], 1e-3 * a)
+    best = None
+    it = 0
+    for it in range(1, max_iter + 1):
+        ap = float(np.max(ev["p"]))
+        gap = nu0 * ap - float(z @ ev["p"])
+        if best is None or gap < best[3]:
+            best = (ev["x"], ap, z.copy(), gap)
+        if gap <= tol * nu0 * ap:
+            break
+        if deadline is not None and time.perf_counter() >= deadline:
+            break
+        H = ev["H"]
+        g = -ev["p"]
+        rd = g - s + y * E
+        mu_c = float(z @ s) / Nt
+        L, info = _dpotrf(H + np.diag(s / z), lower=True, clean=False, overwrite_a=True)
+        if info != 0:
+            break
+        Mi_E = _dpotrs(L, E, lower=True)[0]
+        EMiE = float(E @ Mi_E)
+
+        def solve(rc):
+            Mi = _dpotrs(L, -rd - rc / z, lower=True)[0]
+            dy = float(E @ Mi) / EMiE
+            dz = Mi - dy * Mi_E
+            return dz, (-rc - s * dz) / z, dy
+
+        dz, ds, dy = solve(z * s)
+        al = min(_max_step((z, dz), (s, ds)), 1.0)
+        mu_aff = float((z + al * dz) @ (s + al * ds)) / Nt
+        sigma = (mu_aff / mu_c) ** 3 if mu_c > 0 else 0.0
+        dz, ds, dy = solve(z * s + dz * ds - sigma * mu_c)
+        alpha = min(1.0, 0.99 * _max_step((z, dz), (s, ds)))
+        zn = z + alpha * dz
+        zn *= nu0 / zn.sum()
+        en = os1.evaluate(zn)
+        if en is None:
+            break
+        z, s, y, ev = zn, s + alpha * ds, y + alpha * dy, en
+    x, a, zb, gap = best
+    return x, a, zb, gap, it
+
+
+def free_relaxed(sd: SlotData, deadline=None, tol=_TOL, slots: int = 2):
+    """The SNR-free problem through its one-slot relaxations (``OneSlot``), the slots tried by
+    decreasing ||us_t|| (at most ``slots`` of them).  Measured on closed-loop periods (N = 50, Nt = 60):
+    the full problem's optimal power multipliers sit on one slot's rows in ~90 % of periods (the
+    multiplier matrix has rank one with a single non-zero column), so that slot's relaxation is
+    tight and the other slots' rows are met in Hs's null space at no cost.
+
+    Returns None (no relaxation applied: Hs without a null space, or a deadline) or a dict:
+    X, a (power-feasible iff ``power_ok``), the relaxation's multipliers z embedded in the (Nt, 3)
+    layout of ``free_ipm`` (flattened), gap (relative, certified: f - phi over f, phi the relaxation's
+    dual value, a lower bound on the full problem), ``power_ok`` (the other slots' rows met, so X is
+    the SNR-free optimum within gap), ``snr_ok`` (every slot's SNR row met as well), iterations and
+    the slot t."""
+    d = sd.d
+    if sd.Vh.shape[0] - int(np.count_nonzero(sd.sig)) == 0:
+        return None                          # N >= Nt and Hs full rank: no freedom to complete with
+    zero = np.zeros(d.Nt, complex)
+    order = np.argsort(-np.linalg.norm(d.us, axis=1), kind="stable")[:slots]
+    iters = 0
+    out = None
+    for t in order:
+        if deadline is not None and time.perf_counter() >= deadline:
+            break
+        o = OneSlot(sd, int(t))
+        res = one_slot_ipm(o, d.nu, tol=tol, deadline=deadline)
+        if res is None:
+            continue
+        x, a, mu, gap_abs, it = res
+        iters += it
+        X, ok_all, smax = o.complete(x, a, q=d.q)
+        power_ok = smax <= a
+        if not power_ok and not ok_all:
+            Xp, okp, smaxp = o.complete(x, a)
+            if okp:
+                X, power_ok = Xp, True
+        f = sd.objective(X, zero, a)
+        z = np.zeros((d.Nt, 3))
+        z[:, int(t)] = mu
+        cand = dict(X=X, a=a, z=z.reshape(-1), gap=gap_abs / max(abs(f), 1e-300), f=f, power_ok=power_ok,
+                    snr_ok=bool(ok_all), iters=iters, t=int(t))
+        if power_ok:
+            return cand
+        out = cand if out is None else out
+        out["iters"] = iters
+    return out
