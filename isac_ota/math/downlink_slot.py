@@ -66,8 +66,6 @@ class SlotData:
         self.Gi = 0.5 * (Gi + Gi.T)
         Hs = d.Hs
         self.A = Hs.conj().T @ Hs
-        self.NK = d.N * np.kron(self.A, self.Gi)                    # N kron(A, M^-1), antenna-major
-        self.B = np.kron(d.b.reshape(-1, 1), np.eye(3))             # (3 Nt, 3)
         # x*(z) is solved in the eigenbasis of A (x = kron(V, I_3) x'): there the N A part is exactly
         # zero on A's null space (Nt - N dimensions per slot), so a slot whose power rows are all
         # inactive (mu -> 0) is factored at its own scale, not at eps ||N A|| (measured: x*(z) off by
