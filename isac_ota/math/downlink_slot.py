@@ -769,95 +769,101 @@ def fast_sca(sd: SlotData, X, v, a, tol: float, max_iter: int, deadline=None, z0
     return X, v, a, hist, it, status, z, n_ipm
 
 
-# -- the one-slot relaxation of the SNR-free problem ------------------------------------------------
-class OneSlot:
-    """The SNR-free problem with the power rows of ONE slot t only (a relaxation: its dual value
-    lower-bounds the full problem).  Order the slots (t, s1, s2), M = C C^T (Cholesky in that order),
-    Y = X C^-T: the objective N ||Hs Y - Ub^T||^2 is separable in the columns of Y and X_t = C_00 Y_0
-    involves Y_0 only, so the relaxation is an Nt-multiplier problem in x = X_t with
-    K = (N / C_00^2) A + diag(mu) (Nt x Nt, solved in A's eigenbasis), while Y_1, Y_2 sit at any
-    minimiser of their terms: Hs^+ Ub_j plus an arbitrary part in Hs's null space.  ``complete`` uses
-    that freedom to meet the other slots' rows; when it does at the relaxation's a, the point is
-    feasible for the full problem with the relaxation's objective: the relaxed gap certifies it."""
+# -- the slot relaxations of the SNR-free problem ---------------------------------------------------
+class SlotRelax:
+    """The SNR-free problem with the power rows of S < 3 slots only (a relaxation: its dual value
+    lower-bounds the full problem).  Order the slots ``perm`` (the S kept first), M = C C^T (Cholesky
+    in that order), Y = X C^-T: the objective N ||Hs Y - Ub^T||^2 is separable in the columns of Y,
+    and the kept slots X_S = Y_S C_S^T (C_S the leading S x S block) involve Y_0..Y_{S-1} only.  So the
+    relaxation is the problem of ``SlotData`` on S slots (S Nt multipliers, K = N kron(A, M_S^-1) +
+    diag(mu), solved in A's eigenbasis) while the other columns Y_j sit at any minimiser of their
+    terms: Hs^+ Ub_j plus an arbitrary part in Hs's null space.  ``complete`` uses that freedom to
+    meet the other slots' rows; when it does at the relaxation's a, the point is feasible for the full
+    problem with the relaxation's objective, so the relaxation's gap certifies it."""
 
-    def __init__(self, sd: SlotData, t: int):
+    def __init__(self, sd: SlotData, perm, S: int):
         d = sd.d
-        self.sd, self.t = sd, t
-        self.perm = [t] + [s for s in range(3) if s != t]
+        self.sd, self.perm, self.S = sd, [int(t) for t in perm], S
         usp = d.us[self.perm]
         self.Cp = np.linalg.cholesky(usp @ usp.T)
         Ubp = sla.solve_triangular(self.Cp, usp, lower=True)
-        c = float(self.Cp[0, 0])
-        self.sig_q = d.N / c ** 2 * sd.sig                               # eigenvalues of the quadratic
-        self.gp = (d.N / c) * (sd.Vh @ (d.Hs.conj().T @ Ubp[0]))      # linear term, A's eigenbasis
+        Msi = np.linalg.inv(usp[:S] @ usp[:S].T)
+        Msi = 0.5 * (Msi + Msi.T)
+        self.NKp = (d.N * np.kron(np.diag(sd.sig), Msi)).astype(complex)
+        self.gp = (sd.Vh @ (d.N * (d.Hs.conj().T @ (usp[:S].T @ Msi)))).reshape(-1)
         pos = sd.sig > 0
-        # Y_j's minimisers (j = 1, 2): Hs^+ ub_j (min norm) + Vn c_j, Vn = Hs's null space
-        HsU = sd.Vh[pos] @ (d.Hs.conj().T @ Ubp[1:].T)                 # (r, 2)
-        self.Yzf = sd.V[:, pos] @ (HsU / sd.sig[pos][:, None])        # (Nt, 2)
+        # the free columns' minimisers: Hs^+ ub_j (min norm) + Vn c_j, Vn = Hs's null space
+        HsU = sd.Vh[pos] @ (d.Hs.conj().T @ Ubp[S:].T)
+        self.Yzf = sd.V[:, pos] @ (HsU / sd.sig[pos][:, None])        # (Nt, 3 - S)
         self.Vn = sd.V[:, ~pos]
-        self.c0 = c
+        self.n = S * d.Nt
 
     def evaluate(self, mu):
-        sd = self.sd
+        """x*(mu) of the relaxation's Lagrangian: X_S (Nt x S), p = |X_S|^2 (antenna-major) and the
+        Hessian of -phi (as ``SlotData.hessian`` with lam = 0)."""
+        sd, S = self.sd, self.S
+        Nt = sd.d.Nt
         if np.min(mu) <= 0:
             return None
-        K = (sd.Vh * mu[None, :]) @ sd.V
-        K[sd.dv] += self.sig_q
+        K = self.NKp.copy()
+        K4 = K.reshape(Nt, S, Nt, S)
+        m = mu.reshape(Nt, S)
+        for t in range(S):
+            K4[:, t, :, t] += (sd.Vh * m[:, t][None, :]) @ sd.V
         cK, info = _potrf(K, lower=False, clean=False, overwrite_a=True)
         if info != 0:
             return None
-        x = sd.V @ _potrs(cK, self.gp, lower=False)[0]
+        XS = sd.V @ _potrs(cK, self.gp, lower=False)[0].reshape(Nt, S)
+        x = XS.reshape(-1)
         p = x.real ** 2 + x.imag ** 2
         Kpi = _herm_upper(_potri(cK, lower=False, overwrite_c=False)[0])
-        Ki = sd.V @ Kpi @ sd.Vh
+        if S == 1:
+            Ki = sd.V @ Kpi @ sd.Vh
+        else:                                # kron(V, I_S) K'^-1 kron(V, I_S)^H
+            Y1 = (sd.V @ Kpi.reshape(Nt, S * S * Nt)).reshape(self.n, Nt, S)
+            Y2 = Y1.transpose(0, 2, 1).reshape(S * self.n, Nt) @ sd.Vh
+            Ki = Y2.reshape(self.n, S, Nt).transpose(0, 2, 1).reshape(self.n, self.n)
         H = 2 * np.real(x.conj()[:, None] * Ki * x[None, :])
-        return dict(x=x, p=p, H=H)
+        return dict(x=x, XS=XS, p=p, H=H)
 
-    def slots(self, x, C1, C2):
-        """The full X (Nt x 3, original slot order) from x = X_t and null-space parts C1, C2."""
-        Cp = self.Cp
-        Y0 = x / self.c0
-        Y1 = self.Yzf[:, 0] + self.Vn @ C1
-        Y2 = self.Yzf[:, 1] + self.Vn @ C2
-        X = np.empty((x.size, 3), complex)
-        X[:, self.perm[0]] = x
-        X[:, self.perm[1]] = Cp[1, 0] * Y0 + Cp[1, 1] * Y1
-        X[:, self.perm[2]] = Cp[2, 0] * Y0 + Cp[2, 1] * Y1 + Cp[2, 2] * Y2
+    def slots(self, XS, th):
+        """The full X (Nt x 3, original slot order) from the kept slots XS and the null-space parts
+        th (k per free column)."""
+        Cp, S, k = self.Cp, self.S, self.Vn.shape[1]
+        Nt = XS.shape[0]
+        YS = sla.solve_triangular(Cp[:S, :S], XS.T, lower=True).T      # XS C_S^-T
+        Y = np.concatenate([YS, self.Yzf + self.Vn @ th.reshape(3 - S, k).T], axis=1)
+        Xp = Y @ Cp.T
+        X = np.empty((Nt, 3), complex)
+        X[:, self.perm] = Xp
         return X
 
-    def complete(self, x, a, q=None, max_newton=80):
-        """Null-space parts (C1, C2) of Y_1, Y_2 (the objective does not see them) such that the other
-        two slots' power rows hold at a and, with ``q``, every slot's SNR row |b^H X_s|^2 >= q a (slot
-        t's own is fixed by x; the others through the convex restriction Re(conj(e_s) b^H X_s) >=
-        sqrt(q a), e_s the phase at C = 0).  Phase I by a barrier method on  min tau  s.t.
-        g_i(C) <= tau  (rows normalised: |e_m|^2 / a - 1 and 1 - Re(.)/sqrt(q a)), stopping as soon as
-        every row holds.  Returns (X, ok, smax): the full X (original slot order), whether all the
-        rows asked for hold, and the largest power row over the other two slots."""
+    def complete(self, XS, a, q=None, max_newton=80):
+        """Null-space parts of the free columns (the objective does not see them) such that the free
+        slots' power rows hold at a and, with ``q``, every slot's SNR row |b^H X_s|^2 >= q a (the kept
+        slots' are fixed by XS; the free ones through the convex restriction Re(conj(e_s) b^H X_s) >=
+        sqrt(q a), e_s the phase at th = 0).  Phase I by a barrier method on  min tau  s.t.
+        g_i(th) <= tau  (rows normalised: |e_m|^2 / a - 1 and 1 - Re(.)/sqrt(q a)), stopping as soon as
+        every row holds (or min tau > 0 is certain).  Returns (X, ok, smax): the full X, whether all
+        the rows asked for hold, and the largest power row of the free slots."""
         d = self.sd.d
-        Cp, Vn_ = self.Cp, self.Vn
-        Nt, k = x.size, Vn_.shape[1]
-        Y0 = x / self.c0
-        r = np.concatenate([Cp[1, 0] * Y0 + Cp[1, 1] * self.Yzf[:, 0],
-                            Cp[2, 0] * Y0 + Cp[2, 1] * self.Yzf[:, 0] + Cp[2, 2] * self.Yzf[:, 1]])
+        Cp, Vn, S = self.Cp, self.Vn, self.S
+        Nt, k = XS.shape[0], Vn.shape[1]
+        F = 3 - S                                                      # free slots
+        n = F * k
+        X0 = self.slots(XS, np.zeros(n, complex))
+        r = X0[:, self.perm[S:]].T.reshape(-1)                         # free slots' rows, slot-major
+        # d X_p[:, s] / d th_j = Cp[s, j] Vn (s, j >= S): B, (F Nt) x (F k), block lower triangular
+        B = np.kron(Cp[S:, S:], Vn) if k else np.zeros((F * Nt, 0), complex)
         snr_rows = q is not None
+        bH = d.b.conj()
         if snr_rows:
-            bH = d.b.conj()
-            c_own = complex(bH @ x)
-            if abs(c_own) ** 2 < q * a * (1 + 1e-8):
-                X = self.slots(x, np.zeros(k, complex), np.zeros(k, complex))
-                return X, False, float(np.max(np.abs(r) ** 2))
-            rb = np.array([bH @ r[:Nt], bH @ r[Nt:]])                # b^H X_s at C = 0, s = s1, s2
+            if np.min(np.abs(bH @ XS) ** 2) < q * a * (1 + 1e-8):
+                return X0, False, float(np.max(np.abs(r) ** 2))
+            rb = (r.reshape(F, Nt) @ bH)                               # b^H X_s at th = 0, free s
             ph = np.where(np.abs(rb) > 0, rb / np.maximum(np.abs(rb), 1e-300), 1.0)
             sq = math.sqrt(q * a) * (1 + 1e-8)
-        n = 2 * k
-        B = np.zeros((2 * Nt, n), complex)
-        if k:
-            B[:Nt, :k] = Cp[1, 1] * Vn_
-            B[Nt:, :k] = Cp[2, 1] * Vn_
-            B[Nt:, k:] = Cp[2, 2] * Vn_
-        if snr_rows:
-            Lc = (ph.conj()[:, None] * (bH @ B.reshape(2, Nt, n).transpose(1, 0, 2).reshape(Nt, 2 * n)
-                                        ).reshape(2, n)) / sq if k else np.zeros((2, 0), complex)
+            Lc = (ph.conj()[:, None] * np.einsum("m,smn->sn", bH, B.reshape(F, Nt, n))) / sq
             l0 = np.real(ph.conj() * rb) / sq
         th = np.zeros(n, complex)
 
@@ -875,17 +881,17 @@ class OneSlot:
             R = g.size
             tb = R / 0.05                                # barrier weight: tau - tau* ~ R / tb
             Bc = B.conj()
+            P = F * Nt
             for _ in range(max_newton):
                 f = tau - g
                 w = 1.0 / f
                 ge = Bc * e[:, None]
-                gr = (2.0 / a) * np.concatenate([ge.real, ge.imag], axis=1)      # grad of power rows
+                gr = (2.0 / a) * np.concatenate([ge.real, ge.imag], axis=1)      # power rows' gradients
                 if snr_rows:
                     gr = np.concatenate([gr, -np.concatenate([Lc.real, -Lc.imag], axis=1)])
-                wp = w[:2 * Nt]
-                S = (B.conj().T * ((2.0 / a) * wp)[None, :]) @ B
+                Sm = (Bc.T * ((2.0 / a) * w[:P])[None, :]) @ B
                 Hm = np.empty((2 * n + 1, 2 * n + 1))
-                Hm[:2 * n, :2 * n] = np.block([[S.real, -S.imag], [S.imag, S.real]]) + (gr.T * w ** 2) @ gr
+                Hm[:2 * n, :2 * n] = np.block([[Sm.real, -Sm.imag], [Sm.imag, Sm.real]]) + (gr.T * w ** 2) @ gr
                 ht = -(gr.T @ (w ** 2))
                 Hm[:2 * n, 2 * n] = ht
                 Hm[2 * n, :2 * n] = ht
@@ -919,24 +925,23 @@ class OneSlot:
                     if R / tb < 1e-10 or tau - R / tb > 1e-3:
                         break                                # (min tau >= tau - R / tb > 0: infeasible)
                     tb *= 8.0
-        th = best[1]
-        X = self.slots(x, th[:k], th[k:])
-        smax = float(np.max(np.abs(X[:, self.perm[1:]]) ** 2))
+        X = self.slots(XS, best[1])
+        smax = float(np.max(np.abs(X[:, self.perm[S:]]) ** 2))
         ok = smax <= a
         if snr_rows:
             ok = ok and bool(np.min(np.abs(bH @ X) ** 2) >= q * a * (1 + 1e-9))
         return X, ok, smax
 
 
-def one_slot_ipm(os1: OneSlot, nu0: float, tol=_TOL, max_iter=_MAX_ITER, deadline=None):
-    """Maximise the one-slot relaxation's dual (Nt multipliers, sum(mu) = nu): the Mehrotra loop of
-    ``free_ipm`` on Nt x Nt systems.  (x, a, mu, gap, lower bound, iterations) of the best point."""
-    Nt = os1.sd.d.Nt
-    z = np.full(Nt, nu0 / Nt)
-    ev = os1.evaluate(z)
+def relax_ipm(rl: SlotRelax, nu0: float, tol=_TOL, max_iter=_MAX_ITER, deadline=None):
+    """Maximise a slot relaxation's dual (S Nt multipliers, sum(mu) = nu): the Mehrotra loop of
+    ``free_ipm``.  (XS, a, mu, nu a - mu.p, iterations) of the best point, or None."""
+    n = rl.n
+    z = np.full(n, nu0 / n)
+    ev = rl.evaluate(z)
     if ev is None:
         return None
-    E = np.ones(Nt)
+    E = np.ones(n)
     a = float(np.max(ev["p"]))
     y = a
     s = np.maximum(y - ev["p"], 1e-3 * a)
@@ -946,7 +951,7 @@ def one_slot_ipm(os1: OneSlot, nu0: float, tol=_TOL, max_iter=_MAX_ITER, deadlin
         ap = float(np.max(ev["p"]))
         gap = nu0 * ap - float(z @ ev["p"])
         if best is None or gap < best[3]:
-            best = (ev["x"], ap, z.copy(), gap)
+            best = (ev["XS"], ap, z.copy(), gap)
         if gap <= tol * nu0 * ap:
             break
         if deadline is not None and time.perf_counter() >= deadline:
@@ -954,7 +959,7 @@ def one_slot_ipm(os1: OneSlot, nu0: float, tol=_TOL, max_iter=_MAX_ITER, deadlin
         H = ev["H"]
         g = -ev["p"]
         rd = g - s + y * E
-        mu_c = float(z @ s) / Nt
+        mu_c = float(z @ s) / n
         L, info = _dpotrf(H + np.diag(s / z), lower=True, clean=False, overwrite_a=True)
         if info != 0:
             break
@@ -969,62 +974,66 @@ def one_slot_ipm(os1: OneSlot, nu0: float, tol=_TOL, max_iter=_MAX_ITER, deadlin
 
         dz, ds, dy = solve(z * s)
         al = min(_max_step((z, dz), (s, ds)), 1.0)
-        mu_aff = float((z + al * dz) @ (s + al * ds)) / Nt
+        mu_aff = float((z + al * dz) @ (s + al * ds)) / n
         sigma = (mu_aff / mu_c) ** 3 if mu_c > 0 else 0.0
         dz, ds, dy = solve(z * s + dz * ds - sigma * mu_c)
         alpha = min(1.0, 0.99 * _max_step((z, dz), (s, ds)))
         zn = z + alpha * dz
         zn *= nu0 / zn.sum()
-        en = os1.evaluate(zn)
+        en = rl.evaluate(zn)
         if en is None:
             break
         z, s, y, ev = zn, s + alpha * ds, y + alpha * dy, en
-    x, a, zb, gap = best
-    return x, a, zb, gap, it
+    XS, a, zb, gap = best
+    return XS, a, zb, gap, it
 
 
-def free_relaxed(sd: SlotData, deadline=None, tol=_TOL, slots: int = 2):
-    """The SNR-free problem through its one-slot relaxations (``OneSlot``), the slots tried by
-    decreasing ||us_t|| (at most ``slots`` of them).  Measured on closed-loop periods (N = 50, Nt = 60):
-    the full problem's optimal power multipliers sit on one slot's rows in ~90 % of periods (the
-    multiplier matrix has rank one with a single non-zero column), so that slot's relaxation is
-    tight and the other slots' rows are met in Hs's null space at no cost.
+# the relaxations tried, in order: (kept slots by decreasing ||us_t||, as indices into that order)
+_RELAX_ORDER = ((0,), (1,), (0, 1))
 
-    Returns None (no relaxation applied: Hs without a null space, or a deadline) or a dict:
-    X, a (power-feasible iff ``power_ok``), the relaxation's multipliers z embedded in the (Nt, 3)
-    layout of ``free_ipm`` (flattened), gap (relative, certified: f - phi over f, phi the relaxation's
-    dual value, a lower bound on the full problem), ``power_ok`` (the other slots' rows met, so X is
-    the SNR-free optimum within gap), ``snr_ok`` (every slot's SNR row met as well), iterations and
-    the slot t."""
+
+def free_relaxed(sd: SlotData, deadline=None, tol=_TOL, order=_RELAX_ORDER):
+    """The SNR-free problem through its slot relaxations (``SlotRelax``): one slot's rows (the two
+    slots of largest ||us_t||, in turn), then those two slots' rows.  Measured on closed-loop periods
+    (N = 50, Nt = 60, 20 dB): the full problem's optimal power multipliers sit on one slot's rows in
+    ~90 % of periods (the multiplier matrix has a single non-zero column), on two in the rest, so a
+    relaxation is tight and the other slots' rows are met in Hs's null space at no cost.
+
+    Returns None (no relaxation applies: Hs has no null space, or a deadline) or a dict: X, a
+    (power-feasible iff ``power_ok``), the relaxation's multipliers z embedded in ``free_ipm``'s
+    (Nt, 3) layout (flattened), gap (relative, certified: (f - phi) / f with phi the relaxation's
+    dual value, a lower bound on the full problem), ``power_ok`` (the free slots' rows met: X is the
+    SNR-free optimum within gap), ``snr_ok`` (every slot's SNR row met too), iterations, ``kept``."""
     d = sd.d
-    if sd.Vh.shape[0] - int(np.count_nonzero(sd.sig)) == 0:
-        return None                          # N >= Nt and Hs full rank: no freedom to complete with
+    if int(np.count_nonzero(sd.sig == 0)) == 0:
+        return None                          # Hs without a null space: nothing to complete with
     zero = np.zeros(d.Nt, complex)
-    order = np.argsort(-np.linalg.norm(d.us, axis=1), kind="stable")[:slots]
+    by_norm = [int(t) for t in np.argsort(-np.linalg.norm(d.us, axis=1), kind="stable")]
     iters = 0
     out = None
-    for t in order:
+    for kept in order:
         if deadline is not None and time.perf_counter() >= deadline:
             break
-        o = OneSlot(sd, int(t))
-        res = one_slot_ipm(o, d.nu, tol=tol, deadline=deadline)
+        S = len(kept)
+        first = [by_norm[i] for i in kept]
+        rl = SlotRelax(sd, first + [t for t in range(3) if t not in first], S)
+        res = relax_ipm(rl, d.nu, tol=tol, deadline=deadline)
         if res is None:
             continue
-        x, a, mu, gap_abs, it = res
+        XS, a, mu, gap_abs, it = res
         iters += it
-        X, ok_all, smax = o.complete(x, a, q=d.q)
-        power_ok = smax <= a
-        if not power_ok and not ok_all:
-            Xp, okp, smaxp = o.complete(x, a)
-            if okp:
-                X, power_ok = Xp, True
+        X, power_ok, _ = rl.complete(XS, a)              # the power rows first: is the relaxation tight?
+        ok_all = False
+        if power_ok:
+            Xq, ok_all, _ = rl.complete(XS, a, q=d.q)      # then a point meeting the SNR rows as well
+            if ok_all:
+                X = Xq
         f = sd.objective(X, zero, a)
         z = np.zeros((d.Nt, 3))
-        z[:, int(t)] = mu
+        z[:, first] = mu.reshape(d.Nt, S)
         cand = dict(X=X, a=a, z=z.reshape(-1), gap=gap_abs / max(abs(f), 1e-300), f=f, power_ok=power_ok,
-                    snr_ok=bool(ok_all), iters=iters, t=int(t))
+                    snr_ok=bool(ok_all), iters=iters, kept=tuple(first))
         if power_ok:
             return cand
-        out = cand if out is None else out
-        out["iters"] = iters
+        out = cand
     return out
