@@ -276,6 +276,97 @@ def test_per_slot_dual_derivatives():
     assert np.abs(Hn - ev["H"]).max() <= 1e-5 * np.abs(Hn).max()
 
 
+def _relax_case(N, Nt, seed):
+    from isac_ota.math import downlink_slot as dsl
+
+    u, H, G = instance(N, Nt, seed)
+    d = dl._prepare(u, H, G, SIGMA2, 1.0, 1.0, DownlinkConfig(power_form="per-slot"))
+    sd = dsl.SlotData(d)
+    W0, v0, _ = dl._initial_point(d)
+    Xc, vc, ac = dsl.cvxpy_p22(sd, W0 @ d.us.T, v0, snr_rows=False)     # the SNR-free optimum
+    return d, sd, sd.objective(Xc, vc, ac)
+
+
+@pytest.mark.parametrize("N,Nt,seed", [(6, 10, 0), (5, 8, 0), (12, 16, 2), (10, 12, 1)])
+def test_slot_relaxation_bound_and_certificate(N, Nt, seed):
+    """free_relaxed: every dual point of a slot relaxation (any mu > 0, sum nu) lower-bounds the cvxpy
+    SNR-free optimum; the returned point is feasible for ALL slots' rows, at most the certified gap
+    above that bound, so cvxpy's optimum sits between the two.  (On (6, 10, 0), (5, 8, 0) and
+    (12, 16, 2) the full 3 Nt dual ``free_ipm`` ends uncertified 6-13 % above the optimum.)"""
+    from isac_ota.math import downlink_slot as dsl
+
+    d, sd, f_ref = _relax_case(N, Nt, seed)
+    zero = np.zeros(d.Nt, complex)
+    r = dsl.free_relaxed(sd)
+    assert r is not None and r["power_ok"] and r["gap"] <= 1e-6
+    X, a = r["X"], r["a"]
+    assert np.max(sd.power(X, zero)) <= a * (1 + 1e-12)
+    f = sd.objective(X, zero, a)
+    assert f == pytest.approx(r["f"], rel=1e-12)
+    assert f * (1 - r["gap"]) <= f_ref * (1 + 1e-7)
+    assert f_ref <= f * (1 + 1e-6)
+    rng = np.random.default_rng(seed)
+    by_norm = [int(t) for t in np.argsort(-np.linalg.norm(d.us, axis=1), kind="stable")]
+    for kept in [(by_norm[0],), (by_norm[1],), (by_norm[2],), tuple(by_norm[:2])]:
+        rl = dsl.SlotRelax(sd, list(kept) + [t for t in range(3) if t not in kept], len(kept))
+        k = rl.Vn.shape[1]
+        for _ in range(3):
+            mu = rng.uniform(0.05, 1.0, rl.n)
+            mu *= d.nu / mu.sum()
+            ev = rl.evaluate(mu)
+            th = rng.standard_normal((3 - len(kept)) * k) + 1j * rng.standard_normal((3 - len(kept)) * k)
+            phi = sd.objective(rl.slots(ev["XS"], th), zero, 0.0) + float(mu @ ev["p"])
+            assert phi <= f_ref * (1 + 1e-7)
+
+
+@pytest.mark.parametrize("S", [1, 2])
+def test_slot_relaxation_derivatives(S):
+    """SlotRelax.evaluate: d phi / d mu = p and d p / d mu = -H (finite differences)."""
+    from isac_ota.math import downlink_slot as dsl
+
+    u, H, G = instance(5, 8, 7)
+    d = dl._prepare(u, H, G, SIGMA2, 1.0, 1.0, DownlinkConfig(power_form="per-slot"))
+    sd = dsl.SlotData(d)
+    rl = dsl.SlotRelax(sd, [1, 0, 2] if S == 2 else [2, 0, 1], S)
+    zero = np.zeros(d.Nt, complex)
+    th = np.zeros((3 - S) * rl.Vn.shape[1], complex)
+    rng = np.random.default_rng(1)
+    mu = d.nu * (0.2 + rng.uniform(size=rl.n)) / rl.n
+
+    def phi(m):
+        ev = rl.evaluate(m)
+        return sd.objective(rl.slots(ev["XS"], th), zero, 0.0) + float(m @ ev["p"])
+
+    ev = rl.evaluate(mu)
+    h = 1e-6 * float(mu.min())
+    I = np.eye(rl.n)
+    gn = np.array([(phi(mu + h * I[i]) - phi(mu - h * I[i])) / (2 * h) for i in range(rl.n)])
+    assert np.abs(gn - ev["p"]).max() <= 1e-5 * np.abs(ev["p"]).max()
+    Jn = np.column_stack([(rl.evaluate(mu + h * I[i])["p"] - rl.evaluate(mu - h * I[i])["p"]) / (2 * h)
+                          for i in range(rl.n)])
+    assert np.abs(Jn + ev["H"]).max() <= 1e-5 * np.abs(ev["H"]).max()
+
+
+def test_per_slot_relaxation_path_agrees_with_the_full_dual():
+    """solve_downlink with and without the relaxations (downlink._SLOT_RELAX) on an SNR-slack period the
+    full dual certifies: both 'snr-free', the same objective within the certified gaps."""
+    u, H, G = instance(10, 12, 1)
+    cfg = DownlinkConfig(power_form="per-slot")
+    gamma = 10 ** ((cap_db(u, G, cfg) - 60.0) / 10)
+    a = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg)
+    old = dl._SLOT_RELAX
+    try:
+        dl._SLOT_RELAX = False
+        b = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg)
+    finally:
+        dl._SLOT_RELAX = old
+    for sol in (a, b):
+        check_feasible(sol, u, gamma, "per-slot", tol=1e-9)
+        assert sol.method == "snr-free" and sol.gap <= 1e-6
+    assert a.objective == pytest.approx(b.objective, rel=2e-6)
+    assert a.ipm_iterations < b.ipm_iterations
+
+
 def test_per_slot_deadline_returns_a_feasible_point():
     u, H, G = instance(10, 12, 11)
     cfg = DownlinkConfig(power_form="per-slot")
