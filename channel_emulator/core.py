@@ -106,7 +106,7 @@ class AirCore:
         self.owner: list | None = None         # the run's roster: UAV n -> the agent process hosting it
         self.stats = {"ul_lost_slots": 0, "ul_uav_lost": 0, "ul_missing": 0, "dl_lost": 0,
                       "late": 0, "periods_ul": 0, "periods_dl": 0, "dl_without_channel": 0,
-                      "rejected_window": 0, "rejected_roster": 0}
+                      "rejected_window": 0, "rejected_roster": 0, "stale": 0}
 
     # -- run control --------------------------------------------------------------------------
     started = True   # the air reacts to frames from the start; START only sets the schedule
@@ -139,6 +139,15 @@ class AirCore:
         if self.realtime and self.t0 is not None:
             ahead = max(ahead, int((now - self.t0) // self.dt))
         return k <= ahead + PERIOD_LOOKAHEAD
+
+    def _stale(self, k: int, now: float) -> bool:
+        """Real time: a frame for a period not open here whose downlink closed by the schedule before
+        the frame came (the air was frozen, SIGSTOP or a stalled VM, and works off its inbox): its
+        period is over for every other role; opening it would draw its channel and send a
+        CHANNEL_STATE nobody waits for, for each of the backlog's periods, while the live ones miss."""
+        if not self.realtime or self.t0 is None or k in self.periods:
+            return False
+        return now >= self._start(k) + 0.5 * (self.em.rt_dl_deadline + self.em.rt_apply) * self.dt
 
     def _sender_ok(self, f) -> bool:
         """With a roster: a UAV's frames only from the agent process hosting it."""
@@ -190,6 +199,9 @@ class AirCore:
             return []
         if not self._sender_ok(f):
             self.stats["rejected_roster"] += 1
+            return []
+        if self._stale(f.period, now):   # counted, no state (no channel draw) for a period already over
+            self.stats["stale"] += f.samples.size if kind == Kind.UPLINK_BATCH else 1
             return []
         p = self._period(f.period, now)
         if p is None:   # a batch's samples count one each, as the frames they replace

@@ -337,3 +337,24 @@ def test_analyze_flags_an_incomplete_run(tmp_path, capsys):
         assert needle in cap.err and "INCOMPLETE" in cap.out, (name, cap.err, cap.out)
         s = json.load(open(tmp_path / name / "summary.json"))
         assert s["completeness"]["complete"] is False
+
+
+def test_realtime_air_drops_a_frozen_backlog_counted():
+    """The air SIGSTOPped in real time works off its inbox after SIGCONT: frames of periods whose
+    downlink closed by the schedule before they came are counted ``stale`` and open no period (was:
+    every backlog period drew its channel and sent a CHANNEL_STATE nobody waited for, while the live
+    periods missed); a frame of the live period still opens it."""
+    from channel_emulator.core import AirCore
+    from isac_ota.protocol.schema import Kind
+
+    sc = _small(**{"emulation.clock": "realtime", "swarm.periods": 600})
+    air = AirCore(sc, "r")
+    dt = sc.swarm.dt
+    air.start(0.0, 100.0, {"roster": {"agent-0-3": [0, 3]}})
+    now = 100.0 + 150.5 * dt   # resumed 3 s into the run: period 150 is live
+    for k in range(140, 150):
+        assert air.on_frame(_pose_batch(k, [0, 1, 2, 3], "agent-0-3"), now) == []
+    assert air.stats["stale"] == 10 and not air.periods
+    out = air.on_frame(_pose_batch(150, [0, 1, 2, 3], "agent-0-3"), now)
+    assert [f.KIND for _, f in out] == [Kind.CHANNEL_STATE] and list(air.periods) == [150]
+    assert air.stats["stale"] == 10
