@@ -32,7 +32,7 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from deploy.launch import RT_LEAD_S, Collector, _print_summary
+    from deploy.launch import RT_LEAD_S, Collector, _print_summary, control_verdict, round_trip_warnings
     from deploy.topology import Deployment
     from isac_ota.protocol import keys
     from isac_ota.protocol.frames import Command, Control
@@ -48,6 +48,9 @@ def run(args) -> int:
     from isac_ota.runtime.role import check_controller
     check_controller(sc, "start")
     run_id, em, K = dep.run, sc.emulation, sc.swarm.periods
+    from isac_ota.runtime.budget import budget_warnings
+    for w in budget_warnings(sc):   # the air's configured latency; the measured round trip once clocked
+        print(f"isac-ota start: warning: {w}", file=sys.stderr, flush=True)
     realtime = em.clock == "realtime"
     try:
         bus = Bus(sc, run_id, "launcher")
@@ -69,6 +72,7 @@ def run(args) -> int:
             print("isac-ota start: refusing to start run " + run_id + ":\n  " + "\n  ".join(problems), file=sys.stderr)
             rc = 2
             return rc
+        rtt = round_trip_warnings(sc, clock, clocked, "isac-ota start", wait_s=0.0) if realtime else None
         time.sleep(0.5)
         t_start = time.time()
         t0_ns = int((t_start + (RT_LEAD_S if realtime else 0.0)) * 1e9)
@@ -116,7 +120,9 @@ def run(args) -> int:
               "wall_s": t_end - t_start, "launch_s": t_start - t_begin, "logs": None,
               "clock_offsets_ms": {n: r.get("offset_ms") for n, r in sorted(clock.reports.items())},
               "clock_delays_ms": {n: r.get("delay_ms") for n, r in sorted(clock.reports.items())},
-              "finals_missing": sorted(finals_from - set(col.finals)), "stop_s": time.time() - t_stop})
+              "finals_missing": sorted(finals_from - set(col.finals)), "stop_s": time.time() - t_stop,
+              "startup_round_trip_ms": rtt})
+    rc = control_verdict(s, sc.swarm.uavs, K, "isac-ota start")
     if args.states_out:
         np.save(args.states_out, col.states)
     if args.json:
@@ -125,7 +131,7 @@ def run(args) -> int:
     else:
         _print_summary(s)
         print("clock offsets ms     " + ", ".join(f"{n} {v:+.3f}" for n, v in s["clock_offsets_ms"].items()))
-    return 0
+    return rc
 
 
 def _alive(bus, run_id, prefix) -> set:

@@ -163,6 +163,8 @@ class Child:
         self.gone_period = -1
         self.replaced = False         # killed, and a role started by hand took its place
         self.saw_down = False
+        self.stopped_since: float | None = None   # SIGSTOP (or a debugger): /proc state T since then
+        self.stopped_period = -1
         self.log_path = os.path.join(logdir, f"{name}.log")
         self.log = open(self.log_path, "wb")
         env = dict(os.environ)
@@ -234,7 +236,7 @@ def run(args) -> int:
     except ValueError:   # not the main thread
         pass
     from isac_ota.runtime.clocksync import ClockService, scenario_sha
-    ClockService(bus.session, run_id, pre, scenario_sha(sc))   # the roles' clock offsets (their final DIAG)
+    clock = ClockService(bus.session, run_id, pre, scenario_sha(sc))   # the roles' clock offsets (their final DIAG)
     for k in (keys.pose_all(run_id, pre), keys.pose_batch_all(run_id, pre), f"{keys.root(run_id, pre)}/diag/*",
               keys.sense(run_id, pre), f"{keys.root(run_id, pre)}/log/*"):
         bus.subscribe(k)
@@ -295,6 +297,9 @@ def run(args) -> int:
                                      stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                      stderr=subprocess.DEVNULL, start_new_session=True)
         routes_s = wait_routes(bus, _senders(expected), start_timeout)
+        rtt = None
+        if em.clock == "realtime":   # the measured round trips against the period's budget, before START
+            rtt = round_trip_warnings(sc, clock, _senders(expected), "isac-ota run")
         t_start_wall = time.time()
         t0_ns = int((t_start_wall + (RT_LEAD_S if em.clock == "realtime" else 0.0)) * 1e9)
         start = Control(run_id, 0, 0, "launcher", time.time_ns(), Command.START, K - 1,
@@ -320,7 +325,7 @@ def run(args) -> int:
                 start.t_send_ns = time.time_ns()
                 bus.put(start)   # repeated until every agent has begun (processes ignore duplicates)
                 last_start = now
-            if any(c.gone_since is not None for c in children):
+            if any(c.gone_since is not None or c.stopped_since is not None for c in children):
                 last_progress = now   # a role is gone: its bound (--role-gone-timeout) applies, not the stall
             if now - last_progress > stall:
                 raise RuntimeError(f"no progress for {stall:.0f} s (period {col.progress()} of {K})")
@@ -366,12 +371,14 @@ def run(args) -> int:
         return rc
     summary = col.summary()
     summary["role_outages"] = col.outages
+    summary["role_freezes"] = col.freezes
     summary["not_recorded"] = col.not_recorded()
     if probe is not None:
         summary.update(platform_summary(summary, probe_path, t0_ns / 1e9, sc.swarm.dt, t_end_wall - t_start_wall,
                                         cpu_path=os.path.join(tmp, "cpu.txt"), periods=K, t_end=t_end_wall))
     summary.update({"mcap": out, "foxglove": bool(out) and not getattr(args, "no_foxglove", False), "run": run_id, "clock": em.clock, "exit_codes": codes,
                     "wall_s": t_end_wall - t_start_wall, "launch_s": t_start_wall - t_launch, "routes_s": routes_s,
+                    "startup_round_trip_ms": rtt,
                     "logs": tmp if args.keep_logs else None})
     if args.states_out:
         np.save(args.states_out, col.states)
@@ -382,15 +389,7 @@ def run(args) -> int:
             if codes.get(c.name) not in (0,):
                 print(f"--- {c.name} (rc={codes.get(c.name)}) ---\n{c.tail()}", file=sys.stderr)
         rc = 1
-    if summary.get("periods_with_control") == 0:
-        print(f"isac-ota run: no control ever reached a UAV: every downlink sample of the {K} periods was lost "
-              f"or late ({summary['dl_lost_samples']} lost). In real time check the latency budget "
-              "(docs/architecture.md)", file=sys.stderr)
-        rc = 1
-    total_dl = 3 * N * K
-    if summary.get("periods_with_control") and summary["dl_lost_samples"] > total_dl // 2:
-        print(f"isac-ota run: warning: {summary['dl_lost_samples']} of {total_dl} downlink samples lost or late; "
-              f"control reached the UAVs in {summary['periods_with_control']} of {K} periods", file=sys.stderr)
+    rc = control_verdict(summary, N, K, "isac-ota run") or rc
     if summary.get("not_recorded"):
         print(f"isac-ota run: {summary['not_recorded']} frames were not recorded "
               f"({summary.get('record_error') or 'recorder write error'})", file=sys.stderr)
@@ -404,6 +403,21 @@ def run(args) -> int:
     else:
         _print_summary(summary)
     return rc
+
+
+def control_verdict(summary: dict, N: int, K: int, who: str) -> int:
+    """1 (and why, on stderr) when no control ever reached a UAV; a warning when most downlink
+    samples were lost or late; else 0."""
+    if summary.get("periods_with_control") == 0:
+        print(f"{who}: no control ever reached a UAV: every downlink sample of the {K} periods was lost "
+              f"or late ({summary['dl_lost_samples']} lost). In real time check the latency budget "
+              "(docs/architecture.md)", file=sys.stderr)
+        return 1
+    total_dl = 3 * N * K
+    if summary.get("periods_with_control") and summary["dl_lost_samples"] > total_dl // 2:
+        print(f"{who}: warning: {summary['dl_lost_samples']} of {total_dl} downlink samples lost or late; "
+              f"control reached the UAVs in {summary['periods_with_control']} of {K} periods", file=sys.stderr)
+    return 0
 
 
 def progress_bar(periods: int, clock: str, quiet: bool = False):
@@ -480,6 +494,30 @@ def _start_vehicle_hosts(sc, args, scen_path, tmp, hosts: list, timeout: float =
     return urls
 
 
+def round_trip_warnings(sc, clock, senders, who: str, wait_s: float = 10.0) -> float | None:
+    """Wait (at most ``wait_s``) for the clock-sync reports of ``senders`` (their round trips to this
+    coordinator), estimate the loop's round trip from them (budget.loop_round_trip_ms) and print the
+    start-up warnings of ``budget_warnings`` with it; returns the estimate (None: not measured, said)."""
+    from isac_ota.runtime.budget import budget_warnings, loop_round_trip_ms
+
+    t_end = time.time() + wait_s
+    while time.time() < t_end and not set(senders) <= set(clock.reports):
+        time.sleep(0.05)
+    delays = {n: r.get("delay_ms") for n, r in clock.reports.items() if n in senders}
+    est = loop_round_trip_ms(delays)
+    if est is None:
+        missing = sorted(set(senders) - set(delays))
+        print(f"{who}: warning: the loop's round trip was not measured at start (no clock report from "
+              f"{missing}): the latency budget is not checked", file=sys.stderr, flush=True)
+        return None
+    for w in budget_warnings(sc, round_trip_ms=est):
+        if w.startswith("measured round trip"):
+            w += " (round trips to the coordinator: " + ", ".join(
+                f"{n} {float(v):.2f} ms" for n, v in sorted(delays.items())) + ")"
+            print(f"{who}: warning: {w}", file=sys.stderr, flush=True)
+    return est
+
+
 def _watch_alive(bus, run_id: str, prefix: str, alive_now: set) -> None:
     """Keep ``alive_now`` = the run's live tokens (``<role>/<id>``), from a liveliness subscriber."""
     import zenoh
@@ -502,11 +540,47 @@ def _watch_alive(bus, run_id: str, prefix: str, alive_now: set) -> None:
                                                                  history=True))
 
 
+def proc_state(pid: int) -> str:
+    """The state letter of /proc/<pid>/stat ('R', 'S', 'T' stopped, 't' traced, 'Z'), '' if gone."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as fh:
+            data = fh.read()
+        return data[data.rindex(b")") + 2:][:1].decode()
+    except (OSError, ValueError):
+        return ""
+
+
+def _check_stopped(c, col, now: float, bound: float) -> None:
+    """A child frozen (SIGSTOP: state T) is said at once, its freeze counted when it continues
+    (``col.freezes``); frozen longer than ``bound`` s it ends the run, as a role gone does."""
+    frozen = proc_state(c.proc.pid) in ("T", "t")
+    if frozen and c.stopped_since is None:
+        c.stopped_since, c.stopped_period = now, col.frontier()
+        print(f"isac-ota run: {c.name} is stopped (SIGSTOP) at period {c.stopped_period}; waiting up to "
+              f"{bound:.0f} s for it to continue (SIGCONT)", file=sys.stderr, flush=True)
+    elif not frozen and c.stopped_since is not None:
+        back = col.frontier()
+        col.freezes.append({"role": c.name, "stopped_period": c.stopped_period, "continued_period": back,
+                            "stopped_s": round(now - c.stopped_since, 2)})
+        print(f"isac-ota run: {c.name} continued at period {back} after {now - c.stopped_since:.1f} s stopped",
+              file=sys.stderr, flush=True)
+        c.stopped_since = None
+    elif frozen and now - c.stopped_since > bound:
+        raise RuntimeError(f"{c.name} stopped (SIGSTOP) for {bound:.0f} s since period {c.stopped_period} "
+                           f"(of {col.K}): ending the run (--role-gone-timeout)")
+
+
 def _check_roles(children, alive_now: set, col, now: float, bound: float) -> None:
     """A child that exited by itself ends the run at once (as before); one killed by a signal, or
     whose liveliness token is gone, has ``bound`` s to come back (a role started by hand with the
-    same id): then its outage is counted, else the run ends."""
+    same id): then its outage is counted, else the run ends.  A child stopped (SIGSTOP) has the
+    same bound to continue (``_check_stopped``)."""
+    check_frozen = now - col._t_frozen_check >= 0.2
+    if check_frozen:
+        col._t_frozen_check = now
     for c in children:
+        if check_frozen and c.proc.poll() is None:
+            _check_stopped(c, col, now, bound)
         rc = c.proc.poll()
         if rc is not None and rc >= 0 and not c.replaced:
             raise RuntimeError(f"process {c.name} exited early rc={rc}\n{c.tail()}")
@@ -539,6 +613,7 @@ def _print_what_ran(col, children, out, K: int, as_json: bool) -> None:
     done = col.progress() + 1 if col is not None else 0
     info = {"interrupted": True, "periods_done": done, "periods": K, "mcap": out,
             "role_outages": col.outages if col is not None else [],
+            "role_freezes": col.freezes if col is not None else [],
             "not_recorded": col.not_recorded() if col is not None else 0,
             "exit_codes": {c.name: c.proc.returncode for c in children}}
     if col is not None and done:
@@ -698,6 +773,8 @@ class Collector:
         self.top = -1                    # the latest period any BS / agent DIAG reported
         self.controlled: set = set()     # periods in which control reached at least one UAV
         self.outages: list = []          # roles gone and back (launch._check_roles)
+        self.freezes: list = []          # roles stopped (SIGSTOP) and continued (launch._check_stopped)
+        self._t_frozen_check = 0.0
         self.record_error: str | None = None   # the recorder's write error (its LOG frame), at once
 
     def add(self, f) -> bool:

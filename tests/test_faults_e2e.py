@@ -356,3 +356,85 @@ def test_a_clean_runs_log_is_complete(tmp_path):
     assert a.returncode == 0, a.stderr[-3000:]
     c = json.loads(a.stdout.strip().splitlines()[-1])["completeness"]
     assert c["complete"] and c["finals_missing"] == [] and c["periods_full"] == 30, c
+
+
+# -- SIGSTOP ------------------------------------------------------------------------------------------
+
+def _role_pid(r: Run, role: str) -> int:
+    pids = (_pids(r.run_id, role) if role != "agent" else
+            [p for p in _pids(r.run_id, "agent")
+             if "2-3" in open(f"/proc/{p}/cmdline", "rb").read().decode(errors="replace")])
+    assert len(pids) == 1, pids
+    return pids[0]
+
+
+# lockstep variants are -m slow (the real-time ones, the harder case, stay in the suite)
+@pytest.mark.parametrize("clock", [pytest.param("lockstep", marks=pytest.mark.slow), "realtime"])
+@pytest.mark.parametrize("role", ["channel", "bs", "agent"])
+def test_sigstop_of_a_role_mid_run(tmp_path, role, clock):
+    """SIGSTOP a role for 3 s mid-run, then SIGCONT: the launcher says at once that it is stopped and
+    when it continued, the run completes (exit 0) with the freeze in the summary (``role_freezes``)
+    and its periods counted as deadline misses; control comes back after it."""
+    if clock == "lockstep":
+        extra = ["--periods", "400", "--phase-timeout", "0.5"]
+    else:
+        extra = ["--periods", "450", "--clock", "realtime", "--no-probe"]
+    r = Run(tmp_path, *SMALL, *extra, "--no-record", "--no-foxglove", name=f"stop-{role}-{clock}")
+    try:
+        r.watch()
+        r.wait_period(60)
+        pid = _role_pid(r, role)
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            time.sleep(3.0)
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        rc, summary, err = r.wait(timeout=180)
+    finally:
+        r.close()
+    name = {"channel": "air", "bs": "bs", "agent": "agent-2-3"}[role]
+    assert rc == 0, err
+    assert f"{name} is stopped (SIGSTOP) at period" in err and f"{name} continued at period" in err, err
+    fr = summary["role_freezes"]
+    assert [f["role"] for f in fr] == [name], fr
+    lo, hi = fr[0]["stopped_period"], fr[0]["continued_period"]
+    assert 2.5 <= fr[0]["stopped_s"] <= 4.5 and lo >= 55, fr
+    missed = set(summary["deadline_miss_periods_bs"]) | set(summary["deadline_miss_periods_agents"])
+    in_freeze = [k for k in range(lo, hi + 20) if k in missed]
+    print(f"\n{role} {clock}: freeze {fr[0]}; misses {summary['deadline_misses']} (bs {summary['deadline_misses_bs']}), "
+          f"{len(in_freeze)} periods with a miss in [{lo}, {hi + 20}); control in {summary['periods_with_control']} "
+          f"of {summary['periods']}; air {summary['air']}")
+    print(f"  periods with a miss: before {sum(1 for k in range(lo) if k in missed)} of {lo}; "
+          f"after {sum(1 for k in range(hi + 50, summary['periods']) if k in missed)} of {summary['periods'] - hi - 50}")
+    if clock == "realtime":   # ~150 periods of the schedule passed while it was frozen: each one counted
+        assert hi - lo >= 100 and len(in_freeze) >= 0.8 * (hi - lo), (lo, hi, len(in_freeze))
+    else:                     # lockstep waits: a few phase timeouts, each a miss
+        assert in_freeze, (lo, hi, sorted(missed))
+    assert summary["periods_with_control"] > 0
+    if clock == "lockstep":   # it recovers: 50 periods after the freeze no period misses any more
+        # (real time is not judged so: at a load of 11-15 on 2 cores a run without any freeze missed
+        # 40-50 of every 50 periods; tests/test_faults.py checks the air's backlog rule instead)
+        assert not [k for k in range(hi + 50, summary["periods"]) if k in missed], sorted(missed)
+    if role == "channel" and clock == "realtime":   # the air's backlog of the frozen periods, counted
+        assert summary["air"]["stale"] > 0, summary["air"]
+
+
+def test_a_role_stopped_past_the_bound_ends_the_run(tmp_path):
+    """The BS SIGSTOPped and never continued: the run ends after --role-gone-timeout with the role
+    named and exit 1, not a silent crawl or an anonymous stall."""
+    r = Run(tmp_path, *SMALL, "--periods", "3000", "--phase-timeout", "0.5", "--role-gone-timeout", "3",
+            "--no-record", name="stopped")
+    try:
+        r.watch()
+        r.wait_period(30)
+        t_stop = time.time()
+        os.kill(_role_pid(r, "bs"), signal.SIGSTOP)
+        rc, summary, err = r.wait(timeout=60)
+    finally:
+        for p in _pids(r.run_id, "bs"):
+            os.kill(p, signal.SIGKILL)
+        r.close()
+    assert rc == 1, err
+    assert "bs is stopped (SIGSTOP) at period" in err and "bs stopped (SIGSTOP) for 3 s since period" in err, err
+    assert time.time() - t_stop < 40
+    assert summary["interrupted"] and summary["periods_done"] < 3000

@@ -35,6 +35,23 @@ def latency_budget(sc) -> dict:
     return {k: round(v, 3) for k, v in hops.items()}
 
 
+def loop_round_trip_ms(delays: dict) -> float | None:
+    """The loop's round trip agent -> air -> BS -> air -> agent estimated from the roles' clock-sync
+    round trips to the coordinator ``delays`` {sender: ms} (clocksync.measure, the least-delay round):
+    by the triangle inequality RTT(agent, air) >= |d_agent - d_air| and RTT(air, BS) >= |d_air - d_bs|,
+    so the slowest agent's ``|d_agent - d_air| + |d_air - d_bs|`` is a lower bound (what a warning may
+    rest on).  With the coordinator beside the air (one host, or the air's host) it is the round trip
+    itself.  None when the air, the BS or every agent has no measurement."""
+    try:
+        air, bs = float(delays["air"]), float(delays["bs"])
+        agents = [float(v) for k, v in delays.items() if k.startswith("agent") and v is not None]
+    except (KeyError, TypeError, ValueError):
+        return None
+    if not agents:
+        return None
+    return max(abs(a - air) for a in agents) + abs(air - bs)
+
+
 def budget_warnings(sc, round_trip_ms: float | None = None) -> list[str]:
     """Warnings for a real-time run whose configured (air latency) or measured round trip exceeds
     the budget; empty when it fits (or in lockstep, which waits for every frame)."""
