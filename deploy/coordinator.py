@@ -26,13 +26,17 @@ def add_arguments(p) -> None:
                    help="wait this long for every role to be alive and clocked")
     p.add_argument("--stall-timeout", type=float, default=None, metavar="S",
                    help="abort when no period completes for S (default: 3 phase timeouts + 10 s)")
+    p.add_argument("--role-gone-timeout", type=float, default=30.0, metavar="S",
+                   help="end the run when a role's liveliness token is gone this long without it rejoining "
+                        "(a role killed on its host and started again by hand; default 30 s)")
     p.add_argument("--states-out", metavar="FILE.npy", help="write the (K+1, N, 6) state trajectory")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--log-level", default="WARNING", help="log level of the started processes")
 
 
 def run(args) -> int:
-    from deploy.launch import RT_LEAD_S, Collector, _print_summary, control_verdict, round_trip_warnings
+    from deploy.launch import (RT_LEAD_S, Collector, _print_summary, _watch_alive, control_verdict,
+                               round_trip_warnings)
     from deploy.topology import Deployment
     from isac_ota.protocol import keys
     from isac_ota.protocol.frames import Command, Control
@@ -64,6 +68,18 @@ def run(args) -> int:
               keys.sense(run_id, pre), f"{keys.root(run_id, pre)}/log/*"):
         bus.subscribe(k)
     expected, clocked = dep.expected_alive(), dep.clocked()
+    state: dict = {"start": None, "col": None}   # what the START queryable answers a late joiner with
+
+    def answer_start():
+        st, col_ = state["start"], state["col"]
+        if st is None:
+            return None
+        k = col_.frontier() if col_ is not None else 0
+        return Control(run_id, 0, 0, "launcher", time.time_ns(), Command.START, K - 1, {**st.config, "k": k})
+
+    bus.serve_start(answer_start)   # a role restarted on its host gets the run's START (t0, k) and rejoins
+    alive_now: set = set()
+    _watch_alive(bus, run_id, pre, alive_now)
     rc, col, t_start, t_end = 0, None, None, None
     t_begin = time.time()
     try:
@@ -80,6 +96,8 @@ def run(args) -> int:
         bus.put(start)
         print(f"isac-ota start: START sent, run {run_id}, {K} periods ({em.clock})", file=sys.stderr, flush=True)
         col = Collector(sc)
+        state["col"], state["start"] = col, start
+        gone_roles: dict = {}   # liveliness name -> [since, period]
         stall = args.stall_timeout or (3 * em.phase_timeout_s + 10.0)
         last_progress = last_start = time.time()
         while not col.complete():
@@ -91,6 +109,9 @@ def run(args) -> int:
                 start.t_send_ns = time.time_ns()
                 bus.put(start)   # repeated until every agent has begun (processes ignore duplicates)
                 last_start = now
+            _check_gone(expected, alive_now, gone_roles, col, now, args.role_gone_timeout)
+            if gone_roles:
+                last_progress = now   # a role is gone: its bound (--role-gone-timeout) applies, not the stall
             if now - last_progress > stall:
                 gone = sorted(expected - _alive(bus, run_id, pre))
                 raise RuntimeError(f"no progress for {stall:.0f} s (period {col.progress()} of {K}); "
@@ -121,7 +142,7 @@ def run(args) -> int:
               "clock_offsets_ms": {n: r.get("offset_ms") for n, r in sorted(clock.reports.items())},
               "clock_delays_ms": {n: r.get("delay_ms") for n, r in sorted(clock.reports.items())},
               "finals_missing": sorted(finals_from - set(col.finals)), "stop_s": time.time() - t_stop,
-              "startup_round_trip_ms": rtt})
+              "startup_round_trip_ms": rtt, "role_outages": col.outages})
     rc = control_verdict(s, sc.swarm.uavs, K, "isac-ota start")
     if args.states_out:
         np.save(args.states_out, col.states)
@@ -132,6 +153,30 @@ def run(args) -> int:
         _print_summary(s)
         print("clock offsets ms     " + ", ".join(f"{n} {v:+.3f}" for n, v in s["clock_offsets_ms"].items()))
     return rc
+
+
+def _check_gone(expected: set, alive_now: set, gone: dict, col, now: float, bound: float) -> None:
+    """A role whose liveliness token is lost (killed on its host, its host cut off) has ``bound`` s
+    for a token of the same name to come back (the role started again by hand): then its outage is
+    counted in ``col.outages``, else the run ends (RuntimeError)."""
+    for name in sorted(expected):
+        up = name in alive_now
+        g = gone.get(name)
+        if g is None and not up:
+            gone[name] = [now, col.frontier()]
+            print(f"isac-ota start: {name} gone (liveliness token lost) at period {col.frontier()}; waiting up to "
+                  f"{bound:.0f} s for it to rejoin (start it again on its host with the same id)",
+                  file=sys.stderr, flush=True)
+        elif g is not None and up:
+            back = col.frontier()
+            col.outages.append({"role": name.split("/", 1)[1], "gone_period": g[1], "back_period": back,
+                                "gone_s": round(now - g[0], 2)})
+            print(f"isac-ota start: {name} back at period {back} after {now - g[0]:.1f} s", file=sys.stderr,
+                  flush=True)
+            del gone[name]
+        elif g is not None and now - g[0] > bound:
+            raise RuntimeError(f"{name} gone for {bound:.0f} s since period {g[1]} (of {col.K}): ending the run "
+                               "(--role-gone-timeout)")
 
 
 def _alive(bus, run_id, prefix) -> set:

@@ -1,10 +1,11 @@
 """Issue 16 end to end: `isac-ota run` under kill -9 / restart of each role, SIGTERM, a launcher
 killed, a role left gone, a full disk, a slow link.
 
-The campaign's several-host cases (network namespaces) are done on one host on loopback: a role is
-killed and started again by hand with the same id (what an operator does on another host), and
-the slow link is the air's own one-way latency (``--latency-ms``), which delays the same frames a
-slow link between hosts would (air -> BS, air -> UAVs)."""
+Here on one host, on loopback: a role is killed and started again by hand with the same id (what an
+operator does on another host), and the slow link is the air's own one-way latency
+(``--latency-ms``), which delays the same frames a slow link between hosts would (air -> BS, air ->
+UAVs).  The same cases between network namespaces (a role killed and restarted on another "host",
+10 ms one way on a real link): tests/test_multihost_netns.py."""
 from __future__ import annotations
 
 import glob

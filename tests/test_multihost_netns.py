@@ -151,9 +151,96 @@ def test_a_host_stopped_mid_run_stops_the_run_with_its_roles_named(tmp_path):
                               {**SC, "swarm.periods": 2000, "emulation.phase_timeout_s": 2.0})
         t = _watch_then(str(tmp_path / "start.json"), lambda: os.killpg(procs["h3"].pid, signal.SIGTERM), 1.0)
         rc, s, _, logs, _ = run_deployment(topo, tmp_path, [h for h, _, _ in HOSTS], spawn, timeout=200,
-                                           router_host="h1", start_extra=["--stall-timeout", "8"])
+                                           router_host="h1", start_extra=["--role-gone-timeout", "8"])
         t.join(10)
     finally:
         lab.close()
     assert rc == 1 and s is None
-    assert "no progress for 8 s" in logs["start"] and "gone: ['agent/agent-5-9']" in logs["start"], logs["start"]
+    assert "agent/agent-5-9 gone (liveliness token lost) at period" in logs["start"], logs["start"]
+    assert "agent/agent-5-9 gone for 8 s since period" in logs["start"], logs["start"]
+
+
+def _role_pids(run: str, role: str, ids: str | None = None) -> list[int]:
+    """PIDs of `deploy.cli <role> --run <run>` (every namespace shares the PID space)."""
+    out = []
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            a = open(f"/proc/{d}/cmdline", "rb").read().decode(errors="replace").split("\0")
+        except OSError:
+            continue
+        if "deploy.cli" in a and role in a and run in a and (ids is None or ids in a):
+            out.append(int(d))
+    return out
+
+
+def test_kill9_and_restart_of_a_role_on_another_host(tmp_path):
+    """The agents of h3 killed with -9 mid-run and started again by hand in h3's namespace (what an
+    operator does on that host): the coordinator says the role is gone, the restarted agent gets the
+    run's START from the coordinator (t0, the period the run is at) and rejoins; the run completes
+    with exit 0 and the outage counted (was: the coordinator had no START for a late joiner: the
+    run crawled at one phase timeout per period until the stall check ended it)."""
+    import signal
+    import time
+
+    lab = netns.Lab(4, delay_ms=2.0, seed=7)
+    done: dict = {}
+
+    def kill_and_restart():
+        pids = _role_pids("ns5", "agent", "5-9")
+        done["killed"] = pids
+        for p in pids:
+            os.kill(p, signal.SIGKILL)
+        time.sleep(1.0)
+        done["restarted"] = lab.popen(lab.hosts[3], [sys.executable, "-m", "deploy.cli", "agent", "--run", "ns5",
+                                                     "--scenario-json", str(tmp_path / "h3" / "scenario.json"),
+                                                     "--ids", "5-9"], str(tmp_path / "restarted.log"), cwd=ROOT)
+
+    try:
+        topo = write_topology(tmp_path / "topo.toml", "ns5", ROUTER, HOSTS,
+                              {**SC, "swarm.periods": 600, "emulation.phase_timeout_s": 0.5})
+        t = _watch_then(str(tmp_path / "start.json"), kill_and_restart, 3.0)
+        rc, s, _, logs, _ = run_deployment(topo, tmp_path, [h for h, _, _ in HOSTS], lab_spawn(lab), timeout=300,
+                                           router_host="h1", start_extra=["--role-gone-timeout", "60"])
+        t.join(10)
+        restarted = done.get("restarted")
+        if restarted is not None:
+            restarted.wait(30)
+    finally:
+        lab.close()
+    log = logs["start"]
+    assert len(done.get("killed", [])) == 1, done
+    assert rc == 0 and s is not None, log[-4000:] + open(tmp_path / "restarted.log", errors="replace").read()[-3000:]
+    assert "agent/agent-5-9 gone (liveliness token lost) at period" in log and "agent/agent-5-9 back at period" in log
+    out = s["role_outages"]
+    assert [o["role"] for o in out] == ["agent-5-9"], out
+    print(f"\nagent-5-9 killed on h3 and restarted: outage {out[0]}; periods with control "
+          f"{s['periods_with_control']} of {s['periods']}; wall {s['wall_s']:.1f} s")
+    assert 0 < out[0]["gone_period"] <= out[0]["back_period"] < s["periods"]
+    assert s["periods_with_control"] > out[0]["gone_period"] + 100, (s["periods_with_control"], out)
+    assert restarted.returncode == 0, open(tmp_path / "restarted.log", errors="replace").read()[-3000:]
+
+
+def test_realtime_over_a_delayed_link_warns_and_flags_no_control(tmp_path):
+    """10 ms one way on every link (the fault campaign's case) at dt = 20 ms: the coordinator warns
+    before START that the measured round trip exceeds the period's budget, and the run in which no
+    control arrived exits 1 saying so (was: 6000 of 6000 downlink samples lost, exit 0, no warning)."""
+    lab = netns.Lab(4, delay_ms=10.0, seed=7)
+    try:
+        rtt = lab.rtt_ms(2, 1, count=3)
+        topo = write_topology(tmp_path / "topo.toml", "ns6", ROUTER, HOSTS,
+                              {**SC, "emulation.clock": "realtime", "swarm.periods": 100})
+        rc, s, _, logs, _ = run_deployment(topo, tmp_path, [h for h, _, _ in HOSTS], lab_spawn(lab), timeout=200,
+                                           router_host="h1")
+    finally:
+        lab.close()
+    log = logs["start"]
+    print(f"\n10 ms one way (TCP connect RTT h2 -> h1 {rtt:.1f} ms): rc {rc}; start-up round trip estimate "
+          f"{s and s.get('startup_round_trip_ms')} ms; control {s and s.get('periods_with_control')}, dl lost "
+          f"{s and s.get('dl_lost_samples')}")
+    assert rtt > 19.0
+    assert "isac-ota start: warning: measured round trip" in log and "> the period's budget 15.65 ms" in log, log[-3000:]
+    assert log.index("measured round trip") < log.index("START sent")   # at start, not after the run
+    assert rc == 1 and "no control ever reached a UAV" in log, log[-3000:]
+    assert s is not None and s["periods_with_control"] == 0 and s["startup_round_trip_ms"] > 15.65
