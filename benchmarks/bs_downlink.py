@@ -10,12 +10,13 @@ the time ratio, the relative objective gap and the worst constraint violation.
 from __future__ import annotations
 
 import argparse
-import os
 import time
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # 60 x 60 matrices: threads only add contention
+from isac_ota.constants import pin_blas_threads
 
-import numpy as np
+pin_blas_threads()   # 60 x 60 matrices: threads only add contention
+
+import numpy as np  # noqa: E402
 
 from isac_ota.config import DownlinkConfig
 from isac_ota.math import downlink as dl

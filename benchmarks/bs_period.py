@@ -22,8 +22,9 @@ run, against P_BS = 1 W.  'peak MiB' is the process's peak resident memory after
 from __future__ import annotations
 
 import argparse
-import os
 import sys
+
+from isac_ota.constants import pin_blas_threads
 
 
 def _pin_blas(argv):
@@ -33,8 +34,7 @@ def _pin_blas(argv):
             n = argv[i + 1]
         elif a.startswith("--blas-threads="):
             n = a.split("=", 1)[1]
-    for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(k, n)
+    pin_blas_threads(n=n)
 
 
 _pin_blas(sys.argv)

@@ -19,12 +19,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from isac_ota import controller as ctl
+from isac_ota.constants import DL_SLOTS, NO_ESTIMATE, UL_SLOTS
 from isac_ota.math.channels import Channels
 from isac_ota.protocol.frames import PERIOD_LOOKAHEAD, BsRadarTx, Diag, DlTx, DlTxBatch, Sensing
 from isac_ota.protocol.schema import Kind
 
-UL, DL = ctl.UL_SLOTS, ctl.DL_SLOTS
-NO_ESTIMATE = -1.0  # alpha_ul / alpha_dl / snr_db sentinel in SENSING when there is no estimate
+UL, DL = UL_SLOTS, DL_SLOTS
 
 
 def _angle(alpha: float) -> float:

@@ -6,14 +6,13 @@ provides ``add_arguments(parser)`` and ``run(args) -> int``.  Modules are import
 """
 from __future__ import annotations
 
-import os
+from isac_ota.constants import pin_blas_threads
 
-# One BLAS thread, set before numpy loads: results then do not depend on the thread count (the
-# SCA amplifies last-bit differences), and on 2 cores threaded BLAS was ~10x slower for these sizes.
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+# One BLAS thread, set before numpy loads (why: isac_ota/constants.py).
+pin_blas_threads()
 
 import argparse  # noqa: E402
+import os  # noqa: E402
 import importlib  # noqa: E402
 import sys  # noqa: E402
 

@@ -30,6 +30,7 @@ import time
 
 import numpy as np
 
+from isac_ota.constants import pin_blas_threads
 from isac_ota.runtime.role import endpoint_list
 from isac_ota.runtime.scenario_args import add_scenario_arguments, scenario_from_args
 
@@ -167,8 +168,7 @@ class Child:
         self.log = open(self.log_path, "wb")
         env = dict(os.environ)
         env.setdefault("PYTHONUNBUFFERED", "1")
-        for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-            env.setdefault(var, "1")   # one BLAS thread per process: N processes share few cores
+        pin_blas_threads(env)   # one BLAS thread per process: N processes share few cores
         from isac_ota.runtime.role import LAUNCHER_ENV
         env[LAUNCHER_ENV] = str(os.getpid())   # the child stops when this launcher is gone
         self.proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", *argv], stdout=self.log,

@@ -13,14 +13,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from isac_ota.constants import DL_SLOTS, UL_SLOTS
 from isac_ota.math import music as mu
 from isac_ota.math import uplink as ul
 from isac_ota.math.channels import Channels, steering
 from isac_ota.math.dynamics import uav_lqr
 from isac_ota.math.rng import crandn, stream
 
-UL_SLOTS = 6
-DL_SLOTS = 3
 WIRE = np.complex64
 
 

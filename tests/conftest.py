@@ -1,6 +1,5 @@
 """Test-wide settings. One BLAS thread, as the CLI and every process use (deploy/cli.py), so that
 in-process simulations are bit-comparable with the distributed runs."""
-import os
+from isac_ota.constants import pin_blas_threads
 
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+pin_blas_threads()

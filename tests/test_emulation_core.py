@@ -220,7 +220,7 @@ def test_bs_missing_slot_handled_and_counted():
 def test_bs_uplink_sensing_without_enough_slots_reports_no_estimate():
     """Too few received slots (radar.min_snapshots): SENSING carries alpha_ul = NO_ESTIMATE (and
     encodes), the control still goes out; a complete period estimates again."""
-    from bs_controller.core import NO_ESTIMATE
+    from isac_ota.constants import NO_ESTIMATE
     sc = small(**{"radar.min_snapshots": 6})
     bs = BSCore(sc, "r")
     bs.start(0.0)

@@ -30,6 +30,7 @@ from collections import Counter
 
 import numpy as np
 
+from isac_ota.constants import NO_ESTIMATE
 from isac_ota.protocol import Kind
 
 from .logmeta import damage, damage_message, json_default, read_run_config, scenario_from_dict, warn
@@ -43,7 +44,6 @@ WATERFALL_BINS = 512
 LOG_LINES = 200           # warning/error lines kept
 LAG = 3                   # a period's POSE frames are complete once period k + LAG is seen
 KINDS = (Kind.POSE, Kind.SENSING, Kind.DIAG, Kind.LOG, Kind.CONTROL, Kind.POSE_BATCH)
-NO_ESTIMATE = -1.0
 
 
 def add_arguments(p) -> None:

@@ -38,6 +38,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from isac_ota.constants import BLAS_THREAD_VARS, pin_blas_threads
+
 # Numbers the paper states in the text of Section VI (nothing else is readable: the figure files
 # are not part of the source).  Used as markers on the figures and in figures.json.
 PAPER_STATED = {
@@ -53,9 +55,6 @@ PAPER_STATED = {
     "fig3_claim": "ISAC-OTA converges faster and to lower error than Tx-power OTA; Nr = 60 > N is comparable to LQR",
     "fig9_alpha_o_rad": 0.7854,
 }
-
-THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS",
-               "VECLIB_MAXIMUM_THREADS")
 
 FIG_NAMES = {
     "fig3": "fig3_state_error_vs_time.png",
@@ -213,8 +212,7 @@ def make_plan(args) -> Plan:
 # ------------------------------------------------------------------------------------ workers
 
 def _pin_threads() -> None:
-    for v in THREAD_VARS:
-        os.environ[v] = "1"
+    pin_blas_threads(force=True)
     try:  # numpy may already be imported (fork): limit its pools too when threadpoolctl exists
         from threadpoolctl import threadpool_limits
         threadpool_limits(1)
@@ -307,9 +305,8 @@ def execute(plan: Plan, jobs: int, progress: bool) -> dict:
         else:
             import concurrent.futures as cf
             import multiprocessing as mp
-            saved = {v: os.environ.get(v) for v in THREAD_VARS}
-            for v in THREAD_VARS:  # spawned workers inherit these before numpy loads
-                os.environ[v] = "1"
+            saved = {v: os.environ.get(v) for v in BLAS_THREAD_VARS}
+            pin_blas_threads(force=True)  # spawned workers inherit these before numpy loads
             import signal
 
             def _term(signum, frame):  # SIGTERM: stop like Ctrl-C, and take the workers down too

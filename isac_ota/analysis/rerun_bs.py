@@ -33,14 +33,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from isac_ota.constants import DL_SLOTS, NO_ESTIMATE, UL_SLOTS
 from isac_ota.protocol import Kind
 
 from .logmeta import (damage, damage_message, json_default, load_config_file, parse_sets, read_run_config,
                       scenario_from_dict, warn)
 
 LAG = 4  # periods: inputs of period k are complete once frames of period k + LAG are seen
-UL, DL = 6, 3
-NO_ESTIMATE = -1.0
+UL, DL = UL_SLOTS, DL_SLOTS
 FIELDS = ("dl_samples", "a", "alpha_ul", "alpha_dl", "snr_db", "control")
 KINDS = (Kind.CHANNEL_STATE, Kind.BS_RX, Kind.ECHO, Kind.DL_TX, Kind.SENSING, Kind.DIAG,
          Kind.BS_RX_BATCH, Kind.DL_TX_BATCH)

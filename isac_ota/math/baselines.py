@@ -19,10 +19,9 @@ import scipy.linalg
 import scipy.optimize
 import scipy.sparse as sp
 
+from isac_ota.constants import UL_SLOTS
 from isac_ota.math.dynamics import double_integrator, uav_lqr
 from isac_ota.math.rng import crandn, stream
-
-UL_SLOTS = 6
 
 
 # ---------------------------------------------------------------------------------------- LQR

@@ -38,6 +38,8 @@ from typing import ClassVar, NamedTuple
 import numpy as np
 from google.protobuf.message import DecodeError
 
+from isac_ota.constants import DL_SLOTS, UL_SLOTS
+
 from . import keys
 from .schema import (CRC_FIELD, MAGIC, PROTOCOL_VERSION, Command, HeaderMsg, Kind,
                      SampleType, message_class)
@@ -45,8 +47,6 @@ from .schema import (CRC_FIELD, MAGIC, PROTOCOL_VERSION, Command, HeaderMsg, Kin
 SUPPORTED_VERSIONS = frozenset({PROTOCOL_VERSION})
 REASONS = ("key", "parse", "truncated", "version", "kind", "range", "size", "nan")
 
-UL_SLOTS = 6  # uplink slots per period (the 6 state entries)
-DL_SLOTS = 3  # downlink slots per period (the 3 control entries)
 MAX_PERIOD = 10_000_000  # scenario swarm.periods upper bound
 MAX_UAVS = 10_000  # scenario swarm.uavs upper bound
 MAX_ANTENNAS = 4096  # scenario bs.antennas_* upper bound

@@ -17,7 +17,7 @@ hosts at dt = 20 ms no control ever arrives (the fault campaign: 6000 of 6000 do
 """
 from __future__ import annotations
 
-UL_SLOTS = 6
+from isac_ota.constants import UL_SLOTS
 
 
 def latency_budget(sc) -> dict:
