@@ -32,7 +32,8 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from deploy.launch import RT_LEAD_S, Collector, _print_summary
+    from deploy.launch import RT_LEAD_S, Collector
+    from isac_ota.summary import print_summary
     from deploy.topology import Deployment
     from isac_ota.protocol import keys
     from isac_ota.protocol.frames import Command, Control
@@ -123,7 +124,7 @@ def run(args) -> int:
         json.dump(s, sys.stdout)
         sys.stdout.write("\n")
     else:
-        _print_summary(s)
+        print_summary(s)
         print("clock offsets ms     " + ", ".join(f"{n} {v:+.3f}" for n, v in s["clock_offsets_ms"].items()))
     return 0
 

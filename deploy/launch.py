@@ -33,6 +33,7 @@ import numpy as np
 from isac_ota.constants import pin_blas_threads
 from isac_ota.runtime.role import endpoint_list
 from isac_ota.runtime.scenario_args import add_scenario_arguments, scenario_from_args
+from isac_ota.summary import RunSummary, link_counts, print_summary, sensing_error
 
 
 def add_arguments(p):
@@ -402,7 +403,7 @@ def run(args) -> int:
         json.dump(summary, sys.stdout)
         sys.stdout.write("\n")
     else:
-        _print_summary(summary)
+        print_summary(summary)
     return rc
 
 
@@ -783,47 +784,32 @@ class Collector:
         K = self.K
         e = self.states[:K] - self.refs[:K]
         state_error = [float(v) for v in np.mean(np.abs(e), axis=(1, 2))]
-        out = {
-            "controller": self.sc.controller.kind,
-            "uavs": self.N,
-            "antennas": self.sc.bs.antennas_rx,
-            "periods": K,
-            "state_error": state_error,
-            "mean_abs_state_error": float(np.mean(state_error)),
-            "final_state_error": float(state_error[-1]),
-            # the same mean, split by unit: position entries (m) and velocity entries (m/s)
-            "mean_abs_position_error_m": float(np.mean(np.abs(e[:, :, :3]))),
-            "mean_abs_velocity_error_mps": float(np.mean(np.abs(e[:, :, 3:]))),
-        }
-        if self.alpha_ul:
-            out["sensing_error_ul_rad"] = float(np.mean([abs(a - self.alpha_true) for a in self.alpha_ul.values()]))
-        if self.alpha_dl:
-            out["sensing_error_dl_rad"] = float(np.mean([abs(a - self.alpha_true) for a in self.alpha_dl.values()]))
+        s = RunSummary(self.sc.controller.kind, self.N, self.sc.bs.antennas_rx, K, state_error=state_error,
+                       mean_abs_state_error=float(np.mean(state_error)), final_state_error=float(state_error[-1]),
+                       # the same mean, split by unit: position entries (m) and velocity entries (m/s)
+                       mean_abs_position_error_m=float(np.mean(np.abs(e[:, :, :3]))),
+                       mean_abs_velocity_error_mps=float(np.mean(np.abs(e[:, :, 3:]))))
+        s.sensing_error_ul_rad, s.sensing_missing_ul = sensing_error(self.alpha_ul.values(), self.alpha_true)
+        s.sensing_error_dl_rad, _ = sensing_error(self.alpha_dl.values(), self.alpha_true)
+        s.sensing_missing_ul = s.sensing_missing_ul or None
         if self.snr:
-            out["min_sensing_snr_db"] = float(min(self.snr.values()))
+            s.min_sensing_snr_db = float(min(self.snr.values()))
         d = [x for x in self.bs_diag.values() if x.solver_status not in ("skipped", "failed")]
         pw = [x.extra["dl_power_w_max"] for x in d if "dl_power_w_max" in x.extra]
         if pw:
-            out["dl_power_w_max"] = float(max(pw))
-        out["timings_ms"] = {}
+            s.dl_power_w_max = float(max(pw))
         if d:
-            out["timings_ms"] = {"uplink": float(np.median([x.t_uplink_ms for x in d])),
-                                 "sensing": float(np.median([x.t_sensing_ms for x in d])),
-                                 "downlink": float(np.median([x.t_solve_ms for x in d])),
-                                 "bs_period": float(np.median([x.t_period_ms for x in d]))}
-        last = self.bs_diag[max(self.bs_diag)] if self.bs_diag else None
-        out["lost_slots"] = int(last.lost_slots_total) if last else 0
-        bs_miss = int(last.deadline_misses_total) if last else 0
-        ag_miss = int(sum(self.agent_miss.values()))
-        out["deadline_misses"] = bs_miss + ag_miss
-        out["deadline_misses_bs"] = bs_miss
-        out["deadline_misses_agents"] = ag_miss
-        out["dl_lost_samples"] = int(sum(self.agent_lost.values()))
+            s.timings_ms = {"uplink": float(np.median([x.t_uplink_ms for x in d])),
+                            "sensing": float(np.median([x.t_sensing_ms for x in d])),
+                            "downlink": float(np.median([x.t_solve_ms for x in d])),
+                            "bs_period": float(np.median([x.t_period_ms for x in d]))}
+        s.links = link_counts(self.bs_diag[max(self.bs_diag)] if self.bs_diag else None, self.agent_miss, self.agent_lost)
+        lat = np.array([self.agent_lat[k] for k in sorted(self.agent_lat)])
+        s.period_latency_ms_p50 = float(np.percentile(lat, 50)) if len(lat) else None
+        s.period_latency_ms_p99 = float(np.percentile(lat, 99)) if len(lat) else None
+        out = s.extra
         out["deadline_miss_periods_bs"] = sorted(k for k, x in self.bs_diag.items() if x.deadline_miss)
         out["deadline_miss_periods_agents"] = sorted(self.agent_miss_k)
-        lat = np.array([self.agent_lat[k] for k in sorted(self.agent_lat)])
-        out["period_latency_ms_p50"] = float(np.percentile(lat, 50)) if len(lat) else None
-        out["period_latency_ms_p99"] = float(np.percentile(lat, 99)) if len(lat) else None
         out["bs_skipped"] = int(self.finals.get("bs", {}).get("stats", {}).get("skipped", 0))
         # real time: periods whose downlink solve hit its deadline and sent the best feasible point
         out["downlink_time_limited"] = int(sum(1 for x in self.bs_diag.values() if x.solver_status == "time-limit"))
@@ -849,60 +835,4 @@ class Collector:
         out["periods_with_control"] = len(self.controlled)
         rs = self.finals.get("recorder", {}).get("stats", {})
         out["record_error"] = self.record_error or rs.get("write_error")
-        return out
-
-
-def _print_summary(s: dict) -> None:
-    print(f"controller {s['controller']}  clock {s['clock']}  run {s['run']}")
-    print(f"uavs {s['uavs']}  antennas {s['antennas']}  periods {s['periods']}")
-    # state_error: mean over UAVs and the 6 state entries of |x - x_ref| (3 positions in m and
-    # 3 velocities in m/s averaged together), per period; split by unit on the next line
-    print(f"state error          mean {s['mean_abs_state_error']:.4g}, final {s['final_state_error']:.4g}  "
-          "(|x - x_ref| averaged over UAVs and the 6 state entries: m and m/s mixed)")
-    if "mean_abs_position_error_m" in s:
-        print(f"  by unit            position {s['mean_abs_position_error_m']:.4g} m, "
-              f"velocity {s['mean_abs_velocity_error_mps']:.4g} m/s  (mean |x - x_ref| per entry)")
-    for key, label in (("sensing_error_ul_rad", "uplink sensing error"), ("sensing_error_dl_rad", "downlink sensing error")):
-        if key in s:
-            print(f"{label:<20} {s[key]:.4g} rad")
-    print(f"lost uplink slots    {s['lost_slots']}   lost downlink samples {s['dl_lost_samples']}")
-    print(f"deadline misses      {s['deadline_misses']} (bs {s['deadline_misses_bs']}, agents {s['deadline_misses_agents']})")
-    if s.get("frames_unhandled"):
-        print(f"frames unhandled     {s['frames_unhandled']} (received but never handled: {s.get('frames')})")
-    if s.get("downlink_time_limited"):
-        print(f"downlink time-limited {s['downlink_time_limited']} periods (the solver's deadline: best feasible point sent)")
-    if "platform_stalls" in s:
-        ps = s["platform_stalls"]
-        print(f"platform stalls      {ps['stalls_gt5ms']} > 5 ms, {ps['stalls_gt20ms']} > 20 ms (worst {ps['worst_ms']} ms)")
-        own = (f"; {s['deadline_misses_bs_explained_stalls_only'] - s['deadline_misses_bs_explained']} more "
-               f"coincide with a stall while the run itself kept >= {100 * s['run_busy_limit']:.0f} % of the cores "
-               "busy (its own load, not the platform)") if s.get("run_busy_limit") else ""
-        print(f"  BS misses          {s['deadline_misses_bs']}: {len(s['deadline_miss_periods_bs_unexplained'])} "
-              f"not explained, {s['deadline_misses_bs_explained']} explained by platform stalls{own}")
-        if s.get("cpu_ms_per_period"):
-            print("  CPU ms per period  " + ", ".join(f"{k} {v:.2f}" for k, v in s["cpu_ms_per_period"].items())
-                  + f"  (the run used {100 * s['run_cpu_share']:.0f} % of {os.cpu_count()} cores)")
-    if s["period_latency_ms_p50"] is not None:
-        if s["clock"] == "realtime":
-            what = "period start to control applied at the agents"
-        else:   # lockstep: no schedule, the figure is how fast the processes go round
-            what = "lockstep: uplink sent to control applied, as fast as the processes go; not a deadline figure"
-        print(f"period latency       p50 {s['period_latency_ms_p50']:.2f} ms  p99 {s['period_latency_ms_p99']:.2f} ms  ({what})")
-    print(f"wall time            {s['wall_s']:.2f} s  ({s['periods'] / max(s['wall_s'], 1e-9):.1f} periods/s)")
-    print(f"vehicles             {s.get('vehicle')}  events {s.get('vehicle_events') or 'none'}"
-          + (f"  gone at the end: {s['uavs_gone']}" if s.get("uavs_gone") else ""))
-    if s.get("clipped_commands_total"):
-        worst = max(s["clipped_commands"].items(), key=lambda kv: kv[1])
-        print(f"clipped commands     {s['clipped_commands_total']} of {s['uavs'] * s['periods']} (to the vehicles' "
-              f"achievable acceleration / speed; most: UAV {worst[0]} {worst[1]})")
-    bad = {k: v for k, v in (s.get("exit_codes") or {}).items() if v != 0}
-    if bad:
-        print(f"exit codes           {bad} (non-zero; the others exited 0)")
-    if s["mcap"]:
-        print(f"mcap                 {s['mcap']}")
-        print(f"next                 isac-ota analyze {s['mcap']}   (plots, HTML report)")
-        if s.get("foxglove"):
-            print(f"                     or open {s['mcap']} in Foxglove (scene on /foxglove/swarm)")
-        else:
-            print(f"                     or isac-ota analyze {s['mcap']} --no-plots --foxglove FOX.mcap, "
-                  "then open FOX.mcap in Foxglove")
+        return s.to_dict()

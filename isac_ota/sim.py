@@ -18,6 +18,7 @@ from isac_ota import controller as ctl
 from isac_ota.math.channels import draw_channels
 from isac_ota.math.dynamics import step
 from isac_ota.reference import initial_state, make_reference
+from isac_ota.summary import RunSummary
 
 
 @dataclass
@@ -38,31 +39,30 @@ class SimResult:
     spectra: dict = field(default_factory=dict)        # last MUSIC spectra (grid, ul, dl) in dB
     downlink_methods: dict = field(default_factory=dict)  # periods per downlink method (what solved them)
 
-    def summary(self) -> dict:
-        out = {
-            "controller": self.controller,
-            "uavs": self.uavs,
-            "antennas": self.antennas,
-            "periods": self.periods,
-            "state_error": [float(v) for v in self.state_error],
-            "mean_abs_state_error": float(np.mean(self.state_error)),
-            "final_state_error": float(self.state_error[-1]),
-        }
+    def run_summary(self) -> RunSummary:
+        s = RunSummary(self.controller, self.uavs, self.antennas, self.periods,
+                       state_error=[float(v) for v in self.state_error],
+                       mean_abs_state_error=float(np.mean(self.state_error)),
+                       final_state_error=float(self.state_error[-1]),
+                       timings_ms={k: float(np.median(v)) for k, v in self.timings_ms.items() if v})
         for name, est in (("ul", self.alpha_ul), ("dl", self.alpha_dl)):
             a = np.array(est, float)
             ok = np.isfinite(a)          # nan: no estimate that period (too few snapshots)
             if ok.any():
-                out[f"sensing_error_{name}_rad"] = float(np.mean(np.abs(a[ok] - self.alpha_true)))
+                setattr(s, f"sensing_error_{name}_rad", float(np.mean(np.abs(a[ok] - self.alpha_true))))
             if a.size and not ok.all():
-                out[f"sensing_missing_{name}"] = int(np.sum(~ok))
+                setattr(s, f"sensing_missing_{name}", int(np.sum(~ok)))
         if self.snr_db:
-            out["min_sensing_snr_db"] = float(np.min(self.snr_db))
-        if self.downlink_methods:
-            out["downlink_methods"] = dict(sorted(self.downlink_methods.items()))
+            s.min_sensing_snr_db = float(np.min(self.snr_db))
         if self.dl_power_w:
-            out["dl_power_w_max"] = float(np.max(self.dl_power_w))
-        out["timings_ms"] = {k: float(np.median(v)) for k, v in self.timings_ms.items() if v}
-        return out
+            s.dl_power_w_max = float(np.max(self.dl_power_w))
+        if self.downlink_methods:
+            s.extra["downlink_methods"] = dict(sorted(self.downlink_methods.items()))
+        return s
+
+    def summary(self) -> dict:
+        """``run_summary().to_dict()``: what ``simulate --json`` prints."""
+        return self.run_summary().to_dict()
 
 
 def _progress(total: int, enabled: bool, desc: str):

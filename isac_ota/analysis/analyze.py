@@ -31,6 +31,7 @@ from collections import Counter
 import numpy as np
 
 from isac_ota.constants import NO_ESTIMATE
+from isac_ota.summary import RunSummary, link_counts, print_summary
 from isac_ota.protocol import Kind
 
 from .logmeta import damage, damage_message, json_default, read_run_config, scenario_from_dict, warn
@@ -505,41 +506,37 @@ class RunAnalysis:
                 + (f", loss ≤ {loss:g}" if loss else ", no loss"))
 
     def summary(self) -> dict:
+        return self.run_summary().to_dict()
+
+    def run_summary(self) -> RunSummary:
         sc = self.sc
-        out: dict = {"label": self.label,
-                     "controller": sc.controller.kind if sc else None,
-                     "uavs": self.N if self.N is not None else len(self.uavs_seen),
-                     "antennas": sc.bs.antennas_rx if sc else None,
-                     "periods": self.err_n}
+        lat = self.agent_lat_s.stats()
+        rs = RunSummary(sc.controller.kind if sc else None, self.N if self.N is not None else len(self.uavs_seen),
+                        sc.bs.antennas_rx if sc else None, self.err_n, label=self.label,
+                        timings_ms={n: s.stats()["median"] for n, s in self.bs_t.items() if s.n},
+                        links=link_counts(self.bs_last, self.agent_miss, self.agent_lost),
+                        period_latency_ms_p50=lat["median"] if lat else None,
+                        period_latency_ms_p99=lat["p99"] if lat else None)
+        out = rs.extra
+        if sc is not None:
+            out["clock"] = sc.emulation.clock   # the printer words the latency by it
         if self.err_full_ok:
-            out["state_error"] = [self.err_full[k] for k in sorted(self.err_full)]
+            rs.state_error = [self.err_full[k] for k in sorted(self.err_full)]
         else:
             k, mean, _, _ = self.err_series.arrays()
             out["state_error_decimated"] = {"period": k.tolist(), "mean": mean.tolist(),
                                             "bucket_periods": self.err_series.width}
         if self.err_n:
-            out["mean_abs_state_error"] = self.err_sum / self.err_n
-            out["final_state_error"] = self.err_last[1]
+            rs.mean_abs_state_error = self.err_sum / self.err_n
+            rs.final_state_error = self.err_last[1]
         if self.final_error_after is not None:
             out["state_error_after_last_period"] = self.final_error_after
         if self.err_ul.n:
-            out["sensing_error_ul_rad"] = self.err_ul.total / self.err_ul.n
+            rs.sensing_error_ul_rad = self.err_ul.total / self.err_ul.n
         if self.err_dl.n:
-            out["sensing_error_dl_rad"] = self.err_dl.total / self.err_dl.n
+            rs.sensing_error_dl_rad = self.err_dl.total / self.err_dl.n
         if self.snr_all.n:
-            out["min_sensing_snr_db"] = self.snr_min
-        out["timings_ms"] = {n: s.stats()["median"] for n, s in self.bs_t.items() if s.n}
-        last = self.bs_last
-        out["lost_slots"] = int(last.lost_slots_total) if last else 0
-        bs_miss = int(last.deadline_misses_total) if last else 0
-        ag_miss = int(sum(self.agent_miss.values()))
-        out["deadline_misses"] = bs_miss + ag_miss
-        out["deadline_misses_bs"] = bs_miss
-        out["deadline_misses_agents"] = ag_miss
-        out["dl_lost_samples"] = int(sum(self.agent_lost.values()))
-        lat = self.agent_lat_s.stats()
-        out["period_latency_ms_p50"] = lat["median"] if lat else None
-        out["period_latency_ms_p99"] = lat["p99"] if lat else None
+            rs.min_sensing_snr_db = self.snr_min
         out["per_uav"] = {str(n): {"mean_abs_state_error": a[0] / a[1] if a[1] else None,
                                    "final_state_error": a[2] if a[3] >= 0 else None}
                           for n, a in sorted(self.uav_sum.items())}
@@ -559,7 +556,7 @@ class RunAnalysis:
                        "warnings": self.log_lines}
         if self.t_first is not None:
             out["log_span_s"] = (self.t_last - self.t_first) / 1e9
-        return out
+        return rs
 
 
 def completeness(ra: RunAnalysis, reader) -> dict:
@@ -644,11 +641,7 @@ def run(args) -> int:
         sys.stdout.write("\n")
     else:
         for s in summaries:
-            if not s["completeness"]["complete"]:
-                print(f"{s['label']}: INCOMPLETE run ({'; '.join(s['completeness']['issues'])})")
-            print(f"{s['label']}: {s['periods']} periods, N={s['uavs']}, mean |x - x_ref| "
-                  f"{s.get('mean_abs_state_error', float('nan')):.6g}, final {s.get('final_state_error', float('nan')):.6g}, "
-                  f"lost slots {s['lost_slots']}, deadline misses {s['deadline_misses']}")
+            print_summary(s)
         if files:
             print(f"wrote {out_dir}/summary.json" + ("" if args.no_plots else f", {out_dir}/report.html"))
     return 1 if damaged else 0
