@@ -49,6 +49,7 @@ from isac_ota.config import Scenario  # noqa: E402
 from isac_ota.math import downlink as dl  # noqa: E402
 from isac_ota.math.channels import draw_channels  # noqa: E402
 from isac_ota.math.dynamics import step  # noqa: E402
+from isac_ota.period import bs_period  # noqa: E402
 from isac_ota.reference import initial_state, make_reference  # noqa: E402
 
 
@@ -83,18 +84,15 @@ def run(scenario, periods, n_cvxpy, label):
                              for t in range(ctl.UL_SLOTS)])
         csi = ctl.channel_estimate(scenario, ch, k)
         t0 = time.perf_counter()
-        up = bs.uplink(csi, R, gamma=gamma_ul)
-        t1 = time.perf_counter()
-        c1 = time.process_time()
-        try:
-            down = bs.downlink(k, csi, up.u)
-        except dl.DownlinkInfeasible as exc:
-            print(f"{label}: period {k}: {exc}", flush=True)
-            return None
+        p = bs_period(bs, k, csi, R, None, gamma_ul)   # the one BS period (isac_ota/period.py), as sim runs it
         t2 = time.perf_counter()
-        t_cpu.append(1e3 * (time.process_time() - c1))
-        t_up.append(1e3 * (t1 - t0))
-        t_dn.append(1e3 * (t2 - t1))
+        if p.error is not None:
+            print(f"{label}: period {k}: {p.error}", flush=True)
+            return None
+        up, down = p.up, p.down
+        t_cpu.append(p.cpu_downlink_ms)
+        t_up.append(up.t_control_ms + up.t_sensing_ms)
+        t_dn.append(p.t_downlink_ms)
         t_bs.append(1e3 * (t2 - t0))
         sol = down.solution
         u_slots = np.asarray(up.u, float).T

@@ -21,15 +21,11 @@ import numpy as np
 from isac_ota import controller as ctl
 from isac_ota.constants import DL_SLOTS, NO_ESTIMATE, UL_SLOTS
 from isac_ota.math.channels import Channels
+from isac_ota.period import bs_period, sense_echo, sensing_value, uplink_slots
 from isac_ota.protocol.frames import PERIOD_LOOKAHEAD, BsRadarTx, Diag, DlTx, DlTxBatch, Sensing
 from isac_ota.protocol.schema import Kind
 
 UL, DL = UL_SLOTS, DL_SLOTS
-
-
-def _angle(alpha: float) -> float:
-    """An angle estimate as SENSING carries it: NO_ESTIMATE for the library's nan."""
-    return float(alpha) if math.isfinite(alpha) else NO_ESTIMATE
 
 
 def _power_field(p: float) -> dict:
@@ -236,24 +232,22 @@ class BSCore:
                                   solver_status="skipped", extra={"reason": "no channel state"})))
             return out + self._open(k + 1, now)
         self.prev_csi = csi
-        received = np.array([t in u.slots for t in range(UL)])
-        R = np.column_stack([u.slots[t] if received[t] else np.zeros(self.sc.bs.antennas_rx, ctl.WIRE)
-                             for t in range(UL)])
+        R, received = uplink_slots(u.slots, self.sc.bs.antennas_rx)
         w0 = time.perf_counter()
-        up = self.bs.uplink_control(csi, R, received=None if received.all() else received, gamma=self.gamma)
-        self.stats["lost_slots"] += up.lost_slots
         deadline = None
         if self.realtime:   # the solver must leave time to send before the DL_TX deadline
             deadline = w0 + (self._start_time(k) + (self.em.rt_dl_deadline - self.em.rt_solve_margin) * self.dt - now)
-        try:
-            down = self.bs.downlink(k, csi, up.u, deadline=deadline)
-        except ValueError as exc:   # DownlinkInfeasible and friends: no DL this period, counted
+        # the one BS period (isac_ota/period.py); the uplink sensing runs after the DL_TX is out
+        p = bs_period(self.bs, k, csi, R, received, self.gamma, deadline=deadline, sense=False)
+        up, down = p.up, p.down
+        self.stats["lost_slots"] += up.lost_slots
+        if down is None:   # DownlinkInfeasible and friends: no DL this period, counted
             self.stats["skipped"] += 1
             self.stats["deadline_misses"] += 1
             out.append((now, Diag(self.run, k, 0, self.sender, 0, deadline_miss=True,
                                   deadline_misses_total=self.stats["deadline_misses"],
                                   lost_slots=up.lost_slots, lost_slots_total=self.stats["lost_slots"],
-                                  solver_status="failed", extra={"reason": str(exc)[:500]})))
+                                  solver_status="failed", extra={"reason": str(p.error)[:500]})))
             return out + self._open(k + 1, now)
         w1 = time.perf_counter()
         if self.batch:
@@ -267,16 +261,8 @@ class BSCore:
             miss = miss or sent > self._start_time(k) + self.em.rt_dl_deadline * self.dt
         self.stats["deadline_misses"] += int(miss)
         self.stats["periods"] += 1
-        snr = NO_ESTIMATE
-        status, iters, obj = "ideal", 0, 0.0
-        if down.solution is not None:
-            sol = down.solution
-            snr = float(10 * np.log10(np.min(sol.snr)))
-            status = str(getattr(sol, "status", "ok"))
-            iters = int(getattr(sol, "iterations", 0) or 0)
-            obj = float(getattr(sol, "objective", 0.0) or 0.0)
-            if not math.isfinite(obj):
-                obj = 0.0
+        snr = NO_ESTIMATE if down.solution is None else p.snr_db
+        status, iters, obj = p.solver()
         if not self.ideal:
             self.echoes[k] = _Echo(k, now, None, snr)
         # realtime: the uplink sensing (W_S and MUSIC, ~0.4 ms at Nr = 60; once ~10 ms) runs after the
@@ -295,7 +281,7 @@ class BSCore:
             out.append((now, Diag(self.run, k, 0, self.sender, 0, t_uplink_ms=up.t_control_ms,
                               t_sensing_ms=up.t_sensing_ms, t_solve_ms=down.t_solve_ms,
                               t_period_ms=max(0.0, 1e3 * (sent - opened)),
-                              snr_db=snr if math.isfinite(snr) else NO_ESTIMATE,
+                              snr_db=sensing_value(snr),
                               lost_slots=up.lost_slots, lost_slots_total=lost_tot,
                               deadline_miss=bool(miss), deadline_misses_total=miss_tot,
                               solver_status=status, solver_iterations=iters, objective=obj,
@@ -303,10 +289,10 @@ class BSCore:
                                      "timed_out": bool(timed_out),
                                      **_power_field(down.dl_power_w_max)})))
             if self.ideal:
-                out.append((now, Sensing(self.run, k, 0, self.sender, 0, _angle(up.alpha_ul), NO_ESTIMATE,
+                out.append((now, Sensing(self.run, k, 0, self.sender, 0, sensing_value(up.alpha_ul), NO_ESTIMATE,
                                          NO_ESTIMATE)))
             elif k in self.echoes:
-                self.echoes[k].alpha_ul = _angle(up.alpha_ul)
+                self.echoes[k].alpha_ul = sensing_value(up.alpha_ul)
                 out += self._try_echo(k, now)
         return out
 
@@ -320,13 +306,9 @@ class BSCore:
                              (e.air_closed and all(t in e.slots for t in e.expect))):
             return []
         del self.echoes[k]
-        alpha_dl = NO_ESTIMATE
-        if e.slots:   # the echoes received (fewer than radar.min_snapshots: no estimate)
-            echo = np.column_stack([e.slots[t] for t in sorted(e.slots)])
-            res = self.bs.sense_downlink(echo)
-            alpha_dl = NO_ESTIMATE if res is None else float(res.alpha)
-        snr = e.snr_db if math.isfinite(e.snr_db) else NO_ESTIMATE
-        out = [(now, Sensing(self.run, k, 0, self.sender, 0, e.alpha_ul, alpha_dl, snr))]
+        res = sense_echo(self.bs, e.slots)   # the echoes received (fewer than radar.min_snapshots: no estimate)
+        alpha_dl = NO_ESTIMATE if res is None else float(res.alpha)
+        out = [(now, Sensing(self.run, k, 0, self.sender, 0, e.alpha_ul, alpha_dl, sensing_value(e.snr_db)))]
         if k == self.K - 1 and self.up is None:
             self.done = True
         return out

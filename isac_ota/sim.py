@@ -17,6 +17,7 @@ import numpy as np
 from isac_ota import controller as ctl
 from isac_ota.math.channels import draw_channels
 from isac_ota.math.dynamics import step
+from isac_ota.period import bs_period, sense_echo
 from isac_ota.reference import initial_state, make_reference
 from isac_ota.summary import RunSummary
 
@@ -140,12 +141,15 @@ def _isac_period(scenario, bs: ctl.BSController, ch, e, k, gamma, res: SimResult
     R = np.column_stack([ctl.air_uplink_slot(ch.H_ul, tx[:, t], ch.G, radar_tx[:, t], noise[:, t])
                          for t in range(ctl.UL_SLOTS)])
     csi = ctl.channel_estimate(scenario, ch, k)
-    # BS
-    up = bs.uplink(csi, R, gamma=gamma)
+    # BS (the one BS period every caller runs: isac_ota/period.py)
+    p = bs_period(bs, k, csi, R, None, gamma)
+    if p.error is not None:
+        raise p.error
+    up, down = p.up, p.down
+    assert down is not None
     res.alpha_ul.append(up.alpha_ul)
     times["uplink"].append(up.t_control_ms)
     times["sensing"].append(up.t_sensing_ms)
-    down = bs.downlink(k, csi, up.u)
     times["downlink"].append(down.t_solve_ms)
     # air -> agents, air -> BS echo
     if scenario.downlink.mode == "ideal":
@@ -155,18 +159,13 @@ def _isac_period(scenario, bs: ctl.BSController, ch, e, k, gamma, res: SimResult
         Z = np.column_stack([ctl.air_downlink_slot(ch.H_dl, down.zeta[:, t], dn[:, t]) for t in range(ctl.DL_SLOTS)])
         en = ctl.echo_noise(scenario, k)
         echo = np.column_stack([ctl.air_echo_slot(ch.G, down.zeta[:, t], en[:, t]) for t in range(ctl.DL_SLOTS)])
-        dres = bs.sense_downlink(echo)
+        dres = sense_echo(bs, echo)
         res.alpha_dl.append(float("nan") if dres is None else dres.alpha)
         if dres is not None:
             res.spectra["dl"] = dres   # MusicResult: its spectrum is computed once, after the run
         if down.solution is not None:
-            sol = down.solution
-            res.snr_db.append(float(10 * np.log10(np.min(sol.snr))))
-            # DownlinkSolution.method: snr-free (screened), p21-dual, sca, time-limit; the solver
-            # named when it is not the fast path
-            how = str(getattr(sol, "method", "?"))
-            if getattr(sol, "solver", "fast") != "fast":
-                how += f" ({sol.solver})"
+            res.snr_db.append(p.snr_db)
+            how = p.method()
             res.downlink_methods[how] = res.downlink_methods.get(how, 0) + 1
             res.dl_power_w.append(float(down.dl_power_w_max))
     res.spectra["grid"] = bs.grid

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from isac_ota.constants import DL_SLOTS, NO_ESTIMATE, UL_SLOTS
+from isac_ota.period import bs_period, sense_echo, sensing_value, uplink_slots
 from isac_ota.protocol import Kind
 
 from .logmeta import (damage, damage_message, json_default, load_config_file, parse_sets, read_run_config,
@@ -79,18 +80,13 @@ class OfflineBS:
     def __init__(self, scenario, n_uavs: int, nr_rec: int | None = None, nt_rec: int | None = None,
                  echo_mode: str = "recorded"):
         from isac_ota import controller as ctl
-        from isac_ota.math.channels import azimuth, echo_gain
-        from isac_ota.reference import initial_state, make_reference
 
         self.ctl = ctl
         self.sc = scenario
         self.N = n_uavs
         self.bs = ctl.BSController(scenario, n_uavs)
-        self.gamma = ctl.uplink_gamma(scenario, initial_state(scenario) - make_reference(scenario, 1).x[0])
-        ch, radar = scenario.channel, scenario.radar
-        self.beta = echo_gain(radar.object_position, ch.bs_position, ch.c0, ch.eta_los, radar.rcs_factor,
-                              radar.beta_mode)
-        self.alpha = float(azimuth(np.asarray(radar.object_position, float), ch.bs_position)[0])
+        self.gamma = ctl.run_gamma(scenario)
+        self.beta, self.alpha = ctl.object_geometry(scenario)
         self.nr, self.nt = scenario.bs.antennas_rx, scenario.bs.antennas_tx
         self.nr_rec, self.nt_rec = nr_rec, nt_rec
         self.echo_mode = echo_mode
@@ -117,34 +113,26 @@ class OfflineBS:
             # realtime logs: the recorder heard slots the BS had given up on; drop the latest ones
             for t in sorted(slots, key=lambda t: slots[t][1])[-(lost_hint - missing):]:
                 del slots[t]
-        received = np.array([t in slots for t in range(UL)])
-        R = np.column_stack([slots[t][0][:self.nr] if received[t] else np.zeros(self.nr, ctl.WIRE)
-                             for t in range(UL)])
-        up = self.bs.uplink(csi, R, received=None if received.all() else received, gamma=self.gamma)
-        try:
-            down = self.bs.downlink(p.k, csi, up.u)
-        except ValueError as exc:
-            return {"status": "failed", "dl": None, "sensing": None, "reason": str(exc)[:200],
+        R, received = uplink_slots({t: s for t, (s, _) in slots.items()}, self.nr)
+        bp = bs_period(self.bs, p.k, csi, R, received, self.gamma)   # the one BS period (isac_ota/period.py)
+        up, down = bp.up, bp.down
+        if down is None:
+            return {"status": "failed", "dl": None, "sensing": None, "reason": str(bp.error)[:200],
                     "lost_slots": up.lost_slots}
         self.solve_ms.append(down.t_solve_ms)
         dl = [(down.zeta[:, t], complex(down.scale[t])) for t in range(DL)]
-        snr = NO_ESTIMATE
-        status = "ideal"
-        if down.solution is not None:
-            snr = float(10 * np.log10(np.min(down.solution.snr)))
-            status = str(getattr(down.solution, "status", "ok"))
-            if not math.isfinite(snr):
-                snr = NO_ESTIMATE
-        alpha_ul = float(up.alpha_ul) if math.isfinite(up.alpha_ul) else NO_ESTIMATE  # nan: too few slots
+        snr = sensing_value(bp.snr_db)
+        status = bp.solver()[0]
+        alpha_ul = sensing_value(up.alpha_ul)  # nan: too few slots
         if self.ideal:
             sensing = (alpha_ul, NO_ESTIMATE, NO_ESTIMATE)
         else:
             if self.echo_mode == "recorded":
-                echo = [p.echo[t][:self.nr] for t in sorted(p.echo)]
+                res = sense_echo(self.bs, p.echo, self.nr)
             else:
                 en = ctl.echo_noise(self.sc, p.k)
-                echo = [ctl.air_echo_slot(csi.G, down.zeta[:, t], en[:, t]) for t in range(DL)]
-            res = self.bs.sense_downlink(np.column_stack(echo)) if echo else None
+                res = sense_echo(self.bs, np.column_stack([ctl.air_echo_slot(csi.G, down.zeta[:, t], en[:, t])
+                                                           for t in range(DL)]))
             alpha_dl = NO_ESTIMATE if res is None else float(res.alpha)
             sensing = (alpha_ul, alpha_dl, snr)
         return {"status": status, "dl": dl, "sensing": sensing, "lost_slots": up.lost_slots,
