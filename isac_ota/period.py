@@ -19,6 +19,7 @@ import math
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -56,7 +57,8 @@ class BSPeriod:
         """The downlink's min achieved sensing SNR in dB (nan: ideal downlink or no solution)."""
         if self.down is None or self.down.solution is None:
             return float("nan")
-        return float(10 * np.log10(np.min(self.down.solution.snr)))
+        sol: Any = self.down.solution   # a DownlinkSolution (isac_ota/math/downlink.py)
+        return float(10 * np.log10(np.min(sol.snr)))
 
     def solver(self) -> tuple[str, int, float]:
         """(status, iterations, objective) as the BS's DIAG carries them ('ideal', 0, 0.0 without a solve)."""
@@ -72,7 +74,7 @@ class BSPeriod:
         the solver named when it is not the fast path); '' for the ideal downlink."""
         if self.down is None or self.down.solution is None:
             return ""
-        sol = self.down.solution
+        sol: Any = self.down.solution
         how = str(getattr(sol, "method", "?"))
         if getattr(sol, "solver", "fast") != "fast":
             how += f" ({sol.solver})"
