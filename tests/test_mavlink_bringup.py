@@ -80,20 +80,11 @@ class ArduBoot(VehicleServer):
 
 
 def agent(srv, log, **opt):
-    o = dict(takeoff_alt=2.0, heartbeat_timeout=1.5, settle_time=0.3, progress=log.append)
-    o.update(opt)
-    return MavlinkVehicle(srv.url, sysid=1, options=MavlinkOptions(**o))
+    return mavlink_client(srv, sysid=1, log=log, **{"settle_time": 0.3, **opt})
 
 
+from mavlink_helpers import mavlink_client  # noqa: E402
 from waiting import wait_for  # noqa: E402
-
-
-@pytest.fixture
-def cleanup():
-    items = []
-    yield items
-    for x in reversed(items):
-        x.close()
 
 
 def test_arducopter_boot_position_first_then_guided_then_arm(cleanup):

@@ -20,22 +20,7 @@ def server(listen="tcpin:127.0.0.1:0", sysid=1, lockstep=False, home=(0, 0, 0), 
     return VehicleServer(listen, sysid=sysid, home=home, lockstep=lockstep, options=o).start()
 
 
-def agent(srv, offset=(0, 0, 0), sysid=None, log=None, **opt):
-    opt.setdefault("takeoff_alt", 2.0)
-    opt.setdefault("lockstep", srv.lockstep)
-    opt.setdefault("heartbeat_timeout", 1.5)
-    opt.setdefault("progress", (log.append if log is not None else (lambda s: None)))
-    return MavlinkVehicle(srv.url, offset=offset, sysid=sysid, options=MavlinkOptions(**opt))
-
-
-@pytest.fixture
-def cleanup():
-    items = []
-    yield items
-    for x in reversed(items):
-        x.close()
-
-
+from mavlink_helpers import mavlink_client as agent  # noqa: E402
 from waiting import wait_for  # noqa: E402
 
 

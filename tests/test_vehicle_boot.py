@@ -99,14 +99,6 @@ def ardupilot(lockstep=False, **kw):
     return VehicleServer("tcpin:127.0.0.1:0", sysid=1, lockstep=lockstep, options=opt).start()
 
 
-@pytest.fixture
-def items():
-    out = []
-    yield out
-    for x in reversed(out):
-        x.close()
-
-
 def test_from_profile_scales_boot_times():
     o = ServerOptions.from_profile(vp.load("arducopter"), boot="autopilot", ekf_delay=4.1)
     assert o.ekf_ready_delay == 4.1 and abs(o.ready_delay - 0.235) < 1e-9 and abs(o.arm_delay - 2.2) < 1e-9
@@ -121,14 +113,14 @@ def test_from_profile_scales_boot_times():
         ServerOptions.from_profile(vp.load("px4"), boot="fast")
 
 
-def test_ardupilot_boot_sequence_reproduces_the_failed_recipe(items):
+def test_ardupilot_boot_sequence_reproduces_the_failed_recipe(cleanup):
     """The issue's sequence, event by event: the recipe's takeoff is refused."""
     srv = ardupilot(ekf=2.5, disarm_delay=1.0)
-    items.append(srv)
+    cleanup.append(srv)
     time.sleep(0.7)
     assert srv.boot_elapsed() == 0.0, "the boot clock starts when the client connects"
     c = Client(srv.url)
-    items.append(c)
+    cleanup.append(c)
     assert c.command(R.MAV_CMD_SET_MESSAGE_INTERVAL, 32, 50000) == R.MAV_RESULT_ACCEPTED
     assert c.set_mode(ARDU_GUIDED) == R.MAV_RESULT_ACCEPTED            # early: accepted
     assert wait_for(lambda: c.mode() == ARDU_GUIDED, 1.0)
@@ -162,23 +154,23 @@ def test_ardupilot_boot_sequence_reproduces_the_failed_recipe(items):
     assert sev["ArduPilot Ready"] == INFO and sev["Arming motors"] == INFO
 
 
-def test_ardupilot_guided_before_ready_then_arm_in_guided_needs_position(items):
+def test_ardupilot_guided_before_ready_then_arm_in_guided_needs_position(cleanup):
     srv = ardupilot(ekf=1.5, ready_delay=0.6, arm_delay=0.2)
     c = Client(srv.url)
-    items += [srv, c]
+    cleanup += [srv, c]
     assert c.set_mode(ARDU_GUIDED) == R.MAV_RESULT_ACCEPTED
     time.sleep(0.3)
     assert c.arm() == R.MAV_RESULT_FAILED                               # GUIDED without position
     assert any(t == "Arm: Mode requires position" for _, t in c.texts())
 
 
-def test_data_streams_as_ardupilot(items):
+def test_data_streams_as_ardupilot(cleanup):
     """REQUEST_DATA_STREAM (no ACK): POSITION -> LOCAL_POSITION_NED + GLOBAL_POSITION_INT at the
     rate; EXTENDED_STATUS -> SYS_STATUS; start_stop 0 stops."""
     srv = VehicleServer("udpin:127.0.0.1:0", sysid=1, home=(100.0, 200.0, 0.0),
                         options=ServerOptions(ekf_ready_delay=0.0, sys_status=False)).start()
     c = Client(srv.url)
-    items += [srv, c]
+    cleanup += [srv, c]
     time.sleep(0.3)
     assert not c.of("LOCAL_POSITION_NED") and not c.of("SYS_STATUS")
     t = time.monotonic()
@@ -199,11 +191,11 @@ def test_data_streams_as_ardupilot(items):
     assert not c.of("LOCAL_POSITION_NED", t) and not c.of("SYS_STATUS", t)
 
 
-def test_px4_offboard_rules_and_rtl_on_loss(items):
+def test_px4_offboard_rules_and_rtl_on_loss(cleanup):
     opt = ServerOptions.from_profile(vp.load("px4"), boot="autopilot", ekf_delay=0.2)
     srv = VehicleServer("udpin:127.0.0.1:0", sysid=1, options=opt).start()
     c = Client(srv.url)
-    items += [srv, c]
+    cleanup += [srv, c]
     assert wait_for(lambda: srv._ekf_ready(), 2.0)
     assert c.set_mode(6) == R.MAV_RESULT_DENIED                     # no setpoints streamed yet
     assert any("Offboard" in t for _, t in c.texts())
@@ -230,11 +222,11 @@ def test_px4_offboard_rules_and_rtl_on_loss(items):
     assert c.of("SYS_STATUS"), "PX4 sends SYS_STATUS"
 
 
-def test_simple_boot_is_unchanged(items):
+def test_simple_boot_is_unchanged(cleanup):
     """The default options keep the boot before profiles (what the agent's tests rely on)."""
     srv = VehicleServer("tcpin:127.0.0.1:0", options=ServerOptions(ekf_ready_delay=0.3)).start()
     c = Client(srv.url)
-    items += [srv, c]
+    cleanup += [srv, c]
     assert c.command(R.MAV_CMD_SET_MESSAGE_INTERVAL, 32, 50000) == R.MAV_RESULT_ACCEPTED
     assert wait_for(lambda: len(c.of("LOCAL_POSITION_NED")) > 2, 1.0)   # position from boot
     assert c.arm() in (R.MAV_RESULT_TEMPORARILY_REJECTED, R.MAV_RESULT_FAILED)   # EKF / not GUIDED

@@ -39,19 +39,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
-                        format="%(asctime)s foxglove-live %(levelname)s %(message)s")
-    from isac_ota.config import ConfigError
-    from isac_ota.runtime.scenario_args import load_scenario_file
+    from isac_ota.runtime.role import watcher_start
 
-    if not args.run:   # checked here, not by argparse, so the hidden --run-id spelling also counts
-        print("isac-ota foxglove-live: --run ID is required", file=sys.stderr)
-        return 2
-    try:
-        keys.root(args.run, args.prefix)
-        scenario = load_scenario_file(args.config)
-    except (ValueError, OSError, ConfigError) as exc:
-        print(f"isac-ota foxglove-live: {exc}", file=sys.stderr)
+    ok, scenario = watcher_start(args, "foxglove-live")
+    if not ok:
         return 2
     import zenoh
 

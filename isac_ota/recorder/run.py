@@ -50,27 +50,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-level", default="INFO", help="Python logging level")
 
 
-def _load_scenario(path: str | None):
-    if not path:
-        return None
-    if path.endswith(".json"):   # as given (the launcher's scenario.json), not re-validated
-        with open(path) as fh:
-            return json.load(fh)
-    from isac_ota.config import Scenario
-    return Scenario.from_toml(path).to_dict()
-
-
 def run(args) -> int:
-    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
-                        format="%(asctime)s recorder %(levelname)s %(message)s")
-    if not args.run:   # checked here, not by argparse, so the hidden --run-id spelling also counts
-        print("isac-ota record: --run ID is required", file=sys.stderr)
-        return 2
-    try:
-        keys.root(args.run, args.prefix)
-        scenario = _load_scenario(args.config)
-    except (ValueError, OSError) as exc:
-        print(f"isac-ota record: {exc}", file=sys.stderr)
+    from isac_ota.runtime.role import watcher_start
+
+    # a JSON scenario is stored as given (the launcher's scenario.json), not re-validated
+    ok, scenario = watcher_start(args, "record", tag="recorder", validate=False)
+    if not ok:
         return 2
     import zenoh
 

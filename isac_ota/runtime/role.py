@@ -80,6 +80,27 @@ def role_scenario(args):
     return sc.with_overrides(extra) if extra else sc
 
 
+def watcher_start(args, prog: str, *, tag: str | None = None, validate: bool = True) -> tuple[bool, dict | None]:
+    """The start of a process that watches a run (``record``, ``foxglove-live``): logging tagged with
+    ``tag`` (default ``prog``), the required ``--run`` (checked here, not by argparse, so the hidden --run-id spelling also
+    counts), its key root, and the ``--config`` scenario (``load_scenario_file``).  (False, None) after
+    printing ``isac-ota <prog>: <error>`` on stderr (the caller exits 2); else (True, scenario or None)."""
+    from isac_ota.protocol import keys
+    from isac_ota.runtime.scenario_args import load_scenario_file
+
+    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
+                        format=f"%(asctime)s {tag or prog} %(levelname)s %(message)s")
+    if not args.run:
+        print(f"isac-ota {prog}: --run ID is required", file=sys.stderr)
+        return False, None
+    try:
+        keys.root(args.run, args.prefix)
+        return True, load_scenario_file(args.config, validate=validate)
+    except (ValueError, OSError) as exc:   # ConfigError is a ValueError
+        print(f"isac-ota {prog}: {exc}", file=sys.stderr)
+        return False, None
+
+
 def setup_logging(level: str) -> None:
     logging.basicConfig(level=getattr(logging, str(level).upper(), logging.WARNING),
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")

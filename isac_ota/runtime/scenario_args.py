@@ -74,13 +74,15 @@ def parse_sets(items) -> dict:
     return out
 
 
-def load_scenario_file(path: str | None) -> dict | None:
-    """A scenario file (``.json``, else TOML) as a validated dict; None for no path."""
+def load_scenario_file(path: str | None, validate: bool = True) -> dict | None:
+    """A scenario file (``.json``, else TOML) as a validated dict; None for no path.  ``validate=False``:
+    a JSON file as given (the recorder stores the launcher's scenario.json verbatim as run_config)."""
     if not path:
         return None
     if str(path).endswith(".json"):
         import json
 
         with open(path) as fh:
-            return Scenario.from_dict(json.load(fh)).to_dict()
+            d = json.load(fh)
+        return Scenario.from_dict(d).to_dict() if validate else d
     return Scenario.from_toml(path).to_dict()
