@@ -127,7 +127,7 @@ class ControllerConfig:
 
 # per-link impairment keys (channel_emulator/impairments.py LinkParams; "latency" = latency_ms):
 # name -> (lo, hi) or choices
-LINK_KEYS = {"loss": (0.0, 1.0), "latency_ms": (0.0, 60000.0), "latency": (0.0, 60000.0),
+LINK_KEYS: dict[str, tuple[Any, Any]] = {"loss": (0.0, 1.0), "latency_ms": (0.0, 60000.0), "latency": (0.0, 60000.0),
              "jitter_ms": (0.0, 60000.0), "model": ("bernoulli", "gilbert-elliott"), "p_gb": (0.0, 1.0),
              "p_bg": (0.0, 1.0), "loss_bad": (0.0, 1.0), "loss_good": (0.0, 1.0)}
 _LINK_RE = re.compile(r"^(ul|echo|(ul|dl)/(0|[1-9][0-9]{0,8}))$")
@@ -359,10 +359,18 @@ def _build(cls, data: dict, prefix: str):
     return cls(**kwargs)
 
 
+def _field_default(f: dataclasses.Field) -> Any:
+    """A field's default value (called through its factory when it has one)."""
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    factory: Any = f.default_factory
+    return factory()
+
+
 def _coerce(f: dataclasses.Field, value, name: str):
     """Convert ``value`` to the field's type and check its rule; raise ConfigError naming ``name``."""
     meta = f.metadata
-    default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+    default = _field_default(f)
     rule = _describe(meta)
     special = _SPECIAL.get(name)
     if special is not None:
@@ -508,7 +516,7 @@ def describe_fields() -> list[tuple[str, Any, str, str]]:
         sub = get_type_hints(Scenario)[top.name]
         if dataclasses.is_dataclass(sub):
             for f in dataclasses.fields(sub):
-                d = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+                d = _field_default(f)
                 rows.append((f"{top.name}.{f.name}", d, _describe(f.metadata), f.metadata.get("doc", "")))
         else:
             rows.append((top.name, top.default, _describe(top.metadata), top.metadata.get("doc", "")))

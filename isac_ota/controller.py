@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from isac_ota.config import Scenario
 from isac_ota.constants import DL_SLOTS, UL_SLOTS
 from isac_ota.math import music as mu
 from isac_ota.math import uplink as ul
@@ -151,7 +152,7 @@ class DownlinkResult:
 @dataclass
 class BSController:
     """The ISAC-OTA BS: Algorithm 1 (W_R, W_S), MUSIC and Algorithm 2, period by period."""
-    scenario: object
+    scenario: Scenario
     n_uavs: int
     Kbar: np.ndarray = field(init=False)
     grid: np.ndarray = field(init=False)
@@ -216,6 +217,7 @@ class BSController:
         last period's channel, which this period's W_S does not null. Fewer than
         ``radar.min_snapshots`` received slots: no estimate (alpha_ul = nan, music None)."""
         t1 = time.perf_counter()
+        assert up._sense_input is not None, "uplink_sensing runs once, after uplink_control"
         H, R, got = up._sense_input
         del up._sense_input
         if got is not None:

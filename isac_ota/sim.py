@@ -83,7 +83,7 @@ def simulate(scenario, progress: bool | None = None) -> SimResult:
     states = np.empty((K + 1, N, 6))
     states[0] = x
     res = SimResult(kind, N, scenario.bs.antennas_rx, K, states, ref.x)
-    times = {"uplink": [], "sensing": [], "downlink": [], "period": []}
+    times: dict[str, list[float]] = {"uplink": [], "sensing": [], "downlink": [], "period": []}
     res.timings_ms = times
 
     bs = ctl.BSController(scenario, N)

@@ -109,8 +109,8 @@ class MPC:
         for ax in range(3):
             groups.setdefault((q[ax], q[3 + ax], r[ax]), []).append(ax)
         self.groups = [(w, axes) for w, axes in groups.items()]
-        self._n = None
-        self._probs = []
+        self._n: int | None = None
+        self._probs: list = []
         self.stats = {"calls": 0, "active_first": 0, "active_horizon": 0, "iterations": 0}
 
     # -- one chain ------------------------------------------------------------------------
@@ -370,8 +370,8 @@ class TxPowerOTA:
         self.sigma2 = float(scenario.sigma2)
         self.kappa = float(np.trace(Ru)) * self.sigma2 / (2.0 * self.gamma ** 2)
         self._z = None
-        self.last_powers = None
-        self.last_cost = None
+        self.last_powers: np.ndarray | None = None
+        self.last_cost: float | None = None
 
     @staticmethod
     def uplink_gain(scenario, Kbar: np.ndarray, initial_error=None) -> float:

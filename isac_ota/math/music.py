@@ -141,7 +141,7 @@ class UlaMusic:
         self.max_newton = int(max_newton)
         self.margin = 0.5 * (self.M - 1) ** 2 * (np.pi / self.L) ** 2
         self._k = np.arange(self.M, dtype=float)
-        self._basis = None            # (cos, sin) of the display grid, built on first use
+        self._basis: tuple[np.ndarray, np.ndarray] | None = None   # (cos, sin) of the display grid, built on first use
 
     # -- the polynomial ---------------------------------------------------------------------------
     def _coeffs(self, F_s: np.ndarray, W: np.ndarray | None, normalize: bool) -> np.ndarray:

@@ -33,7 +33,7 @@ import struct
 import sys
 import zlib
 from dataclasses import dataclass, field
-from typing import ClassVar, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 from google.protobuf.message import DecodeError
@@ -324,80 +324,81 @@ def to_message(frame: Frame, *, dtype=np.complex64, version: int = PROTOCOL_VERS
         raise ValueError(f"dtype must be complex64 or complex128, got {dtype}")
     kind = frame.KIND
     m = message_class(kind)()
+    f: Any = frame   # the kind says which frame class it is; the chain below reads that class's fields
     h = m.header
     h.magic = MAGIC
     h.version = version
     h.kind = int(kind)
-    h.run = frame.run
-    h.period = int(frame.period)
-    h.slot = int(frame.slot)
-    h.sender = frame.sender
-    h.t_send_ns = int(frame.t_send_ns)
-    h.seq = int(frame.seq)
+    h.run = f.run
+    h.period = int(f.period)
+    h.slot = int(f.slot)
+    h.sender = f.sender
+    h.t_send_ns = int(f.t_send_ns)
+    h.seq = int(f.seq)
     if kind in (Kind.UPLINK_TX, Kind.UAV_RX):
-        m.uav = int(frame.uav)
-        _put_array(m.samples, np.array([frame.sample]), st)
+        m.uav = int(f.uav)
+        _put_array(m.samples, np.array([f.sample]), st)
     elif kind in (Kind.BS_RX, Kind.ECHO):
-        _put_array(m.samples, frame.samples, st)
+        _put_array(m.samples, f.samples, st)
     elif kind == Kind.BS_RADAR_TX:
-        _put_array(m.samples, frame.samples, st)
-        m.beam_angle = float(frame.beam_angle)
+        _put_array(m.samples, f.samples, st)
+        m.beam_angle = float(f.beam_angle)
     elif kind == Kind.DL_TX:
-        _put_array(m.samples, frame.samples, st)
-        a = complex(frame.a)
+        _put_array(m.samples, f.samples, st)
+        a = complex(f.a)
         m.a_re, m.a_im = a.real, a.imag
     elif kind == Kind.CHANNEL_STATE:
-        _put_array(m.h_ul, frame.h_ul, st)
-        _put_array(m.h_dl, frame.h_dl, st)
-        _put_array(m.g, frame.g, st)
-        m.csi_error_std = float(frame.csi_error_std)
+        _put_array(m.h_ul, f.h_ul, st)
+        _put_array(m.h_dl, f.h_dl, st)
+        _put_array(m.g, f.g, st)
+        m.csi_error_std = float(f.csi_error_std)
     elif kind == Kind.POSE:
-        m.uav = int(frame.uav)
-        m.state.extend(_opt(frame.state, np.float64).tolist())
-        m.reference.extend(_opt(frame.reference, np.float64).tolist())
-        m.control.extend(_opt(frame.control, np.float64).tolist())
+        m.uav = int(f.uav)
+        m.state.extend(_opt(f.state, np.float64).tolist())
+        m.reference.extend(_opt(f.reference, np.float64).tolist())
+        m.control.extend(_opt(f.control, np.float64).tolist())
     elif kind == Kind.SENSING:
-        m.alpha_ul, m.alpha_dl, m.snr_db = float(frame.alpha_ul), float(frame.alpha_dl), float(frame.snr_db)
-        m.spectrum_ul.extend(_opt(frame.spectrum_ul, np.float32).tolist())
-        m.spectrum_dl.extend(_opt(frame.spectrum_dl, np.float32).tolist())
-        m.grid_start, m.grid_stop = float(frame.grid_start), float(frame.grid_stop)
+        m.alpha_ul, m.alpha_dl, m.snr_db = float(f.alpha_ul), float(f.alpha_dl), float(f.snr_db)
+        m.spectrum_ul.extend(_opt(f.spectrum_ul, np.float32).tolist())
+        m.spectrum_dl.extend(_opt(f.spectrum_dl, np.float32).tolist())
+        m.grid_start, m.grid_stop = float(f.grid_start), float(f.grid_stop)
     elif kind == Kind.DIAG:
         for name in ("t_uplink_ms", "t_sensing_ms", "t_solve_ms", "t_downlink_ms", "t_period_ms",
                      "snr_db", "objective"):
             setattr(m, name, float(getattr(frame, name)))
         for name in ("lost_slots", "lost_slots_total", "deadline_misses_total", "solver_iterations"):
             setattr(m, name, int(getattr(frame, name)))
-        m.deadline_miss = bool(frame.deadline_miss)
-        m.solver_status = frame.solver_status
-        m.extra_json = json.dumps(frame.extra, sort_keys=True, allow_nan=False) if frame.extra else ""
+        m.deadline_miss = bool(f.deadline_miss)
+        m.solver_status = f.solver_status
+        m.extra_json = json.dumps(f.extra, sort_keys=True, allow_nan=False) if f.extra else ""
     elif kind == Kind.CONTROL:
-        m.command = int(frame.command)
-        m.target_period = int(frame.target_period)
-        m.config_json = (json.dumps(frame.config, sort_keys=True, allow_nan=False)
-                         if frame.config is not None else "")
+        m.command = int(f.command)
+        m.target_period = int(f.target_period)
+        m.config_json = (json.dumps(f.config, sort_keys=True, allow_nan=False)
+                         if f.config is not None else "")
     elif kind == Kind.LOG:
-        m.level, m.message = int(frame.level), frame.message
-        m.logger, m.file, m.line = frame.logger, frame.file, int(frame.line)
+        m.level, m.message = int(f.level), f.message
+        m.logger, m.file, m.line = f.logger, f.file, int(f.line)
     elif kind == Kind.UPLINK_BATCH:
-        m.uavs.extend(np.asarray(frame.uavs).tolist())
-        _put_array(m.samples, frame.samples, st)
+        m.uavs.extend(np.asarray(f.uavs).tolist())
+        _put_array(m.samples, f.samples, st)
     elif kind == Kind.UAV_RX_BATCH:
-        m.uavs.extend(np.asarray(frame.uavs).tolist())
-        _put_array(m.samples, frame.samples, st)
-        _put_array(m.scale, frame.scale, SampleType.C128)   # exact: a is a double in DL_TX too
-        m.received.extend(np.asarray(frame.received, bool).ravel().tolist())
-        m.agent = frame.agent
+        m.uavs.extend(np.asarray(f.uavs).tolist())
+        _put_array(m.samples, f.samples, st)
+        _put_array(m.scale, f.scale, SampleType.C128)   # exact: a is a double in DL_TX too
+        m.received.extend(np.asarray(f.received, bool).ravel().tolist())
+        m.agent = f.agent
     elif kind == Kind.POSE_BATCH:
-        m.uavs.extend(np.asarray(frame.uavs).tolist())
-        m.states.extend(_opt(frame.states, np.float64).tolist())
-        m.references.extend(_opt(frame.references, np.float64).tolist())
-        m.controls.extend(_opt(frame.controls, np.float64).tolist())
+        m.uavs.extend(np.asarray(f.uavs).tolist())
+        m.states.extend(_opt(f.states, np.float64).tolist())
+        m.references.extend(_opt(f.references, np.float64).tolist())
+        m.controls.extend(_opt(f.controls, np.float64).tolist())
     elif kind == Kind.BS_RX_BATCH:
-        m.slots.extend(np.asarray(frame.slots).tolist())
-        _put_array(m.samples, frame.samples, st)
+        m.slots.extend(np.asarray(f.slots).tolist())
+        _put_array(m.samples, f.samples, st)
     elif kind == Kind.DL_TX_BATCH:
-        _put_array(m.samples, frame.samples, st)
-        _put_array(m.scale, frame.scale, SampleType.C128)
+        _put_array(m.samples, f.samples, st)
+        _put_array(m.scale, f.scale, SampleType.C128)
     else:  # pragma: no cover
         raise ValueError(f"unknown kind {kind}")
     return m
@@ -471,7 +472,7 @@ def max_bytes(kind: Kind, dims: Dims | None) -> int | None:
         return None
     n, nr, nt = dims
     c, f = 16, 9   # bytes per complex128 sample; per packed double (with slack)
-    per = {Kind.CHANNEL_STATE: None if None in (nr, n, nt) else (nr * n + n * nt + nr * nt) * c,
+    per = {Kind.CHANNEL_STATE: None if nr is None or n is None or nt is None else (nr * n + n * nt + nr * nt) * c,
            Kind.BS_RX: None if nr is None else nr * c, Kind.ECHO: None if nr is None else nr * c,
            Kind.BS_RADAR_TX: None if nt is None else nt * c, Kind.DL_TX: None if nt is None else nt * c,
            Kind.BS_RX_BATCH: None if nr is None else nr * UL_SLOTS * c + 64,
@@ -515,7 +516,7 @@ def decode(kind_or_key, data, *, dims: Dims | None = None, prefix: str | None = 
             raise FrameError("kind", f"frame is {got}, expected {kind.name}")
         limit = max_bytes(kind, dims)
         if limit is not None and len(data) > limit:   # before the CRC and the parse: a 200 MB frame costs nothing
-            raise FrameError("size", f"{len(data)} bytes > {limit} for {kind.name} at the run's dims {tuple(dims)}")
+            raise FrameError("size", f"{len(data)} bytes > {limit} for {kind.name} at the run's dims {tuple(dims or ())}")
         if len(data) < _TRAILER_LEN or data[-_TRAILER_LEN:-4] != _TRAILER_TAG:
             raise FrameError("truncated", "no CRC trailer")
         body = data[:-_TRAILER_LEN]
@@ -647,9 +648,11 @@ def _check(kind: Kind, m, dims: Dims | None, keyinfo) -> Frame:
         re_, im_ = struct.unpack(fmt, a.data)
         if not (math.isfinite(re_) and math.isfinite(im_)):
             raise FrameError("nan", "samples has non-finite samples")
-        return FRAME_CLASSES[kind](*env, complex(re_, im_), int(m.uav), seq=seq)
+        one: Any = FRAME_CLASSES[kind]   # UplinkTx or UavRx: (envelope, sample, uav)
+        return one(*env, complex(re_, im_), int(m.uav), seq=seq)
     if kind in (Kind.BS_RX, Kind.ECHO):
-        return FRAME_CLASSES[kind](*env, _array("samples", m.samples, 1, (d.nr,)), seq=seq)
+        rx: Any = FRAME_CLASSES[kind]    # BsRx or Echo: (envelope, samples)
+        return rx(*env, _array("samples", m.samples, 1, (d.nr,)), seq=seq)
     if kind == Kind.BS_RADAR_TX:
         arr = _array("samples", m.samples, 1, (d.nt,))
         _finite("beam_angle", m.beam_angle)
@@ -721,7 +724,7 @@ def _index_list(name: str, values, limit: int, hi: int | None) -> np.ndarray:
     return arr
 
 
-def _check_batch(kind: Kind, m, d: Dims, keyinfo, env, seq) -> Frame:
+def _check_batch(kind: Kind, m, d: Dims, keyinfo, env: tuple[str, int, int, str, int], seq: int) -> Frame:
     if kind == Kind.BS_RX_BATCH:
         slots = _index_list("slots", m.slots, UL_SLOTS, UL_SLOTS)
         arr = _array("samples", m.samples, 2, (d.nr, len(slots)))
