@@ -17,7 +17,7 @@ from isac_ota.protocol import Kind, keys
 from isac_ota.sim import simulate
 from isac_ota.mcaplog.read import LogReader, read_log
 from isac_ota.recorder.recorder import Recorder
-from zenoh_helpers import free_port, zconf
+from zenoh_helpers import free_port, wait_alive, zconf
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN = "synth"
@@ -52,15 +52,6 @@ def lossy(logdir):
     summ = synth_run(sc, path, RUN, lost=[(3, 2), (5, 0), (5, 1)])
     return path, summ, sc
 
-
-
-def wait_alive(session, key, timeout=10.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if any(r.ok is not None for r in session.liveliness().get(key, timeout=0.5)):
-            return
-        time.sleep(0.05)
-    raise TimeoutError(key)
 
 
 def run_cli(capsys, *argv):

@@ -20,7 +20,7 @@ from isac_ota.mcaplog.read import LogError, LogReader, read_log, summarize
 from isac_ota.recorder.recorder import Recorder
 
 from test_protocol import samples  # one valid frame of every kind
-from zenoh_helpers import free_port, zconf
+from zenoh_helpers import free_port, wait_alive, zconf
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN = "run-1"
@@ -37,15 +37,6 @@ def pub(endpoint):
     s = zenoh.open(zconf(listen=endpoint))
     yield s
     s.close()
-
-
-def wait_alive(session, key, timeout=10.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if any(r.ok is not None for r in session.liveliness().get(key, timeout=0.5)):
-            return
-        time.sleep(0.05)
-    raise TimeoutError(key)
 
 
 def put(session, key, data):
