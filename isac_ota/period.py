@@ -61,8 +61,11 @@ class BSPeriod:
         return float(10 * np.log10(np.min(sol.snr)))
 
     def solver(self) -> tuple[str, int, float]:
-        """(status, iterations, objective) as the BS's DIAG carries them ('ideal', 0, 0.0 without a solve)."""
-        if self.down is None or self.down.solution is None:
+        """(status, iterations, objective) as the BS's DIAG carries them: ('ideal', 0, 0.0) for the ideal
+        downlink, ('failed', 0, 0.0) when the solve failed."""
+        if self.down is None:
+            return "failed", 0, 0.0
+        if self.down.solution is None:
             return "ideal", 0, 0.0
         sol = self.down.solution
         obj = float(getattr(sol, "objective", 0.0) or 0.0)
