@@ -17,7 +17,9 @@ import numpy as np
 from isac_ota import controller as ctl
 from isac_ota.math.channels import draw_channels
 from isac_ota.math.dynamics import step
+from isac_ota.period import bs_period, sense_echo
 from isac_ota.reference import initial_state, make_reference
+from isac_ota.summary import RunSummary
 
 
 @dataclass
@@ -38,31 +40,30 @@ class SimResult:
     spectra: dict = field(default_factory=dict)        # last MUSIC spectra (grid, ul, dl) in dB
     downlink_methods: dict = field(default_factory=dict)  # periods per downlink method (what solved them)
 
-    def summary(self) -> dict:
-        out = {
-            "controller": self.controller,
-            "uavs": self.uavs,
-            "antennas": self.antennas,
-            "periods": self.periods,
-            "state_error": [float(v) for v in self.state_error],
-            "mean_abs_state_error": float(np.mean(self.state_error)),
-            "final_state_error": float(self.state_error[-1]),
-        }
+    def run_summary(self) -> RunSummary:
+        s = RunSummary(self.controller, self.uavs, self.antennas, self.periods,
+                       state_error=[float(v) for v in self.state_error],
+                       mean_abs_state_error=float(np.mean(self.state_error)),
+                       final_state_error=float(self.state_error[-1]),
+                       timings_ms={k: float(np.median(v)) for k, v in self.timings_ms.items() if v})
         for name, est in (("ul", self.alpha_ul), ("dl", self.alpha_dl)):
             a = np.array(est, float)
             ok = np.isfinite(a)          # nan: no estimate that period (too few snapshots)
             if ok.any():
-                out[f"sensing_error_{name}_rad"] = float(np.mean(np.abs(a[ok] - self.alpha_true)))
+                setattr(s, f"sensing_error_{name}_rad", float(np.mean(np.abs(a[ok] - self.alpha_true))))
             if a.size and not ok.all():
-                out[f"sensing_missing_{name}"] = int(np.sum(~ok))
+                setattr(s, f"sensing_missing_{name}", int(np.sum(~ok)))
         if self.snr_db:
-            out["min_sensing_snr_db"] = float(np.min(self.snr_db))
-        if self.downlink_methods:
-            out["downlink_methods"] = dict(sorted(self.downlink_methods.items()))
+            s.min_sensing_snr_db = float(np.min(self.snr_db))
         if self.dl_power_w:
-            out["dl_power_w_max"] = float(np.max(self.dl_power_w))
-        out["timings_ms"] = {k: float(np.median(v)) for k, v in self.timings_ms.items() if v}
-        return out
+            s.dl_power_w_max = float(np.max(self.dl_power_w))
+        if self.downlink_methods:
+            s.extra["downlink_methods"] = dict(sorted(self.downlink_methods.items()))
+        return s
+
+    def summary(self) -> dict:
+        """``run_summary().to_dict()``: what ``simulate --json`` prints."""
+        return self.run_summary().to_dict()
 
 
 def _progress(total: int, enabled: bool, desc: str):
@@ -82,7 +83,7 @@ def simulate(scenario, progress: bool | None = None) -> SimResult:
     states = np.empty((K + 1, N, 6))
     states[0] = x
     res = SimResult(kind, N, scenario.bs.antennas_rx, K, states, ref.x)
-    times = {"uplink": [], "sensing": [], "downlink": [], "period": []}
+    times: dict[str, list[float]] = {"uplink": [], "sensing": [], "downlink": [], "period": []}
     res.timings_ms = times
 
     bs = ctl.BSController(scenario, N)
@@ -140,12 +141,15 @@ def _isac_period(scenario, bs: ctl.BSController, ch, e, k, gamma, res: SimResult
     R = np.column_stack([ctl.air_uplink_slot(ch.H_ul, tx[:, t], ch.G, radar_tx[:, t], noise[:, t])
                          for t in range(ctl.UL_SLOTS)])
     csi = ctl.channel_estimate(scenario, ch, k)
-    # BS
-    up = bs.uplink(csi, R, gamma=gamma)
+    # BS (the one BS period every caller runs: isac_ota/period.py)
+    p = bs_period(bs, k, csi, R, None, gamma)
+    if p.error is not None:
+        raise p.error
+    up, down = p.up, p.down
+    assert down is not None
     res.alpha_ul.append(up.alpha_ul)
     times["uplink"].append(up.t_control_ms)
     times["sensing"].append(up.t_sensing_ms)
-    down = bs.downlink(k, csi, up.u)
     times["downlink"].append(down.t_solve_ms)
     # air -> agents, air -> BS echo
     if scenario.downlink.mode == "ideal":
@@ -155,18 +159,13 @@ def _isac_period(scenario, bs: ctl.BSController, ch, e, k, gamma, res: SimResult
         Z = np.column_stack([ctl.air_downlink_slot(ch.H_dl, down.zeta[:, t], dn[:, t]) for t in range(ctl.DL_SLOTS)])
         en = ctl.echo_noise(scenario, k)
         echo = np.column_stack([ctl.air_echo_slot(ch.G, down.zeta[:, t], en[:, t]) for t in range(ctl.DL_SLOTS)])
-        dres = bs.sense_downlink(echo)
+        dres = sense_echo(bs, echo)
         res.alpha_dl.append(float("nan") if dres is None else dres.alpha)
         if dres is not None:
             res.spectra["dl"] = dres   # MusicResult: its spectrum is computed once, after the run
         if down.solution is not None:
-            sol = down.solution
-            res.snr_db.append(float(10 * np.log10(np.min(sol.snr))))
-            # DownlinkSolution.method: snr-free (screened), p21-dual, sca, time-limit; the solver
-            # named when it is not the fast path
-            how = str(getattr(sol, "method", "?"))
-            if getattr(sol, "solver", "fast") != "fast":
-                how += f" ({sol.solver})"
+            res.snr_db.append(p.snr_db)
+            how = p.method()
             res.downlink_methods[how] = res.downlink_methods.get(how, 0) + 1
             res.dl_power_w.append(float(down.dl_power_w_max))
     res.spectra["grid"] = bs.grid

@@ -23,7 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from isac_ota.config import EmulationConfig
-from isac_ota.controller import UL_SLOTS
+from isac_ota.constants import UL_SLOTS
 
 
 @dataclass(frozen=True)
