@@ -319,15 +319,18 @@ def test_slot_relaxation_bound_and_certificate(N, Nt, seed):
             assert phi <= f_ref * (1 + 1e-7)
 
 
-@pytest.mark.parametrize("S", [1, 2])
-def test_slot_relaxation_derivatives(S):
-    """SlotRelax.evaluate: d phi / d mu = p and d p / d mu = -H (finite differences)."""
+@pytest.mark.parametrize("S,orig", [(1, True), (1, False), (2, True), (2, False)])
+def test_slot_relaxation_derivatives(S, orig):
+    """SlotRelax.evaluate: d phi / d mu = p and d p / d mu = -H (finite differences), both in the original
+    basis (the default) and in A's eigenbasis, which agree to 1e-8."""
     from isac_ota.math import downlink_slot as dsl
 
     u, H, G = instance(5, 8, 7)
     d = dl._prepare(u, H, G, SIGMA2, 1.0, 1.0, DownlinkConfig(power_form="per-slot"))
     sd = dsl.SlotData(d)
     rl = dsl.SlotRelax(sd, [1, 0, 2] if S == 2 else [2, 0, 1], S)
+    assert rl.orig
+    rl.orig = orig
     zero = np.zeros(d.Nt, complex)
     th = np.zeros((3 - S) * rl.Vn.shape[1], complex)
     rng = np.random.default_rng(1)
@@ -338,7 +341,11 @@ def test_slot_relaxation_derivatives(S):
         return sd.objective(rl.slots(ev["XS"], th), zero, 0.0) + float(m @ ev["p"])
 
     ev = rl.evaluate(mu)
-    h = 1e-6 * float(mu.min())
+    rl.orig = not orig
+    ev2 = rl.evaluate(mu)
+    rl.orig = orig
+    assert np.linalg.norm(ev2["x"] - ev["x"]) <= 1e-8 * np.linalg.norm(ev["x"])
+    h = 1e-4 * float(mu.min())
     I = np.eye(rl.n)
     gn = np.array([(phi(mu + h * I[i]) - phi(mu - h * I[i])) / (2 * h) for i in range(rl.n)])
     assert np.abs(gn - ev["p"]).max() <= 1e-5 * np.abs(ev["p"]).max()

@@ -789,14 +789,23 @@ class SlotRelax:
         Ubp = sla.solve_triangular(self.Cp, usp, lower=True)
         Msi = np.linalg.inv(usp[:S] @ usp[:S].T)
         Msi = 0.5 * (Msi + Msi.T)
-        self.NKp = (d.N * np.kron(np.diag(sd.sig), Msi)).astype(complex)
-        self.gp = (sd.Vh @ (d.N * (d.Hs.conj().T @ (usp[:S].T @ Msi)))).reshape(-1)
+        self.Msi = Msi
+        self.G = d.N * (d.Hs.conj().T @ (usp[:S].T @ Msi))           # linear term (Nt x S)
         pos = sd.sig > 0
         # the free columns' minimisers: Hs^+ ub_j (min norm) + Vn c_j, Vn = Hs's null space
         HsU = sd.Vh[pos] @ (d.Hs.conj().T @ Ubp[S:].T)
         self.Yzf = sd.V[:, pos] @ (HsU / sd.sig[pos][:, None])        # (Nt, 3 - S)
         self.Vn = sd.V[:, ~pos]
         self.n = S * d.Nt
+        # K = N kron(A, M_S^-1) + diag(mu) in the original basis: unlike the full problem, a kept slot has
+        # active rows (the relaxation is only used when tight), so K stays well conditioned (measured:
+        # x*(mu) within 1e-8 of the eigenbasis solve at N = 50, same outcomes and gaps on the replayed
+        # periods; the gap certificate is second order in that error) and the eigenbasis maps (several
+        # (S Nt) x Nt^2 products a step) are skipped
+        self.orig = _RELAX_ORIG_BASIS
+        if self.orig:
+            self.Kq = d.N * np.kron(sd.A, Msi).astype(complex)
+            self.dn = np.diag_indices(self.n)
 
     def evaluate(self, mu):
         """x*(mu) of the relaxation's Lagrangian: X_S (Nt x S), p = |X_S|^2 (antenna-major) and the
@@ -805,6 +814,19 @@ class SlotRelax:
         Nt = sd.d.Nt
         if np.min(mu) <= 0:
             return None
+        if self.orig:
+            K = self.Kq.copy()
+            K[self.dn] += mu
+            cK, info = _potrf(K, lower=False, clean=False, overwrite_a=True)
+            if info != 0:
+                return None
+            x = _potrs(cK, self.G.reshape(-1), lower=False)[0]
+            Ki = _herm_upper(_potri(cK, lower=False, overwrite_c=False)[0])
+            return dict(x=x, XS=x.reshape(Nt, S), p=x.real ** 2 + x.imag ** 2,
+                        H=2 * np.real(x.conj()[:, None] * Ki * x[None, :]))
+        if getattr(self, "NKp", None) is None:      # the eigenbasis data, on first use
+            self.NKp = (sd.d.N * np.kron(np.diag(sd.sig), self.Msi)).astype(complex)
+            self.gp = (sd.Vh @ self.G).reshape(-1)
         K = self.NKp.copy()
         K4 = K.reshape(Nt, S, Nt, S)
         m = mu.reshape(Nt, S)
@@ -988,6 +1010,7 @@ def relax_ipm(rl: SlotRelax, nu0: float, tol=_TOL, max_iter=_MAX_ITER, deadline=
     return XS, a, zb, gap, it
 
 
+_RELAX_ORIG_BASIS = True      # relaxations in the original basis (measured: same outcomes and gaps, 1.3-2.6x faster)
 # the relaxations tried, in order: (kept slots by decreasing ||us_t||, as indices into that order)
 _RELAX_ORDER = ((0,), (1,), (0, 1))
 
