@@ -32,6 +32,7 @@ returned with its measured gap (``method = 'p21-dual-uncertified'``), so the wor
 """
 from __future__ import annotations
 
+import functools
 import math
 import time
 
@@ -74,16 +75,31 @@ class SlotData:
         sig = np.where(sig > 1e-12 * max(sig[-1], 1e-300), sig, 0.0)
         self.sig = sig
         self.V, self.Vh = V, V.conj().T
-        self.NKp = (d.N * np.kron(np.diag(sig), self.Gi)).astype(complex)
-        self.gp = d.N * (self.Vh @ (Hs.conj().T @ (us.T @ self.Gi))).reshape(-1)
-        self.Bp = np.kron((self.Vh @ d.b).reshape(-1, 1), np.eye(3))
-        self.BpH = self.Bp.conj().T
         self.P = 3 * Nt
         self.E = np.concatenate([np.ones(self.P), -d.q * np.ones(3)])
         self.di = np.diag_indices(self.P)
         self.dv = np.diag_indices(Nt)
         self.c_perp = None
         self.ok = True
+
+    # the (3 Nt)-sized data of the full duals, built on first use (a period the slot relaxations
+    # certify never needs them)
+    @functools.cached_property
+    def NKp(self):
+        return (self.d.N * np.kron(np.diag(self.sig), self.Gi)).astype(complex)
+
+    @functools.cached_property
+    def gp(self):
+        d = self.d
+        return d.N * (self.Vh @ (d.Hs.conj().T @ (d.us.T @ self.Gi))).reshape(-1)
+
+    @functools.cached_property
+    def Bp(self):
+        return np.kron((self.Vh @ self.d.b).reshape(-1, 1), np.eye(3))
+
+    @functools.cached_property
+    def BpH(self):
+        return self.Bp.conj().T
 
     # -- the primal side ------------------------------------------------------------------------
     def objective(self, X, v, a) -> float:
@@ -1045,12 +1061,10 @@ def free_relaxed(sd: SlotData, deadline=None, tol=_TOL, order=_RELAX_ORDER):
             continue
         XS, a, mu, gap_abs, it = res
         iters += it
-        X, power_ok, _ = rl.complete(XS, a)              # the power rows first: is the relaxation tight?
-        ok_all = False
-        if power_ok:
-            Xq, ok_all, _ = rl.complete(XS, a, q=d.q)      # then a point meeting the SNR rows as well
-            if ok_all:
-                X = Xq
+        X, ok_all, _ = rl.complete(XS, a, q=d.q)          # every row: power and SNR
+        power_ok = ok_all
+        if not ok_all:                                    # is the relaxation tight (power rows alone)?
+            X, power_ok, _ = rl.complete(XS, a)
         f = sd.objective(X, zero, a)
         z = np.zeros((d.Nt, 3))
         z[:, first] = mu.reshape(d.Nt, S)
