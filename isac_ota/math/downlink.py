@@ -1398,7 +1398,7 @@ _GV_HESS = 1e-3
 _SLOT_WARM_P21 = False
 _SLOT_WARM_POINT = True  # per-slot: last period's point (steered) is an SCA start candidate
 _SLOT_SKIP_P21 = True    # per-slot: after an SCA period, no P2-1 dual (its relaxation was not tight)
-_SLOT_RELAX = True        # per-slot SNR-free step through the one-slot relaxations first (downlink_slot.free_relaxed)
+_SLOT_RELAX = True       # per-slot: the SNR-free step through the slot relaxations first (downlink_slot.free_relaxed)
 
 
 def _steer_point(d: _Data, Wf, vf):
@@ -1543,9 +1543,11 @@ def _finish(d: _Data, W, v, a, hist, it, solver, status, G, t_start, info=None, 
 def _solve_per_slot(d: _Data, cfg, G, t_start, ws, deadline, solver):
     """P2-1 with the per-slot power rows (``downlink_slot``): the reduced problem in X = W us^T.
 
-    fast: the SNR-free dual (3 Nt multipliers); if its optimum meets the true SNR it is optimal
-    ('snr-free').  Otherwise P2-1's own dual from those multipliers (or, after two SNR-active periods,
-    from last period's); a relative gap <= 1e-6 is a certified optimum ('p21-dual').  An uncertified
+    fast: the SNR-free problem through its slot relaxations (``downlink_slot.free_relaxed``: one or
+    two slots' power rows, the rest met in Hs's null space), else its full dual (3 Nt multipliers); if
+    its optimum meets the true SNR it is optimal ('snr-free').  Otherwise P2-1's own dual from those
+    multipliers (or, after two SNR-active periods, from last period's; skipped after an 'sca' period);
+    a relative gap <= 1e-6 is a certified optimum ('p21-dual').  An uncertified
     period returns the best feasible point found when a deadline is set ('time-limit'), else runs the
     SCA (Algorithm 2) with cvxpy in the reduced variables from it ('sca', at most cfg.sca_max_iter
     P2-2 solves).  cvxpy: step 0 and the SCA in the reduced variables.  None when the reduction does
@@ -1600,8 +1602,9 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws, deadline, solver):
     if _SLOT_WARM_P21 and z_act is not None and z_act.size == sd.P + 3 and ws.get("active_run", 0) >= 2:
         z0, tau0 = z_act, ws.get("tau_slot")
     else:
-        # the one-slot relaxations first (Nt x Nt systems, ~10 iterations): usually tight, and then
-        # certified directly or, with an SNR row short, the start of P2-1's dual; else the full dual
+        # the slot relaxations first (Nt x Nt systems, ~10 iterations, for one kept slot): usually
+        # tight, and then certified directly or, with an SNR row short, the start of P2-1's dual;
+        # else the full 3 Nt dual
         rl = dsl.free_relaxed(sd, deadline=deadline) if _SLOT_RELAX else None
         if rl is not None:
             info["ipm_iters"] += rl["iters"]

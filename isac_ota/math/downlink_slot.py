@@ -29,6 +29,14 @@ Cost per interior-point iteration: one (3 Nt) x (3 Nt) complex Cholesky and inve
 Q^-1), an Nt x Nt Cholesky for v and a (3 Nt + 3) real Cholesky.  The loop checks the clock and a
 bounded number of iterations (``_MAX_ITER``); without a certificate the best feasible point found is
 returned with its measured gap (``method = 'p21-dual-uncertified'``), so the work is bounded either way.
+
+Slot relaxations of the SNR-free problem (``SlotRelax``, ``relax_ipm``, ``free_relaxed``): keeping the
+power rows of S < 3 slots only leaves an S Nt-multiplier problem (ordered so the kept slots come first
+in the Cholesky factor, they involve only their own columns of Y = X C^-T); the free columns are fixed
+up to Hs's null space, which a small phase-I barrier uses to meet the dropped rows.  When it does, the
+point is feasible with the relaxation's objective and the relaxation's dual value (a lower bound on the
+full problem) certifies it.  Measured: tight for one slot in 37 of 40 closed-loop periods at N = 50,
+Nt = 60, for two slots in the other 3 (docs/model.md).
 """
 from __future__ import annotations
 
