@@ -1396,8 +1396,6 @@ _BLOW = 1.5
 # the certificate does not depend on it)
 _GV_HESS = 1e-3
 _SLOT_WARM_P21 = False
-_SLOT_WARM_POINT = True  # per-slot: last period's point (steered) is an SCA start candidate
-_SLOT_SKIP_P21 = True    # per-slot: after an SCA period, no P2-1 dual (its relaxation was not tight)
 _SLOT_RELAX = True       # per-slot: the SNR-free step through the slot relaxations first (downlink_slot.free_relaxed)
 
 
@@ -1528,8 +1526,7 @@ def _finish(d: _Data, W, v, a, hist, it, solver, status, G, t_start, info=None, 
     active = bool(np.min(snr) <= d.gamma * (1 + 1e-6)) or info.get("method") in ("p21-dual", "sca")
     w = {"W": W, "v": v, "shape": (d.Nt, d.N), "form": d.form, "snr_active": active,
          # consecutive SNR-active periods: from 2 on the next period skips step 0 (see solve_downlink)
-         "active_run": (ws.get("active_run", 0) + 1 if ws is not None else 1) if active else 0,
-         "method": info.get("method")}
+         "active_run": (ws.get("active_run", 0) + 1 if ws is not None else 1) if active else 0}
     for key in ("z_free", "z_sca", "z_nc", "tau_nc", "z_slot_free", "z_slot", "tau_slot", "z_slot_sca"):   # dual warm starts: keep the last known multipliers
         val = info.get(key)
         if val is None and ws is not None:
@@ -1546,7 +1543,7 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws, deadline, solver):
     fast: the SNR-free problem through its slot relaxations (``downlink_slot.free_relaxed``: one or
     two slots' power rows, the rest met in Hs's null space), else its full dual (3 Nt multipliers); if
     its optimum meets the true SNR it is optimal ('snr-free').  Otherwise P2-1's own dual from those
-    multipliers (or, after two SNR-active periods, from last period's; skipped after an 'sca' period);
+    multipliers (or, after two SNR-active periods, from last period's);
     a relative gap <= 1e-6 is a certified optimum ('p21-dual').  An uncertified
     period returns the best feasible point found when a deadline is set ('time-limit'), else runs the
     SCA (Algorithm 2) with cvxpy in the reduced variables from it ('sca', at most cfg.sca_max_iter
@@ -1633,10 +1630,7 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws, deadline, solver):
             st = sd.steer(Xf, zero)
             offer(*st)
             z0, tau0 = np.concatenate([inf["z"], np.zeros(3)]), None
-    if _SLOT_WARM_POINT and ws is not None and ws.get("W") is not None:
-        offer(*sd.steer(ws["W"] @ d.us.T, ws["v"]))        # last period's point, steered onto this one's rows
-    skip_p21 = _SLOT_SKIP_P21 and ws is not None and ws.get("method") == "sca"
-    if not skip_p21 and (deadline is None or time.perf_counter() < deadline):
+    if deadline is None or time.perf_counter() < deadline:
         res = dsl.slot_ipm(sd, z0=z0, tau0=tau0, deadline=deadline)
         if res is not None:
             X, v, a, inf = res
