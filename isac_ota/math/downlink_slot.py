@@ -891,14 +891,16 @@ class SlotRelax:
         X[:, self.perm] = Xp
         return X
 
-    def complete(self, XS, a, q=None, max_newton=80):
+    def complete(self, XS, a, q=None, max_newton=25):
         """Null-space parts of the free columns (the objective does not see them) such that the free
         slots' power rows hold at a and, with ``q``, every slot's SNR row |b^H X_s|^2 >= q a (the kept
         slots' are fixed by XS; the free ones through the convex restriction Re(conj(e_s) b^H X_s) >=
         sqrt(q a), e_s the phase at th = 0).  Phase I by a barrier method on  min tau  s.t.
         g_i(th) <= tau  (rows normalised: |e_m|^2 / a - 1 and 1 - Re(.)/sqrt(q a)), stopping as soon as
-        every row holds (or min tau > 0 is certain).  Returns (X, ok, smax): the full X, whether all
-        the rows asked for hold, and the largest power row of the free slots."""
+        every row holds (or min tau > 0 is certain).  At most ``max_newton`` Newton steps: measured, every
+        successful completion of the replayed periods (352, N = 10 / 50 / 256) took <= 5, failing ones
+        ran to the old bound of 80 (up to ~20 ms).  Returns (X, ok, smax): the full X, whether all the
+        rows asked for hold, and the largest power row of the free slots."""
         d = self.sd.d
         Cp, Vn, S = self.Cp, self.Vn, self.S
         Nt, k = XS.shape[0], Vn.shape[1]
