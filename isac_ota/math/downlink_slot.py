@@ -29,9 +29,18 @@ Cost per interior-point iteration: one (3 Nt) x (3 Nt) complex Cholesky and inve
 Q^-1), an Nt x Nt Cholesky for v and a (3 Nt + 3) real Cholesky.  The loop checks the clock and a
 bounded number of iterations (``_MAX_ITER``); without a certificate the best feasible point found is
 returned with its measured gap (``method = 'p21-dual-uncertified'``), so the work is bounded either way.
+
+Slot relaxations of the SNR-free problem (``SlotRelax``, ``relax_ipm``, ``free_relaxed``): keeping the
+power rows of S < 3 slots only leaves an S Nt-multiplier problem (ordered so the kept slots come first
+in the Cholesky factor, they involve only their own columns of Y = X C^-T); the free columns are fixed
+up to Hs's null space, which a small phase-I barrier uses to meet the dropped rows.  When it does, the
+point is feasible with the relaxation's objective and the relaxation's dual value (a lower bound on the
+full problem) certifies it.  Measured: tight for one slot in 37 of 40 closed-loop periods at N = 50,
+Nt = 60, for two slots in the other 3 (docs/model.md).
 """
 from __future__ import annotations
 
+import functools
 import math
 import time
 
@@ -51,12 +60,12 @@ _ITER_S: dict = {}
 _SAFETY = 1.25
 
 
-def _note_iter(P: int, seconds: float) -> None:
+def _note_iter(P, seconds: float) -> None:
     old = _ITER_S.get(P)
     _ITER_S[P] = seconds if old is None else 0.7 * old + 0.3 * seconds
 
 
-def _fits(deadline, P: int, n_iter: float = 1.0) -> bool:
+def _fits(deadline, P, n_iter: float = 1.0) -> bool:
     """True when ``n_iter`` more iterations (of the estimated cost for this size) end before ``deadline``."""
     if deadline is None:
         return True
@@ -94,20 +103,37 @@ class SlotData:
         self.sig = sig
         self.V, self.Vh = V, V.conj().T
         self.Nsig = d.N * sig
-        NKp = np.zeros((Nt, 3, Nt, 3), complex)          # N kron(diag(sig), M^-1): 3 x 3 blocks
-        NKp[np.arange(Nt), :, np.arange(Nt), :] = self.Nsig[:, None, None] * self.Gi[None]
-        self.NKp = NKp.reshape(3 * Nt, 3 * Nt)
-        self.gp = d.N * (self.Vh @ (Hs.conj().T @ (us.T @ self.Gi))).reshape(-1)
-        Bp = np.zeros((Nt, 3, 3), complex)               # kron(V^H b, I_3)
-        Bp[:, np.arange(3), np.arange(3)] = (self.Vh @ d.b)[:, None]
-        self.Bp = Bp.reshape(3 * Nt, 3)
-        self.BpH = self.Bp.conj().T
         self.P = 3 * Nt
         self.E = np.concatenate([np.ones(self.P), -d.q * np.ones(3)])
         self.di = np.diag_indices(self.P)
         self.dv = np.diag_indices(Nt)
         self.c_perp = None
         self.ok = True
+
+    # the (3 Nt)-sized data of the full duals, built on first use (a period the slot relaxations
+    # certify never needs them)
+    @functools.cached_property
+    def NKp(self):
+        Nt = self.d.Nt
+        NKp = np.zeros((Nt, 3, Nt, 3), complex)          # N kron(diag(sig), M^-1): 3 x 3 blocks
+        NKp[np.arange(Nt), :, np.arange(Nt), :] = self.Nsig[:, None, None] * self.Gi[None]
+        return NKp.reshape(3 * Nt, 3 * Nt)
+
+    @functools.cached_property
+    def gp(self):
+        d = self.d
+        return d.N * (self.Vh @ (d.Hs.conj().T @ (d.us.T @ self.Gi))).reshape(-1)
+
+    @functools.cached_property
+    def Bp(self):
+        Nt = self.d.Nt
+        Bp = np.zeros((Nt, 3, 3), complex)               # kron(V^H b, I_3)
+        Bp[:, np.arange(3), np.arange(3)] = (self.Vh @ self.d.b)[:, None]
+        return Bp.reshape(3 * Nt, 3)
+
+    @functools.cached_property
+    def BpH(self):
+        return self.Bp.conj().T
 
     # -- the primal side ------------------------------------------------------------------------
     def objective(self, X, v, a) -> float:
@@ -128,7 +154,14 @@ class SlotData:
         if getattr(self, "_wp", None) is None:
             d = self.d
             IP = np.eye(d.N) - self.Ub.T @ self.Ub
-            Hp = np.linalg.pinv(d.Hs)
+            pos = self.sig > 0
+            if np.count_nonzero(pos) and self.sig[pos].min() > 1e-10 * self.sig.max():
+                # Hs^+ from A's eigendecomposition (already at hand; an SVD costs ~0.8 ms at N = 50):
+                # measured within 1.1e-9 of pinv at cond(A) <= 1.7e7 (N = 256); W_perp radiates
+                # nothing either way and the objective sees the error squared
+                Hp = (self.V[:, pos] / self.sig[pos]) @ (self.Vh[pos] @ d.Hs.conj().T)
+            else:
+                Hp = np.linalg.pinv(d.Hs)
             self._wp = Hp @ IP
             R = d.Hs @ self._wp - IP
             self.c_perp = float(d.N * np.vdot(R, R).real)
@@ -846,14 +879,23 @@ class SlotRelax:
         Ubp = sla.solve_triangular(self.Cp, usp, lower=True)
         Msi = np.linalg.inv(usp[:S] @ usp[:S].T)
         Msi = 0.5 * (Msi + Msi.T)
-        self.NKp = (d.N * np.kron(np.diag(sd.sig), Msi)).astype(complex)
-        self.gp = (sd.Vh @ (d.N * (d.Hs.conj().T @ (usp[:S].T @ Msi)))).reshape(-1)
+        self.Msi = Msi
+        self.G = d.N * (d.Hs.conj().T @ (usp[:S].T @ Msi))           # linear term (Nt x S)
         pos = sd.sig > 0
         # the free columns' minimisers: Hs^+ ub_j (min norm) + Vn c_j, Vn = Hs's null space
         HsU = sd.Vh[pos] @ (d.Hs.conj().T @ Ubp[S:].T)
         self.Yzf = sd.V[:, pos] @ (HsU / sd.sig[pos][:, None])        # (Nt, 3 - S)
         self.Vn = sd.V[:, ~pos]
         self.n = S * d.Nt
+        # K = N kron(A, M_S^-1) + diag(mu) in the original basis: unlike the full problem, a kept slot has
+        # active rows (the relaxation is only used when tight), so K stays well conditioned (measured:
+        # x*(mu) within 1e-8 of the eigenbasis solve at N = 50, same outcomes and gaps on the replayed
+        # periods; the gap certificate is second order in that error) and the eigenbasis maps (several
+        # (S Nt) x Nt^2 products a step) are skipped
+        self.orig = _RELAX_ORIG_BASIS
+        if self.orig:
+            self.Kq = d.N * np.kron(sd.A, Msi).astype(complex)
+            self.dn = np.diag_indices(self.n)
 
     def evaluate(self, mu):
         """x*(mu) of the relaxation's Lagrangian: X_S (Nt x S), p = |X_S|^2 (antenna-major) and the
@@ -862,6 +904,19 @@ class SlotRelax:
         Nt = sd.d.Nt
         if np.min(mu) <= 0:
             return None
+        if self.orig:
+            K = self.Kq.copy()
+            K[self.dn] += mu
+            cK, info = _potrf(K, lower=False, clean=False, overwrite_a=True)
+            if info != 0:
+                return None
+            x = _potrs(cK, self.G.reshape(-1), lower=False)[0]
+            Ki = _herm_upper(_potri(cK, lower=False, overwrite_c=False)[0])
+            return dict(x=x, XS=x.reshape(Nt, S), p=x.real ** 2 + x.imag ** 2,
+                        H=2 * np.real(x.conj()[:, None] * Ki * x[None, :]))
+        if getattr(self, "NKp", None) is None:      # the eigenbasis data, on first use
+            self.NKp = (sd.d.N * np.kron(np.diag(sd.sig), self.Msi)).astype(complex)
+            self.gp = (sd.Vh @ self.G).reshape(-1)
         K = self.NKp.copy()
         K4 = K.reshape(Nt, S, Nt, S)
         m = mu.reshape(Nt, S)
@@ -895,14 +950,16 @@ class SlotRelax:
         X[:, self.perm] = Xp
         return X
 
-    def complete(self, XS, a, q=None, max_newton=80):
+    def complete(self, XS, a, q=None, max_newton=25):
         """Null-space parts of the free columns (the objective does not see them) such that the free
         slots' power rows hold at a and, with ``q``, every slot's SNR row |b^H X_s|^2 >= q a (the kept
         slots' are fixed by XS; the free ones through the convex restriction Re(conj(e_s) b^H X_s) >=
         sqrt(q a), e_s the phase at th = 0).  Phase I by a barrier method on  min tau  s.t.
         g_i(th) <= tau  (rows normalised: |e_m|^2 / a - 1 and 1 - Re(.)/sqrt(q a)), stopping as soon as
-        every row holds (or min tau > 0 is certain).  Returns (X, ok, smax): the full X, whether all
-        the rows asked for hold, and the largest power row of the free slots."""
+        every row holds (or min tau > 0 is certain).  At most ``max_newton`` Newton steps: measured, every
+        successful completion of the replayed periods (352, N = 10 / 50 / 256) took <= 5, failing ones
+        ran to the old bound of 80 (up to ~20 ms).  Returns (X, ok, smax): the full X, whether all the
+        rows asked for hold, and the largest power row of the free slots."""
         d = self.sd.d
         Cp, Vn, S = self.Cp, self.Vn, self.S
         Nt, k = XS.shape[0], Vn.shape[1]
@@ -994,10 +1051,15 @@ def relax_ipm(rl: SlotRelax, nu0: float, tol=_TOL, max_iter=_MAX_ITER, deadline=
     """Maximise a slot relaxation's dual (S Nt multipliers, sum(mu) = nu): the Mehrotra loop of
     ``free_ipm``.  (XS, a, mu, nu a - mu.p, iterations) of the best point, or None."""
     n = rl.n
+    key = ("relax", n)                   # its own cost estimate: S Nt x S Nt systems
     z = np.full(n, nu0 / n)
+    if not _fits(deadline, key):
+        return None
+    t_it = time.perf_counter()
     ev = rl.evaluate(z)
     if ev is None:
         return None
+    _note_iter(key, time.perf_counter() - t_it)
     E = np.ones(n)
     a = float(np.max(ev["p"]))
     y = a
@@ -1011,8 +1073,9 @@ def relax_ipm(rl: SlotRelax, nu0: float, tol=_TOL, max_iter=_MAX_ITER, deadline=
             best = (ev["XS"], ap, z.copy(), gap)
         if gap <= tol * nu0 * ap:
             break
-        if deadline is not None and time.perf_counter() >= deadline:
+        if not _fits(deadline, key):
             break
+        t_it = time.perf_counter()
         H = ev["H"]
         g = -ev["p"]
         rd = g - s + y * E
@@ -1041,10 +1104,12 @@ def relax_ipm(rl: SlotRelax, nu0: float, tol=_TOL, max_iter=_MAX_ITER, deadline=
         if en is None:
             break
         z, s, y, ev = zn, s + alpha * ds, y + alpha * dy, en
+        _note_iter(key, time.perf_counter() - t_it)
     XS, a, zb, gap = best
     return XS, a, zb, gap, it
 
 
+_RELAX_ORIG_BASIS = True      # relaxations in the original basis (measured: same outcomes and gaps, 1.3-2.6x faster)
 # the relaxations tried, in order: (kept slots by decreasing ||us_t||, as indices into that order)
 _RELAX_ORDER = ((0,), (1,), (0, 1))
 
@@ -1069,7 +1134,9 @@ def free_relaxed(sd: SlotData, deadline=None, tol=_TOL, order=_RELAX_ORDER):
     iters = 0
     out = None
     for kept in order:
-        if deadline is not None and time.perf_counter() >= deadline:
+        # a few of its iterations and the completion must fit (an interrupted relaxation still gives
+        # a feasible point when its completion meets the power rows)
+        if not _fits(deadline, ("relax", len(kept) * d.Nt), 3.0):
             break
         S = len(kept)
         first = [by_norm[i] for i in kept]
@@ -1079,12 +1146,10 @@ def free_relaxed(sd: SlotData, deadline=None, tol=_TOL, order=_RELAX_ORDER):
             continue
         XS, a, mu, gap_abs, it = res
         iters += it
-        X, power_ok, _ = rl.complete(XS, a)              # the power rows first: is the relaxation tight?
-        ok_all = False
-        if power_ok:
-            Xq, ok_all, _ = rl.complete(XS, a, q=d.q)      # then a point meeting the SNR rows as well
-            if ok_all:
-                X = Xq
+        X, ok_all, _ = rl.complete(XS, a, q=d.q)          # every row: power and SNR
+        power_ok = ok_all
+        if not ok_all:                                    # is the relaxation tight (power rows alone)?
+            X, power_ok, _ = rl.complete(XS, a)
         f = sd.objective(X, zero, a)
         z = np.zeros((d.Nt, 3))
         z[:, first] = mu.reshape(d.Nt, S)
