@@ -130,6 +130,9 @@ def summary_lines(s: Mapping[str, Any]) -> list[str]:
                          + (f"  ({missing} periods without an estimate)" if missing else ""))
     if "min_sensing_snr_db" in s:
         lines.append(f"min sensing SNR      {s['min_sensing_snr_db']:.2f} dB")
+    if s.get("dl_power_w_max") is not None:
+        lines.append(f"max antenna power    {s['dl_power_w_max']:.4f} W  (largest expected per-antenna power of any "
+                     "transmitted slot; the limit is P_BS)")
     if s.get("timings_ms"):
         lines.append("BS median ms         " + ", ".join(f"{k} {v:.3f}" for k, v in s["timings_ms"].items()))
     if "lost_slots" in s:

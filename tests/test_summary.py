@@ -61,3 +61,11 @@ def test_one_printer_for_every_source():
     text = "\n".join(summary_lines(dist))
     assert "clock lockstep  run r1" in text and "lost uplink slots    0" in text and "isac-ota analyze x.mcap" in text
     assert math.isnan(dist["mean_abs_state_error"])          # no POSE heard: nan, printed as such
+
+
+def test_printed_summary_shows_the_transmitted_power():
+    # issue 11: the run's largest per-antenna power is in the text a user reads, not only in --json
+    s = {"controller": "isac-ota", "uavs": 2, "antennas": 8, "periods": 3, "dl_power_w_max": 0.99999999}
+    text = "\n".join(summary_lines(s))
+    assert "max antenna power    1.0000 W" in text
+    assert "max antenna power" not in "\n".join(summary_lines({k: v for k, v in s.items() if k != "dl_power_w_max"}))
