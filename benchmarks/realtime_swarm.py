@@ -186,6 +186,8 @@ def run_one(args, n: int, dl: str, tree: str, extra) -> dict:
     try:
         s = json.loads(r.stdout.strip().splitlines()[-1])
     except (IndexError, ValueError):
+        s = {}
+    if "antennas" not in s:      # the run failed before its summary (start-up): say why, keep the row
         print(r.stderr[-3000:], file=sys.stderr)
         return {**res, **{k: None for k in ROWS if k not in res}}
     bs_final = s.get("process_errors", {})
