@@ -4,8 +4,15 @@ Connects to the topology's router (client mode, its own certificate ``launcher``
 secured), answers the roles' clock queries (isac_ota/runtime/clocksync.py), waits until every role of
 the topology is alive and has reported its clock offset, refuses to start (and stops the roles) when
 a role runs another scenario or, in real time, when an offset exceeds ``emulation.clock_offset_max_ms``,
-then sends CONTROL START, collects POSE / DIAG / SENSING until the last period as `isac-ota run` does,
-sends STOP and prints the same summary (plus each role's clock offset).
+then sends CONTROL START (with the roster: which agent process hosts which UAVs), collects POSE /
+DIAG / SENSING until the last period as `isac-ota run` does, sends STOP and prints the same summary
+(plus each role's clock offset).
+
+A role whose liveliness token goes away mid-run (its host killed, or cut from the router) is said on
+stderr and in a LOG frame (so the recorder's log has it), and so is its return: a role started again
+(``isac-ota host`` on its host) asks the ``start`` queryable for the run's START and rejoins at the
+period the run is at; each outage is in the summary's ``role_outages``.  When no period completes for
+the stall timeout, the run ends with exit 1 naming the roles that are gone.
 """
 from __future__ import annotations
 
@@ -32,8 +39,8 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from deploy.launch import RT_LEAD_S, Collector, _print_summary
-    from deploy.topology import Deployment
+    from deploy.launch import RT_LEAD_S, Collector, _print_summary, _watch_alive
+    from deploy.topology import Deployment, agent_ident
     from isac_ota.protocol import keys
     from isac_ota.protocol.frames import Command, Control
     from isac_ota.runtime.bus import Bus
@@ -61,7 +68,21 @@ def run(args) -> int:
               keys.sense(run_id, pre), f"{keys.root(run_id, pre)}/log/*"):
         bus.subscribe(k)
     expected, clocked = dep.expected_alive(), dep.clocked()
+    roster = {agent_ident(lo, hi): [lo, hi] for lo, hi in dep.agent_ranges()}
+    state: dict = {"start": None, "col": None}   # what the START queryable answers a role started again
+
+    def answer_start():
+        st, col_ = state["start"], state["col"]
+        if st is None:
+            return None
+        k = col_.frontier() if col_ is not None else 0
+        return Control(run_id, 0, 0, "launcher", time.time_ns(), Command.START, K - 1, {**st.config, "k": k})
+
+    bus.serve_start(answer_start)
+    alive_now: set = set()
+    _watch_alive(bus, run_id, pre, alive_now)
     rc, col, t_start, t_end = 0, None, None, None
+    outages = Outages(bus, run_id, expected, alive_now)
     t_begin = time.time()
     try:
         problems = _wait_ready(bus, clock, expected, clocked, args.start_timeout, run_id, pre, em, sha, realtime)
@@ -72,10 +93,12 @@ def run(args) -> int:
         time.sleep(0.5)
         t_start = time.time()
         t0_ns = int((t_start + (RT_LEAD_S if realtime else 0.0)) * 1e9)
-        start = Control(run_id, 0, 0, "launcher", time.time_ns(), Command.START, K - 1, {"t0_ns": t0_ns})
+        start = Control(run_id, 0, 0, "launcher", time.time_ns(), Command.START, K - 1,
+                        {"t0_ns": t0_ns, "roster": roster})
+        col = Collector(sc)
+        state["col"], state["start"] = col, start
         bus.put(start)
         print(f"isac-ota start: START sent, run {run_id}, {K} periods ({em.clock})", file=sys.stderr, flush=True)
-        col = Collector(sc)
         stall = args.stall_timeout or (3 * em.phase_timeout_s + 10.0)
         last_progress = last_start = time.time()
         while not col.complete():
@@ -83,6 +106,7 @@ def run(args) -> int:
                 if col.add(f):
                     last_progress = time.time()
             now = time.time()
+            outages.check(col.frontier())
             if not col.begun() and now - last_start > 1.0:
                 start.t_send_ns = time.time_ns()
                 bus.put(start)   # repeated until every agent has begun (processes ignore duplicates)
@@ -112,6 +136,9 @@ def run(args) -> int:
     if rc:
         return rc
     s = col.summary()
+    outages.check(col.frontier())
+    s["role_outages"] = outages.done + [{"role": r, "gone_period": k, "back_period": None,
+                                         "gone_s": round(time.time() - t, 2)} for r, (t, k) in outages.gone.items()]
     s.update({"mcap": None, "run": run_id, "clock": em.clock, "exit_codes": {},
               "wall_s": t_end - t_start, "launch_s": t_start - t_begin, "logs": None,
               "clock_offsets_ms": {n: r.get("offset_ms") for n, r in sorted(clock.reports.items())},
@@ -126,6 +153,37 @@ def run(args) -> int:
         _print_summary(s)
         print("clock offsets ms     " + ", ".join(f"{n} {v:+.3f}" for n, v in s["clock_offsets_ms"].items()))
     return 0
+
+
+class Outages:
+    """Roles whose liveliness token went away mid-run, and came back: each change said on stderr and
+    as a LOG frame of the launcher (recorded in the run's log), each return counted in ``done``."""
+
+    def __init__(self, bus, run_id: str, expected: set, alive_now: set):
+        self.bus, self.run, self.expected, self.alive_now = bus, run_id, expected, alive_now
+        self.gone: dict[str, tuple[float, int]] = {}   # role -> (since, period)
+        self.done: list[dict] = []
+
+    def _say(self, k: int, level: int, msg: str) -> None:
+        from isac_ota.protocol.frames import Log
+
+        print(f"isac-ota start: {msg}", file=sys.stderr, flush=True)
+        try:
+            self.bus.put(Log(self.run, k, 0, "launcher", time.time_ns(), level, msg, "isac_ota.start"))
+        except Exception as exc:   # noqa: BLE001 - the log line is extra; the summary counts the outage
+            print(f"isac-ota start: cannot publish the LOG frame: {exc}", file=sys.stderr)
+
+    def check(self, k: int) -> None:
+        now = time.time()
+        for r in sorted(self.expected):
+            up = r in self.alive_now
+            if not up and r not in self.gone:
+                self.gone[r] = (now, k)
+                self._say(k, 30, f"role {r} gone at period {k} (its host stopped or lost the router)")
+            elif up and r in self.gone:
+                t, k0 = self.gone.pop(r)
+                self.done.append({"role": r, "gone_period": k0, "back_period": k, "gone_s": round(now - t, 2)})
+                self._say(k, 30, f"role {r} back at period {k} after {now - t:.1f} s (gone at period {k0})")
 
 
 def _alive(bus, run_id, prefix) -> set:

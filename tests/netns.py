@@ -9,10 +9,15 @@ twice).  Frames are whole Ethernet frames: TCP's own retransmission and congesti
 the loss as on a real link.  The hosts' veths have checksum, TSO and GSO offloads off (SIOCETHTOOL)
 so every frame the hub forwards is a complete, checksummed, MTU-sized packet.
 
+A link goes down for a window (``Lab.link_down(i, seconds)``): the hub drops every frame from or to
+host ``i``'s port until then (counted apart, printed at exit), as a pulled cable would; TCP above it
+retransmits when the link is back.  Requests reach the hub as lines ``<port> <seconds>`` in its
+``--ctl`` file, read on SIGUSR1.
+
 Addresses exist only inside these namespaces; ``Lab.close`` (also at exit, and from a finally) deletes
 them and the hub, whatever happened.
 
-    python tests/netns.py hub --ports p0,p1 --delay-ms 10 --jitter-ms 2 --loss 0.05 --seed 1
+    python tests/netns.py hub --ports p0,p1 --delay-ms 10 --jitter-ms 2 --loss 0.05 --seed 1 --ctl /tmp/ctl
     python tests/netns.py offload-off eth0
 """
 from __future__ import annotations
@@ -61,6 +66,9 @@ class Lab:
         self.hub = None
         self.procs: list = []
         self.params = (delay_ms, jitter_ms, loss, seed)
+        self.ctl = f"/tmp/{self.tag}-hub.ctl"
+        self.hub_log = f"/tmp/{self.tag}-hub.log"   # a file, not a pipe: a full pipe nobody reads would stall
+        self._hub_report = ""                       # the hub (and with it every link)
         atexit.register(self.close)
         try:
             self._make()
@@ -87,12 +95,29 @@ class Lab:
         d, j, l, s = self.params
         self.hub = subprocess.Popen(["ip", "netns", "exec", self.hub_ns, sys.executable, os.path.abspath(__file__),
                                      "hub", "--ports", ",".join(ports), "--delay-ms", str(d), "--jitter-ms", str(j),
-                                     "--loss", str(l), "--seed", str(s)],
-                                    stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                    start_new_session=True)
+                                     "--loss", str(l), "--seed", str(s), "--ctl", self.ctl],
+                                    stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                    stderr=open(self.hub_log, "wb"), start_new_session=True)
         time.sleep(0.3)
         if self.hub.poll() is not None:
-            raise RuntimeError(f"hub exited: {self.hub.stderr.read().decode()[-2000:]}")
+            raise RuntimeError(f"hub exited: {self.hub_report()[-2000:]}")
+
+    def link_down(self, host: int, seconds: float) -> None:
+        """Host ``host``'s link drops every frame, both ways, for ``seconds`` from now."""
+        import signal
+
+        with open(self.ctl, "w") as fh:
+            fh.write(f"p{host} {seconds}\n")
+        os.kill(self.hub.pid, signal.SIGUSR1)
+
+    def hub_report(self) -> str:
+        """What the hub said: the links taken down, and at exit its counts (forwarded / dropped /
+        dropped while a link was down)."""
+        try:
+            with open(self.hub_log, errors="replace") as fh:
+                return fh.read().strip()
+        except OSError:
+            return self._hub_report
 
     def exec(self, ns: str, argv, check=False, **kw):
         return subprocess.run(["ip", "netns", "exec", ns, *argv], capture_output=True, text=True, check=check, **kw)
@@ -138,6 +163,12 @@ class Lab:
                 except ProcessLookupError:
                     pass
         self.procs, self.hub = [], None
+        self._hub_report = self.hub_report()
+        for path in (self.ctl, self.hub_log):
+            try:
+                os.unlink(path)
+            except OSError:
+                pass
         for ns in self.hosts + [self.hub_ns]:
             _ip("netns", "del", ns, check=False)
 
@@ -160,7 +191,7 @@ def offload_off(ifname: str) -> None:
     s.close()
 
 
-def hub(ports, delay_ms: float, jitter_ms: float, loss: float, seed: int) -> None:
+def hub(ports, delay_ms: float, jitter_ms: float, loss: float, seed: int, ctl: str | None = None) -> None:
     """A learning switch over AF_PACKET with per-frame delay, jitter and loss (see the module doc)."""
     import heapq
     import random
@@ -183,12 +214,28 @@ def hub(ports, delay_ms: float, jitter_ms: float, loss: float, seed: int) -> Non
     seq = 0
     running = [True]
     signal.signal(signal.SIGTERM, lambda *_: running.__setitem__(0, False))
+    down_until = [0.0] * len(ports)   # a port's link is down (every frame dropped) until then
+
+    def on_usr1(*_):
+        try:
+            for line in open(ctl or "").read().split("\n"):
+                if line.strip():
+                    name, secs = line.split()
+                    down_until[ports.index(name)] = time.monotonic() + float(secs)
+                    print(f"hub: {name} down for {float(secs):g} s", file=sys.stderr, flush=True)
+        except (OSError, ValueError) as exc:
+            print(f"hub: bad link-down request: {exc}", file=sys.stderr, flush=True)
+
+    signal.signal(signal.SIGUSR1, on_usr1)
     d, j = delay_ms / 1e3, jitter_ms / 1e3
-    fwd = dropped = 0
+    fwd = dropped = down = 0
     while running[0]:
         now = time.monotonic()
         while heap and heap[0][0] <= now:
             _, _, out, frame = heapq.heappop(heap)
+            if down_until[out] > now:   # the link went down while the frame was in flight
+                down += 1
+                continue
             try:
                 socks[out].send(frame)
                 fwd += 1
@@ -206,18 +253,24 @@ def hub(ports, delay_ms: float, jitter_ms: float, loss: float, seed: int) -> Non
                     break
                 if addr[2] == PACKET_OUTGOING:
                     continue
+                if down_until[i] > now:
+                    down += 1
+                    continue
                 src, dst = frame[6:12], frame[0:6]
                 where[src] = i
                 outs = [where[dst]] if dst in where else [k for k in range(len(socks)) if k != i]
                 for o in outs:
                     if o == i:
                         continue
+                    if down_until[o] > now:
+                        down += 1
+                        continue
                     if loss and rng.random() < loss:
                         dropped += 1
                         continue
                     seq += 1
                     heapq.heappush(heap, (now + d + (rng.random() * j if j else 0.0), seq, o, frame))
-    print(f"hub: forwarded {fwd}, dropped {dropped}", file=sys.stderr)
+    print(f"hub: forwarded {fwd}, dropped {dropped}, dropped while a link was down {down}", file=sys.stderr)
 
 
 if __name__ == "__main__":
@@ -231,10 +284,11 @@ if __name__ == "__main__":
     h.add_argument("--jitter-ms", type=float, default=0.0)
     h.add_argument("--loss", type=float, default=0.0)
     h.add_argument("--seed", type=int, default=1)
+    h.add_argument("--ctl", help="link-down requests (<port> <seconds> lines), read on SIGUSR1")
     o = sub.add_parser("offload-off")
     o.add_argument("ifname")
     a = ap.parse_args()
     if a.cmd == "hub":
-        hub(a.ports.split(","), a.delay_ms, a.jitter_ms, a.loss, a.seed)
+        hub(a.ports.split(","), a.delay_ms, a.jitter_ms, a.loss, a.seed, a.ctl)
     else:
         offload_off(a.ifname)

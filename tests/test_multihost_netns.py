@@ -157,3 +157,114 @@ def test_a_host_stopped_mid_run_stops_the_run_with_its_roles_named(tmp_path):
         lab.close()
     assert rc == 1 and s is None
     assert "no progress for 8 s" in logs["start"] and "gone: ['agent/agent-5-9']" in logs["start"], logs["start"]
+
+
+def _bs_diag_times_and_poses(path):
+    """From the run's MCAP: the BS DIAGs' log times and lost slots by period, which UAVs' POSE each
+    period has, the launcher's LOG lines."""
+    from isac_ota.mcaplog.read import LogReader
+    from isac_ota.protocol.schema import Kind
+
+    bs_t, bs_lost, have, logs = {}, {}, {}, []
+    for m in LogReader(path, kinds=[Kind.DIAG, Kind.POSE, Kind.POSE_BATCH, Kind.LOG]):
+        f = m.frame
+        if f is None:
+            continue
+        if f.KIND == Kind.DIAG and f.sender == "bs" and not f.extra.get("final"):
+            bs_t[f.period] = m.log_time_ns / 1e9
+            bs_lost[f.period] = f.lost_slots
+        elif f.KIND == Kind.POSE:
+            have.setdefault(f.period, set()).add(f.uav)
+        elif f.KIND == Kind.POSE_BATCH:
+            have.setdefault(f.period, set()).update(int(n) for n in f.uavs)
+        elif f.KIND == Kind.LOG and f.sender == "launcher":
+            logs.append(f.message)
+    return bs_t, bs_lost, have, logs
+
+
+def test_link_down_3s_then_a_host_killed_and_restarted(tmp_path):
+    """Mid-run, h2's link (agents 0-4) drops every frame for 3 s; then h3's host (agents 5-9, its
+    whole process group) is killed with SIGKILL and started again.  Lockstep: the run waits out the
+    link (TCP retransmits; nothing lost, one period takes the 3 s), the restarted agents get the run's
+    START from the coordinator and rejoin; the run finishes with exit 0.  The MCAP accounts for every
+    gap: each period without all ten POSEs lies inside the outage the coordinator recorded (its LOG
+    frames are in the log too), and the lost slots are counted."""
+    import signal
+    import threading
+    import time
+
+    lab = netns.Lab(4, delay_ms=5.0, seed=7)
+    procs: dict = {}
+    events: dict = {}
+
+    def spawn(host, argv, log_path):
+        p = lab_spawn(lab)(host, argv, log_path)
+        procs[host] = p
+        procs.setdefault("argv-" + host, argv)
+        return p
+
+    def faults():
+        start_log = tmp_path / "start.json"
+        t_end = time.time() + 240
+        while time.time() < t_end and not (start_log.exists() and "START sent" in start_log.read_text(errors="replace")):
+            time.sleep(0.05)
+        if time.time() >= t_end:
+            return
+        time.sleep(1.0)
+        events["down"] = time.time()
+        lab.link_down(2, 3.0)
+        time.sleep(3.0 + 1.0)
+        events["kill"] = time.time()
+        os.killpg(procs["h3"].pid, signal.SIGKILL)
+        procs["h3"].wait(10)
+        time.sleep(0.5)
+        events["restart"] = time.time()
+        procs["h3-again"] = lab_spawn(lab)("h3", procs["argv-h3"], str(tmp_path / "h3-again.log"))
+
+    # a period crosses h2's and h3's links twice (uplink to the air on h1, downlink back): >= 10 ms, so
+    # 1200 periods last >= 12 s, past the faults (done ~5.5 s after START, + the restart) on any machine
+    K = 1200
+    try:
+        topo = write_topology(tmp_path / "topo.toml", "ns5", ROUTER, HOSTS,
+                              {**SC, "swarm.periods": K, "emulation.phase_timeout_s": 1.0})
+        t = threading.Thread(target=faults, daemon=True)
+        t.start()
+        rc, s, states, logs, host_rc = run_deployment(topo, tmp_path, [h for h, _, _ in HOSTS], spawn, timeout=300,
+                                                      router_host="h1", start_extra=["--stall-timeout", "60"])
+        t.join(30)
+        again = procs.get("h3-again")
+        if again is not None:
+            try:
+                again.wait(30)
+            except subprocess.TimeoutExpired:
+                pass
+    finally:
+        lab.close()
+    hub = lab.hub_report()
+    print(f"\nhub: {hub}")
+    assert "restart" in events, events
+    assert rc == 0 and s is not None, logs["start"][-4000:]
+    assert again is not None and again.returncode == 0, open(tmp_path / "h3-again.log").read()[-3000:]
+    # the link was really down (frames dropped at the hub), and lockstep waited it out
+    assert "p2 down for 3 s" in hub and int(hub.rsplit("link was down ", 1)[1].split()[0]) > 0, hub
+    outs = s["role_outages"]
+    assert [o["role"] for o in outs] == ["agent/agent-5-9"], outs   # the link did not cost h2 its session
+    o = outs[0]
+    assert 0 < o["gone_period"] <= o["back_period"] < K, o
+    assert "role agent/agent-5-9 gone at period" in logs["start"] and "back at period" in logs["start"]
+    assert s["lost_slots"] > 0 and s["periods_with_control"] > o["back_period"] - o["gone_period"]
+    # the log: every period with a UAV's POSE missing is inside the recorded outage; the outage is in it
+    bs_t, bs_lost, have, launcher_logs = _bs_diag_times_and_poses(str(tmp_path / "ns5.mcap"))
+    gaps = sorted(k for k in range(K + 1) if have.get(k, set()) != set(range(N)))
+    down = [k for k, t in bs_t.items() if events["down"] <= t <= events["down"] + 4.0]
+    print(f"link down 3 s + h3 killed/restarted: wall {s['wall_s']:.1f} s, outage {o}, lost slots "
+          f"{s['lost_slots']} (BS DIAGs in the log: {sum(bs_lost.values())}; in the 3 s link outage "
+          f"{sum(bs_lost[k] for k in down)} over periods {down[:1]}..{down[-1:]}), periods without every POSE "
+          f"in the log: {len(gaps)} ({gaps[:1]}..{gaps[-1:]})")
+    assert gaps, "a killed agent's periods cannot all have POSEs"
+    assert all(o["gone_period"] - 2 <= k <= o["back_period"] + 2 for k in gaps), (gaps, o)
+    assert any("gone at period" in m for m in launcher_logs) and any("back at period" in m for m in launcher_logs)
+    # the link outage (longer than the 1 s phase timeout): the slots it cost are in the BS's DIAGs
+    assert down and sum(bs_lost[k] for k in down) > 0, (down, {k: bs_lost[k] for k in down})
+    assert sum(bs_lost.values()) == s["lost_slots"]
+    assert len(bs_t) == K and np.all(np.isfinite(states[K]))
