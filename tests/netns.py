@@ -228,7 +228,7 @@ def hub(ports, delay_ms: float, jitter_ms: float, loss: float, seed: int, ctl: s
 
     signal.signal(signal.SIGUSR1, on_usr1)
     d, j = delay_ms / 1e3, jitter_ms / 1e3
-    fwd = dropped = down = 0
+    fwd = dropped = down = errors = 0
     while running[0]:
         now = time.monotonic()
         while heap and heap[0][0] <= now:
@@ -251,6 +251,9 @@ def hub(ports, delay_ms: float, jitter_ms: float, loss: float, seed: int, ctl: s
                     frame, addr = s.recvfrom(65535)
                 except BlockingIOError:
                     break
+                except OSError:   # ENETDOWN once, after `ip link set <port> down`: the socket works
+                    errors += 1   # again when the port is up (an uncaught one ended the hub, and with
+                    break         # it every link, for good: the likely cause of session 4's stalled link-down trial)
                 if addr[2] == PACKET_OUTGOING:
                     continue
                 if down_until[i] > now:
@@ -270,7 +273,8 @@ def hub(ports, delay_ms: float, jitter_ms: float, loss: float, seed: int, ctl: s
                         continue
                     seq += 1
                     heapq.heappush(heap, (now + d + (rng.random() * j if j else 0.0), seq, o, frame))
-    print(f"hub: forwarded {fwd}, dropped {dropped}, dropped while a link was down {down}", file=sys.stderr)
+    print(f"hub: forwarded {fwd}, dropped {dropped}, dropped while a link was down {down}, port errors {errors}",
+          file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -159,6 +159,22 @@ def test_a_host_stopped_mid_run_stops_the_run_with_its_roles_named(tmp_path):
     assert "no progress for 8 s" in logs["start"] and "gone: ['agent/agent-5-9']" in logs["start"], logs["start"]
 
 
+def test_the_hub_survives_a_link_set_down_and_up():
+    """`ip link set <port> down` makes the hub's AF_PACKET recv fail once (ENETDOWN): the hub must go
+    on (it used to die, and every link with it, for good: the likely cause of session 4's stalled
+    link-down trial, whose code is gone)."""
+    lab = netns.Lab(2, seed=7)
+    try:
+        for ns, dev in ((lab.hub_ns, "p1"), (lab.hosts[1], "eth0")):
+            subprocess.run(["ip", "-n", ns, "link", "set", dev, "down"], check=True)
+            subprocess.run(["ip", "-n", ns, "link", "set", dev, "up"], check=True)
+            assert lab.hub.poll() is None, lab.hub_report()
+            rtt = lab.rtt_ms(1, 0, count=3)
+            assert 0 < rtt < 1000, rtt
+    finally:
+        lab.close()
+
+
 def _bs_diag_times_and_poses(path):
     """From the run's MCAP: the BS DIAGs' log times and lost slots by period, which UAVs' POSE each
     period has, the launcher's LOG lines."""
