@@ -205,6 +205,8 @@ class VehicleConfig:
     stale_s: float = _f(0.5, lo=0.0, lo_open=True, hi=60.0, doc="real time: an acceleration / velocity setpoint the agent has not renewed for this long is replaced by a zero-velocity hold (a stalled agent never keeps accelerating a vehicle; the keep-alive re-sends a fresh one)")
     on_exit: str = _f("hold", choices=("hold", "land"), doc="end of run, Ctrl-C, abort: every airborne vehicle is handed back in hold (ArduPilot BRAKE, else GUIDED position hold; PX4 HOLD) or land (ArduPilot LAND, PX4 AUTO.LAND)")
     external_lockstep: str = _f("refuse", choices=("refuse", "pace"), doc="backend mavlink with clock lockstep (the autopilot runs on its own wall clock): refuse (use --clock realtime), or pace every period to at least dt of wall time")
+    signing: str = _f("off", choices=("off", "on"), doc="MAVLink 2 message signing between agent and vehicle: on: the agent signs everything it sends with vehicle.signing_key; the built-in vehicle then ignores and counts unsigned or wrongly signed messages (SET_POSITION_TARGET_* counted apart); ArduPilot after SETUP_SIGNING with the same key (docs/security.md); off: the bytes on the wire are unchanged")
+    signing_key: str = _f("", doc="vehicle.signing = on: the 32-byte secret key, as 64 hex digits or the path of a file holding them (or the 32 raw bytes); a hex key is stored in the run's log only as its fingerprint sha256:<16 hex>")
 
 
 @dataclass(frozen=True)
@@ -308,6 +310,12 @@ class Scenario:
             if "/" in link and int(link.split("/")[1]) >= N:
                 raise ConfigError(f"emulation.link_overrides: link {link!r} names UAV "
                                   f"{link.split('/')[1]}, but swarm.uavs = {N} (UAVs 0..{N - 1})")
+        if self.vehicle.signing == "on":
+            if not self.vehicle.signing_key:
+                raise ConfigError("vehicle.signing = 'on' needs vehicle.signing_key (64 hex digits, or a key file)")
+            if self.vehicle.backend == "integrator":
+                raise ConfigError("vehicle.signing = 'on' needs vehicle.backend builtin or mavlink (the integrator "
+                                  "backend has no MAVLink link to sign)")
         if self.vehicle.homes == "list":
             n_homes = len(json.loads(self.vehicle.home_list or "[]"))
             if n_homes != N:
@@ -483,8 +491,67 @@ def _prefix(value, name: str) -> str:
     return v
 
 
+_HEX_KEY = re.compile(r"[0-9a-fA-F]{64}")
+_KEY_FINGERPRINT = re.compile(r"sha256:[0-9a-f]{16}")
+
+
+def _key_bytes(data: bytes, where: str) -> bytes:
+    """A 32-byte MAVLink signing key from 32 raw bytes or 64 hex digits (surrounding white space ignored)."""
+    text = data.strip()
+    if _HEX_KEY.fullmatch(text.decode("ascii", "replace")):
+        return bytes.fromhex(text.decode("ascii"))
+    if len(data) == 32:
+        return bytes(data)
+    raise ConfigError(f"{where} must be a 32-byte key: 64 hex digits or 32 raw bytes (got {len(data)} bytes)")
+
+
+def _signing_key(value, name: str) -> str:
+    """'' (none), 64 hex digits, a fingerprint (a log's redacted key: not usable), or a readable key file."""
+    v = str(value).strip()
+    if not v or _HEX_KEY.fullmatch(v) or _KEY_FINGERPRINT.fullmatch(v):
+        return v
+    if all(c in "0123456789abcdefABCDEF" for c in v) and len(v) < 200:
+        raise ConfigError(f"{name}: a hex key must have 64 hex digits (32 bytes), got {len(v)}")
+    try:
+        with open(v, "rb") as fh:
+            data = fh.read(4096)
+    except OSError as exc:
+        raise ConfigError(f"{name}: cannot read the key file {v!r}: {exc.strerror}") from None
+    _key_bytes(data, f"{name} (file {v!r})")
+    return v
+
+
+def mavlink_signing_key(vehicle) -> bytes | None:
+    """The MAVLink 2 signing key of ``scenario.vehicle`` (None: signing off)."""
+    if vehicle.signing != "on":
+        return None
+    v = vehicle.signing_key
+    if _HEX_KEY.fullmatch(v):
+        return bytes.fromhex(v)
+    if _KEY_FINGERPRINT.fullmatch(v):
+        raise ConfigError(f"vehicle.signing_key = {v!r} is a fingerprint (a run log's record of the key), not a "
+                          "key: give the key (64 hex digits or a key file)")
+    try:
+        with open(v, "rb") as fh:
+            return _key_bytes(fh.read(4096), f"vehicle.signing_key (file {v!r})")
+    except OSError as exc:
+        raise ConfigError(f"vehicle.signing_key: cannot read the key file {v!r}: {exc.strerror}") from None
+
+
+def redact_secrets(scenario: dict) -> dict:
+    """A scenario dict fit for a log: a hex signing key replaced by its fingerprint (a key file's path stays)."""
+    import copy
+    import hashlib
+
+    out = copy.deepcopy(scenario)
+    veh = out.get("vehicle")
+    if isinstance(veh, dict) and isinstance(veh.get("signing_key"), str) and _HEX_KEY.fullmatch(veh["signing_key"]):
+        veh["signing_key"] = "sha256:" + hashlib.sha256(bytes.fromhex(veh["signing_key"])).hexdigest()[:16]
+    return out
+
+
 _SPECIAL = {"emulation.link_overrides": _link_overrides, "vehicle.home_list": _home_list,
-            "emulation.prefix": _prefix}
+            "emulation.prefix": _prefix, "vehicle.signing_key": _signing_key}
 
 
 def _describe(meta) -> str:

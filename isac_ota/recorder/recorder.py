@@ -270,6 +270,9 @@ class Recorder:
             self._stop_at = time.monotonic() + self.linger
 
     def _write_config(self, scenario: dict, source: str) -> None:
+        from isac_ota.config import redact_secrets
+
+        scenario = redact_secrets(scenario) if isinstance(scenario, dict) else scenario
         self._writer.add_metadata("run_config", {
             "json": json.dumps(scenario, sort_keys=True, default=str), "run": self.run, "prefix": self.prefix,
             "protocol_version": str(PROTOCOL_VERSION), "source": source})

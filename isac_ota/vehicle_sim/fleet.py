@@ -11,8 +11,11 @@ def server_options(scenario, **faults):
 
     from .server import ServerOptions
 
+    from isac_ota.config import mavlink_signing_key
+
     vc = scenario.vehicle
-    return ServerOptions.from_profile(load(vc.profile), boot=vc.boot, ekf_delay=vc.ekf_delay_s, **faults)
+    return ServerOptions.from_profile(load(vc.profile), boot=vc.boot, ekf_delay=vc.ekf_delay_s,
+                                      signing_key=mavlink_signing_key(vc), **faults)
 
 
 def host_servers(scenario, ids, listen: str = "tcpin:127.0.0.1:0", faults: dict | None = None,

@@ -40,6 +40,11 @@ GPS at ``ekf_ready_delay``), ``disarm_delay`` (auto-disarm on the ground, "Disar
 boot STATUSTEXTs with their severities).  PX4 (``autopilot="px4"``): OFFBOARD only after setpoints
 streamed, offboard loss -> AUTO_RTL (the model's timeout_action "rtl"), AUTO LOITER / RTL / LAND modes.
 
+MAVLink 2 signing (``ServerOptions.signing_key``, scenario ``vehicle.signing``): the vehicle signs what it
+sends and, as ArduPilot does once SETUP_SIGNING gave it a key, ignores every message that is unsigned
+or signed with another key (RADIO_STATUS excepted); ``signing_stats()`` counts them, the rejected
+SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT apart.  Signing off: nothing changes on the wire.
+
 Fault injection (:class:`ServerOptions`): ``no_heartbeat`` (never sends anything at all),
 ``ignore_commands`` (heartbeats but never an ACK), ``silence_after`` (all output stops after T s:
 heartbeat loss), ``refuse_arm``, ``reject_guided`` (GUIDED / OFFBOARD DENIED).
@@ -97,6 +102,7 @@ class ServerOptions:
     disarm_delay: float = 0.0              # armed on the ground this long -> disarm (0: never)
     sys_status: bool = True                # SYS_STATUS at 1 Hz without being asked
     boot_texts: bool = False               # ArduPilot's boot STATUSTEXTs
+    signing_key: bytes | None = None       # MAVLink 2 signing: unsigned / wrongly signed input ignored
 
     @classmethod
     def from_profile(cls, profile, boot: str = "simple", ekf_delay: float | None = None,
@@ -160,6 +166,12 @@ class VehicleServer:
         self.custom_mode = PX4_HOLD if self.px4 else ARDU_STABILIZE
         self.conn = mavutil.mavlink_connection(listen, source_system=self.sysid,
                                                source_component=self.compid)
+        self.rejected: dict[int, int] = {}          # signing: msg id -> messages ignored (unsigned / bad sig)
+        if self.opt.signing_key is not None:
+            if len(self.opt.signing_key) != 32:
+                raise ValueError("signing_key must be 32 bytes")
+            self.conn.setup_signing(self.opt.signing_key, sign_outgoing=True,
+                                    allow_unsigned_callback=self._accept_unsigned)
         self._lock = threading.RLock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -337,6 +349,32 @@ class VehicleServer:
     _DATA_STREAMS = {mavlink.MAV_DATA_STREAM_POSITION: (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
                                                         MSG_GLOBAL_POSITION_INT),
                      mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: (MSG_SYS_STATUS,)}
+
+    # ---- signing ------------------------------------------------------------------------------
+    _SETPOINT_IDS = (mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED,
+                     mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT)
+
+    def _accept_unsigned(self, _mav, msg_id: int) -> bool:
+        """pymavlink asks for every message without a valid signature: only RADIO_STATUS passes
+        (as in ArduPilot); the rest is counted and dropped (pymavlink then yields BAD_DATA)."""
+        if msg_id == mavlink.MAVLINK_MSG_ID_RADIO_STATUS:
+            return True
+        self.rejected[msg_id] = self.rejected.get(msg_id, 0) + 1
+        if msg_id in self._SETPOINT_IDS and self.rejected[msg_id] in (1, 10, 100, 1000):
+            print(f"vehicle {self.sysid}: ignored {self.rejected[msg_id]} unsigned or wrongly signed "
+                  f"{mavlink.mavlink_map[msg_id].msgname}", file=sys.stderr, flush=True)
+        return False
+
+    def signing_stats(self) -> dict | None:
+        """None with signing off; else the messages ignored (unsigned or wrongly signed), the
+        setpoints among them, and pymavlink's good / bad signature counts."""
+        if self.opt.signing_key is None:
+            return None
+        sg = self.conn.mav.signing
+        return {"rejected": int(sum(self.rejected.values())),
+                "rejected_setpoints": int(sum(self.rejected.get(i, 0) for i in self._SETPOINT_IDS)),
+                "bad_signature": int(sg.badsig_count), "good_signature": int(sg.goodsig_count),
+                "rejected_by_id": {str(k): v for k, v in sorted(self.rejected.items())}}
 
     # ---- incoming -----------------------------------------------------------------------------
     def _for_me(self, m) -> bool:

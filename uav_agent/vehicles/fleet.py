@@ -5,7 +5,7 @@ from __future__ import annotations
 import threading
 import time
 
-from isac_ota.config import ConfigError
+from isac_ota.config import ConfigError, mavlink_signing_key
 from isac_ota.fleet import command_timeout, connection, homes, lockstep, start_points, sysid
 
 
@@ -43,6 +43,7 @@ def mavlink_options(scenario, i: int, *, lockstep: bool, progress=None):
                           lockstep=lockstep,
                           position_tolerance=vc.start_tolerance,
                           speed_tolerance=vc.start_tolerance,
+                          signing_key=mavlink_signing_key(vc),
                           progress=progress)
 
 

@@ -92,6 +92,7 @@ class MavlinkOptions:
     speed_tolerance: float = 0.15           # m/s, arrival at the start point
     settle_time: float = 1.0                # s (vehicle time) within both tolerances before start() returns
     progress: Callable[[str], None] | None = None   # progress sink (default: stderr)
+    signing_key: bytes | None = None        # MAVLink 2 signing: everything sent is signed with it
 
 
 class MavlinkVehicle:
@@ -448,6 +449,11 @@ class MavlinkVehicle:
                 if isinstance(e, ValueError) or time.monotonic() + 0.2 > deadline:
                     raise VehicleTimeout(f"cannot open {self.conn_str}: {last_err}") from e
                 time.sleep(0.2)
+        if self.opt.signing_key is not None:
+            # sign everything sent; replies are taken signed or not (pymavlink counts good / bad
+            # signatures): the vehicle authenticates the agent's commands, not the other way round
+            link.setup_signing(self.opt.signing_key, sign_outgoing=True,
+                               allow_unsigned_callback=lambda _mav, _msgid: True)
         # pymavlink's TCP link prints and spins on EOF/reset; make it report the link as down instead
         if isinstance(link, mavutil.mavtcp):
             link.handle_eof = link.handle_disconnect = (lambda lk=link: self._on_link_lost(lk))
