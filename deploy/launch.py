@@ -366,6 +366,8 @@ def run(args) -> int:
         return rc
     summary = col.summary()
     summary["role_outages"] = col.outages
+    if sc.vehicle.signing == "on" and vehicle_hosts:
+        summary["vehicle_signing"] = vehicle_signing_summary(tmp)
     summary["not_recorded"] = col.not_recorded()
     if probe is not None:
         summary.update(platform_summary(summary, probe_path, t0_ns / 1e9, sc.swarm.dt, t_end_wall - t_start_wall,
@@ -460,8 +462,10 @@ def _start_vehicle_hosts(sc, args, scen_path, tmp, hosts: list, timeout: float =
     files = []
     for lo, hi in agent_ranges(sc.swarm.uavs, args.agents_per_process):
         path = os.path.join(tmp, f"vehicles-{lo}-{hi}.json")
+        stats = os.path.join(tmp, f"vehicles-{lo}-{hi}.stats.json")
         hosts.append(Child(f"vehicles-{lo}-{hi}", ["vehicle", "--fleet", "--scenario-json", scen_path,
-                                                   "--ids", f"{lo}-{hi}", "--urls-out", path, *faults], tmp))
+                                                   "--ids", f"{lo}-{hi}", "--urls-out", path,
+                                                   "--stats-out", stats, *faults], tmp))
         files.append(path)
     urls: dict = {}
     t_end = time.time() + timeout
@@ -478,6 +482,22 @@ def _start_vehicle_hosts(sc, args, scen_path, tmp, hosts: list, timeout: float =
             raise RuntimeError(f"vehicle hosts not serving after {timeout:.0f} s: {files}")
         time.sleep(0.05)
     return urls
+
+
+def vehicle_signing_summary(tmp: str) -> dict:
+    """The built-in vehicles' MAVLink signing counts (their hosts' --stats-out files, written at exit):
+    messages ignored as unsigned or wrongly signed, setpoints among them, per UAV where any."""
+    per: dict = {}
+    for name in sorted(os.listdir(tmp)):
+        if name.startswith("vehicles-") and name.endswith(".stats.json"):
+            try:
+                with open(os.path.join(tmp, name)) as fh:
+                    per.update(json.load(fh))
+            except (OSError, ValueError):
+                continue
+    return {"vehicles": len(per), "rejected": sum(v["rejected"] for v in per.values()),
+            "rejected_setpoints": sum(v["rejected_setpoints"] for v in per.values()),
+            "rejected_by_uav": {n: v["rejected"] for n, v in per.items() if v["rejected"]}}
 
 
 def _watch_alive(bus, run_id: str, prefix: str, alive_now: set) -> None:

@@ -167,3 +167,36 @@ def test_the_log_holds_only_a_fingerprint_of_a_hex_key():
     sc = Scenario.from_dict(red)   # a log's scenario still loads (analysis), but cannot sign
     with pytest.raises(ConfigError, match="fingerprint"):
         mavlink_signing_key(sc.vehicle)
+
+
+def test_isac_ota_run_signed_end_to_end(tmp_path):
+    """`isac-ota run` on built-in vehicles with vehicle.signing on: every vehicle verifies, nothing is
+    ignored (0 in the summary), the trajectory is the unsigned run's bit for bit, and the log's
+    run_config holds the key's fingerprint, not the key."""
+    import json
+    import subprocess
+    import sys
+
+    from isac_ota.mcaplog.read import LogReader
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    base = ["--uavs", "4", "--antennas", "16", "--set", "radar.music_grid=256", "--periods", "60",
+            "--downlink", "ideal", "--set", "vehicle.profile=ideal", "--json", "--no-foxglove"]
+    out = {}
+    for name, extra in (("plain", []), ("signed", ["--set", "vehicle.signing=on", "--set",
+                                                    f"vehicle.signing_key={KEY.hex()}"])):
+        states = tmp_path / f"{name}.npy"
+        p = subprocess.run([sys.executable, "-m", "deploy.cli", "run", *base, *extra, "--states-out", str(states),
+                            "--out", str(tmp_path / f"{name}.mcap")], cwd=root, capture_output=True, text=True,
+                           timeout=170)
+        assert p.returncode == 0, p.stderr[-4000:]
+        out[name] = (json.loads(p.stdout.strip().splitlines()[-1]), np.load(states))
+    s, x = out["signed"]
+    assert s["vehicle_signing"] == {"vehicles": 4, "rejected": 0, "rejected_setpoints": 0, "rejected_by_uav": {}}, s
+    assert "vehicle_signing" not in out["plain"][0]
+    np.testing.assert_array_equal(x, out["plain"][1])
+    r = LogReader(tmp_path / "signed.mcap")
+    for _ in r:
+        pass
+    cfg = r.metadata["run_config"]["json"]
+    assert KEY.hex() not in cfg and '"signing_key": "sha256:' in cfg

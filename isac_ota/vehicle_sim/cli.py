@@ -72,6 +72,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     h.add_argument("--host", default="127.0.0.1", help="host mode: address to listen on (port: free)")
     h.add_argument("--urls-out", metavar="FILE",
                    help="host mode: write {uav: agent connection string} JSON here once serving")
+    h.add_argument("--stats-out", metavar="FILE",
+                   help="host mode: at exit write {uav: MAVLink signing counts} JSON here (vehicle.signing on)")
     h.add_argument("--loop", action="store_true",
                    help="host mode: one event loop stepping every vehicle together (fleetloop.py; half "
                         "the CPU at N=50, benchmarks/vehicle_fleet.py) instead of one thread per vehicle")
@@ -201,7 +203,28 @@ def run_fleet(args) -> int:
             loop.close()
         for srv in servers.values():
             srv.close()
+        _report_signing(servers, getattr(args, "stats_out", None))
     return 0
+
+
+def _report_signing(servers: dict, path: str | None) -> None:
+    """Signing on: each vehicle's count of ignored (unsigned / wrongly signed) messages, on stderr
+    and in ``path`` (the launcher adds it to the run's summary)."""
+    import json
+    import os
+
+    stats = {str(n): s.signing_stats() for n, s in servers.items() if s.signing_stats() is not None}
+    if not stats:
+        return
+    bad = {n: st["rejected"] for n, st in stats.items() if st["rejected"]}
+    print(f"vehicle host: MAVLink signing: {sum(st['rejected'] for st in stats.values())} messages ignored "
+          f"(unsigned or wrongly signed), {sum(st['rejected_setpoints'] for st in stats.values())} of them "
+          f"setpoints" + (f"; by UAV {bad}" if bad else ""), file=sys.stderr, flush=True)
+    if path:
+        tmp = path + ".tmp"
+        with open(tmp, "w") as fh:
+            json.dump(stats, fh)
+        os.replace(tmp, path)
 
 
 def run(args) -> int:
