@@ -104,7 +104,12 @@ def run(args) -> int:
     for c in children:
         if codes.get(c.name) not in (0,):
             print(f"--- {host.name}/{c.name} (rc={codes.get(c.name)}) ---\n{c.tail()}", file=sys.stderr)
-    print(json.dumps({"host": host.name, "run": dep.run, "exit_codes": codes}), flush=True)
+    out = {"host": host.name, "run": dep.run, "exit_codes": codes}
+    if sc.vehicle.signing == "on" and vehicles:
+        from deploy.launch import vehicle_signing_summary
+
+        out["vehicle_signing"] = vehicle_signing_summary(logdir)   # the built-in vehicles' ignored messages
+    print(json.dumps(out), flush=True)
     return rc or (1 if bad else 0)
 
 
@@ -113,7 +118,8 @@ def _start_vehicles(scen_path, lo, hi, logdir, hosts: list, timeout: float = 30.
 
     path = os.path.join(logdir, f"vehicles-{lo}-{hi}.json")
     c = Child(f"vehicles-{lo}-{hi}", ["vehicle", "--fleet", "--scenario-json", scen_path, "--ids", f"{lo}-{hi}",
-                                      "--urls-out", path], logdir)
+                                      "--urls-out", path, "--stats-out",
+                                      os.path.join(logdir, f"vehicles-{lo}-{hi}.stats.json")], logdir)
     hosts.append(c)
     t_end = time.time() + timeout
     while not os.path.exists(path):
