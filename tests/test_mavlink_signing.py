@@ -200,3 +200,32 @@ def test_isac_ota_run_signed_end_to_end(tmp_path):
         pass
     cfg = r.metadata["run_config"]["json"]
     assert KEY.hex() not in cfg and '"signing_key": "sha256:' in cfg
+
+
+def test_multi_host_deployment_signed(tmp_path):
+    """`isac-ota host` x 3 + `isac-ota start` on loopback (Python router), built-in vehicles beside
+    their agents, signing on with a key file: the run completes and each agent host's exit line
+    reports its vehicles' signing counts (0 ignored)."""
+    import json
+
+    from multihost_helpers import local_spawn, run_deployment, write_topology
+    from isac_ota.runtime.bus import free_port
+
+    key = tmp_path / "mavlink.key"
+    key.write_text(KEY.hex() + "\n")
+    hosts = [("h1", "127.0.0.1", ["router", "air", "bs"]), ("h2", "127.0.0.1", ["agent:0-1"]),
+             ("h3", "127.0.0.1", ["agent:2-3"])]
+    sc = {"swarm.uavs": 4, "swarm.periods": 30, "downlink.mode": "ideal", "vehicle.backend": "builtin",
+          "vehicle.profile": "ideal", "bs.antennas_rx": 16, "bs.antennas_tx": 16, "radar.music_grid": 256,
+          "vehicle.signing": "on", "vehicle.signing_key": str(key)}
+    topo = write_topology(tmp_path / "t.toml", "sig1", [f"tcp/127.0.0.1:{free_port()}"], hosts, sc)
+    rc, s, states, logs, host_rc = run_deployment(topo, tmp_path, ["h1", "h2", "h3"], local_spawn, timeout=150,
+                                                  router_host="h1")
+    assert rc == 0 and s is not None, "\n".join(f"--- {k}\n{v[-2000:]}" for k, v in logs.items())
+    assert np.all(np.isfinite(states))
+    for h in ("h2", "h3"):
+        line = [ln for ln in logs[h].splitlines() if ln.startswith('{"host"')][-1]
+        out = json.loads(line)
+        assert out["vehicle_signing"] == {"vehicles": 2, "rejected": 0, "rejected_setpoints": 0,
+                                          "rejected_by_uav": {}}, out
+        assert set(out["exit_codes"].values()) == {0}, out
