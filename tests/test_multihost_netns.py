@@ -6,6 +6,7 @@ the air then talk on the host, only the agents' frames cross the network), agent
 direction).  Skipped, with the reason, where namespaces cannot be made (not root, no iproute2)."""
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -262,7 +263,10 @@ def test_link_down_3s_then_a_host_killed_and_restarted(tmp_path):
     assert rc == 0 and s is not None, logs["start"][-4000:]
     assert again is not None and again.returncode == 0, open(tmp_path / "h3-again.log").read()[-3000:]
     # the link was really down (frames dropped at the hub), and lockstep waited it out
-    assert "p2 down for 3 s" in hub and int(hub.rsplit("link was down ", 1)[1].split()[0]) > 0, hub
+    import re
+
+    m = re.search(r"dropped while a link was down (\d+)", hub)
+    assert "p2 down for 3 s" in hub and m and int(m.group(1)) > 0, hub
     outs = s["role_outages"]
     assert [o["role"] for o in outs] == ["agent/agent-5-9"], outs   # the link did not cost h2 its session
     o = outs[0]
@@ -284,3 +288,13 @@ def test_link_down_3s_then_a_host_killed_and_restarted(tmp_path):
     assert down and sum(bs_lost[k] for k in down) > 0, (down, {k: bs_lost[k] for k in down})
     assert sum(bs_lost.values()) == s["lost_slots"]
     assert len(bs_t) == K and np.all(np.isfinite(states[K]))
+    # and `analyze` says the log is not whole, with the same count
+    a = subprocess.run([sys.executable, "-m", "deploy.cli", "analyze", str(tmp_path / "ns5.mcap"), "--out",
+                        str(tmp_path / "an"), "--no-plots", "--json"], cwd=ROOT, capture_output=True, text=True,
+                       timeout=300)
+    c = json.loads(a.stdout.strip().splitlines()[-1])["completeness"]
+    print(f"analyze: {c['issues']}")
+    # analyze closes a period LAG = 3 periods after the newest POSE: a restarted agent's late POSE may
+    # count its period as incomplete too (measured: 9 for 8), never fewer than the log's gaps
+    assert not c["complete"] and len(gaps) <= K - c["periods_full"] <= o["back_period"] - o["gone_period"] + 3, c
+    assert f"{K - c['periods_full']} of {K} periods without every UAV's POSE" in c["issues"], c
