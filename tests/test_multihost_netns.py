@@ -199,6 +199,7 @@ def _bs_diag_times_and_poses(path):
     return bs_t, bs_lost, have, logs
 
 
+@pytest.mark.timeout(900)   # every wait inside is bounded too (START 240 s, the run 300 s, each host 30 s)
 def test_link_down_3s_then_a_host_killed_and_restarted(tmp_path):
     """Mid-run, h2's link (agents 0-4) drops every frame for 3 s; then h3's host (agents 5-9, its
     whole process group) is killed with SIGKILL and started again.  Lockstep: the run waits out the
