@@ -11,8 +11,9 @@ DIAG / SENSING until the last period as `isac-ota run` does, sends STOP and prin
 A role whose liveliness token goes away mid-run (its host killed, or cut from the router) is said on
 stderr and in a LOG frame (so the recorder's log has it), and so is its return: a role started again
 (``isac-ota host`` on its host) asks the ``start`` queryable for the run's START and rejoins at the
-period the run is at; each outage is in the summary's ``role_outages``.  When no period completes for
-the stall timeout, the run ends with exit 1 naming the roles that are gone.
+period the run is at; each outage is in the summary's ``role_outages``.  A role gone longer than
+``--role-gone-timeout``, or no period completed for the stall timeout, ends the run with exit 1
+naming the roles that are gone.
 """
 from __future__ import annotations
 
@@ -33,6 +34,8 @@ def add_arguments(p) -> None:
                    help="wait this long for every role to be alive and clocked")
     p.add_argument("--stall-timeout", type=float, default=None, metavar="S",
                    help="abort when no period completes for S (default: 3 phase timeouts + 10 s)")
+    p.add_argument("--role-gone-timeout", type=float, default=30.0, metavar="S",
+                   help="end the run (exit 1) when a role is gone this long without rejoining")
     p.add_argument("--states-out", metavar="FILE.npy", help="write the (K+1, N, 6) state trajectory")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--log-level", default="WARNING", help="log level of the started processes")
@@ -82,7 +85,7 @@ def run(args) -> int:
     alive_now: set = set()
     _watch_alive(bus, run_id, pre, alive_now)
     rc, col, t_start, t_end = 0, None, None, None
-    outages = Outages(bus, run_id, expected, alive_now)
+    outages = Outages(bus, run_id, expected, alive_now, args.role_gone_timeout)
     t_begin = time.time()
     try:
         problems = _wait_ready(bus, clock, expected, clocked, args.start_timeout, run_id, pre, em, sha, realtime)
@@ -136,6 +139,7 @@ def run(args) -> int:
     if rc:
         return rc
     s = col.summary()
+    outages.bound = float("inf")   # the run is over: only record who came back meanwhile
     outages.check(col.frontier())
     s["role_outages"] = outages.done + [{"role": r, "gone_period": k, "back_period": None,
                                          "gone_s": round(time.time() - t, 2)} for r, (t, k) in outages.gone.items()]
@@ -159,8 +163,9 @@ class Outages:
     """Roles whose liveliness token went away mid-run, and came back: each change said on stderr and
     as a LOG frame of the launcher (recorded in the run's log), each return counted in ``done``."""
 
-    def __init__(self, bus, run_id: str, expected: set, alive_now: set):
+    def __init__(self, bus, run_id: str, expected: set, alive_now: set, bound: float = float("inf")):
         self.bus, self.run, self.expected, self.alive_now = bus, run_id, expected, alive_now
+        self.bound = bound
         self.gone: dict[str, tuple[float, int]] = {}   # role -> (since, period)
         self.done: list[dict] = []
 
@@ -184,6 +189,11 @@ class Outages:
                 t, k0 = self.gone.pop(r)
                 self.done.append({"role": r, "gone_period": k0, "back_period": k, "gone_s": round(now - t, 2)})
                 self._say(k, 30, f"role {r} back at period {k} after {now - t:.1f} s (gone at period {k0})")
+        late = sorted(r for r, (t, _) in self.gone.items() if now - t > self.bound)
+        if late:
+            self._say(k, 40, f"{', '.join(late)} gone for {self.bound:.0f} s without rejoining: ending the run")
+            raise RuntimeError(f"{', '.join(late)} gone for {self.bound:.0f} s since period "
+                               f"{min(self.gone[r][1] for r in late)}: ending the run (--role-gone-timeout)")
 
 
 def _alive(bus, run_id, prefix) -> set:

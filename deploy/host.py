@@ -63,6 +63,13 @@ def run(args) -> int:
                 return 1
         if "recorder" in host.roles:
             out = os.path.abspath(os.path.join(args.out_dir, f"{dep.run}.mcap"))
+            part = 1
+            while os.path.exists(out):   # this host started again mid-run: never overwrite, record a next part
+                part += 1
+                out = os.path.abspath(os.path.join(args.out_dir, f"{dep.run}.part{part}.mcap"))
+            if part > 1:
+                print(f"isac-ota host {host.name}: {dep.run}.mcap exists (this host restarted?): recording to "
+                      f"{out}", file=sys.stderr, flush=True)
             children.append(Child("recorder", ["record", "--run", dep.run, "--out", out, "--prefix", sc.emulation.prefix,
                                                "--config", scen_path, "--id", "0", "--log-level", args.log_level],
                                   logdir))

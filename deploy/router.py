@@ -121,6 +121,8 @@ def run(args) -> int:
                     return 1
                 if t_end is not None and time.time() > t_end:
                     break
+                if _orphaned():
+                    break
         finally:
             if proc.poll() is None:
                 proc.terminate()
@@ -141,6 +143,20 @@ def run(args) -> int:
     print(f"isac-ota router: {session.info.zid()} on {eps}"
           + (" (TLS" + (", access control)" if "access_control" in conf else ")") if "transport" in conf else ""),
           file=sys.stderr, flush=True)
-    stop.wait(args.duration)
+    t_end = None if args.duration is None else time.time() + args.duration
+    while not stop.wait(0.5):
+        if (t_end is not None and time.time() > t_end) or _orphaned():
+            break
     session.close()
     return 0
+
+
+def _orphaned() -> bool:
+    """Started by `isac-ota host` and that host is gone (killed): stop, as its roles do, so the host
+    started again can listen on the same port (an orphaned router held it: 'Address already in use')."""
+    from isac_ota.runtime.role import launcher_gone
+
+    if launcher_gone():
+        print("isac-ota router: the host that started it is gone: stopping", file=sys.stderr, flush=True)
+        return True
+    return False

@@ -299,3 +299,83 @@ def test_link_down_3s_then_a_host_killed_and_restarted(tmp_path):
     # count its period as incomplete too (measured: 9 for 8), never fewer than the log's gaps
     assert not c["complete"] and len(gaps) <= K - c["periods_full"] <= o["back_period"] - o["gone_period"] + 3, c
     assert f"{K - c['periods_full']} of {K} periods without every UAV's POSE" in c["issues"], c
+
+
+@pytest.mark.timeout(900)
+def test_the_router_host_killed_and_restarted(tmp_path):
+    """h1 (router + air + BS + recorder) is killed with SIGKILL mid-run and started again: its router
+    stops with it (an orphaned router held the port: the new one could not listen), every client
+    reconnects to the new router, the air and BS rejoin at the period the run is at, the recorder
+    writes a second part (never overwriting the first), the run finishes with exit 0.  The two logs
+    account for every gap: each period without a BS DIAG or without all POSEs lies inside the
+    outages the coordinator recorded (its LOG frames are in the second part)."""
+    import signal
+    import threading
+    import time
+
+    lab = netns.Lab(4, delay_ms=5.0, seed=7)
+    procs: dict = {}
+    events: dict = {}
+
+    def spawn(host, argv, log_path):
+        p = lab_spawn(lab)(host, argv, log_path)
+        procs[host] = p
+        procs.setdefault("argv-" + host, argv)
+        return p
+
+    def faults():
+        start_log = tmp_path / "start.json"
+        t_end = time.time() + 240
+        while time.time() < t_end and not (start_log.exists() and "START sent" in start_log.read_text(errors="replace")):
+            time.sleep(0.05)
+        if time.time() >= t_end:
+            return
+        time.sleep(3.0)
+        os.killpg(procs["h1"].pid, signal.SIGKILL)
+        procs["h1"].wait(10)
+        time.sleep(1.0)
+        events["restart"] = time.time()
+        procs["h1-again"] = lab_spawn(lab)("h1", procs["argv-h1"], str(tmp_path / "h1-again.log"))
+
+    K = 1200
+    try:
+        topo = write_topology(tmp_path / "topo.toml", "ns6", ROUTER, HOSTS,
+                              {**SC, "swarm.periods": K, "emulation.phase_timeout_s": 1.0})
+        t = threading.Thread(target=faults, daemon=True)
+        t.start()
+        rc, s, states, logs, host_rc = run_deployment(topo, tmp_path, [h for h, _, _ in HOSTS], spawn, timeout=300,
+                                                      router_host="h1", start_extra=["--stall-timeout", "60"])
+        t.join(30)
+    finally:
+        lab.close()
+    assert "restart" in events, events
+    assert rc == 0 and s is not None, logs["start"][-4000:]
+    assert host_rc["h2"] == 0 and host_rc["h3"] == 0, host_rc
+    again = (tmp_path / "h1-again.log").read_text(errors="replace")
+    assert "recording to" in again and "ns6.part2.mcap" in again, again[-2000:]
+    outs = {o["role"]: o for o in s["role_outages"]}
+    for r in ("air/air", "bs/bs", "recorder/0"):
+        assert r in outs and outs[r]["gone_period"] <= outs[r]["back_period"] < K, s["role_outages"]
+    lo, hi = min(o["gone_period"] for o in outs.values()), max(o["back_period"] for o in outs.values())
+    bs_t, have, launcher_logs, n_parts = {}, {}, [], 0
+    for part in ("ns6.mcap", "ns6.part2.mcap"):
+        from isac_ota.mcaplog.read import LogReader
+
+        r = LogReader(tmp_path / part)
+        for _ in r:
+            pass
+        assert r.complete, (part, r.error)   # both closed with a footer (the orphaned recorder too)
+        n_parts += 1
+        b, _, h, lg = _bs_diag_times_and_poses(str(tmp_path / part))
+        bs_t.update(b)
+        launcher_logs += lg
+        for k, v in h.items():
+            have.setdefault(k, set()).update(v)
+    no_bs = [k for k in range(K) if k not in bs_t]
+    gaps = [k for k in range(K + 1) if have.get(k, set()) != set(range(N))]
+    print(f"\nrouter host killed/restarted: wall {s['wall_s']:.1f} s, outages {s['role_outages']}, periods without "
+          f"a BS DIAG {no_bs}, without all POSEs {gaps}, lost slots {s['lost_slots']}")
+    assert n_parts == 2 and no_bs and all(lo <= k <= hi for k in no_bs), (no_bs, lo, hi)
+    assert all(lo - 2 <= k <= hi + 2 for k in gaps), (gaps, lo, hi)
+    assert any("air/air back at period" in m for m in launcher_logs), launcher_logs
+    assert np.all(np.isfinite(states[K]))
