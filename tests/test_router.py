@@ -124,3 +124,34 @@ def test_zenohd_router_routes_a_deployment(tmp_path):
     rc, s, states, logs, _ = run_deployment(str(path), tmp_path, ["h1", "h2", "h3"], local_spawn, router_host="h1")
     assert rc == 0, logs
     assert np.array_equal(states, simulate(Scenario().with_overrides(sc), progress=False).states)
+
+
+def test_coordinator_counts_role_outages_and_ends_after_the_bound():
+    """`isac-ota start`'s outage tracker: a role whose token goes and comes back is one outage (said
+    in a LOG frame of the launcher both times); one gone longer than --role-gone-timeout ends the run."""
+    from deploy.coordinator import Outages
+    from isac_ota.protocol.schema import Kind
+
+    class Bus:
+        def __init__(self):
+            self.frames = []
+
+        def put(self, f):
+            self.frames.append(f)
+
+    bus, alive = Bus(), {"air/air", "bs/bs"}
+    o = Outages(bus, "r1", {"air/air", "bs/bs"}, alive, bound=0.3)
+    o.check(5)
+    assert not o.gone and not bus.frames
+    alive.discard("bs/bs")
+    o.check(6)
+    alive.add("bs/bs")
+    o.check(9)
+    assert [(d["role"], d["gone_period"], d["back_period"]) for d in o.done] == [("bs/bs", 6, 9)]
+    assert [f.KIND for f in bus.frames] == [Kind.LOG, Kind.LOG] and all(f.sender == "launcher" for f in bus.frames)
+    assert "bs/bs gone at period 6" in bus.frames[0].message and "back at period 9" in bus.frames[1].message
+    alive.discard("air/air")
+    o.check(10)
+    time.sleep(0.4)
+    with pytest.raises(RuntimeError, match=r"air/air gone for 0 s since period 10.*--role-gone-timeout"):
+        o.check(11)
