@@ -96,6 +96,28 @@ def test_signed_agent_flies_and_forged_setpoints_are_ignored_and_counted(cleanup
     assert srv.signing_stats()["rejected"] == 20
 
 
+def test_a_forged_frame_with_a_future_timestamp_does_not_lock_the_agent_out(cleanup):
+    """One wrongly signed frame on the agent's own stream (its link id) with a timestamp a day ahead:
+    refused, and the agent's next frames are still taken (pymavlink's own check recorded the forged
+    timestamp before the signature, so the agent's next step got no ACK; the vehicle checks the
+    signature first)."""
+    srv = server(KEY)
+    v = agent(srv, KEY)
+    cleanup += [srv, v]
+    v.start(timeout=30)
+    enc = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    enc.signing.secret_key, enc.signing.link_id = OTHER, v._link.mav.signing.link_id
+    enc.signing.timestamp = int((time.time() - 1420070400 + 86400) * 1e5)
+    enc.signing.sign_outgoing = True
+    with v._send_lock:
+        v._link.write(bytes(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(enc)))
+    for _ in range(5):
+        v.command_accel([0.0, 1.0, 0.0])
+        v.step(0.1)   # acknowledged: raises VehicleTimeout if the vehicle refused the agent's frames
+    st = srv.signing_stats()
+    assert st["rejected"] == 1 and st["bad_signature"] == 1, st
+
+
 @pytest.mark.parametrize("agent_key", [None, OTHER], ids=["unsigned", "wrong-key"])
 def test_an_agent_without_the_key_cannot_fly_the_vehicle(cleanup, agent_key):
     """Unsigned or wrongly signed: the vehicle answers nothing the agent sends (its commands are

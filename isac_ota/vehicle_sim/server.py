@@ -130,6 +130,35 @@ class ServerOptions:
         return cls(**opt)
 
 
+def _signature_first(mav):
+    """``MAVLink.check_signature`` that checks the signature before it touches the stream's timestamp.
+    pymavlink's (2.4.50) records the timestamp of a frame first: one forged frame with the agent's
+    link id and a timestamp ahead made every later frame of the agent "old" (refused; measured:
+    the next lockstep step got no ACK). ArduPilot's C library checks the signature first, as here."""
+    import hashlib
+
+    def check(msgbuf, src_system: int, src_component: int) -> bool:
+        sg = mav.signing
+        h = hashlib.new("sha256")
+        h.update(sg.secret_key)
+        h.update(msgbuf[:-6])
+        if h.digest()[:6] != bytes(msgbuf[-6:]):
+            return False
+        tlow, thigh = mav.mav_sign_unpacker.unpack(bytes(msgbuf[-12:-6]))
+        ts = tlow + (thigh << 32)
+        stream = (msgbuf[-13], src_system, src_component)
+        last = sg.stream_timestamps.get(stream)
+        if last is not None and ts <= last:
+            return False                        # a replay, or older than what the stream sent
+        if last is None and ts + 6000 * 1000 < sg.timestamp:
+            return False                        # a new stream more than a minute behind
+        sg.stream_timestamps[stream] = ts
+        sg.timestamp = max(sg.timestamp, ts)
+        return True
+
+    return check
+
+
 def enu_home_to_latlon(home_enu) -> tuple[float, float, float]:
     """Swarm-frame home (east, north, up metres from the reference) -> lat, lon, alt (flat earth)."""
     e, n, u = (float(x) for x in home_enu)
@@ -172,6 +201,7 @@ class VehicleServer:
                 raise ValueError("signing_key must be 32 bytes")
             self.conn.setup_signing(self.opt.signing_key, sign_outgoing=True,
                                     allow_unsigned_callback=self._accept_unsigned)
+            self.conn.mav.check_signature = _signature_first(self.conn.mav)
         self._lock = threading.RLock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
