@@ -139,8 +139,6 @@ def run(args) -> int:
     if rc:
         return rc
     s = col.summary()
-    outages.bound = float("inf")   # the run is over: only record who came back meanwhile
-    outages.check(col.frontier())
     s["role_outages"] = outages.done + [{"role": r, "gone_period": k, "back_period": None,
                                          "gone_s": round(time.time() - t, 2)} for r, (t, k) in outages.gone.items()]
     s.update({"mcap": None, "run": run_id, "clock": em.clock, "exit_codes": {},
