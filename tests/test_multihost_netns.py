@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -34,11 +35,14 @@ def reference():
     return simulate(Scenario().with_overrides(SC), progress=False)
 
 
-def _run(tmp_path, delay_ms=0.0, jitter_ms=0.0, loss=0.0, extra=None, timeout=400):
+def _run(tmp_path, delay_ms=0.0, jitter_ms=0.0, loss=0.0, extra=None, timeout=400, zenohd=False):
     lab = netns.Lab(4, delay_ms=delay_ms, jitter_ms=jitter_ms, loss=loss, seed=7)
     try:
         rtt = lab.rtt_ms(2, 0, count=5)
         topo = write_topology(tmp_path / "topo.toml", "ns1", ROUTER, HOSTS, {**SC, **(extra or {})})
+        if zenohd:
+            (tmp_path / "topo.toml").write_text((tmp_path / "topo.toml").read_text().replace(
+                "[zenoh]\n", "[zenoh]\nzenohd = true\n"))
         rc, s, states, logs, host_rc = run_deployment(topo, tmp_path, [h for h, _, _ in HOSTS], lab_spawn(lab),
                                                       timeout=timeout, router_host="h1")
     finally:
@@ -82,6 +86,18 @@ def test_lockstep_unchanged_by_delay_and_loss(tmp_path, reference):
     assert rtt > 19.0
     assert np.array_equal(states, reference.states)
     assert s["lost_slots"] == 0 and s["state_error"] == reference.summary()["state_error"]
+
+
+@pytest.mark.skipif(shutil.which("zenohd") is None,
+                    reason="zenohd is not on PATH (`cargo install zenohd`; docs/architecture.md)")
+def test_lockstep_through_zenohd_over_lossy_links(tmp_path, reference):
+    """The official router (zenohd) on h1 instead of the Python router, 10 ms + 5 % loss: bit for bit."""
+    s, states, rtt = _run(tmp_path, delay_ms=10.0, jitter_ms=1.0, loss=0.05, zenohd=True,
+                          extra={"emulation.phase_timeout_s": 30.0})
+    print(f"\nzenohd, 10 ms + U(0,1) ms each way, 5 % loss (RTT {rtt:.1f} ms): wall {s['wall_s']:.1f} s for {K} "
+          f"periods; max |multi - simulate| = {np.max(np.abs(states - reference.states)):.3g}")
+    assert open(tmp_path / "h1" / "router.log", errors="replace").read().count("zenohd pid") == 1
+    assert np.array_equal(states, reference.states) and s["lost_slots"] == 0
 
 
 def test_realtime_over_lossy_links_reports_what_it_lost(tmp_path):

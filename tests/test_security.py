@@ -136,12 +136,15 @@ def _intruder(certs, ep, run, stop, sent, name="agent-0-1"):
     s.close()
 
 
-def _deploy(tmp_path, certs, secured: bool, run: str, start_extra=()):
+def _deploy(tmp_path, certs, secured: bool, run: str, start_extra=(), zenohd: bool = False):
     port = free_port()
     ep = f"{'tls' if secured else 'tcp'}/127.0.0.1:{port}"
     tls = {"ca": str(certs / "ca.pem"), "cert": str(certs / "{name}.pem"), "key": str(certs / "{name}.key"),
            "access_control": True, "log_denials": True} if secured else None
     topo = write_topology(tmp_path / "topo.toml", run, [ep], HOSTS, SC, tls=tls)
+    if zenohd:   # the official router instead of the Python package's router mode
+        (tmp_path / "topo.toml").write_text((tmp_path / "topo.toml").read_text().replace("[zenoh]\n",
+                                                                                         "[zenoh]\nzenohd = true\n"))
     stop, sent = threading.Event(), [0]
 
     def attack():
@@ -161,11 +164,14 @@ def _deploy(tmp_path, certs, secured: bool, run: str, start_extra=()):
     return res, sent
 
 
-def test_secured_run_accepts_no_foreign_frame(tmp_path, certs):
+@pytest.mark.parametrize("router", ["python", pytest.param("zenohd", marks=pytest.mark.skipif(
+    shutil.which("zenohd") is None, reason="zenohd is not on PATH (`cargo install zenohd`; docs/architecture.md)"))])
+def test_secured_run_accepts_no_foreign_frame(tmp_path, certs, router):
     from isac_ota.mcaplog.read import read_log
     from isac_ota.sim import simulate
 
-    (rc, s, states, logs, _), sent = _deploy(tmp_path, certs, True, "sec1", start_extra=["--stall-timeout", "60"])
+    (rc, s, states, logs, _), sent = _deploy(tmp_path, certs, True, "sec1", start_extra=["--stall-timeout", "60"],
+                                             zenohd=router == "zenohd")
     assert rc == 0 and s is not None, "\n".join(f"--- {k}\n{v[-3000:]}" for k, v in logs.items())
     assert sent[0] > 30, sent
     ref = simulate(Scenario().with_overrides(SC), progress=False)
@@ -176,7 +182,7 @@ def test_secured_run_accepts_no_foreign_frame(tmp_path, certs):
     assert refused and any("ctl/all" in l for l in refused) and any("ul/tx/3" in l for l in refused)
     msgs, _ = read_log(str(tmp_path / "sec1.mcap"))
     assert msgs and not [m for m in msgs if m.frame is not None and m.frame.sender == "intruder"]
-    print(f"\nsecured run (mTLS + ACL): intruder with agent-0-1's certificate sent {sent[0]} frames, 0 accepted, "
+    print(f"\nsecured run (mTLS + ACL, {router} router): intruder with agent-0-1's certificate sent {sent[0]} frames, 0 accepted, "
           f"{len(refused)} refusals in the router's log; "
           f"wall {s['wall_s']:.1f} s, bit for bit `simulate`")
 
