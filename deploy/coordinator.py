@@ -109,7 +109,7 @@ def run(args) -> int:
                 if col.add(f):
                     last_progress = time.time()
             now = time.time()
-            outages.check(col.frontier())
+            outages.check(col.frontier(), col)
             if not col.begun() and now - last_start > 1.0:
                 start.t_send_ns = time.time_ns()
                 bus.put(start)   # repeated until every agent has begun (processes ignore duplicates)
@@ -165,7 +165,20 @@ class Outages:
         self.bus, self.run, self.expected, self.alive_now = bus, run_id, expected, alive_now
         self.bound = bound
         self.gone: dict[str, tuple[float, int]] = {}   # role -> (since, period)
+        self.last: dict[str, int | None] = {}           # agent role -> its UAVs' last complete POSE period
         self.done: list[dict] = []
+
+    @staticmethod
+    def _last_pose(role: str, col) -> int | None:
+        if col is None or not role.startswith("agent/agent-"):
+            return None
+        lo, _, hi = role[len("agent/agent-"):].partition("-")
+        try:
+            ok = col.have[:, int(lo):int(hi or lo) + 1].all(axis=1)
+        except (ValueError, IndexError):
+            return None
+        idx = np.nonzero(ok)[0]
+        return int(idx.max()) if len(idx) else None
 
     def _say(self, k: int, level: int, msg: str) -> None:
         from isac_ota.protocol.frames import Log
@@ -176,16 +189,25 @@ class Outages:
         except Exception as exc:   # noqa: BLE001 - the log line is extra; the summary counts the outage
             print(f"isac-ota start: cannot publish the LOG frame: {exc}", file=sys.stderr)
 
-    def check(self, k: int) -> None:
+    def check(self, k: int, col=None) -> None:
+        """``k``: the period the run is at (the collector's frontier); ``col``: the collector, for an
+        agent's last complete POSE period (the token goes a little after the process stopped)."""
         now = time.time()
         for r in sorted(self.expected):
             up = r in self.alive_now
             if not up and r not in self.gone:
                 self.gone[r] = (now, k)
-                self._say(k, 30, f"role {r} gone at period {k} (its host stopped or lost the router)")
+                last = self._last_pose(r, col)
+                self.last[r] = last
+                self._say(k, 30, f"role {r} gone at period {k}" + (f" (its last POSE: period {last})"
+                                                                    if last is not None else "")
+                          + " (its host stopped or lost the router)")
             elif up and r in self.gone:
                 t, k0 = self.gone.pop(r)
-                self.done.append({"role": r, "gone_period": k0, "back_period": k, "gone_s": round(now - t, 2)})
+                d = {"role": r, "gone_period": k0, "back_period": k, "gone_s": round(now - t, 2)}
+                if self.last.get(r) is not None:
+                    d["last_pose_period"] = self.last[r]
+                self.done.append(d)
                 self._say(k, 30, f"role {r} back at period {k} after {now - t:.1f} s (gone at period {k0})")
         late = sorted(r for r, (t, _) in self.gone.items() if now - t > self.bound)
         if late:

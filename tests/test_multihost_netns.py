@@ -395,3 +395,81 @@ def test_the_router_host_killed_and_restarted(tmp_path):
     assert all(lo - 2 <= k <= hi + 2 for k in gaps), (gaps, lo, hi)
     assert any("air/air back at period" in m for m in launcher_logs), launcher_logs
     assert np.all(np.isfinite(states[K]))
+
+
+@pytest.mark.timeout(600)
+def test_realtime_link_down_then_a_host_killed_and_restarted(tmp_path):
+    """The same faults in real time (dt = 50 ms, 400 periods, 2 ms links): h2's link down 3 s, then
+    h3's host killed and started again.  The run finishes (exit 0), the restarted agents rejoin on
+    the schedule (START with t0 and the period from the coordinator), every loss is counted: the
+    summary's lost slots = the BS DIAGs' in the log, and the log's periods without all POSEs lie in
+    the recorded outage."""
+    import signal
+    import threading
+    import time
+
+    lab = netns.Lab(4, delay_ms=2.0, seed=7)
+    procs: dict = {}
+    events: dict = {}
+
+    def spawn(host, argv, log_path):
+        p = lab_spawn(lab)(host, argv, log_path)
+        procs[host] = p
+        procs.setdefault("argv-" + host, argv)
+        return p
+
+    def faults():
+        start_log = tmp_path / "start.json"
+        t_end = time.time() + 240
+        while time.time() < t_end and not (start_log.exists() and "START sent" in start_log.read_text(errors="replace")):
+            time.sleep(0.05)
+        if time.time() >= t_end:
+            return
+        time.sleep(2.0)   # the schedule starts RT_LEAD_S after START
+        lab.link_down(2, 3.0)
+        time.sleep(4.0)
+        os.killpg(procs["h3"].pid, signal.SIGKILL)
+        procs["h3"].wait(10)
+        time.sleep(0.5)
+        events["restart"] = time.time()
+        procs["h3-again"] = lab_spawn(lab)("h3", procs["argv-h3"], str(tmp_path / "h3-again.log"))
+
+    K = 400
+    try:
+        topo = write_topology(tmp_path / "topo.toml", "ns7", ROUTER, HOSTS,
+                              {**SC, "swarm.periods": K, "emulation.clock": "realtime", "swarm.dt": 0.05})
+        t = threading.Thread(target=faults, daemon=True)
+        t.start()
+        rc, s, states, logs, host_rc = run_deployment(topo, tmp_path, [h for h, _, _ in HOSTS], spawn, timeout=300,
+                                                      router_host="h1")
+        t.join(30)
+        again = procs.get("h3-again")
+        if again is not None:
+            try:
+                again.wait(30)
+            except subprocess.TimeoutExpired:
+                pass
+    finally:
+        lab.close()
+    hub = lab.hub_report()
+    assert "restart" in events, events
+    assert rc == 0 and s is not None, logs["start"][-4000:]
+    assert again is not None and again.returncode == 0, (tmp_path / "h3-again.log").read_text()[-3000:]
+    assert "p2 down for 3 s" in hub, hub
+    outs = s["role_outages"]
+    assert [o["role"] for o in outs] == ["agent/agent-5-9"], outs
+    o = outs[0]
+    assert 0 < o["gone_period"] < o["back_period"] < K, o
+    bs_t, bs_lost, have, launcher_logs = _bs_diag_times_and_poses(str(tmp_path / "ns7.mcap"))
+    gaps = sorted(k for k in range(K + 1) if have.get(k, set()) != set(range(N)))
+    print(f"\nrealtime link down 3 s + h3 killed/restarted: outage {o}, lost slots {s['lost_slots']}, misses "
+          f"{s['deadline_misses']}, dl lost {s['dl_lost_samples']}, periods with control "
+          f"{s['periods_with_control']} of {K}, final error {s['final_state_error']:.3g}; periods without every POSE "
+          f"in the log {len(gaps)} ({gaps[:1]}..{gaps[-1:]}); {hub.splitlines()[-1]}")
+    assert s["lost_slots"] > 0 and sum(bs_lost.values()) == s["lost_slots"]
+    # the token goes ~0.2 s (4 periods here) after the agents stopped: the outage starts after their
+    # last complete POSE period, which the coordinator records with it
+    assert o["last_pose_period"] <= o["gone_period"], o
+    assert gaps and all(o["last_pose_period"] < k <= o["back_period"] + 2 for k in gaps), (gaps, o)
+    assert any("its last POSE: period" in m for m in launcher_logs), launcher_logs
+    assert s["periods_with_control"] > K // 2 and np.all(np.isfinite(states[K])) and not s["finals_missing"]
