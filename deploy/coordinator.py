@@ -12,8 +12,9 @@ A role whose liveliness token goes away mid-run (its host killed, or cut from th
 stderr and in a LOG frame (so the recorder's log has it), and so is its return: a role started again
 (``isac-ota host`` on its host) asks the ``start`` queryable for the run's START and rejoins at the
 period the run is at; each outage is in the summary's ``role_outages``.  A role gone longer than
-``--role-gone-timeout``, or no period completed for the stall timeout, ends the run with exit 1
-naming the roles that are gone.
+``--role-gone-timeout``, no period completed for the stall timeout, or for that long no new period
+in which control reached a UAV (roles out of step, closing periods on their phase timeouts), ends
+the run with exit 1 naming the roles that are gone.
 """
 from __future__ import annotations
 
@@ -103,13 +104,24 @@ def run(args) -> int:
         bus.put(start)
         print(f"isac-ota start: START sent, run {run_id}, {K} periods ({em.clock})", file=sys.stderr, flush=True)
         stall = args.stall_timeout or (3 * em.phase_timeout_s + 10.0)
-        last_progress = last_start = time.time()
+        last_progress = last_start = last_bs_t = time.time()
+        n_bs = 0   # periods in which control reached a UAV: must grow within the stall timeout
         while not col.complete():
             for f in bus.drain(0.05):
                 if col.add(f):
                     last_progress = time.time()
             now = time.time()
             outages.check(col.frontier(), col)
+            if len(col.controlled) != n_bs:
+                n_bs, last_bs_t = len(col.controlled), now
+            if now - last_bs_t > stall and col.begun():
+                # POSEs alone can "progress" (every role closes its periods on the phase timeout) while
+                # the air and the BS are out of step with the agents and no control reaches a UAV
+                # (measured after the router's host restarted: the air rejoined behind the agents)
+                gone = sorted(expected - _alive(bus, run_id, pre))
+                raise RuntimeError(f"no period with control reaching a UAV for {stall:.0f} s (the BS at period "
+                                   f"{max(col.bs_diag, default=-1)}, the agents at {col.progress()}, of {K}): the air "
+                                   "and the BS are not in step with the agents" + (f"; gone: {gone}" if gone else ""))
             if not col.begun() and now - last_start > 1.0:
                 start.t_send_ns = time.time_ns()
                 bus.put(start)   # repeated until every agent has begun (processes ignore duplicates)
