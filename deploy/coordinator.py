@@ -4,8 +4,17 @@ Connects to the topology's router (client mode, its own certificate ``launcher``
 secured), answers the roles' clock queries (isac_ota/runtime/clocksync.py), waits until every role of
 the topology is alive and has reported its clock offset, refuses to start (and stops the roles) when
 a role runs another scenario or, in real time, when an offset exceeds ``emulation.clock_offset_max_ms``,
-then sends CONTROL START, collects POSE / DIAG / SENSING until the last period as `isac-ota run` does,
-sends STOP and prints the same summary (plus each role's clock offset).
+then sends CONTROL START (with the roster: which agent process hosts which UAVs), collects POSE /
+DIAG / SENSING until the last period as `isac-ota run` does, sends STOP and prints the same summary
+(plus each role's clock offset).
+
+A role whose liveliness token goes away mid-run (its host killed, or cut from the router) is said on
+stderr and in a LOG frame (so the recorder's log has it), and so is its return: a role started again
+(``isac-ota host`` on its host) asks the ``start`` queryable for the run's START and rejoins at the
+period the run is at; each outage is in the summary's ``role_outages``.  A role gone longer than
+``--role-gone-timeout``, no period completed for the stall timeout, or for that long no new period
+in which control reached a UAV (roles out of step, closing periods on their phase timeouts), ends
+the run with exit 1 naming the roles that are gone.
 """
 from __future__ import annotations
 
@@ -27,8 +36,7 @@ def add_arguments(p) -> None:
     p.add_argument("--stall-timeout", type=float, default=None, metavar="S",
                    help="abort when no period completes for S (default: 3 phase timeouts + 10 s)")
     p.add_argument("--role-gone-timeout", type=float, default=30.0, metavar="S",
-                   help="end the run when a role's liveliness token is gone this long without it rejoining "
-                        "(a role killed on its host and started again by hand; default 30 s)")
+                   help="end the run (exit 1) when a role is gone this long without rejoining")
     p.add_argument("--states-out", metavar="FILE.npy", help="write the (K+1, N, 6) state trajectory")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--log-level", default="WARNING", help="log level of the started processes")
@@ -37,7 +45,7 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     from deploy.launch import RT_LEAD_S, Collector, _watch_alive, control_verdict, round_trip_warnings
     from isac_ota.summary import print_summary
-    from deploy.topology import Deployment
+    from deploy.topology import Deployment, agent_ident
     from isac_ota.protocol import keys
     from isac_ota.protocol.frames import Command, Control
     from isac_ota.runtime.bus import Bus
@@ -52,9 +60,6 @@ def run(args) -> int:
     from isac_ota.runtime.role import check_controller
     check_controller(sc, "start")
     run_id, em, K = dep.run, sc.emulation, sc.swarm.periods
-    from isac_ota.runtime.budget import budget_warnings
-    for w in budget_warnings(sc):   # the air's configured latency; the measured round trip once clocked
-        print(f"isac-ota start: warning: {w}", file=sys.stderr, flush=True)
     realtime = em.clock == "realtime"
     try:
         bus = Bus(sc, run_id, "launcher")
@@ -68,7 +73,8 @@ def run(args) -> int:
               keys.sense(run_id, pre), f"{keys.root(run_id, pre)}/log/*"):
         bus.subscribe(k)
     expected, clocked = dep.expected_alive(), dep.clocked()
-    state: dict = {"start": None, "col": None}   # what the START queryable answers a late joiner with
+    roster = {agent_ident(lo, hi): [lo, hi] for lo, hi in dep.agent_ranges()}
+    state: dict = {"start": None, "col": None}   # what the START queryable answers a role started again
 
     def answer_start():
         st, col_ = state["start"], state["col"]
@@ -77,10 +83,11 @@ def run(args) -> int:
         k = col_.frontier() if col_ is not None else 0
         return Control(run_id, 0, 0, "launcher", time.time_ns(), Command.START, K - 1, {**st.config, "k": k})
 
-    bus.serve_start(answer_start)   # a role restarted on its host gets the run's START (t0, k) and rejoins
+    bus.serve_start(answer_start)
     alive_now: set = set()
     _watch_alive(bus, run_id, pre, alive_now)
     rc, col, t_start, t_end = 0, None, None, None
+    outages = Outages(bus, run_id, expected, alive_now, args.role_gone_timeout)
     t_begin = time.time()
     try:
         problems = _wait_ready(bus, clock, expected, clocked, args.start_timeout, run_id, pre, em, sha, realtime)
@@ -92,26 +99,35 @@ def run(args) -> int:
         time.sleep(0.5)
         t_start = time.time()
         t0_ns = int((t_start + (RT_LEAD_S if realtime else 0.0)) * 1e9)
-        start = Control(run_id, 0, 0, "launcher", time.time_ns(), Command.START, K - 1, {"t0_ns": t0_ns})
-        bus.put(start)
-        print(f"isac-ota start: START sent, run {run_id}, {K} periods ({em.clock})", file=sys.stderr, flush=True)
+        start = Control(run_id, 0, 0, "launcher", time.time_ns(), Command.START, K - 1,
+                        {"t0_ns": t0_ns, "roster": roster})
         col = Collector(sc)
         state["col"], state["start"] = col, start
-        gone_roles: dict = {}   # liveliness name -> [since, period]
+        bus.put(start)
+        print(f"isac-ota start: START sent, run {run_id}, {K} periods ({em.clock})", file=sys.stderr, flush=True)
         stall = args.stall_timeout or (3 * em.phase_timeout_s + 10.0)
-        last_progress = last_start = time.time()
+        last_progress = last_start = last_bs_t = time.time()
+        n_bs = 0   # periods in which control reached a UAV: must grow within the stall timeout
         while not col.complete():
             for f in bus.drain(0.05):
                 if col.add(f):
                     last_progress = time.time()
             now = time.time()
+            outages.check(col.frontier(), col)
+            if len(col.controlled) != n_bs:
+                n_bs, last_bs_t = len(col.controlled), now
+            if now - last_bs_t > stall and col.begun():
+                # POSEs alone can "progress" (every role closes its periods on the phase timeout) while
+                # the air and the BS are out of step with the agents and no control reaches a UAV
+                # (measured after the router's host restarted: the air rejoined behind the agents)
+                gone = sorted(expected - _alive(bus, run_id, pre))
+                raise RuntimeError(f"no period with control reaching a UAV for {stall:.0f} s (the BS at period "
+                                   f"{max(col.bs_diag, default=-1)}, the agents at {col.progress()}, of {K}): the air "
+                                   "and the BS are not in step with the agents" + (f"; gone: {gone}" if gone else ""))
             if not col.begun() and now - last_start > 1.0:
                 start.t_send_ns = time.time_ns()
                 bus.put(start)   # repeated until every agent has begun (processes ignore duplicates)
                 last_start = now
-            _check_gone(expected, alive_now, gone_roles, col, now, args.role_gone_timeout)
-            if gone_roles:
-                last_progress = now   # a role is gone: its bound (--role-gone-timeout) applies, not the stall
             if now - last_progress > stall:
                 gone = sorted(expected - _alive(bus, run_id, pre))
                 raise RuntimeError(f"no progress for {stall:.0f} s (period {col.progress()} of {K}); "
@@ -137,12 +153,14 @@ def run(args) -> int:
     if rc:
         return rc
     s = col.summary()
+    s["role_outages"] = outages.done + [{"role": r, "gone_period": k, "back_period": None,
+                                         "gone_s": round(time.time() - t, 2)} for r, (t, k) in outages.gone.items()]
     s.update({"mcap": None, "run": run_id, "clock": em.clock, "exit_codes": {},
               "wall_s": t_end - t_start, "launch_s": t_start - t_begin, "logs": None,
               "clock_offsets_ms": {n: r.get("offset_ms") for n, r in sorted(clock.reports.items())},
               "clock_delays_ms": {n: r.get("delay_ms") for n, r in sorted(clock.reports.items())},
               "finals_missing": sorted(finals_from - set(col.finals)), "stop_s": time.time() - t_stop,
-              "startup_round_trip_ms": rtt, "role_outages": col.outages})
+              "startup_round_trip_ms": rtt})
     rc = control_verdict(s, sc.swarm.uavs, K, "isac-ota start")
     if args.states_out:
         np.save(args.states_out, col.states)
@@ -155,28 +173,63 @@ def run(args) -> int:
     return rc
 
 
-def _check_gone(expected: set, alive_now: set, gone: dict, col, now: float, bound: float) -> None:
-    """A role whose liveliness token is lost (killed on its host, its host cut off) has ``bound`` s
-    for a token of the same name to come back (the role started again by hand): then its outage is
-    counted in ``col.outages``, else the run ends (RuntimeError)."""
-    for name in sorted(expected):
-        up = name in alive_now
-        g = gone.get(name)
-        if g is None and not up:
-            gone[name] = [now, col.frontier()]
-            print(f"isac-ota start: {name} gone (liveliness token lost) at period {col.frontier()}; waiting up to "
-                  f"{bound:.0f} s for it to rejoin (start it again on its host with the same id)",
-                  file=sys.stderr, flush=True)
-        elif g is not None and up:
-            back = col.frontier()
-            col.outages.append({"role": name.split("/", 1)[1], "gone_period": g[1], "back_period": back,
-                                "gone_s": round(now - g[0], 2)})
-            print(f"isac-ota start: {name} back at period {back} after {now - g[0]:.1f} s", file=sys.stderr,
-                  flush=True)
-            del gone[name]
-        elif g is not None and now - g[0] > bound:
-            raise RuntimeError(f"{name} gone for {bound:.0f} s since period {g[1]} (of {col.K}): ending the run "
-                               "(--role-gone-timeout)")
+class Outages:
+    """Roles whose liveliness token went away mid-run, and came back: each change said on stderr and
+    as a LOG frame of the launcher (recorded in the run's log), each return counted in ``done``."""
+
+    def __init__(self, bus, run_id: str, expected: set, alive_now: set, bound: float = float("inf")):
+        self.bus, self.run, self.expected, self.alive_now = bus, run_id, expected, alive_now
+        self.bound = bound
+        self.gone: dict[str, tuple[float, int]] = {}   # role -> (since, period)
+        self.last: dict[str, int | None] = {}           # agent role -> its UAVs' last complete POSE period
+        self.done: list[dict] = []
+
+    @staticmethod
+    def _last_pose(role: str, col) -> int | None:
+        if col is None or not role.startswith("agent/agent-"):
+            return None
+        lo, _, hi = role[len("agent/agent-"):].partition("-")
+        try:
+            ok = col.have[:, int(lo):int(hi or lo) + 1].all(axis=1)
+        except (ValueError, IndexError):
+            return None
+        idx = np.nonzero(ok)[0]
+        return int(idx.max()) if len(idx) else None
+
+    def _say(self, k: int, level: int, msg: str) -> None:
+        from isac_ota.protocol.frames import Log
+
+        print(f"isac-ota start: {msg}", file=sys.stderr, flush=True)
+        try:
+            self.bus.put(Log(self.run, k, 0, "launcher", time.time_ns(), level, msg, "isac_ota.start"))
+        except Exception as exc:   # noqa: BLE001 - the log line is extra; the summary counts the outage
+            print(f"isac-ota start: cannot publish the LOG frame: {exc}", file=sys.stderr)
+
+    def check(self, k: int, col=None) -> None:
+        """``k``: the period the run is at (the collector's frontier); ``col``: the collector, for an
+        agent's last complete POSE period (the token goes a little after the process stopped)."""
+        now = time.time()
+        for r in sorted(self.expected):
+            up = r in self.alive_now
+            if not up and r not in self.gone:
+                self.gone[r] = (now, k)
+                last = self._last_pose(r, col)
+                self.last[r] = last
+                self._say(k, 30, f"role {r} gone at period {k}" + (f" (its last POSE: period {last})"
+                                                                    if last is not None else "")
+                          + " (its host stopped or lost the router)")
+            elif up and r in self.gone:
+                t, k0 = self.gone.pop(r)
+                d = {"role": r, "gone_period": k0, "back_period": k, "gone_s": round(now - t, 2)}
+                if self.last.get(r) is not None:
+                    d["last_pose_period"] = self.last[r]
+                self.done.append(d)
+                self._say(k, 30, f"role {r} back at period {k} after {now - t:.1f} s (gone at period {k0})")
+        late = sorted(r for r, (t, _) in self.gone.items() if now - t > self.bound)
+        if late:
+            self._say(k, 40, f"{', '.join(late)} gone for {self.bound:.0f} s without rejoining: ending the run")
+            raise RuntimeError(f"{', '.join(late)} gone for {self.bound:.0f} s since period "
+                               f"{min(self.gone[r][1] for r in late)}: ending the run (--role-gone-timeout)")
 
 
 def _alive(bus, run_id, prefix) -> set:

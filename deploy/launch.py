@@ -373,6 +373,8 @@ def run(args) -> int:
     summary = col.summary()
     summary["role_outages"] = col.outages
     summary["role_freezes"] = col.freezes
+    if sc.vehicle.signing == "on" and vehicle_hosts:
+        summary["vehicle_signing"] = vehicle_signing_summary(tmp)
     summary["not_recorded"] = col.not_recorded()
     if probe is not None:
         summary.update(platform_summary(summary, probe_path, t0_ns / 1e9, sc.swarm.dt, t_end_wall - t_start_wall,
@@ -475,8 +477,10 @@ def _start_vehicle_hosts(sc, args, scen_path, tmp, hosts: list, timeout: float =
     files = []
     for lo, hi in agent_ranges(sc.swarm.uavs, args.agents_per_process):
         path = os.path.join(tmp, f"vehicles-{lo}-{hi}.json")
+        stats = os.path.join(tmp, f"vehicles-{lo}-{hi}.stats.json")
         hosts.append(Child(f"vehicles-{lo}-{hi}", ["vehicle", "--fleet", "--scenario-json", scen_path,
-                                                   "--ids", f"{lo}-{hi}", "--urls-out", path, *faults], tmp))
+                                                   "--ids", f"{lo}-{hi}", "--urls-out", path,
+                                                   "--stats-out", stats, *faults], tmp))
         files.append(path)
     urls: dict = {}
     t_end = time.time() + timeout
@@ -517,6 +521,22 @@ def round_trip_warnings(sc, clock, senders, who: str, wait_s: float = 10.0) -> f
                 f"{n} {float(v):.2f} ms" for n, v in sorted(delays.items())) + ")"
             print(f"{who}: warning: {w}", file=sys.stderr, flush=True)
     return est
+
+
+def vehicle_signing_summary(tmp: str) -> dict:
+    """The built-in vehicles' MAVLink signing counts (their hosts' --stats-out files, written at exit):
+    messages ignored as unsigned or wrongly signed, setpoints among them, per UAV where any."""
+    per: dict = {}
+    for name in sorted(os.listdir(tmp)):
+        if name.startswith("vehicles-") and name.endswith(".stats.json"):
+            try:
+                with open(os.path.join(tmp, name)) as fh:
+                    per.update(json.load(fh))
+            except (OSError, ValueError):
+                continue
+    return {"vehicles": len(per), "rejected": sum(v["rejected"] for v in per.values()),
+            "rejected_setpoints": sum(v["rejected_setpoints"] for v in per.values()),
+            "rejected_by_uav": {n: v["rejected"] for n, v in per.items() if v["rejected"]}}
 
 
 def _watch_alive(bus, run_id: str, prefix: str, alive_now: set) -> None:
