@@ -74,6 +74,10 @@ def run_deployment(topo: str, tmp, host_names, spawn, timeout: float = 300.0, ro
                     p.wait(30)
                 except subprocess.TimeoutExpired:
                     pass
+        try:   # the router's host ends on its own too once its roles are done (+1 s for the last DIAGs)
+            procs[router_host].wait(15)
+        except subprocess.TimeoutExpired:
+            pass
     finally:
         for p in procs.values():
             if p.poll() is None:
