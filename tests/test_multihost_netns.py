@@ -319,6 +319,7 @@ def test_link_down_3s_then_a_host_killed_and_restarted(tmp_path):
 
 
 @pytest.mark.timeout(900)
+@pytest.mark.slow   # 30-45 s; the lockstep link-down + host restart test covers the point in the suite
 def test_the_router_host_killed_and_restarted(tmp_path):
     """h1 (router + air + BS + recorder) is killed with SIGKILL mid-run and started again: its router
     stops with it (an orphaned router held the port: the new one could not listen), every client
@@ -417,6 +418,7 @@ def test_the_router_host_killed_and_restarted(tmp_path):
 
 
 @pytest.mark.timeout(600)
+@pytest.mark.slow   # 30-45 s; the lockstep link-down + host restart test covers the point in the suite
 def test_realtime_link_down_then_a_host_killed_and_restarted(tmp_path):
     """The same faults in real time (dt = 50 ms, 400 periods, 2 ms links): h2's link down 3 s, then
     h3's host killed and started again.  The run finishes (exit 0), the restarted agents rejoin on
