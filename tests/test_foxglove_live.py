@@ -139,8 +139,13 @@ def test_isac_ota_run_foxglove_live(tmp_path):
                              "--set", "radar.music_grid=128", "--no-record", "--foxglove-live", str(port), "--json"],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        got, _ = asyncio.run(_collect(port, ["/foxglove/swarm", "/foxglove/metrics"],
-                                      lambda g: len(g["/foxglove/metrics"]) >= 20, timeout=120))
+        # wait for the data, not a count: 20 metrics AND a swarm scene with its UAVs in it (a scene
+        # message can come before the first poses: a fresh clone's CI once stopped at 20 metrics with none)
+        def enough(g):
+            return len(g["/foxglove/metrics"]) >= 20 and any(
+                SceneUpdate.FromString(d).entities for d in g["/foxglove/swarm"])
+
+        got, _ = asyncio.run(_collect(port, ["/foxglove/swarm", "/foxglove/metrics"], enough, timeout=120))
         out, err = proc.communicate(timeout=180)
     finally:
         proc.kill()
