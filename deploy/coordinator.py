@@ -43,7 +43,8 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from deploy.launch import RT_LEAD_S, Collector, _watch_alive, control_verdict, round_trip_warnings
+    from deploy.launch import (RT_LEAD_S, Collector, _watch_alive, control_verdict, round_trip_warnings,
+                               serve_late_start)
     from isac_ota.summary import print_summary
     from deploy.topology import Deployment, agent_ident
     from isac_ota.protocol import keys
@@ -76,14 +77,7 @@ def run(args) -> int:
     roster = {agent_ident(lo, hi): [lo, hi] for lo, hi in dep.agent_ranges()}
     state: dict = {"start": None, "col": None}   # what the START queryable answers a role started again
 
-    def answer_start():
-        st, col_ = state["start"], state["col"]
-        if st is None:
-            return None
-        k = col_.frontier() if col_ is not None else 0
-        return Control(run_id, 0, 0, "launcher", time.time_ns(), Command.START, K - 1, {**st.config, "k": k})
-
-    bus.serve_start(answer_start)
+    serve_late_start(bus, run_id, K, state)
     alive_now: set = set()
     _watch_alive(bus, run_id, pre, alive_now)
     rc, col, t_start, t_end = 0, None, None, None

@@ -217,14 +217,7 @@ def run(args) -> int:
     roster = {(f"agent-{lo}" if lo == hi else f"agent-{lo}-{hi}"): [lo, hi] for lo, hi in ranges}
     state: dict = {"start": None, "col": None}   # what the START queryable answers a late joiner with
 
-    def answer_start():
-        st, col_ = state["start"], state["col"]
-        if st is None:
-            return None
-        k = col_.frontier() if col_ is not None else 0
-        return Control(run_id, 0, 0, "launcher", time.time_ns(), Command.START, K - 1, {**st.config, "k": k})
-
-    bus.serve_start(answer_start)
+    serve_late_start(bus, run_id, K, state)
     alive_now: set = set()
     _watch_alive(bus, run_id, pre, alive_now)
     prev_term = signal.getsignal(signal.SIGTERM)
@@ -497,6 +490,21 @@ def _start_vehicle_hosts(sc, args, scen_path, tmp, hosts: list, timeout: float =
             raise RuntimeError(f"vehicle hosts not serving after {timeout:.0f} s: {files}")
         time.sleep(0.05)
     return urls
+
+
+def serve_late_start(bus, run_id: str, K: int, state: dict) -> None:
+    """Answer a role started again mid-run (its START request) with the run's START and the period the
+    run is at; ``state`` holds the START sent ("start") and the collector ("col"), None until then."""
+    from isac_ota.protocol.frames import Command, Control
+
+    def answer_start():
+        st, col_ = state["start"], state["col"]
+        if st is None:
+            return None
+        k = col_.frontier() if col_ is not None else 0
+        return Control(run_id, 0, 0, "launcher", time.time_ns(), Command.START, K - 1, {**st.config, "k": k})
+
+    bus.serve_start(answer_start)
 
 
 def round_trip_warnings(sc, clock, senders, who: str, wait_s: float = 10.0) -> float | None:
