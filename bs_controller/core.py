@@ -2,8 +2,8 @@
 
 Per period k: emit the radar's uplink emission BS_RADAR_TX (k, 0..5); collect CHANNEL_STATE (k)
 and BS_RX (k, 0..5); the uplink phase closes when all 6 slots are in, when the air's end-of-phase
-DIAG (extra.phase = 'ul') says the rest were lost, or at the deadline (lockstep: phase_timeout_s
-after the period opened; realtime: t0 + (k + rt_bs_deadline) dt).  Missing slots go to
+DIAG (extra.phase = 'ul') says the rest were lost, or at the deadline (lockstep: 2 phase_timeout_s
+after the period opened, a guard against a silent air, which closes its phase within one; realtime: t0 + (k + rt_bs_deadline) dt).  Missing slots go to
 ``BSController.uplink``'s ``received`` mask (the control replaces them by the previous period's,
 counted; the uplink MUSIC uses the received slots only, and too few give alpha_ul = NO_ESTIMATE).  Then
 ``BSController.downlink`` -> DL_TX (k, 0..2) and the period's DIAG; the echo ECHO (k, 0..2) is
@@ -143,7 +143,12 @@ class BSCore:
     def ul_deadline(self) -> float:
         if self.realtime:
             return self.sched.bs_deadline(self.up.k)
-        return self.up.opened + self.em.phase_timeout_s
+        # lockstep: the air closes the uplink (its end-of-phase DIAG) at the latest phase_timeout after
+        # the period's first frame reached it, and that is the BS's own radar slot sent when it opened
+        # here: waiting one timeout too would run out a few ms before the air's close and send the
+        # downlink blind (the air, without the period's channels, then drops the whole period).  The
+        # BS's own timeout only guards against a silent air: twice the air's.
+        return self.up.opened + 2 * self.em.phase_timeout_s
 
     def echo_deadline(self, e: _Echo) -> float:
         if self.realtime:

@@ -139,7 +139,7 @@ class EmulationConfig:
     """The distributed emulation: clock, air impairments, Zenoh. Owned by the process layer."""
     clock: str = _f("lockstep", choices=("lockstep", "realtime"),
                     doc="lockstep: each phase waits for its frames (deterministic); realtime: slots on a wall clock")
-    phase_timeout_s: float = _f(5.0, lo=0.0, lo_open=True, hi=3600.0, doc="lockstep: longest wait for a phase's frames")
+    phase_timeout_s: float = _f(5.0, lo=0.0, lo_open=True, hi=3600.0, doc="lockstep: the air's longest wait for a phase's frames (the BS waits 2x, agents 3x, against a silent air)")
     ul_loss: float = _f(0.0, lo=0.0, hi=1.0, doc="uplink frame loss probability (per link and slot)")
     dl_loss: float = _f(0.0, lo=0.0, hi=1.0, doc="downlink frame loss probability (per link and slot)")
     loss_model: str = _f("bernoulli", choices=("bernoulli", "gilbert-elliott"), doc="loss process")

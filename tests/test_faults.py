@@ -87,9 +87,11 @@ def _small(**ov):
     return Scenario().with_overrides(base)
 
 
-def _run_cores(sc, groups, inject=(), roster=None, start_config=None):
+def _run_cores(sc, groups, inject=(), roster=None, start_config=None, freeze=None):
     """Air, BS and agents in memory on a fake clock (10 ms a step; every core polled every step),
-    with ``inject`` = [(period, frame for the air)] hostile frames, each sent once the air is at that period."""
+    with ``inject`` = [(period, frame for the air)] hostile frames, each sent once the air is at that period,
+    and ``freeze`` = (agent index, period, seconds): once that agent is at the period it is neither polled
+    nor handed frames for that long (SIGSTOP); what came for it meanwhile is handed over after, in order."""
     from bs_controller.core import BSCore
     from channel_emulator.core import AirCore
     from isac_ota.protocol import keys
@@ -121,8 +123,22 @@ def _run_cores(sc, groups, inject=(), roster=None, start_config=None):
     for a in agents:
         emit(a.start(0.0, 0.0, cfg))
     inject = sorted(inject, key=lambda x: x[0])
+    held: list = []
+    window = [None, None]
+
+    def frozen(a, now):
+        if freeze is None or a is not agents[freeze[0]]:
+            return False
+        if window[0] is None and a.k >= freeze[1]:
+            window[:] = [now, now + freeze[2]]
+        return window[0] is not None and window[0] <= now < window[1]
+
     for step in range(20 * K + 2000):
         now = 0.01 * step
+        if held and not frozen(agents[freeze[0]], now):
+            for f in held:
+                emit(agents[freeze[0]].on_frame(f, now))
+            held = []
         while q:
             while inject and inject[0][0] <= air.low:
                 q.insert(0, (None, inject.pop(0)[1]))
@@ -141,9 +157,13 @@ def _run_cores(sc, groups, inject=(), roster=None, start_config=None):
                 if k == Kind.UAV_RX_BATCH and key.rsplit("/", 1)[-1] != a.sender:
                     continue
                 if k in (Kind.UAV_RX, Kind.DL_TX, Kind.UAV_RX_BATCH) or (k == Kind.DIAG and f.sender == "air"):
-                    emit(a.on_frame(f, now))
+                    if frozen(a, now):
+                        held.append(f)
+                    else:
+                        emit(a.on_frame(f, now))
         for c in (air, bs, *agents):
-            emit(c.poll(now))
+            if not frozen(c, now):
+                emit(c.poll(now))
         if all(a.done for a in agents) and not inject:
             break
     return have, air, bs, agents
@@ -358,3 +378,26 @@ def test_realtime_air_drops_a_frozen_backlog_counted():
     out = air.on_frame(_pose_batch(150, [0, 1, 2, 3], "agent-0-3"), now)
     assert [f.KIND for _, f in out] == [Kind.CHANNEL_STATE] and list(air.periods) == [150]
     assert air.stats["stale"] == 10
+
+
+def test_lockstep_frozen_agent_costs_the_others_no_period():
+    """Lockstep, one agent process frozen (SIGSTOP) for 3 s with phase_timeout 0.5 s: the air closes
+    each uplink without it at its timeout, and the BS and the other agent must wait for that close
+    (was: the BS opened each period before the air and timed out a few ms before the air's forced
+    close, sent its downlink blind, and the air, not having drawn that period's channels, dropped the
+    whole period: no control for any UAV in ~13 periods of 600, the healthy agent's too, and the
+    BS late for ~20 periods after the freeze; tests/test_faults_e2e.py's SIGSTOP case)."""
+    sc = _small(**{"swarm.periods": 60, "emulation.phase_timeout_s": 0.5})
+    have, air, bs, agents = _run_cores(sc, [(0, 1), (2, 3)], freeze=(1, 20, 3.0))
+    healthy, frozen = agents
+    assert air.stats["dl_without_channel"] == 0, air.stats
+    assert air.stats["periods_ul"] == air.stats["periods_dl"] == 60, air.stats
+    # the healthy agent applied control in every period, its deadline never ran out
+    assert healthy.stats["controlled"] == 2 * 60 and healthy.stats["deadline_misses"] == 0, healthy.stats
+    # the frozen one's uplink is missing in the periods of its freeze (each a phase timeout at the
+    # air: 2 UAVs x 6 slots a period), its backlog is late, and it is back in step after
+    missing = air.stats["ul_missing"]
+    assert missing % 12 == 0 and 3 <= missing // 12 <= 8 and air.stats["late"] >= missing, air.stats
+    assert frozen.stats["periods"] == 60 and frozen.stats["deadline_misses"] == 0, frozen.stats
+    assert bs.stats["deadline_misses"] == 0, bs.stats
+    assert all(a.done for a in agents)

@@ -376,9 +376,10 @@ def _role_pid(r: Run, role: str) -> int:
 # lockstep in the suite; the real-time variants (14 s each, and at the mercy of the machine's load: one in
 # ~10 runs missed its control-count bound at load 1-5) with the slow tests
 @pytest.mark.parametrize("clock", ["lockstep", pytest.param("realtime", marks=pytest.mark.slow)])
-# the agent's lockstep case failed here once in two runs (2026-12-22, load ~2: misses went on 60 periods
-# after SIGCONT, 85 s) and is left with the slow tests until that is understood (issue 16 note)
-@pytest.mark.parametrize("role", ["channel", "bs", pytest.param("agent", marks=pytest.mark.slow)])
+# the agent's lockstep case failed here once in two runs before (misses went on 60 periods after SIGCONT,
+# 85 s): the BS and the other agents timed out a few ms before the air's forced close of the frozen
+# agent's uplink; their lockstep guards are now 2 / 3 phase timeouts (tests/test_faults.py)
+@pytest.mark.parametrize("role", ["channel", "bs", "agent"])
 def test_sigstop_of_a_role_mid_run(tmp_path, role, clock):
     """SIGSTOP a role for 3 s mid-run, then SIGCONT: the launcher says at once that it is stopped and
     when it continued, the run completes (exit 0) with the freeze in the summary (``role_freezes``)
@@ -416,6 +417,11 @@ def test_sigstop_of_a_role_mid_run(tmp_path, role, clock):
           f"after {sum(1 for k in range(hi + 50, summary['periods']) if k in missed)} of {summary['periods'] - hi - 50}")
     if clock == "realtime":   # ~150 periods of the schedule passed while it was frozen: each one counted
         assert hi - lo >= 100 and len(in_freeze) >= 0.8 * (hi - lo), (lo, hi, len(in_freeze))
+    elif role == "agent":     # lockstep: the air closes each uplink without it at its phase timeout;
+        # the BS and the other agents wait for that close (no deadline of theirs runs out), so the
+        # freeze is the frozen agent's missing uplink (2 UAVs x 6 slots a period), nothing more
+        assert summary["air"]["ul_missing"] >= 12 * 3 and not in_freeze, (summary["air"], sorted(missed))
+        assert summary["air"]["dl_without_channel"] == 0 and summary["periods_with_control"] == summary["periods"]
     else:                     # lockstep waits: a few phase timeouts, each a miss
         assert in_freeze, (lo, hi, sorted(missed))
     assert summary["periods_with_control"] > 0

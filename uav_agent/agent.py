@@ -5,8 +5,8 @@ Per period k, for every hosted UAV n: read the state x from its vehicle, publish
 as UPLINK_TX (k, 0..5, n) (lockstep: at once; realtime: on the slot schedule inside the uplink
 window); collect its 3 downlink samples UAV_RX (k, 0..2, n), each with its slot's receive scaling a
 (through the air, like the samples); the downlink closes when everything is in, at the
-air's end-of-downlink DIAG (extra.phase = 'dl'), or at the deadline (lockstep: phase_timeout_s
-after the period began; realtime: t0 + (k + rt_apply) dt).  Then u = Re{a z} (a lost sample
+air's end-of-downlink DIAG (extra.phase = 'dl'), or at the deadline (lockstep: 3 phase_timeout_s
+after the period began, a guard against a silent air, which closes both its phases within two; realtime: t0 + (k + rt_apply) dt).  Then u = Re{a z} (a lost sample
 counts as z = 0, counted) plus the reference feed-forward a_ref[k], ``vehicle.command_accel(u)``,
 ``vehicle.step(dt)``.  Failsafe: a UAV without any control for ``failsafe_s`` -> ``vehicle.hold()``.
 After the last period every UAV publishes its final POSE (K).
@@ -140,7 +140,11 @@ class AgentCore:
     def deadline(self) -> float:
         if self.realtime:
             return self.sched.apply(self.dl.k)
-        return self.dl.opened + self.em.phase_timeout_s
+        # lockstep: the air closes the uplink at most phase_timeout after the period reached it and the
+        # downlink at most phase_timeout after that; its end-of-downlink DIAG is the agent's signal.
+        # Timing out at one phase_timeout (as before) ran out before the air's forced close whenever
+        # another agent was missing, so every agent lost the period.  Ours guards a silent air only.
+        return self.dl.opened + 3 * self.em.phase_timeout_s
 
     def _pose_batch(self, k: int) -> PoseBatch:
         kk = min(k, self.K)
