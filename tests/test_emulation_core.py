@@ -281,7 +281,7 @@ def test_bs_gives_the_solver_its_dl_deadline(clock, monkeypatch):
 
 
 def test_agent_failsafe_and_missing_samples():
-    sc = small(**{"emulation.phase_timeout_s": 0.5, "emulation.failsafe_s": 1.2})
+    sc = small(**{"emulation.phase_timeout_s": 0.5, "emulation.failsafe_s": 3.5})
     ids = parse_ids("1-2", 4)
     x0 = initial_state(sc)
     veh = {n: IntegratorVehicle(x0[n], sc.swarm.dt) for n in ids}
@@ -298,10 +298,12 @@ def test_agent_failsafe_and_missing_samples():
     diag = [f for _, f in out if f.KIND == Kind.DIAG][0]
     assert diag.lost_slots == 1 and not diag.deadline_miss and ag.k == 1
     assert np.allclose(veh[2]._u, [[1.0, 0.0, 1.0]])     # the lost sample counts as z = 0
-    # nothing arrives any more: periods time out, then the failsafe holds the vehicles
+    # nothing arrives any more: periods time out (lockstep: 3 phase timeouts, a silent air), then the
+    # failsafe holds the vehicles
     now = 0.1
+    assert ag.next_deadline() == 0.1 + 3 * 0.5
     for _ in range(3):
-        now += 0.6
+        now += 1.6
         ag.poll(now)
     assert ag.stats["deadline_misses"] == 3 and ag.stats["failsafe"] == 2 * 1 and veh[1].holding
 
