@@ -193,12 +193,13 @@ def test_the_hub_survives_a_link_set_down_and_up():
 
 
 def _bs_diag_times_and_poses(path):
-    """From the run's MCAP: the BS DIAGs' log times and lost slots by period, which UAVs' POSE each
-    period has, the launcher's LOG lines."""
+    """From the run's MCAP: the BS DIAGs' log times and, by period, the uplink slots the BS lost plus
+    the UAV uplink samples missing at the air's forced uplink close (its 'ul' marker: an agent the
+    air waited out), which UAVs' POSE each period has, the launcher's LOG lines."""
     from isac_ota.mcaplog.read import LogReader
     from isac_ota.protocol.schema import Kind
 
-    bs_t, bs_lost, have, logs = {}, {}, {}, []
+    bs_t, bs_lost, air_missing, have, logs = {}, {}, {}, {}, []
     for m in LogReader(path, kinds=[Kind.DIAG, Kind.POSE, Kind.POSE_BATCH, Kind.LOG]):
         f = m.frame
         if f is None:
@@ -206,13 +207,15 @@ def _bs_diag_times_and_poses(path):
         if f.KIND == Kind.DIAG and f.sender == "bs" and not f.extra.get("final"):
             bs_t[f.period] = m.log_time_ns / 1e9
             bs_lost[f.period] = f.lost_slots
+        elif f.KIND == Kind.DIAG and f.sender == "air" and f.extra.get("phase") == "ul":
+            air_missing[f.period] = int(f.extra.get("ul_missing", 0))
         elif f.KIND == Kind.POSE:
             have.setdefault(f.period, set()).add(f.uav)
         elif f.KIND == Kind.POSE_BATCH:
             have.setdefault(f.period, set()).update(int(n) for n in f.uavs)
         elif f.KIND == Kind.LOG and f.sender == "launcher":
             logs.append(f.message)
-    return bs_t, bs_lost, have, logs
+    return bs_t, bs_lost, air_missing, have, logs
 
 
 @pytest.mark.timeout(900)   # every wait inside is bounded too (START 240 s, the run 300 s, each host 30 s)
@@ -289,21 +292,25 @@ def test_link_down_3s_then_a_host_killed_and_restarted(tmp_path):
     o = outs[0]
     assert 0 < o["gone_period"] <= o["back_period"] < K, o
     assert "role agent/agent-5-9 gone at period" in logs["start"] and "back at period" in logs["start"]
-    assert s["lost_slots"] > 0 and s["periods_with_control"] > o["back_period"] - o["gone_period"]
+    # what the outages cost: uplink samples the air closed without (the BS waits for the air's close,
+    # so it loses no slot of its own: lost_slots counts those) and slots the BS lost
+    lost = s["lost_slots"] + s["air"]["ul_missing"]
+    assert lost > 0 and s["periods_with_control"] > o["back_period"] - o["gone_period"]
     # the log: every period with a UAV's POSE missing is inside the recorded outage; the outage is in it
-    bs_t, bs_lost, have, launcher_logs = _bs_diag_times_and_poses(str(tmp_path / "ns5.mcap"))
+    bs_t, bs_lost, air_missing, have, launcher_logs = _bs_diag_times_and_poses(str(tmp_path / "ns5.mcap"))
+    cost = {k: bs_lost.get(k, 0) + air_missing.get(k, 0) for k in set(bs_lost) | set(air_missing)}
     gaps = sorted(k for k in range(K + 1) if have.get(k, set()) != set(range(N)))
     down = [k for k, t in bs_t.items() if events["down"] <= t <= events["down"] + 4.0]
     print(f"link down 3 s + h3 killed/restarted: wall {s['wall_s']:.1f} s, outage {o}, lost slots "
-          f"{s['lost_slots']} (BS DIAGs in the log: {sum(bs_lost.values())}; in the 3 s link outage "
-          f"{sum(bs_lost[k] for k in down)} over periods {down[:1]}..{down[-1:]}), periods without every POSE "
+          f"{s['lost_slots']} + missing at the air {s['air']['ul_missing']} (DIAGs in the log: "
+          f"{sum(cost.values())}; in the 3 s link outage {sum(cost.get(k, 0) for k in down)} over periods {down[:1]}..{down[-1:]}), periods without every POSE "
           f"in the log: {len(gaps)} ({gaps[:1]}..{gaps[-1:]})")
     # (no gap at all when the restart beat the phase timeout: lockstep waited for it; measured at load 3-5)
     assert all(o["gone_period"] - 2 <= k <= o["back_period"] + 2 for k in gaps), (gaps, o)
     assert any("gone at period" in m for m in launcher_logs) and any("back at period" in m for m in launcher_logs)
-    # the link outage (longer than the 1 s phase timeout): the slots it cost are in the BS's DIAGs
-    assert down and sum(bs_lost[k] for k in down) > 0, (down, {k: bs_lost[k] for k in down})
-    assert sum(bs_lost.values()) == s["lost_slots"]
+    # the link outage (longer than the 1 s phase timeout): what it cost is in the air's / BS's DIAGs
+    assert down and sum(cost.get(k, 0) for k in down) > 0, (down, {k: cost.get(k) for k in down})
+    assert sum(cost.values()) == lost
     assert len(bs_t) == K and np.all(np.isfinite(states[K]))
     # and `analyze` says the log is not whole, with the same count
     a = subprocess.run([sys.executable, "-m", "deploy.cli", "analyze", str(tmp_path / "ns5.mcap"), "--out",
@@ -391,7 +398,7 @@ def test_the_router_host_killed_and_restarted(tmp_path):
             pass
         assert r.complete, (part, r.error)   # both closed with a footer (the orphaned recorder too)
         n_parts += 1
-        b, _, h, lg = _bs_diag_times_and_poses(str(tmp_path / part))
+        b, _, _, h, lg = _bs_diag_times_and_poses(str(tmp_path / part))
         bs_t.update(b)
         launcher_logs += lg
         for k, v in h.items():
@@ -481,7 +488,7 @@ def test_realtime_link_down_then_a_host_killed_and_restarted(tmp_path):
     assert [o["role"] for o in outs] == ["agent/agent-5-9"], outs
     o = outs[0]
     assert 0 < o["gone_period"] < o["back_period"] < K, o
-    bs_t, bs_lost, have, launcher_logs = _bs_diag_times_and_poses(str(tmp_path / "ns7.mcap"))
+    bs_t, bs_lost, _, have, launcher_logs = _bs_diag_times_and_poses(str(tmp_path / "ns7.mcap"))
     gaps = sorted(k for k in range(K + 1) if have.get(k, set()) != set(range(N)))
     print(f"\nrealtime link down 3 s + h3 killed/restarted: outage {o}, lost slots {s['lost_slots']}, misses "
           f"{s['deadline_misses']}, dl lost {s['dl_lost_samples']}, periods with control "
