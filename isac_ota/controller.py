@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -20,6 +21,9 @@ from isac_ota.math import uplink as ul
 from isac_ota.math.channels import Channels, steering
 from isac_ota.math.dynamics import uav_lqr
 from isac_ota.math.rng import crandn, stream
+
+if TYPE_CHECKING:
+    from isac_ota.math.downlink import DownlinkSolution
 
 WIRE = np.complex64
 
@@ -159,7 +163,7 @@ class BSController:
     psi_grid: np.ndarray | None = field(init=False)
     music: mu.UlaMusic = field(init=False)
     last_slots: np.ndarray | None = field(init=False, default=None)
-    warm: object | None = field(init=False, default=None)
+    warm: DownlinkSolution | None = field(init=False, default=None)
 
     def __post_init__(self):
         sw, bs = self.scenario.swarm, self.scenario.bs

@@ -2,11 +2,15 @@
 monotonicity, infeasible caps."""
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
 from isac_ota.config import DownlinkConfig
 from isac_ota.math import downlink as dl
+from isac_ota.math.downlink import (linalg, p21_dual, p22_dual, problem, reference_cvxpy, slot, slot_p21, slot_p22,
+                                    slot_relax, starts)
 
 SIGMA2 = 1e-11
 
@@ -110,15 +114,14 @@ def test_p21_dual_vs_cvxpy_snr_active(form, N, Nt, seed, margin_db):
         assert fast.method == "p21-dual"
 
 
-def test_p21_dual_and_sca_fallback_agree(monkeypatch):
+def test_p21_dual_and_sca_fallback_agree():
     """With the P2-1 dual switched off the fast path is the SCA (Algorithm 2); both reach the same
     optimum within 1e-4 (the SCA from above)."""
     u, H, G = instance(10, 12, 11)
     cfg = DownlinkConfig(solver="fast", power_form="normalised", sca_max_iter=200, sca_tol=1e-9)
     gamma = 10 ** ((cap_db(u, G, cfg) - 3.0) / 10)
     p21 = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg)
-    monkeypatch.setattr(dl, "_P21_DUAL", False)
-    sca = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg)
+    sca = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg, options=dl.SolverOptions(p21_dual=False))
     assert p21.method == "p21-dual" and sca.method == "sca" and sca.iterations >= 2
     for sol in (p21, sca):
         check_feasible(sol, u, gamma, "normalised")
@@ -138,12 +141,12 @@ def test_p21_dual_warm_start_skips_step0():
         Hk = H * (1 + 0.03 * k * rng.standard_normal(H.shape))
         uk = u * (1 + 0.01 * k)
         sol = dl.solve_downlink(uk, Hk, G, SIGMA2, gamma, 1.0, cfg, warm=warm)
-        assert sol.method == "p21-dual" and sol._warm["snr_active"] and "z_nc" in sol._warm
-        assert sol._warm["active_run"] == k + 1
+        assert sol.method == "p21-dual" and sol.warm is not None and sol.warm.snr_active and sol.warm.z_nc is not None
+        assert sol.warm.active_run == k + 1
         check_feasible(sol, uk, gamma, "normalised")
         warm = sol
     cold = dl.solve_downlink(uk, Hk, G, SIGMA2, gamma, 1.0, cfg)
-    assert "z_free" in cold._warm
+    assert cold.warm is not None and cold.warm.z_free is not None
     assert abs(sol.objective - cold.objective) <= 1e-6 * cold.objective
 
 
@@ -151,8 +154,8 @@ def test_p21_dual_derivatives():
     """_NCDual: gradient (-p, |c|^2) and the Hessian of -phi_W (with the Woodbury term of the quadratic
     SNR rows) match finite differences of phi_W."""
     u, H, G = instance(5, 8, 7)
-    d = dl._prepare(u, H, G, SIGMA2, 1e5, 1.0, DownlinkConfig(power_form="normalised"))
-    du = dl._NCDual(d, d.Hs.conj().T @ d.Hs)
+    d = problem._prepare(u, H, G, SIGMA2, 1e5, 1.0, DownlinkConfig(power_form="normalised"))
+    du = p21_dual._NCDual(d, d.Hs.conj().T @ d.Hs)
     rng = np.random.default_rng(0)
     z = 1e-2 + np.abs(rng.standard_normal(d.Nt + 3)) * 1e-2
     z[d.Nt:] *= 1e-3
@@ -160,7 +163,7 @@ def test_p21_dual_derivatives():
     assert ev is not None
 
     def phi(z):
-        return dl._nc_phi(d, du.evaluate(z, hess=False))
+        return p21_dual._nc_phi(d, du.evaluate(z, hess=False))
 
     def grad(z):
         return du.evaluate(z)["grad"]
@@ -176,13 +179,13 @@ def test_p21_dual_derivatives():
 def test_dual_hessian_and_gap():
     """The closed-form dual gradient/Hessian (with the nu block and v) match finite differences."""
     u, H, G = instance(5, 8, 7)
-    d = dl._prepare(u, H, G, SIGMA2, 1e5, 1.0, DownlinkConfig(power_form="normalised"))
+    d = problem._prepare(u, H, G, SIGMA2, 1e5, 1.0, DownlinkConfig(power_form="normalised"))
     A = d.Hs.conj().T @ d.Hs
-    W0, v0, _ = dl._initial_point(d)
+    W0, v0, _ = starts._initial_point(d)
     rng = np.random.default_rng(0)
     v0 = v0 + 0.1 * (rng.standard_normal(d.Nt) + 1j * rng.standard_normal(d.Nt))
-    Aw, av, e = dl._snr_rows(d, W0, v0)
-    du = dl._Dual(d, A, np.einsum("tmn,m->tn", Aw, d.b.conj()), e, np.vdot(d.b, v0))
+    Aw, av, e = problem._snr_rows(d, W0, v0)
+    du = p22_dual._Dual(d, A, np.einsum("tmn,m->tn", Aw, d.b.conj()), e, np.vdot(d.b, v0))
     z = 1e-2 + np.abs(rng.standard_normal(d.Nt + 3)) * 1e-2
 
     def phi_grad(z):
@@ -231,32 +234,30 @@ def test_per_slot_fast_matches_cvxpy(N, Nt, seed, margin_db):
 
 
 def test_per_slot_reduction_equals_the_literal_problem():
-    """The reduced P2-2 in X = W us^T (downlink_slot.cvxpy_p22) has the optimum of the literal P2-2 in W."""
-    from isac_ota.math import downlink_slot as dsl
+    """The reduced P2-2 in X = W us^T (reference_cvxpy.cvxpy_p22) has the optimum of the literal P2-2 in W."""
 
     u, H, G = instance(5, 8, 4)
     cfg = DownlinkConfig(solver="cvxpy", power_form="per-slot")
     gamma = 10 ** ((cap_db(u, G, cfg) - 6.0) / 10)
-    d = dl._prepare(u, H, G, SIGMA2, gamma, 1.0, cfg)
-    sd = dsl.SlotData(d)
-    W0, v0, a0 = dl._initial_point(d)
-    Wl, vl, al = dl._repair(d, *dl._cvxpy_p22(d, W0, v0, a0))
-    Xr, vr, ar = dsl.cvxpy_p22(sd, W0 @ d.us.T, v0)
-    fl, fr = dl._objective(d, Wl, vl, al), sd.objective(Xr, vr, ar)
+    d = problem._prepare(u, H, G, SIGMA2, gamma, 1.0, cfg)
+    sd = slot.SlotData(d)
+    W0, v0, a0 = starts._initial_point(d)
+    Wl, vl, al = problem._repair(d, *reference_cvxpy._cvxpy_p22(d, W0, v0, a0))
+    Xr, vr, ar = reference_cvxpy.cvxpy_p22(sd, W0 @ d.us.T, v0)
+    fl, fr = problem._objective(d, Wl, vl, al), sd.objective(Xr, vr, ar)
     assert abs(fl - fr) <= 1e-5 * fl
     # the W of the reduced point carries its slots and has its objective
     Wr = sd.W_of(Xr)
     assert np.allclose(Wr @ d.us.T, Xr, atol=1e-12 * np.abs(Xr).max())
-    assert dl._objective(d, Wr, vr, ar) == pytest.approx(fr, rel=1e-10)
+    assert problem._objective(d, Wr, vr, ar) == pytest.approx(fr, rel=1e-10)
 
 
 def test_per_slot_dual_derivatives():
     """SlotData: the gradient (-p, |c|^2) and Hessian of -phi match finite differences."""
-    from isac_ota.math import downlink_slot as dsl
 
     u, H, G = instance(5, 8, 7)
-    d = dl._prepare(u, H, G, SIGMA2, 1e5, 1.0, DownlinkConfig(power_form="per-slot"))
-    sd = dsl.SlotData(d)
+    d = problem._prepare(u, H, G, SIGMA2, 1e5, 1.0, DownlinkConfig(power_form="per-slot"))
+    sd = slot.SlotData(d)
     rng = np.random.default_rng(0)
     z = 1e-2 + np.abs(rng.standard_normal(sd.P + 3)) * 1e-2
     z[sd.P:] *= 1e-3
@@ -277,13 +278,12 @@ def test_per_slot_dual_derivatives():
 
 
 def _relax_case(N, Nt, seed):
-    from isac_ota.math import downlink_slot as dsl
 
     u, H, G = instance(N, Nt, seed)
-    d = dl._prepare(u, H, G, SIGMA2, 1.0, 1.0, DownlinkConfig(power_form="per-slot"))
-    sd = dsl.SlotData(d)
-    W0, v0, _ = dl._initial_point(d)
-    Xc, vc, ac = dsl.cvxpy_p22(sd, W0 @ d.us.T, v0, snr_rows=False)     # the SNR-free optimum
+    d = problem._prepare(u, H, G, SIGMA2, 1.0, 1.0, DownlinkConfig(power_form="per-slot"))
+    sd = slot.SlotData(d)
+    W0, v0, _ = starts._initial_point(d)
+    Xc, vc, ac = reference_cvxpy.cvxpy_p22(sd, W0 @ d.us.T, v0, snr_rows=False)     # the SNR-free optimum
     return d, sd, sd.objective(Xc, vc, ac)
 
 
@@ -293,22 +293,21 @@ def test_slot_relaxation_bound_and_certificate(N, Nt, seed):
     SNR-free optimum; the returned point is feasible for ALL slots' rows, at most the certified gap
     above that bound, so cvxpy's optimum sits between the two.  (On (6, 10, 0), (5, 8, 0) and
     (12, 16, 2) the full 3 Nt dual ``free_ipm`` ends uncertified 6-13 % above the optimum.)"""
-    from isac_ota.math import downlink_slot as dsl
 
     d, sd, f_ref = _relax_case(N, Nt, seed)
     zero = np.zeros(d.Nt, complex)
-    r = dsl.free_relaxed(sd)
-    assert r is not None and r["power_ok"] and r["gap"] <= 1e-6
-    X, a = r["X"], r["a"]
+    r = slot_relax.free_relaxed(sd)
+    assert r is not None and r.power_ok and r.gap <= 1e-6
+    X, a = r.X, r.a
     assert np.max(sd.power(X, zero)) <= a * (1 + 1e-12)
     f = sd.objective(X, zero, a)
-    assert f == pytest.approx(r["f"], rel=1e-12)
-    assert f * (1 - r["gap"]) <= f_ref * (1 + 1e-7)
+    assert f == pytest.approx(r.f, rel=1e-12)
+    assert f * (1 - r.gap) <= f_ref * (1 + 1e-7)
     assert f_ref <= f * (1 + 1e-6)
     rng = np.random.default_rng(seed)
     by_norm = [int(t) for t in np.argsort(-np.linalg.norm(d.us, axis=1), kind="stable")]
     for kept in [(by_norm[0],), (by_norm[1],), (by_norm[2],), tuple(by_norm[:2])]:
-        rl = dsl.SlotRelax(sd, list(kept) + [t for t in range(3) if t not in kept], len(kept))
+        rl = slot_relax.SlotRelax(sd, list(kept) + [t for t in range(3) if t not in kept], len(kept))
         k = rl.Vn.shape[1]
         for _ in range(3):
             mu = rng.uniform(0.05, 1.0, rl.n)
@@ -323,12 +322,11 @@ def test_slot_relaxation_bound_and_certificate(N, Nt, seed):
 def test_slot_relaxation_derivatives(S, orig):
     """SlotRelax.evaluate: d phi / d mu = p and d p / d mu = -H (finite differences), both in the original
     basis (the default) and in A's eigenbasis, which agree to 1e-8."""
-    from isac_ota.math import downlink_slot as dsl
 
     u, H, G = instance(5, 8, 7)
-    d = dl._prepare(u, H, G, SIGMA2, 1.0, 1.0, DownlinkConfig(power_form="per-slot"))
-    sd = dsl.SlotData(d)
-    rl = dsl.SlotRelax(sd, [1, 0, 2] if S == 2 else [2, 0, 1], S)
+    d = problem._prepare(u, H, G, SIGMA2, 1.0, 1.0, DownlinkConfig(power_form="per-slot"))
+    sd = slot.SlotData(d)
+    rl = slot_relax.SlotRelax(sd, [1, 0, 2] if S == 2 else [2, 0, 1], S)
     assert rl.orig
     rl.orig = orig
     zero = np.zeros(d.Nt, complex)
@@ -355,18 +353,13 @@ def test_slot_relaxation_derivatives(S, orig):
 
 
 def test_per_slot_relaxation_path_agrees_with_the_full_dual():
-    """solve_downlink with and without the relaxations (downlink._SLOT_RELAX) on an SNR-slack period the
+    """solve_downlink with and without the relaxations (SolverOptions.slot_relax) on an SNR-slack period the
     full dual certifies: both 'snr-free', the same objective within the certified gaps."""
     u, H, G = instance(10, 12, 1)
     cfg = DownlinkConfig(power_form="per-slot")
     gamma = 10 ** ((cap_db(u, G, cfg) - 60.0) / 10)
     a = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg)
-    old = dl._SLOT_RELAX
-    try:
-        dl._SLOT_RELAX = False
-        b = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg)
-    finally:
-        dl._SLOT_RELAX = old
+    b = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg, options=dl.SolverOptions(slot_relax=False))
     for sol in (a, b):
         check_feasible(sol, u, gamma, "per-slot", tol=1e-9)
         assert sol.method == "snr-free" and sol.gap <= 1e-6
@@ -378,7 +371,7 @@ def test_per_slot_deadline_returns_a_feasible_point():
     u, H, G = instance(10, 12, 11)
     cfg = DownlinkConfig(power_form="per-slot")
     gamma = 10 ** ((cap_db(u, G, cfg) - 3.0) / 10)
-    import time
+
     sol = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg, deadline=time.perf_counter() + 1e-4)
     assert sol.status in ("time-limit", "optimal")
     check_feasible(sol, u, gamma, "per-slot", tol=1e-9)
@@ -401,7 +394,7 @@ def test_warm_start_reuses_multipliers():
     cfg = DownlinkConfig(solver="fast", power_form="normalised")
     a = dl.solve_downlink(u, H, G, SIGMA2, 100.0, 1.0, cfg)
     b = dl.solve_downlink(u * 1.01, H, G, SIGMA2, 100.0, 1.0, cfg, warm=a)
-    assert "z_free" in a._warm and b.gap <= 1e-6
+    assert a.warm is not None and a.warm.z_free is not None and b.gap <= 1e-6
     check_feasible(b, u * 1.01, 100.0, "normalised")
 
 
@@ -417,19 +410,17 @@ def test_normalised_mapping_recovers_u():
 
 def test_p21_dual_point_with_an_invalid_bound_falls_back_to_sca(monkeypatch):
     """A 'dual value' above a feasible objective (negative gap) certifies nothing: the SCA decides."""
-    from isac_ota.math import downlink as dl_mod
-
     fake_point = (np.zeros((2, 2)), np.zeros(2), 1.0)
-    monkeypatch.setattr(dl_mod, "_nc_ipm", lambda *a, **k: (*fake_point, dict(z=None, tau=0.0, gap=-0.5,
-                                                                               iters=3, evals=3, f=1.0)))
-    monkeypatch.setattr(dl_mod, "p21_objective", lambda *a, **k: 0.5)
-    info = {}
-    assert dl_mod._p21_attempt(None, {}, None, [1.0], info) is None and info["method"] == "sca"
+    monkeypatch.setattr(p21_dual, "_nc_ipm", lambda *a, **k: (*fake_point, dl.IPMInfo(z=None, tau=0.0, gap=-0.5,
+                                                                                       iters=3, evals=3, f=1.0)))
+    monkeypatch.setattr(p21_dual, "p21_objective", lambda *a, **k: 0.5)
+    info = dl.SolveInfo()
+    assert p21_dual._p21_attempt(None, None, None, [1.0], info) is None and info.method == "sca"
     # the same point with a valid, closed gap is accepted
-    monkeypatch.setattr(dl_mod, "_nc_ipm", lambda *a, **k: (*fake_point, dict(z=None, tau=0.0, gap=1e-8,
-                                                                               iters=3, evals=3, f=1.0)))
-    info = {}
-    assert dl_mod._p21_attempt(None, {}, None, [1.0], info) is not None and info["method"] == "p21-dual"
+    monkeypatch.setattr(p21_dual, "_nc_ipm", lambda *a, **k: (*fake_point, dl.IPMInfo(z=None, tau=0.0, gap=1e-8,
+                                                                                       iters=3, evals=3, f=1.0)))
+    info = dl.SolveInfo()
+    assert p21_dual._p21_attempt(None, None, None, [1.0], info) is not None and info.method == "p21-dual"
 
 
 def test_sym3_max_eig_matches_eigvalsh():
@@ -443,7 +434,7 @@ def test_sym3_max_eig_matches_eigvalsh():
     for M, lam in cases:
         sl = np.sqrt(lam)
         ref = float(np.max(np.linalg.eigvalsh(sl[:, None] * M * sl[None, :])))
-        assert abs(dl._sym3_max_eig(M, lam) - ref) <= 1e-12 * max(ref, 1.0)
+        assert abs(linalg._sym3_max_eig(M, lam) - ref) <= 1e-12 * max(ref, 1.0)
 
 
 def test_rank_one_fast_path_and_rejection():
@@ -451,21 +442,21 @@ def test_rank_one_fast_path_and_rejection():
     a = np.exp(1j * rng.uniform(0, 6.3, 8))
     t = np.exp(1j * rng.uniform(0, 6.3, 6))
     G = 2e-4 * np.outer(a, t)
-    b, kappa = dl._rank_one(G)
+    b, kappa = problem._rank_one(G)
     assert np.isclose(np.linalg.norm(b), 1.0)
     assert np.isclose(kappa, np.linalg.norm(G, 2) ** 2, rtol=1e-12)
     assert np.isclose(abs(np.vdot(b, t.conj())) / np.linalg.norm(t), 1.0, rtol=1e-12)   # G = w b^H
     with pytest.raises(ValueError, match="rank one"):
-        dl._rank_one(G + 1e-3 * np.max(np.abs(G)) * rng.standard_normal(G.shape))
+        problem._rank_one(G + 1e-3 * np.max(np.abs(G)) * rng.standard_normal(G.shape))
     with pytest.raises(ValueError, match="zero"):
-        dl._rank_one(np.zeros((4, 6), complex))
+        problem._rank_one(np.zeros((4, 6), complex))
 
 
 @pytest.mark.parametrize("budget_s", [-1.0, 0.002, 100.0])
 def test_deadline_returns_a_feasible_point(budget_s):
     # a real-time BS passes its DL_TX deadline: a past deadline or one hit mid-solve gives the best
     # feasible point so far (status 'time-limit', never an infeasible one); a generous one changes nothing
-    import time
+
 
     u, H, G = instance(12, 16, 4)
     cfg = DownlinkConfig(solver="fast", power_form="normalised")
@@ -483,8 +474,8 @@ def test_deadline_returns_a_feasible_point(budget_s):
 
 
 class _TickClock:
-    """A deterministic stand-in for the time module inside downlink: every perf_counter() call
-    advances 1 ms, so a deadline expires after a fixed number of the solver's checks."""
+    """A deterministic clock for ``SolverOptions.clock``: every perf_counter() call advances 1 ms, so a
+    deadline expires after a fixed number of the solver's checks."""
 
     def __init__(self):
         self.t = 0.0
@@ -494,21 +485,21 @@ class _TickClock:
         return self.t
 
 
-def test_deadline_stops_the_sca_with_a_feasible_iterate(monkeypatch):
+def test_deadline_stops_the_sca_with_a_feasible_iterate():
     # the SCA fallback under a deadline: it stops between (or inside) its P2-2 solves and returns its
     # current iterate, feasible, between the start and the unlimited SCA's objective
-    monkeypatch.setattr(dl, "_P21_DUAL", False)            # force Algorithm 2 itself
     u, H, G = instance(12, 16, 4)
     cfg = DownlinkConfig(solver="fast", power_form="normalised", sca_max_iter=40, sca_tol=1e-9)
     gamma = 10 ** ((cap_db(u, G, cfg) - 3.0) / 10)
-    full = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg)
+    sca_only = dl.SolverOptions(p21_dual=False)             # force Algorithm 2 itself
+    full = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg, options=sca_only)
     assert full.method == "sca" and full.iterations >= 4
     clock = _TickClock()
-    monkeypatch.setattr(dl, "time", clock)
+    ticking = dl.SolverOptions(p21_dual=False, clock=clock.perf_counter)
     seen = []
     for ticks in (2, 10, 30, 60):
         clock.t = 0.0
-        part = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg, deadline=ticks * 1e-3)
+        part = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg, deadline=ticks * 1e-3, options=ticking)
         check_feasible(part, u, gamma, "normalised")
         assert part.status == "time-limit", ticks
         assert full.objective * (1 - 1e-9) <= part.objective
@@ -519,11 +510,10 @@ def test_deadline_stops_the_sca_with_a_feasible_iterate(monkeypatch):
 def test_per_slot_ridge_is_the_dual_point_at_uniform_multipliers():
     # the real-time cheap start: x*(mu) at mu = c (lam = 0) from Nt 3 x 3 solves equals the full
     # (3 Nt) evaluation of the SNR-free dual at that point
-    from isac_ota.math import downlink_slot as dsl
     u, H, G = instance(10, 12, 11)
     cfg = DownlinkConfig(power_form="per-slot")
-    d = dl._prepare(u, H, G, SIGMA2, 10.0, 1.0, cfg)
-    sd = dsl.SlotData(d)
+    d = problem._prepare(u, H, G, SIGMA2, 10.0, 1.0, cfg)
+    sd = slot.SlotData(d)
     for c in (0.1 * d.nu / sd.P, d.nu / sd.P, 10 * d.nu / sd.P):
         ev = sd.complete(sd.domain(np.concatenate([np.full(sd.P, c), np.zeros(3)])), hess=False)
         assert np.allclose(sd.ridge(c), ev["X"], rtol=1e-9, atol=1e-12 * np.abs(ev["X"]).max())
@@ -532,7 +522,7 @@ def test_per_slot_ridge_is_the_dual_point_at_uniform_multipliers():
 def test_per_slot_deadline_point_is_near_the_optimum():
     # a deadline that leaves no interior-point iteration still sends a good precoder (the ridge
     # points), not the generic initial point (~1e3 x the optimum's objective at N = 10)
-    import time
+
     u, H, G = instance(10, 16, 3)
     cfg = DownlinkConfig(power_form="per-slot")
     gamma = 10 ** ((cap_db(u, G, cfg) - 30.0) / 10)
@@ -546,13 +536,12 @@ def test_per_slot_deadline_point_is_near_the_optimum():
 def test_per_slot_loops_stop_before_an_iteration_that_would_miss_the_deadline(monkeypatch):
     # the loops predict the next iteration's cost: with one iteration estimated at 5 ms and 3 ms
     # left, none starts (the old check, 'deadline passed', started one and overran by ~5 ms)
-    from isac_ota.math import downlink_slot as dsl
     u, H, G = instance(10, 12, 11)
-    d = dl._prepare(u, H, G, SIGMA2, 10.0, 1.0, DownlinkConfig(power_form="per-slot"))
-    sd = dsl.SlotData(d)
-    monkeypatch.setitem(dsl._ITER_S, sd.P, 5e-3)
-    now = time_now = dsl.time.perf_counter()
-    assert dsl.free_ipm(sd, deadline=now + 3e-3) is None
-    assert dsl.slot_ipm(sd, deadline=dsl.time.perf_counter() + 3e-3) is None
-    res = dsl.free_ipm(sd, deadline=time_now + 100.0)
-    assert res is not None and res[2]["gap"] <= dsl._ACCEPT
+    d = problem._prepare(u, H, G, SIGMA2, 10.0, 1.0, DownlinkConfig(power_form="per-slot"))
+    sd = slot.SlotData(d)
+    monkeypatch.setitem(slot._ITER_S, sd.P, 5e-3)
+    now = time_now = time.perf_counter()
+    assert slot_p22.free_ipm(sd, deadline=now + 3e-3) is None
+    assert slot_p21.slot_ipm(sd, deadline=time.perf_counter() + 3e-3) is None
+    res = slot_p22.free_ipm(sd, deadline=time_now + 100.0)
+    assert res is not None and res[2].gap <= slot._ACCEPT

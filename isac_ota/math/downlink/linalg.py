@@ -1,0 +1,81 @@
+"""Small dense linear algebra the duals share: LAPACK Cholesky handles, the Hermitian PD inverse, the
+3 x 3 inverse and largest eigenvalue in closed form, the interior-point step to the boundary."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import scipy.linalg as sla
+
+_potrf, _potri, _potrs_c = sla.lapack.get_lapack_funcs(("potrf", "potri", "potrs"), (np.zeros(1, complex),))
+_dpotrf, _dpotrs = sla.lapack.get_lapack_funcs(("potrf", "potrs"), (np.zeros(1),))
+
+
+def _hpd_inv(K):
+    """Inverse of a Hermitian positive definite matrix (Cholesky, LAPACK potrf/potri)."""
+    c, info = _potrf(K, lower=False, clean=False, overwrite_a=True)
+    if info != 0:
+        raise np.linalg.LinAlgError("not positive definite")
+    X, info = _potri(c, lower=False, overwrite_c=True)
+    if info != 0:
+        raise np.linalg.LinAlgError("potri failed")
+    return _herm_upper(X)
+
+
+_UPPER: dict = {}
+
+
+def _herm_upper(X):
+    """The Hermitian matrix whose upper triangle (diagonal included) is that of X (LAPACK leaves the
+    lower triangle unspecified)."""
+    n = X.shape[0]
+    m = _UPPER.get(n)
+    if m is None:
+        m = _UPPER[n] = np.triu(np.ones((n, n), bool))
+    return np.where(m, X, X.conj().T)
+
+
+
+def _max_step_all(*pairs) -> float:
+    """min over (x, dx) pairs of the largest step keeping x + alpha dx >= 0 (inf if none limits):
+    one pass over the concatenated vectors instead of a call per pair."""
+    x = np.concatenate([p[0] for p in pairs])
+    dx = np.concatenate([p[1] for p in pairs])
+    neg = dx < 0
+    if not neg.any():
+        return np.inf
+    return float(np.min(x[neg] / -dx[neg]))
+
+
+def _inv3(S):
+    """Inverse of a 3 x 3 matrix by cofactors (np.linalg.solve's call overhead is ~30 us; this runs on
+    every line-search trial of the P2-1 dual)."""
+    (a, b, c), (d, e, f), (g, h, i) = S.tolist()
+    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * A + b * B + c * C
+    if det == 0:
+        raise np.linalg.LinAlgError("singular 3 x 3 system")
+    return np.array([[A, c * h - b * i, b * f - c * e],
+                     [B, a * i - c * g, c * d - a * f],
+                     [C, b * g - a * h, a * e - b * d]]) / det
+
+
+def _sym3_max_eig(M, lam) -> float:
+    """Largest eigenvalue of L M L, L = diag(sqrt(lam)), M symmetric 3 x 3 (the trigonometric closed
+    form in Python floats: a tenth of eigvalsh's call overhead, it runs on every line-search trial)."""
+    (m00, m01, m02), (_, m11, m12), (_, _, m22) = M if isinstance(M, tuple) else M.tolist()
+    l0, l1, l2 = (max(float(x), 0.0) for x in lam)
+    a00, a11, a22 = m00 * l0, m11 * l1, m22 * l2
+    a01, a02, a12 = m01 * math.sqrt(l0 * l1), m02 * math.sqrt(l0 * l2), m12 * math.sqrt(l1 * l2)
+    p1 = a01 * a01 + a02 * a02 + a12 * a12
+    q = (a00 + a11 + a22) / 3.0
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    p2 = b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * p1
+    if p2 <= 1e-300:
+        return q
+    p = math.sqrt(p2 / 6.0)
+    det = (b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02))
+    r = max(-1.0, min(1.0, det / (2.0 * p ** 3)))
+    return q + 2.0 * p * math.cos(math.acos(r) / 3.0)
+
+

@@ -1,0 +1,300 @@
+"""The per-slot power form (``power_form='per-slot'``): the exact reduction of P2-1 to the slot
+transmissions X = W us^T (``SlotData``: objective, power and SNR rows, steering, the dual's
+evaluation in A's eigenbasis) and the real-time iteration budget (``_fits``).  Derivation:
+docs/model.md "The downlink solver: derivations", "Per-slot reduction"."""
+from __future__ import annotations
+
+import functools
+import time
+
+import numpy as np
+import scipy.linalg as sla
+
+from isac_ota.math.downlink.linalg import _herm_upper, _potrf, _potri, _potrs_c
+
+_TOL = 1e-7           # stop: certified relative duality gap
+_ACCEPT = 1e-6        # a point with a gap above this is reported 'uncertified'
+_MAX_ITER = 60        # interior-point iteration bound (a period's work is bounded without a deadline too)
+_M0 = 0.9             # start off the W-domain edge (as p21_dual._M0)
+_BLOW = 1.5           # line search: halve a step whose x*(z) has a power row above _BLOW x the level
+
+# Real time: a loop stops when the NEXT iteration would end past the deadline (not when the deadline has
+# passed: one iteration is ~5 ms at Nt = 60, a quarter of a period).  Per 3 Nt, a running estimate of one
+# iteration's wall time, carried across solves so the first iteration of a period is predicted too.
+_ITER_S: dict = {}
+_SAFETY = 1.25
+
+
+def _note_iter(P, seconds: float) -> None:
+    old = _ITER_S.get(P)
+    _ITER_S[P] = seconds if old is None else 0.7 * old + 0.3 * seconds
+
+
+def _fits(deadline, P, n_iter: float = 1.0, clock=time.perf_counter) -> bool:
+    """True when ``n_iter`` more iterations (of the estimated cost for this size) end before ``deadline``."""
+    if deadline is None:
+        return True
+    return clock() + _SAFETY * n_iter * _ITER_S.get(P, 0.0) <= deadline
+
+
+class SlotData:
+    """The per-slot reduction of one period's scaled problem ``d`` (a ``problem._Data``)."""
+
+    def __init__(self, d):
+        self.d = d
+        _N, Nt = d.N, d.Nt
+        us = d.us
+        M = us @ us.T
+        self.ok = False
+        ev = np.linalg.eigvalsh(M)
+        if not (ev[0] > 1e-10 * max(ev[-1], 1e-300)):
+            return                           # slots linearly dependent (e.g. N < 3): not this path
+        self.C = np.linalg.cholesky(M)       # M = C C^T, lower
+        self.Ub = sla.solve_triangular(self.C, us, lower=True)      # (3, N) orthonormal rows
+        Gi = np.linalg.inv(M)
+        self.Gi = 0.5 * (Gi + Gi.T)
+        Hs = d.Hs
+        self.A = Hs.conj().T @ Hs
+        # x*(z) is solved in the eigenbasis of A (x = kron(V, I_3) x'): there the N A part is exactly
+        # zero on A's null space (Nt - N dimensions per slot), so a slot whose power rows are all
+        # inactive (mu -> 0) is factored at its own scale, not at eps ||N A|| (measured: x*(z) off by
+        # 1e-4 relative and phi above feasible objectives in the original basis)
+        sig, V = np.linalg.eigh(self.A)
+        sig = np.where(sig > 1e-12 * max(sig[-1], 1e-300), sig, 0.0)
+        self.sig = sig
+        self.V, self.Vh = V, V.conj().T
+        self.Nsig = d.N * sig
+        self.P = 3 * Nt
+        self.E = np.concatenate([np.ones(self.P), -d.q * np.ones(3)])
+        self.di = np.diag_indices(self.P)
+        self.dv = np.diag_indices(Nt)
+        self.c_perp = None
+        self.ok = True
+
+    # the (3 Nt)-sized data of the full duals, built on first use (a period the slot relaxations
+    # certify never needs them)
+    @functools.cached_property
+    def NKp(self):
+        Nt = self.d.Nt
+        NKp = np.zeros((Nt, 3, Nt, 3), complex)          # N kron(diag(sig), M^-1): 3 x 3 blocks
+        NKp[np.arange(Nt), :, np.arange(Nt), :] = self.Nsig[:, None, None] * self.Gi[None]
+        return NKp.reshape(3 * Nt, 3 * Nt)
+
+    @functools.cached_property
+    def gp(self):
+        d = self.d
+        return d.N * (self.Vh @ (d.Hs.conj().T @ (d.us.T @ self.Gi))).reshape(-1)
+
+    @functools.cached_property
+    def Bp(self):
+        Nt = self.d.Nt
+        Bp = np.zeros((Nt, 3, 3), complex)               # kron(V^H b, I_3)
+        Bp[:, np.arange(3), np.arange(3)] = (self.Vh @ self.d.b)[:, None]
+        return Bp.reshape(3 * Nt, 3)
+
+    @functools.cached_property
+    def BpH(self):
+        return self.Bp.conj().T
+
+    # -- the primal side ------------------------------------------------------------------------
+    def objective(self, X, v, a) -> float:
+        """Scaled P2-1 objective of (X, v, a) with the optimal W_perp (c_perp: see the docstring)."""
+        d = self.d
+        Y = sla.solve_triangular(self.C, X.T, lower=True).T          # X C^-T
+        R = d.Hs @ Y - self.Ub.T
+        Hv = d.Hs @ v
+        return float(d.N * np.vdot(R, R).real + self.perp() + np.vdot(Hv, Hv).real + d.nu * a)
+
+    def perp(self) -> float:
+        if self.c_perp is None:
+            self.Wperp()
+        return self.c_perp
+
+    def Wperp(self):
+        """Z (I - P) with Z = Hs^+: the part of W no slot radiates (W_perp u_t = 0)."""
+        if getattr(self, "_wp", None) is None:
+            d = self.d
+            IP = np.eye(d.N) - self.Ub.T @ self.Ub
+            pos = self.sig > 0
+            if np.count_nonzero(pos) and self.sig[pos].min() > 1e-10 * self.sig.max():
+                # Hs^+ from A's eigendecomposition (already at hand; an SVD costs ~0.8 ms at N = 50):
+                # measured within 1.1e-9 of pinv at cond(A) <= 1.7e7 (N = 256); W_perp radiates
+                # nothing either way and the objective sees the error squared
+                Hp = (self.V[:, pos] / self.sig[pos]) @ (self.Vh[pos] @ d.Hs.conj().T)
+            else:
+                Hp = np.linalg.pinv(d.Hs)
+            self._wp = Hp @ IP
+            R = d.Hs @ self._wp - IP
+            self.c_perp = float(d.N * np.vdot(R, R).real)
+        return self._wp
+
+    def W_of(self, X):
+        """The scaled W (Nt x N) of the slot transmissions X: W us^T = X."""
+        Y = sla.solve_triangular(self.C, X.T, lower=True).T
+        return Y @ self.Ub + self.Wperp()
+
+    def power(self, X, v):
+        return np.abs(X) ** 2 + (np.abs(v) ** 2)[:, None]
+
+    def snr_terms(self, X, v):
+        c = self.d.b.conj() @ X
+        return np.abs(c) ** 2 + abs(np.vdot(self.d.b, v)) ** 2
+
+    def best_scale(self, X, v, a):
+        """All rows are invariant under (X, v, a) -> (c X, c v, c^2 a): the c minimising f."""
+        d = self.d
+        Y = sla.solve_triangular(self.C, X.T, lower=True).T
+        HY, Hv = d.Hs @ Y, d.Hs @ v
+        den = d.N * np.vdot(HY, HY).real + np.vdot(Hv, Hv).real + d.nu * a
+        cs = d.N * float(np.sum(self.Ub.T * HY).real) / den if den > 0 else 1.0
+        if cs > 0:
+            return cs * X, cs * v, cs * cs * a
+        return X, v, a
+
+    def steer(self, X, v):
+        """A feasible point near (X, v): X_t + beta b e_t with e_t the phase of b^H X_t, so every echo
+        amplitude grows to |c_t| + beta; the smallest feasible beta is 0 or a root of one (m, t) row's
+        quadratic; then best-scaled.  (X, v, a) or (None, None, None)."""
+        d = self.d
+        c = d.b.conj() @ X
+        ac = np.abs(c)
+        e = np.where(ac > 0, c / np.maximum(ac, 1e-300), 1.0)
+        v = np.asarray(v, complex)
+        dv2 = abs(np.vdot(d.b, v)) ** 2
+        p0 = self.power(X, v)                                       # (Nt, 3)
+        p1 = 2 * np.real(np.conj(X) * (d.b[:, None] * e[None, :]))
+        p2 = np.repeat((np.abs(d.b) ** 2)[:, None], 3, axis=1)
+        qq = d.q * (1 + 1e-9)
+        cm = float(np.min(ac))
+        A2 = 1.0 - qq * p2
+        B1 = 2.0 * cm - qq * p1
+        C0 = cm * cm + dv2 - qq * p0
+        disc = B1 * B1 - 4.0 * A2 * C0
+        okd = disc >= 0
+        sq = np.sqrt(np.where(okd, disc, 0.0))
+        qr = -0.5 * (B1 + np.where(B1 >= 0, sq, -sq))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            roots = np.concatenate([np.where(okd, qr / A2, np.nan).ravel(), np.where(okd, C0 / qr, np.nan).ravel()])
+        roots = roots[np.isfinite(roots) & (roots > 0)]
+        cands = np.concatenate([[0.0], np.sort(roots) * (1 + 1e-12)])
+        bb = cands[:, None, None]
+        snr = np.min((ac[None, :] + cands[:, None]) ** 2, axis=1) + dv2
+        pmax = np.max((p0[None] + bb * (p1[None] + bb * p2[None])).reshape(cands.size, -1), axis=1)
+        okv = snr >= d.q * pmax * (1 + 1e-9)
+        if not okv.any():
+            return None, None, None
+        beta = float(cands[int(np.argmax(okv))])
+        Xs = X + beta * d.b[:, None] * e[None, :]
+        a = float(np.max(self.power(Xs, v)))
+        return self.best_scale(Xs, v, a)
+
+    def ridge(self, c: float):
+        """x*(mu) of the SNR-free dual at uniform multipliers mu = c (a regularised zero forcing of the slot
+        transmissions): in A's eigenbasis K' is block diagonal, N sig_i M^-1 + c I per eigenvalue, so it
+        costs Nt 3 x 3 solves instead of a (3 Nt) factorisation.  Returns X (Nt x 3)."""
+        Nt = self.d.Nt
+        blocks = self.Nsig[:, None, None] * self.Gi[None] + c * np.eye(3)[None]
+        xp = np.linalg.solve(blocks.astype(complex), self.gp.reshape(Nt, 3, 1))[..., 0]
+        return self.V @ xp
+
+    def feasible(self, X, v, a) -> bool:
+        return bool(np.min(self.snr_terms(X, v)) >= self.d.q * a * (1 + 1e-9)
+                    and np.max(self.power(X, v)) <= a * (1 + 1e-12))
+
+    # -- the dual side --------------------------------------------------------------------------
+    def domain(self, z):
+        """None outside the dual domain, else the factors the rest of the evaluation needs."""
+        d, P = self.d, self.P
+        mu, lam = z[:P], z[P:]
+        if np.min(mu) <= 0 or np.min(lam) < 0:
+            return None
+        Nt = d.Nt
+        K = self.NKp.copy()
+        K4 = K.reshape(Nt, 3, Nt, 3)
+        m3 = mu.reshape(Nt, 3)
+        for t in range(3):
+            K4[:, t, :, t] += (self.Vh * m3[:, t][None, :]) @ self.V
+        cK, info = _potrf(K, lower=False, clean=False, overwrite_a=True)
+        if info != 0:
+            return None
+        KB = _potrs_c(cK, self.Bp, lower=False)[0]
+        Beta = self.BpH @ KB
+        Beta = 0.5 * (Beta + Beta.conj().T)
+        sl = np.sqrt(lam)
+        wdom = float(np.linalg.eigvalsh(sl[:, None] * Beta * sl[None, :])[-1])
+        self.margin = wdom
+        if wdom >= 1 - 1e-12:
+            return None
+        Kv = self.A.copy()
+        Kv[self.dv] += mu.reshape(d.Nt, 3).sum(axis=1)
+        cv, info = _potrf(Kv, lower=False, clean=False, overwrite_a=True)
+        if info != 0:
+            return None
+        y = _potrs_c(cv, d.b, lower=False)[0]
+        fv = float(np.real(np.vdot(d.b, y)))
+        L = float(lam.sum())
+        self.margin = max(wdom, L * fv)
+        if not fv > 0:
+            return None
+        return dict(cK=cK, KB=KB, Beta=Beta, cv=cv, y=y, fv=fv, z=z)
+
+    def complete(self, dm, hess=True):
+        P = self.P
+        z = dm["z"]
+        lam = z[P:]
+        Kg = _potrs_c(dm["cK"], self.gp, lower=False)[0]
+        e0 = self.BpH @ Kg
+        S = np.eye(3) - dm["Beta"] * lam[None, :]
+        try:
+            Si = np.linalg.inv(S)
+        except np.linalg.LinAlgError:
+            return None
+        e = Si @ e0
+        X = self.V @ (Kg + dm["KB"] @ (lam * e)).reshape(self.d.Nt, 3)
+        x = X.reshape(-1)
+        p = x.real ** 2 + x.imag ** 2
+        l = e.real ** 2 + e.imag ** 2
+        out = dict(X=X, x=x, c=e, p=p, l=l, Si=Si, **dm)
+        return self.hessian(out) if hess else out
+
+    def hessian(self, out):
+        P = self.P
+        lam = out["z"][P:]
+        x, e, Beta = out["x"], out["c"], out["Beta"]
+        # K^-1 in the original basis from the accurate factor of K' (x = kron(V, I_3) x'): an inverse
+        # of K itself is off in A's null space by eps ||N A|| / mu^2, which derails the Newton steps
+        # once inactive rows' mu -> 0
+        Nt = self.d.Nt
+        Ki = _orig_inverse(self, out["cK"])
+        KB = (self.V @ out["KB"].reshape(Nt, 9)).reshape(P, 3)
+        T = lam[:, None] * out["Si"]
+        T = 0.5 * (T + T.conj().T)
+        Qx = Ki + KB @ T @ KB.conj().T
+        xc = x.conj()
+        n = P + 3
+        H = np.empty((n, n))
+        H[:P, :P] = 2 * np.real(xc[:, None] * Qx * x[None, :])
+        QB = KB @ (np.eye(3) + T @ Beta)
+        Hml = 2 * np.real(-xc[:, None] * QB * e[None, :])
+        H[:P, P:] = Hml
+        H[P:, :P] = Hml.T
+        H[P:, P:] = 2 * np.real(e.conj()[:, None] * (Beta + Beta @ T @ Beta) * e[None, :])
+        out["grad"] = np.concatenate([-out["p"], out["l"]])
+        out["H"] = H
+        return out
+
+    def phi(self, ev) -> float:
+        """The dual value L(x*(z), v = 0, z): a lower bound on the scaled P2-1 optimum."""
+        z, P = ev["z"], self.P
+        return self.objective(ev["X"], np.zeros(self.d.Nt, complex), 0.0) + float(z[:P] @ ev["p"]) - float(z[P:] @ ev["l"])
+
+
+def _orig_inverse(sd: SlotData, cK):
+    """K^-1 in the original basis from the Cholesky factor of K' (x = kron(V, I_3) x'):
+    kron(V, I_3) K'^-1 kron(V, I_3)^H as two (Nt x Nt) x (Nt x 9 Nt) products."""
+    Nt, P = sd.d.Nt, sd.P
+    Kpi = _herm_upper(_potri(cK, lower=False, overwrite_c=False)[0])
+    Y1 = (sd.V @ Kpi.reshape(Nt, 9 * Nt)).reshape(P, Nt, 3)         # [(m,t), j, s]
+    Y2 = Y1.transpose(0, 2, 1).reshape(3 * P, Nt) @ sd.Vh           # [(m,t), s, n]
+    return Y2.reshape(P, 3, Nt).transpose(0, 2, 1).reshape(P, P)
+

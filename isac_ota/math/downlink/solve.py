@@ -1,0 +1,340 @@
+"""Orchestration: ``solve_downlink`` (Algorithm 2 around the duals, the deadline's best point),
+``_solve_per_slot`` (the per-slot form's order: slot relaxations, the full SNR-free dual, P2-1's
+dual, the SCA) and ``_finish`` (scaled -> physical, the next period's ``WarmStart``)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from isac_ota.math.downlink import slot_p21, slot_p22, slot_relax
+from isac_ota.math.downlink.options import DEFAULT, SolverOptions
+from isac_ota.math.downlink.p21_dual import _p21_attempt
+from isac_ota.math.downlink.p22_dual import _fast_free, _fast_p22, _fast_sca
+from isac_ota.math.downlink.problem import (Run, _check_cap, _Data, _prepare, _repair, _snr_terms, _with_objective,
+                                            p21_objective)
+from isac_ota.math.downlink.reference_cvxpy import _cvxpy_p22, cvxpy_p22, cvxpy_sca
+from isac_ota.math.downlink.result import (WARM_KEYS, DownlinkSolution, Method, SolveInfo, Status, WarmStart)
+from isac_ota.math.downlink.slot import _ACCEPT, SlotData, _fits
+from isac_ota.math.downlink.starts import _initial_point, _sca_starts
+
+
+def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm: DownlinkSolution | None = None,
+                   deadline: float | None = None, options: SolverOptions = DEFAULT) -> DownlinkSolution:
+    """Algorithm 2: SCA on P2-1 via the convex problems P2-2 (docs/model.md "The downlink solver:
+    derivations").
+
+    Step 0 (both solvers): solve the SNR-free convex problem (P2-2 without the sensing rows, v = 0).
+    If its solution meets the TRUE sensing SNR it is globally optimal for P2-1 and the SCA has
+    converged in one solve.  Otherwise the SCA runs from a feasible point (warm or ``_initial_point``).
+
+    Raises ``DownlinkInfeasible`` (before solving) when gamma_snr exceeds the SNR cap
+    gamma_max = kappa P_BS ||b||_1^2 / D (= beta^2 Nr Nt^2 P_BS / D for the ULA; per-slot form).
+
+    ``deadline`` (a value of ``options.clock``, ``time.perf_counter`` by default; fast solver only): a real-time
+    BS must send by then.
+    The P2-1 dual and the SCA stop at it and the best FEASIBLE point found so far is returned with
+    ``status = 'time-limit'`` (candidates: the P2-1 dual's feasible or steered points, the SNR-free
+    optimum steered onto the target, last period's point, the generic initial point; the SCA's own
+    iterates are feasible).  Feasibility never depends on the deadline, only optimality.
+    """
+    clock = options.clock
+    t_start = clock()
+    d = _prepare(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg)
+    _check_cap(d, cfg, u_slots, G, sigma2)
+    solver = cfg.solver
+    ws = warm.warm if (warm is not None and warm.warm is not None
+                       and warm.warm.shape == (d.Nt, d.N) and warm.warm.form == d.form) else None
+    if d.form == "slot":
+        out = _solve_per_slot(d, cfg, G, t_start, ws, deadline, solver, options)
+        if out is not None:
+            return out
+        # the slots' symbols are linearly dependent (e.g. N < 3): the literal cvxpy statement in W
+        solver = "cvxpy"
+    # the generic initial point is only needed by the cvxpy path and the SCA fallback (0.4 ms at N=50)
+    hist: list = []
+    W = v = a = None
+    if solver != "fast":
+        W, v, a = _initial_point(d)
+        hist = [p21_objective(d, W, v, a)]
+    run = Run(options, deadline=None if deadline is None or solver != "fast" else float(deadline))
+    info = SolveInfo()
+    use_p21 = solver == "fast" and d.taylor == "corrected" and options.p21_dual
+    Wf = vf = None
+
+    def expired() -> bool:
+        return run.deadline is not None and (run.expired or clock() >= run.deadline)
+
+    def best_so_far() -> DownlinkSolution:
+        # the deadline passed: the best feasible point known (there is always one, the initial point)
+        for pt in _sca_starts(d, Wf, vf, ws):
+            info.offer(*_with_objective(d, *pt))
+        if info.best is None:
+            W0, v0, a0 = _initial_point(d)
+            info.offer(W0, v0, a0, p21_objective(d, W0, v0, a0))
+        assert info.best is not None
+        Wb, vb, ab, fb = info.best
+        info.method = Method.TIME_LIMIT
+        return _finish(d, Wb, vb, ab, [fb], 0, solver, Status.TIME_LIMIT, G, t_start, clock, info, ws)
+
+    z_nc = None if ws is None else ws.z_nc
+    if use_p21 and ws is not None and z_nc is not None and z_nc.size == d.Nt + 3 and ws.active_run >= 2:
+        # last period's SNR row was active: solve P2-1's dual directly from its multipliers (it also
+        # covers an SNR-slack period: the lam -> 0), no step 0
+        pt = _p21_attempt(d, run, z_nc, hist, info, tau0=ws.tau_nc)
+        if pt is not None:
+            Wp, vp, ap = pt
+            return _finish(d, Wp, vp, ap, hist, 1, solver, Status.OPTIMAL, G, t_start, clock, info, ws)
+        if expired():
+            return best_so_far()
+    # ---- step 0: SNR-free problem
+    if solver == "fast":
+        Wf, vf, af, inf0 = _fast_free(d, run, z0=None if ws is None else ws.z_free)
+        info.z_free = inf0.z
+        info.gap = inf0.gap
+        info.ipm_iters += inf0.iters
+    else:
+        res = _cvxpy_p22(d, W, v, a, snr_rows=False)
+        Wf = None
+        if res is not None:
+            Wf, vf, af = _repair(d, *res)
+    if solver == "fast" and inf0.interrupted:
+        # stopped by the deadline: not the SNR-free optimum, so no optimality claim; a candidate only
+        if np.min(_snr_terms(d, Wf, vf)) >= d.q * af * (1 + 1e-9):
+            info.offer(Wf, vf, af, p21_objective(d, Wf, vf, af))
+        return best_so_far()
+    if Wf is not None:
+        of = p21_objective(d, Wf, vf, af)
+        if np.min(_snr_terms(d, Wf, vf)) >= d.q * af * (1 + 1e-9) and (not hist or of <= hist[-1] * (1 + 1e-9)):
+            hist.append(of)
+            info.method = Method.SNR_FREE
+            return _finish(d, Wf, vf, af, hist, 1, solver, Status.OPTIMAL, G, t_start, clock, info, ws)
+    if expired():
+        return best_so_far()
+    if use_p21:
+        pt = _p21_attempt(d, run, np.concatenate([info.z_free, np.zeros(3)]), hist, info)
+        if pt is not None:
+            Wp, vp, ap = pt
+            return _finish(d, Wp, vp, ap, hist, 1, solver, Status.OPTIMAL, G, t_start, clock, info, ws)
+        if expired():
+            return best_so_far()
+    # ---- SCA from a feasible point: the SNR-free optimum steered onto the target, the warm point or
+    # the generic initial point, whichever is best
+    if not hist:
+        W, v, a = _initial_point(d)
+        hist = [p21_objective(d, W, v, a)]
+    for sW, sv, sa in _sca_starts(d, Wf, vf, ws):
+        osp = p21_objective(d, sW, sv, sa)
+        if osp < hist[0]:
+            W, v, a = sW, sv, sa
+            hist = [osp]
+    status = Status.MAX_ITER
+    it = 0
+    z_sca = None if ws is None else ws.z_sca
+    tol = cfg.sca_tol
+    max_iter = cfg.sca_max_iter
+    n_ipm = info.ipm_iters
+    if solver == "fast" and d.taylor == "corrected" and options.anderson:
+        W, v, a, it, status, z_sca = _fast_sca(d, W, v, a, hist, tol, max_iter, run, z_sca, info)
+        info.z_sca = z_sca
+        return _finish(d, W, v, a, hist, it, solver, status, G, t_start, clock, info, ws)
+    ipm_tol = 1e-4
+    for it in range(1, max_iter + 1):
+        if solver == "fast":
+            # inexact SCA: each P2-2 to a duality gap well below the last objective change (the
+            # iterate is always exactly feasible, so this only affects the progress), final 1e-7
+            Wn, vn, an, inf = _fast_p22(d, W, v, a, run, z0=z_sca, tol=ipm_tol)
+            z_sca = inf.z
+            info.gap = inf.gap
+            n_ipm += inf.iters
+            res = (Wn, vn, an)
+        else:
+            res = _cvxpy_p22(d, W, v, a)
+        if res is None:
+            status = Status.SOLVER_FAILED if it > 1 else Status.INFEASIBLE_FALLBACK
+            it -= 1
+            break
+        Wn, vn, an = _repair(d, *res)
+        on = p21_objective(d, Wn, vn, an)
+        if d.taylor == "corrected" and np.min(_snr_terms(d, Wn, vn)) < d.q * an * (1 - 1e-7):
+            # solver tolerance left the SNR row short: keep the previous (feasible) point
+            status = Status.OPTIMAL
+            it -= 1
+            break
+        if on > hist[-1] * (1 + 1e-9):
+            status = Status.OPTIMAL
+            it -= 1
+            break
+        W, v, a = Wn, vn, an
+        hist.append(on)
+        rel = abs(hist[-2] - on) / max(abs(on), 1e-300)
+        if rel <= tol:
+            if solver == "fast" and ipm_tol > 1e-7:
+                ipm_tol = 1e-7          # converged on inexact solves: finish with one exact solve
+                continue
+            status = Status.OPTIMAL
+            break
+        ipm_tol = max(1e-7, min(ipm_tol, 1e-2 * rel))
+    info.z_sca = z_sca
+    info.ipm_iters = n_ipm
+    return _finish(d, W, v, a, hist, it, solver, status, G, t_start, clock, info, ws)
+
+
+def _finish(d: _Data, W, v, a, hist, it, solver, status, G, t_start, clock, info: SolveInfo,
+            ws: WarmStart | None) -> DownlinkSolution:
+    # scaled -> physical.  The symbols W_T multiplies are tx = u0 * us (raw u~, or ubar when
+    # normalised, u0 = 1): W~ tx_t = u0 W^ us_t / h0  =>  W~ = W^/h0,  v~ = u0 v^/h0,
+    # a~ = u0^2 a^ / (h0^2 P_BS);  W_T = W~/a, v = v~/a, a = sqrt(a~).
+    aa = math.sqrt(d.u0 ** 2 * a / (d.h0 ** 2 * d.p_bs))
+    W_T = W / (d.h0 * aa)
+    v_T = d.u0 * v / (d.h0 * aa)
+    tx = d.us * d.u0
+    Gc = np.asarray(G, complex)
+    X = W_T @ tx.T
+    snr = (np.sum(np.abs(Gc @ X) ** 2, axis=0) + np.sum(np.abs(Gc @ v_T) ** 2)) / d.D
+    if d.form == "slot":
+        maxp = float(np.max(np.abs(X) ** 2 + (np.abs(v_T) ** 2)[:, None]))
+    else:
+        maxp = float(np.max(np.sum(np.abs(W_T) ** 2, axis=1) + np.abs(v_T) ** 2))
+    if d.taylor == "printed" and np.min(snr) < d.gamma * (1 - 1e-6):
+        status = Status.SNR_VIOLATED
+    sol = DownlinkSolution(W_T=W_T, v=v_T, a=aa, objective=hist[-1], objective_history=list(hist),
+                           snr=snr, iterations=it, solver=solver, status=Status(status), max_power=maxp,
+                           slot_scale=d.slot_scale.copy(), gap=float(info.gap),
+                           ipm_iterations=int(info.ipm_iters), method=Method(info.method or Method.SCA),
+                           solve_ms=1e3 * (clock() - t_start))
+    # SNR-active: the sensing row shaped this period's solution (the SCA's iterates end strictly
+    # inside the row, so its periods count too; only a step-0 (SNR-free) optimum is not)
+    active = bool(np.min(snr) <= d.gamma * (1 + 1e-6)) or info.method in (Method.P21_DUAL, Method.SCA)
+    # consecutive SNR-active periods: from 2 on the next period skips step 0 (see solve_downlink)
+    w = WarmStart(W=W, v=v, shape=(d.Nt, d.N), form=d.form, snr_active=active,
+                  active_run=(ws.active_run + 1 if ws is not None else 1) if active else 0)
+    for key in WARM_KEYS:          # dual warm starts: keep the last known multipliers
+        val = getattr(info, key)
+        if val is None and ws is not None:
+            val = getattr(ws, key)
+        if val is not None:
+            setattr(w, key, val)
+    sol.warm = w
+    return sol
+
+
+def _solve_per_slot(d: _Data, cfg, G, t_start, ws: WarmStart | None, deadline, solver, options: SolverOptions):
+    """P2-1 with the per-slot power rows (``slot``): the reduced problem in X = W us^T.
+
+    fast: the SNR-free problem through its slot relaxations (``slot_relax.free_relaxed``: one or
+    two slots' power rows, the rest met in Hs's null space), else its full dual (3 Nt multipliers); if
+    its optimum meets the true SNR it is optimal ('snr-free').  Otherwise P2-1's own dual from those
+    multipliers (or, after two SNR-active periods, from last period's);
+    a relative gap <= 1e-6 is a certified optimum ('p21-dual').  An uncertified
+    period returns the best feasible point found when a deadline is set ('time-limit'), else runs the
+    SCA (Algorithm 2) with cvxpy in the reduced variables from it ('sca', at most cfg.sca_max_iter
+    P2-2 solves).  cvxpy: step 0 and the SCA in the reduced variables.  None when the reduction does
+    not apply (rank(us) < 3)."""
+    sd = SlotData(d)
+    if not sd.ok:
+        return None
+    sc = d.obj_scale
+    clock = options.clock
+    info = SolveInfo()
+    zero = np.zeros(d.Nt, complex)
+
+    def done(X, v, a, hist, it, status, method):
+        info.method = method
+        return _finish(d, sd.W_of(X), v, a, [sc * h for h in hist], it, solver, status, G, t_start, clock, info, ws)
+
+    def snr_ok(X, v, a):
+        return np.min(sd.snr_terms(X, v)) >= d.q * a * (1 + 1e-9)
+
+    def initial():
+        W0, v0, _ = _initial_point(d)
+        X0 = W0 @ d.us.T
+        return X0, v0, float(np.max(sd.power(X0, v0)))
+
+    cands = []          # feasible points (X, v, a, f): the answer of an uncertified, deadline-bound period
+
+    def offer(X, v, a):
+        if X is not None and snr_ok(X, v, a):
+            cands.append((X, v, a, sd.objective(X, v, a)))
+
+    def best():
+        if not cands:
+            offer(*initial())
+        return min(cands, key=lambda c: c[3])
+
+    if solver == "cvxpy":
+        X0, v0, a0 = initial()
+        f0 = sd.objective(X0, v0, a0)
+        ref = cvxpy_p22(sd, X0, v0, snr_rows=False)
+        if ref is not None and snr_ok(*ref) and sd.objective(*ref) <= f0 * (1 + 1e-9):
+            Xr, vr, ar = ref
+            return done(Xr, vr, ar, [f0, sd.objective(Xr, vr, ar)], 1, Status.OPTIMAL, Method.SNR_FREE)
+        start = (X0, v0, a0, f0)
+        if ref is not None:
+            st = sd.steer(ref[0], ref[1])
+            if st[0] is not None and sd.objective(*st) < f0:
+                start = (*st, sd.objective(*st))
+        X, v, a, hist, it, status = cvxpy_sca(sd, *start[:3], cfg.sca_tol, cfg.sca_max_iter)
+        return done(X, v, a, hist, it, status, Method.SCA)
+
+    if deadline is not None:
+        # real time: cheap feasible points first (regularised zero forcing at uniform multipliers, ~0.1 ms
+        # each), so a period whose budget ends before the first interior-point iteration still sends a
+        # good precoder (the generic initial point is ~1e3 x the optimum's objective at N = 10, 20 dB)
+        c0 = d.nu / sd.P
+        for c in (0.1 * c0, c0, 10 * c0):
+            Xr = sd.ridge(c)
+            if snr_ok(Xr, zero, float(np.max(sd.power(Xr, zero)))):
+                offer(*sd.best_scale(Xr, zero, float(np.max(sd.power(Xr, zero)))))
+            else:
+                offer(*sd.steer(Xr, zero))
+    # the slot relaxations first (Nt x Nt systems, ~10 iterations, for one kept slot): usually
+    # tight, and then certified directly or, with an SNR row short, the start of P2-1's dual;
+    # else the full 3 Nt dual
+    z0: np.ndarray | None
+    tau0 = None
+    rl = slot_relax.free_relaxed(sd, deadline=deadline, clock=clock) if options.slot_relax else None
+    if rl is not None:
+        info.ipm_iters += rl.iters
+    if rl is not None and rl.power_ok:
+        Xf, af = rl.X, rl.a
+        info.z_slot_free = rl.z
+        info.gap = rl.gap
+        if rl.snr_ok and snr_ok(Xf, zero, af) and rl.gap <= _ACCEPT:
+            return done(Xf, zero, af, [sd.objective(Xf, zero, af)], 1, Status.OPTIMAL, Method.SNR_FREE)
+        offer(*sd.steer(Xf, zero))
+        z0 = np.concatenate([rl.z, np.zeros(3)])
+    else:
+        fr = slot_p22.free_ipm(sd, z0=None if ws is None else ws.z_slot_free, deadline=deadline, clock=clock)
+        if fr is None:
+            z0 = None
+        else:
+            Xf, af, inf = fr
+            info.z_slot_free = inf.z
+            info.ipm_iters += inf.iters
+            info.gap = inf.gap
+            if snr_ok(Xf, zero, af) and inf.gap <= _ACCEPT and not inf.interrupted:
+                return done(Xf, zero, af, [sd.objective(Xf, zero, af)], 1, Status.OPTIMAL, Method.SNR_FREE)
+            st = sd.steer(Xf, zero)
+            offer(*st)
+            z0 = np.concatenate([inf.z, np.zeros(3)])
+    if deadline is None or clock() < deadline:
+        res = slot_p21.slot_ipm(sd, z0=z0, tau0=tau0, deadline=deadline, clock=clock)
+        if res is not None:
+            X, v, a, inf = res
+            info.z_slot, info.tau_slot = inf.z, inf.tau
+            info.ipm_iters += inf.iters
+            offer(X, v, a)
+            if -1e-9 <= inf.gap <= _ACCEPT and snr_ok(X, v, a):
+                info.gap = inf.gap
+                return done(X, v, a, [sd.objective(X, v, a)], 1, Status.OPTIMAL, Method.P21_DUAL)
+    X, v, a, f = best()
+    if not _fits(deadline, sd.P, 3.0, clock=clock):      # an SCA step is a few interior-point iterations
+        return done(X, v, a, [f], 0, Status.TIME_LIMIT, Method.TIME_LIMIT)
+    # uncertified (P2-1's Lagrangian relaxation not tight, or its dual optimum on the W-domain edge):
+    # Algorithm 2 from the best feasible point, every P2-2 through its own dual
+    X, v, a, hist, it, status, z, n = slot_p22.fast_sca(sd, X, v, a, cfg.sca_tol, cfg.sca_max_iter, deadline,
+                                                        None if ws is None else ws.z_slot_sca, clock=clock)
+    info.z_slot_sca = z
+    info.ipm_iters += n
+    return done(X, v, a, hist, it, status, Method.SCA)
