@@ -14,6 +14,7 @@ One method per module (cvxpy's solver interface is the model):
 | ``options`` | ``SolverOptions`` (frozen: the P2-1 dual, Anderson, slot relaxations, the clock) |
 | ``problem`` | the scaled problem (``_Data``, ``_prepare``), rank-one G, the cap (``snr_cap``), objective / power / SNR rows, ``Run`` (one solve's state) |
 | ``linalg`` | LAPACK handles, Hermitian PD inverse, 3 x 3 closed forms, the interior-point step |
+| ``ipm`` | the Mehrotra loop on the simplex shared by the SNR-free duals (``free_ipm``, ``relax_ipm``) |
 | ``starts`` | feasible starts: generic initial point, steered SNR-free optimum, last period's point |
 | ``reference_cvxpy`` | P2-2 for cvxpy / CLARABEL, in W (row forms) and in X = W us^T (per-slot) |
 | ``p22_dual`` | row forms: P2-2's dual and its IPM, the SNR-free problem, the Anderson SCA |

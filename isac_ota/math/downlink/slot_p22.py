@@ -7,6 +7,7 @@ import time
 import numpy as np
 
 from isac_ota.math.downlink.linalg import _dpotrf, _dpotrs, _herm_upper, _max_step_all, _potrf, _potri, _potrs_c
+from isac_ota.math.downlink.ipm import simplex_ipm
 from isac_ota.math.downlink.result import IPMInfo, Status
 from isac_ota.math.downlink.slot import _MAX_ITER, _TOL, SlotData, _fits, _note_iter, _orig_inverse
 
@@ -26,62 +27,21 @@ def free_ipm(sd: SlotData, z0=None, deadline=None, tol=_TOL, max_iter=_MAX_ITER,
 
     def evaluate(z):
         dm = sd.domain(np.concatenate([z, lam0]))
-        return None if dm is None else sd.complete(dm)
+        if dm is None:
+            return None
+        ev = sd.complete(dm)
+        if ev is not None:
+            ev["H"] = ev["H"][:P, :P]        # lam = 0: the mu block only
+        return ev
 
     t_it = clock()
     ev = evaluate(z)
     if ev is None:
         return None
     _note_iter(P, clock() - t_it)
-    E = np.ones(P)
-    a = float(np.max(ev["p"]))
-    y = a
-    s = np.maximum(y - ev["p"], 1e-3 * a)
-    best = None
-    it = 0
-    interrupted = False
-    for it in range(1, max_iter + 1):
-        ap = float(np.max(ev["p"]))
-        gap = nu0 * ap - float(z @ ev["p"])
-        if best is None or gap < best[3]:
-            best = (ev["X"], ap, z.copy(), gap)
-        if gap <= tol * nu0 * ap:          # nu a <= f: a conservative scale
-            break
-        if not _fits(deadline, P, clock=clock):
-            interrupted = True
-            break
-        t_it = clock()
-        H = ev["H"][:P, :P]
-        g = -ev["p"]
-        rd = g - s + y * E
-        mu_c = float(z @ s) / P
-        L, info = _dpotrf(H + np.diag(s / z), lower=True, clean=False, overwrite_a=True)
-        if info != 0:
-            break
-        Mi_E = _dpotrs(L, E, lower=True)[0]
-        EMiE = float(E @ Mi_E)
-
-        def solve(rc):
-            Mi = _dpotrs(L, -rd - rc / z, lower=True)[0]
-            dy = float(E @ Mi) / EMiE
-            dz = Mi - dy * Mi_E
-            return dz, (-rc - s * dz) / z, dy
-
-        dz, ds, dy = solve(z * s)
-        al = _max_step_all((z, dz), (s, ds))
-        al = min(al, 1.0)
-        mu_aff = float((z + al * dz) @ (s + al * ds)) / P
-        sigma = (mu_aff / mu_c) ** 3 if mu_c > 0 else 0.0
-        dz, ds, dy = solve(z * s + dz * ds - sigma * mu_c)
-        alpha = min(1.0, 0.99 * _max_step_all((z, dz), (s, ds)))
-        zn = z + alpha * dz
-        zn *= nu0 / zn.sum()
-        en = evaluate(zn)
-        if en is None:
-            break
-        z, s, y, ev = zn, s + alpha * ds, y + alpha * dy, en
-        _note_iter(P, clock() - t_it)
-    assert best is not None          # set on the first iteration
+    best, it, interrupted = simplex_ipm(evaluate, z, ev, nu0, tol, max_iter,
+                                        lambda: _fits(deadline, P, clock=clock), clock,
+                                        lambda sec: _note_iter(P, sec), "X")
     X, a, zb, gap = best
     f = sd.objective(X, np.zeros(d.Nt, complex), a)
     return X, a, IPMInfo(z=zb, gap=gap / max(abs(f), 1e-300), iters=it, f=f, interrupted=interrupted)

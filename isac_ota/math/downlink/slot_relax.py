@@ -11,7 +11,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg as sla
 
-from isac_ota.math.downlink.linalg import _dpotrf, _dpotrs, _herm_upper, _max_step_all, _potrf, _potri, _potrs_c
+from isac_ota.math.downlink.linalg import _herm_upper, _potrf, _potri, _potrs_c
+from isac_ota.math.downlink.ipm import simplex_ipm
 from isac_ota.math.downlink.slot import _MAX_ITER, _TOL, SlotData, _fits, _note_iter
 
 class SlotRelax:
@@ -215,52 +216,8 @@ def relax_ipm(rl: SlotRelax, nu0: float, tol=_TOL, max_iter=_MAX_ITER, deadline=
     if ev is None:
         return None
     _note_iter(key, clock() - t_it)
-    E = np.ones(n)
-    a = float(np.max(ev["p"]))
-    y = a
-    s = np.maximum(y - ev["p"], 1e-3 * a)
-    best = None
-    it = 0
-    for it in range(1, max_iter + 1):
-        ap = float(np.max(ev["p"]))
-        gap = nu0 * ap - float(z @ ev["p"])
-        if best is None or gap < best[3]:
-            best = (ev["XS"], ap, z.copy(), gap)
-        if gap <= tol * nu0 * ap:
-            break
-        if not _fits(deadline, key, clock=clock):
-            break
-        t_it = clock()
-        H = ev["H"]
-        g = -ev["p"]
-        rd = g - s + y * E
-        mu_c = float(z @ s) / n
-        L, info = _dpotrf(H + np.diag(s / z), lower=True, clean=False, overwrite_a=True)
-        if info != 0:
-            break
-        Mi_E = _dpotrs(L, E, lower=True)[0]
-        EMiE = float(E @ Mi_E)
-
-        def solve(rc):
-            Mi = _dpotrs(L, -rd - rc / z, lower=True)[0]
-            dy = float(E @ Mi) / EMiE
-            dz = Mi - dy * Mi_E
-            return dz, (-rc - s * dz) / z, dy
-
-        dz, ds, dy = solve(z * s)
-        al = min(_max_step_all((z, dz), (s, ds)), 1.0)
-        mu_aff = float((z + al * dz) @ (s + al * ds)) / n
-        sigma = (mu_aff / mu_c) ** 3 if mu_c > 0 else 0.0
-        dz, ds, dy = solve(z * s + dz * ds - sigma * mu_c)
-        alpha = min(1.0, 0.99 * _max_step_all((z, dz), (s, ds)))
-        zn = z + alpha * dz
-        zn *= nu0 / zn.sum()
-        en = rl.evaluate(zn)
-        if en is None:
-            break
-        z, s, y, ev = zn, s + alpha * ds, y + alpha * dy, en
-        _note_iter(key, clock() - t_it)
-    assert best is not None          # set on the first iteration
+    best, it, _ = simplex_ipm(rl.evaluate, z, ev, nu0, tol, max_iter, lambda: _fits(deadline, key, clock=clock),
+                              clock, lambda sec: _note_iter(key, sec), "XS")
     XS, a, zb, gap = best
     return XS, a, zb, gap, it
 
