@@ -36,6 +36,7 @@ class _Dl:
     a: complex | None = None
     air_closed: bool = False
     expect: np.ndarray | None = None   # samples the air delivered (from its 'dl' marker)
+    held: bool = False                 # lockstep: held past its phase timeout while the air was gone
 
 
 class AgentCore:
@@ -66,6 +67,16 @@ class AgentCore:
         self.batch = bool(getattr(self.em, "batch", False))   # POSE_BATCH / UPLINK_BATCH out
         self._uav_arr = np.array(self.uavs, np.int64)
         self._pose_sent = -1   # the last period whose POSE went out
+        # lockstep: the air's liveliness (uav_agent/main.py sets a callable, None = always up). While
+        # the air is gone the agent holds its period instead of closing it on the phase timeout (so
+        # the agents cannot run ahead of a restarted air); when it is back the period's POSE and
+        # uplink go out again (the new air has none of them), at most RESEND times
+        self.air_alive = None
+        self._air_up = True
+        self._resend_left = 0
+        self.stats.update({"held": 0, "resent": 0, "caught_up": 0})
+
+    RESEND = 3
 
     def start(self, now: float, t0: float | None = None, config: dict | None = None) -> list:
         """START; a late joiner (a restarted agent) gets the period the run is at in ``config['k']``
@@ -214,7 +225,7 @@ class AgentCore:
                 self.stats["rejected_window"] += 1
                 return []
             self.pending.setdefault(f.period, []).append(f)
-            return []
+            return self._try_apply(now)   # lockstep: the air ahead of us closes our period at once
         if f.period >= self.K:
             self.stats["rejected_window"] += 1
             return []
@@ -233,13 +244,22 @@ class AgentCore:
             (bool(d.have.all()) and not np.isnan(d.a).any()) or
             (d.air_closed and bool(np.all(d.have | ~d.expect))
              and not np.isnan(d.a[d.expect.any(axis=0)]).any()))
+        if not complete and not self.realtime and d.air_closed and d.expect is not None and not d.expect.any():
+            # lockstep: the air closed the period with nothing for our UAVs (its uplink closed on the phase
+            # timeout before the BS's downlink had a channel, every sample lost): nothing will come
+            complete = True
         if not (complete or force):
+            if self._air_ahead():   # behind the air: this period is over for every other role
+                self.stats["caught_up"] += 1
+                return self._apply(now, timed_out=True)
             return []
         return self._apply(now, timed_out=not complete)
 
     def _apply(self, now: float, timed_out: bool) -> list:
         d, k = self.dl, self.dl.k
         a = d.a
+        if a is not None or d.air_closed:
+            self._resend_left = 0   # the air answered: in step again
         lost = int((~d.have).sum())
         self.stats["dl_lost"] += lost
         failsafe = 0
@@ -290,20 +310,55 @@ class AgentCore:
         return {str(n): int(getattr(self.vehicles[n], "clipped", 0)) for n in self.uavs}
 
     # -- time ---------------------------------------------------------------------------------
+    def _nothing_from_air(self) -> bool:
+        d = self.dl
+        return d is not None and d.a is None and not d.air_closed and not d.have.any()
+
+    def _air_ahead(self) -> bool:
+        """Lockstep: the air sent frames of a later period and none of this one: it closed this period
+        without us (our link was down, or we held while it went on): close it at once, as missed."""
+        return (not self.realtime and self._nothing_from_air()
+                and any(k > self.dl.k for k in self.pending))
+
+    def _resend(self, now: float) -> list:
+        """The held period again: its POSE and uplink to the (restarted) air, a new phase timeout."""
+        self._resend_left -= 1
+        self.stats["resent"] += 1
+        self._pose_sent = -1
+        return self._begin(self.dl.k, now)
+
     def poll(self, now: float) -> list:
         if not self.started or self.done:
             return []
+        out: list = []
+        if not self.realtime and self.air_alive is not None:
+            up = bool(self.air_alive())
+            if up and not self._air_up:   # the air is back: our held period to it again
+                self._resend_left = self.RESEND
+                if self._nothing_from_air():
+                    out += self._resend(now)
+            self._air_up = up
         if self.dl is None:
             if self.realtime and now >= self._start_time(self.k):
-                return self._begin(self.k, now)
-            return []
+                return out + self._begin(self.k, now)
+            return out
         if now >= self.deadline():
-            return self._try_apply(now, force=True)
-        return []
+            if not self.realtime and self._nothing_from_air() and not self._air_ahead():
+                if not self._air_up:        # the air is gone: hold the period (counted once)
+                    if not self.dl.held:
+                        self.dl.held = True
+                        self.stats["held"] += 1
+                    return out
+                if self._resend_left > 0:   # back, but our frames went before it had START
+                    return out + self._resend(now)
+            return out + self._try_apply(now, force=True)
+        return out
 
     def next_deadline(self) -> float | None:
         if not self.started or self.done:
             return None
+        if self.dl is not None and not self._air_up and not self.realtime:
+            return None   # held: poll() every loop turn (50 ms) sees the air come back
         if self.dl is None:
             return self._start_time(self.k) if self.realtime else None
         return self.deadline()

@@ -48,6 +48,23 @@ def _hand_back(ident: str, vehicles: dict, how: str) -> dict:
     return {str(n): w for n, w in done.items()}
 
 
+def _watch_air(bus, run: str, prefix: str):
+    """A callable: is the air's liveliness token up (as this session sees it)?  Up until a DELETE."""
+    import zenoh
+
+    up = {"air": True}
+
+    def cb(sample):
+        try:
+            up["air"] = sample.kind != zenoh.SampleKind.DELETE
+        except Exception:   # noqa: BLE001 - never raise into zenoh
+            pass
+
+    bus._subs.append(bus.session.liveliness().declare_subscriber(keys.alive(run, "air", "air", prefix), cb,
+                                                                 history=True))
+    return lambda: up["air"]
+
+
 def run(args) -> int:
     from isac_ota.config import ConfigError
     from isac_ota.protocol.frames import Log
@@ -115,6 +132,8 @@ def run(args) -> int:
         sup = VehicleSupervisor(vehicles, recover_timeout=sc.vehicle.recover_timeout_s, on_change=on_change)
         proxies = {n: SupervisedVehicle(n, v, sup, v.state()) for n, v in vehicles.items()}
         core = AgentCore(sc, r, ids, proxies, ident)
+        if sc.emulation.clock == "lockstep":   # hold a period while the air is gone (AgentCore.poll)
+            core.air_alive = _watch_air(bus, r, pre)
         for n in ids:
             tokens[n] = liveliness.declare_token(keys.alive(r, "uav", str(n), pre))
         warm_up_role(sc, "agent", getattr(args, "warm_up", None))      # real time: first-call costs before t0, not in period 0

@@ -1,0 +1,175 @@
+"""Restarted air and BS rejoin in step with the agents (issue 15 section 2, the router host's restart).
+
+The cores in memory on a fake clock: the air and the BS (the router's host) die mid-run and a new
+air and BS start, with the START the coordinator answers (the period it last saw, its own view
+stale: it lost the router too).  In lockstep the agents closed one period per phase timeout while
+the air was gone, so after an outage longer than the look-ahead (8 periods) they were past the
+restarted air's window: every frame rejected, no control ever again (measured in the namespaces:
+4 of 9 runs).  Now an agent holds its period while the air's liveliness token is gone, sends that
+period's POSE and uplink again when the air is back, and, behind an air that went on without it
+(its own link was down), closes the periods the air already closed at once."""
+import numpy as np
+
+from isac_ota.config import Scenario
+from isac_ota.protocol import frames as fr
+from isac_ota.protocol.schema import Kind
+
+
+def _sc(**ov):
+    base = {"swarm.uavs": 4, "bs.antennas_rx": 8, "bs.antennas_tx": 8, "downlink.mode": "ideal",
+            "vehicle.backend": "integrator", "swarm.periods": 80, "emulation.phase_timeout_s": 0.5}
+    base.update(ov)
+    return Scenario().with_overrides(base)
+
+
+class _World:
+    """Air, BS and agents on a fake clock (10 ms a step); ``air_gone`` drops every frame to and from
+    the air and the BS; ``cut`` = agents whose link is down (their frames and frames to them dropped)."""
+
+    def __init__(self, sc, groups):
+        from bs_controller.core import BSCore
+        from channel_emulator.core import AirCore
+        from isac_ota.reference import initial_state
+        from isac_ota.runtime.bus import dims_of
+        from uav_agent.agent import AgentCore
+        from uav_agent.vehicles.integrator import IntegratorVehicle
+
+        self.sc, self.AirCore, self.BSCore = sc, AirCore, BSCore
+        x0 = initial_state(sc)
+        self.air, self.bs = AirCore(sc, "r"), BSCore(sc, "r")
+        self.agents = [AgentCore(sc, "r", list(range(lo, hi + 1)),
+                                 {n: IntegratorVehicle(x0[n], sc.swarm.dt) for n in range(lo, hi + 1)},
+                                 f"agent-{lo}-{hi}") for lo, hi in groups]
+        self.seen_up = {a.sender: True for a in self.agents}   # what each agent's session sees of the air
+        for a in self.agents:
+            a.air_alive = (lambda s=a.sender: self.seen_up[s])
+        self.dims = dims_of(sc)
+        self.q: list = []
+        self.air_gone = False
+        self.cut: set = set()
+        self.diag: dict = {}      # (agent, period) -> its DIAG
+        self.top = -1             # the latest period of any agent / BS DIAG delivered (the coordinator's view)
+        self.now = 0.0
+        self.emit_all([(0, self.air.start(0.0, 0.0, {})), (0, self.bs.start(0.0, 0.0, {}))]
+                      + [(a.sender, a.start(0.0, 0.0, {})) for a in self.agents])
+
+    def emit_all(self, outs):
+        for src, o in outs:
+            self.emit(o, src)
+
+    def emit(self, outs, src=None):
+        from isac_ota.protocol import keys
+        for _, f in outs:
+            if src in self.cut or (src == "airbs" and self.air_gone):
+                continue
+            d = self.dims["DL_TX"] if f.KIND in (Kind.DL_TX, Kind.DL_TX_BATCH) else self.dims["default"]
+            key = keys.key_for(f)
+            if f.KIND == Kind.DIAG and f.sender.startswith("agent"):
+                self.diag[(f.sender, f.period)] = f
+            self.q.append((key, src, fr.decode(key, fr.encode(f), dims=d)))
+
+    def step(self):
+        self.now += 0.01
+        now = self.now
+        batch, self.q = self.q, []   # one network hop a step: what was sent before this step
+        for key, src, f in batch:
+            k = f.KIND
+            if k == Kind.DIAG and (f.sender == "bs" or f.sender.startswith("agent")):
+                self.top = max(self.top, f.period)
+            if not self.air_gone:
+                if k in (Kind.POSE, Kind.POSE_BATCH, Kind.UPLINK_TX, Kind.UPLINK_BATCH, Kind.BS_RADAR_TX,
+                         Kind.DL_TX, Kind.DL_TX_BATCH):
+                    self.emit(self.air.on_frame(f, now), "airbs")
+                if k in (Kind.CHANNEL_STATE, Kind.BS_RX, Kind.BS_RX_BATCH, Kind.ECHO) or (
+                        k == Kind.DIAG and f.sender == "air"):
+                    self.emit(self.bs.on_frame(f, now), "airbs")
+            for a in self.agents:
+                if a.sender in self.cut or (k == Kind.UAV_RX_BATCH and key.rsplit("/", 1)[-1] != a.sender):
+                    continue
+                if k in (Kind.UAV_RX, Kind.UAV_RX_BATCH) or (k == Kind.DIAG and f.sender == "air"):
+                    self.emit(a.on_frame(f, now), a.sender)
+        if not self.air_gone:
+            self.emit(self.air.poll(now), "airbs")
+            self.emit(self.bs.poll(now), "airbs")
+        for a in self.agents:
+            self.emit(a.poll(now), a.sender)
+
+    def run_until(self, cond, max_s):
+        t_end = self.now + max_s
+        while self.now < t_end and not cond():
+            self.step()
+
+    def restart_air_bs(self, k):
+        """A new air and BS with the START the coordinator answers: its period ``k``."""
+        self.air, self.bs = self.AirCore(self.sc, "r"), self.BSCore(self.sc, "r")
+        self.air_gone = False
+        cfg = {"k": k}
+        self.emit(self.air.start(self.now, 0.0, cfg), "airbs")
+        self.emit(self.bs.start(self.now, 0.0, cfg), "airbs")
+
+    def controlled(self, a, lo, hi):
+        return [k for k in range(lo, hi) if (a.sender, k) in self.diag and not self.diag[(a.sender, k)].extra["a_missing"]]
+
+
+def test_restarted_air_and_bs_rejoin_where_the_agents_are():
+    """The air and the BS gone for 6 s = 12 phase timeouts (more than the 8-period look-ahead), then
+    started again at the coordinator's (stale) period: the run completes with control in every
+    period after the rejoin (was: the agents 12 periods ahead, every frame rejected, no control)."""
+    sc = _sc()
+    K = sc.swarm.periods
+    w = _World(sc, [(0, 1), (2, 3)])
+    w.run_until(lambda: w.air.low >= 10, 30)
+    assert w.air.low >= 10
+    w.air_gone = True
+    for s in w.seen_up:
+        w.seen_up[s] = False
+    frontier = w.top + 1                       # the coordinator's view when it lost the router
+    w.run_until(lambda: False, 6.0)
+    at_agents = [a.dl.k if a.dl is not None else a.k for a in w.agents]
+    assert max(at_agents) <= frontier + 1, (at_agents, frontier)   # held (was: ~12 periods further)
+    w.restart_air_bs(frontier)
+    w.run_until(lambda: False, 0.3)            # the new air's token shows a little after its START
+    for s in w.seen_up:
+        w.seen_up[s] = True
+    w.run_until(lambda: all(a.done for a in w.agents), 120)
+    assert all(a.done for a in w.agents), [(a.k, a.stats) for a in w.agents]
+    for a in w.agents:
+        ctl = w.controlled(a, frontier + 2, K)
+        assert len(ctl) == K - frontier - 2, (a.sender, sorted(set(range(frontier + 2, K)) - set(ctl)))
+        assert a.stats["held"] >= 1 and a.stats["resent"] >= 1, a.stats
+    assert w.air.stats["rejected_window"] == 0, w.air.stats
+
+
+def test_an_agent_cut_off_holds_then_catches_up_with_the_air():
+    """An agent whose own link is down 3 s sees the air's token go too (its session lost the router):
+    it holds; the air and the other agent go on (every period closed by the phase timeout).  When its
+    link is back it closes the periods the air already closed at once and is in step again: control
+    in every period from a few after its return."""
+    sc = _sc()
+    K = sc.swarm.periods
+    w = _World(sc, [(0, 1), (2, 3)])
+    w.run_until(lambda: w.air.low >= 10, 30)
+    cut = w.agents[0].sender
+    w.cut.add(cut)
+    w.seen_up[cut] = False
+    w.run_until(lambda: False, 3.0)
+    back = w.air.low
+    w.cut.discard(cut)
+    w.seen_up[cut] = True
+    w.run_until(lambda: all(a.done for a in w.agents), 120)
+    assert all(a.done for a in w.agents)
+    a0 = w.agents[0]
+    ctl = w.controlled(a0, back + 3, K)
+    assert len(ctl) == K - back - 3, sorted(set(range(back + 3, K)) - set(ctl))
+    assert a0.stats["held"] == 1 and a0.stats["caught_up"] >= 1, a0.stats
+
+
+def test_lockstep_without_an_outage_is_unchanged():
+    """No outage: nothing held, resent or caught up; every period controlled."""
+    sc = _sc(**{"swarm.periods": 30})
+    w = _World(sc, [(0, 1), (2, 3)])
+    w.run_until(lambda: all(a.done for a in w.agents), 60)
+    for a in w.agents:
+        assert a.stats["held"] == a.stats["resent"] == a.stats["caught_up"] == 0
+        assert len(w.controlled(a, 0, 30)) == 30
+    assert np.isfinite(w.now)
