@@ -257,6 +257,7 @@ class RunAnalysis:
         self.acc_ach = Series()
         self._last_v: dict[int, tuple] = {}
         self.periods_full = 0     # periods < K with every UAV's POSE
+        self.closed_partial: dict[int, set] = {}   # closed periods < K still missing a UAV's POSE: its UAVs
         self.diag_senders: set = set()
         self.final_error_after = None
         self.uavs_seen: set = set()
@@ -332,7 +333,15 @@ class RunAnalysis:
     def _pose(self, f) -> None:
         k, n = f.period, f.uav
         if k <= self.max_pose_k - LAG - 1 and k not in self.open:
-            return  # very late duplicate of a closed period
+            part = self.closed_partial.get(k)
+            if part is not None and 0 <= n and n not in part:
+                # a POSE that came after its period was closed (a restarted agent's, in the log after
+                # later periods of the others): the period is in the log with every POSE after all
+                part.add(n)
+                if self.N is not None and len(part) >= self.N:
+                    del self.closed_partial[k]
+                    self.periods_full += 1
+            return  # very late (or a duplicate) of a closed period
         e = np.abs(np.asarray(f.state) - np.asarray(f.reference))
         per = self.open.setdefault(k, {})
         if n in per:
@@ -361,8 +370,11 @@ class RunAnalysis:
         if not per:
             return
         self.pose_periods += 1
-        if self.N is not None and len(per) >= self.N and (self.K is None or k < self.K):
-            self.periods_full += 1
+        if self.N is not None and (self.K is None or k < self.K):
+            if len(per) >= self.N:
+                self.periods_full += 1
+            else:
+                self.closed_partial[k] = set(per)
         for n, (err, _, _) in per.items():
             s = self.uav_err.get(n)
             if s is None:
