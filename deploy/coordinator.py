@@ -95,7 +95,7 @@ def run(args) -> int:
         t0_ns = int((t_start + (RT_LEAD_S if realtime else 0.0)) * 1e9)
         start = Control(run_id, 0, 0, "launcher", time.time_ns(), Command.START, K - 1,
                         {"t0_ns": t0_ns, "roster": roster})
-        col = Collector(sc)
+        col = Collector(sc, roster)
         state["col"], state["start"] = col, start
         bus.put(start)
         print(f"isac-ota start: START sent, run {run_id}, {K} periods ({em.clock})", file=sys.stderr, flush=True)

@@ -298,7 +298,7 @@ def run(args) -> int:
         t0_ns = int((t_start_wall + (RT_LEAD_S if em.clock == "realtime" else 0.0)) * 1e9)
         start = Control(run_id, 0, 0, "launcher", time.time_ns(), Command.START, K - 1,
                         {"t0_ns": t0_ns, "roster": roster})
-        col = Collector(sc)
+        col = Collector(sc, roster)
         state["col"], state["start"] = col, start
         bus.put(start)
         from isac_ota.runtime.loop import quiet_gc
@@ -777,12 +777,21 @@ def _stop(bus, children, run_id, col, grace: float = 15.0) -> dict:
 class Collector:
     """What the launcher hears: POSE (states), DIAG (BS, agents, air, finals), SENSING."""
 
-    def __init__(self, sc):
+    def __init__(self, sc, roster: dict | None = None):
         from isac_ota.controller import object_geometry
         from isac_ota.reference import make_reference
 
         self.sc = sc
         self.N, self.K = sc.swarm.uavs, sc.swarm.periods
+        # the run's roster ({agent process: [lo, hi]}): a UAV's POSE only from the process hosting it
+        # (as the air takes its uplink); another sender's is counted in ``rejected_roster``, not kept
+        self.owner: list | None = None
+        if roster:
+            self.owner = [None] * self.N
+            for proc, (lo, hi) in roster.items():
+                for n in range(max(0, int(lo)), min(self.N - 1, int(hi)) + 1):
+                    self.owner[n] = str(proc)
+        self.rejected_roster = 0
         self.states = np.full((self.K + 1, self.N, 6), np.nan)
         self.refs = make_reference(sc, self.K).x
         self.have = np.zeros((self.K + 1, self.N), bool)
@@ -816,7 +825,10 @@ class Collector:
                 done = self.add(p) or done
             return done
         if f.KIND == Kind.POSE:
-            if k <= self.K and 0 <= f.uav < self.N and not self.have[k, f.uav]:
+            if self.owner is not None and 0 <= f.uav < self.N and self.owner[f.uav] != f.sender:
+                self.rejected_roster += 1
+                return False
+            if 0 <= k <= self.K and 0 <= f.uav < self.N and not self.have[k, f.uav]:
                 self.states[k, f.uav] = f.state
                 self.have[k, f.uav] = True
                 return bool(self.have[k].all())
@@ -938,6 +950,7 @@ class Collector:
         out["vehicles_handed_back"] = {n: w for v in self.finals.values()
                                        for n, w in v.get("stats", {}).get("handed_back", {}).items()}
         out["periods_with_control"] = len(self.controlled)
+        out["poses_rejected_roster"] = self.rejected_roster   # POSEs from a sender not hosting the UAV
         rs = self.finals.get("recorder", {}).get("stats", {})
         out["record_error"] = self.record_error or rs.get("write_error")
         return s.to_dict()
