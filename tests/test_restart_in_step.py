@@ -173,3 +173,50 @@ def test_lockstep_without_an_outage_is_unchanged():
         assert a.stats["held"] == a.stats["resent"] == a.stats["caught_up"] == 0
         assert len(w.controlled(a, 0, 30)) == 30
     assert np.isfinite(w.now)
+
+
+def test_a_restarted_agents_integrators_start_again_at_the_initial_state():
+    """What a restarted agent's in-process integrator vehicles use when it rejoins: the vehicles are
+    built again by uav_agent/vehicles/fleet.make_vehicles, so each UAV starts at its initial state
+    (``reference.initial_state``), not where it was when the process died (that state died with it;
+    a MAVLink vehicle keeps its own).  Its first POSE after the rejoin is that initial state, at the
+    period the coordinator handed out, and control then applies to it in every period."""
+    from isac_ota.reference import initial_state
+    from uav_agent.agent import AgentCore
+    from uav_agent.vehicles import fleet
+
+    sc = _sc()
+    K = sc.swarm.periods
+    w = _World(sc, [(0, 1), (2, 3)])
+    w.run_until(lambda: w.air.low >= 20, 30)
+    old = w.agents[1]
+    before = {n: old.vehicles[n].state().copy() for n in old.uavs}
+    w.cut.add(old.sender)                      # killed: sends and hears nothing
+    w.run_until(lambda: False, 2.0)
+    frontier = w.top + 1
+    vehicles, _ = fleet.make_vehicles(sc, [2, 3], "integrator", None)
+    for v in vehicles.values():
+        v.start(0.0)
+    new = AgentCore(sc, "r", [2, 3], vehicles, old.sender)
+    new.air_alive = lambda: True
+    w.agents[1] = new
+    w.cut.discard(old.sender)
+    poses = []
+    orig = w.emit
+
+    def emit(outs, src=None):
+        if src == new.sender:
+            poses.extend(f for _, f in outs if f.KIND == Kind.POSE_BATCH)
+        orig(outs, src)
+
+    w.emit = emit
+    emit(new.start(w.now, 0.0, {"k": frontier}), new.sender)
+    w.run_until(lambda: all(a.done for a in w.agents), 120)
+    assert all(a.done for a in w.agents)
+    first = poses[0]
+    assert first.period == frontier and new.stats["joined_at"] == frontier
+    x0 = initial_state(sc)
+    assert np.array_equal(first.states, x0[[2, 3]])                    # the initial state again
+    assert not np.allclose(first.states, np.array([before[2], before[3]]))   # not where it was
+    ctl = w.controlled(new, frontier + 2, K)
+    assert len(ctl) == K - frontier - 2, sorted(set(range(frontier + 2, K)) - set(ctl))
