@@ -362,7 +362,7 @@ def test_the_router_host_killed_and_restarted(tmp_path):
         t = threading.Thread(target=faults, daemon=True)
         t.start()
         rc, s, states, logs, host_rc = run_deployment(topo, tmp_path, [h for h, _, _ in HOSTS], spawn, timeout=300,
-                                                      router_host="h1", start_extra=["--stall-timeout", "60"])
+                                                      router_host="h1", start_extra=["--stall-timeout", "60", "--role-gone-timeout", "120"])
         t.join(30)
     finally:
         lab.close()
@@ -370,12 +370,6 @@ def test_the_router_host_killed_and_restarted(tmp_path):
     again = (tmp_path / "h1-again.log").read_text(errors="replace")
     assert "recording to" in again and "ns6.part2.mcap" in again, again[-2000:]
     assert "role air/air back at period" in logs["start"], logs["start"][-3000:]
-    if rc == 1 and "the air and the BS are not in step with the agents" in logs["start"]:
-        # known, timing-dependent (2 of 5 runs, both at load 3-5): the restarted air and BS joined at a
-        # period the agents had passed by more than the look-ahead; every role then closes its periods
-        # on the phase timeout and no control reaches a UAV: the coordinator stops the run saying so
-        pytest.xfail("known: the restarted air/BS fell out of step with the agents (no control reached a UAV): "
-                     "the run stopped with a clear message")
     assert rc == 0 and s is not None, logs["start"][-4000:]
     assert host_rc["h2"] == 0 and host_rc["h3"] == 0, host_rc
     outs = {o["role"]: o for o in s["role_outages"]}
@@ -580,3 +574,105 @@ def test_realtime_over_a_delayed_link_warns_and_flags_no_control(tmp_path):
     assert log.index("measured round trip") < log.index("START sent")   # at start, not after the run
     assert rc == 1 and "no control ever reached a UAV" in log, log[-3000:]
     assert s is not None and s["periods_with_control"] == 0 and s["startup_round_trip_ms"] > 15.65
+
+
+def test_a_foreign_agent_claiming_uavs_0_4_is_rejected_by_the_roster(tmp_path, reference):
+    """Unsecured run (issue 15 section 3, issue 16 "duplicate UAV ids from two senders"): a foreign session
+    in the coordinator's namespace claims UAVs 0-4 under a process name of its own, publishing their
+    POSE_BATCH and UPLINK_BATCH one and two periods ahead of the real agents (first arrival).  The
+    coordinator's START carries the roster from the topology; the air takes a UAV's frames only from the
+    process hosting it, and the coordinator a UAV's POSE likewise: every foreign frame is rejected and
+    counted, and the run is `simulate` bit for bit (was: the coordinator kept the intruder's POSEs,
+    first arrival)."""
+    lab = netns.Lab(4, delay_ms=1.0, seed=7)
+    count = tmp_path / "intruder.count"
+    try:
+        topo = write_topology(tmp_path / "topo.toml", "ns7", ROUTER, HOSTS, SC)
+        evil = lab.popen(lab.hosts[0], [sys.executable, os.path.join(ROOT, "tests", "ns_intruder.py"), "--connect",
+                                        ROUTER[0], "--run", "ns7", "--uavs", "0-4", "--name", "agent-0-4-x",
+                                        "--count-out", str(count)], str(tmp_path / "intruder.log"), cwd=ROOT)
+        rc, s, states, logs, host_rc = run_deployment(topo, tmp_path, [h for h, _, _ in HOSTS], lab_spawn(lab),
+                                                      timeout=300, router_host="h1")
+        evil.terminate()
+        evil.wait(10)
+    finally:
+        lab.close()
+    assert rc == 0 and s is not None, "\n".join(f"--- {k}\n{v[-3000:]}" for k, v in logs.items())
+    sent = int(count.read_text() or 0)
+    rej_air, rej_pose = s["air"].get("rejected_roster", 0), s.get("poses_rejected_roster", -1)
+    print(f"\nforeign agent claiming UAVs 0-4: {sent} frames sent, the air rejected {rej_air} (roster), the "
+          f"coordinator {rej_pose} POSEs; max |multi - simulate| = {np.max(np.abs(states - reference.states)):.3g}")
+    assert sent > 20, open(tmp_path / "intruder.log", errors="replace").read()[-2000:]
+    assert rej_air > 0 and rej_pose > 0, (s["air"], rej_pose)
+    assert np.array_equal(states, reference.states)
+    assert s["lost_slots"] == 0
+
+
+@pytest.mark.timeout(900)
+@pytest.mark.slow   # ~40-90 s
+def test_the_air_and_bs_host_killed_and_restarted(tmp_path):
+    """The air and the BS on a host of their own (h4; the router and the recorder on h1) killed with
+    SIGKILL mid-run and the host started again (`isac-ota host` on it): the agents hold their period while
+    the air is gone (lockstep), the restarted air and BS get the run's START with the period the run is
+    at and rejoin there, the run completes with exit 0 and the outage counted (`role_outages`)."""
+    import signal
+    import threading
+    import time
+
+    hosts = [("h1", "10.77.0.2", ["router", "recorder"]), ("h2", "10.77.0.3", ["agent:0-4"]),
+             ("h3", "10.77.0.4", ["agent:5-9"]), ("h4", "10.77.0.5", ["air", "bs"])]
+    lab = netns.Lab(5, delay_ms=2.0, seed=7)
+    procs: dict = {}
+    events: dict = {}
+
+    def spawn(host, argv, log_path):
+        p = lab_spawn(lab)(host, argv, log_path)
+        procs[host] = p
+        procs.setdefault("argv-" + host, argv)
+        return p
+
+    def faults():
+        start_log = tmp_path / "start.json"
+        t_end = time.time() + 240
+        while time.time() < t_end and not (start_log.exists() and "START sent" in start_log.read_text(errors="replace")):
+            time.sleep(0.05)
+        if time.time() >= t_end:
+            return
+        time.sleep(3.0)
+        os.killpg(procs["h4"].pid, signal.SIGKILL)
+        procs["h4"].wait(10)
+        events["killed"] = time.time()
+        time.sleep(1.0)
+        procs["h4-again"] = lab_spawn(lab)("h4", procs["argv-h4"], str(tmp_path / "h4-again.log"))
+
+    K = 600
+    try:
+        topo = write_topology(tmp_path / "topo.toml", "ns8", ROUTER, hosts,
+                              {**SC, "swarm.periods": K, "emulation.phase_timeout_s": 1.0})
+        t = threading.Thread(target=faults, daemon=True)
+        t.start()
+        rc, s, states, logs, host_rc = run_deployment(topo, tmp_path, [h for h, _, _ in hosts], spawn, timeout=400,
+                                                      router_host="h1", start_extra=["--role-gone-timeout", "120"])
+        t.join(30)
+        again = procs.get("h4-again")
+        if again is not None:
+            try:
+                again.wait(30)
+            except Exception:   # noqa: BLE001 - reported below
+                pass
+    finally:
+        lab.close()
+    assert "killed" in events, events
+    assert rc == 0 and s is not None, logs["start"][-4000:] + open(tmp_path / "h4-again.log", errors="replace").read()[-2000:]
+    assert host_rc["h2"] == 0 and host_rc["h3"] == 0, host_rc
+    outs = {o["role"]: o for o in s["role_outages"]}
+    assert set(outs) == {"air/air", "bs/bs"}, s["role_outages"]
+    for o in outs.values():
+        assert 0 < o["gone_period"] <= o["back_period"] < K and o["gone_s"] > 0.5, o
+    gone = min(o["gone_period"] for o in outs.values())
+    back = max(o["back_period"] for o in outs.values())
+    print(f"\nair + BS host killed/restarted: outages {s['role_outages']}; control in {s['periods_with_control']} of "
+          f"{K} periods; lost slots {s['lost_slots']}; wall {s['wall_s']:.1f} s")
+    # the agents held while the air was gone: control in every period but a few around the outage
+    assert s["periods_with_control"] >= K - (back - gone) - 5, (s["periods_with_control"], outs)
+    assert again is not None and again.returncode == 0, open(tmp_path / "h4-again.log", errors="replace").read()[-2000:]
