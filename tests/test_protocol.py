@@ -307,3 +307,24 @@ def test_docs_carry_the_current_schema():
     from pathlib import Path
     doc = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()
     assert proto_source().strip() in doc, "docs/protocol.md: regenerate the .proto block from proto_source()"
+
+
+def test_docs_generated_blocks_are_current():
+    from isac_ota.protocol import docgen
+    assert docgen.main(["--check"]) == 0, "python -m isac_ota.protocol.docgen"
+
+
+def test_key_space_table_covers_every_kind_and_round_trips():
+    assert [s.kind for s in keys.KEY_SPACE] and {s.kind for s in keys.KEY_SPACE} == set(Kind)
+    for f in samples():
+        key = keys.key_for(f, target="bs")
+        assert f.key(target="bs") == key
+        info = keys.parse_key(key)
+        assert info.kind == f.KIND and info.run == f.run
+        spec = keys.KEY_OF_KIND[f.KIND]
+        if spec.param == "uav":
+            assert info.uav == f.uav
+        elif spec.param == "process":
+            assert info.process == f.sender
+        elif spec.param == "target":
+            assert info.target == (f.agent if spec.attr else "bs")

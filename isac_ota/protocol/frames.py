@@ -33,7 +33,7 @@ import struct
 import sys
 import zlib
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, NamedTuple
+from typing import ClassVar, NamedTuple
 
 import numpy as np
 from google.protobuf.message import DecodeError
@@ -64,12 +64,6 @@ _MAX_HEADER = 512  # bytes; a header is ~40 + len(run) + len(sender)
 _TRAILER_LEN = len(_TRAILER_TAG) + 4
 _MAGIC_LE = struct.pack("<I", MAGIC)
 
-UPLINK_KINDS = frozenset({Kind.UPLINK_TX, Kind.BS_RX, Kind.BS_RADAR_TX})  # header.slot < 6
-BATCH_KINDS = frozenset({Kind.UPLINK_BATCH, Kind.UAV_RX_BATCH, Kind.POSE_BATCH, Kind.BS_RX_BATCH,
-                         Kind.DL_TX_BATCH})  # a whole period in one frame: header.slot = 0
-DOWNLINK_KINDS = frozenset({Kind.DL_TX, Kind.UAV_RX, Kind.ECHO})
-
-
 class FrameError(ValueError):
     """A frame that fails validation. ``reason`` is one of ``REASONS``; ``detail`` is for humans."""
 
@@ -90,13 +84,17 @@ class Dims(NamedTuple):
 
 
 # ------------------------------------------------------------------------------------------------
-# frame objects
+# frame objects: each kind's class carries its own encoding (``_fill``: frame -> message fields),
+# validation and conversion back (``_read``: checked message -> frame), header slot range (``SLOTS``)
+# and size bound (``_payload_bytes``); its key is its row of ``keys.KEY_SPACE``.  Adding a kind =
+# a message in schema.py, a class here (in FRAME_CLASSES), a row in keys.KEY_SPACE, docs regenerated.
 # ------------------------------------------------------------------------------------------------
 
 @dataclass(eq=False)
 class Frame:
     """Common envelope. ``period`` k and ``slot`` t are 0-based (the paper's t = slot + 1)."""
     KIND: ClassVar[Kind]
+    SLOTS: ClassVar[int] = 1   # header.slot must be < SLOTS (uplink kinds 6, downlink kinds 3, others 0 only)
     run: str
     period: int
     slot: int
@@ -107,6 +105,10 @@ class Frame:
     @property
     def kind(self) -> Kind:
         return self.KIND
+
+    def key(self, prefix: str = keys.DEFAULT_PREFIX, target: str = "all") -> str:
+        """The key this frame is published on (``keys.key_for``)."""
+        return keys.key_for(self, prefix, target)
 
     def __eq__(self, other):
         if type(other) is not type(self):
@@ -120,36 +122,129 @@ class Frame:
                 return False
         return True
 
+    # -- per-kind hooks (overridden by every kind) --
+    def _fill(self, m, st: SampleType) -> None:
+        """Write the kind-specific fields into message ``m`` (``st``: the wire sample type)."""
+        raise NotImplementedError  # pragma: no cover
+
+    @classmethod
+    def _read(cls, m, env: tuple, seq: int, d: Dims, keyinfo) -> Frame:
+        """Validate the kind-specific fields of the (header-checked) message ``m``; the frame object."""
+        raise NotImplementedError  # pragma: no cover
+
+    @classmethod
+    def _payload_bytes(cls, n: int | None, nr: int | None, nt: int | None) -> int | None:
+        """Upper bound of the kind-specific bytes at the run's dims (None: no dims-dependent bound)."""
+        return None
+
+
+def _check_uav(m, d: Dims, keyinfo) -> None:
+    if m.uav >= MAX_UAVS or (d.n is not None and m.uav >= d.n):
+        raise FrameError("range", f"uav {m.uav} out of range")
+    if keyinfo is not None and keyinfo.uav != m.uav:
+        raise FrameError("key", f"frame of uav {m.uav} on key of uav {keyinfo.uav}")
+
+
+def _one_sample(a) -> complex:
+    """The single complex sample of a shape-[1] ComplexArray (UPLINK_TX, UAV_RX), checked cheaply."""
+    if tuple(a.shape) != (1,):
+        raise FrameError("size", f"samples: shape {list(a.shape)}, expected [1]")
+    if a.dtype not in (SampleType.C64, SampleType.C128):
+        raise FrameError("range", f"samples: unknown sample type {a.dtype}")
+    fmt = "<ff" if a.dtype == SampleType.C64 else "<dd"
+    if len(a.data) != struct.calcsize(fmt):
+        raise FrameError("size", f"samples: {len(a.data)} bytes for one sample")
+    re_, im_ = struct.unpack(fmt, a.data)
+    if not (math.isfinite(re_) and math.isfinite(im_)):
+        raise FrameError("nan", "samples has non-finite samples")
+    return complex(re_, im_)
+
+
+_C, _F8 = 16, 9   # bytes per complex128 sample; per packed double (with slack)
+
 
 @dataclass(eq=False)
 class UplinkTx(Frame):
     """One UAV's transmission in uplink slot t of period k: gamma * y[t] (one complex sample)."""
     KIND: ClassVar[Kind] = Kind.UPLINK_TX
+    SLOTS: ClassVar[int] = UL_SLOTS
     sample: complex
     uav: int
+
+    def _fill(self, m, st):
+        m.uav = int(self.uav)
+        _put_array(m.samples, np.array([self.sample]), st)
+
+    @classmethod
+    def _read(cls, m, env, seq, d, keyinfo):
+        _check_uav(m, d, keyinfo)
+        return cls(*env, _one_sample(m.samples), int(m.uav), seq=seq)
 
 
 @dataclass(eq=False)
 class BsRx(Frame):
     """The BS's received superposition for uplink slot t: samples complex (Nr,)."""
     KIND: ClassVar[Kind] = Kind.BS_RX
+    SLOTS: ClassVar[int] = UL_SLOTS
     samples: np.ndarray
+
+    def _fill(self, m, st):
+        _put_array(m.samples, self.samples, st)
+
+    @classmethod
+    def _read(cls, m, env, seq, d, keyinfo):
+        return cls(*env, _array("samples", m.samples, 1, (d.nr,)), seq=seq)
+
+    @classmethod
+    def _payload_bytes(cls, n, nr, nt):
+        return None if nr is None else nr * _C
 
 
 @dataclass(eq=False)
 class BsRadarTx(Frame):
     """The BS's radar emission during uplink slot t: samples complex (Nt,)."""
     KIND: ClassVar[Kind] = Kind.BS_RADAR_TX
+    SLOTS: ClassVar[int] = UL_SLOTS
     samples: np.ndarray
     beam_angle: float = 0.0
+
+    def _fill(self, m, st):
+        _put_array(m.samples, self.samples, st)
+        m.beam_angle = float(self.beam_angle)
+
+    @classmethod
+    def _read(cls, m, env, seq, d, keyinfo):
+        arr = _array("samples", m.samples, 1, (d.nt,))
+        _finite("beam_angle", m.beam_angle)
+        return cls(*env, arr, m.beam_angle, seq=seq)
+
+    @classmethod
+    def _payload_bytes(cls, n, nr, nt):
+        return None if nt is None else nt * _C
 
 
 @dataclass(eq=False)
 class DlTx(Frame):
     """The BS's downlink transmission for downlink slot t: samples complex (Nt,), receive scaling a."""
     KIND: ClassVar[Kind] = Kind.DL_TX
+    SLOTS: ClassVar[int] = DL_SLOTS
     samples: np.ndarray
     a: complex
+
+    def _fill(self, m, st):
+        _put_array(m.samples, self.samples, st)
+        a = complex(self.a)
+        m.a_re, m.a_im = a.real, a.imag
+
+    @classmethod
+    def _read(cls, m, env, seq, d, keyinfo):
+        arr = _array("samples", m.samples, 1, (d.nt,))
+        _finite("a", m.a_re, m.a_im)
+        return cls(*env, arr, complex(m.a_re, m.a_im), seq=seq)
+
+    @classmethod
+    def _payload_bytes(cls, n, nr, nt):
+        return None if nt is None else nt * _C
 
 
 @dataclass(eq=False)
@@ -157,16 +252,42 @@ class UavRx(Frame):
     """One UAV's received downlink sample z[t] for slot t and the slot's receive scaling a, both as the
     air delivers them (the agent takes a from here, not from the BS's DL_TX: one path, through the air)."""
     KIND: ClassVar[Kind] = Kind.UAV_RX
+    SLOTS: ClassVar[int] = DL_SLOTS
     sample: complex
     uav: int
     a: complex = 0j
+
+    def _fill(self, m, st):
+        m.uav = int(self.uav)
+        _put_array(m.samples, np.array([self.sample]), st)
+        a = complex(self.a)
+        m.a_re, m.a_im = a.real, a.imag
+
+    @classmethod
+    def _read(cls, m, env, seq, d, keyinfo):
+        _check_uav(m, d, keyinfo)
+        z = _one_sample(m.samples)
+        _finite("a", m.a_re, m.a_im)
+        return cls(*env, z, int(m.uav), complex(m.a_re, m.a_im), seq=seq)
 
 
 @dataclass(eq=False)
 class Echo(Frame):
     """The downlink radar echo at the BS for downlink slot t: samples complex (Nr,)."""
     KIND: ClassVar[Kind] = Kind.ECHO
+    SLOTS: ClassVar[int] = DL_SLOTS
     samples: np.ndarray
+
+    def _fill(self, m, st):
+        _put_array(m.samples, self.samples, st)
+
+    @classmethod
+    def _read(cls, m, env, seq, d, keyinfo):
+        return cls(*env, _array("samples", m.samples, 1, (d.nr,)), seq=seq)
+
+    @classmethod
+    def _payload_bytes(cls, n, nr, nt):
+        return None if nr is None else nr * _C
 
 
 @dataclass(eq=False)
@@ -178,6 +299,30 @@ class ChannelState(Frame):
     g: np.ndarray
     csi_error_std: float = 0.0
 
+    def _fill(self, m, st):
+        _put_array(m.h_ul, self.h_ul, st)
+        _put_array(m.h_dl, self.h_dl, st)
+        _put_array(m.g, self.g, st)
+        m.csi_error_std = float(self.csi_error_std)
+
+    @classmethod
+    def _read(cls, m, env, seq, d, keyinfo):
+        h_ul = _array("h_ul", m.h_ul, 2, (d.nr, d.n))
+        nr, n = h_ul.shape
+        h_dl = _array("h_dl", m.h_dl, 2, (n, d.nt))
+        nt = h_dl.shape[1]
+        g = _array("g", m.g, 2, (nr, nt))
+        if nr > MAX_ANTENNAS or nt > MAX_ANTENNAS or n > MAX_UAVS:
+            raise FrameError("size", f"dims Nr={nr}, N={n}, Nt={nt} beyond limits")
+        _finite("csi_error_std", m.csi_error_std)
+        if m.csi_error_std < 0:
+            raise FrameError("range", f"csi_error_std {m.csi_error_std} < 0")
+        return cls(*env, h_ul, h_dl, g, m.csi_error_std, seq=seq)
+
+    @classmethod
+    def _payload_bytes(cls, n, nr, nt):
+        return None if nr is None or n is None or nt is None else (nr * n + n * nt + nr * nt) * _C
+
 
 @dataclass(eq=False)
 class Pose(Frame):
@@ -187,6 +332,20 @@ class Pose(Frame):
     state: np.ndarray
     reference: np.ndarray
     control: np.ndarray | None = None
+
+    def _fill(self, m, st):
+        m.uav = int(self.uav)
+        m.state.extend(_opt(self.state, np.float64).tolist())
+        m.reference.extend(_opt(self.reference, np.float64).tolist())
+        m.control.extend(_opt(self.control, np.float64).tolist())
+
+    @classmethod
+    def _read(cls, m, env, seq, d, keyinfo):
+        _check_uav(m, d, keyinfo)
+        state = _floats("state", m.state, (6,))
+        ref = _floats("reference", m.reference, (6,))
+        ctl = _floats("control", m.control, (0, 3))
+        return cls(*env, int(m.uav), state, ref, ctl if len(ctl) else None, seq=seq)
 
 
 @dataclass(eq=False)
@@ -200,6 +359,24 @@ class Sensing(Frame):
     spectrum_dl: np.ndarray | None = None
     grid_start: float = 0.0
     grid_stop: float = math.pi
+
+    def _fill(self, m, st):
+        m.alpha_ul, m.alpha_dl, m.snr_db = float(self.alpha_ul), float(self.alpha_dl), float(self.snr_db)
+        m.spectrum_ul.extend(_opt(self.spectrum_ul, np.float32).tolist())
+        m.spectrum_dl.extend(_opt(self.spectrum_dl, np.float32).tolist())
+        m.grid_start, m.grid_stop = float(self.grid_start), float(self.grid_stop)
+
+    @classmethod
+    def _read(cls, m, env, seq, d, keyinfo):
+        _finite("sensing", m.alpha_ul, m.alpha_dl, m.snr_db, m.grid_start, m.grid_stop)
+        sul = _floats("spectrum_ul", m.spectrum_ul, (), np.float32, MAX_GRID)
+        sdl = _floats("spectrum_dl", m.spectrum_dl, (), np.float32, MAX_GRID)
+        return cls(*env, m.alpha_ul, m.alpha_dl, m.snr_db, sul if len(sul) else None,
+                   sdl if len(sdl) else None, m.grid_start, m.grid_stop, seq=seq)
+
+
+_DIAG_FLOATS = ("t_uplink_ms", "t_sensing_ms", "t_solve_ms", "t_downlink_ms", "t_period_ms", "snr_db", "objective")
+_DIAG_INTS = ("lost_slots", "lost_slots_total", "deadline_misses_total", "solver_iterations")
 
 
 @dataclass(eq=False)
@@ -221,6 +398,26 @@ class Diag(Frame):
     objective: float = 0.0
     extra: dict = field(default_factory=dict)
 
+    def _fill(self, m, st):
+        for name in _DIAG_FLOATS:
+            setattr(m, name, float(getattr(self, name)))
+        for name in _DIAG_INTS:
+            setattr(m, name, int(getattr(self, name)))
+        m.deadline_miss = bool(self.deadline_miss)
+        m.solver_status = self.solver_status
+        m.extra_json = json.dumps(self.extra, sort_keys=True, allow_nan=False) if self.extra else ""
+
+    @classmethod
+    def _read(cls, m, env, seq, d, keyinfo):
+        times = (m.t_uplink_ms, m.t_sensing_ms, m.t_solve_ms, m.t_downlink_ms, m.t_period_ms)
+        _finite("diag", *times, m.snr_db, m.objective)
+        if min(times) < 0:
+            raise FrameError("range", "negative timing")
+        extra = _json("extra_json", m.extra_json) or {}
+        return cls(*env, *times, m.snr_db, m.lost_slots, m.lost_slots_total, m.deadline_miss,
+                   m.deadline_misses_total, _text("solver_status", m.solver_status),
+                   m.solver_iterations, m.objective, extra, seq=seq)
+
 
 @dataclass(eq=False)
 class Control(Frame):
@@ -229,6 +426,20 @@ class Control(Frame):
     command: Command
     target_period: int = 0
     config: dict | None = None
+
+    def _fill(self, m, st):
+        m.command = int(self.command)
+        m.target_period = int(self.target_period)
+        m.config_json = (json.dumps(self.config, sort_keys=True, allow_nan=False)
+                         if self.config is not None else "")
+
+    @classmethod
+    def _read(cls, m, env, seq, d, keyinfo):
+        if m.command not in Command._value2member_map_:
+            raise FrameError("range", f"command {m.command}")
+        if m.target_period > MAX_PERIOD:
+            raise FrameError("range", f"target_period {m.target_period}")
+        return cls(*env, Command(m.command), m.target_period, _json("config_json", m.config_json), seq=seq)
 
 
 @dataclass(eq=False)
@@ -241,9 +452,24 @@ class Log(Frame):
     file: str = ""
     line: int = 0
 
+    def _fill(self, m, st):
+        m.level, m.message = int(self.level), self.message
+        m.logger, m.file, m.line = self.logger, self.file, int(self.line)
+
+    @classmethod
+    def _read(cls, m, env, seq, d, keyinfo):
+        if m.level > 100:
+            raise FrameError("range", f"level {m.level}")
+        return cls(*env, m.level, _text("message", m.message), _text("logger", m.logger),
+                   _text("file", m.file), m.line, seq=seq)
+
 
 # -- batched kinds (emulation.batch): one frame per period and agent process instead of one per
 #    UAV and slot; the per-UAV / per-slot kinds above stay valid and interoperate.
+
+def _uavs(m, d: Dims) -> np.ndarray:
+    return _index_list("uavs", m.uavs, MAX_UAVS, d.n if d.n is not None else MAX_UAVS)
+
 
 @dataclass(eq=False)
 class UplinkBatch(Frame):
@@ -251,6 +477,19 @@ class UplinkBatch(Frame):
     KIND: ClassVar[Kind] = Kind.UPLINK_BATCH
     uavs: np.ndarray          # (n,) int, strictly increasing
     samples: np.ndarray       # (n, 6) complex64: row i = gamma * y[0..5] of uavs[i]
+
+    def _fill(self, m, st):
+        m.uavs.extend(np.asarray(self.uavs).tolist())
+        _put_array(m.samples, self.samples, st)
+
+    @classmethod
+    def _read(cls, m, env, seq, d, keyinfo):
+        uavs = _uavs(m, d)
+        return cls(*env, uavs, _array("samples", m.samples, 2, (len(uavs), UL_SLOTS)), seq=seq)
+
+    @classmethod
+    def _payload_bytes(cls, n, nr, nt):
+        return None if n is None else n * (UL_SLOTS * _C + 5)
 
 
 @dataclass(eq=False)
@@ -262,6 +501,33 @@ class UavRxBatch(Frame):
     samples: np.ndarray       # (n, 3) complex64, 0 where not received
     scale: np.ndarray         # (3,) complex128: a (or a s_t) of each slot, 0 for a slot never sent
     received: np.ndarray      # (n, 3) bool
+
+    def _fill(self, m, st):
+        m.uavs.extend(np.asarray(self.uavs).tolist())
+        _put_array(m.samples, self.samples, st)
+        _put_array(m.scale, self.scale, SampleType.C128)   # exact: a is a double in DL_TX too
+        m.received.extend(np.asarray(self.received, bool).ravel().tolist())
+        m.agent = self.agent
+
+    @classmethod
+    def _read(cls, m, env, seq, d, keyinfo):
+        uavs = _uavs(m, d)
+        n = len(uavs)
+        agent = m.agent
+        if not ID_RE.match(agent):
+            raise FrameError("range", f"agent id {agent!r}")
+        if keyinfo is not None and keyinfo.target != agent:
+            raise FrameError("key", f"batch for {agent!r} on key of {keyinfo.target!r}")
+        arr = _array("samples", m.samples, 2, (n, DL_SLOTS))
+        scale = _array("scale", m.scale, 1, (DL_SLOTS,))
+        if len(m.received) != n * DL_SLOTS:
+            raise FrameError("size", f"received: {len(m.received)} entries, expected {n * DL_SLOTS}")
+        received = np.array(m.received, dtype=bool).reshape(n, DL_SLOTS)
+        return cls(*env, agent, uavs, arr, scale, received, seq=seq)
+
+    @classmethod
+    def _payload_bytes(cls, n, nr, nt):
+        return None if n is None else n * (DL_SLOTS * _C + 5 + DL_SLOTS) + DL_SLOTS * _C + 64
 
 
 @dataclass(eq=False)
@@ -280,6 +546,25 @@ class PoseBatch(Frame):
                      None if self.controls is None else self.controls[i], seq=self.seq)
                 for i, n in enumerate(self.uavs)]
 
+    def _fill(self, m, st):
+        m.uavs.extend(np.asarray(self.uavs).tolist())
+        m.states.extend(_opt(self.states, np.float64).tolist())
+        m.references.extend(_opt(self.references, np.float64).tolist())
+        m.controls.extend(_opt(self.controls, np.float64).tolist())
+
+    @classmethod
+    def _read(cls, m, env, seq, d, keyinfo):
+        uavs = _uavs(m, d)
+        n = len(uavs)
+        states = _floats("states", m.states, (6 * n,)).reshape(n, 6)
+        refs = _floats("references", m.references, (6 * n,)).reshape(n, 6)
+        ctl = _floats("controls", m.controls, (0, 3 * n))
+        return cls(*env, uavs, states, refs, ctl.reshape(n, 3) if len(ctl) else None, seq=seq)
+
+    @classmethod
+    def _payload_bytes(cls, n, nr, nt):
+        return None if n is None else n * (15 * _F8 + 5)
+
 
 @dataclass(eq=False)
 class BsRxBatch(Frame):
@@ -287,6 +572,20 @@ class BsRxBatch(Frame):
     KIND: ClassVar[Kind] = Kind.BS_RX_BATCH
     slots: np.ndarray         # (m,) int, strictly increasing, < 6
     samples: np.ndarray       # (Nr, m) complex64
+
+    def _fill(self, m, st):
+        m.slots.extend(np.asarray(self.slots).tolist())
+        _put_array(m.samples, self.samples, st)
+
+    @classmethod
+    def _read(cls, m, env, seq, d, keyinfo):
+        slots = _index_list("slots", m.slots, UL_SLOTS, UL_SLOTS)
+        arr = _array("samples", m.samples, 2, (d.nr, len(slots)))
+        return cls(*env, slots, arr, seq=seq)
+
+    @classmethod
+    def _payload_bytes(cls, n, nr, nt):
+        return None if nr is None else nr * UL_SLOTS * _C + 64
 
 
 @dataclass(eq=False)
@@ -296,10 +595,29 @@ class DlTxBatch(Frame):
     samples: np.ndarray
     scale: np.ndarray         # (3,) complex128
 
+    def _fill(self, m, st):
+        _put_array(m.samples, self.samples, st)
+        _put_array(m.scale, self.scale, SampleType.C128)
+
+    @classmethod
+    def _read(cls, m, env, seq, d, keyinfo):
+        arr = _array("samples", m.samples, 2, (d.nt, DL_SLOTS))
+        return cls(*env, arr, _array("scale", m.scale, 1, (DL_SLOTS,)), seq=seq)
+
+    @classmethod
+    def _payload_bytes(cls, n, nr, nt):
+        return None if nt is None else nt * DL_SLOTS * _C + DL_SLOTS * _C
+
 
 FRAME_CLASSES: dict[Kind, type[Frame]] = {c.KIND: c for c in (
     UplinkTx, BsRx, BsRadarTx, DlTx, UavRx, Echo, ChannelState, Pose, Sensing, Diag, Control, Log,
     UplinkBatch, UavRxBatch, PoseBatch, BsRxBatch, DlTxBatch)}
+assert set(FRAME_CLASSES) == set(Kind), "every Kind needs its frame class"
+
+UPLINK_KINDS = frozenset(k for k, c in FRAME_CLASSES.items() if c.SLOTS == UL_SLOTS)   # header.slot < 6
+DOWNLINK_KINDS = frozenset(k for k, c in FRAME_CLASSES.items() if c.SLOTS == DL_SLOTS)
+BATCH_KINDS = frozenset({Kind.UPLINK_BATCH, Kind.UAV_RX_BATCH, Kind.POSE_BATCH, Kind.BS_RX_BATCH,
+                         Kind.DL_TX_BATCH})  # a whole period in one frame: header.slot = 0
 
 
 # ------------------------------------------------------------------------------------------------
@@ -326,86 +644,17 @@ def to_message(frame: Frame, *, dtype=np.complex64, version: int = PROTOCOL_VERS
         raise ValueError(f"dtype must be complex64 or complex128, got {dtype}")
     kind = frame.KIND
     m = message_class(kind)()
-    f: Any = frame   # the kind says which frame class it is; the chain below reads that class's fields
     h = m.header
     h.magic = MAGIC
     h.version = version
     h.kind = int(kind)
-    h.run = f.run
-    h.period = int(f.period)
-    h.slot = int(f.slot)
-    h.sender = f.sender
-    h.t_send_ns = int(f.t_send_ns)
-    h.seq = int(f.seq)
-    if kind in (Kind.UPLINK_TX, Kind.UAV_RX):
-        m.uav = int(f.uav)
-        _put_array(m.samples, np.array([f.sample]), st)
-        if kind == Kind.UAV_RX:
-            a = complex(f.a)
-            m.a_re, m.a_im = a.real, a.imag
-    elif kind in (Kind.BS_RX, Kind.ECHO):
-        _put_array(m.samples, f.samples, st)
-    elif kind == Kind.BS_RADAR_TX:
-        _put_array(m.samples, f.samples, st)
-        m.beam_angle = float(f.beam_angle)
-    elif kind == Kind.DL_TX:
-        _put_array(m.samples, f.samples, st)
-        a = complex(f.a)
-        m.a_re, m.a_im = a.real, a.imag
-    elif kind == Kind.CHANNEL_STATE:
-        _put_array(m.h_ul, f.h_ul, st)
-        _put_array(m.h_dl, f.h_dl, st)
-        _put_array(m.g, f.g, st)
-        m.csi_error_std = float(f.csi_error_std)
-    elif kind == Kind.POSE:
-        m.uav = int(f.uav)
-        m.state.extend(_opt(f.state, np.float64).tolist())
-        m.reference.extend(_opt(f.reference, np.float64).tolist())
-        m.control.extend(_opt(f.control, np.float64).tolist())
-    elif kind == Kind.SENSING:
-        m.alpha_ul, m.alpha_dl, m.snr_db = float(f.alpha_ul), float(f.alpha_dl), float(f.snr_db)
-        m.spectrum_ul.extend(_opt(f.spectrum_ul, np.float32).tolist())
-        m.spectrum_dl.extend(_opt(f.spectrum_dl, np.float32).tolist())
-        m.grid_start, m.grid_stop = float(f.grid_start), float(f.grid_stop)
-    elif kind == Kind.DIAG:
-        for name in ("t_uplink_ms", "t_sensing_ms", "t_solve_ms", "t_downlink_ms", "t_period_ms",
-                     "snr_db", "objective"):
-            setattr(m, name, float(getattr(frame, name)))
-        for name in ("lost_slots", "lost_slots_total", "deadline_misses_total", "solver_iterations"):
-            setattr(m, name, int(getattr(frame, name)))
-        m.deadline_miss = bool(f.deadline_miss)
-        m.solver_status = f.solver_status
-        m.extra_json = json.dumps(f.extra, sort_keys=True, allow_nan=False) if f.extra else ""
-    elif kind == Kind.CONTROL:
-        m.command = int(f.command)
-        m.target_period = int(f.target_period)
-        m.config_json = (json.dumps(f.config, sort_keys=True, allow_nan=False)
-                         if f.config is not None else "")
-    elif kind == Kind.LOG:
-        m.level, m.message = int(f.level), f.message
-        m.logger, m.file, m.line = f.logger, f.file, int(f.line)
-    elif kind == Kind.UPLINK_BATCH:
-        m.uavs.extend(np.asarray(f.uavs).tolist())
-        _put_array(m.samples, f.samples, st)
-    elif kind == Kind.UAV_RX_BATCH:
-        m.uavs.extend(np.asarray(f.uavs).tolist())
-        _put_array(m.samples, f.samples, st)
-        _put_array(m.scale, f.scale, SampleType.C128)   # exact: a is a double in DL_TX too
-        m.received.extend(np.asarray(f.received, bool).ravel().tolist())
-        m.agent = f.agent
-    elif kind == Kind.POSE_BATCH:
-        m.uavs.extend(np.asarray(f.uavs).tolist())
-        m.states.extend(_opt(f.states, np.float64).tolist())
-        m.references.extend(_opt(f.references, np.float64).tolist())
-        m.controls.extend(_opt(f.controls, np.float64).tolist())
-    elif kind == Kind.BS_RX_BATCH:
-        m.slots.extend(np.asarray(f.slots).tolist())
-        _put_array(m.samples, f.samples, st)
-    elif kind == Kind.DL_TX_BATCH:
-        _put_array(m.samples, f.samples, st)
-        _put_array(m.scale, f.scale, SampleType.C128)
-    else:  # pragma: no cover
-        raise ValueError(f"unknown kind {kind}")
+    h.run = frame.run
+    h.period = int(frame.period)
+    h.slot = int(frame.slot)
+    h.sender = frame.sender
+    h.t_send_ns = int(frame.t_send_ns)
+    h.seq = int(frame.seq)
+    frame._fill(m, st)
     return m
 
 
@@ -475,17 +724,7 @@ def max_bytes(kind: Kind, dims: Dims | None) -> int | None:
     optional field set), or None when it does not depend on the dims or they are unknown."""
     if dims is None:
         return None
-    n, nr, nt = dims
-    c, f = 16, 9   # bytes per complex128 sample; per packed double (with slack)
-    per = {Kind.CHANNEL_STATE: None if nr is None or n is None or nt is None else (nr * n + n * nt + nr * nt) * c,
-           Kind.BS_RX: None if nr is None else nr * c, Kind.ECHO: None if nr is None else nr * c,
-           Kind.BS_RADAR_TX: None if nt is None else nt * c, Kind.DL_TX: None if nt is None else nt * c,
-           Kind.BS_RX_BATCH: None if nr is None else nr * UL_SLOTS * c + 64,
-           Kind.DL_TX_BATCH: None if nt is None else nt * DL_SLOTS * c + DL_SLOTS * c,
-           Kind.UPLINK_BATCH: None if n is None else n * (UL_SLOTS * c + 5),
-           Kind.UAV_RX_BATCH: None if n is None else n * (DL_SLOTS * c + 5 + DL_SLOTS) + DL_SLOTS * c + 64,
-           Kind.POSE_BATCH: None if n is None else n * (15 * f + 5)}
-    b = per.get(kind)
+    b = FRAME_CLASSES[Kind(kind)]._payload_bytes(*dims)
     return None if b is None else b + _ENVELOPE
 
 
@@ -621,9 +860,9 @@ def _check(kind: Kind, m, dims: Dims | None, keyinfo) -> Frame:
                 _GOOD_IDS.add(ident)
     if h.period > MAX_PERIOD:
         raise FrameError("range", f"period {h.period} > {MAX_PERIOD}")
-    slots = UL_SLOTS if kind in UPLINK_KINDS else DL_SLOTS if kind in DOWNLINK_KINDS else 1
-    if h.slot >= slots:
-        raise FrameError("range", f"slot {h.slot} not in [0, {slots}) for {kind.name}")
+    cls = FRAME_CLASSES[kind]
+    if h.slot >= cls.SLOTS:
+        raise FrameError("range", f"slot {h.slot} not in [0, {cls.SLOTS}) for {kind.name}")
     if h.t_send_ns < 0:
         raise FrameError("range", f"t_send_ns {h.t_send_ns} < 0")
     if keyinfo is not None:
@@ -631,91 +870,7 @@ def _check(kind: Kind, m, dims: Dims | None, keyinfo) -> Frame:
             raise FrameError("key", f"frame run {h.run!r} on key of run {keyinfo.run!r}")
         if keyinfo.process is not None and keyinfo.process != h.sender:
             raise FrameError("key", f"frame sender {h.sender!r} on key of {keyinfo.process!r}")
-    d = dims or Dims()
-    env = (h.run, h.period, h.slot, h.sender, h.t_send_ns)
-    seq = h.seq
-
-    if kind in (Kind.UPLINK_TX, Kind.UAV_RX, Kind.POSE):
-        if m.uav >= MAX_UAVS or (d.n is not None and m.uav >= d.n):
-            raise FrameError("range", f"uav {m.uav} out of range")
-        if keyinfo is not None and keyinfo.uav != m.uav:
-            raise FrameError("key", f"frame of uav {m.uav} on key of uav {keyinfo.uav}")
-
-    if kind in (Kind.UPLINK_TX, Kind.UAV_RX):
-        a = m.samples
-        if tuple(a.shape) != (1,):
-            raise FrameError("size", f"samples: shape {list(a.shape)}, expected [1]")
-        if a.dtype not in (SampleType.C64, SampleType.C128):
-            raise FrameError("range", f"samples: unknown sample type {a.dtype}")
-        fmt = "<ff" if a.dtype == SampleType.C64 else "<dd"
-        if len(a.data) != struct.calcsize(fmt):
-            raise FrameError("size", f"samples: {len(a.data)} bytes for one sample")
-        re_, im_ = struct.unpack(fmt, a.data)
-        if not (math.isfinite(re_) and math.isfinite(im_)):
-            raise FrameError("nan", "samples has non-finite samples")
-        if kind == Kind.UAV_RX:
-            _finite("a", m.a_re, m.a_im)
-            return UavRx(*env, complex(re_, im_), int(m.uav), complex(m.a_re, m.a_im), seq=seq)
-        one: Any = FRAME_CLASSES[kind]   # UplinkTx: (envelope, sample, uav)
-        return one(*env, complex(re_, im_), int(m.uav), seq=seq)
-    if kind in (Kind.BS_RX, Kind.ECHO):
-        rx: Any = FRAME_CLASSES[kind]    # BsRx or Echo: (envelope, samples)
-        return rx(*env, _array("samples", m.samples, 1, (d.nr,)), seq=seq)
-    if kind == Kind.BS_RADAR_TX:
-        arr = _array("samples", m.samples, 1, (d.nt,))
-        _finite("beam_angle", m.beam_angle)
-        return BsRadarTx(*env, arr, m.beam_angle, seq=seq)
-    if kind == Kind.DL_TX:
-        arr = _array("samples", m.samples, 1, (d.nt,))
-        _finite("a", m.a_re, m.a_im)
-        return DlTx(*env, arr, complex(m.a_re, m.a_im), seq=seq)
-    if kind == Kind.CHANNEL_STATE:
-        h_ul = _array("h_ul", m.h_ul, 2, (d.nr, d.n))
-        nr, n = h_ul.shape
-        h_dl = _array("h_dl", m.h_dl, 2, (n, d.nt))
-        nt = h_dl.shape[1]
-        g = _array("g", m.g, 2, (nr, nt))
-        if nr > MAX_ANTENNAS or nt > MAX_ANTENNAS or n > MAX_UAVS:
-            raise FrameError("size", f"dims Nr={nr}, N={n}, Nt={nt} beyond limits")
-        _finite("csi_error_std", m.csi_error_std)
-        if m.csi_error_std < 0:
-            raise FrameError("range", f"csi_error_std {m.csi_error_std} < 0")
-        return ChannelState(*env, h_ul, h_dl, g, m.csi_error_std, seq=seq)
-    if kind == Kind.POSE:
-        state = _floats("state", m.state, (6,))
-        ref = _floats("reference", m.reference, (6,))
-        ctl = _floats("control", m.control, (0, 3))
-        return Pose(*env, int(m.uav), state, ref, ctl if len(ctl) else None, seq=seq)
-    if kind == Kind.SENSING:
-        _finite("sensing", m.alpha_ul, m.alpha_dl, m.snr_db, m.grid_start, m.grid_stop)
-        sul = _floats("spectrum_ul", m.spectrum_ul, (), np.float32, MAX_GRID)
-        sdl = _floats("spectrum_dl", m.spectrum_dl, (), np.float32, MAX_GRID)
-        return Sensing(*env, m.alpha_ul, m.alpha_dl, m.snr_db, sul if len(sul) else None,
-                       sdl if len(sdl) else None, m.grid_start, m.grid_stop, seq=seq)
-    if kind == Kind.DIAG:
-        times = (m.t_uplink_ms, m.t_sensing_ms, m.t_solve_ms, m.t_downlink_ms, m.t_period_ms)
-        _finite("diag", *times, m.snr_db, m.objective)
-        if min(times) < 0:
-            raise FrameError("range", "negative timing")
-        extra = _json("extra_json", m.extra_json) or {}
-        return Diag(*env, *times, m.snr_db, m.lost_slots, m.lost_slots_total, m.deadline_miss,
-                    m.deadline_misses_total, _text("solver_status", m.solver_status),
-                    m.solver_iterations, m.objective, extra, seq=seq)
-    if kind == Kind.CONTROL:
-        if m.command not in Command._value2member_map_:
-            raise FrameError("range", f"command {m.command}")
-        if m.target_period > MAX_PERIOD:
-            raise FrameError("range", f"target_period {m.target_period}")
-        return Control(*env, Command(m.command), m.target_period, _json("config_json", m.config_json),
-                       seq=seq)
-    if kind == Kind.LOG:
-        if m.level > 100:
-            raise FrameError("range", f"level {m.level}")
-        return Log(*env, m.level, _text("message", m.message), _text("logger", m.logger),
-                   _text("file", m.file), m.line, seq=seq)
-    if kind in BATCH_KINDS:
-        return _check_batch(kind, m, d, keyinfo, env, seq)
-    raise FrameError("kind", f"unknown kind {kind}")  # pragma: no cover
+    return cls._read(m, (h.run, h.period, h.slot, h.sender, h.t_send_ns), h.seq, dims or Dims(), keyinfo)
 
 
 def _index_list(name: str, values, limit: int, hi: int | None) -> np.ndarray:
@@ -730,35 +885,3 @@ def _index_list(name: str, values, limit: int, hi: int | None) -> np.ndarray:
     if top >= limit if hi is None else top >= hi:
         raise FrameError("range", f"{name}: {top} out of range")
     return arr
-
-
-def _check_batch(kind: Kind, m, d: Dims, keyinfo, env: tuple[str, int, int, str, int], seq: int) -> Frame:
-    if kind == Kind.BS_RX_BATCH:
-        slots = _index_list("slots", m.slots, UL_SLOTS, UL_SLOTS)
-        arr = _array("samples", m.samples, 2, (d.nr, len(slots)))
-        return BsRxBatch(*env, slots, arr, seq=seq)
-    if kind == Kind.DL_TX_BATCH:
-        arr = _array("samples", m.samples, 2, (d.nt, DL_SLOTS))
-        return DlTxBatch(*env, arr, _array("scale", m.scale, 1, (DL_SLOTS,)), seq=seq)
-    uavs = _index_list("uavs", m.uavs, MAX_UAVS, d.n if d.n is not None else MAX_UAVS)
-    n = len(uavs)
-    if kind == Kind.UPLINK_BATCH:
-        return UplinkBatch(*env, uavs, _array("samples", m.samples, 2, (n, UL_SLOTS)), seq=seq)
-    if kind == Kind.UAV_RX_BATCH:
-        agent = m.agent
-        if not ID_RE.match(agent):
-            raise FrameError("range", f"agent id {agent!r}")
-        if keyinfo is not None and keyinfo.target != agent:
-            raise FrameError("key", f"batch for {agent!r} on key of {keyinfo.target!r}")
-        arr = _array("samples", m.samples, 2, (n, DL_SLOTS))
-        scale = _array("scale", m.scale, 1, (DL_SLOTS,))
-        if len(m.received) != n * DL_SLOTS:
-            raise FrameError("size", f"received: {len(m.received)} entries, expected {n * DL_SLOTS}")
-        received = np.array(m.received, dtype=bool).reshape(n, DL_SLOTS)
-        return UavRxBatch(*env, agent, uavs, arr, scale, received, seq=seq)
-    if kind == Kind.POSE_BATCH:
-        states = _floats("states", m.states, (6 * n,)).reshape(n, 6)
-        refs = _floats("references", m.references, (6 * n,)).reshape(n, 6)
-        ctl = _floats("controls", m.controls, (0, 3 * n))
-        return PoseBatch(*env, uavs, states, refs, ctl.reshape(n, 3) if len(ctl) else None, seq=seq)
-    raise FrameError("kind", f"unknown kind {kind}")  # pragma: no cover

@@ -1,29 +1,9 @@
 """The Zenoh key space: ``<prefix>/<run>/...`` (pure string functions).
 
-=================================  ==============  =============================================
-key (after ``<prefix>/<run>/``)    kind            published by
-=================================  ==============  =============================================
-``ul/tx/<uav>``                    UPLINK_TX       the agent hosting UAV <uav>
-``ul/rx``                          BS_RX           the air (channel emulator), to the BS
-``ul/radar``                       BS_RADAR_TX     the BS
-``dl/tx``                          DL_TX           the BS
-``dl/rx/<uav>``                    UAV_RX          the air, to the agent of UAV <uav>
-``dl/echo``                        ECHO            the air, to the BS
-``csi``                            CHANNEL_STATE   the air, to the BS
-``pose/<uav>``                     POSE            the agent (ground truth)
-``sense``                          SENSING         the BS
-``diag/<process>``                 DIAG            process <process> (= the frame's sender)
-``ctl/<target>``                   CONTROL         the launcher; target 'all', a role or a process
-``log/<process>``                  LOG             process <process> (= the frame's sender)
-``alive/<role>/<id>``              (liveliness)    every process: a Zenoh liveliness token
-``start``                          (queryable)     the launcher: a get returns the run's START CONTROL
-                                                   frame (t0, roster, the period ``k`` the run is at)
-``ul/txb/<process>``               UPLINK_BATCH    agent process <process> (= the frame's sender)
-``ul/rxb``                         BS_RX_BATCH     the air, to the BS
-``dl/txb``                         DL_TX_BATCH     the BS
-``dl/rxb/<process>``               UAV_RX_BATCH    the air, to agent process <process>
-``poseb/<process>``                POSE_BATCH      agent process <process> (= the frame's sender)
-=================================  ==============  =============================================
+``KEY_SPACE`` below is the one table of frame keys (kind, path, parameter, publisher); ``key_for``
+and ``parse_key`` read it and docs/protocol.md's key table is generated from it
+(``python -m isac_ota.protocol.docgen``).  Keys carrying no frames: ``alive/<role>/<id>`` (Zenoh
+liveliness tokens) and the ``start`` queryable (the launcher answers a get with the run's START).
 
 ``<uav>`` is the decimal UAV index (0-based, no leading zeros); ``<run>``, ``<process>``,
 ``<role>``, ``<id>`` and ``<target>`` are ids of 1..64 characters from ``A-Z a-z 0-9 _ . -``.
@@ -179,44 +159,83 @@ def alive_all(run, role: str | None = None, prefix=DEFAULT_PREFIX) -> str:
     return f"{root(run, prefix)}/alive/" + (f"{_id('role', role)}/*" if role else "**")
 
 
+@dataclass(frozen=True)
+class KeySpec:
+    """One row of the key space: the key ``<prefix>/<run>/<path>[/<param>]`` of a frame kind.
+    ``param``: None (a fixed key), ``uav`` (the frame's UAV index), ``process`` (the sending process:
+    must equal the frame's sender), ``target`` (a recipient: ``attr`` of the frame, or the caller's
+    ``target`` when ``attr`` is None)."""
+    kind: Kind
+    path: tuple[str, ...]
+    param: str | None
+    attr: str | None          # the frame attribute that fills <param>
+    published_by: str
+    function: str             # the helper of this module that builds the key (docs)
+
+
+# The key space of frames, one row per kind: ``key_for`` and ``parse_key`` read it, and the key table
+# of docs/protocol.md is generated from it (``key_table()``; ``python -m isac_ota.protocol.docgen``).
+KEY_SPACE: tuple[KeySpec, ...] = (
+    KeySpec(Kind.UPLINK_TX, ("ul", "tx"), "uav", "uav", "the agent hosting UAV `<uav>`", "`ul_tx(run, uav)`, `ul_tx_all(run)` = `.../ul/tx/*`"),
+    KeySpec(Kind.BS_RX, ("ul", "rx"), None, None, "air → BS", "`ul_rx(run)`"),
+    KeySpec(Kind.BS_RADAR_TX, ("ul", "radar"), None, None, "BS", "`ul_radar(run)`"),
+    KeySpec(Kind.DL_TX, ("dl", "tx"), None, None, "BS", "`dl_tx(run)`"),
+    KeySpec(Kind.UAV_RX, ("dl", "rx"), "uav", "uav", "air → agent", "`dl_rx(run, uav)`, `dl_rx_all(run)`"),
+    KeySpec(Kind.ECHO, ("dl", "echo"), None, None, "air → BS", "`dl_echo(run)`"),
+    KeySpec(Kind.CHANNEL_STATE, ("csi",), None, None, "air → BS", "`csi(run)`"),
+    KeySpec(Kind.POSE, ("pose",), "uav", "uav", "agent (ground truth)", "`pose(run, uav)`, `pose_all(run)`"),
+    KeySpec(Kind.SENSING, ("sense",), None, None, "BS", "`sense(run)`"),
+    KeySpec(Kind.DIAG, ("diag",), "process", "sender", "process `<process>` (= sender)", "`diag(run, process)`"),
+    KeySpec(Kind.CONTROL, ("ctl",), "target", None, "launcher; target `all`, a role or a process id", "`ctl(run, target=\"all\")`, `ctl_all(run)`"),
+    KeySpec(Kind.LOG, ("log",), "process", "sender", "process `<process>` (= sender)", "`log(run, process)`"),
+    KeySpec(Kind.UPLINK_BATCH, ("ul", "txb"), "process", "sender", "agent process `<process>` (= sender)", "`ul_txb(run, process)`, `ul_txb_all(run)`"),
+    KeySpec(Kind.BS_RX_BATCH, ("ul", "rxb"), None, None, "air → BS", "`ul_rxb(run)`"),
+    KeySpec(Kind.DL_TX_BATCH, ("dl", "txb"), None, None, "BS", "`dl_txb(run)`"),
+    KeySpec(Kind.UAV_RX_BATCH, ("dl", "rxb"), "target", "agent", "air → agent process `<process>` (= the frame's `agent`)", "`dl_rxb(run, process)`"),
+    KeySpec(Kind.POSE_BATCH, ("poseb",), "process", "sender", "agent process `<process>` (= sender)", "`pose_batch(run, process)`, `pose_batch_all(run)`"),
+)
+KEY_OF_KIND: dict[Kind, KeySpec] = {s.kind: s for s in KEY_SPACE}
+_BY_PATH: dict[tuple[str, ...], KeySpec] = {s.path: s for s in KEY_SPACE}
+assert set(KEY_OF_KIND) == set(Kind) and len(_BY_PATH) == len(KEY_SPACE), "one key per kind"
+
+# keys that carry no frames (liveliness, queryables, the start-up route check): docs rows only
+OTHER_KEYS: tuple[tuple[str, str, str, str], ...] = (
+    ("`alive/<role>/<id>`", "liveliness token", "every process", "`alive(run, role, id)`, `alive_all(run, role=None)`"),
+    ("`alive/mesh-round/launcher`, `alive/mesh-hello/<process>`, `alive/mesh-heard/<process>`",
+     "start-up route check (plain text nonce / JSON, not frames)", "launcher / every Bus process",
+     "`Bus.mesh_key`, docs/architecture.md"),
+    ("`start`", "queryable (no frames published)", "the launcher answers a get with the run's START",
+     "`start_request(run)`"),
+    ("`clock`", "queryable (JSON, not a frame)",
+     "the coordinator (`run` / `start`) answers `{t2, t3, sha}`; a role's last query carries its report "
+     "`{sender, offset_ms, delay_ms, sha}`", "`isac_ota.runtime.clocksync.clock_key(run, prefix)`"),
+)
+
+
+def _pattern(spec: KeySpec) -> str:
+    """The key after ``<prefix>/<run>/`` with its placeholder: ``ul/tx/<uav>``, ``diag/<process>``, ``ctl/<target>``."""
+    if spec.param is None:
+        return "/".join(spec.path)
+    name = "target" if spec.param == "target" and spec.attr is None else "uav" if spec.param == "uav" else "process"
+    return "/".join(spec.path) + f"/<{name}>"
+
+
+def key_table() -> str:
+    """The key-space table of docs/protocol.md (Markdown), from ``KEY_SPACE`` and ``OTHER_KEYS``."""
+    rows = ["| key (after `<prefix>/<run>/`) | kind | published by | function |", "|---|---|---|---|"]
+    rows += [f"| `{_pattern(s)}` | {s.kind.name} | {s.published_by} | {s.function} |" for s in KEY_SPACE]
+    rows += [f"| {k} | {what} | {who} | {fn} |" for k, what, who, fn in OTHER_KEYS]
+    return "\n".join(rows)
+
+
 def key_for(frame, prefix: str = DEFAULT_PREFIX, target: str = "all") -> str:
-    """The key a frame object is published on (CONTROL: ``ctl/<target>``)."""
-    k, run = frame.KIND, frame.run
-    if k == Kind.UPLINK_TX:
-        return ul_tx(run, frame.uav, prefix)
-    if k == Kind.BS_RX:
-        return ul_rx(run, prefix)
-    if k == Kind.BS_RADAR_TX:
-        return ul_radar(run, prefix)
-    if k == Kind.DL_TX:
-        return dl_tx(run, prefix)
-    if k == Kind.UAV_RX:
-        return dl_rx(run, frame.uav, prefix)
-    if k == Kind.ECHO:
-        return dl_echo(run, prefix)
-    if k == Kind.CHANNEL_STATE:
-        return csi(run, prefix)
-    if k == Kind.POSE:
-        return pose(run, frame.uav, prefix)
-    if k == Kind.SENSING:
-        return sense(run, prefix)
-    if k == Kind.DIAG:
-        return diag(run, frame.sender, prefix)
-    if k == Kind.CONTROL:
-        return ctl(run, target, prefix)
-    if k == Kind.LOG:
-        return log(run, frame.sender, prefix)
-    if k == Kind.UPLINK_BATCH:
-        return ul_txb(run, frame.sender, prefix)
-    if k == Kind.BS_RX_BATCH:
-        return ul_rxb(run, prefix)
-    if k == Kind.DL_TX_BATCH:
-        return dl_txb(run, prefix)
-    if k == Kind.UAV_RX_BATCH:
-        return dl_rxb(run, frame.agent, prefix)
-    if k == Kind.POSE_BATCH:
-        return pose_batch(run, frame.sender, prefix)
-    raise ValueError(f"no key for kind {k}")  # pragma: no cover
+    """The key a frame object is published on (CONTROL: ``ctl/<target>``), from its ``KEY_SPACE`` row."""
+    spec = KEY_OF_KIND[frame.KIND]
+    base = f"{root(frame.run, prefix)}/{'/'.join(spec.path)}"
+    if spec.param is None:
+        return base
+    value = target if spec.attr is None else getattr(frame, spec.attr)
+    return f"{base}/{_uav(value) if spec.param == 'uav' else _id(spec.param, value)}"
 
 
 @dataclass(frozen=True)
@@ -230,14 +249,6 @@ class KeyInfo:
     target: str | None = None     # ctl
     role: str | None = None       # alive
     ident: str | None = None      # alive
-
-
-_FIXED: dict[tuple, Kind] = {("ul", "rx"): Kind.BS_RX, ("ul", "radar"): Kind.BS_RADAR_TX, ("dl", "tx"): Kind.DL_TX,
-          ("dl", "echo"): Kind.ECHO, ("csi",): Kind.CHANNEL_STATE, ("sense",): Kind.SENSING,
-          ("ul", "rxb"): Kind.BS_RX_BATCH, ("dl", "txb"): Kind.DL_TX_BATCH}
-_SENDER_KEYS: dict[tuple, Kind] = {("ul", "txb"): Kind.UPLINK_BATCH, ("poseb",): Kind.POSE_BATCH}  # <process> = sender
-_TARGET_KEYS: dict[tuple, Kind] = {("dl", "rxb"): Kind.UAV_RX_BATCH}                               # <process> = recipient
-_UAV_KEYS: dict[tuple, Kind] = {("ul", "tx"): Kind.UPLINK_TX, ("dl", "rx"): Kind.UAV_RX, ("pose",): Kind.POSE}
 
 
 def parse_key(key: str, prefix: str = DEFAULT_PREFIX) -> KeyInfo:
@@ -254,20 +265,20 @@ def _parse_key(key: str, prefix: str) -> KeyInfo:
     if len(parts) < 2 or not _ID.match(parts[0]):
         raise ValueError(f"key {key!r} has no valid run")
     run, rest = parts[0], tuple(parts[1:])
-    if rest in _FIXED:
-        return KeyInfo(prefix, run, _FIXED[rest])
-    if len(rest) >= 2 and rest[:-1] in _UAV_KEYS:
-        if not _UAV.match(rest[-1]):
-            raise ValueError(f"key {key!r}: {rest[-1]!r} is not a UAV index")
-        return KeyInfo(prefix, run, _UAV_KEYS[rest[:-1]], uav=int(rest[-1]))
-    if len(rest) >= 2 and rest[:-1] in _SENDER_KEYS and _ID.match(rest[-1]):
-        return KeyInfo(prefix, run, _SENDER_KEYS[rest[:-1]], process=rest[-1])
-    if len(rest) >= 2 and rest[:-1] in _TARGET_KEYS and _ID.match(rest[-1]):
-        return KeyInfo(prefix, run, _TARGET_KEYS[rest[:-1]], target=rest[-1])
-    if len(rest) == 2 and rest[0] in ("diag", "log") and _ID.match(rest[1]):
-        return KeyInfo(prefix, run, Kind.DIAG if rest[0] == "diag" else Kind.LOG, process=rest[1])
-    if len(rest) == 2 and rest[0] == "ctl" and _ID.match(rest[1]):
-        return KeyInfo(prefix, run, Kind.CONTROL, target=rest[1])
+    spec = _BY_PATH.get(rest)
+    if spec is not None and spec.param is None:
+        return KeyInfo(prefix, run, spec.kind)
+    spec = _BY_PATH.get(rest[:-1]) if len(rest) >= 2 else None
+    if spec is not None and spec.param is not None:
+        last = rest[-1]
+        if spec.param == "uav":
+            if not _UAV.match(last):
+                raise ValueError(f"key {key!r}: {last!r} is not a UAV index")
+            return KeyInfo(prefix, run, spec.kind, uav=int(last))
+        if _ID.match(last):
+            if spec.param == "process":
+                return KeyInfo(prefix, run, spec.kind, process=last)
+            return KeyInfo(prefix, run, spec.kind, target=last)
     if len(rest) == 3 and rest[0] == "alive" and _ID.match(rest[1]) and _ID.match(rest[2]):
         return KeyInfo(prefix, run, None, role=rest[1], ident=rest[2])
     raise ValueError(f"key {key!r} is not in the key space")
