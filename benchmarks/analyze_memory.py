@@ -28,7 +28,7 @@ sys.path.insert(0, str(ROOT))
 
 from deploy.synth import LogWriter  # noqa: E402
 from isac_ota.config import Scenario  # noqa: E402
-from isac_ota.protocol import (BsRadarTx, BsRx, ChannelState, Diag, DlTx, Echo, Pose, Sensing, UavRx,  # noqa: E402
+from isac_ota.protocol import (BsRadarTx, BsRx, ChannelState, Diag, DlTx, Echo, Phase, PhaseEnd, Pose, Sensing, UavRx,  # noqa: E402
                                UplinkTx, encode, keys)
 
 
@@ -71,8 +71,8 @@ def synth_long(path: str, n: int, periods: int, dt: float, nr: int = 60) -> int:
                 t += 2000
                 w.write_raw(key, data, t, t - 500)
         for f in (Diag(run, k, 0, "bs", t, 0.1, 0.5, 3.0, 0.0, 4.0, 25.0, 0, 0, False, 0, "optimal", 3, 1.0),
-                  Diag(run, k, 0, "air", t, extra={"phase": "ul", "sent": [0, 1, 2, 3, 4, 5]}),
-                  Diag(run, k, 0, "air", t, extra={"phase": "dl", "echo": [0, 1, 2]}),
+                  Diag(run, k, 0, "air", t, phase_end=PhaseEnd(Phase.UL, sent=(0, 1, 2, 3, 4, 5))),
+                  Diag(run, k, 0, "air", t, phase_end=PhaseEnd(Phase.DL, slots=(0, 1, 2), echo=(0, 1, 2))),
                   Sensing(run, k, 0, "bs", t, 0.785, 0.786, 25.0),
                   *[Diag(run, k, 0, a, t, t_period_ms=12.0) for a in agents]):
             w.write(f, t + 3000)

@@ -2,7 +2,7 @@
 
 Per period k: emit the radar's uplink emission BS_RADAR_TX (k, 0..5); collect CHANNEL_STATE (k)
 and BS_RX (k, 0..5); the uplink phase closes when all 6 slots are in, when the air's end-of-phase
-DIAG (extra.phase = 'ul') says the rest were lost, or at the deadline (lockstep: 2 phase_timeout_s
+DIAG (``phase_end.phase == Phase.UL``, ``phase_end.sent``) says the rest were lost, or at the deadline (lockstep: 2 phase_timeout_s
 after the period opened, a guard against a silent air, which closes its phase within one; realtime: t0 + (k + rt_bs_deadline) dt).  Missing slots go to
 ``BSController.uplink``'s ``received`` mask (the control replaces them by the previous period's,
 counted; the uplink MUSIC uses the received slots only, and too few give alpha_ul = NO_ESTIMATE).  Then
@@ -23,7 +23,7 @@ from isac_ota.constants import DL_SLOTS, NO_ESTIMATE, UL_SLOTS
 from isac_ota.math.channels import Channels
 from isac_ota.period import bs_period, sense_echo, sensing_value, uplink_slots
 from isac_ota.protocol.frames import PERIOD_LOOKAHEAD, BsRadarTx, Diag, DlTx, DlTxBatch, Sensing
-from isac_ota.protocol.schema import Kind
+from isac_ota.protocol.schema import Kind, Phase
 from isac_ota.runtime.schedule import Schedule
 
 UL, DL = UL_SLOTS, DL_SLOTS
@@ -192,18 +192,18 @@ class BSCore:
                 for j, t in enumerate(f.slots.tolist()):
                     u.slots[t] = f.samples[:, j]
                 return self._try_close(now)
-        elif kind == Kind.DIAG and f.sender == "air":
-            phase = f.extra.get("phase")
-            if phase == "ul":
+        elif kind == Kind.DIAG and f.sender == "air" and f.phase_end is not None:
+            end = f.phase_end
+            if end.phase == Phase.UL:
                 u = self._up_for(f.period, now, marker=True)
                 if u is not None:
                     u.air_closed = True
-                    u.expect = tuple(int(t) for t in f.extra.get("sent", range(UL)))
+                    u.expect = end.sent
                     return self._try_close(now)
-            elif phase == "dl" and f.period in self.echoes:
+            elif end.phase == Phase.DL and f.period in self.echoes:
                 e = self.echoes[f.period]
                 e.air_closed = True
-                e.expect = tuple(int(t) for t in f.extra.get("echo", range(DL)))
+                e.expect = end.echo
                 return self._try_echo(f.period, now)
         elif kind == Kind.ECHO:
             e = self.echoes.get(f.period)

@@ -11,12 +11,12 @@ Per period k:
 * UPLINK_TX (k, t, n) from every UAV and BS_RADAR_TX (k, t) from the BS -> slot t closes ->
   ``air_uplink_slot(H_ul, tx[:, t], G, radar[:, t], noise[:, t])`` -> BS_RX (k, t) unless the
   'ul' link loses it.  A UAV whose transmission is lost ('ul/<n>') or missing at the phase close
-  contributes 0.  When all 6 slots are closed the air publishes its DIAG (extra.phase = 'ul',
-  extra.sent = the slots it delivered): the BS's end-of-phase marker, so a lost slot never costs
+  contributes 0.  When all 6 slots are closed the air publishes its DIAG with ``phase_end``
+  (``PhaseEnd(Phase.UL, sent=`` the slots it delivered``)``): the BS's end-of-phase marker, so a lost slot never costs
   a timeout (Zenoh does not order frames across keys, so the marker lists what to expect).
 * DL_TX (k, t) from the BS -> ``air_downlink_slot(H_dl, zeta, noise)`` -> UAV_RX (k, t, n) for
   every UAV (unless 'dl/<n>' loses it) and ``air_echo_slot`` -> ECHO (k, t); after the 3 slots a
-  DIAG (extra.phase = 'dl', extra.lost = [[uav, slot], ...], extra.slots, extra.echo) closes the
+  DIAG with ``PhaseEnd(Phase.DL, lost=((uav, slot), ...), slots, echo)`` closes the
   downlink: the agents' and the BS's end-of-phase marker.
 
 Phases close when complete, or at their deadline: lockstep ``phase_timeout_s`` after the phase
@@ -31,9 +31,9 @@ import numpy as np
 
 from isac_ota import controller as ctl
 from isac_ota.math.channels import draw_channels
-from isac_ota.protocol.frames import (PERIOD_LOOKAHEAD, BsRx, BsRxBatch, ChannelState, Diag, Echo, UavRx,
+from isac_ota.protocol.frames import (PERIOD_LOOKAHEAD, BsRx, BsRxBatch, ChannelState, Diag, Echo, PhaseEnd, UavRx,
                                       UavRxBatch)
-from isac_ota.protocol.schema import Kind
+from isac_ota.protocol.schema import Kind, Phase
 from isac_ota.reference import initial_state
 from isac_ota.runtime.schedule import Schedule
 
@@ -345,10 +345,10 @@ class AirCore:
                             ("ul_missing", p.ul_missing)):
                 self.stats[name] += v
             self.stats["periods_ul"] += 1
-            extra = {"phase": "ul", "sent": p.ul_sent, "ul_uav_lost": p.ul_uav_lost,
-                     "ul_missing": p.ul_missing, "late_total": self.stats["late"]}
+            end = PhaseEnd(Phase.UL, sent=tuple(p.ul_sent), uav_lost=p.ul_uav_lost, missing=p.ul_missing,
+                           late_total=self.stats["late"])
             d = Diag(self.run, p.k, 0, self.sender, 0, lost_slots=p.ul_lost_slots,
-                     lost_slots_total=self.stats["ul_lost_slots"], extra=extra)
+                     lost_slots_total=self.stats["ul_lost_slots"], phase_end=end)
             out.append((max(now, p.last_due), d))
         return out
 
@@ -413,11 +413,11 @@ class AirCore:
             self.low += 1
         self.stats["dl_lost"] += p.dl_lost
         self.stats["periods_dl"] += 1
-        extra = {"phase": "dl", "dl_lost": p.dl_lost, "lost": p.dl_lost_pairs,
-                 "slots": [t for t in range(DL) if p.dl_seen[t]] if p.ch is not None else [],
-                 "echo": p.echo_sent}
+        end = PhaseEnd(Phase.DL, late_total=self.stats["late"], lost=tuple((n, t) for n, t in p.dl_lost_pairs),
+                       slots=tuple(t for t in range(DL) if p.dl_seen[t]) if p.ch is not None else (),
+                       echo=tuple(p.echo_sent))
         d = Diag(self.run, p.k, 0, self.sender, 0, lost_slots=p.ul_lost_slots,
-                 lost_slots_total=self.stats["ul_lost_slots"], extra=extra)
+                 lost_slots_total=self.stats["ul_lost_slots"], phase_end=end)
         return [(max(now, p.last_due), d)]
 
     # -- time ---------------------------------------------------------------------------------

@@ -854,8 +854,8 @@ class Collector:
                     self.agent_miss_k[k] = self.agent_miss_k.get(k, 0) + 1
                 self.agent_miss[f.sender] = f.deadline_misses_total
                 self.agent_lost[f.sender] = f.lost_slots_total
-            elif f.sender == "air":
-                self.air_diag[f.extra.get("phase")] = f
+            elif f.sender == "air" and f.phase_end is not None:
+                self.air_diag[f.phase_end.phase] = f
         elif f.KIND == Kind.LOG and f.sender == "recorder" and f.message.startswith("recorder: cannot write"):
             if self.record_error is None:
                 self.record_error = f.message

@@ -29,7 +29,7 @@ from mcap.writer import CompressionType, Writer
 from isac_ota import controller as ctl
 from isac_ota.math.channels import Channels, draw_channels
 from isac_ota.math.dynamics import step
-from isac_ota.protocol import (PROTOCOL_VERSION, Diag, Echo, Kind, Log, Pose, UavRx, UplinkTx, BsRx,
+from isac_ota.protocol import (PROTOCOL_VERSION, Diag, Echo, Kind, Log, Phase, PhaseEnd, Pose, UavRx, UplinkTx, BsRx,
                                ChannelState, decode, encode, keys)
 from isac_ota.reference import initial_state, make_reference
 from isac_ota.mcaplog.channels import McapChannels
@@ -189,8 +189,7 @@ def synth_run(scenario, path, run: str = "synth", *, lost=(), t0_ns: int = 1_700
             outs += to_bs([f])
         ul_lost_total += n_lost
         d = Diag(run, k, 0, "air", 0, lost_slots=n_lost, lost_slots_total=ul_lost_total,
-                 extra={"phase": "ul", "sent": sorted(r_slots), "ul_uav_lost": 0, "ul_missing": 0,
-                        "late_total": 0})
+                 phase_end=PhaseEnd(Phase.UL, sent=tuple(sorted(r_slots))))
         emit(d)
         outs += to_bs([d])
         if spectra:  # the spectrum the BS computed: same inputs, same function, its own instance
@@ -224,8 +223,7 @@ def synth_run(scenario, path, run: str = "synth", *, lost=(), t0_ns: int = 1_700
                 echo_sent.append(t)
                 echo_out += to_bs([ef])
         d = Diag(run, k, 0, "air", 0, lost_slots=n_lost, lost_slots_total=ul_lost_total,
-                 extra={"phase": "dl", "dl_lost": 0, "lost": [], "slots": sorted(f.slot for f in dl),
-                        "echo": echo_sent})
+                 phase_end=PhaseEnd(Phase.DL, slots=tuple(sorted(f.slot for f in dl)), echo=tuple(echo_sent)))
         emit(d)
         echo_out += to_bs([d])
         flush_bs(echo_out)

@@ -15,7 +15,7 @@ from isac_ota import controller as ctl
 from isac_ota.config import EmulationConfig, Scenario
 from isac_ota.math.channels import Channels, draw_channels
 from isac_ota.protocol import frames as fr
-from isac_ota.protocol.schema import Kind
+from isac_ota.protocol.schema import Kind, Phase
 from isac_ota.reference import initial_state, make_reference
 from isac_ota.sim import simulate
 from uav_agent.agent import AgentCore
@@ -114,8 +114,8 @@ def test_air_uplink_slots_equal_the_model():
         assert np.array_equal(f.samples, want)
     csi = [f for _, f in out if f.KIND == Kind.CHANNEL_STATE][0]
     assert np.array_equal(csi.h_ul, ctl.channel_estimate(sc, ch, k).H_ul)
-    assert out[-1][1].extra == {"phase": "ul", "sent": list(range(6)), "ul_uav_lost": 0, "ul_missing": 0,
-                                "late_total": 0}
+    assert out[-1][1].phase_end == fr.PhaseEnd(Phase.UL, sent=tuple(range(6)))
+    assert out[-1][1].extra == {}   # the end of the phase is typed, nothing left in the JSON
 
 
 def test_air_slot_loss_latency_and_timeout():
@@ -130,8 +130,8 @@ def test_air_slot_loss_latency_and_timeout():
     assert air.poll(10.5) == []                                        # slot 5 waits for UAV 1
     out = air.poll(11.01)                                              # ... until the phase timeout
     marker = out[-1][1]
-    assert marker.KIND == Kind.DIAG and marker.extra["ul_missing"] == 1
-    assert marker.extra["sent"] == [t for t in range(6) if not lost[t]]
+    assert marker.KIND == Kind.DIAG and marker.phase_end.missing == 1
+    assert marker.phase_end.sent == tuple(t for t in range(6) if not lost[t])
     assert out[-1][0] >= max(d for d, _ in rx + out[:-1])               # marker after every BS_RX
     # a frame for the closed phase is late: counted, dropped
     assert air.on_frame(fr.UplinkTx("r", 0, 5, "agent", 0, 1j, 1), 11.1) == [] and air.stats["late"] == 1
@@ -175,7 +175,7 @@ def test_air_downlink_loss_and_marker():
     for f in rx:
         assert f.sample == complex(zeta[f.uav, f.slot])
     marker = out[-1][1]
-    assert marker.extra["phase"] == "dl" and sorted(marker.extra["lost"]) == sorted(lost)
+    assert marker.phase_end.phase == Phase.DL and sorted(marker.phase_end.lost) == sorted(map(tuple, lost))
 
 
 # ------------------------------------------------------------------------------ the BS
@@ -200,7 +200,7 @@ def test_bs_missing_slot_handled_and_counted():
     for t in (0, 1, 3, 4, 5):
         out += bs.on_frame(fr.BsRx("r", k, t, "air", 0, R[:, t]), 0.0)
     assert not any(f.KIND == Kind.DL_TX for _, f in out)       # still waiting for slot 2
-    out = bs.on_frame(fr.Diag("r", k, 0, "air", 0, extra={"phase": "ul", "sent": [0, 1, 3, 4, 5]}), 0.0)
+    out = bs.on_frame(fr.Diag("r", k, 0, "air", 0, phase_end=fr.PhaseEnd(Phase.UL, sent=(0, 1, 3, 4, 5))), 0.0)
     dl = [f for _, f in out if f.KIND == Kind.DL_TX]
     diag = [f for _, f in out if f.KIND == Kind.DIAG][0]
     assert len(dl) == 3 and diag.lost_slots == 1 and bs.stats["lost_slots"] == 1 and not diag.deadline_miss
@@ -231,7 +231,7 @@ def test_bs_uplink_sensing_without_enough_slots_reports_no_estimate():
         for t in slots:
             out += bs.on_frame(fr.BsRx("r", k, t, "air", 0, R[:, t]), 0.0)
         if len(slots) < 6:
-            out += bs.on_frame(fr.Diag("r", k, 0, "air", 0, extra={"phase": "ul", "sent": list(slots)}), 0.0)
+            out += bs.on_frame(fr.Diag("r", k, 0, "air", 0, phase_end=fr.PhaseEnd(Phase.UL, sent=tuple(slots))), 0.0)
         assert sum(f.KIND == Kind.DL_TX for _, f in out) == 3
         sensing += [f for _, f in out if f.KIND == Kind.SENSING]
     assert [f.period for f in sensing] == [0, 1]
@@ -294,7 +294,7 @@ def test_agent_failsafe_and_missing_samples():
         ag.on_frame(fr.DlTx("r", 0, t, "bs", 0, np.zeros(4, np.complex64), 7.0), 0.1)
     for n, t in ((1, 0), (1, 1), (1, 2), (2, 0), (2, 2)):
         ag.on_frame(fr.UavRx("r", 0, t, "air", 0, 1.0 + 0j, n, 1.0 + 0j), 0.1)
-    out = ag.on_frame(fr.Diag("r", 0, 0, "air", 0, extra={"phase": "dl", "lost": [[2, 1]], "slots": [0, 1, 2]}), 0.1)
+    out = ag.on_frame(fr.Diag("r", 0, 0, "air", 0, phase_end=fr.PhaseEnd(Phase.DL, lost=((2, 1),), slots=(0, 1, 2))), 0.1)
     diag = [f for _, f in out if f.KIND == Kind.DIAG][0]
     assert diag.lost_slots == 1 and not diag.deadline_miss and ag.k == 1
     assert np.allclose(veh[2]._u, [[1.0, 0.0, 1.0]])     # the lost sample counts as z = 0

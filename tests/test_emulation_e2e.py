@@ -146,7 +146,7 @@ def bad_frames(N=4, nr=16, nt=16):
                                np.ones((nr, nt), np.complex64)),
         "pose/0": fr.Pose(run, 0, 0, "agent-0-3", 1, 0, np.zeros(6), np.zeros(6)),
         "sense": fr.Sensing(run, 0, 0, "bs", 1, 0.1, 0.1, 1.0),
-        "diag/air": fr.Diag(run, 0, 0, "air", 1, extra={"phase": "ul", "sent": []}),
+        "diag/air": fr.Diag(run, 0, 0, "air", 1, phase_end=fr.PhaseEnd(fr.Phase.UL)),
         "diag/bs": fr.Diag(run, 0, 0, "bs", 1),
         "ctl/all": fr.Control(run, 0, 0, "launcher", 1, Command.STOP),
         "log/air": fr.Log(run, 0, 0, "air", 1, 20, "x"),

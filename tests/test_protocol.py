@@ -41,6 +41,10 @@ def samples():
         Sensing(RUN, 3, 0, "bs", t, 0.78, 0.79, 12.5, np.linspace(0, 1, 64, dtype=np.float32), None, 0.0, math.pi),
         Diag(RUN, 3, 0, "bs", t, 1.0, 2.0, 3.0, 4.0, 11.0, 20.0, 1, 7, True, 2, "optimal", 5, -1.5,
              {"note": "x", "p99": 3.25}),
+        Diag(RUN, 3, 0, "air", t, lost_slots=1, lost_slots_total=4,
+             phase_end=fr.PhaseEnd(fr.Phase.UL, sent=(0, 1, 2, 4, 5), uav_lost=2, missing=1, late_total=3)),
+        Diag(RUN, 3, 0, "air", t, phase_end=fr.PhaseEnd(fr.Phase.DL, late_total=3, lost=((2, 1), (0, 2)),
+                                                         slots=(0, 1, 2), echo=(0, 2))),
         Control(RUN, 0, 0, "launcher", t, Command.START, config={"swarm": {"uavs": 4}}),
         Control(RUN, 0, 0, "launcher", t, Command.STEP, target_period=200),
         Log(RUN, 3, 0, "bs", t, logging.WARNING, "slot 2 lost ünïcode", "bs_controller", "bs.py", 42, seq=9),
@@ -328,3 +332,37 @@ def test_key_space_table_covers_every_kind_and_round_trips():
             assert info.process == f.sender
         elif spec.param == "target":
             assert info.target == (f.agent if spec.attr else "bs")
+
+
+def test_phase_end_is_typed_and_checked():
+    end = fr.PhaseEnd(fr.Phase.DL, lost=((3, 1),), slots=(0, 1, 2), echo=(0, 1, 2))
+    back = decode(Kind.DIAG, encode(Diag(RUN, 1, 0, "air", 1, phase_end=end)))
+    assert back.phase_end == end and back.phase_end.dl_lost == 1 and back.extra == {}
+    assert decode(Kind.DIAG, encode(Diag(RUN, 1, 0, "bs", 1))).phase_end is None
+    with pytest.raises(FrameError) as e:   # a UAV beyond the run's N
+        decode(Kind.DIAG, encode(Diag(RUN, 1, 0, "air", 1, phase_end=end)), dims=Dims(n=3))
+    assert e.value.reason == "range"
+    for bad, why in ((fr.PhaseEnd(fr.Phase.UL, sent=(6,)), "range"), (fr.PhaseEnd(fr.Phase.DL, echo=(3,)), "range"),
+                     (fr.PhaseEnd(fr.Phase.UL, sent=tuple(range(6)) + (0,)), "size")):
+        with pytest.raises(FrameError) as e:
+            encode(Diag(RUN, 1, 0, "air", 1, phase_end=bad))
+        assert e.value.reason == why
+    m = to_message(Diag(RUN, 1, 0, "air", 1, phase_end=end))
+    m.phase_end.phase = 7
+    assert reason(Kind.DIAG, seal(m)) == "range"
+    m = to_message(Diag(RUN, 1, 0, "air", 1, phase_end=end))
+    m.phase_end.lost_slots.append(0)
+    assert reason(Kind.DIAG, seal(m)) == "size"
+
+
+def test_phase_end_of_logs_before_the_typed_field_reads_the_same():
+    """A DIAG written before PhaseEnd carried the end of a phase in extra_json; decode maps it."""
+    old_ul = Diag(RUN, 2, 0, "air", 1, lost_slots=1, extra={"phase": "ul", "sent": [0, 2, 3, 4, 5], "ul_uav_lost": 1,
+                                                            "ul_missing": 0, "late_total": 2})
+    old_dl = Diag(RUN, 2, 0, "air", 1, extra={"phase": "dl", "dl_lost": 1, "lost": [[1, 2]], "slots": [0, 1, 2],
+                                              "echo": [0, 1], "other": 5})
+    ul = decode(Kind.DIAG, encode(old_ul))
+    assert ul.phase_end == fr.PhaseEnd(fr.Phase.UL, sent=(0, 2, 3, 4, 5), uav_lost=1, late_total=2) and ul.extra == {}
+    dl = decode(Kind.DIAG, encode(old_dl))
+    assert dl.phase_end == fr.PhaseEnd(fr.Phase.DL, lost=((1, 2),), slots=(0, 1, 2), echo=(0, 1))
+    assert dl.extra == {"other": 5}

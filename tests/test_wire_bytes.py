@@ -44,6 +44,11 @@ def fixed_frames() -> dict:
         "DIAG": fr.Diag(RUN, 7, 0, "bs", T, 1.0, 2.0, 3.0, 4.0, 11.0, 20.0, 1, 7, True, 2, "optimal", 5, -1.5,
                         {"note": "x", "p99": 3.25}),
         "DIAG.empty": fr.Diag(RUN, 7, 0, "agent-0-2", T),
+        # added with the typed end of phase (issue 13): no bytes on main to compare with, frozen from here on
+        "DIAG.phase_ul": fr.Diag(RUN, 7, 0, "air", T, lost_slots=1, lost_slots_total=2,
+                                 phase_end=fr.PhaseEnd(fr.Phase.UL, sent=(0, 1, 3, 4, 5), uav_lost=1, late_total=4)),
+        "DIAG.phase_dl": fr.Diag(RUN, 7, 0, "air", T, phase_end=fr.PhaseEnd(fr.Phase.DL, lost=((2, 1),),
+                                                                             slots=(0, 1, 2), echo=(0, 2))),
         "CONTROL.start": fr.Control(RUN, 0, 0, "launcher", T, Command.START, config={"swarm": {"uavs": 3}}),
         "CONTROL.step": fr.Control(RUN, 0, 0, "launcher", T, Command.STEP, target_period=200),
         "LOG": fr.Log(RUN, 7, 0, "bs", T, logging.WARNING, "slot 2 lost ünïcode", "bs_controller", "bs.py", 42,

@@ -5,7 +5,7 @@ Per period k, for every hosted UAV n: read the state x from its vehicle, publish
 as UPLINK_TX (k, 0..5, n) (lockstep: at once; realtime: on the slot schedule inside the uplink
 window); collect its 3 downlink samples UAV_RX (k, 0..2, n), each with its slot's receive scaling a
 (through the air, like the samples); the downlink closes when everything is in, at the
-air's end-of-downlink DIAG (extra.phase = 'dl'), or at the deadline (lockstep: 3 phase_timeout_s
+air's end-of-downlink DIAG (``phase_end.phase == Phase.DL``), or at the deadline (lockstep: 3 phase_timeout_s
 after the period began, a guard against a silent air, which closes both its phases within two; realtime: t0 + (k + rt_apply) dt).  Then u = Re{a z} (a lost sample
 counts as z = 0, counted) plus the reference feed-forward a_ref[k], ``vehicle.command_accel(u)``,
 ``vehicle.step(dt)``.  Failsafe: a UAV without any control for ``failsafe_s`` -> ``vehicle.hold()``.
@@ -19,7 +19,7 @@ import numpy as np
 
 from isac_ota import controller as ctl
 from isac_ota.protocol.frames import PERIOD_LOOKAHEAD, Diag, Pose, PoseBatch, UplinkBatch, UplinkTx
-from isac_ota.protocol.schema import Kind
+from isac_ota.protocol.schema import Kind, Phase
 from isac_ota.reference import make_reference
 from isac_ota.runtime.schedule import Schedule
 
@@ -204,19 +204,20 @@ class AgentCore:
             d.air_closed = True
             # what the air will not deliver: lost samples and slots the BS never sent
             expect = np.zeros_like(d.have)
-            for t in f.extra.get("slots", []):
-                if 0 <= int(t) < DL:
-                    expect[:, int(t)] = True
-            for n, t in f.extra.get("lost", []):
-                i = self.idx.get(int(n))
-                if i is not None and 0 <= int(t) < DL:
-                    expect[i, int(t)] = False
+            end = f.phase_end
+            for t in end.slots:
+                expect[:, t] = True
+            for n, t in end.lost:
+                i = self.idx.get(n)
+                if i is not None:
+                    expect[i, t] = False
             d.expect = expect
 
     def on_frame(self, f, now: float) -> list:
         kind = f.KIND
         if kind not in (Kind.UAV_RX, Kind.UAV_RX_BATCH) and not (kind == Kind.DIAG and f.sender == "air"
-                                                          and f.extra.get("phase") == "dl"):
+                                                          and f.phase_end is not None
+                                                          and f.phase_end.phase == Phase.DL):
             return []
         if kind == Kind.UAV_RX and f.uav not in self.idx:
             return []

@@ -32,7 +32,7 @@ import numpy as np
 
 from isac_ota.constants import NO_ESTIMATE
 from isac_ota.summary import RunSummary, link_counts, print_summary
-from isac_ota.protocol import Kind
+from isac_ota.protocol import Kind, Phase
 
 from .logmeta import damage, damage_message, json_default, read_run_config, scenario_from_dict, warn
 
@@ -462,12 +462,11 @@ class RunAnalysis:
             self.agent_miss[s] = f.deadline_misses_total
             self.agent_lost[s] = f.lost_slots_total
             self.agent_lost_series.add(k, f.lost_slots)
-        elif s == "air":
-            phase = f.extra.get("phase")
-            if phase == "ul":
+        elif s == "air" and f.phase_end is not None:   # logs from before the typed field: decode maps extra.phase
+            if f.phase_end.phase == Phase.UL:
                 self.air_ul_lost.add(k, f.lost_slots)
-            elif phase == "dl":
-                self.air_dl_lost.add(k, float(f.extra.get("dl_lost", 0) or 0))
+            elif f.phase_end.phase == Phase.DL:
+                self.air_dl_lost.add(k, float(f.phase_end.dl_lost))
 
     def _close_agent(self, k: int) -> None:
         v = self.agent_lat.pop(k)

@@ -41,7 +41,7 @@ from google.protobuf.message import DecodeError
 from isac_ota.constants import DL_SLOTS, UL_SLOTS
 
 from . import keys
-from .schema import (CRC_FIELD, MAGIC, PROTOCOL_VERSION, Command, HeaderMsg, Kind,
+from .schema import (CRC_FIELD, MAGIC, PROTOCOL_VERSION, Command, HeaderMsg, Kind, Phase,
                      SampleType, message_class)
 
 SUPPORTED_VERSIONS = frozenset({PROTOCOL_VERSION})
@@ -375,6 +375,75 @@ class Sensing(Frame):
                    sdl if len(sdl) else None, m.grid_start, m.grid_stop, seq=seq)
 
 
+@dataclass(frozen=True)
+class PhaseEnd:
+    """The air's end of a phase of period k, carried in its DIAG (``Diag.phase_end``): the BS closes its
+    uplink on ``Phase.UL`` (every slot in ``sent`` in), the agents apply and the BS closes its echo on
+    ``Phase.DL`` (every sample not in ``lost`` of the ``slots``, every echo in ``echo``)."""
+    phase: Phase
+    sent: tuple[int, ...] = ()                 # UL: slots delivered to the BS
+    uav_lost: int = 0                          # UL: UAV samples lost on their links
+    missing: int = 0                           # UL: UAV samples never received
+    late_total: int = 0                        # the air's late frames so far
+    lost: tuple[tuple[int, int], ...] = ()     # DL: (uav, slot) pairs the air will not deliver
+    slots: tuple[int, ...] = ()                # DL: slots the air passed on
+    echo: tuple[int, ...] = ()                 # DL: slots whose echo went out
+
+    @property
+    def dl_lost(self) -> int:
+        """DL: the number of downlink samples lost."""
+        return len(self.lost)
+
+    def _fill(self, m) -> None:
+        m.phase = int(self.phase)
+        m.sent.extend(int(t) for t in self.sent)
+        m.uav_lost, m.missing, m.late_total = int(self.uav_lost), int(self.missing), int(self.late_total)
+        m.lost_uavs.extend(int(n) for n, _ in self.lost)
+        m.lost_slots.extend(int(t) for _, t in self.lost)
+        m.slots.extend(int(t) for t in self.slots)
+        m.echo.extend(int(t) for t in self.echo)
+
+    @classmethod
+    def _read(cls, m, d: Dims) -> PhaseEnd:
+        if m.phase not in Phase._value2member_map_:
+            raise FrameError("range", f"phase_end.phase {m.phase}")
+        sent, slots, echo = _slot_list("sent", m.sent, UL_SLOTS), _slot_list("slots", m.slots, DL_SLOTS), \
+            _slot_list("echo", m.echo, DL_SLOTS)
+        if len(m.lost_uavs) != len(m.lost_slots):
+            raise FrameError("size", f"phase_end: {len(m.lost_uavs)} lost_uavs, {len(m.lost_slots)} lost_slots")
+        hi = MAX_UAVS if d.n is None else d.n
+        if len(m.lost_uavs) > hi * DL_SLOTS:
+            raise FrameError("size", f"phase_end: {len(m.lost_uavs)} lost pairs")
+        if any(n >= hi for n in m.lost_uavs) or any(t >= DL_SLOTS for t in m.lost_slots):
+            raise FrameError("range", "phase_end: lost pair out of range")
+        return cls(Phase(m.phase), sent, int(m.uav_lost), int(m.missing), int(m.late_total),
+                   tuple(zip(map(int, m.lost_uavs), map(int, m.lost_slots))), slots, echo)
+
+    @classmethod
+    def from_legacy_extra(cls, extra: dict) -> PhaseEnd | None:
+        """The end of a phase as DIAGs written before the typed field carried it (``extra.phase`` 'ul' / 'dl'
+        and its JSON keys), or None: old logs read the same."""
+        try:
+            phase = {"ul": Phase.UL, "dl": Phase.DL}[extra["phase"]]
+            return cls(phase, tuple(int(t) for t in extra.get("sent", ())), int(extra.get("ul_uav_lost", 0)),
+                       int(extra.get("ul_missing", 0)), int(extra.get("late_total", 0)),
+                       tuple((int(n), int(t)) for n, t in extra.get("lost", ())),
+                       tuple(int(t) for t in extra.get("slots", ())), tuple(int(t) for t in extra.get("echo", ())))
+        except (KeyError, TypeError, ValueError):
+            return None
+
+
+_LEGACY_PHASE_KEYS = ("phase", "sent", "ul_uav_lost", "ul_missing", "late_total", "dl_lost", "lost", "slots", "echo")
+
+
+def _slot_list(name: str, values, slots: int) -> tuple[int, ...]:
+    if len(values) > slots:
+        raise FrameError("size", f"phase_end.{name}: {len(values)} entries > {slots}")
+    if any(t >= slots for t in values):
+        raise FrameError("range", f"phase_end.{name}: slot out of range")
+    return tuple(int(t) for t in values)
+
+
 _DIAG_FLOATS = ("t_uplink_ms", "t_sensing_ms", "t_solve_ms", "t_downlink_ms", "t_period_ms", "snr_db", "objective")
 _DIAG_INTS = ("lost_slots", "lost_slots_total", "deadline_misses_total", "solver_iterations")
 
@@ -396,7 +465,8 @@ class Diag(Frame):
     solver_status: str = ""
     solver_iterations: int = 0
     objective: float = 0.0
-    extra: dict = field(default_factory=dict)
+    extra: dict = field(default_factory=dict)   # free-form report fields (final stats, reasons); nothing decides on them
+    phase_end: PhaseEnd | None = None            # the air's end of a phase (typed)
 
     def _fill(self, m, st):
         for name in _DIAG_FLOATS:
@@ -406,6 +476,8 @@ class Diag(Frame):
         m.deadline_miss = bool(self.deadline_miss)
         m.solver_status = self.solver_status
         m.extra_json = json.dumps(self.extra, sort_keys=True, allow_nan=False) if self.extra else ""
+        if self.phase_end is not None:
+            self.phase_end._fill(m.phase_end)
 
     @classmethod
     def _read(cls, m, env, seq, d, keyinfo):
@@ -414,9 +486,17 @@ class Diag(Frame):
         if min(times) < 0:
             raise FrameError("range", "negative timing")
         extra = _json("extra_json", m.extra_json) or {}
+        if m.HasField("phase_end"):
+            phase_end = PhaseEnd._read(m.phase_end, d)
+        elif "phase" in extra:   # written before the typed field (protocol 1 logs): read the same
+            phase_end = PhaseEnd.from_legacy_extra(extra)
+            if phase_end is not None:
+                extra = {k: v for k, v in extra.items() if k not in _LEGACY_PHASE_KEYS}
+        else:
+            phase_end = None
         return cls(*env, *times, m.snr_db, m.lost_slots, m.lost_slots_total, m.deadline_miss,
                    m.deadline_misses_total, _text("solver_status", m.solver_status),
-                   m.solver_iterations, m.objective, extra, seq=seq)
+                   m.solver_iterations, m.objective, extra, phase_end, seq=seq)
 
 
 @dataclass(eq=False)

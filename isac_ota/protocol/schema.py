@@ -50,6 +50,12 @@ class SampleType(enum.IntEnum):
     C128 = 1  # complex128: little-endian float64 pairs (re, im)
 
 
+class Phase(enum.IntEnum):
+    """The phase a ``PhaseEnd`` closes (``isac_ota.v1.Phase``)."""
+    UL = 1   # uplink: the BS may close its uplink of the period
+    DL = 2   # downlink: the agents may apply, the BS may close its echo
+
+
 class Command(enum.IntEnum):
     START = 1
     STOP = 2
@@ -162,6 +168,17 @@ _MESSAGES: dict[str, tuple[str, list]] = {
         ("grid_start", 7, "double", False, "first grid angle (rad)"),
         ("grid_stop", 8, "double", False, "last grid angle (rad)"),
     ]),
+    "PhaseEnd": ("The air's end of a phase of period k (in its DIAG): what it delivered, so receivers close at once.", [
+        ("phase", 1, "enum:Phase", False, "PHASE_UL or PHASE_DL"),
+        ("sent", 2, "uint32", True, "UL: the slots delivered to the BS (BS_RX / BS_RX_BATCH), < 6"),
+        ("uav_lost", 3, "uint32", False, "UL: UAV samples lost on their links this period"),
+        ("missing", 4, "uint32", False, "UL: UAV samples never received by the air this period"),
+        ("late_total", 5, "uint64", False, "frames the air dropped as late since the start of the run"),
+        ("lost_uavs", 6, "uint32", True, "DL: the lost (uav, slot) pairs, uav part (the air will not deliver them)"),
+        ("lost_slots", 7, "uint32", True, "DL: the lost (uav, slot) pairs, slot part (< 3; as long as lost_uavs)"),
+        ("slots", 8, "uint32", True, "DL: the slots the air received from the BS and passed on (< 3)"),
+        ("echo", 9, "uint32", True, "DL: the slots whose ECHO the air sent the BS (< 3)"),
+    ]),
     "Diag": ("BS (or any process's) diagnostics for period k.", [
         _HEADER_FIELD,
         ("t_uplink_ms", 2, "double", False, "uplink phase duration"),
@@ -177,7 +194,8 @@ _MESSAGES: dict[str, tuple[str, list]] = {
         ("solver_status", 12, "string", False, "'optimal', 'max_iter', 'time-limit' (real-time deadline: best feasible point), 'failed', 'skipped', 'ideal'"),
         ("solver_iterations", 13, "uint32", False, "SCA iterations"),
         ("objective", 14, "double", False, "solver objective"),
-        ("extra_json", 15, "string", False, "anything else, a JSON object (or empty)"),
+        ("extra_json", 15, "string", False, "free-form, untyped report fields, a JSON object (or empty); nothing decides on them"),
+        ("phase_end", 16, "msg:PhaseEnd", False, "set only by the air: the end of a phase (decides when the BS and agents close it)"),
     ]),
     "Control": ("Run control.", [
         _HEADER_FIELD,
@@ -228,6 +246,7 @@ _MESSAGES: dict[str, tuple[str, list]] = {
 _ENUMS = {
     "Kind": [("KIND_UNSPECIFIED", 0)] + [(k.name, k.value) for k in Kind],
     "SampleType": [("SAMPLE_C64", 0), ("SAMPLE_C128", 1)],
+    "Phase": [("PHASE_UNSPECIFIED", 0)] + [("PHASE_" + p.name, p.value) for p in Phase],
     "Command": [("COMMAND_UNSPECIFIED", 0)] + [("CMD_" + c.name, c.value) for c in Command],
 }
 
