@@ -1,13 +1,13 @@
 """The BS process's pure per-period core (no network; unit-tested directly).
 
 Per period k: emit the radar's uplink emission BS_RADAR_TX (k, 0..5); collect CHANNEL_STATE (k)
-and BS_RX (k, 0..5); the uplink phase closes when all 6 slots are in, when the air's end-of-phase
+and BS_RX (k, 0..5); the uplink phase closes when all 6 slots are in, when the channel emulator's end-of-phase
 DIAG (``phase_end.phase == Phase.UL``, ``phase_end.sent``) says the rest were lost, or at the deadline (lockstep: 2 phase_timeout_s
-after the period opened, a guard against a silent air, which closes its phase within one; realtime: t0 + (k + rt_bs_deadline) dt).  Missing slots go to
+after the period opened, a guard against a silent channel emulator, which closes its phase within one; realtime: t0 + (k + rt_bs_deadline) dt).  Missing slots go to
 ``BSController.uplink``'s ``received`` mask (the control replaces them by the previous period's,
 counted; the uplink MUSIC uses the received slots only, and too few give alpha_ul = NO_ESTIMATE).  Then
 ``BSController.downlink`` -> DL_TX (k, 0..2) and the period's DIAG; the echo ECHO (k, 0..2) is
-sensed (``sense_downlink``) when it is in (or at the air's 'dl' marker / deadline) -> SENSING (k).
+sensed (``sense_downlink``) when it is in (or at the channel emulator's 'dl' marker / deadline) -> SENSING (k).
 The BS never blocks: every wait has a deadline.
 """
 from __future__ import annotations
@@ -42,7 +42,7 @@ class _Up:
     csi: object = None
     slots: dict = field(default_factory=dict)
     air_closed: bool = False
-    expect: tuple = tuple(range(UL))   # slots the air delivered (from its 'ul' marker)
+    expect: tuple = tuple(range(UL))   # slots the channel emulator delivered (from its 'ul' marker)
 
 
 @dataclass
@@ -78,7 +78,7 @@ class BSCore:
         self.early: dict[int, _Up] = {}
         self.echoes: dict[int, _Echo] = {}
         self.prev_csi = None
-        # late: real late frames; late_markers: the air's end-of-phase DIAG for a period the BS had
+        # late: real late frames; late_markers: the channel emulator's end-of-phase DIAG for a period the BS had
         # already closed with every slot in (normal, ~1 per period); rejected_window: absurd periods
         self.stats = {"lost_slots": 0, "deadline_misses": 0, "csi_missing": 0, "skipped": 0,
                       "late": 0, "late_markers": 0, "rejected_window": 0, "periods": 0, "joined_at": 0}
@@ -143,11 +143,11 @@ class BSCore:
     def ul_deadline(self) -> float:
         if self.realtime:
             return self.sched.bs_deadline(self.up.k)
-        # lockstep: the air closes the uplink (its end-of-phase DIAG) at the latest phase_timeout after
+        # lockstep: the channel emulator closes the uplink (its end-of-phase DIAG) at the latest phase_timeout after
         # the period's first frame reached it, and that is the BS's own radar slot sent when it opened
-        # here: waiting one timeout too would run out a few ms before the air's close and send the
-        # downlink blind (the air, without the period's channels, then drops the whole period).  The
-        # BS's own timeout only guards against a silent air: twice the air's.
+        # here: waiting one timeout too would run out a few ms before the channel emulator's close and send the
+        # downlink blind (the channel emulator, without the period's channels, then drops the whole period).  The
+        # BS's own timeout only guards against a silent channel emulator: twice the channel emulator's.
         return self.up.opened + 2 * self.em.phase_timeout_s
 
     def echo_deadline(self, e: _Echo) -> float:

@@ -1,6 +1,6 @@
-"""The air as a pure per-period state machine (no network; unit-tested directly).
+"""The channel emulator (role id ``air``) as a pure per-period state machine (no network; unit-tested directly).
 
-``AirCore.on_frame(frame, now)`` and ``AirCore.poll(now)`` return ``[(due_time, frame), ...]``:
+``ChannelEmulatorCore.on_frame(frame, now)`` and ``ChannelEmulatorCore.poll(now)`` return ``[(due_time, frame), ...]``:
 frames to publish at (or after) ``due_time`` (latency emulation); the process loop keeps them in
 a heap and publishes them in (due, insertion) order.
 
@@ -11,7 +11,7 @@ Per period k:
 * UPLINK_TX (k, t, n) from every UAV and BS_RADAR_TX (k, t) from the BS -> slot t closes ->
   ``air_uplink_slot(H_ul, tx[:, t], G, radar[:, t], noise[:, t])`` -> BS_RX (k, t) unless the
   'ul' link loses it.  A UAV whose transmission is lost ('ul/<n>') or missing at the phase close
-  contributes 0.  When all 6 slots are closed the air publishes its DIAG with ``phase_end``
+  contributes 0.  When all 6 slots are closed the channel emulator publishes its DIAG with ``phase_end``
   (``PhaseEnd(Phase.UL, sent=`` the slots it delivered``)``): the BS's end-of-phase marker, so a lost slot never costs
   a timeout (Zenoh does not order frames across keys, so the marker lists what to expect).
 * DL_TX (k, t) from the BS -> ``air_downlink_slot(H_dl, zeta, noise)`` -> UAV_RX (k, t, n) for
@@ -81,7 +81,7 @@ class _Period:
     scale_dl: np.ndarray | None = None              # (3,) complex128: the slots' receive scaling
 
 
-class AirCore:
+class ChannelEmulatorCore:
     def __init__(self, scenario, run: str, sender: str = "air"):
         self.sc = scenario
         self.run = run
@@ -110,7 +110,7 @@ class AirCore:
                       "rejected_window": 0, "rejected_roster": 0, "stale": 0}
 
     # -- run control --------------------------------------------------------------------------
-    started = True   # the air reacts to frames from the start; START only sets the schedule
+    started = True   # the channel emulator reacts to frames from the start; START only sets the schedule
 
     def start(self, now: float, t0: float | None = None, config: dict | None = None) -> list:
         """START: the schedule origin t0; from the launcher also the roster ({agent process: [lo, hi]})
@@ -143,7 +143,7 @@ class AirCore:
 
     def _stale(self, k: int, now: float) -> bool:
         """Real time: a frame for a period not open here whose downlink closed by the schedule before
-        the frame came (the air was frozen, SIGSTOP or a stalled VM, and works off its inbox): its
+        the frame came (the channel emulator was frozen, SIGSTOP or a stalled VM, and works off its inbox): its
         period is over for every other role; opening it would draw its channel and send a
         CHANNEL_STATE nobody waits for, for each of the backlog's periods, while the live ones miss."""
         if not self.realtime or self.t0 is None or k in self.periods:

@@ -1,4 +1,5 @@
-"""`isac-ota channel`: the channel emulator process (the air). A thin loop around AirCore."""
+"""`isac-ota channel-emulator` (alias `channel`): the channel emulator process, role id ``air``. A thin loop around
+ChannelEmulatorCore."""
 from __future__ import annotations
 
 
@@ -25,8 +26,8 @@ def emulation_overrides(args) -> dict:
 def run(args) -> int:
     setup_logging(args.log_level)
     sc = role_scenario(args).with_overrides(emulation_overrides(args))
-    check_controller(sc, "channel")
-    from channel_emulator.core import AirCore
+    check_controller(sc, "channel-emulator")
+    from channel_emulator.core import ChannelEmulatorCore
 
     bus = Bus(sc, args.run, "air", listen=args.listen, connect=args.connect)
     r, pre = args.run, sc.emulation.prefix
@@ -34,7 +35,7 @@ def run(args) -> int:
               keys.ctl_all(r, pre), keys.ul_txb_all(r, pre), keys.dl_txb(r, pre), keys.pose_batch_all(r, pre)):
         bus.subscribe(k)
     try:
-        core = AirCore(sc, r, "air")
+        core = ChannelEmulatorCore(sc, r, "air")
 
         from isac_ota.config import check_emulation_change
 

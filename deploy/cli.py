@@ -20,7 +20,7 @@ COMMANDS = {
     "simulate": ("deploy.simulate_cmd", "run the whole loop offline in one process"),
     "run": ("deploy.launch", "start recorder, channel emulator, BS and agents as processes and run K periods"),
     "bs": ("bs_controller.main", "the BS controller process"),
-    "channel": ("channel_emulator.main", "the channel emulator process (the air)"),
+    "channel-emulator": ("channel_emulator.main", "the channel emulator process (role id 'air')"),
     "agent": ("uav_agent.main", "a UAV agent process (one UAV or a range)"),
     "record": ("isac_ota.recorder.run", "record every frame of a run to MCAP"),
     "foxglove-live": ("isac_ota.foxglove_live.run", "serve a running run to Foxglove over its WebSocket protocol"),
@@ -36,6 +36,8 @@ COMMANDS = {
     "router": ("deploy.router", "the Zenoh router the hosts meet at (Python router, or zenohd)"),
     "certs": ("deploy.security", "make a test CA and per-process certificates for mutual TLS"),
 }
+# Older names still accepted, silently (same parser, same behaviour, no warning): scripts keep working.
+ALIASES = {"channel-emulator": ("channel",)}
 
 
 def _warm_up(sc) -> float:
@@ -69,9 +71,10 @@ def build_parser(argv=None) -> tuple[argparse.ArgumentParser, object]:
         wanted = next((a for a in argv if not a.startswith("-")), None)
     module = None
     for name, (modname, help_) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_, description=help_,
+        aliases = ALIASES.get(name, ())
+        p = sub.add_parser(name, aliases=list(aliases), help=help_, description=help_,
                            formatter_class=HelpFormatter)
-        if name == wanted:
+        if wanted == name or wanted in aliases:
             module = importlib.import_module(modname)
             module.add_arguments(p)
             p.set_defaults(_module=module)

@@ -1,4 +1,4 @@
-"""The in-memory deployment: the air, BS and agent cores wired in memory: every frame through encode -> decode on its key, as
+"""The in-memory deployment: the channel emulator, BS and agent cores wired in memory: every frame through encode -> decode on its key, as
 over Zenoh, in lockstep.
 
 Two uses: tests (the distributed cores reproduce ``simulate`` bit for bit without a network), and
@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 from bs_controller.core import BSCore
-from channel_emulator.core import AirCore
+from channel_emulator.core import ChannelEmulatorCore
 from isac_ota.protocol import frames as fr
 from isac_ota.protocol import keys
 from isac_ota.protocol.rejects import RejectCounter
@@ -33,7 +33,7 @@ def run_cores(sc, groups=None, run: str = "warmup"):
     N, K = sc.swarm.uavs, sc.swarm.periods
     groups = groups or ((0, N - 1),)
     x0 = initial_state(sc)
-    air, bs = AirCore(sc, run), BSCore(sc, run)
+    air, bs = ChannelEmulatorCore(sc, run), BSCore(sc, run)
     agents = []
     for lo, hi in groups:
         ids = list(range(lo, hi + 1))

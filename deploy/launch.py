@@ -265,7 +265,7 @@ def run(args) -> int:
                 fx += ["--listen", f"tcp/{LOOPBACK}:0"]
             children.append(Child("foxglove", fx, tmp, "foxglove/0"))
             expected.add("foxglove/0")
-        children.append(Child("air", ["channel", *common], tmp, "air/air"))
+        children.append(Child("air", ["channel-emulator", *common], tmp, "air/air"))
         children.append(Child("bs", ["bs", *common], tmp, "bs/bs"))
         vurls = _start_vehicle_hosts(sc, args, scen_path, tmp, vehicle_hosts)
         for lo, hi in ranges:

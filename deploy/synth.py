@@ -9,7 +9,7 @@ a simulated receive time, ``publish_time`` = ``t_send_ns``):
 * agents: POSE (k, n) for every UAV, UPLINK_TX (k, 0..5, n)  (``controller.uav_uplink_samples``);
 * the BS: the real BS process core ``bs_controller.core.BSCore`` (BS_RADAR_TX, DL_TX, DIAG,
   SENSING), fed the frames it would receive;
-* the air: CHANNEL_STATE (``draw_channels`` + ``channel_estimate``), BS_RX per slot
+* the channel emulator: CHANNEL_STATE (``draw_channels`` + ``channel_estimate``), BS_RX per slot
   (``air_uplink_slot``; ``lost`` slots are not delivered), its 'ul' / 'dl' DIAG markers,
   UAV_RX and ECHO (``air_downlink_slot`` / ``air_echo_slot``);
 * agents apply ``Re{a z} + a_ref`` (``uav_acceleration``) and step the double integrator, as the
@@ -100,7 +100,7 @@ def synth_run(scenario, path, run: str = "synth", *, lost=(), t0_ns: int = 1_700
     """Write a synthesised lockstep log of ``scenario`` to ``path``; returns the run's own summary
     (the keys of ``simulate --json``: state_error per period, mean_abs_state_error, ...).
 
-    ``lost``: (period, slot) uplink slots the air does not deliver to the BS (counted in its DIAG).
+    ``lost``: (period, slot) uplink slots the channel emulator does not deliver to the BS (counted in its DIAG).
     ``spectra``: also publish the uplink MUSIC spectrum in SENSING (what a BS with spectra on does).
     """
     from bs_controller.core import BSCore

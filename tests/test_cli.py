@@ -50,7 +50,7 @@ def test_one_vocabulary_run_connect_foxglove():
     assert r.connect == ["tcp/127.0.0.1:1", "tcp/127.0.0.1:2"] and r.foxglove   # Foxglove channels by default, as run
     assert not rec.parse_args(["--run", "r1", "--out", "x", "--no-foxglove"]).foxglove
     assert rec.parse_args(["--run-id", "r3", "--out", "x"]).run == "r3"
-    for name in ("bs", "channel", "agent", "replay", "foxglove-live"):
+    for name in ("bs", "channel-emulator", "channel", "agent", "replay", "foxglove-live"):
         args = ["--run", "r1", "--connect", "tcp/127.0.0.1:1,tcp/127.0.0.1:2"] + (["x.mcap"] if name == "replay" else [])
         got = _parser(name).parse_args(args)
         assert got.connect == ["tcp/127.0.0.1:1", "tcp/127.0.0.1:2"], name
@@ -85,3 +85,17 @@ def test_closed_pipe_ends_quietly():
     p = subprocess.run(f"{sys.executable} -m deploy.cli config | head -1", shell=True, cwd=ROOT, capture_output=True,
                        text=True, timeout=60)
     assert p.stdout.count("\n") == 1 and p.stderr == "", p.stderr
+
+
+def test_channel_emulator_has_one_name_and_a_silent_alias(capsys):
+    """`isac-ota channel-emulator` is the command; `channel` is the same parser (no warning printed)."""
+    from deploy.cli import ALIASES, COMMANDS
+    assert "channel-emulator" in COMMANDS and "channel" not in COMMANDS and ALIASES["channel-emulator"] == ("channel",)
+    parser, module = build_parser(["channel"])
+    assert module is not None and module.__name__ == "channel_emulator.main"
+    args = parser.parse_args(["channel", "--run", "r1"])
+    assert args._module is module and args.run == "r1"
+    new, _ = build_parser(["channel-emulator"])
+    assert new.parse_args(["channel-emulator", "--run", "r1"]).run == "r1"
+    out = capsys.readouterr()
+    assert out.out == "" and out.err == ""

@@ -9,7 +9,7 @@ import pytest
 
 from bs_controller.core import BSCore
 from isac_ota.controller import object_geometry as geometry, run_gamma
-from channel_emulator.core import AirCore
+from channel_emulator.core import ChannelEmulatorCore
 from channel_emulator.impairments import Impairments
 from isac_ota import controller as ctl
 from isac_ota.config import EmulationConfig, Scenario
@@ -102,7 +102,7 @@ def test_air_uplink_slots_equal_the_model():
     sc = small()
     k = 0
     x, ref, tx, radar = _uplink_inputs(sc, k)
-    air = AirCore(sc, "r")
+    air = ChannelEmulatorCore(sc, "r")
     out = _feed_uplink(air, sc, k, x, ref, tx, radar)
     kinds = [f.KIND for _, f in out]
     assert kinds[0] == Kind.CHANNEL_STATE and kinds.count(Kind.BS_RX) == 6 and kinds[-1] == Kind.DIAG
@@ -121,7 +121,7 @@ def test_air_uplink_slots_equal_the_model():
 def test_air_slot_loss_latency_and_timeout():
     sc = small(**{"emulation.ul_loss": 0.5, "emulation.latency_ms": 3.0, "emulation.phase_timeout_s": 1.0})
     x, ref, tx, radar = _uplink_inputs(sc, 0)
-    air = AirCore(sc, "r")
+    air = ChannelEmulatorCore(sc, "r")
     lost = air.imp.lost_mask("ul", 0)
     out = _feed_uplink(air, sc, 0, x, ref, tx, radar, now=10.0, skip={(1, 5)})
     rx = [(due, f) for due, f in out if f.KIND == Kind.BS_RX]
@@ -143,7 +143,7 @@ def test_air_final_pose_does_not_open_period_K(clock):
     channel for it, opens no period, sends nothing, and its period counts stay K (issue 14 §3)."""
     sc = small(**{"emulation.clock": clock})
     K = sc.swarm.periods
-    air = AirCore(sc, "r")
+    air = ChannelEmulatorCore(sc, "r")
     air.start(0.0, 0.0)
     x, ref, tx, radar = _uplink_inputs(sc, K - 1)
     out = _feed_uplink(air, sc, K - 1, x, ref, tx, radar)
@@ -163,7 +163,7 @@ def test_air_final_pose_does_not_open_period_K(clock):
 def test_air_downlink_loss_and_marker():
     sc = small(**{"emulation.dl_loss": 0.4, "downlink.mode": "ideal"})
     x, ref, tx, radar = _uplink_inputs(sc, 0)
-    air = AirCore(sc, "r")
+    air = ChannelEmulatorCore(sc, "r")
     _feed_uplink(air, sc, 0, x, ref, tx, radar)
     zeta = (np.arange(12).reshape(4, 3) + 1j).astype(np.complex64)
     out = []
@@ -319,7 +319,7 @@ def test_parse_ids():
 def run_in_memory(sc):
     """The three cores connected by an in-memory bus; every frame goes through encode/decode."""
     N = sc.swarm.uavs
-    air, bs = AirCore(sc, "r"), BSCore(sc, "r")
+    air, bs = ChannelEmulatorCore(sc, "r"), BSCore(sc, "r")
     x0 = initial_state(sc)
     veh = {n: IntegratorVehicle(x0[n], sc.swarm.dt) for n in range(N)}
     agents = [AgentCore(sc, "r", [0, 1], veh, "agent-0-1"), AgentCore(sc, "r", list(range(2, N)), veh, "agent-2")]

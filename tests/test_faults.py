@@ -93,7 +93,7 @@ def _run_cores(sc, groups, inject=(), roster=None, start_config=None, freeze=Non
     and ``freeze`` = (agent index, period, seconds): once that agent is at the period it is neither polled
     nor handed frames for that long (SIGSTOP); what came for it meanwhile is handed over after, in order."""
     from bs_controller.core import BSCore
-    from channel_emulator.core import AirCore
+    from channel_emulator.core import ChannelEmulatorCore
     from isac_ota.protocol import keys
     from isac_ota.reference import initial_state
     from isac_ota.runtime.bus import dims_of
@@ -102,7 +102,7 @@ def _run_cores(sc, groups, inject=(), roster=None, start_config=None, freeze=Non
 
     N, K = sc.swarm.uavs, sc.swarm.periods
     x0 = initial_state(sc)
-    air, bs = AirCore(sc, "r"), BSCore(sc, "r")
+    air, bs = ChannelEmulatorCore(sc, "r"), BSCore(sc, "r")
     agents = [AgentCore(sc, "r", list(range(lo, hi + 1)),
                         {n: IntegratorVehicle(x0[n], sc.swarm.dt) for n in range(lo, hi + 1)}, f"agent-{lo}-{hi}")
               for lo, hi in groups]
@@ -364,11 +364,11 @@ def test_realtime_air_drops_a_frozen_backlog_counted():
     downlink closed by the schedule before they came are counted ``stale`` and open no period (was:
     every backlog period drew its channel and sent a CHANNEL_STATE nobody waited for, while the live
     periods missed); a frame of the live period still opens it."""
-    from channel_emulator.core import AirCore
+    from channel_emulator.core import ChannelEmulatorCore
     from isac_ota.protocol.schema import Kind
 
     sc = _small(**{"emulation.clock": "realtime", "swarm.periods": 600})
-    air = AirCore(sc, "r")
+    air = ChannelEmulatorCore(sc, "r")
     dt = sc.swarm.dt
     air.start(0.0, 100.0, {"roster": {"agent-0-3": [0, 3]}})
     now = 100.0 + 150.5 * dt   # resumed 3 s into the run: period 150 is live

@@ -147,7 +147,7 @@ class Run:
 # the suite keeps the BS's real-time restart (36 s); the air's and the agents' (36 s each) and the
 # lockstep variants run with the slow tests (the suite must stay well under 20 min on 2 cores)
 @pytest.mark.parametrize("clock", [pytest.param("lockstep", marks=pytest.mark.slow), "realtime"])
-@pytest.mark.parametrize("role", [pytest.param("channel", marks=pytest.mark.slow), "bs",
+@pytest.mark.parametrize("role", [pytest.param("channel-emulator", marks=pytest.mark.slow), "bs",
                                   pytest.param("agent", marks=pytest.mark.slow)])
 def test_kill9_and_restart_each_role_mid_run(tmp_path, role, clock):
     """kill -9 a role mid-run and start it again by hand: it gets the run's START on request and
@@ -163,7 +163,7 @@ def test_kill9_and_restart_each_role_mid_run(tmp_path, role, clock):
     try:
         r.watch()
         r.wait_period(at)
-        name = {"channel": "air", "bs": "bs", "agent": "agent-2-3"}[role]
+        name = {"channel-emulator": "air", "bs": "bs", "agent": "agent-2-3"}[role]
         r.kill(role if role != "agent" else "agent") if role != "agent" else _kill_agent(r, "2-3")
         time.sleep(1.0)
         r.restart(role, *(["--ids", "2-3"] if role == "agent" else []))
@@ -224,7 +224,7 @@ def test_sigterm_stops_cleanly_with_a_footer_and_a_summary(tmp_path):
     reader = LogReader(r.out)
     n = sum(1 for _ in reader)
     assert reader.complete and n > 0
-    for role in ("record", "channel", "bs", "agent"):
+    for role in ("record", "channel-emulator", "bs", "agent"):
         assert _pids(r.run_id, role) == [], role
 
 
@@ -240,12 +240,12 @@ def test_children_stop_when_their_launcher_is_killed(tmp_path):
         t_end = time.time() + 20
         left = None
         while time.time() < t_end:
-            left = {role: _pids(r.run_id, role) for role in ("record", "channel", "bs", "agent")}
+            left = {role: _pids(r.run_id, role) for role in ("record", "channel-emulator", "bs", "agent")}
             if not any(left.values()):
                 break
             time.sleep(0.2)
     finally:
-        for role in ("record", "channel", "bs", "agent"):
+        for role in ("record", "channel-emulator", "bs", "agent"):
             for p in _pids(r.run_id, role):
                 os.kill(p, signal.SIGKILL)
         r.close()
@@ -377,9 +377,9 @@ def _role_pid(r: Run, role: str) -> int:
 # ~10 runs missed its control-count bound at load 1-5) with the slow tests
 @pytest.mark.parametrize("clock", ["lockstep", pytest.param("realtime", marks=pytest.mark.slow)])
 # the agent's lockstep case failed here once in two runs before (misses went on 60 periods after SIGCONT,
-# 85 s): the BS and the other agents timed out a few ms before the air's forced close of the frozen
+# 85 s): the BS and the other agents timed out a few ms before the channel emulator's forced close of the frozen
 # agent's uplink; their lockstep guards are now 2 / 3 phase timeouts (tests/test_faults.py)
-@pytest.mark.parametrize("role", ["channel", "bs", "agent"])
+@pytest.mark.parametrize("role", ["channel-emulator", "bs", "agent"])
 def test_sigstop_of_a_role_mid_run(tmp_path, role, clock):
     """SIGSTOP a role for 3 s mid-run, then SIGCONT: the launcher says at once that it is stopped and
     when it continued, the run completes (exit 0) with the freeze in the summary (``role_freezes``)
@@ -401,7 +401,7 @@ def test_sigstop_of_a_role_mid_run(tmp_path, role, clock):
         rc, summary, err = r.wait(timeout=180)
     finally:
         r.close()
-    name = {"channel": "air", "bs": "bs", "agent": "agent-2-3"}[role]
+    name = {"channel-emulator": "air", "bs": "bs", "agent": "agent-2-3"}[role]
     assert rc == 0, err
     assert f"{name} is stopped (SIGSTOP) at period" in err and f"{name} continued at period" in err, err
     fr = summary["role_freezes"]
@@ -429,7 +429,7 @@ def test_sigstop_of_a_role_mid_run(tmp_path, role, clock):
         # (real time is not judged so: at a load of 11-15 on 2 cores a run without any freeze missed
         # 40-50 of every 50 periods; tests/test_faults.py checks the air's backlog rule instead)
         assert not [k for k in range(hi + 50, summary["periods"]) if k in missed], sorted(missed)
-    if role == "channel" and clock == "realtime":   # the air's backlog of the frozen periods, counted
+    if role == "channel-emulator" and clock == "realtime":   # the air's backlog of the frozen periods, counted
         assert summary["air"]["stale"] > 0, summary["air"]
 
 

@@ -82,7 +82,7 @@ def _bound_after(cmd, wait_s=4.0):
 @pytest.mark.parametrize("cmd", [
     ["record", "--run", "bindtest", "--out", "{tmp}/r.mcap", "--duration", "30"],
     ["bs", "--run", "bindtest", "--uavs", "2", "--downlink", "ideal"],
-    ["channel", "--run", "bindtest", "--uavs", "2", "--downlink", "ideal"],
+    ["channel-emulator", "--run", "bindtest", "--uavs", "2", "--downlink", "ideal"],
 ], ids=["record", "bs", "channel"])
 def test_default_commands_bind_loopback_only(tmp_path, cmd):
     """What the process really holds (/proc/<pid>/fd + /proc/<pid>/net): every TCP listener and UDP

@@ -4,9 +4,9 @@ Per period k, for every hosted UAV n: read the state x from its vehicle, publish
 (ground truth and reference), transmit its 6 uplink samples ``uav_uplink_samples(e = x - x_ref)``
 as UPLINK_TX (k, 0..5, n) (lockstep: at once; realtime: on the slot schedule inside the uplink
 window); collect its 3 downlink samples UAV_RX (k, 0..2, n), each with its slot's receive scaling a
-(through the air, like the samples); the downlink closes when everything is in, at the
-air's end-of-downlink DIAG (``phase_end.phase == Phase.DL``), or at the deadline (lockstep: 3 phase_timeout_s
-after the period began, a guard against a silent air, which closes both its phases within two; realtime: t0 + (k + rt_apply) dt).  Then u = Re{a z} (a lost sample
+(through the channel emulator, like the samples); the downlink closes when everything is in, at the
+channel emulator's end-of-downlink DIAG (``phase_end.phase == Phase.DL``), or at the deadline (lockstep: 3 phase_timeout_s
+after the period began, a guard against a silent channel emulator, which closes both its phases within two; realtime: t0 + (k + rt_apply) dt).  Then u = Re{a z} (a lost sample
 counts as z = 0, counted) plus the reference feed-forward a_ref[k], ``vehicle.command_accel(u)``,
 ``vehicle.step(dt)``.  Failsafe: a UAV without any control for ``failsafe_s`` -> ``vehicle.hold()``.
 After the last period every UAV publishes its final POSE (K).
@@ -35,8 +35,8 @@ class _Dl:
     have: np.ndarray
     a: complex | None = None
     air_closed: bool = False
-    expect: np.ndarray | None = None   # samples the air delivered (from its 'dl' marker)
-    held: bool = False                 # lockstep: held past its phase timeout while the air was gone
+    expect: np.ndarray | None = None   # samples the channel emulator delivered (from its 'dl' marker)
+    held: bool = False                 # lockstep: held past its phase timeout while the channel emulator was gone
 
 
 class AgentCore:
@@ -67,8 +67,8 @@ class AgentCore:
         self.batch = bool(getattr(self.em, "batch", False))   # POSE_BATCH / UPLINK_BATCH out
         self._uav_arr = np.array(self.uavs, np.int64)
         self._pose_sent = -1   # the last period whose POSE went out
-        # lockstep: the air's liveliness (uav_agent/main.py sets a callable, None = always up). While
-        # the air is gone the agent holds its period instead of closing it on the phase timeout (so
+        # lockstep: the channel emulator's liveliness (uav_agent/main.py sets a callable, None = always up). While
+        # the channel emulator is gone the agent holds its period instead of closing it on the phase timeout (so
         # the agents cannot run ahead of a restarted air); when it is back the period's POSE and
         # uplink go out again (the new air has none of them), at most RESEND times
         self.air_alive = None
@@ -98,7 +98,7 @@ class AgentCore:
                 return []
             return self._begin(k, now)
         if self.realtime and now < self.t0:
-            # POSE (0) now, not at the period start: the air draws period 0's channels and the BS
+            # POSE (0) now, not at the period start: the channel emulator draws period 0's channels and the BS
             # has its CHANNEL_STATE before t0, as for every later period (sent after the last apply)
             return self._poses(0, now)
         return self._begin(0, now)
@@ -151,10 +151,10 @@ class AgentCore:
     def deadline(self) -> float:
         if self.realtime:
             return self.sched.apply(self.dl.k)
-        # lockstep: the air closes the uplink at most phase_timeout after the period reached it and the
+        # lockstep: the channel emulator closes the uplink at most phase_timeout after the period reached it and the
         # downlink at most phase_timeout after that; its end-of-downlink DIAG is the agent's signal.
-        # Timing out at one phase_timeout (as before) ran out before the air's forced close whenever
-        # another agent was missing, so every agent lost the period.  Ours guards a silent air only.
+        # Timing out at one phase_timeout (as before) ran out before the channel emulator's forced close whenever
+        # another agent was missing, so every agent lost the period.  Ours guards a silent channel emulator only.
         return self.dl.opened + 3 * self.em.phase_timeout_s
 
     def _pose_batch(self, k: int) -> PoseBatch:
@@ -202,7 +202,7 @@ class AgentCore:
                 d.a[f.slot] = f.a
         elif f.KIND == Kind.DIAG:
             d.air_closed = True
-            # what the air will not deliver: lost samples and slots the BS never sent
+            # what the channel emulator will not deliver: lost samples and slots the BS never sent
             expect = np.zeros_like(d.have)
             end = f.phase_end
             for t in end.slots:
@@ -230,7 +230,7 @@ class AgentCore:
                 self.stats["rejected_window"] += 1
                 return []
             self.pending.setdefault(f.period, []).append(f)
-            return self._try_apply(now)   # lockstep: the air ahead of us closes our period at once
+            return self._try_apply(now)   # lockstep: the channel emulator ahead of us closes our period at once
         if f.period >= self.K:
             self.stats["rejected_window"] += 1
             return []
@@ -244,17 +244,17 @@ class AgentCore:
         d = self.dl
         if d is None:
             return []
-        # complete: every sample the air delivers is in, and with it the scaling a of every slot it is in
+        # complete: every sample the channel emulator delivers is in, and with it the scaling a of every slot it is in
         complete = d.a is not None and (
             (bool(d.have.all()) and not np.isnan(d.a).any()) or
             (d.air_closed and bool(np.all(d.have | ~d.expect))
              and not np.isnan(d.a[d.expect.any(axis=0)]).any()))
         if not complete and not self.realtime and d.air_closed and d.expect is not None and not d.expect.any():
-            # lockstep: the air closed the period with nothing for our UAVs (its uplink closed on the phase
+            # lockstep: the channel emulator closed the period with nothing for our UAVs (its uplink closed on the phase
             # timeout before the BS's downlink had a channel, every sample lost): nothing will come
             complete = True
         if not (complete or force):
-            if self._air_ahead():   # behind the air: this period is over for every other role
+            if self._air_ahead():   # behind the channel emulator: this period is over for every other role
                 self.stats["caught_up"] += 1
                 return self._apply(now, timed_out=True)
             return []
@@ -264,7 +264,7 @@ class AgentCore:
         d, k = self.dl, self.dl.k
         a = d.a
         if a is not None or d.air_closed:
-            self._resend_left = 0   # the air answered: in step again
+            self._resend_left = 0   # the channel emulator answered: in step again
         lost = int((~d.have).sum())
         self.stats["dl_lost"] += lost
         failsafe = 0
@@ -302,7 +302,7 @@ class AgentCore:
         out = [(now, diag)]
         if self.realtime and k + 1 <= self.K and now < self._start_time(k + 1):
             self.k = k + 1        # begun by poll() at the period start
-            # the pose of k + 1 is known now (the vehicle has stepped): report it at once, so the air
+            # the pose of k + 1 is known now (the vehicle has stepped): report it at once, so the channel emulator
             # draws the channels of k + 1 in the idle rest of this period, off the next one's uplink
             return out + self._poses(k + 1, now)
         return out + self._begin(k + 1, now)
@@ -320,7 +320,7 @@ class AgentCore:
         return d is not None and d.a is None and not d.air_closed and not d.have.any()
 
     def _air_ahead(self) -> bool:
-        """Lockstep: the air sent frames of a later period and none of this one: it closed this period
+        """Lockstep: the channel emulator sent frames of a later period and none of this one: it closed this period
         without us (our link was down, or we held while it went on): close it at once, as missed."""
         return (not self.realtime and self._nothing_from_air()
                 and any(k > self.dl.k for k in self.pending))
@@ -338,7 +338,7 @@ class AgentCore:
         out: list = []
         if not self.realtime and self.air_alive is not None:
             up = bool(self.air_alive())
-            if up and not self._air_up:   # the air is back: our held period to it again
+            if up and not self._air_up:   # the channel emulator is back: our held period to it again
                 self._resend_left = self.RESEND
                 if self._nothing_from_air():
                     out += self._resend(now)
@@ -349,7 +349,7 @@ class AgentCore:
             return out
         if now >= self.deadline():
             if not self.realtime and self._nothing_from_air() and not self._air_ahead():
-                if not self._air_up:        # the air is gone: hold the period (counted once)
+                if not self._air_up:        # the channel emulator is gone: hold the period (counted once)
                     if not self.dl.held:
                         self.dl.held = True
                         self.stats["held"] += 1
@@ -363,7 +363,7 @@ class AgentCore:
         if not self.started or self.done:
             return None
         if self.dl is not None and not self._air_up and not self.realtime:
-            return None   # held: poll() every loop turn (50 ms) sees the air come back
+            return None   # held: poll() every loop turn (50 ms) sees the channel emulator come back
         if self.dl is None:
             return self._start_time(self.k) if self.realtime else None
         return self.deadline()

@@ -250,7 +250,7 @@ class DlTx(Frame):
 @dataclass(eq=False)
 class UavRx(Frame):
     """One UAV's received downlink sample z[t] for slot t and the slot's receive scaling a, both as the
-    air delivers them (the agent takes a from here, not from the BS's DL_TX: one path, through the air)."""
+    air delivers them (the agent takes a from here, not from the BS's DL_TX: one path, through the channel emulator)."""
     KIND: ClassVar[Kind] = Kind.UAV_RX
     SLOTS: ClassVar[int] = DL_SLOTS
     sample: complex
@@ -377,16 +377,16 @@ class Sensing(Frame):
 
 @dataclass(frozen=True)
 class PhaseEnd:
-    """The air's end of a phase of period k, carried in its DIAG (``Diag.phase_end``): the BS closes its
+    """The channel emulator's end of a phase of period k (sender ``air``), carried in its DIAG (``Diag.phase_end``): the BS closes its
     uplink on ``Phase.UL`` (every slot in ``sent`` in), the agents apply and the BS closes its echo on
     ``Phase.DL`` (every sample not in ``lost`` of the ``slots``, every echo in ``echo``)."""
     phase: Phase
     sent: tuple[int, ...] = ()                 # UL: slots delivered to the BS
     uav_lost: int = 0                          # UL: UAV samples lost on their links
     missing: int = 0                           # UL: UAV samples never received
-    late_total: int = 0                        # the air's late frames so far
-    lost: tuple[tuple[int, int], ...] = ()     # DL: (uav, slot) pairs the air will not deliver
-    slots: tuple[int, ...] = ()                # DL: slots the air passed on
+    late_total: int = 0                        # the channel emulator's late frames so far
+    lost: tuple[tuple[int, int], ...] = ()     # DL: (uav, slot) pairs the channel emulator will not deliver
+    slots: tuple[int, ...] = ()                # DL: slots the channel emulator passed on
     echo: tuple[int, ...] = ()                 # DL: slots whose echo went out
 
     @property
@@ -466,7 +466,7 @@ class Diag(Frame):
     solver_iterations: int = 0
     objective: float = 0.0
     extra: dict = field(default_factory=dict)   # free-form report fields (final stats, reasons); nothing decides on them
-    phase_end: PhaseEnd | None = None            # the air's end of a phase (typed)
+    phase_end: PhaseEnd | None = None            # the channel emulator's end of a phase (typed)
 
     def _fill(self, m, st):
         for name in _DIAG_FLOATS:

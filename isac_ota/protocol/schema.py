@@ -137,7 +137,7 @@ _MESSAGES: dict[str, tuple[str, list]] = {
         _HEADER_FIELD,
         ("uav", 2, "uint32", False, "UAV index n (0-based)"),
         ("samples", 3, "msg:ComplexArray", False, "shape [1]: z[t]"),
-        ("a_re", 4, "double", False, "the slot's receive scaling a (real part), as the air delivers it"),
+        ("a_re", 4, "double", False, "the slot's receive scaling a (real part), as the channel emulator delivers it"),
         ("a_im", 5, "double", False, "the slot's receive scaling a (imaginary part)"),
     ]),
     "Echo": ("The downlink radar echo at the BS for downlink slot t.", [
@@ -168,16 +168,16 @@ _MESSAGES: dict[str, tuple[str, list]] = {
         ("grid_start", 7, "double", False, "first grid angle (rad)"),
         ("grid_stop", 8, "double", False, "last grid angle (rad)"),
     ]),
-    "PhaseEnd": ("The air's end of a phase of period k (in its DIAG): what it delivered, so receivers close at once.", [
+    "PhaseEnd": ("The channel emulator's end of a phase of period k (in its DIAG): what it delivered, so receivers close at once.", [
         ("phase", 1, "enum:Phase", False, "PHASE_UL or PHASE_DL"),
         ("sent", 2, "uint32", True, "UL: the slots delivered to the BS (BS_RX / BS_RX_BATCH), < 6"),
         ("uav_lost", 3, "uint32", False, "UL: UAV samples lost on their links this period"),
-        ("missing", 4, "uint32", False, "UL: UAV samples never received by the air this period"),
-        ("late_total", 5, "uint64", False, "frames the air dropped as late since the start of the run"),
-        ("lost_uavs", 6, "uint32", True, "DL: the lost (uav, slot) pairs, uav part (the air will not deliver them)"),
+        ("missing", 4, "uint32", False, "UL: UAV samples never received by the channel emulator this period"),
+        ("late_total", 5, "uint64", False, "frames the channel emulator dropped as late since the start of the run"),
+        ("lost_uavs", 6, "uint32", True, "DL: the lost (uav, slot) pairs, uav part (the channel emulator will not deliver them)"),
         ("lost_slots", 7, "uint32", True, "DL: the lost (uav, slot) pairs, slot part (< 3; as long as lost_uavs)"),
-        ("slots", 8, "uint32", True, "DL: the slots the air received from the BS and passed on (< 3)"),
-        ("echo", 9, "uint32", True, "DL: the slots whose ECHO the air sent the BS (< 3)"),
+        ("slots", 8, "uint32", True, "DL: the slots the channel emulator received from the BS and passed on (< 3)"),
+        ("echo", 9, "uint32", True, "DL: the slots whose ECHO the channel emulator sent the BS (< 3)"),
     ]),
     "Diag": ("BS (or any process's) diagnostics for period k.", [
         _HEADER_FIELD,
@@ -195,7 +195,7 @@ _MESSAGES: dict[str, tuple[str, list]] = {
         ("solver_iterations", 13, "uint32", False, "SCA iterations"),
         ("objective", 14, "double", False, "solver objective"),
         ("extra_json", 15, "string", False, "free-form, untyped report fields, a JSON object (or empty); nothing decides on them"),
-        ("phase_end", 16, "msg:PhaseEnd", False, "set only by the air: the end of a phase (decides when the BS and agents close it)"),
+        ("phase_end", 16, "msg:PhaseEnd", False, "set only by the channel emulator (sender 'air'): the end of a phase (decides when the BS and agents close it)"),
     ]),
     "Control": ("Run control.", [
         _HEADER_FIELD,
