@@ -197,7 +197,7 @@ def _bs_diag_times_and_poses(path):
     the UAV uplink samples missing at the air's forced uplink close (its 'ul' marker: an agent the
     air waited out), which UAVs' POSE each period has, the launcher's LOG lines."""
     from isac_ota.mcaplog.read import LogReader
-    from isac_ota.protocol.schema import Kind
+    from isac_ota.protocol.schema import Kind, Phase
 
     bs_t, bs_lost, air_missing, have, logs = {}, {}, {}, {}, []
     for m in LogReader(path, kinds=[Kind.DIAG, Kind.POSE, Kind.POSE_BATCH, Kind.LOG]):
@@ -207,8 +207,8 @@ def _bs_diag_times_and_poses(path):
         if f.KIND == Kind.DIAG and f.sender == "bs" and not f.extra.get("final"):
             bs_t[f.period] = m.log_time_ns / 1e9
             bs_lost[f.period] = f.lost_slots
-        elif f.KIND == Kind.DIAG and f.sender == "air" and f.extra.get("phase") == "ul":
-            air_missing[f.period] = int(f.extra.get("ul_missing", 0))
+        elif f.KIND == Kind.DIAG and f.sender == "air" and f.phase_end is not None and f.phase_end.phase == Phase.UL:
+            air_missing[f.period] = f.phase_end.missing
         elif f.KIND == Kind.POSE:
             have.setdefault(f.period, set()).add(f.uav)
         elif f.KIND == Kind.POSE_BATCH:

@@ -28,15 +28,15 @@ class _World:
 
     def __init__(self, sc, groups):
         from bs_controller.core import BSCore
-        from channel_emulator.core import AirCore
+        from channel_emulator.core import ChannelEmulatorCore
         from isac_ota.reference import initial_state
         from isac_ota.runtime.bus import dims_of
         from uav_agent.agent import AgentCore
         from uav_agent.vehicles.integrator import IntegratorVehicle
 
-        self.sc, self.AirCore, self.BSCore = sc, AirCore, BSCore
+        self.sc, self.ChannelEmulatorCore, self.BSCore = sc, ChannelEmulatorCore, BSCore
         x0 = initial_state(sc)
-        self.air, self.bs = AirCore(sc, "r"), BSCore(sc, "r")
+        self.air, self.bs = ChannelEmulatorCore(sc, "r"), BSCore(sc, "r")
         self.agents = [AgentCore(sc, "r", list(range(lo, hi + 1)),
                                  {n: IntegratorVehicle(x0[n], sc.swarm.dt) for n in range(lo, hi + 1)},
                                  f"agent-{lo}-{hi}") for lo, hi in groups]
@@ -101,7 +101,7 @@ class _World:
 
     def restart_air_bs(self, k):
         """A new air and BS with the START the coordinator answers: its period ``k``."""
-        self.air, self.bs = self.AirCore(self.sc, "r"), self.BSCore(self.sc, "r")
+        self.air, self.bs = self.ChannelEmulatorCore(self.sc, "r"), self.BSCore(self.sc, "r")
         self.air_gone = False
         cfg = {"k": k}
         self.emit(self.air.start(self.now, 0.0, cfg), "airbs")
