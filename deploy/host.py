@@ -75,7 +75,7 @@ def run(args) -> int:
                                   logdir))
         for r in ("air", "bs"):
             if r in host.roles:
-                children.append(Child(r, ["channel" if r == "air" else "bs", *common], logdir))
+                children.append(Child(r, ["channel-emulator" if r == "air" else "bs", *common], logdir))
         for lo, hi in host.agents():
             ident = agent_ident(lo, hi)
             va = []
