@@ -422,6 +422,10 @@ def test_sigstop_of_a_role_mid_run(tmp_path, role, clock):
         # freeze is the frozen agent's missing uplink (2 UAVs x 6 slots a period), nothing more
         assert summary["air"]["ul_missing"] >= 12 * 3 and not in_freeze, (summary["air"], sorted(missed))
         assert summary["air"]["dl_without_channel"] == 0 and summary["periods_with_control"] == summary["periods"]
+    elif role == "bs":        # lockstep: the air closes each downlink without the BS's DL_TX at its phase
+        # timeout; its 'dl' marker tells the agents nothing came (no control that period, no timeout of
+        # theirs), and the BS's backlog DL_TX after SIGCONT is late at the air, counted
+        assert summary["periods_with_control"] < summary["periods"] and summary["air"]["late"] > 0, summary["air"]
     else:                     # lockstep waits: a few phase timeouts, each a miss
         assert in_freeze, (lo, hi, sorted(missed))
     assert summary["periods_with_control"] > 0
