@@ -9,10 +9,12 @@
 Connection strings are pymavlink's (``tcp:host:port``, ``udpin:0.0.0.0:14540`` / ``udp:...`` to listen,
 ``udpout:host:port`` to send first) plus ``serial:/dev/ttyUSB0:57600`` (or ``/dev/ttyUSB0,57600``).
 
-Threads: a reader (dispatches HEARTBEAT, LOCAL_POSITION_NED, COMMAND_ACK, STATUSTEXT, SYS_STATUS,
-PARAM_VALUE) and a keeper (GCS heartbeat at 1 Hz; re-sends the current setpoint when nothing was sent
-for ``keepalive`` seconds, so ArduCopter's GUID_TIMEOUT / PX4's offboard loss never fires while the
-agent is alive; but an acceleration / velocity setpoint that the agent has not renewed for
+No thread of its own: the process's MAVLink hub (mavhub.py: one thread, one selector over every
+vehicle's socket) reads the link, decodes only HEARTBEAT, LOCAL_POSITION_NED, COMMAND_ACK,
+STATUSTEXT, SYS_STATUS and PARAM_VALUE (filtered on the raw header) and dispatches them here, and runs
+this vehicle's keep-alive (``_keep``: GCS heartbeat at 1 Hz; re-sends the current setpoint when nothing
+was sent for ``keepalive`` seconds, so ArduCopter's GUID_TIMEOUT / PX4's offboard loss never fires while
+the agent is alive; but an acceleration / velocity setpoint that the agent has not renewed for
 ``stale_after`` seconds is replaced by a zero-velocity hold, so a stalled agent never keeps
 accelerating a vehicle).
 
@@ -36,6 +38,7 @@ import numpy as np
 from . import frames
 from isac_ota.protocol.mavlink import enum_name, mavlink, mavutil
 from .base import CommandRefused, VehicleError, VehicleTimeout
+from . import mavhub
 
 # SET_POSITION_TARGET_LOCAL_NED type_mask values (bit set = field ignored;
 # bits 0-2 position, 3-5 velocity, 6-8 acceleration, 9 force, 10 yaw, 11 yaw rate)
@@ -155,7 +158,8 @@ class MavlinkVehicle:
         self.speed_limit = None if self.opt.speed_limit is None else tuple(float(x) for x in self.opt.speed_limit)
         self.stats = {"commands": 0, "clipped": 0, "clipped_accel": 0, "clipped_speed": 0,
                       "stale_holds": 0, "velaccel_anchored": 0}
-        self._threads: list[threading.Thread] = []
+        self._next_hb = 0.0                     # monotonic time of the next GCS heartbeat
+        self._hub = mavhub.hub()                # the process's one MAVLink thread and selector
 
     # ================================================================ public API (Vehicle)
     def start(self, timeout: float) -> None:
@@ -342,10 +346,7 @@ class MavlinkVehicle:
 
     def close(self) -> None:
         self._closed = True
-        for t in self._threads:
-            if t is not threading.current_thread():
-                t.join(timeout=2.0)
-        self._threads = []
+        self._hub.detach(self)
         self._close_link()
 
     # ================================================================ extra API
@@ -460,11 +461,7 @@ class MavlinkVehicle:
         with self._send_lock:
             self._link = link
             self._link_down = False
-        if not self._threads:
-            self._threads = [threading.Thread(target=self._reader, daemon=True, name="mav-reader"),
-                             threading.Thread(target=self._keeper, daemon=True, name="mav-keeper")]
-            for t in self._threads:
-                t.start()
+        self._hub.attach(self, link)           # read by the process's one MAVLink thread (mavhub.py)
         self._send_gcs_heartbeat()
         self._wait_heartbeat(deadline, t_open)
 
@@ -484,6 +481,7 @@ class MavlinkVehicle:
         with self._send_lock:
             link, self._link = self._link, None
         if link is not None:
+            self._hub.detach(self, link)
             try:
                 link.close()
             except Exception:
@@ -504,51 +502,44 @@ class MavlinkVehicle:
         self._progress(f"{self._who()}: heartbeat, autopilot "
                        f"{enum_name('MAV_AUTOPILOT', self.autopilot)}")
 
-    # ================================================================ threads
-    def _reader(self) -> None:
-        while not self._closed:
-            link = self._link
-            if link is None or self._link_down:
-                time.sleep(0.02)
-                continue
-            try:
-                m = link.recv_match(blocking=True, timeout=0.05)
-            except Exception:
-                if not self._closed:
-                    self._on_link_lost(link)
-                continue
-            if m is not None and self._link is link:
-                self._dispatch(m)
+    # ================================================================ keep-alive (run by the hub)
+    def _keep(self, now: float) -> float:
+        """The keep-alive duties due at ``now`` (GCS heartbeat at 1 Hz; the current setpoint re-sent when
+        nothing was sent for ``keepalive`` s; a zero-velocity hold when the agent stopped commanding an
+        acceleration for ``stale_after`` s); returns when the next one is due.  Run by the process's
+        MAVLink hub thread (mavhub.py), never by a thread of this vehicle."""
+        if self._closed:
+            return now + mavhub.MAX_WAIT
+        if now + mavhub.SLACK >= self._next_hb:
+            self._next_hb = now + 1.0
+            self._send_gcs_heartbeat()
+        sp = self._setpoint
+        if (sp is not None and sp[0] in (TYPE_MASK_ACCEL, TYPE_MASK_VEL_ACCEL) and not self.opt.lockstep
+                and now - self._last_cmd > self.opt.stale_after):
+            # the agent stopped commanding (stalled loop, lost process): never keep accelerating
+            self.stats["stale_holds"] += 1
+            self._progress(f"{self._who()}: no command for {now - self._last_cmd:.2f} s "
+                           f"(> {self.opt.stale_after:g} s): HOLD (zero velocity)")
+            self._holding = True
+            self._v_ref = self._t_ref = None
+            self._set_setpoint(TYPE_MASK_VEL, vel=np.zeros(3))
+        ka = self._keepalive_s()
+        if self._setpoint is not None and now + mavhub.SLACK - self._last_sp_send >= ka:
+            self._send_setpoint()
+        return self._due()
 
-    def _keeper(self) -> None:
-        next_hb = 0.0
-        while not self._closed:
-            now = time.monotonic()
-            if now >= next_hb:
-                next_hb = now + 1.0
-                self._send_gcs_heartbeat()
-            sp = self._setpoint
-            if (sp is not None and sp[0] in (TYPE_MASK_ACCEL, TYPE_MASK_VEL_ACCEL) and not self.opt.lockstep
-                    and now - self._last_cmd > self.opt.stale_after):
-                # the agent stopped commanding (stalled loop, lost process): never keep accelerating
-                self.stats["stale_holds"] += 1
-                self._progress(f"{self._who()}: no command for {now - self._last_cmd:.2f} s "
-                               f"(> {self.opt.stale_after:g} s): HOLD (zero velocity)")
-                self._holding = True
-                self._v_ref = self._t_ref = None
-                self._set_setpoint(TYPE_MASK_VEL, vel=np.zeros(3))
-            ka = self.opt.keepalive or (0.1 if self.autopilot == PX4 else 0.5)
-            if self._setpoint is not None and now - self._last_sp_send >= ka:
-                self._send_setpoint()
-            # sleep until the next thing is due (heartbeat, keep-alive, stale bound), at most 0.1 s
-            # (a setpoint set meanwhile is sent by its setter): a fixed 20 ms poll woke 50 keepers
-            # 2500 times a second in a swarm agent, mostly for nothing
-            due = next_hb
-            if self._setpoint is not None:
-                due = min(due, self._last_sp_send + ka)
-                if self._setpoint[0] in (TYPE_MASK_ACCEL, TYPE_MASK_VEL_ACCEL) and not self.opt.lockstep:
-                    due = min(due, self._last_cmd + self.opt.stale_after + 1e-3)
-            time.sleep(min(0.1, max(0.005, due - time.monotonic())))
+    def _keepalive_s(self) -> float:
+        return self.opt.keepalive or (0.1 if self.autopilot == PX4 else 0.5)
+
+    def _due(self) -> float:
+        """When the next keep-alive duty is due (heartbeat, setpoint re-send, stale bound)."""
+        due = self._next_hb
+        sp = self._setpoint
+        if sp is not None:
+            due = min(due, self._last_sp_send + self._keepalive_s())
+            if sp[0] in (TYPE_MASK_ACCEL, TYPE_MASK_VEL_ACCEL) and not self.opt.lockstep:
+                due = min(due, self._last_cmd + self.opt.stale_after + 1e-3)
+        return due
 
     def _dispatch(self, m) -> None:
         t = m.get_type()
@@ -635,6 +626,7 @@ class MavlinkVehicle:
         with self._send_lock:
             self._setpoint = (mask, pos, vel, acc)
             self._send_setpoint()
+        self._hub.due(self._due())             # wakes the hub only if it would sleep past it
 
     def _send_setpoint(self) -> None:
         with self._send_lock:
