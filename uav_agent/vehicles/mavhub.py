@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import os
 import selectors
+import struct
 import threading
 import time
 
@@ -28,6 +29,11 @@ from isac_ota.protocol.mavlink import mavlink
 # HEARTBEAT, SYS_STATUS, PARAM_VALUE, LOCAL_POSITION_NED, COMMAND_ACK, STATUSTEXT: what _dispatch reads
 WANTED = frozenset({0, 1, 22, 32, 77, 253})
 MAGIC_V1, MAGIC_V2 = 0xFE, 0xFD
+_H2 = struct.Struct("<BBBBBBBHB")                 # MAVLink 2 header
+_CRC = struct.Struct("<H")
+_LPN = mavlink.MAVLink_local_position_ned_message
+_LPN_ID, _LPN_EXTRA = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, bytes((_LPN.crc_extra,))
+_LPN_STRUCT, _LPN_SIZE = _LPN.unpacker, _LPN.unpacker.size
 SLACK = 0.002           # s: timers due within this of the earliest run in the same wake-up
 MAX_WAIT = 1.0          # s: the longest select (a safety net; every change of a due time wakes the hub)
 
@@ -224,7 +230,14 @@ class MavlinkHub:
             self._drop(v, link, keep_vehicle=True)
             return
         mav = link.mav
+        plain = mav.signing.secret_key is None
         for msgid, frame in splitter.feed(data):
+            if msgid == _LPN_ID and plain and frame[0] == MAGIC_V2 and frame[2] == 0:
+                t = local_position(frame)
+                if t is not None:               # None: bad CRC, skipped as pymavlink does
+                    self.frames += 1
+                    v._position(frame[5], *t)
+                continue
             try:
                 m = mav.decode(frame)
             except mavlink.MAVError:
@@ -232,6 +245,35 @@ class MavlinkHub:
             self.frames += 1
             _post(link, m)
             v._dispatch(m)
+
+
+def local_position(frame) -> tuple | None:
+    """An unsigned MAVLink 2 LOCAL_POSITION_NED frame -> (time_boot_ms, x, y, z, vx, vy, vz), CRC checked
+    (None if bad): the stream's bulk, unpacked without pymavlink's message object (~6x the cost);
+    the field order is the wire order for this message."""
+    plen = frame[1]
+    body = bytes(frame[1:10 + plen])
+    if mavlink.x25crc(body + _LPN_EXTRA).crc != frame[10 + plen] | frame[11 + plen] << 8:
+        return None
+    return _LPN_STRUCT.unpack(body[9:].ljust(_LPN_SIZE, b"\0")[:_LPN_SIZE])
+
+
+def send_packed(link, msgid: int, crc_extra: int, payload: bytes) -> bool:
+    """Send a message given its packed payload (wire order), as ``link.mav.send`` would: MAVLink 2,
+    trailing zeros stripped, the link's sequence number, system and component; False (nothing sent)
+    when pymavlink must do it (signing, MAVLink 1, a send callback)."""
+    mav = link.mav
+    if mav.signing.sign_outgoing or mav.send_callback is not None or float(mavlink.WIRE_PROTOCOL_VERSION) != 2.0:
+        return False
+    payload = payload.rstrip(b"\0") or payload[:1]
+    buf = _H2.pack(MAGIC_V2, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+                   msgid & 0xFFFF, msgid >> 16) + payload
+    buf += _CRC.pack(mavlink.x25crc(buf[1:] + bytes((crc_extra,))).crc)
+    link.write(buf)
+    mav.seq = (mav.seq + 1) % 256
+    mav.total_packets_sent += 1
+    mav.total_bytes_sent += len(buf)
+    return True
 
 
 def _post(link, m) -> None:

@@ -47,6 +47,8 @@ TYPE_MASK_VEL_ACCEL = 0b110000000111    # 3079: velocity + acceleration feed-for
 TYPE_MASK_VEL = 0b110111000111          # 3527: velocity only (hold/brake: v = 0)
 TYPE_MASK_POS = 0b110111111000          # 3576: position only (takeoff/start point/rejoin)
 
+SP_STRUCT = mavlink.MAVLink_set_position_target_local_ned_message.unpacker     # wire order
+SP_CRC_EXTRA = mavlink.MAVLink_set_position_target_local_ned_message.crc_extra
 MAV_CMD_USER_1 = 31010                  # lockstep step of the built-in vehicle (param1 = dt)
 ARDU_GUIDED, ARDU_LAND, ARDU_BRAKE = 4, 9, 17
 PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD = 4, 6
@@ -566,13 +568,7 @@ class MavlinkVehicle:
                 return
             self._last_rx = time.monotonic()
             if t == "LOCAL_POSITION_NED":
-                self._pos_ned = np.array([m.x, m.y, m.z], dtype=float)
-                self._vel_ned = np.array([m.vx, m.vy, m.vz], dtype=float)
-                self._pos_rx += 1
-                self._pos_time_ms = int(m.time_boot_ms)
-                if self._started and self._armed and -m.z > 0.5:
-                    self._last_flying_pos = self._pos_ned.copy()
-                self._cv.notify_all()
+                self._position_locked(m.time_boot_ms, m.x, m.y, m.z, m.vx, m.vy, m.vz)
             elif t == "COMMAND_ACK":
                 ts = getattr(m, "target_system", 0)
                 if ts in (0, self.opt.source_system):
@@ -599,6 +595,25 @@ class MavlinkVehicle:
                 bit = mavlink.MAV_SYS_STATUS_PREARM_CHECK
                 if m.onboard_control_sensors_present & bit:
                     self._prearm_ok = bool(m.onboard_control_sensors_health & bit)
+
+    def _position(self, src: int, time_boot_ms: int, x: float, y: float, z: float,
+                  vx: float, vy: float, vz: float) -> None:
+        """LOCAL_POSITION_NED from the hub's fast path (the unsigned frame unpacked without a message
+        object); the same as _dispatch of the decoded message."""
+        with self._cv:
+            if self.sysid is not None and src != self.sysid:
+                return
+            self._last_rx = time.monotonic()
+            self._position_locked(time_boot_ms, x, y, z, vx, vy, vz)
+
+    def _position_locked(self, time_boot_ms, x, y, z, vx, vy, vz) -> None:
+        self._pos_ned = np.array([x, y, z], dtype=float)
+        self._vel_ned = np.array([vx, vy, vz], dtype=float)
+        self._pos_rx += 1
+        self._pos_time_ms = int(time_boot_ms)
+        if self._started and self._armed and -z > 0.5:
+            self._last_flying_pos = self._pos_ned.copy()
+        self._cv.notify_all()
 
     def _take_ack(self, command: int, since: float):
         for i, (c, r, t) in enumerate(self._acks):
@@ -639,10 +654,24 @@ class MavlinkVehicle:
             vel = z if vel is None else vel
             acc = z if acc is None else acc
             ms = int((time.monotonic() - self._t0) * 1000) & 0xFFFFFFFF
-            self._send(mavlink.MAVLink_set_position_target_local_ned_message(
-                ms, self.sysid or 0, self.compid or 0, mavlink.MAV_FRAME_LOCAL_NED, mask,
-                *(float(x) for x in pos), *(float(x) for x in vel), *(float(x) for x in acc),
-                0.0, 0.0))
+            link = self._link
+            if link is None:
+                return
+            try:
+                # the bytes pymavlink would send, packed without a message object (mavhub.send_packed)
+                sent = mavhub.send_packed(link, mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED, SP_CRC_EXTRA,
+                                          SP_STRUCT.pack(ms, *(float(x) for x in pos), *(float(x) for x in vel),
+                                                         *(float(x) for x in acc), 0.0, 0.0, mask,
+                                                         self.sysid or 0, self.compid or 0,
+                                                         mavlink.MAV_FRAME_LOCAL_NED))
+            except Exception:
+                self._on_link_lost(link)
+                sent = True
+            if not sent:
+                self._send(mavlink.MAVLink_set_position_target_local_ned_message(
+                    ms, self.sysid or 0, self.compid or 0, mavlink.MAV_FRAME_LOCAL_NED, mask,
+                    *(float(x) for x in pos), *(float(x) for x in vel), *(float(x) for x in acc),
+                    0.0, 0.0))
             self._last_sp_send = time.monotonic()
 
     # ================================================================ start sequences
