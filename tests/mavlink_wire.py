@@ -3,7 +3,7 @@
 ``capture(mode, signing)`` runs a short lockstep flight (built-in vehicle over UDP, through the sniffer):
 start, 12 acceleration commands each followed by a step, a hold, 3 steps.  Every agent->vehicle frame
 is kept as hex with only what a clock decides masked: the sequence byte, the CRC, the signature's
-timestamp and hash, and time_boot_ms of SET_POSITION_TARGET_LOCAL_NED; the confirmation byte of
+link id, timestamp and hash, and time_boot_ms of SET_POSITION_TARGET_LOCAL_NED; the confirmation byte of
 COMMAND_LONG is masked too (a retry under load), and MAV_CMD_USER_1's param2 (the step number,
 which counts the bring-up's steps).  HEARTBEATs (1 Hz on the wall clock) are reported
 apart as the set of their normalised frames.  Bring-up: consecutive repeats collapsed and the lockstep
@@ -27,8 +27,8 @@ def normalise(buf: bytes, mask_vel: bool = False) -> str:
         b[4] = 0
         end = hl + plen
         b[end:end + 2] = b"\0\0"
-        if flags & 1:
-            b[end + 3:end + 15] = bytes(12)          # signature timestamp + hash (link id kept)
+        if flags & 1:                                 # signature: link id (pymavlink numbers the links
+            b[end + 2:end + 15] = bytes(13)          # of a process in set-up order), timestamp, hash
         if msgid == SP_LOCAL:
             b[hl:hl + min(4, plen)] = bytes(min(4, plen))
             if mask_vel and plen >= 28:              # velaccel: v_ref starts at the measured velocity
