@@ -151,11 +151,11 @@ def test_p21_dual_warm_start_skips_step0():
 
 
 def test_p21_dual_derivatives():
-    """_NCDual: gradient (-p, |c|^2) and the Hessian of -phi_W (with the Woodbury term of the quadratic
+    """NCDual: gradient (-p, |c|^2) and the Hessian of -phi_W (with the Woodbury term of the quadratic
     SNR rows) match finite differences of phi_W."""
     u, H, G = instance(5, 8, 7)
     d = problem._prepare(u, H, G, SIGMA2, 1e5, 1.0, DownlinkConfig(power_form="normalised"))
-    du = p21_dual._NCDual(d, d.Hs.conj().T @ d.Hs)
+    du = p21_dual.NCDual(d, d.Hs.conj().T @ d.Hs)
     rng = np.random.default_rng(0)
     z = 1e-2 + np.abs(rng.standard_normal(d.Nt + 3)) * 1e-2
     z[d.Nt:] *= 1e-3
@@ -163,7 +163,7 @@ def test_p21_dual_derivatives():
     assert ev is not None
 
     def phi(z):
-        return p21_dual._nc_phi(d, du.evaluate(z, hess=False))
+        return du.phi(du.evaluate(z, hess=False))
 
     def grad(z):
         return du.evaluate(z)["grad"]
@@ -411,16 +411,16 @@ def test_normalised_mapping_recovers_u():
 def test_p21_dual_point_with_an_invalid_bound_falls_back_to_sca(monkeypatch):
     """A 'dual value' above a feasible objective (negative gap) certifies nothing: the SCA decides."""
     fake_point = (np.zeros((2, 2)), np.zeros(2), 1.0)
-    monkeypatch.setattr(p21_dual, "_nc_ipm", lambda *a, **k: (*fake_point, dl.IPMInfo(z=None, tau=0.0, gap=-0.5,
+    monkeypatch.setattr(p21_dual, "nc_ipm", lambda *a, **k: (*fake_point, dl.IPMInfo(z=None, tau=0.0, gap=-0.5,
                                                                                        iters=3, evals=3, f=1.0)))
     monkeypatch.setattr(p21_dual, "p21_objective", lambda *a, **k: 0.5)
     info = dl.SolveInfo()
-    assert p21_dual._p21_attempt(None, None, None, [1.0], info) is None and info.method == "sca"
+    assert p21_dual.p21_attempt(None, None, None, [1.0], info) is None and info.method == "sca"
     # the same point with a valid, closed gap is accepted
-    monkeypatch.setattr(p21_dual, "_nc_ipm", lambda *a, **k: (*fake_point, dl.IPMInfo(z=None, tau=0.0, gap=1e-8,
+    monkeypatch.setattr(p21_dual, "nc_ipm", lambda *a, **k: (*fake_point, dl.IPMInfo(z=None, tau=0.0, gap=1e-8,
                                                                                        iters=3, evals=3, f=1.0)))
     info = dl.SolveInfo()
-    assert p21_dual._p21_attempt(None, None, None, [1.0], info) is not None and info.method == "p21-dual"
+    assert p21_dual.p21_attempt(None, None, None, [1.0], info) is not None and info.method == "p21-dual"
 
 
 def test_sym3_max_eig_matches_eigvalsh():

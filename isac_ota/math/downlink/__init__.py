@@ -14,11 +14,11 @@ One method per module (cvxpy's solver interface is the model):
 | ``options`` | ``SolverOptions`` (frozen: the P2-1 dual, Anderson, slot relaxations, the clock) |
 | ``problem`` | the scaled problem (``_Data``, ``_prepare``), rank-one G, the cap (``snr_cap``), objective / power / SNR rows, ``Run`` (one solve's state) |
 | ``linalg`` | LAPACK handles, Hermitian PD inverse, 3 x 3 closed forms, the interior-point step |
-| ``ipm`` | the Mehrotra loop on the simplex shared by the SNR-free duals (``free_ipm``, ``relax_ipm``) |
+| ``ipm`` | the Mehrotra loops: on the simplex (``simplex_ipm``: ``free_ipm``, ``relax_ipm``), of the P2-1 duals (``p21_ipm``: ``nc_ipm``, ``slot_ipm``) |
 | ``starts`` | feasible starts: generic initial point, steered SNR-free optimum, last period's point |
 | ``reference_cvxpy`` | P2-2 for cvxpy / CLARABEL, in W (row forms) and in X = W us^T (per-slot) |
 | ``p22_dual`` | row forms: P2-2's dual and its IPM, the SNR-free problem, the Anderson SCA |
-| ``p21_dual`` | row forms: P2-1's own dual and its IPM (certified optimum or the SCA fallback) |
+| ``p21_dual`` | row forms: P2-1's own dual (``NCDual``), ``nc_ipm``, ``p21_attempt`` (certified optimum or the SCA fallback) |
 | ``slot`` | per-slot: the reduction to X (``SlotData``), the real-time iteration budget |
 | ``slot_p21`` | per-slot: P2-1's dual IPM (``slot_ipm``) |
 | ``slot_p22`` | per-slot: SNR-free dual (``free_ipm``), P2-2's dual (``p22_ipm``), the SCA (``fast_sca``) |

@@ -1,19 +1,21 @@
-"""The interior-point loop shared by the SNR-free duals: maximise a concave phi(mu) over the simplex
+"""The interior-point loops shared by the duals.  ``simplex_ipm``: the SNR-free duals; ``p21_ipm``: the
+two P2-1 duals (``p21_dual.NCDual`` row forms, ``slot.SlotData`` per slot).
+
+``simplex_ipm``: maximise a concave phi(mu) over the simplex
 {mu >= 0, sum(mu) = nu0} by Mehrotra's predictor-corrector (``slot_p22.free_ipm``: 3 Nt multipliers;
 ``slot_relax.relax_ipm``: S Nt).  The gradient of -phi is -p (the power rows at x*(mu)), its Hessian H;
 x*(mu) is primal feasible with a = max p, so the gap nu0 a - mu.p is exact.
 
-The P2-2 / P2-1 duals (``p22_dual._dual_ipm``, ``slot_p22.p22_ipm``, ``p21_dual._nc_ipm``,
-``slot_p21.slot_ipm``) keep their own loops: they add SNR rows, primal repair, a v-row slack and
-line searches that differ between the row forms and the per-slot form."""
+The P2-2 duals (``p22_dual._dual_ipm``, ``slot_p22.p22_ipm``) keep their own loops."""
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
-from isac_ota.math.downlink.linalg import _dpotrf, _dpotrs, _max_step_all
+from isac_ota.math.downlink.linalg import _dpotrf, _dpotrs, _herm_upper, _max_step_all, _potri
 
 
 def simplex_ipm(evaluate: Callable[[np.ndarray], dict | None], z: np.ndarray, ev: dict, nu0: float, tol: float,
@@ -73,3 +75,237 @@ def simplex_ipm(evaluate: Callable[[np.ndarray], dict | None], z: np.ndarray, ev
         note(clock() - t_it)
     assert best is not None          # set on the first iteration
     return best, it, interrupted
+
+
+class P21Dual(Protocol):
+    """What ``p21_ipm`` needs of a P2-1 dual (``p21_dual.NCDual`` on the row forms, ``slot.SlotData``
+    per slot).  Multipliers z = (mu (P power rows), lam (3 SNR rows)), E^T z = nu0; ``rep`` power rows
+    per antenna (1 row form, 3 per slot: the v-row's antenna terms are repeated that often); ``point``
+    the key of the primal W / X in an evaluation."""
+    P: int
+    E: np.ndarray
+    rep: int
+    point: str
+    margin: float
+
+    def domain(self, z: np.ndarray) -> dict | None: ...
+    def complete(self, dm: dict, hess: bool = True) -> dict | None: ...
+    def hessian(self, out: dict) -> dict: ...
+    def phi(self, ev: dict) -> float: ...
+    def steer(self, X: np.ndarray, v: np.ndarray) -> tuple: ...
+    def objective(self, X: np.ndarray, v: np.ndarray, a: float) -> float: ...
+
+
+class Budget:
+    """The clock of one P2-1 dual solve: no deadline by default (every check passes, the clock is
+    never read).  ``begin`` before the start, ``start_fits`` per start shrink, ``tick`` at an
+    iteration's top (its time for ``note``), ``expired`` before an iteration, ``trial_fits`` per
+    line-search trial."""
+
+    def begin(self) -> bool:
+        return True
+
+    def start_fits(self) -> bool:
+        return True
+
+    def tick(self) -> float:
+        return 0.0
+
+    def expired(self) -> bool:
+        return False
+
+    def trial_fits(self) -> bool:
+        return True
+
+    def note(self, t0: float) -> None:
+        return None
+
+
+def _rep(x: np.ndarray, k: int) -> np.ndarray:
+    return x if k == 1 else np.repeat(x, k)
+
+
+def p21_ipm(dual: P21Dual, d: Any, z0, tau0, tol: float, max_iter: int, budget: Budget, m0: float, blow_at: float,
+            gv_hess_at: float, accept: float | None = None):
+    """Maximise a P2-1 dual by a primal-dual (Mehrotra) interior-point method (derivation: docs/model.md,
+    "P2-1 through its own dual", "Per-slot reduction").
+
+    Minimise F0 = -phi_W(z) s.t. z >= 0 (slacks s), E^T z = nu0 (multiplier y, = a at the solution) and
+    the v-domain row gv(z) = 1/(b^H Kv^-1 b) - sum(lam) >= 0 (concave; multiplier tau = |b^H v|^2).
+    The primal point: x*(z), v = sqrt(tau) Kv^-1 b / (b^H Kv^-1 b), a = max power row; steered onto
+    the true SNR if a row is short (``dual.steer``); the stop is the CERTIFIED relative duality gap
+    f(x) - phi(z) <= tol f (phi(z) lower-bounds P2-1 at every dual-feasible z).  ``m0``: start off the
+    domain edge; ``blow_at``: line-search cut of a blowing-up x*(z); ``gv_hess_at``: tau level above
+    which the v row's curvature enters the Newton matrix; ``accept``: when given and the gap is above
+    it at the end, the last iterate steered onto the SNR is a candidate too.  Returns None (no start or
+    no point) or (best = (x, v, a, f, z, tau), phib, iterations, evaluations, interrupted)."""
+    Nt, P, rep = d.Nt, dual.P, dual.rep
+    n = P + 3
+    E = dual.E
+    nu0 = d.nu
+    zu = np.concatenate([np.full(P, nu0 / P), np.full(3, nu0 / (max(d.q, 1e-300) * P))])
+    zu[:P] = (nu0 + d.q * zu[P:].sum()) / P
+    z = np.maximum(np.asarray(z0, float), 0.0) if z0 is not None and len(z0) == n else zu.copy()
+    z = 0.95 * z + 0.05 * zu
+    z[:P] *= (nu0 + d.q * float(z[P:].sum())) / float(z[:P].sum())   # E^T z = nu0, mu > 0
+    if not budget.begin():
+        return None
+    t_it = budget.tick()
+    ev = dual.domain(z)
+    k = 0
+    while (ev is None or dual.margin > m0) and k < 30:
+        # outside the domain or hugging its edge (e.g. last period's multipliers on this period's
+        # channel): shrink lam by the margin (beta lam_max(L M L) < 1 and sum(lam) b^H Kv^-1 b < 1),
+        # rebalance mu
+        if not budget.start_fits():
+            return None
+        z[P:] *= min(0.9, m0 / max(getattr(dual, "margin", 2.0), 1e-300))
+        z[:P] *= (nu0 + d.q * float(z[P:].sum())) / float(z[:P].sum())
+        ev = dual.domain(z)       # the domain test only; the minimiser once the start is chosen
+        k += 1
+    if ev is not None:
+        ev = dual.complete(ev)
+    if ev is None:
+        return None
+    if k == 0:
+        budget.note(t_it)
+
+    def gv_parts(ev, z):
+        ay = np.abs(ev["y"]) ** 2
+        fv = ev["fv"]
+        return 1.0 / fv - float(z[P:].sum()), np.concatenate([_rep(ay / fv ** 2, rep), -np.ones(3)])
+
+    def gv_hess(ev):
+        fv, yv = ev["fv"], ev["y"]
+        ay = np.abs(yv) ** 2
+        Xv, _ = _potri(ev["cv"], lower=False, overwrite_c=False)
+        Xv = _herm_upper(Xv)
+        Hf = 2 * np.real(np.conj(yv)[:, None] * Xv * yv[None, :])
+        Hm = 2 * np.outer(ay, ay) / fv ** 3 - Hf / fv ** 2
+        Hg = np.zeros((n, n))
+        Hg[:P, :P] = Hm if rep == 1 else np.repeat(np.repeat(Hm, rep, axis=0), rep, axis=1)
+        return Hg
+
+    def steered(ev, z, tau, best):
+        vv = math.sqrt(max(tau, 0.0)) * ev["y"] / ev["fv"]
+        cand = dual.steer(ev[dual.point], vv)
+        if cand[0] is not None:
+            fp = dual.objective(*cand)
+            if best is None or fp < best[3]:
+                best = (cand[0], cand[1], cand[2], fp, z.copy(), tau)
+        return best
+
+    a = float(np.max(ev["p"]))
+    y = a
+    gval, ggrad = gv_parts(ev, z)
+    tau = 1e-6 * nu0 * a / max(gval, 1e-300) if not tau0 else 0.95 * tau0 + 1e-6 * nu0 * a / max(gval, 1e-300)
+    s = y * E + ev["grad"] - tau * ggrad
+    s = np.maximum(s, 1e-3 * max(abs(y), 1e-300) * np.abs(E))
+    best = None
+    phib = -np.inf
+    it = 0
+    n_eval = 1
+    blow = 0
+    sg = gval
+    interrupted = False
+    for it in range(1, max_iter + 1):
+        t_it = budget.tick()
+        if budget.expired():
+            interrupted = True
+            # the current iterate steered onto the SNR: usually far better than the start points
+            best = steered(ev, z, tau, best)
+            break
+        gval, ggrad = gv_parts(ev, z)
+        rg = gval - sg           # the v row gv(z) = sg, sg > 0, is a residual of the Newton system
+        vv = math.sqrt(max(tau, 0.0)) * ev["y"] / ev["fv"]
+        X = ev[dual.point]
+        pw = ev["p"] + _rep(np.abs(vv) ** 2, rep)
+        ap = float(np.max(pw))
+        feas = np.min(ev["l"] + abs(np.vdot(d.b, vv)) ** 2) >= d.q * ap * (1 + 1e-9)
+        compl = float(z @ s) + tau * sg
+        cand = None
+        near = compl <= 1e2 * tol * nu0 * max(abs(y), ap) or it == max_iter
+        if (near or feas) and (gval >= 0 or best is not None):
+            # gv < 0: v^H Z v >= gv ||v||^2 >= gv Nt a_max with a_max = f_best / nu (any point better
+            # than the best one has nu a <= f), so the bound stays valid
+            ev["phi"] = dual.phi(ev) + (min(gval, 0.0) * Nt * best[3] / nu0 if gval < 0 and best is not None else 0.0)
+            phib = max(phib, ev["phi"])
+        if feas:
+            cand = (X, vv, ap)
+        elif near:
+            # near the optimum (complementarity small): the steered point certifies the gap
+            cand = dual.steer(X, vv)
+            if cand[0] is None:
+                cand = None
+        if cand is not None:
+            fp = dual.objective(*cand)
+            if best is None or fp < best[3]:
+                best = (cand[0], cand[1], cand[2], fp, z.copy(), tau)
+        if best is not None and best[3] - phib <= tol * abs(best[3]):
+            break
+        # the W-domain boundary (beta lam_max(L M L) -> 1; x*(z) blows up, a >> y): the P2-1 dual
+        # does not close its gap there (seen as a stall); give up early, the SCA takes over
+        blow = blow + 1 if (ap > 5 * abs(y) and getattr(dual, "margin", 0.0) > 0.999) else 0
+        if blow >= 3:
+            break
+        # residuals
+        r1 = ev["grad"] - s - tau * ggrad + y * E
+        mu_c = (float(z @ s) + tau * sg) / (n + 1)
+        H0 = ev["H"] - tau * gv_hess(ev) if tau > gv_hess_at * nu0 * abs(y) else ev["H"]
+        Mx = H0 + np.diag(s / z) + (tau / sg) * np.outer(ggrad, ggrad)
+        L, info = _dpotrf(Mx, lower=True, clean=False, overwrite_a=True)
+        if info != 0:
+            break
+        Mi_E = _dpotrs(L, E, lower=True)[0]
+        EMiE = float(E @ Mi_E)
+
+        def solve(rz, rt):
+            # rz = target z*s - (z s) terms; rt = target tau*sg - tau sg; the v row linearised,
+            # gv + ggrad dz = sg + dsg
+            rhs = -r1 + rz / z + ggrad * ((rt - tau * rg) / sg)
+            Mi = _dpotrs(L, rhs, lower=True)[0]
+            dy = float(E @ Mi) / EMiE
+            dz = Mi - dy * Mi_E
+            ds = (rz - s * dz) / z
+            dsg = rg + float(ggrad @ dz)
+            dtau = (rt - tau * dsg) / sg
+            return dz, ds, dtau, dy, dsg
+
+        dz, ds, dtau, dy, dsg = solve(-z * s, -tau * sg)
+        ts, dts = np.array([tau, sg]), np.array([dtau, dsg])
+        al = min(1.0, _max_step_all((z, dz), (s, ds), (ts, dts)))
+        mu_aff = (float((z + al * dz) @ (s + al * ds)) + (tau + al * dtau) * (sg + al * dsg)) / (n + 1)
+        sigma = min(1.0, (mu_aff / mu_c) ** 3) if mu_c > 0 else 0.0
+        dz, ds, dtau, dy, dsg = solve(sigma * mu_c - z * s - dz * ds, sigma * mu_c - tau * sg - dtau * dsg)
+        ts, dts = np.array([tau, sg]), np.array([dtau, dsg])
+        alpha = min(1.0, 0.99 * _max_step_all((z, dz), (s, ds), (ts, dts)))
+        en = None
+        for _ in range(30):
+            if not budget.trial_fits():      # a trial point costs about half an iteration
+                interrupted = True
+                break
+            zn = z + alpha * dz
+            zn[:P] += (nu0 - float(E @ zn)) / P
+            if np.min(zn) > 0:
+                dm = dual.domain(zn)      # a rejected trial costs two factorisations only
+                n_eval += 1
+                if dm is not None:
+                    en = dual.complete(dm, hess=False)
+                    # x*(z) blowing up (z running into the W-domain edge, where phi -> -inf): shorter step
+                    if en is not None and (float(np.max(en["p"])) <= blow_at * max(abs(y + alpha * dy), ap) or alpha < 1e-3):
+                        en = dual.hessian(en)     # only for the accepted trial
+                        break
+                en = None
+            alpha *= 0.5
+        if en is None:
+            break
+        z, s, tau, y, ev = zn, s + alpha * ds, tau + alpha * dtau, y + alpha * dy, en
+        sg += alpha * dsg
+        budget.note(t_it)
+    if accept is not None and (best is None or best[3] - phib > accept * abs(best[3])):
+        # no certificate (typically the dual optimum on the W-domain edge, where Q is singular): the
+        # last iterate steered onto the SNR is a feasible candidate too
+        best = steered(ev, z, tau, best)
+    if best is None:
+        return None
+    return best, phib, it, n_eval, interrupted

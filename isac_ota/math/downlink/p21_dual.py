@@ -1,15 +1,13 @@
-"""P2-1 itself through its Lagrange dual (row power forms, the TRUE quadratic SNR rows): ``_NCDual``
-(Nt power multipliers, 3 SNR multipliers), maximised by ``_nc_ipm`` (Mehrotra, the v-domain row
-carried with a slack); a closed gap certifies a global optimum (``_p21_attempt``), else the SCA runs.
+"""P2-1 itself through its Lagrange dual (row power forms, the TRUE quadratic SNR rows): ``NCDual``
+(Nt power multipliers, 3 SNR multipliers), maximised by ``nc_ipm`` (Mehrotra, the v-domain row
+carried with a slack); a closed gap certifies a global optimum (``p21_attempt``), else the SCA runs.
 Derivation: docs/model.md "The downlink solver: derivations", "P2-1 through its own dual"."""
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
-from isac_ota.math.downlink.linalg import (_dpotrf, _dpotrs, _herm_upper, _inv3, _max_step_all, _potrf, _potri,
-                                           _potrs_c, _sym3_max_eig)
+from isac_ota.math.downlink.ipm import Budget, p21_ipm
+from isac_ota.math.downlink.linalg import _herm_upper, _inv3, _potrf, _potri, _potrs_c, _sym3_max_eig
 from isac_ota.math.downlink.problem import Run, _Data, _objective, p21_objective
 from isac_ota.math.downlink.result import IPMInfo, Method, SolveInfo
 from isac_ota.math.downlink.starts import _steer_point
@@ -29,7 +27,7 @@ _BLOW = 1.5
 _GV_HESS = 1e-3
 
 
-class _NCDual:
+class NCDual:
     """Lagrange dual of P2-1 itself (row power forms).  Multipliers z = (mu (Nt), lam (3)) >= 0 with
     E^T z = nu0 (stationarity in a).  For fixed z the Lagrangian in W,
 
@@ -42,9 +40,14 @@ class _NCDual:
     Z = A + diag mu - (sum lam) b b^H >= 0: the dual is  max phi_W(z)  s.t. z >= 0, E^T z = nu0, Z >= 0,
     a concave maximisation whose value lower-bounds P2-1 at every dual-feasible z (weak duality)."""
 
+    rep = 1           # one power row per antenna
+    point = "W"       # the primal in an evaluation
+    margin: float     # the domain margin of the last ``domain`` call (set there)
+
     def __init__(self, d: _Data, A):
         self.d, self.A = d, A
         self.Nt, self.N = d.Nt, d.N
+        self.P = d.Nt
         self.E = np.concatenate([np.ones(d.Nt), -d.q * np.ones(3)])
         self.NA = d.N * A
         self.NHH = d.N * d.Hs.conj().T
@@ -88,7 +91,7 @@ class _NCDual:
         if not fv > 0:
             return None
         # the v row gv = 1/fv - sum(lam) may be < 0 here: the IPM carries it with a slack, and
-        # ``_nc_phi`` bounds the v part then (no line-search cut-backs at the concave v-domain edge)
+        # ``phi`` bounds the v part then (no line-search cut-backs at the concave v-domain edge)
         return dict(cK=cK, Xb=Xb, beta=beta, cv=cv, y=y, fv=fv, g=g, z=z)
 
     def evaluate(self, z, hess=True):
@@ -151,189 +154,52 @@ class _NCDual:
         return out
 
 
-def _nc_phi(d: _Data, ev) -> float:
-    """phi(z) = L(x*(z), z): the dual value, a lower bound on the (scaled) P2-1 optimum."""
-    z = ev["z"]
-    R = d.Hs @ ev["W"]
-    R[np.diag_indices(d.N)] -= 1.0
-    return float(d.N * np.vdot(R, R).real) + float(z[:d.Nt] @ ev["p"]) - float(z[d.Nt:] @ ev["l"])
+    def phi(self, ev) -> float:
+        """phi(z) = L(x*(z), z): the dual value, a lower bound on the (scaled) P2-1 optimum."""
+        d = self.d
+        z = ev["z"]
+        R = d.Hs @ ev["W"]
+        R[np.diag_indices(d.N)] -= 1.0
+        return float(d.N * np.vdot(R, R).real) + float(z[:d.Nt] @ ev["p"]) - float(z[d.Nt:] @ ev["l"])
+
+    def steer(self, W, v):
+        """(W, v) steered onto the true SNR (``starts._steer_point``)."""
+        return _steer_point(self.d, W, v)
+
+    def objective(self, W, v, a) -> float:
+        return _objective(self.d, W, v, a)
 
 
-def _nc_ipm(d: _Data, run: Run, z0, tol=1e-7, max_iter=80, tau0=None):
-    """Maximise the P2-1 dual (``_NCDual``) by a primal-dual (Mehrotra) interior-point method.
-
-    Minimise F0 = -phi_W(z) s.t. z >= 0 (slacks s), E^T z = nu0 (multiplier y, = a at the solution) and
-    the v-domain row gv(z) = 1/(b^H Kv^-1 b) - sum(lam) >= 0 (concave; multiplier tau = |b^H v|^2).
-    The primal point: W = W*(z), v = sqrt(tau) Kv^-1 b / (b^H Kv^-1 b), a = max power row; steered onto
-    the true SNR if a row is short (``_steer_point``); the stop is the CERTIFIED relative duality gap
-    f(x) - phi(z) <= tol f (phi(z) lower-bounds P2-1 at every dual-feasible z).  Returns
-    (W, v, a, info) or None."""
-    dual = _NCDual(d, run.gram(d))
+def nc_ipm(d: _Data, run: Run, z0, tol=1e-7, max_iter=80, tau0=None):
+    """Maximise the P2-1 dual (``NCDual``) by ``ipm.p21_ipm`` (the stop at ``run.deadline`` sets
+    ``run.expired``).  Returns (W, v, a, info) or None."""
+    dual = NCDual(d, run.gram(d))
     if dual.Mh is None:
         return None
-    Nt = d.Nt
-    n = Nt + 3
-    E = dual.E
-    nu0 = d.nu
-    zu = np.concatenate([np.full(Nt, nu0 / Nt), np.full(3, nu0 / (max(d.q, 1e-300) * Nt))])
-    zu[:Nt] = (nu0 + d.q * zu[Nt:].sum()) / Nt
-    z = np.maximum(np.asarray(z0, float), 0.0) if z0 is not None and len(z0) == n else zu.copy()
-    z = 0.95 * z + 0.05 * zu
-    z[:Nt] *= (nu0 + d.q * float(z[Nt:].sum())) / float(z[:Nt].sum())   # E^T z = nu0, mu > 0
-    ev = dual.domain(z)
-    k = 0
-    while (ev is None or dual.margin > _M0) and k < 30:
-        # outside the domain or hugging its edge (e.g. last period's multipliers on this period's
-        # channel): shrink lam by the margin (beta lam_max(L M L) < 1 and sum(lam) b^H Kv^-1 b < 1),
-        # rebalance mu
-        z[Nt:] *= min(0.9, _M0 / max(getattr(dual, "margin", 2.0), 1e-300))
-        z[:Nt] *= (nu0 + d.q * float(z[Nt:].sum())) / float(z[:Nt].sum())
-        ev = dual.domain(z)       # the domain test only; the minimiser once the start is chosen
-        k += 1
-    if ev is not None:
-        ev = dual.complete(ev)
-    if ev is None:
+    res = p21_ipm(dual, d, z0, tau0, tol, max_iter, _Deadline(run), _M0, _BLOW, _GV_HESS)
+    if res is None:
         return None
-
-    def gv_parts(ev):
-        fv, yv = ev["fv"], ev["y"]
-        ay = np.abs(yv) ** 2
-        gval = 1.0 / fv - float(z[Nt:].sum())
-        grad = np.concatenate([ay / fv ** 2, -np.ones(3)])
-        return gval, grad
-
-    def gv_hess(ev):
-        fv, yv = ev["fv"], ev["y"]
-        ay = np.abs(yv) ** 2
-        Xv, _ = _potri(ev["cv"], lower=False, overwrite_c=False)
-        Xv = _herm_upper(Xv)
-        Hf = 2 * np.real(np.conj(yv)[:, None] * Xv * yv[None, :])
-        Hm = 2 * np.outer(ay, ay) / fv ** 3 - Hf / fv ** 2
-        Hg = np.zeros((n, n))
-        Hg[:Nt, :Nt] = Hm
-        return Hg
-
-    a = float(np.max(ev["p"]))
-    y = a
-    gval, ggrad = gv_parts(ev)
-    tau = 1e-6 * nu0 * a / max(gval, 1e-300) if not tau0 else 0.95 * tau0 + 1e-6 * nu0 * a / max(gval, 1e-300)
-    s = y * E + ev["grad"] - tau * ggrad
-    s = np.maximum(s, 1e-3 * max(abs(y), 1e-300) * np.abs(E))
-    best = None
-    phib = -np.inf
-    it = 0
-    n_eval = 1
-    blow = 0
-    sg = gval
-    deadline = run.deadline
-    clock = run.opts.clock
-    for it in range(1, max_iter + 1):
-        if deadline is not None and clock() >= deadline:
-            run.expired = True
-            # the current iterate steered onto the SNR: usually far better than the start points
-            vv = math.sqrt(max(tau, 0.0)) * ev["y"] / ev["fv"]
-            cand = _steer_point(d, ev["W"], vv)
-            if cand[0] is not None:
-                fp = _objective(d, *cand)
-                if best is None or fp < best[3]:
-                    best = (cand[0], cand[1], cand[2], fp, z.copy(), tau)
-            break
-        gval, ggrad = gv_parts(ev)
-        rg = gval - sg           # the v row gv(z) = sg, sg > 0, is a residual of the Newton system
-        vv = math.sqrt(max(tau, 0.0)) * ev["y"] / ev["fv"]
-        W = ev["W"]
-        pw = ev["p"] + np.abs(vv) ** 2
-        ap = float(np.max(pw))
-        feas = np.min(ev["l"] + abs(np.vdot(d.b, vv)) ** 2) >= d.q * ap * (1 + 1e-9)
-        compl = float(z @ s) + tau * sg
-        cand = None
-        near = compl <= 1e2 * tol * nu0 * max(abs(y), ap) or it == max_iter
-        if (near or feas) and (gval >= 0 or best is not None):
-            # gv < 0: v^H Z v >= gv ||v||^2 >= gv Nt a_max with a_max = f_best / nu (any point better
-            # than the best one has nu a <= f), so the bound stays valid
-            ev["phi"] = _nc_phi(d, ev) + (min(gval, 0.0) * Nt * best[3] / nu0 if gval < 0 and best is not None else 0.0)
-            phib = max(phib, ev["phi"])
-        if feas:
-            cand = (W, vv, ap)
-        elif near:
-            # near the optimum (complementarity small): the steered point certifies the gap
-            cand = _steer_point(d, W, vv)
-            if cand[0] is None:
-                cand = None
-        if cand is not None:
-            fp = _objective(d, *cand)
-            if best is None or fp < best[3]:
-                best = (cand[0], cand[1], cand[2], fp, z.copy(), tau)
-        if best is not None and best[3] - phib <= tol * abs(best[3]):
-            break
-        # the W-domain boundary (beta lam_max(L M L) -> 1; x*(z) blows up, a >> y): the P2-1 dual
-        # does not close its gap there (seen as a stall); give up early, the SCA takes over
-        # (replay of a 300-period 60 dB trajectory: 3 iterations with a > 5 y on the edge flag 116 of the
-        # 147 attempts that never close, at iteration ~19 instead of ~28, and 3 of 232 that do)
-        blow = blow + 1 if (ap > 5 * abs(y) and getattr(dual, "margin", 0.0) > 0.999) else 0
-        if blow >= 3:
-            break
-        # residuals
-        r1 = ev["grad"] - s - tau * ggrad + y * E
-        mu_c = (float(z @ s) + tau * sg) / (n + 1)
-        H0 = ev["H"] - tau * gv_hess(ev) if tau > _GV_HESS * nu0 * abs(y) else ev["H"]
-        Mx = H0 + np.diag(s / z) + (tau / sg) * np.outer(ggrad, ggrad)
-        L, info = _dpotrf(Mx, lower=True, clean=False, overwrite_a=True)
-        if info != 0:
-            break
-        Mi_E = _dpotrs(L, E, lower=True)[0]
-        EMiE = float(E @ Mi_E)
-
-        def solve(rz, rt):
-            # rz = target z*s - (z s) terms; rt = target tau*sg - tau sg; the v row linearised,
-            # gv + ggrad dz = sg + dsg
-            rhs = -r1 + rz / z + ggrad * ((rt - tau * rg) / sg)
-            Mi = _dpotrs(L, rhs, lower=True)[0]
-            dy = float(E @ Mi) / EMiE
-            dz = Mi - dy * Mi_E
-            ds = (rz - s * dz) / z
-            dsg = rg + float(ggrad @ dz)
-            dtau = (rt - tau * dsg) / sg
-            return dz, ds, dtau, dy, dsg
-
-        dz, ds, dtau, dy, dsg = solve(-z * s, -tau * sg)
-        ts, dts = np.array([tau, sg]), np.array([dtau, dsg])
-        al = min(1.0, _max_step_all((z, dz), (s, ds), (ts, dts)))
-        mu_aff = (float((z + al * dz) @ (s + al * ds)) + (tau + al * dtau) * (sg + al * dsg)) / (n + 1)
-        sigma = min(1.0, (mu_aff / mu_c) ** 3) if mu_c > 0 else 0.0
-        dz, ds, dtau, dy, dsg = solve(sigma * mu_c - z * s - dz * ds, sigma * mu_c - tau * sg - dtau * dsg)
-        ts, dts = np.array([tau, sg]), np.array([dtau, dsg])
-        alpha = min(1.0, 0.99 * _max_step_all((z, dz), (s, ds), (ts, dts)))
-        en = None
-        for _ in range(30):
-            zn = z + alpha * dz
-            zn[:Nt] += (nu0 - float(E @ zn)) / Nt
-            if np.min(zn) > 0:
-                dm = dual.domain(zn)      # a rejected trial costs two factorisations only
-                n_eval += 1
-                if dm is not None:
-                    en = dual.complete(dm, hess=False)
-                    # x*(z) blowing up (z running into the W-domain edge, where phi -> -inf): shorter step
-                    if en is not None and (float(np.max(en["p"])) <= _BLOW * max(abs(y + alpha * dy), ap) or alpha < 1e-3):
-                        en = dual.hessian(en)     # only for the accepted trial
-                        break
-                en = None
-            alpha *= 0.5
-        if en is None:
-            break
-        z, s, tau, y, ev = zn, s + alpha * ds, tau + alpha * dtau, y + alpha * dy, en
-        sg += alpha * dsg
-    if best is None:
-        return None
-    Wb, vb, ab, fb, zb, taub = best
+    (Wb, vb, ab, fb, zb, taub), phib, it, n_eval, interrupted = res
+    if interrupted:
+        run.expired = True
     return Wb, vb, ab, IPMInfo(z=zb, tau=taub, gap=(fb - phib) / abs(fb), iters=it, evals=n_eval, f=fb)
 
 
-def _p21_attempt(d: _Data, run: Run, z0, hist, info: SolveInfo, tau0=None):
-    """Solve P2-1 through its own dual (``_nc_ipm``); accept the point when its certified relative gap
+class _Deadline(Budget):
+    """The row forms' clock: an iteration starts while ``run.deadline`` has not passed."""
+
+    def __init__(self, run: Run):
+        self.deadline, self.clock = run.deadline, run.opts.clock
+
+    def expired(self) -> bool:
+        return self.deadline is not None and self.clock() >= self.deadline
+
+
+def p21_attempt(d: _Data, run: Run, z0, hist, info: SolveInfo, tau0=None):
+    """Solve P2-1 through its own dual (``nc_ipm``); accept the point when its certified relative gap
     is <= _P21_ACCEPT and it does not raise the history.  Returns (W, v, a) or None (SCA fallback; the
     multipliers found are kept for the warm start either way)."""
-    res = _nc_ipm(d, run, z0, tol=_P21_TOL, tau0=tau0)
+    res = nc_ipm(d, run, z0, tol=_P21_TOL, tau0=tau0)
     if res is None:
         info.method = Method.SCA        # the SCA fallback runs
         return None

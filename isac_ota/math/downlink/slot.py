@@ -1,6 +1,6 @@
 """The per-slot power form (``power_form='per-slot'``): the exact reduction of P2-1 to the slot
 transmissions X = W us^T (``SlotData``: objective, power and SNR rows, steering, the dual's
-evaluation in A's eigenbasis) and the real-time iteration budget (``_fits``).  Derivation:
+evaluation in A's eigenbasis) and the real-time iteration budget (``_fits``, ``SlotBudget``).  Derivation:
 docs/model.md "The downlink solver: derivations", "Per-slot reduction"."""
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import time
 import numpy as np
 import scipy.linalg as sla
 
+from isac_ota.math.downlink.ipm import Budget
 from isac_ota.math.downlink.linalg import _herm_upper, _potrf, _potri, _potrs_c
 
 _TOL = 1e-7           # stop: certified relative duality gap
@@ -37,8 +38,39 @@ def _fits(deadline, P, n_iter: float = 1.0, clock=time.perf_counter) -> bool:
     return clock() + _SAFETY * n_iter * _ITER_S.get(P, 0.0) <= deadline
 
 
+class SlotBudget(Budget):
+    """A per-slot IPM's clock: the next iteration (a start shrink or a line-search trial: half of one)
+    must fit before ``deadline`` by the per-size estimate (``_fits``); each iteration's time feeds it
+    (``_note_iter``)."""
+
+    def __init__(self, deadline, P, clock=time.perf_counter):
+        self.deadline, self.P, self.clock = deadline, P, clock
+
+    def begin(self) -> bool:
+        return _fits(self.deadline, self.P, clock=self.clock)
+
+    def start_fits(self) -> bool:
+        return _fits(self.deadline, self.P, 0.5, clock=self.clock)
+
+    def tick(self) -> float:
+        return self.clock()
+
+    def expired(self) -> bool:
+        return not _fits(self.deadline, self.P, clock=self.clock)
+
+    def trial_fits(self) -> bool:
+        return _fits(self.deadline, self.P, 0.5, clock=self.clock)
+
+    def note(self, t0: float) -> None:
+        _note_iter(self.P, self.clock() - t0)
+
+
 class SlotData:
     """The per-slot reduction of one period's scaled problem ``d`` (a ``problem._Data``)."""
+
+    rep = 3           # the P2-1 dual's power rows per antenna (one per slot)
+    point = "X"       # the primal in an evaluation
+    margin: float     # the domain margin of the last ``domain`` call (set there)
 
     def __init__(self, d):
         self.d = d

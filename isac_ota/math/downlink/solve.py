@@ -9,7 +9,7 @@ import numpy as np
 
 from isac_ota.math.downlink import slot_p21, slot_p22, slot_relax
 from isac_ota.math.downlink.options import DEFAULT, SolverOptions
-from isac_ota.math.downlink.p21_dual import _p21_attempt
+from isac_ota.math.downlink.p21_dual import p21_attempt
 from isac_ota.math.downlink.p22_dual import _fast_free, _fast_p22, _fast_sca
 from isac_ota.math.downlink.problem import (Run, _check_cap, _Data, _prepare, _repair, _snr_terms, _with_objective,
                                             p21_objective)
@@ -81,7 +81,7 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm: Downlin
     if use_p21 and ws is not None and z_nc is not None and z_nc.size == d.Nt + 3 and ws.active_run >= 2:
         # last period's SNR row was active: solve P2-1's dual directly from its multipliers (it also
         # covers an SNR-slack period: the lam -> 0), no step 0
-        pt = _p21_attempt(d, run, z_nc, hist, info, tau0=ws.tau_nc)
+        pt = p21_attempt(d, run, z_nc, hist, info, tau0=ws.tau_nc)
         if pt is not None:
             Wp, vp, ap = pt
             return _finish(d, Wp, vp, ap, hist, 1, solver, Status.OPTIMAL, G, t_start, clock, info, ws)
@@ -112,7 +112,7 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm: Downlin
     if expired():
         return best_so_far()
     if use_p21:
-        pt = _p21_attempt(d, run, np.concatenate([info.z_free, np.zeros(3)]), hist, info)
+        pt = p21_attempt(d, run, np.concatenate([info.z_free, np.zeros(3)]), hist, info)
         if pt is not None:
             Wp, vp, ap = pt
             return _finish(d, Wp, vp, ap, hist, 1, solver, Status.OPTIMAL, G, t_start, clock, info, ws)
