@@ -154,7 +154,7 @@ def test_p21_dual_derivatives():
     """NCDual: gradient (-p, |c|^2) and the Hessian of -phi_W (with the Woodbury term of the quadratic
     SNR rows) match finite differences of phi_W."""
     u, H, G = instance(5, 8, 7)
-    d = problem._prepare(u, H, G, SIGMA2, 1e5, 1.0, DownlinkConfig(power_form="normalised"))
+    d = problem.prepare(u, H, G, SIGMA2, 1e5, 1.0, DownlinkConfig(power_form="normalised"))
     du = p21_dual.NCDual(d, d.Hs.conj().T @ d.Hs)
     rng = np.random.default_rng(0)
     z = 1e-2 + np.abs(rng.standard_normal(d.Nt + 3)) * 1e-2
@@ -179,13 +179,13 @@ def test_p21_dual_derivatives():
 def test_dual_hessian_and_gap():
     """The closed-form dual gradient/Hessian (with the nu block and v) match finite differences."""
     u, H, G = instance(5, 8, 7)
-    d = problem._prepare(u, H, G, SIGMA2, 1e5, 1.0, DownlinkConfig(power_form="normalised"))
+    d = problem.prepare(u, H, G, SIGMA2, 1e5, 1.0, DownlinkConfig(power_form="normalised"))
     A = d.Hs.conj().T @ d.Hs
-    W0, v0, _ = starts._initial_point(d)
+    W0, v0, _ = starts.initial_point(d)
     rng = np.random.default_rng(0)
     v0 = v0 + 0.1 * (rng.standard_normal(d.Nt) + 1j * rng.standard_normal(d.Nt))
-    Aw, av, e = problem._snr_rows(d, W0, v0)
-    du = p22_dual._Dual(d, A, np.einsum("tmn,m->tn", Aw, d.b.conj()), e, np.vdot(d.b, v0))
+    Aw, av, e = problem.linear_snr_rows(d, W0, v0)
+    du = p22_dual.P22Dual(d, A, np.einsum("tmn,m->tn", Aw, d.b.conj()), e, np.vdot(d.b, v0))
     z = 1e-2 + np.abs(rng.standard_normal(d.Nt + 3)) * 1e-2
 
     def phi_grad(z):
@@ -239,24 +239,24 @@ def test_per_slot_reduction_equals_the_literal_problem():
     u, H, G = instance(5, 8, 4)
     cfg = DownlinkConfig(solver="cvxpy", power_form="per-slot")
     gamma = 10 ** ((cap_db(u, G, cfg) - 6.0) / 10)
-    d = problem._prepare(u, H, G, SIGMA2, gamma, 1.0, cfg)
+    d = problem.prepare(u, H, G, SIGMA2, gamma, 1.0, cfg)
     sd = slot.SlotData(d)
-    W0, v0, a0 = starts._initial_point(d)
-    Wl, vl, al = problem._repair(d, *reference_cvxpy._cvxpy_p22(d, W0, v0, a0))
+    W0, v0, a0 = starts.initial_point(d)
+    Wl, vl, al = problem.repair(d, *reference_cvxpy.cvxpy_p22_rows(d, W0, v0, a0))
     Xr, vr, ar = reference_cvxpy.cvxpy_p22(sd, W0 @ d.us.T, v0)
-    fl, fr = problem._objective(d, Wl, vl, al), sd.objective(Xr, vr, ar)
+    fl, fr = problem.objective(d, Wl, vl, al), sd.objective(Xr, vr, ar)
     assert abs(fl - fr) <= 1e-5 * fl
     # the W of the reduced point carries its slots and has its objective
     Wr = sd.W_of(Xr)
     assert np.allclose(Wr @ d.us.T, Xr, atol=1e-12 * np.abs(Xr).max())
-    assert problem._objective(d, Wr, vr, ar) == pytest.approx(fr, rel=1e-10)
+    assert problem.objective(d, Wr, vr, ar) == pytest.approx(fr, rel=1e-10)
 
 
 def test_per_slot_dual_derivatives():
     """SlotData: the gradient (-p, |c|^2) and Hessian of -phi match finite differences."""
 
     u, H, G = instance(5, 8, 7)
-    d = problem._prepare(u, H, G, SIGMA2, 1e5, 1.0, DownlinkConfig(power_form="per-slot"))
+    d = problem.prepare(u, H, G, SIGMA2, 1e5, 1.0, DownlinkConfig(power_form="per-slot"))
     sd = slot.SlotData(d)
     rng = np.random.default_rng(0)
     z = 1e-2 + np.abs(rng.standard_normal(sd.P + 3)) * 1e-2
@@ -280,9 +280,9 @@ def test_per_slot_dual_derivatives():
 def _relax_case(N, Nt, seed):
 
     u, H, G = instance(N, Nt, seed)
-    d = problem._prepare(u, H, G, SIGMA2, 1.0, 1.0, DownlinkConfig(power_form="per-slot"))
+    d = problem.prepare(u, H, G, SIGMA2, 1.0, 1.0, DownlinkConfig(power_form="per-slot"))
     sd = slot.SlotData(d)
-    W0, v0, _ = starts._initial_point(d)
+    W0, v0, _ = starts.initial_point(d)
     Xc, vc, ac = reference_cvxpy.cvxpy_p22(sd, W0 @ d.us.T, v0, snr_rows=False)     # the SNR-free optimum
     return d, sd, sd.objective(Xc, vc, ac)
 
@@ -324,7 +324,7 @@ def test_slot_relaxation_derivatives(S, orig):
     basis (the default) and in A's eigenbasis, which agree to 1e-8."""
 
     u, H, G = instance(5, 8, 7)
-    d = problem._prepare(u, H, G, SIGMA2, 1.0, 1.0, DownlinkConfig(power_form="per-slot"))
+    d = problem.prepare(u, H, G, SIGMA2, 1.0, 1.0, DownlinkConfig(power_form="per-slot"))
     sd = slot.SlotData(d)
     rl = slot_relax.SlotRelax(sd, [1, 0, 2] if S == 2 else [2, 0, 1], S)
     assert rl.orig
@@ -434,7 +434,7 @@ def test_sym3_max_eig_matches_eigvalsh():
     for M, lam in cases:
         sl = np.sqrt(lam)
         ref = float(np.max(np.linalg.eigvalsh(sl[:, None] * M * sl[None, :])))
-        assert abs(linalg._sym3_max_eig(M, lam) - ref) <= 1e-12 * max(ref, 1.0)
+        assert abs(linalg.sym3_max_eig(M, lam) - ref) <= 1e-12 * max(ref, 1.0)
 
 
 def test_rank_one_fast_path_and_rejection():
@@ -442,14 +442,14 @@ def test_rank_one_fast_path_and_rejection():
     a = np.exp(1j * rng.uniform(0, 6.3, 8))
     t = np.exp(1j * rng.uniform(0, 6.3, 6))
     G = 2e-4 * np.outer(a, t)
-    b, kappa = problem._rank_one(G)
+    b, kappa = problem.rank_one(G)
     assert np.isclose(np.linalg.norm(b), 1.0)
     assert np.isclose(kappa, np.linalg.norm(G, 2) ** 2, rtol=1e-12)
     assert np.isclose(abs(np.vdot(b, t.conj())) / np.linalg.norm(t), 1.0, rtol=1e-12)   # G = w b^H
     with pytest.raises(ValueError, match="rank one"):
-        problem._rank_one(G + 1e-3 * np.max(np.abs(G)) * rng.standard_normal(G.shape))
+        problem.rank_one(G + 1e-3 * np.max(np.abs(G)) * rng.standard_normal(G.shape))
     with pytest.raises(ValueError, match="zero"):
-        problem._rank_one(np.zeros((4, 6), complex))
+        problem.rank_one(np.zeros((4, 6), complex))
 
 
 @pytest.mark.parametrize("budget_s", [-1.0, 0.002, 100.0])
@@ -512,7 +512,7 @@ def test_per_slot_ridge_is_the_dual_point_at_uniform_multipliers():
     # (3 Nt) evaluation of the SNR-free dual at that point
     u, H, G = instance(10, 12, 11)
     cfg = DownlinkConfig(power_form="per-slot")
-    d = problem._prepare(u, H, G, SIGMA2, 10.0, 1.0, cfg)
+    d = problem.prepare(u, H, G, SIGMA2, 10.0, 1.0, cfg)
     sd = slot.SlotData(d)
     for c in (0.1 * d.nu / sd.P, d.nu / sd.P, 10 * d.nu / sd.P):
         ev = sd.complete(sd.domain(np.concatenate([np.full(sd.P, c), np.zeros(3)])), hess=False)
@@ -537,11 +537,11 @@ def test_per_slot_loops_stop_before_an_iteration_that_would_miss_the_deadline(mo
     # the loops predict the next iteration's cost: with one iteration estimated at 5 ms and 3 ms
     # left, none starts (the old check, 'deadline passed', started one and overran by ~5 ms)
     u, H, G = instance(10, 12, 11)
-    d = problem._prepare(u, H, G, SIGMA2, 10.0, 1.0, DownlinkConfig(power_form="per-slot"))
+    d = problem.prepare(u, H, G, SIGMA2, 10.0, 1.0, DownlinkConfig(power_form="per-slot"))
     sd = slot.SlotData(d)
-    monkeypatch.setitem(slot._ITER_S, sd.P, 5e-3)
+    monkeypatch.setitem(slot.ITER_S, sd.P, 5e-3)
     now = time_now = time.perf_counter()
     assert slot_p22.free_ipm(sd, deadline=now + 3e-3) is None
     assert slot_p21.slot_ipm(sd, deadline=time.perf_counter() + 3e-3) is None
     res = slot_p22.free_ipm(sd, deadline=time_now + 100.0)
-    assert res is not None and res[2].gap <= slot._ACCEPT
+    assert res is not None and res[2].gap <= slot.ACCEPT

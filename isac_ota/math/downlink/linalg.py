@@ -60,7 +60,7 @@ def _inv3(S):
                      [C, b * g - a * h, a * e - b * d]]) / det
 
 
-def _sym3_max_eig(M, lam) -> float:
+def sym3_max_eig(M, lam) -> float:
     """Largest eigenvalue of L M L, L = diag(sqrt(lam)), M symmetric 3 x 3 (the trigonometric closed
     form in Python floats: a tenth of eigvalsh's call overhead, it runs on every line-search trial)."""
     (m00, m01, m02), (_, m11, m12), (_, _, m22) = M if isinstance(M, tuple) else M.tolist()

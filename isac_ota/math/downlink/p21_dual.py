@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 
 from isac_ota.math.downlink.ipm import Budget, p21_ipm
-from isac_ota.math.downlink.linalg import _herm_upper, _inv3, _potrf, _potri, _potrs_c, _sym3_max_eig
-from isac_ota.math.downlink.problem import Run, _Data, _objective, p21_objective
+from isac_ota.math.downlink.linalg import _herm_upper, _inv3, _potrf, _potri, _potrs_c, sym3_max_eig
+from isac_ota.math.downlink.problem import Run, _Data, objective, p21_objective
 from isac_ota.math.downlink.result import IPMInfo, Method, SolveInfo
 from isac_ota.math.downlink.starts import _steer_point
 
@@ -55,7 +55,7 @@ class NCDual:
         self.bc = d.b.conj()
         self.b = np.ascontiguousarray(d.b, complex)
         self.M = d.us @ d.us.T
-        self.Mt = tuple(tuple(r) for r in self.M.tolist())     # Python floats for _sym3_max_eig
+        self.Mt = tuple(tuple(r) for r in self.M.tolist())     # Python floats for sym3_max_eig
         self.Mh = np.linalg.cholesky(self.M + 1e-300 * np.eye(3)) if np.linalg.matrix_rank(self.M) == 3 else None
 
     def domain(self, z):
@@ -73,7 +73,7 @@ class NCDual:
             return None
         Xb = _potrs_c(cK, self.b, lower=False)[0]
         beta = float(np.real(self.bc @ Xb))
-        wdom = beta * _sym3_max_eig(self.Mt, lam)
+        wdom = beta * sym3_max_eig(self.Mt, lam)
         self.margin = wdom
         if wdom >= 1 - 1e-12:
             return None
@@ -167,7 +167,7 @@ class NCDual:
         return _steer_point(self.d, W, v)
 
     def objective(self, W, v, a) -> float:
-        return _objective(self.d, W, v, a)
+        return objective(self.d, W, v, a)
 
 
 def nc_ipm(d: _Data, run: Run, z0, tol=1e-7, max_iter=80, tau0=None):

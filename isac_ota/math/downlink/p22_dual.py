@@ -1,4 +1,4 @@
-"""P2-2 (one SCA step, row power forms) through its Lagrange dual (``_Dual``: Nt power multipliers and
+"""P2-2 (one SCA step, row power forms) through its Lagrange dual (``P22Dual``: Nt power multipliers and
 3 SNR multipliers) maximised by a Mehrotra interior-point method (``_dual_ipm``); the SNR-free problem
 (``_fast_free``) and the Anderson-accelerated SCA (``_fast_sca``) on top of it.  Derivation:
 docs/model.md "The downlink solver: derivations", "P2-2 through its dual"."""
@@ -9,11 +9,11 @@ import time
 import numpy as np
 
 from isac_ota.math.downlink.linalg import _dpotrf, _dpotrs, _hpd_inv, _max_step_all
-from isac_ota.math.downlink.problem import (Run, _Data, _objective, _power, _row_value, _snr_rows, _snr_terms,
+from isac_ota.math.downlink.problem import (Run, _Data, objective, _power, _row_value, linear_snr_rows, _snr_terms,
                                             p21_objective)
 from isac_ota.math.downlink.result import IPMInfo, SolveInfo, Status
 
-class _Dual:
+class P22Dual:
     """The Lagrange dual of P2-2 (row power forms) at one linearisation point.
 
     Scaled P2-2:  min f0(W, v) + nu0 a   s.t.  p_m = rho ||w_m||^2 + |v_m|^2 <= a      (m = 1..Nt)
@@ -119,7 +119,7 @@ def _primal(d: _Data, ev, x0):
     return Wt, vt, at, 1.0 - th
 
 
-def _dual_ipm(d: _Data, dual: _Dual, x0, z0=None, tol=1e-7, max_iter=60, deadline=None, clock=time.perf_counter):
+def _dual_ipm(d: _Data, dual: P22Dual, x0, z0=None, tol=1e-7, max_iter=60, deadline=None, clock=time.perf_counter):
     """Maximise phi over {z >= 0, E^T z = nu0} by a primal-dual (Mehrotra) interior-point method.
 
     KKT of min -phi: -grad phi - s + y E = 0, E^T z = nu0, z s = 0; at the solution y = a and s the
@@ -160,8 +160,8 @@ def _dual_ipm(d: _Data, dual: _Dual, x0, z0=None, tol=1e-7, max_iter=60, deadlin
     for it in range(1, max_iter + 1):
         Wp, vp, ap, moved = _primal(d, ev, x0) if k else (ev["W"], ev["v"], float(np.max(ev["p"])), 0.0)
         if moved:
-            fp = _objective(d, Wp, vp, ap)
-            phi = (_objective(d, ev["W"], ev["v"], 0.0) + float(z[:Nt] @ ev["p"]) - float(z[Nt:] @ ev["l"]))
+            fp = objective(d, Wp, vp, ap)
+            phi = (objective(d, ev["W"], ev["v"], 0.0) + float(z[:Nt] @ ev["p"]) - float(z[Nt:] @ ev["l"]))
             gap = fp - phi
         else:   # x = x*(z) itself: f - phi = nu0 a - mu.p + nu.l (no cancellation)
             gap = nu0 * ap - float(z[:Nt] @ ev["p"]) + float(z[Nt:] @ ev["l"])
@@ -215,17 +215,17 @@ def _dual_ipm(d: _Data, dual: _Dual, x0, z0=None, tol=1e-7, max_iter=60, deadlin
     assert best is not None          # set on the first iteration
     Wp, vp, ap, fp, zb, gap = best
     if fp is None:
-        fp = _objective(d, Wp, vp, ap)
+        fp = objective(d, Wp, vp, ap)
     return Wp, vp, ap, IPMInfo(z=zb, gap=gap / max(abs(fp), 1e-300), iters=it, interrupted=interrupted)
 
 
 def _fast_p22(d: _Data, W0, v0, a0, run: Run, z0=None, tol=1e-7):
     """P2-2 (row power forms) linearised at (W0, v0) through its dual; returns (W, v, a, info)."""
-    Aw, av, e = _snr_rows(d, W0, v0)
+    Aw, av, e = linear_snr_rows(d, W0, v0)
     # every Aw_t is rank one, b g_t^T:  g_t = Aw_t^T conj(b)  (||b|| = 1)
     Gm = np.einsum("tmn,m->tn", Aw, d.b.conj())
     dv = np.vdot(d.b, v0)
-    dual = _Dual(d, run.gram(d), Gm, e, dv)
+    dual = P22Dual(d, run.gram(d), Gm, e, dv)
     l0 = _row_value(Aw, av, e, W0, v0)
     return _dual_ipm(d, dual, (W0, v0, a0, l0), z0=z0, tol=tol)
 
@@ -235,7 +235,7 @@ def _fast_p22_at(d: _Data, c0, dv0, x0, run: Run, z0=None, tol=1e-7):
     any c0); x0 = (W, v, a) is a point of P2-1 used for the feasibility repair when it is feasible."""
     Gm = c0[:, None] * d.us
     e = np.abs(c0) ** 2 + abs(dv0) ** 2
-    dual = _Dual(d, run.gram(d), Gm, e, dv0)
+    dual = P22Dual(d, run.gram(d), Gm, e, dv0)
     W0, v0, a0 = x0
     l0 = 2 * np.real(np.conj(c0) * (d.b.conj() @ (W0 @ d.us.T)) + np.conj(dv0) * np.vdot(d.b, v0)) - e
     return _dual_ipm(d, dual, (W0, v0, a0, l0), z0=z0, tol=tol, deadline=run.deadline, clock=run.opts.clock)
@@ -324,6 +324,6 @@ def _fast_sca(d: _Data, W, v, a, hist, tol, max_iter, run: Run, z_sca, info: Sol
 
 def _fast_free(d: _Data, run: Run, z0=None, tol=1e-7):
     """The SNR-free problem (k = 0, v = 0): per-antenna-power regularised zero forcing, Nt multipliers."""
-    dual = _Dual(d, run.gram(d))
+    dual = P22Dual(d, run.gram(d))
     return _dual_ipm(d, dual, (None, None, None, None), z0=z0, tol=tol, deadline=run.deadline, clock=run.opts.clock)
 

@@ -1,4 +1,4 @@
-"""One period's problem, scaled (``_Data``, ``_prepare``; docs/model.md "The downlink solver:
+"""One period's problem, scaled (``_Data``, ``prepare``; docs/model.md "The downlink solver:
 derivations", "Scaling"), the rank-one echo channel, the feasibility cap (``snr_cap``, ``_check_cap``:
 ``DownlinkInfeasible`` before any solve) and the scaled problem's objective, power and SNR rows."""
 from __future__ import annotations
@@ -34,7 +34,7 @@ class _Data:
     unorm2: np.ndarray    # (3,) ||us[t]||^2
 
 
-def _rank_one(G: np.ndarray) -> tuple[np.ndarray, float]:
+def rank_one(G: np.ndarray) -> tuple[np.ndarray, float]:
     # G = sigma w b^H: G^H times its strongest column is parallel to b (one product instead of a
     # 60 x 60 SVD, 0.6 ms); the SVD only decides when the Frobenius residual says "not rank one"
     cn = np.einsum("ij,ij->j", G.real, G.real) + np.einsum("ij,ij->j", G.imag, G.imag)
@@ -57,7 +57,7 @@ def _rank_one(G: np.ndarray) -> tuple[np.ndarray, float]:
     return Vh[0].conj(), float(s[0] ** 2)
 
 
-def _prepare(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg) -> _Data:
+def prepare(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg) -> _Data:
     u = np.asarray(u_slots, float)
     H = np.asarray(H_dl, complex)
     N, Nt = H.shape
@@ -66,7 +66,7 @@ def _prepare(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg) -> _Data:
     if G.shape[1] != Nt:
         raise ValueError(f"G must have Nt={Nt} columns, got {G.shape}")
     Nr = G.shape[0]
-    b, kappa = _rank_one(np.asarray(G, complex))
+    b, kappa = rank_one(np.asarray(G, complex))
     h0 = float(np.sqrt(np.mean(np.abs(H) ** 2)))
     if not h0 > 0:
         raise ValueError("H_dl is zero")
@@ -117,7 +117,7 @@ def snr_cap(u_slots, G, sigma2, p_bs, cfg, N: int | None = None) -> tuple[float,
     """(certified, upper) bounds on the largest achievable min_t SNR (linear); equal for 'per-slot'."""
     u = np.asarray(u_slots, float)
     N = u.shape[1] if N is None else N
-    b, kappa = _rank_one(np.asarray(G, complex))
+    b, kappa = rank_one(np.asarray(G, complex))
     D = (G.shape[0] if cfg.snr_noise == "Nr" else N) * sigma2
     base = kappa * p_bs * float(np.sum(np.abs(b))) ** 2 / D
     if cfg.power_form == "per-slot":
@@ -151,7 +151,7 @@ def _check_cap(d: _Data, cfg, u_slots, G, sigma2) -> None:
 # ----------------------------------------------------------------------------------------------
 # scaled-problem helpers (W is the scaled W^ acting on the rows of us)
 # ----------------------------------------------------------------------------------------------
-def _objective(d: _Data, W, v, a) -> float:
+def objective(d: _Data, W, v, a) -> float:
     R = d.Hs @ W
     R[np.diag_indices(d.N)] -= 1.0
     return float(d.N * np.vdot(R, R).real + np.vdot(d.Hs @ v, d.Hs @ v).real + d.nu * a)
@@ -171,7 +171,7 @@ def _snr_terms(d: _Data, W, v) -> np.ndarray:
     return np.abs(c) ** 2 + abs(np.vdot(d.b, v)) ** 2
 
 
-def _snr_rows(d: _Data, W0, v0):
+def linear_snr_rows(d: _Data, W0, v0):
     """Linearised SNR rows at (W0, v0):  Re{<Aw_t, W>} + Re{<av, v>} >= q a + e_t  as arrays.
 
     Returned as (Aw (3, Nt, N), av (Nt,), e (3,)) with <A, W> = sum conj(A) * W  ... i.e. row t reads
@@ -201,10 +201,10 @@ def _row_value(Aw, av, e, W, v) -> np.ndarray:
 
 def p21_objective(d: _Data, W, v, a) -> float:
     """Physical P2-1 objective of a scaled point."""
-    return d.obj_scale * _objective(d, W, v, a)
+    return d.obj_scale * objective(d, W, v, a)
 
 
-def _repair(d: _Data, W, v, a):
+def repair(d: _Data, W, v, a):
     """Make a (solver-tolerance) point exactly feasible: a^ = max(a^, max power rows), then check SNR."""
     a = max(float(a), float(np.max(_power(d, W, v))))
     return W, v, a

@@ -1,16 +1,16 @@
 """The reference: P2-2 stated literally for cvxpy / CLARABEL (``cfg.solver = 'cvxpy'``), in W for the
-row power forms (``_cvxpy_p22``) and in the reduced variables X = W us^T for the per-slot form
+row power forms (``cvxpy_p22_rows``) and in the reduced variables X = W us^T for the per-slot form
 (``cvxpy_p22``, ``cvxpy_sca``; docs/model.md "Per-slot reduction").  cvxpy is imported on first use."""
 from __future__ import annotations
 
 import numpy as np
 
-from isac_ota.math.downlink.problem import _Data, _snr_rows
+from isac_ota.math.downlink.problem import _Data, linear_snr_rows
 from isac_ota.math.downlink.result import Status
 from isac_ota.math.downlink.slot import SlotData
 
 
-def _cvxpy_p22(d: _Data, W0, v0, a0, snr_rows: bool = True):
+def cvxpy_p22_rows(d: _Data, W0, v0, a0, snr_rows: bool = True):
     import cvxpy as cp
 
     N, Nt = d.N, d.Nt
@@ -25,7 +25,7 @@ def _cvxpy_p22(d: _Data, W0, v0, a0, snr_rows: bool = True):
             cons.append(cp.square(cp.abs(X[:, t])) + cp.square(cp.abs(v)) <= a)
     else:
         cons.append(d.rho * cp.sum(cp.square(cp.abs(W)), axis=1) + cp.square(cp.abs(v)) <= a)
-    Aw, av, e = _snr_rows(d, W0, v0)
+    Aw, av, e = linear_snr_rows(d, W0, v0)
     for t in range(3 if snr_rows else 0):
         lhs = 2 * cp.real(cp.sum(cp.multiply(Aw[t].conj(), W)) + av.conj() @ v) - e[t]
         cons.append(lhs >= d.q * a)
@@ -44,7 +44,7 @@ def _cvxpy_p22(d: _Data, W0, v0, a0, snr_rows: bool = True):
 def cvxpy_p22(sd: SlotData, X0, v0, snr_rows: bool = True):
     """P2-2 (corrected minoriser at (X0, v0)) in the reduced variables (X, v, a) with cvxpy/CLARABEL:
     the per-slot reference and the fallback of an uncertified period (exact reduction, see the module
-    docstring; ``_cvxpy_p22`` states the same problem in W).  (X, v, a) or None."""
+    docstring; ``cvxpy_p22_rows`` states the same problem in W).  (X, v, a) or None."""
     import cvxpy as cp
 
     d = sd.d

@@ -14,7 +14,7 @@ from isac_ota.math.downlink.ipm import Budget
 from isac_ota.math.downlink.linalg import _herm_upper, _potrf, _potri, _potrs_c
 
 _TOL = 1e-7           # stop: certified relative duality gap
-_ACCEPT = 1e-6        # a point with a gap above this is reported 'uncertified'
+ACCEPT = 1e-6        # a point with a gap above this is reported 'uncertified'
 _MAX_ITER = 60        # interior-point iteration bound (a period's work is bounded without a deadline too)
 _M0 = 0.9             # start off the W-domain edge (as p21_dual._M0)
 _BLOW = 1.5           # line search: halve a step whose x*(z) has a power row above _BLOW x the level
@@ -22,20 +22,20 @@ _BLOW = 1.5           # line search: halve a step whose x*(z) has a power row ab
 # Real time: a loop stops when the NEXT iteration would end past the deadline (not when the deadline has
 # passed: one iteration is ~5 ms at Nt = 60, a quarter of a period).  Per 3 Nt, a running estimate of one
 # iteration's wall time, carried across solves so the first iteration of a period is predicted too.
-_ITER_S: dict = {}
+ITER_S: dict = {}
 _SAFETY = 1.25
 
 
 def _note_iter(P, seconds: float) -> None:
-    old = _ITER_S.get(P)
-    _ITER_S[P] = seconds if old is None else 0.7 * old + 0.3 * seconds
+    old = ITER_S.get(P)
+    ITER_S[P] = seconds if old is None else 0.7 * old + 0.3 * seconds
 
 
 def _fits(deadline, P, n_iter: float = 1.0, clock=time.perf_counter) -> bool:
     """True when ``n_iter`` more iterations (of the estimated cost for this size) end before ``deadline``."""
     if deadline is None:
         return True
-    return clock() + _SAFETY * n_iter * _ITER_S.get(P, 0.0) <= deadline
+    return clock() + _SAFETY * n_iter * ITER_S.get(P, 0.0) <= deadline
 
 
 class SlotBudget(Budget):

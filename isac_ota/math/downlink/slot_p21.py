@@ -9,7 +9,7 @@ import numpy as np
 
 from isac_ota.math.downlink.ipm import p21_ipm
 from isac_ota.math.downlink.result import IPMInfo
-from isac_ota.math.downlink.slot import _ACCEPT, _BLOW, _M0, _MAX_ITER, _TOL, SlotBudget, SlotData
+from isac_ota.math.downlink.slot import ACCEPT, _BLOW, _M0, _MAX_ITER, _TOL, SlotBudget, SlotData
 
 
 def slot_ipm(sd: SlotData, z0=None, tau0=None, deadline=None, tol=_TOL, max_iter=_MAX_ITER, clock=time.perf_counter):
@@ -17,7 +17,7 @@ def slot_ipm(sd: SlotData, z0=None, tau0=None, deadline=None, tol=_TOL, max_iter
     a certificate the last iterate steered onto the SNR is a candidate too).  Returns (X, v, a, info)
     or None."""
     res = p21_ipm(sd, sd.d, z0, tau0, tol, max_iter, SlotBudget(deadline, sd.P, clock), _M0, _BLOW, 1e-3,
-                  accept=_ACCEPT)
+                  accept=ACCEPT)
     if res is None:
         return None
     (Xb, vb, ab, fb, zb, taub), phib, it, _, interrupted = res

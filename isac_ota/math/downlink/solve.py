@@ -11,12 +11,12 @@ from isac_ota.math.downlink import slot_p21, slot_p22, slot_relax
 from isac_ota.math.downlink.options import DEFAULT, SolverOptions
 from isac_ota.math.downlink.p21_dual import p21_attempt
 from isac_ota.math.downlink.p22_dual import _fast_free, _fast_p22, _fast_sca
-from isac_ota.math.downlink.problem import (Run, _check_cap, _Data, _prepare, _repair, _snr_terms, _with_objective,
+from isac_ota.math.downlink.problem import (Run, _check_cap, _Data, prepare, repair, _snr_terms, _with_objective,
                                             p21_objective)
-from isac_ota.math.downlink.reference_cvxpy import _cvxpy_p22, cvxpy_p22, cvxpy_sca
+from isac_ota.math.downlink.reference_cvxpy import cvxpy_p22_rows, cvxpy_p22, cvxpy_sca
 from isac_ota.math.downlink.result import (WARM_KEYS, DownlinkSolution, Method, SolveInfo, Status, WarmStart)
-from isac_ota.math.downlink.slot import _ACCEPT, SlotData, _fits
-from isac_ota.math.downlink.starts import _initial_point, _sca_starts
+from isac_ota.math.downlink.slot import ACCEPT, SlotData, _fits
+from isac_ota.math.downlink.starts import initial_point, _sca_starts
 
 
 def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm: DownlinkSolution | None = None,
@@ -26,7 +26,7 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm: Downlin
 
     Step 0 (both solvers): solve the SNR-free convex problem (P2-2 without the sensing rows, v = 0).
     If its solution meets the TRUE sensing SNR it is globally optimal for P2-1 and the SCA has
-    converged in one solve.  Otherwise the SCA runs from a feasible point (warm or ``_initial_point``).
+    converged in one solve.  Otherwise the SCA runs from a feasible point (warm or ``initial_point``).
 
     Raises ``DownlinkInfeasible`` (before solving) when gamma_snr exceeds the SNR cap
     gamma_max = kappa P_BS ||b||_1^2 / D (= beta^2 Nr Nt^2 P_BS / D for the ULA; per-slot form).
@@ -40,7 +40,7 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm: Downlin
     """
     clock = options.clock
     t_start = clock()
-    d = _prepare(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg)
+    d = prepare(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg)
     _check_cap(d, cfg, u_slots, G, sigma2)
     solver = cfg.solver
     ws = warm.warm if (warm is not None and warm.warm is not None
@@ -55,7 +55,7 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm: Downlin
     hist: list = []
     W = v = a = None
     if solver != "fast":
-        W, v, a = _initial_point(d)
+        W, v, a = initial_point(d)
         hist = [p21_objective(d, W, v, a)]
     run = Run(options, deadline=None if deadline is None or solver != "fast" else float(deadline))
     info = SolveInfo()
@@ -70,7 +70,7 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm: Downlin
         for pt in _sca_starts(d, Wf, vf, ws):
             info.offer(*_with_objective(d, *pt))
         if info.best is None:
-            W0, v0, a0 = _initial_point(d)
+            W0, v0, a0 = initial_point(d)
             info.offer(W0, v0, a0, p21_objective(d, W0, v0, a0))
         assert info.best is not None
         Wb, vb, ab, fb = info.best
@@ -94,10 +94,10 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm: Downlin
         info.gap = inf0.gap
         info.ipm_iters += inf0.iters
     else:
-        res = _cvxpy_p22(d, W, v, a, snr_rows=False)
+        res = cvxpy_p22_rows(d, W, v, a, snr_rows=False)
         Wf = None
         if res is not None:
-            Wf, vf, af = _repair(d, *res)
+            Wf, vf, af = repair(d, *res)
     if solver == "fast" and inf0.interrupted:
         # stopped by the deadline: not the SNR-free optimum, so no optimality claim; a candidate only
         if np.min(_snr_terms(d, Wf, vf)) >= d.q * af * (1 + 1e-9):
@@ -121,7 +121,7 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm: Downlin
     # ---- SCA from a feasible point: the SNR-free optimum steered onto the target, the warm point or
     # the generic initial point, whichever is best
     if not hist:
-        W, v, a = _initial_point(d)
+        W, v, a = initial_point(d)
         hist = [p21_objective(d, W, v, a)]
     for sW, sv, sa in _sca_starts(d, Wf, vf, ws):
         osp = p21_objective(d, sW, sv, sa)
@@ -149,12 +149,12 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm: Downlin
             n_ipm += inf.iters
             res = (Wn, vn, an)
         else:
-            res = _cvxpy_p22(d, W, v, a)
+            res = cvxpy_p22_rows(d, W, v, a)
         if res is None:
             status = Status.SOLVER_FAILED if it > 1 else Status.INFEASIBLE_FALLBACK
             it -= 1
             break
-        Wn, vn, an = _repair(d, *res)
+        Wn, vn, an = repair(d, *res)
         on = p21_objective(d, Wn, vn, an)
         if d.taylor == "corrected" and np.min(_snr_terms(d, Wn, vn)) < d.q * an * (1 - 1e-7):
             # solver tolerance left the SNR row short: keep the previous (feasible) point
@@ -247,7 +247,7 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws: WarmStart | None, deadline, s
         return np.min(sd.snr_terms(X, v)) >= d.q * a * (1 + 1e-9)
 
     def initial():
-        W0, v0, _ = _initial_point(d)
+        W0, v0, _ = initial_point(d)
         X0 = W0 @ d.us.T
         return X0, v0, float(np.max(sd.power(X0, v0)))
 
@@ -300,7 +300,7 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws: WarmStart | None, deadline, s
         Xf, af = rl.X, rl.a
         info.z_slot_free = rl.z
         info.gap = rl.gap
-        if rl.snr_ok and snr_ok(Xf, zero, af) and rl.gap <= _ACCEPT:
+        if rl.snr_ok and snr_ok(Xf, zero, af) and rl.gap <= ACCEPT:
             return done(Xf, zero, af, [sd.objective(Xf, zero, af)], 1, Status.OPTIMAL, Method.SNR_FREE)
         offer(*sd.steer(Xf, zero))
         z0 = np.concatenate([rl.z, np.zeros(3)])
@@ -313,7 +313,7 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws: WarmStart | None, deadline, s
             info.z_slot_free = inf.z
             info.ipm_iters += inf.iters
             info.gap = inf.gap
-            if snr_ok(Xf, zero, af) and inf.gap <= _ACCEPT and not inf.interrupted:
+            if snr_ok(Xf, zero, af) and inf.gap <= ACCEPT and not inf.interrupted:
                 return done(Xf, zero, af, [sd.objective(Xf, zero, af)], 1, Status.OPTIMAL, Method.SNR_FREE)
             st = sd.steer(Xf, zero)
             offer(*st)
@@ -325,7 +325,7 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws: WarmStart | None, deadline, s
             info.z_slot, info.tau_slot = inf.z, inf.tau
             info.ipm_iters += inf.iters
             offer(X, v, a)
-            if -1e-9 <= inf.gap <= _ACCEPT and snr_ok(X, v, a):
+            if -1e-9 <= inf.gap <= ACCEPT and snr_ok(X, v, a):
                 info.gap = inf.gap
                 return done(X, v, a, [sd.objective(X, v, a)], 1, Status.OPTIMAL, Method.P21_DUAL)
     X, v, a, f = best()

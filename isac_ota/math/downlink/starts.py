@@ -11,7 +11,7 @@ import numpy as np
 from isac_ota.math.downlink.problem import _Data, _power, _snr_terms
 from isac_ota.math.downlink.result import DownlinkInfeasible, WarmStart
 
-def _initial_point(d: _Data):
+def initial_point(d: _Data):
     """A feasible point of P2-1: regularised ZF + an aligned sensing beam, best-scaled.
 
     All rows are invariant under (W, v, a) -> (cW, cv, c^2 a), so the unit-power point is rescaled by
