@@ -309,3 +309,110 @@ def p21_ipm(dual: P21Dual, d: Any, z0, tau0, tol: float, max_iter: int, budget: 
     if best is None:
         return None
     return best, phib, it, n_eval, interrupted
+
+
+class Deadline(Budget):
+    """An iteration starts while ``deadline`` has not passed (the row forms' IPMs)."""
+
+    def __init__(self, deadline, clock):
+        self.deadline, self.clock = deadline, clock
+
+    def expired(self) -> bool:
+        return self.deadline is not None and self.clock() >= self.deadline
+
+
+def p22_ipm_loop(evaluate: Callable[[np.ndarray], dict | None], candidate: Callable[[dict, np.ndarray], tuple],
+                 objective: Callable[..., float], z: np.ndarray, E: np.ndarray, P: int, nu0: float, tol: float,
+                 max_iter: int, budget: Budget, *, clock_first: bool, stall_stop: bool, clip_predictor: bool,
+                 central_lift: bool) -> tuple[tuple, int, bool] | None:
+    """Maximise a P2-2 dual phi over {z >= 0, E^T z = nu0} (P power multipliers first) by Mehrotra's
+    predictor-corrector, from the start z (``p22_dual._dual_ipm`` row forms, ``slot_p22.p22_ipm`` per slot).
+
+    KKT of min -phi: -grad phi - s + y E = 0, E^T z = nu0, z s = 0; at the solution y = a and s the
+    primal slacks.  ``evaluate(z)``: dict with 'p', 'l', 'H' (or None: no start / stop);
+    ``candidate(ev, z)``: the primal point recovered from x*(z) and its duality gap, (x, v, a, f or None,
+    gap); stop when gap <= tol f (f = nu0 a when None).  The forms differ in: the deadline checked
+    before the gap test (``clock_first``) or after it; a stop after 3 stalled iterations near the
+    rounding floor (``stall_stop``); the predictor step clipped at 1 (``clip_predictor``); slacks lifted
+    to the central path's neighbourhood (``central_lift``).  Returns None when the start does not
+    evaluate (or fit), else ((x, v, a, f, z, gap) of the smallest gap, iterations, interrupted)."""
+    n = z.size
+    if not budget.begin():
+        return None
+    t_it = budget.tick()
+    ev = evaluate(z)
+    if ev is None:
+        return None
+    budget.note(t_it)
+    y = float(np.max(ev["p"]))
+    g = np.concatenate([-ev["p"], ev["l"]])
+    s = np.maximum(y * E - g, 1e-3 * max(abs(y), 1e-300))
+    best = None
+    best_gap = np.inf
+    stall = 0
+    it = 0
+    interrupted = False
+    for it in range(1, max_iter + 1):
+        Xp, vp, ap, fp, gap = candidate(ev, z)
+        if best is None or gap < best[5]:
+            best = (Xp, vp, ap, fp, z.copy(), gap)
+        if clock_first and budget.expired():
+            interrupted = True  # under a deadline: the caller checks the point's true SNR
+            break
+        fscale = nu0 * ap if fp is None else fp      # nu0 a <= f: a conservative scale
+        if gap <= tol * fscale:
+            break
+        if stall_stop:
+            stall = stall + 1 if (gap > 0.5 * best_gap and gap < 1e-4 * fscale) else 0
+            best_gap = min(best_gap, gap)
+            if stall >= 3:          # rounding floor (cond(N A + diag mu) ~ 1/min mu): keep the best point
+                break
+        if not clock_first and budget.expired():
+            interrupted = True
+            break
+        t_it = budget.tick()
+        H = ev["H"]
+        g = np.concatenate([-ev["p"], ev["l"]])
+        rd = g - s + y * E
+        mu_c = float(z @ s) / n
+        L, info = _dpotrf(H + np.diag(s / z), lower=True, clean=False, overwrite_a=True)
+        if info != 0:
+            break
+        Mi_E = _dpotrs(L, E, lower=True)[0]
+        EMiE = float(E @ Mi_E)
+
+        def solve(rc):
+            Mi = _dpotrs(L, -rd - rc / z, lower=True)[0]
+            dy = float(E @ Mi) / EMiE
+            dz = Mi - dy * Mi_E
+            return dz, (-rc - s * dz) / z, dy
+
+        # predictor
+        dz, ds, dy = solve(z * s)
+        al = _max_step_all((z, dz), (s, ds))
+        if clip_predictor:
+            al = min(1.0, al)
+        mu_aff = float((z + al * dz) @ (s + al * ds)) / n
+        sigma = (mu_aff / mu_c) ** 3 if mu_c > 0 else 0.0
+        # corrector
+        dz, ds, dy = solve(z * s + dz * ds - sigma * mu_c)
+        alpha = min(1.0, 0.99 * _max_step_all((z, dz), (s, ds)))
+        zn = z + alpha * dz
+        corr = (nu0 - float(E @ zn)) / P      # keep E^T z = nu0 exactly (rounding)
+        if np.min(zn[:P]) + corr > 0:
+            zn[:P] += corr
+        en = evaluate(zn)
+        if en is None:
+            break
+        sn = s + alpha * ds
+        if central_lift:
+            # stay near the central path: no pair z_i s_i below 1e-3 of the mean (else z_i and s_i
+            # collapse together, seen at 1e-50, and the method stalls); the dual residual absorbs the lift
+            sn = np.maximum(sn, 1e-3 * float(zn @ sn) / n / zn)
+        z, s, y, ev = zn, sn, y + alpha * dy, en
+        budget.note(t_it)
+    assert best is not None          # set on the first iteration
+    Xp, vp, ap, fp, zb, gap = best
+    if fp is None:
+        fp = objective(Xp, vp, ap)
+    return (Xp, vp, ap, fp, zb, gap), it, interrupted

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from isac_ota.math.downlink.ipm import Budget, p21_ipm
+from isac_ota.math.downlink.ipm import Deadline, p21_ipm
 from isac_ota.math.downlink.linalg import _herm_upper, _inv3, _potrf, _potri, _potrs_c, sym3_max_eig
 from isac_ota.math.downlink.problem import Run, _Data, objective, p21_objective
 from isac_ota.math.downlink.result import IPMInfo, Method, SolveInfo
@@ -176,23 +176,13 @@ def nc_ipm(d: _Data, run: Run, z0, tol=1e-7, max_iter=80, tau0=None):
     dual = NCDual(d, run.gram(d))
     if dual.Mh is None:
         return None
-    res = p21_ipm(dual, d, z0, tau0, tol, max_iter, _Deadline(run), _M0, _BLOW, _GV_HESS)
+    res = p21_ipm(dual, d, z0, tau0, tol, max_iter, Deadline(run.deadline, run.opts.clock), _M0, _BLOW, _GV_HESS)
     if res is None:
         return None
     (Wb, vb, ab, fb, zb, taub), phib, it, n_eval, interrupted = res
     if interrupted:
         run.expired = True
     return Wb, vb, ab, IPMInfo(z=zb, tau=taub, gap=(fb - phib) / abs(fb), iters=it, evals=n_eval, f=fb)
-
-
-class _Deadline(Budget):
-    """The row forms' clock: an iteration starts while ``run.deadline`` has not passed."""
-
-    def __init__(self, run: Run):
-        self.deadline, self.clock = run.deadline, run.opts.clock
-
-    def expired(self) -> bool:
-        return self.deadline is not None and self.clock() >= self.deadline
 
 
 def p21_attempt(d: _Data, run: Run, z0, hist, info: SolveInfo, tau0=None):

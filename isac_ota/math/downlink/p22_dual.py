@@ -8,7 +8,8 @@ import time
 
 import numpy as np
 
-from isac_ota.math.downlink.linalg import _dpotrf, _dpotrs, _hpd_inv, _max_step_all
+from isac_ota.math.downlink.ipm import Deadline, p22_ipm_loop
+from isac_ota.math.downlink.linalg import _hpd_inv
 from isac_ota.math.downlink.problem import (Run, _Data, objective, _power, _row_value, linear_snr_rows, _snr_terms,
                                             p21_objective)
 from isac_ota.math.downlink.result import IPMInfo, SolveInfo, Status
@@ -145,77 +146,21 @@ def _dual_ipm(d: _Data, dual: P22Dual, x0, z0=None, tol=1e-7, max_iter=60, deadl
         z[:Nt] += (nu0 - float(E @ z)) / Nt
         if np.min(z[:Nt]) <= 0:
             z = zu
-    ev = dual.evaluate(z)
-    a = float(np.max(ev["p"]))
-    y = a
-    g = np.concatenate([-ev["p"], ev["l"]])
-    s = y * E - g
-    floor = 1e-3 * max(abs(y), 1e-300)
-    s = np.maximum(s, floor)
-    best = None
-    gap = best_gap = np.inf
-    stall = 0
-    it = 0
-    interrupted = False
-    for it in range(1, max_iter + 1):
+
+    def candidate(ev, z):
         Wp, vp, ap, moved = _primal(d, ev, x0) if k else (ev["W"], ev["v"], float(np.max(ev["p"])), 0.0)
         if moved:
             fp = objective(d, Wp, vp, ap)
             phi = (objective(d, ev["W"], ev["v"], 0.0) + float(z[:Nt] @ ev["p"]) - float(z[Nt:] @ ev["l"]))
-            gap = fp - phi
-        else:   # x = x*(z) itself: f - phi = nu0 a - mu.p + nu.l (no cancellation)
-            gap = nu0 * ap - float(z[:Nt] @ ev["p"]) + float(z[Nt:] @ ev["l"])
-            fp = None
-        if best is None or gap < best[5]:
-            best = (Wp, vp, ap, fp, z.copy(), gap)
-        if deadline is not None and clock() >= deadline:
-            interrupted = True  # under a deadline: the caller checks the point's true SNR
-            break
-        fscale = nu0 * ap if fp is None else fp      # nu0 a <= f: a conservative scale
-        if gap <= tol * fscale:
-            break
-        stall = stall + 1 if (gap > 0.5 * best_gap and gap < 1e-4 * fscale) else 0
-        best_gap = min(best_gap, gap)
-        if stall >= 3:          # rounding floor (cond(N A + diag mu) ~ 1/min mu): keep the best point
-            break
-        H = ev["H"]
-        g = np.concatenate([-ev["p"], ev["l"]])
-        rd = g - s + y * E
-        mu_c = float(z @ s) / n
-        M = H + np.diag(s / z)
-        L, info = _dpotrf(M, lower=True, clean=False, overwrite_a=True)
-        if info != 0:
-            break
-        Mi_E = _dpotrs(L, E, lower=True)[0]
-        EMiE = float(E @ Mi_E)
+            return Wp, vp, ap, fp, fp - phi
+        # x = x*(z) itself: f - phi = nu0 a - mu.p + nu.l (no cancellation)
+        return Wp, vp, ap, None, nu0 * ap - float(z[:Nt] @ ev["p"]) + float(z[Nt:] @ ev["l"])
 
-        def solve(rc):
-            Mi_rhs = _dpotrs(L, -rd - rc / z, lower=True)[0]
-            dy = float(E @ Mi_rhs) / EMiE
-            dz = Mi_rhs - dy * Mi_E
-            ds = (-rc - s * dz) / z
-            return dz, ds, dy
-
-        # predictor
-        rc = z * s
-        dz, ds, dy = solve(rc)
-        alpha = _max_step_all((z, dz), (s, ds))
-        mu_aff = float((z + alpha * dz) @ (s + alpha * ds)) / n
-        sigma = (mu_aff / mu_c) ** 3 if mu_c > 0 else 0.0
-        # corrector
-        rc = z * s + dz * ds - sigma * mu_c
-        dz, ds, dy = solve(rc)
-        alpha = min(1.0, 0.99 * _max_step_all((z, dz), (s, ds)))
-        zn = z + alpha * dz
-        corr = (nu0 - float(E @ zn)) / Nt      # keep E^T z = nu0 exactly (rounding)
-        if np.min(zn[:Nt]) + corr > 0:
-            zn[:Nt] += corr
-        z, s, y = zn, s + alpha * ds, y + alpha * dy
-        ev = dual.evaluate(z)
-    assert best is not None          # set on the first iteration
-    Wp, vp, ap, fp, zb, gap = best
-    if fp is None:
-        fp = objective(d, Wp, vp, ap)
+    res = p22_ipm_loop(dual.evaluate, candidate, lambda W, v, a: objective(d, W, v, a), z, E, Nt, nu0, tol, max_iter,
+                       Deadline(deadline, clock), clock_first=True, stall_stop=True, clip_predictor=False,
+                       central_lift=False)
+    assert res is not None           # the row forms' dual evaluates everywhere on the simplex
+    (Wp, vp, ap, fp, zb, gap), it, interrupted = res
     return Wp, vp, ap, IPMInfo(z=zb, gap=gap / max(abs(fp), 1e-300), iters=it, interrupted=interrupted)
 
 

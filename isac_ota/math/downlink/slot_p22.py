@@ -6,10 +6,10 @@ import time
 
 import numpy as np
 
-from isac_ota.math.downlink.linalg import _dpotrf, _dpotrs, _herm_upper, _max_step_all, _potrf, _potri, _potrs_c
-from isac_ota.math.downlink.ipm import simplex_ipm
+from isac_ota.math.downlink.linalg import _herm_upper, _potrf, _potri, _potrs_c
+from isac_ota.math.downlink.ipm import p22_ipm_loop, simplex_ipm
 from isac_ota.math.downlink.result import IPMInfo, Status
-from isac_ota.math.downlink.slot import _MAX_ITER, _TOL, SlotData, _fits, _note_iter, _orig_inverse
+from isac_ota.math.downlink.slot import _MAX_ITER, _TOL, SlotBudget, SlotData, _fits, _note_iter, _orig_inverse
 
 def free_ipm(sd: SlotData, z0=None, deadline=None, tol=_TOL, max_iter=_MAX_ITER, clock=time.perf_counter):
     """The SNR-free problem (no sensing rows, v = 0): min f(X, 0, a) s.t. |X_mt|^2 <= a, a convex QCQP
@@ -123,20 +123,8 @@ def p22_ipm(sd: SlotData, X0, v0, a0, z0=None, deadline=None, tol=_TOL, max_iter
     z[:P] += (nu0 - float(E @ z)) / P
     if np.min(z[:P]) <= 0:
         z = zu.copy()
-    if not _fits(deadline, P, clock=clock):
-        return None
-    t_it = clock()
-    ev = _p22_eval(sd, z, lin)
-    if ev is None:
-        return None
-    _note_iter(P, clock() - t_it)
-    y = float(np.max(ev["p"]))
-    g = np.concatenate([-ev["p"], ev["l"]])
-    s = np.maximum(y * E - g, 1e-3 * max(abs(y), 1e-300))
-    best = None
-    it = 0
-    interrupted = False
-    for it in range(1, max_iter + 1):
+
+    def candidate(ev, z):
         Xp, vp = ev["X"], ev["v"]
         ap = float(np.max(ev["p"]))
         lv = ev["l"]
@@ -159,58 +147,15 @@ def p22_ipm(sd: SlotData, X0, v0, a0, z0=None, deadline=None, tol=_TOL, max_iter
                 cands.append((*st, sd.objective(*st)))
             Xp, vp, ap, fp = min(cands, key=lambda c: c[3])
             phi = sd.objective(ev["X"], ev["v"], 0.0) + float(z[:P] @ ev["p"]) - float(z[P:] @ lv)
-            gap = fp - phi
-        else:
-            gap = nu0 * ap - float(z[:P] @ ev["p"]) + float(z[P:] @ lv)
-            fp = None
-        if best is None or gap < best[5]:
-            best = (Xp, vp, ap, fp, z.copy(), gap)
-        fscale = nu0 * ap if fp is None else fp
-        if gap <= tol * fscale:
-            break
-        if not _fits(deadline, P, clock=clock):
-            interrupted = True
-            break
-        t_it = clock()
-        H = ev["H"]
-        g = np.concatenate([-ev["p"], lv])
-        rd = g - s + y * E
-        mu_c = float(z @ s) / n
-        L, info = _dpotrf(H + np.diag(s / z), lower=True, clean=False, overwrite_a=True)
-        if info != 0:
-            break
-        Mi_E = _dpotrs(L, E, lower=True)[0]
-        EMiE = float(E @ Mi_E)
+            return Xp, vp, ap, fp, fp - phi
+        return Xp, vp, ap, None, nu0 * ap - float(z[:P] @ ev["p"]) + float(z[P:] @ lv)
 
-        def solve(rc):
-            Mi = _dpotrs(L, -rd - rc / z, lower=True)[0]
-            dy = float(E @ Mi) / EMiE
-            dz = Mi - dy * Mi_E
-            return dz, (-rc - s * dz) / z, dy
-
-        dz, ds, dy = solve(z * s)
-        al = min(1.0, _max_step_all((z, dz), (s, ds)))
-        mu_aff = float((z + al * dz) @ (s + al * ds)) / n
-        sigma = (mu_aff / mu_c) ** 3 if mu_c > 0 else 0.0
-        dz, ds, dy = solve(z * s + dz * ds - sigma * mu_c)
-        alpha = min(1.0, 0.99 * _max_step_all((z, dz), (s, ds)))
-        zn = z + alpha * dz
-        corr = (nu0 - float(E @ zn)) / P
-        if np.min(zn[:P]) + corr > 0:
-            zn[:P] += corr
-        en = _p22_eval(sd, zn, lin)
-        if en is None:
-            break
-        sn = s + alpha * ds
-        # stay near the central path: no pair z_i s_i below 1e-3 of the mean (else z_i and s_i collapse
-        # together, seen at 1e-50, and the method stalls); the dual residual absorbs the lift
-        sn = np.maximum(sn, 1e-3 * float(zn @ sn) / n / zn)
-        z, s, y, ev = zn, sn, y + alpha * dy, en
-        _note_iter(P, clock() - t_it)
-    assert best is not None          # set on the first iteration
-    Xp, vp, ap, fp, zb, gap = best
-    if fp is None:
-        fp = sd.objective(Xp, vp, ap)
+    res = p22_ipm_loop(lambda z: _p22_eval(sd, z, lin), candidate, sd.objective, z, E, P, nu0, tol, max_iter,
+                       SlotBudget(deadline, P, clock), clock_first=False, stall_stop=False, clip_predictor=True,
+                       central_lift=True)
+    if res is None:
+        return None
+    (Xp, vp, ap, fp, zb, gap), it, interrupted = res
     return Xp, vp, ap, IPMInfo(z=zb, gap=gap / max(abs(fp), 1e-300), iters=it, interrupted=interrupted)
 
 
