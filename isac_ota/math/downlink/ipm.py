@@ -18,6 +18,47 @@ import numpy as np
 from isac_ota.math.downlink.linalg import _dpotrf, _dpotrs, _herm_upper, _max_step_all, _potri
 
 
+def _newton_step(H: np.ndarray, rd: np.ndarray, z: np.ndarray, s: np.ndarray, E: np.ndarray,
+                 clip: Callable[[float], float]):
+    """One Mehrotra predictor-corrector step on {z >= 0, E^T z = const} for the KKT residual rd (the
+    Newton matrix H + diag(s / z), the equality's multiplier y eliminated by its Schur complement);
+    ``clip`` limits the predictor's step.  (dz, ds, dy, alpha) or None when the factorisation fails."""
+    n = z.size
+    mu_c = float(z @ s) / n
+    L, info = _dpotrf(H + np.diag(s / z), lower=True, clean=False, overwrite_a=True)
+    if info != 0:
+        return None
+    Mi_E = _dpotrs(L, E, lower=True)[0]
+    EMiE = float(E @ Mi_E)
+
+    def solve(rc):
+        Mi = _dpotrs(L, -rd - rc / z, lower=True)[0]
+        dy = float(E @ Mi) / EMiE
+        dz = Mi - dy * Mi_E
+        return dz, (-rc - s * dz) / z, dy
+
+    # predictor
+    dz, ds, dy = solve(z * s)
+    al = clip(_max_step_all((z, dz), (s, ds)))
+    mu_aff = float((z + al * dz) @ (s + al * ds)) / n
+    sigma = (mu_aff / mu_c) ** 3 if mu_c > 0 else 0.0
+    # corrector
+    dz, ds, dy = solve(z * s + dz * ds - sigma * mu_c)
+    return dz, ds, dy, min(1.0, 0.99 * _max_step_all((z, dz), (s, ds)))
+
+
+def _below_one(al: float) -> float:
+    return min(al, 1.0)
+
+
+def _one_or_below(al: float) -> float:
+    return min(1.0, al)
+
+
+def _as_is(al: float) -> float:
+    return al
+
+
 def simplex_ipm(evaluate: Callable[[np.ndarray], dict | None], z: np.ndarray, ev: dict, nu0: float, tol: float,
                 max_iter: int, fits: Callable[[], bool], clock: Callable[[], float],
                 note: Callable[[float], None], point: str) -> tuple[tuple[Any, float, np.ndarray, float], int, bool]:
@@ -44,28 +85,11 @@ def simplex_ipm(evaluate: Callable[[np.ndarray], dict | None], z: np.ndarray, ev
             interrupted = True
             break
         t_it = clock()
-        H = ev["H"]
-        g = -ev["p"]
-        rd = g - s + y * E
-        mu_c = float(z @ s) / n
-        L, info = _dpotrf(H + np.diag(s / z), lower=True, clean=False, overwrite_a=True)
-        if info != 0:
+        rd = -ev["p"] - s + y * E
+        step = _newton_step(ev["H"], rd, z, s, E, _below_one)
+        if step is None:
             break
-        Mi_E = _dpotrs(L, E, lower=True)[0]
-        EMiE = float(E @ Mi_E)
-
-        def solve(rc):
-            Mi = _dpotrs(L, -rd - rc / z, lower=True)[0]
-            dy = float(E @ Mi) / EMiE
-            dz = Mi - dy * Mi_E
-            return dz, (-rc - s * dz) / z, dy
-
-        dz, ds, dy = solve(z * s)
-        al = min(_max_step_all((z, dz), (s, ds)), 1.0)
-        mu_aff = float((z + al * dz) @ (s + al * ds)) / n
-        sigma = (mu_aff / mu_c) ** 3 if mu_c > 0 else 0.0
-        dz, ds, dy = solve(z * s + dz * ds - sigma * mu_c)
-        alpha = min(1.0, 0.99 * _max_step_all((z, dz), (s, ds)))
+        dz, ds, dy, alpha = step
         zn = z + alpha * dz
         zn *= nu0 / zn.sum()
         en = evaluate(zn)
@@ -371,32 +395,11 @@ def p22_ipm_loop(evaluate: Callable[[np.ndarray], dict | None], candidate: Calla
             interrupted = True
             break
         t_it = budget.tick()
-        H = ev["H"]
-        g = np.concatenate([-ev["p"], ev["l"]])
-        rd = g - s + y * E
-        mu_c = float(z @ s) / n
-        L, info = _dpotrf(H + np.diag(s / z), lower=True, clean=False, overwrite_a=True)
-        if info != 0:
+        rd = np.concatenate([-ev["p"], ev["l"]]) - s + y * E
+        step = _newton_step(ev["H"], rd, z, s, E, _one_or_below if clip_predictor else _as_is)
+        if step is None:
             break
-        Mi_E = _dpotrs(L, E, lower=True)[0]
-        EMiE = float(E @ Mi_E)
-
-        def solve(rc):
-            Mi = _dpotrs(L, -rd - rc / z, lower=True)[0]
-            dy = float(E @ Mi) / EMiE
-            dz = Mi - dy * Mi_E
-            return dz, (-rc - s * dz) / z, dy
-
-        # predictor
-        dz, ds, dy = solve(z * s)
-        al = _max_step_all((z, dz), (s, ds))
-        if clip_predictor:
-            al = min(1.0, al)
-        mu_aff = float((z + al * dz) @ (s + al * ds)) / n
-        sigma = (mu_aff / mu_c) ** 3 if mu_c > 0 else 0.0
-        # corrector
-        dz, ds, dy = solve(z * s + dz * ds - sigma * mu_c)
-        alpha = min(1.0, 0.99 * _max_step_all((z, dz), (s, ds)))
+        dz, ds, dy, alpha = step
         zn = z + alpha * dz
         corr = (nu0 - float(E @ zn)) / P      # keep E^T z = nu0 exactly (rounding)
         if np.min(zn[:P]) + corr > 0:
