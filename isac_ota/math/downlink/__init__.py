@@ -12,9 +12,9 @@ One method per module (cvxpy's solver interface is the model):
 |---|---|
 | ``result`` | ``DownlinkSolution``, ``Status``, ``Method`` (enums), ``SolveInfo``, ``WarmStart``, ``IPMInfo``, ``DownlinkInfeasible`` |
 | ``options`` | ``SolverOptions`` (frozen: the P2-1 dual, Anderson, slot relaxations, the clock) |
-| ``problem`` | the scaled problem (``_Data``, ``prepare``), rank-one G, the cap (``snr_cap``), objective / power / SNR rows, ``Run`` (one solve's state) |
+| ``problem`` | the scaled problem (``_Data``, ``prepare``: the public entry tests use), rank-one G, the cap (``snr_cap``), objective / power / SNR rows, ``Run`` (one solve's state) |
 | ``linalg`` | LAPACK handles, Hermitian PD inverse, 3 x 3 closed forms, the interior-point step |
-| ``ipm`` | the Mehrotra loops: on the simplex (``simplex_ipm``: ``free_ipm``, ``relax_ipm``), of the P2-1 duals (``p21_ipm``: ``nc_ipm``, ``slot_ipm``) |
+| ``ipm`` | the Mehrotra loops: on the simplex (``simplex_ipm``: ``free_ipm``, ``relax_ipm``), of the P2-1 duals (``p21_ipm``: ``nc_ipm``, ``slot_ipm``), of the P2-2 duals (``p22_ipm_loop``: ``_dual_ipm``, ``p22_ipm``) |
 | ``starts`` | feasible starts: generic initial point, steered SNR-free optimum, last period's point |
 | ``reference_cvxpy`` | P2-2 for cvxpy / CLARABEL, in W (row forms) and in X = W us^T (per-slot) |
 | ``p22_dual`` | row forms: P2-2's dual and its IPM, the SNR-free problem, the Anderson SCA |

@@ -1,12 +1,12 @@
 """The interior-point loops shared by the duals.  ``simplex_ipm``: the SNR-free duals; ``p21_ipm``: the
-two P2-1 duals (``p21_dual.NCDual`` row forms, ``slot.SlotData`` per slot).
+two P2-1 duals (``p21_dual.NCDual`` row forms, ``slot.SlotData`` per slot); ``p22_ipm_loop``: the two
+P2-2 duals (``p22_dual._dual_ipm``, ``slot_p22.p22_ipm``); ``_newton_step``: the Mehrotra step on the
+simplex of ``simplex_ipm`` and ``p22_ipm_loop``; ``Budget`` / ``Deadline``: the clock of a loop.
 
 ``simplex_ipm``: maximise a concave phi(mu) over the simplex
 {mu >= 0, sum(mu) = nu0} by Mehrotra's predictor-corrector (``slot_p22.free_ipm``: 3 Nt multipliers;
 ``slot_relax.relax_ipm``: S Nt).  The gradient of -phi is -p (the power rows at x*(mu)), its Hessian H;
-x*(mu) is primal feasible with a = max p, so the gap nu0 a - mu.p is exact.
-
-The P2-2 duals (``p22_dual._dual_ipm``, ``slot_p22.p22_ipm``) keep their own loops."""
+x*(mu) is primal feasible with a = max p, so the gap nu0 a - mu.p is exact."""
 from __future__ import annotations
 
 import math
