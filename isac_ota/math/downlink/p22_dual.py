@@ -1,4 +1,4 @@
-"""P2-2 (one SCA step, row power forms) through its Lagrange dual (``_Dual``: Nt power multipliers and
+"""P2-2 (one SCA step, row power forms) through its Lagrange dual (``P22Dual``: Nt power multipliers and
 3 SNR multipliers) maximised by a Mehrotra interior-point method (``_dual_ipm``); the SNR-free problem
 (``_fast_free``) and the Anderson-accelerated SCA (``_fast_sca``) on top of it.  Derivation:
 docs/model.md "The downlink solver: derivations", "P2-2 through its dual"."""
@@ -8,12 +8,13 @@ import time
 
 import numpy as np
 
-from isac_ota.math.downlink.linalg import _dpotrf, _dpotrs, _hpd_inv, _max_step_all
-from isac_ota.math.downlink.problem import (Run, _Data, _objective, _power, _row_value, _snr_rows, _snr_terms,
+from isac_ota.math.downlink.ipm import Deadline, p22_ipm_loop
+from isac_ota.math.downlink.linalg import _hpd_inv
+from isac_ota.math.downlink.problem import (Run, _Data, objective, _power, _row_value, linear_snr_rows, _snr_terms,
                                             p21_objective)
 from isac_ota.math.downlink.result import IPMInfo, SolveInfo, Status
 
-class _Dual:
+class P22Dual:
     """The Lagrange dual of P2-2 (row power forms) at one linearisation point.
 
     Scaled P2-2:  min f0(W, v) + nu0 a   s.t.  p_m = rho ||w_m||^2 + |v_m|^2 <= a      (m = 1..Nt)
@@ -119,7 +120,7 @@ def _primal(d: _Data, ev, x0):
     return Wt, vt, at, 1.0 - th
 
 
-def _dual_ipm(d: _Data, dual: _Dual, x0, z0=None, tol=1e-7, max_iter=60, deadline=None, clock=time.perf_counter):
+def _dual_ipm(d: _Data, dual: P22Dual, x0, z0=None, tol=1e-7, max_iter=60, deadline=None, clock=time.perf_counter):
     """Maximise phi over {z >= 0, E^T z = nu0} by a primal-dual (Mehrotra) interior-point method.
 
     KKT of min -phi: -grad phi - s + y E = 0, E^T z = nu0, z s = 0; at the solution y = a and s the
@@ -145,87 +146,31 @@ def _dual_ipm(d: _Data, dual: _Dual, x0, z0=None, tol=1e-7, max_iter=60, deadlin
         z[:Nt] += (nu0 - float(E @ z)) / Nt
         if np.min(z[:Nt]) <= 0:
             z = zu
-    ev = dual.evaluate(z)
-    a = float(np.max(ev["p"]))
-    y = a
-    g = np.concatenate([-ev["p"], ev["l"]])
-    s = y * E - g
-    floor = 1e-3 * max(abs(y), 1e-300)
-    s = np.maximum(s, floor)
-    best = None
-    gap = best_gap = np.inf
-    stall = 0
-    it = 0
-    interrupted = False
-    for it in range(1, max_iter + 1):
+
+    def candidate(ev, z):
         Wp, vp, ap, moved = _primal(d, ev, x0) if k else (ev["W"], ev["v"], float(np.max(ev["p"])), 0.0)
         if moved:
-            fp = _objective(d, Wp, vp, ap)
-            phi = (_objective(d, ev["W"], ev["v"], 0.0) + float(z[:Nt] @ ev["p"]) - float(z[Nt:] @ ev["l"]))
-            gap = fp - phi
-        else:   # x = x*(z) itself: f - phi = nu0 a - mu.p + nu.l (no cancellation)
-            gap = nu0 * ap - float(z[:Nt] @ ev["p"]) + float(z[Nt:] @ ev["l"])
-            fp = None
-        if best is None or gap < best[5]:
-            best = (Wp, vp, ap, fp, z.copy(), gap)
-        if deadline is not None and clock() >= deadline:
-            interrupted = True  # under a deadline: the caller checks the point's true SNR
-            break
-        fscale = nu0 * ap if fp is None else fp      # nu0 a <= f: a conservative scale
-        if gap <= tol * fscale:
-            break
-        stall = stall + 1 if (gap > 0.5 * best_gap and gap < 1e-4 * fscale) else 0
-        best_gap = min(best_gap, gap)
-        if stall >= 3:          # rounding floor (cond(N A + diag mu) ~ 1/min mu): keep the best point
-            break
-        H = ev["H"]
-        g = np.concatenate([-ev["p"], ev["l"]])
-        rd = g - s + y * E
-        mu_c = float(z @ s) / n
-        M = H + np.diag(s / z)
-        L, info = _dpotrf(M, lower=True, clean=False, overwrite_a=True)
-        if info != 0:
-            break
-        Mi_E = _dpotrs(L, E, lower=True)[0]
-        EMiE = float(E @ Mi_E)
+            fp = objective(d, Wp, vp, ap)
+            phi = (objective(d, ev["W"], ev["v"], 0.0) + float(z[:Nt] @ ev["p"]) - float(z[Nt:] @ ev["l"]))
+            return Wp, vp, ap, fp, fp - phi
+        # x = x*(z) itself: f - phi = nu0 a - mu.p + nu.l (no cancellation)
+        return Wp, vp, ap, None, nu0 * ap - float(z[:Nt] @ ev["p"]) + float(z[Nt:] @ ev["l"])
 
-        def solve(rc):
-            Mi_rhs = _dpotrs(L, -rd - rc / z, lower=True)[0]
-            dy = float(E @ Mi_rhs) / EMiE
-            dz = Mi_rhs - dy * Mi_E
-            ds = (-rc - s * dz) / z
-            return dz, ds, dy
-
-        # predictor
-        rc = z * s
-        dz, ds, dy = solve(rc)
-        alpha = _max_step_all((z, dz), (s, ds))
-        mu_aff = float((z + alpha * dz) @ (s + alpha * ds)) / n
-        sigma = (mu_aff / mu_c) ** 3 if mu_c > 0 else 0.0
-        # corrector
-        rc = z * s + dz * ds - sigma * mu_c
-        dz, ds, dy = solve(rc)
-        alpha = min(1.0, 0.99 * _max_step_all((z, dz), (s, ds)))
-        zn = z + alpha * dz
-        corr = (nu0 - float(E @ zn)) / Nt      # keep E^T z = nu0 exactly (rounding)
-        if np.min(zn[:Nt]) + corr > 0:
-            zn[:Nt] += corr
-        z, s, y = zn, s + alpha * ds, y + alpha * dy
-        ev = dual.evaluate(z)
-    assert best is not None          # set on the first iteration
-    Wp, vp, ap, fp, zb, gap = best
-    if fp is None:
-        fp = _objective(d, Wp, vp, ap)
+    res = p22_ipm_loop(dual.evaluate, candidate, lambda W, v, a: objective(d, W, v, a), z, E, Nt, nu0, tol, max_iter,
+                       Deadline(deadline, clock), clock_first=True, stall_stop=True, clip_predictor=False,
+                       central_lift=False)
+    assert res is not None           # the row forms' dual evaluates everywhere on the simplex
+    (Wp, vp, ap, fp, zb, gap), it, interrupted = res
     return Wp, vp, ap, IPMInfo(z=zb, gap=gap / max(abs(fp), 1e-300), iters=it, interrupted=interrupted)
 
 
 def _fast_p22(d: _Data, W0, v0, a0, run: Run, z0=None, tol=1e-7):
     """P2-2 (row power forms) linearised at (W0, v0) through its dual; returns (W, v, a, info)."""
-    Aw, av, e = _snr_rows(d, W0, v0)
+    Aw, av, e = linear_snr_rows(d, W0, v0)
     # every Aw_t is rank one, b g_t^T:  g_t = Aw_t^T conj(b)  (||b|| = 1)
     Gm = np.einsum("tmn,m->tn", Aw, d.b.conj())
     dv = np.vdot(d.b, v0)
-    dual = _Dual(d, run.gram(d), Gm, e, dv)
+    dual = P22Dual(d, run.gram(d), Gm, e, dv)
     l0 = _row_value(Aw, av, e, W0, v0)
     return _dual_ipm(d, dual, (W0, v0, a0, l0), z0=z0, tol=tol)
 
@@ -235,7 +180,7 @@ def _fast_p22_at(d: _Data, c0, dv0, x0, run: Run, z0=None, tol=1e-7):
     any c0); x0 = (W, v, a) is a point of P2-1 used for the feasibility repair when it is feasible."""
     Gm = c0[:, None] * d.us
     e = np.abs(c0) ** 2 + abs(dv0) ** 2
-    dual = _Dual(d, run.gram(d), Gm, e, dv0)
+    dual = P22Dual(d, run.gram(d), Gm, e, dv0)
     W0, v0, a0 = x0
     l0 = 2 * np.real(np.conj(c0) * (d.b.conj() @ (W0 @ d.us.T)) + np.conj(dv0) * np.vdot(d.b, v0)) - e
     return _dual_ipm(d, dual, (W0, v0, a0, l0), z0=z0, tol=tol, deadline=run.deadline, clock=run.opts.clock)
@@ -324,6 +269,6 @@ def _fast_sca(d: _Data, W, v, a, hist, tol, max_iter, run: Run, z_sca, info: Sol
 
 def _fast_free(d: _Data, run: Run, z0=None, tol=1e-7):
     """The SNR-free problem (k = 0, v = 0): per-antenna-power regularised zero forcing, Nt multipliers."""
-    dual = _Dual(d, run.gram(d))
+    dual = P22Dual(d, run.gram(d))
     return _dual_ipm(d, dual, (None, None, None, None), z0=z0, tol=tol, deadline=run.deadline, clock=run.opts.clock)
 
