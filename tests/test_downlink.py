@@ -545,3 +545,22 @@ def test_per_slot_loops_stop_before_an_iteration_that_would_miss_the_deadline(mo
     assert slot_p21.slot_ipm(sd, deadline=time.perf_counter() + 3e-3) is None
     res = slot_p22.free_ipm(sd, deadline=time_now + 100.0)
     assert res is not None and res[2].gap <= slot.ACCEPT
+
+
+@pytest.mark.parametrize("form", ["per-slot", "normalised", "printed"])
+def test_no_uplink_at_all_sends_the_sensing_beam_alone(form):
+    """u~ = 0 (no uplink slot arrived and no previous period's: a real-time period 0): W_T = 0, a = 0 (no
+    control), the least-power beam that meets the sensing SNR, at once (was: NaN problem data, and the cvxpy
+    route took ~16 s at N=50 to raise, stalling a real-time BS for the rest of its run)."""
+    u, H, G = instance(8, 12, 5)
+    u = np.zeros_like(u)
+    cfg = DownlinkConfig(solver="fast", power_form=form)
+    gamma = 0.5 * dl.snr_cap(u, G, SIGMA2, 1.0, cfg)[0]
+    t = time.perf_counter()
+    sol = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg, deadline=time.perf_counter() + 0.015)
+    assert time.perf_counter() - t < 0.5
+    assert sol.method == dl.Method.NO_CONTROL and sol.a == 0.0 and not np.any(sol.W_T)
+    check_feasible(sol, u, gamma, form)
+    assert np.all(sol.snr <= gamma * (1 + 1e-6))            # on the target: no more power than it needs
+    assert np.allclose(np.abs(sol.v), np.abs(sol.v[0]))      # equal power on every antenna
+    assert np.all(np.isfinite(sol.zeta(u, np.ones(3))))

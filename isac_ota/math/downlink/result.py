@@ -26,6 +26,7 @@ class Method(StrEnum):
     P21_DUAL = "p21-dual"
     SCA = "sca"
     TIME_LIMIT = "time-limit"
+    NO_CONTROL = "no-control"   # every u~ is zero (no uplink arrived, none before): the sensing beam alone
 
 class DownlinkInfeasible(ValueError):
     """gamma_SNR above what any per-antenna-power-feasible transmission can give."""

@@ -42,6 +42,8 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm: Downlin
     t_start = clock()
     d = prepare(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg)
     _check_cap(d, cfg, u_slots, G, sigma2)
+    if not np.any(u_slots):
+        return _sensing_only(d, G, gamma_snr, clock, t_start)
     solver = cfg.solver
     ws = warm.warm if (warm is not None and warm.warm is not None
                        and warm.warm.shape == (d.Nt, d.N) and warm.warm.form == d.form) else None
@@ -338,3 +340,23 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws: WarmStart | None, deadline, s
     info.z_slot_sca = z
     info.ipm_iters += n
     return done(X, v, a, hist, it, status, Method.SCA)
+
+
+def _sensing_only(d: _Data, G, gamma_snr, clock, t_start) -> DownlinkSolution:
+    """Every slot's control symbols are zero (no uplink slot arrived and there is no previous period's:
+    a real-time period 0, or after a restart): there is nothing to precode, W_T = 0, and a = 0 makes
+    the P2-1 objective zero whatever v, so v is the least-power beam that meets the sensing SNR: equal
+    power on every antenna, phases matched to G's rank-one factor b (|b^H v| = sqrt(p) ||b||_1, the
+    largest for a given per-antenna power p), scaled onto gamma_snr.  (The general path divided by
+    the zero symbols: NaN data, and the cvxpy route took ~16 s at N=50 to say so, which stalled a
+    real-time BS for the whole run.)"""
+    Gc = np.asarray(G, complex)
+    phase_b = np.where(np.abs(d.b) > 0, d.b / np.maximum(np.abs(d.b), 1e-300), 1.0)
+    g = float(np.sum(np.abs(Gc @ phase_b) ** 2))
+    p = gamma_snr * d.D / g * (1 + 1e-9) if g > 0 else 0.0   # <= P_BS: _check_cap passed
+    v = math.sqrt(p) * phase_b
+    snr = np.full(3, float(np.sum(np.abs(Gc @ v) ** 2)) / d.D)
+    return DownlinkSolution(W_T=np.zeros((d.Nt, d.N), complex), v=v, a=0.0, objective=0.0, objective_history=[0.0],
+                            snr=snr, iterations=0, solver="fast", status=Status.OPTIMAL, max_power=p,
+                            slot_scale=d.slot_scale.copy(), method=Method.NO_CONTROL,
+                            solve_ms=1e3 * (clock() - t_start))
