@@ -49,6 +49,9 @@ def add_arguments(p):
     g.add_argument("--jitter-ms", type=float, metavar="MS", help="uniform latency jitter")
     g.add_argument("--phase-timeout", type=float, metavar="S", help="lockstep phase timeout")
     g.add_argument("--agents-per-process", type=int, default=10, metavar="M", help="UAVs hosted per agent process")
+    g.add_argument("--vehicles-per-host", type=int, default=0, metavar="M",
+                   help="built-in vehicles served per vehicle-host process (0, the default: all in one host; one "
+                        "event loop steps them all: at N=50 one host used 4.3 CPU ms a period, five 13.8)")
     g.add_argument("--run", dest="run_id", metavar="ID", help="run id (default: generated, r<date>-<time>-<pid>)")
     g.add_argument("--run-id", dest="run_id", help=argparse.SUPPRESS)   # the old spelling
     g.add_argument("--connect", type=endpoint_list, action="extend", metavar="ENDPOINTS",
@@ -461,14 +464,22 @@ def platform_summary(summary: dict, probe_path: str, t0: float, dt: float, secon
     return out
 
 
+def vehicle_host_ranges(n_uavs: int, per_host: int) -> list:
+    """The UAV ranges of the built-in vehicle hosts: ``per_host`` each, 0 = all in one host."""
+    if per_host < 0:
+        raise SystemExit(f"isac-ota run: --vehicles-per-host {per_host}: must be >= 0 (0: all in one host)")
+    return agent_ranges(n_uavs, per_host or n_uavs)
+
+
 def _start_vehicle_hosts(sc, args, scen_path, tmp, hosts: list, timeout: float = 30.0) -> dict | None:
-    """vehicle.backend = builtin: one `isac-ota vehicle --fleet` process per agent range (each serves
-    that range's built-in vehicles on free loopback ports); returns {uav: connection string}."""
+    """vehicle.backend = builtin: `isac-ota vehicle --fleet` processes serving the built-in vehicles on
+    free loopback ports, ``--vehicles-per-host`` each (default all in one: its one event loop is cheaper
+    than several competing for 2 cores); returns {uav: connection string}."""
     if sc.vehicle.backend != "builtin":
         return None
     faults = [a for f in getattr(args, "vehicle_fault", []) or [] for a in ("--fault", f)]
     files = []
-    for lo, hi in agent_ranges(sc.swarm.uavs, args.agents_per_process):
+    for lo, hi in vehicle_host_ranges(sc.swarm.uavs, getattr(args, "vehicles_per_host", 0)):
         path = os.path.join(tmp, f"vehicles-{lo}-{hi}.json")
         stats = os.path.join(tmp, f"vehicles-{lo}-{hi}.stats.json")
         hosts.append(Child(f"vehicles-{lo}-{hi}", ["vehicle", "--fleet", "--scenario-json", scen_path,

@@ -99,3 +99,17 @@ def test_channel_emulator_has_one_name_and_a_silent_alias(capsys):
     assert new.parse_args(["channel-emulator", "--run", "r1"]).run == "r1"
     out = capsys.readouterr()
     assert out.out == "" and out.err == ""
+
+
+def test_builtin_vehicles_in_one_host_by_default():
+    """One vehicle host for the whole swarm unless --vehicles-per-host says otherwise: at N=50 one host's
+    event loop used 7.0 CPU ms a period in real time where five hosts (one per agent range) used 13.8."""
+    from deploy.launch import vehicle_host_ranges
+
+    assert vehicle_host_ranges(50, 0) == [(0, 49)]
+    assert vehicle_host_ranges(50, 10) == [(0, 9), (10, 19), (20, 29), (30, 39), (40, 49)]
+    assert vehicle_host_ranges(7, 5) == [(0, 4), (5, 6)]
+    with pytest.raises(SystemExit, match="vehicles-per-host"):
+        vehicle_host_ranges(50, -1)
+    args = build_parser(["run"])[0].parse_args(["run"])
+    assert args.vehicles_per_host == 0

@@ -379,7 +379,9 @@ def _role_pid(r: Run, role: str) -> int:
 # the agent's lockstep case failed here once in two runs before (misses went on 60 periods after SIGCONT,
 # 85 s): the BS and the other agents timed out a few ms before the channel emulator's forced close of the frozen
 # agent's uplink; their lockstep guards are now 2 / 3 phase timeouts (tests/test_faults.py)
-@pytest.mark.parametrize("role", ["channel-emulator", "bs", "agent"])
+# (the air's and the BS's lockstep cases, ~15 s each, with the slow set: the suite must stay well under 20 min)
+@pytest.mark.parametrize("role", [pytest.param("channel-emulator", marks=pytest.mark.slow),
+                                  pytest.param("bs", marks=pytest.mark.slow), "agent"])
 def test_sigstop_of_a_role_mid_run(tmp_path, role, clock):
     """SIGSTOP a role for 3 s mid-run, then SIGCONT: the launcher says at once that it is stopped and
     when it continued, the run completes (exit 0) with the freeze in the summary (``role_freezes``)
