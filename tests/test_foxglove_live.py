@@ -133,8 +133,9 @@ def test_isac_ota_run_foxglove_live(tmp_path):
     from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
     port = free_port()
-    # real time (dt = 20 ms, 6 s): a viewer connects while it runs, as a person would
-    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", "--uavs", "3", "--periods", "300",
+    # real time (dt = 20 ms, 12 s): a viewer connects while it runs, as a person would
+    # (600 periods, 12 s: a fresh clone's CI once collected 20+ metrics and no swarm scene in a 300-period run)
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", "--uavs", "3", "--periods", "600",
                              "--clock", "realtime", "--downlink", "ideal", "--antennas", "8", "--vehicle", "integrator",
                              "--set", "radar.music_grid=128", "--no-record", "--foxglove-live", str(port), "--json"],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -145,13 +146,15 @@ def test_isac_ota_run_foxglove_live(tmp_path):
             return len(g["/foxglove/metrics"]) >= 20 and any(
                 SceneUpdate.FromString(d).entities for d in g["/foxglove/swarm"])
 
-        got, _ = asyncio.run(_collect(port, ["/foxglove/swarm", "/foxglove/metrics"], enough, timeout=120))
+        got, chans = asyncio.run(_collect(port, ["/foxglove/swarm", "/foxglove/metrics"], enough, timeout=120))
         out, err = proc.communicate(timeout=180)
     finally:
         proc.kill()
     assert proc.returncode == 0, err[-2000:]
-    assert json.loads(out.strip().splitlines()[-1])["periods"] == 300
+    assert json.loads(out.strip().splitlines()[-1])["periods"] == 600
+    seen = {t: len(v) for t, v in got.items()}
+    print(f"\nmessages per topic {seen}; channels advertised {sorted(c['topic'] for c in chans.values())}")
     periods = [json.loads(d)["period"] for d in got["/foxglove/metrics"]]
     assert len(periods) >= 20 and periods == sorted(periods)
     ids = {e.id for d in got["/foxglove/swarm"] for e in SceneUpdate.FromString(d).entities}
-    assert {"uav/0", "uav/1", "uav/2"} <= ids
+    assert {"uav/0", "uav/1", "uav/2"} <= ids, (seen, sorted(c["topic"] for c in chans.values()), err[-2000:])
