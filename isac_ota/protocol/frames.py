@@ -182,10 +182,8 @@ class UplinkTx(Frame):
 
 
 @dataclass(eq=False)
-class BsRx(Frame):
-    """The BS's received superposition for uplink slot t: samples complex (Nr,)."""
-    KIND: ClassVar[Kind] = Kind.BS_RX
-    SLOTS: ClassVar[int] = UL_SLOTS
+class _ReceivedAtBS(Frame):
+    """One slot received at the BS's Nr antennas: samples complex (Nr,) (BS_RX, ECHO)."""
     samples: np.ndarray
 
     def _fill(self, m, st):
@@ -198,6 +196,13 @@ class BsRx(Frame):
     @classmethod
     def _payload_bytes(cls, n, nr, nt):
         return None if nr is None else nr * _C
+
+
+@dataclass(eq=False)
+class BsRx(_ReceivedAtBS):
+    """The BS's received superposition for uplink slot t: samples complex (Nr,)."""
+    KIND: ClassVar[Kind] = Kind.BS_RX
+    SLOTS: ClassVar[int] = UL_SLOTS
 
 
 @dataclass(eq=False)
@@ -272,22 +277,10 @@ class UavRx(Frame):
 
 
 @dataclass(eq=False)
-class Echo(Frame):
+class Echo(_ReceivedAtBS):
     """The downlink radar echo at the BS for downlink slot t: samples complex (Nr,)."""
     KIND: ClassVar[Kind] = Kind.ECHO
     SLOTS: ClassVar[int] = DL_SLOTS
-    samples: np.ndarray
-
-    def _fill(self, m, st):
-        _put_array(m.samples, self.samples, st)
-
-    @classmethod
-    def _read(cls, m, env, seq, d, keyinfo):
-        return cls(*env, _array("samples", m.samples, 1, (d.nr,)), seq=seq)
-
-    @classmethod
-    def _payload_bytes(cls, n, nr, nt):
-        return None if nr is None else nr * _C
 
 
 @dataclass(eq=False)

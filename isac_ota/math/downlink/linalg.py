@@ -79,3 +79,22 @@ def sym3_max_eig(M, lam) -> float:
     return q + 2.0 * p * math.cos(math.acos(r) / 3.0)
 
 
+
+
+def steer_candidates(q: float, cm: float, dv2: float, p0, p1, p2) -> np.ndarray:
+    """The betas where moving along the steering direction can first meet the sensing rows: 0 and,
+    taken just above it, every positive root of f_m(beta) = (cm + beta)^2 + dv2 - q' (p0 + beta p1 +
+    beta^2 p2)_m (q' = q (1 + 1e-9); ``p0``, ``p1``, ``p2`` one entry per power row, any shape), sorted.
+    The smallest feasible beta is among them (the starts and the per-slot form's steer both search them)."""
+    qq = q * (1 + 1e-9)
+    A2 = 1.0 - qq * p2
+    B1 = 2.0 * cm - qq * p1
+    C0 = cm * cm + dv2 - qq * p0
+    disc = B1 * B1 - 4.0 * A2 * C0
+    okd = disc >= 0
+    sq = np.sqrt(np.where(okd, disc, 0.0))
+    qr = -0.5 * (B1 + np.where(B1 >= 0, sq, -sq))   # the stable form of both roots: qr / A2 and C0 / qr
+    with np.errstate(divide="ignore", invalid="ignore"):
+        roots = np.concatenate([np.where(okd, qr / A2, np.nan).ravel(), np.where(okd, C0 / qr, np.nan).ravel()])
+    roots = roots[np.isfinite(roots) & (roots > 0)]
+    return np.concatenate([[0.0], np.sort(roots) * (1 + 1e-12)])

@@ -11,7 +11,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from isac_ota.math.downlink.ipm import Budget
-from isac_ota.math.downlink.linalg import _herm_upper, _potrf, _potri, _potrs_c
+from isac_ota.math.downlink.linalg import _herm_upper, _potrf, _potri, _potrs_c, steer_candidates
 
 _TOL = 1e-7           # stop: certified relative duality gap
 ACCEPT = 1e-6        # a point with a gap above this is reported 'uncertified'
@@ -196,19 +196,7 @@ class SlotData:
         p0 = self.power(X, v)                                       # (Nt, 3)
         p1 = 2 * np.real(np.conj(X) * (d.b[:, None] * e[None, :]))
         p2 = np.repeat((np.abs(d.b) ** 2)[:, None], 3, axis=1)
-        qq = d.q * (1 + 1e-9)
-        cm = float(np.min(ac))
-        A2 = 1.0 - qq * p2
-        B1 = 2.0 * cm - qq * p1
-        C0 = cm * cm + dv2 - qq * p0
-        disc = B1 * B1 - 4.0 * A2 * C0
-        okd = disc >= 0
-        sq = np.sqrt(np.where(okd, disc, 0.0))
-        qr = -0.5 * (B1 + np.where(B1 >= 0, sq, -sq))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            roots = np.concatenate([np.where(okd, qr / A2, np.nan).ravel(), np.where(okd, C0 / qr, np.nan).ravel()])
-        roots = roots[np.isfinite(roots) & (roots > 0)]
-        cands = np.concatenate([[0.0], np.sort(roots) * (1 + 1e-12)])
+        cands = steer_candidates(d.q, float(np.min(ac)), dv2, p0, p1, p2)
         bb = cands[:, None, None]
         snr = np.min((ac[None, :] + cands[:, None]) ** 2, axis=1) + dv2
         pmax = np.max((p0[None] + bb * (p1[None] + bb * p2[None])).reshape(cands.size, -1), axis=1)

@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 
+from isac_ota.math.downlink.linalg import steer_candidates
 from isac_ota.math.downlink.problem import _Data, _power, _snr_terms
 from isac_ota.math.downlink.result import DownlinkInfeasible, WarmStart
 
@@ -112,19 +113,7 @@ def _steer_point(d: _Data, Wf, vf):
         # for beta >= 0 the weakest slot is the one with the smallest |c_t|, so ok(beta) is
         # f_m(beta) = (|c|min + beta)^2 + |b^H v|^2 - q' (p0 + beta p1 + beta^2 p2)_m >= 0 for every
         # antenna m: the smallest feasible beta is 0 or a root of one f_m (taken just above the root)
-        qq = d.q * (1 + 1e-9)
-        cm = float(np.min(ac))
-        A2 = 1.0 - qq * p2
-        B1 = 2.0 * cm - qq * p1
-        C0 = cm * cm + dv2 - qq * p0
-        disc = B1 * B1 - 4.0 * A2 * C0
-        okd = disc >= 0
-        sq = np.sqrt(np.where(okd, disc, 0.0))
-        qr = -0.5 * (B1 + np.where(B1 >= 0, sq, -sq))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            roots = np.concatenate([np.where(okd, qr / A2, np.nan), np.where(okd, C0 / qr, np.nan)])
-        roots = roots[np.isfinite(roots) & (roots > 0)]
-        cands = np.concatenate([[0.0], np.sort(roots) * (1 + 1e-12)])
+        cands = steer_candidates(d.q, float(np.min(ac)), dv2, p0, p1, p2)
         okv = ok_all(cands)
         if not okv.any():
             return None, None, None
