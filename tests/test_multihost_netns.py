@@ -192,6 +192,30 @@ def test_the_hub_survives_a_link_set_down_and_up():
         lab.close()
 
 
+def _recording_spawn(lab, procs: dict):
+    """``lab_spawn`` that keeps each host's process (``procs[host]``) and its first argv
+    (``procs["argv-" + host]``), so a fault thread can kill the host and start it again."""
+    def spawn(host, argv, log_path):
+        p = lab_spawn(lab)(host, argv, log_path)
+        procs[host] = p
+        procs.setdefault("argv-" + host, argv)
+        return p
+    return spawn
+
+
+def _wait_start_sent(tmp_path, timeout: float = 240.0) -> bool:
+    """Wait (bounded) until the coordinator's log says START went out; False when it never did."""
+    import time
+
+    start_log = tmp_path / "start.json"
+    t_end = time.time() + timeout
+    while time.time() < t_end:
+        if start_log.exists() and "START sent" in start_log.read_text(errors="replace"):
+            return True
+        time.sleep(0.05)
+    return False
+
+
 def _bs_diag_times_and_poses(path):
     """From the run's MCAP: the BS DIAGs' log times and, by period, the uplink slots the BS lost plus
     the UAV uplink samples missing at the air's forced uplink close (its 'ul' marker: an agent the
@@ -234,18 +258,10 @@ def test_link_down_3s_then_a_host_killed_and_restarted(tmp_path):
     procs: dict = {}
     events: dict = {}
 
-    def spawn(host, argv, log_path):
-        p = lab_spawn(lab)(host, argv, log_path)
-        procs[host] = p
-        procs.setdefault("argv-" + host, argv)
-        return p
+    spawn = _recording_spawn(lab, procs)
 
     def faults():
-        start_log = tmp_path / "start.json"
-        t_end = time.time() + 240
-        while time.time() < t_end and not (start_log.exists() and "START sent" in start_log.read_text(errors="replace")):
-            time.sleep(0.05)
-        if time.time() >= t_end:
+        if not _wait_start_sent(tmp_path):
             return
         time.sleep(1.0)
         events["down"] = time.time()
@@ -342,18 +358,10 @@ def test_the_router_host_killed_and_restarted(tmp_path):
     procs: dict = {}
     events: dict = {}
 
-    def spawn(host, argv, log_path):
-        p = lab_spawn(lab)(host, argv, log_path)
-        procs[host] = p
-        procs.setdefault("argv-" + host, argv)
-        return p
+    spawn = _recording_spawn(lab, procs)
 
     def faults():
-        start_log = tmp_path / "start.json"
-        t_end = time.time() + 240
-        while time.time() < t_end and not (start_log.exists() and "START sent" in start_log.read_text(errors="replace")):
-            time.sleep(0.05)
-        if time.time() >= t_end:
+        if not _wait_start_sent(tmp_path):
             return
         time.sleep(3.0)
         os.killpg(procs["h1"].pid, signal.SIGKILL)
@@ -436,18 +444,10 @@ def test_realtime_link_down_then_a_host_killed_and_restarted(tmp_path):
     procs: dict = {}
     events: dict = {}
 
-    def spawn(host, argv, log_path):
-        p = lab_spawn(lab)(host, argv, log_path)
-        procs[host] = p
-        procs.setdefault("argv-" + host, argv)
-        return p
+    spawn = _recording_spawn(lab, procs)
 
     def faults():
-        start_log = tmp_path / "start.json"
-        t_end = time.time() + 240
-        while time.time() < t_end and not (start_log.exists() and "START sent" in start_log.read_text(errors="replace")):
-            time.sleep(0.05)
-        if time.time() >= t_end:
+        if not _wait_start_sent(tmp_path):
             return
         time.sleep(2.0)   # the schedule starts RT_LEAD_S after START
         lab.link_down(2, 3.0)
@@ -634,18 +634,10 @@ def test_the_air_and_bs_host_killed_and_restarted(tmp_path):
     procs: dict = {}
     events: dict = {}
 
-    def spawn(host, argv, log_path):
-        p = lab_spawn(lab)(host, argv, log_path)
-        procs[host] = p
-        procs.setdefault("argv-" + host, argv)
-        return p
+    spawn = _recording_spawn(lab, procs)
 
     def faults():
-        start_log = tmp_path / "start.json"
-        t_end = time.time() + 240
-        while time.time() < t_end and not (start_log.exists() and "START sent" in start_log.read_text(errors="replace")):
-            time.sleep(0.05)
-        if time.time() >= t_end:
+        if not _wait_start_sent(tmp_path):
             return
         time.sleep(3.0)
         os.killpg(procs["h4"].pid, signal.SIGKILL)
