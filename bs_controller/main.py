@@ -22,8 +22,7 @@ def run(args) -> int:
 
     bus = Bus(sc, args.run, "bs", listen=args.listen, connect=args.connect)
     r, pre = args.run, sc.emulation.prefix
-    for k in (keys.ul_rx(r, pre), keys.csi(r, pre), keys.dl_echo(r, pre), keys.diag(r, "air", pre),
-              keys.ctl_all(r, pre), keys.ul_rxb(r, pre)):
+    for k in keys.subscriptions("bs", r, pre):
         bus.subscribe(k)
     try:
         core = BSCore(sc, r, "bs")

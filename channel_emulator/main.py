@@ -31,8 +31,7 @@ def run(args) -> int:
 
     bus = Bus(sc, args.run, "air", listen=args.listen, connect=args.connect)
     r, pre = args.run, sc.emulation.prefix
-    for k in (keys.ul_tx_all(r, pre), keys.ul_radar(r, pre), keys.dl_tx(r, pre), keys.pose_all(r, pre),
-              keys.ctl_all(r, pre), keys.ul_txb_all(r, pre), keys.dl_txb(r, pre), keys.pose_batch_all(r, pre)):
+    for k in keys.subscriptions("air", r, pre):
         bus.subscribe(k)
     try:
         core = ChannelEmulatorCore(sc, r, "air")

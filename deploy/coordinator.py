@@ -70,8 +70,7 @@ def run(args) -> int:
     pre = em.prefix
     sha = scenario_sha(sc)
     clock = ClockService(bus.session, run_id, pre, sha)
-    for k in (keys.pose_all(run_id, pre), keys.pose_batch_all(run_id, pre), f"{keys.root(run_id, pre)}/diag/*",
-              keys.sense(run_id, pre), f"{keys.root(run_id, pre)}/log/*"):
+    for k in keys.subscriptions("launcher", run_id, pre):
         bus.subscribe(k)
     expected, clocked = dep.expected_alive(), dep.clocked()
     roster = {agent_ident(lo, hi): [lo, hi] for lo, hi in dep.agent_ranges()}

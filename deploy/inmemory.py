@@ -27,6 +27,14 @@ from uav_agent.agent import AgentCore
 from uav_agent.vehicles.integrator import IntegratorVehicle
 
 
+def routes(run: str, air, bs, agents) -> list:
+    """``(receives, core)`` for the channel emulator, the BS and each agent, in the order the in-memory
+    deployments hand a frame over: ``receives(key)`` is whether the core's process subscribes to the key
+    over Zenoh (``keys.subscriptions`` of its role; an agent: its UAVs and its process id)."""
+    out = [(keys.matcher(keys.subscriptions("air", run)), air), (keys.matcher(keys.subscriptions("bs", run)), bs)]
+    return out + [(keys.matcher(keys.subscriptions("agent", run, uavs=a.uavs, process=a.sender)), a) for a in agents]
+
+
 def run_cores(sc, groups=None, run: str = "warmup"):
     """Air, BS and agents (one per UAV range ``groups``, default one agent for all) as pure cores.
     Returns (states (K+1, N, 6), (air, bs, agents), kinds seen, rejected frames)."""
@@ -44,12 +52,12 @@ def run_cores(sc, groups=None, run: str = "warmup"):
     rej = RejectCounter("warmup")
     seen: dict = {}
     queue = []
+    to = routes(run, air, bs, agents)
 
     def emit(outs):
         for _, f in outs:
             key = keys.key_for(f)
-            d = dims["DL_TX"] if f.KIND in (Kind.DL_TX, Kind.DL_TX_BATCH) else dims["default"]
-            g = rej.decode(key, fr.encode(f, validate=False), dims=d, key=key)
+            g = rej.decode(key, fr.encode(f, validate=False), dims=dims[f.KIND], key=key)
             if g is not None:
                 queue.append((key, g))
 
@@ -67,16 +75,9 @@ def run_cores(sc, groups=None, run: str = "warmup"):
             states[f.period, f.uav] = f.state
         elif k == Kind.POSE_BATCH:
             states[f.period, f.uavs] = f.states
-        if k in (Kind.POSE, Kind.POSE_BATCH, Kind.UPLINK_TX, Kind.UPLINK_BATCH, Kind.BS_RADAR_TX,
-                 Kind.DL_TX, Kind.DL_TX_BATCH):
-            emit(air.on_frame(f, 0.0))
-        if k in (Kind.CHANNEL_STATE, Kind.BS_RX, Kind.BS_RX_BATCH, Kind.ECHO) or (k == Kind.DIAG and f.sender == "air"):
-            emit(bs.on_frame(f, 0.0))
-        for a in agents:
-            if k == Kind.UAV_RX_BATCH and key.rsplit("/", 1)[-1] != a.sender:
-                continue
-            if k in (Kind.UAV_RX, Kind.DL_TX, Kind.UAV_RX_BATCH) or (k == Kind.DIAG and f.sender == "air"):
-                emit(a.on_frame(f, 0.0))
+        for receives, core in to:
+            if receives(key):
+                emit(core.on_frame(f, 0.0))
     return states, (air, bs, agents), seen, rej.total
 
 

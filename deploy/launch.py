@@ -234,8 +234,7 @@ def run(args) -> int:
         pass
     from isac_ota.runtime.clocksync import ClockService, scenario_sha
     clock = ClockService(bus.session, run_id, pre, scenario_sha(sc))   # the roles' clock offsets (their final DIAG)
-    for k in (keys.pose_all(run_id, pre), keys.pose_batch_all(run_id, pre), f"{keys.root(run_id, pre)}/diag/*",
-              keys.sense(run_id, pre), f"{keys.root(run_id, pre)}/log/*"):
+    for k in keys.subscriptions("launcher", run_id, pre):
         bus.subscribe(k)
 
     common = ["--run", run_id, "--scenario-json", scen_path, "--connect", child_connect,

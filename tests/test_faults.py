@@ -96,6 +96,7 @@ def _run_cores(sc, groups, inject=(), roster=None, start_config=None, freeze=Non
     from channel_emulator.core import ChannelEmulatorCore
     from isac_ota.protocol import keys
     from isac_ota.reference import initial_state
+    from deploy.inmemory import routes
     from isac_ota.runtime.bus import dims_of
     from uav_agent.agent import AgentCore
     from uav_agent.vehicles.integrator import IntegratorVehicle
@@ -110,10 +111,11 @@ def _run_cores(sc, groups, inject=(), roster=None, start_config=None, freeze=Non
     q = []
     have = np.zeros((K + 1, N), bool)
 
+    to = routes("r", air, bs, agents)
+
     def emit(outs):
         for _, f in outs:
-            d = dims["DL_TX"] if f.KIND in (Kind.DL_TX, Kind.DL_TX_BATCH) else dims["default"]
-            q.append((keys.key_for(f), fr.decode(keys.key_for(f), fr.encode(f), dims=d)))
+            q.append((keys.key_for(f), fr.decode(keys.key_for(f), fr.encode(f), dims=dims[f.KIND])))
 
     cfg = dict(start_config or {})
     if roster:
@@ -148,19 +150,13 @@ def _run_cores(sc, groups, inject=(), roster=None, start_config=None, freeze=Non
             k = f.KIND
             if k == Kind.POSE_BATCH and key is not None:   # the agents' own
                 have[f.period, f.uavs] = True
-            if k in (Kind.POSE, Kind.POSE_BATCH, Kind.UPLINK_TX, Kind.UPLINK_BATCH, Kind.BS_RADAR_TX,
-                     Kind.DL_TX, Kind.DL_TX_BATCH):
-                emit(air.on_frame(f, now))
-            if k in (Kind.CHANNEL_STATE, Kind.BS_RX, Kind.BS_RX_BATCH, Kind.ECHO) or (k == Kind.DIAG and f.sender == "air"):
-                emit(bs.on_frame(f, now))
-            for a in agents:
-                if k == Kind.UAV_RX_BATCH and key.rsplit("/", 1)[-1] != a.sender:
+            for receives, c in to:
+                if not (c is air if key is None else receives(key)):   # injected (no key): for the air
                     continue
-                if k in (Kind.UAV_RX, Kind.DL_TX, Kind.UAV_RX_BATCH) or (k == Kind.DIAG and f.sender == "air"):
-                    if frozen(a, now):
-                        held.append(f)
-                    else:
-                        emit(a.on_frame(f, now))
+                if c is not air and c is not bs and frozen(c, now):
+                    held.append(f)
+                else:
+                    emit(c.on_frame(f, now))
         for c in (air, bs, *agents):
             if not frozen(c, now):
                 emit(c.poll(now))

@@ -366,3 +366,71 @@ def test_phase_end_of_logs_before_the_typed_field_reads_the_same():
     dl = decode(Kind.DIAG, encode(old_dl))
     assert dl.phase_end == fr.PhaseEnd(fr.Phase.DL, lost=((1, 2),), slots=(0, 1, 2), echo=(0, 1))
     assert dl.extra == {"other": 5}
+
+
+def test_each_role_subscribes_to_what_the_key_space_says():
+    """keys.subscriptions (KEY_SPACE's received_by): the keys the BS, channel emulator, agent and launcher
+    processes subscribe to (what their mains listed by hand before)."""
+    r, pre = "R", "lab/isac"
+    assert sorted(keys.subscriptions("bs", r, pre)) == sorted([
+        keys.ul_rx(r, pre), keys.csi(r, pre), keys.dl_echo(r, pre), keys.diag(r, "air", pre), keys.ctl_all(r, pre),
+        keys.ul_rxb(r, pre)])
+    assert sorted(keys.subscriptions("air", r, pre)) == sorted([
+        keys.ul_tx_all(r, pre), keys.ul_radar(r, pre), keys.dl_tx(r, pre), keys.pose_all(r, pre), keys.ctl_all(r, pre),
+        keys.ul_txb_all(r, pre), keys.dl_txb(r, pre), keys.pose_batch_all(r, pre)])
+    assert sorted(keys.subscriptions("agent", r, pre, uavs=[3, 4], process="agent-3-4")) == sorted([
+        keys.dl_rx(r, 3, pre), keys.dl_rx(r, 4, pre), keys.diag(r, "air", pre), keys.ctl_all(r, pre),
+        keys.dl_rxb(r, "agent-3-4", pre)])
+    assert sorted(keys.subscriptions("launcher", r, pre)) == sorted([
+        keys.pose_all(r, pre), keys.pose_batch_all(r, pre), f"{keys.root(r, pre)}/diag/*", keys.sense(r, pre),
+        f"{keys.root(r, pre)}/log/*"])
+    with pytest.raises(ValueError):
+        keys.subscriptions("agent", r, pre, uavs=[3])   # its own UAV_RX_BATCH key needs its process id
+
+
+def test_in_memory_routes_deliver_what_zenoh_would():
+    """keys.matcher over a role's subscriptions (deploy.inmemory.routes): per UAV, per process, one sender; the
+    agents get the downlink through the channel emulator only (UAV_RX), never the BS's DL_TX."""
+    from deploy.inmemory import routes
+
+    agent = keys.matcher(keys.subscriptions("agent", RUN, uavs=[3], process="agent-3-3"))
+    assert agent(keys.dl_rx(RUN, 3)) and not agent(keys.dl_rx(RUN, 4)) and not agent(keys.dl_rx("other", 3))
+    assert agent(keys.diag(RUN, "air")) and not agent(keys.diag(RUN, "bs"))
+    assert agent(keys.ctl(RUN, "bs")) and agent(keys.dl_rxb(RUN, "agent-3-3")) and not agent(keys.dl_rxb(RUN, "agent-0-2"))
+    assert not agent(keys.dl_tx(RUN)) and not agent(keys.ul_tx(RUN, 3))
+    with pytest.raises(ValueError):
+        keys.matcher([keys.everything(RUN)])
+
+    class Core:   # what routes needs of an agent core
+        def __init__(self, name, uavs=()):
+            self.sender, self.uavs = name, list(uavs)
+
+    air, bs, a = Core("air"), Core("bs"), Core("agent-0-3", range(4))
+    to = routes(RUN, air, bs, [a])
+    assert [c for _, c in to] == [air, bs, a]
+    for f in samples():
+        got = {c.sender for receives, c in to if receives(f.key(target="all"))}
+        want = {("agent-0-3" if s.role == "agent" else s.role) for s in keys.KEY_OF_KIND[f.KIND].received_by
+                if s.role in ("air", "bs", "agent") and s.only in (None, keys.OWN, f.sender)}
+        if f.KIND == Kind.UAV_RX_BATCH and f.agent != "agent-0-3":
+            want.discard("agent-0-3")
+        assert got == want, f.KIND.name
+
+
+def test_per_kind_attributes_drive_the_bus_and_the_decoders():
+    """SIGNAL_PATH (the Bus's high-priority, drop-in-real-time frames; what analyze skips), DOWNLINK_TX (N samples
+    in the ideal downlink: dims_of), BATCH (BATCH_KINDS): on the frame classes, read by their callers."""
+    from isac_ota.analysis.analyze import KINDS
+    from isac_ota.config import Scenario
+    from isac_ota.runtime.bus import dims_of
+
+    record = {Kind.POSE, Kind.POSE_BATCH, Kind.SENSING, Kind.DIAG, Kind.CONTROL, Kind.LOG}
+    assert {k for k, c in FRAME_CLASSES.items() if c.SIGNAL_PATH} == set(Kind) - record
+    assert set(KINDS) == record
+    assert fr.BATCH_KINDS == {k for k in Kind if k.name.endswith("_BATCH")}
+    for mode, nt in (("ideal", 5), ("sca", 8)):
+        d = dims_of(Scenario().with_overrides({"swarm.uavs": 5, "bs.antennas_rx": 7, "bs.antennas_tx": 8,
+                                               "downlink.mode": mode}))
+        assert set(d) == set(Kind)
+        assert d[Kind.DL_TX] == d[Kind.DL_TX_BATCH] == Dims(5, 7, nt)
+        assert d[Kind.BS_RADAR_TX] == d[Kind.CHANNEL_STATE] == Dims(5, 7, 8)

@@ -10,6 +10,7 @@ period's POSE and uplink again when the air is back, and, behind an air that wen
 (its own link was down), closes the periods the air already closed at once."""
 import numpy as np
 
+from deploy.inmemory import routes
 from isac_ota.config import Scenario
 from isac_ota.protocol import frames as fr
 from isac_ota.protocol.schema import Kind
@@ -62,32 +63,28 @@ class _World:
         for _, f in outs:
             if src in self.cut or (src == "airbs" and self.air_gone):
                 continue
-            d = self.dims["DL_TX"] if f.KIND in (Kind.DL_TX, Kind.DL_TX_BATCH) else self.dims["default"]
             key = keys.key_for(f)
             if f.KIND == Kind.DIAG and f.sender.startswith("agent"):
                 self.diag[(f.sender, f.period)] = f
-            self.q.append((key, src, fr.decode(key, fr.encode(f), dims=d)))
+            self.q.append((key, src, fr.decode(key, fr.encode(f), dims=self.dims[f.KIND])))
 
     def step(self):
         self.now += 0.01
         now = self.now
         batch, self.q = self.q, []   # one network hop a step: what was sent before this step
+        to = routes("r", self.air, self.bs, self.agents)   # the current air and BS (restart_air_bs)
         for key, src, f in batch:
             k = f.KIND
             if k == Kind.DIAG and (f.sender == "bs" or f.sender.startswith("agent")):
                 self.top = max(self.top, f.period)
-            if not self.air_gone:
-                if k in (Kind.POSE, Kind.POSE_BATCH, Kind.UPLINK_TX, Kind.UPLINK_BATCH, Kind.BS_RADAR_TX,
-                         Kind.DL_TX, Kind.DL_TX_BATCH):
-                    self.emit(self.air.on_frame(f, now), "airbs")
-                if k in (Kind.CHANNEL_STATE, Kind.BS_RX, Kind.BS_RX_BATCH, Kind.ECHO) or (
-                        k == Kind.DIAG and f.sender == "air"):
-                    self.emit(self.bs.on_frame(f, now), "airbs")
-            for a in self.agents:
-                if a.sender in self.cut or (k == Kind.UAV_RX_BATCH and key.rsplit("/", 1)[-1] != a.sender):
+            for receives, c in to:
+                if not receives(key):
                     continue
-                if k in (Kind.UAV_RX, Kind.UAV_RX_BATCH) or (k == Kind.DIAG and f.sender == "air"):
-                    self.emit(a.on_frame(f, now), a.sender)
+                if c is self.air or c is self.bs:
+                    if not self.air_gone:
+                        self.emit(c.on_frame(f, now), "airbs")
+                elif c.sender not in self.cut:
+                    self.emit(c.on_frame(f, now), c.sender)
         if not self.air_gone:
             self.emit(self.air.poll(now), "airbs")
             self.emit(self.bs.poll(now), "airbs")

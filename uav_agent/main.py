@@ -87,11 +87,8 @@ def run(args) -> int:
     ident = f"agent-{ids[0]}" if len(ids) == 1 else f"agent-{ids[0]}-{ids[-1]}"
     bus = Bus(sc, args.run, ident, listen=args.listen, connect=args.connect)
     r, pre = args.run, sc.emulation.prefix
-    for n in ids:
-        bus.subscribe(keys.dl_rx(r, n, pre))
-    for k in (keys.diag(r, "air", pre), keys.ctl_all(r, pre)):
+    for k in keys.subscriptions("agent", r, pre, uavs=ids, process=ident):
         bus.subscribe(k)
-    bus.subscribe(keys.dl_rxb(r, ident, pre))   # UAV_RX_BATCH (emulation.batch)
     vehicles, servers, tokens = {}, [], {}
     sup = None
     handed = False

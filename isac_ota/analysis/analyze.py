@@ -32,7 +32,7 @@ import numpy as np
 
 from isac_ota.constants import NO_ESTIMATE
 from isac_ota.summary import RunSummary, link_counts, print_summary
-from isac_ota.protocol import Kind, Phase
+from isac_ota.protocol import FRAME_CLASSES, Kind, Phase
 
 from .logmeta import damage, damage_message, json_default, read_run_config, scenario_from_dict, warn
 
@@ -44,7 +44,7 @@ WATERFALL_ROWS = 400
 WATERFALL_BINS = 512
 LOG_LINES = 200           # warning/error lines kept
 LAG = 3                   # a period's POSE frames are complete once period k + LAG is seen
-KINDS = (Kind.POSE, Kind.SENSING, Kind.DIAG, Kind.LOG, Kind.CONTROL, Kind.POSE_BATCH)
+KINDS = tuple(k for k, c in FRAME_CLASSES.items() if not c.SIGNAL_PATH)   # the run's record without its samples
 
 
 def add_arguments(p) -> None:

@@ -35,7 +35,7 @@ import numpy as np
 
 from isac_ota.constants import DL_SLOTS, NO_ESTIMATE, UL_SLOTS
 from isac_ota.period import bs_period, sense_echo, sensing_value, uplink_slots
-from isac_ota.protocol import Kind
+from isac_ota.protocol import DlTx, Kind
 
 from .logmeta import (damage, damage_message, json_default, load_config_file, parse_sets, read_run_config,
                       scenario_from_dict, warn)
@@ -43,8 +43,6 @@ from .logmeta import (damage, damage_message, json_default, load_config_file, pa
 LAG = 4  # periods: inputs of period k are complete once frames of period k + LAG are seen
 UL, DL = UL_SLOTS, DL_SLOTS
 FIELDS = ("dl_samples", "a", "alpha_ul", "alpha_dl", "snr_db", "control")
-KINDS = (Kind.CHANNEL_STATE, Kind.BS_RX, Kind.ECHO, Kind.DL_TX, Kind.SENSING, Kind.DIAG,
-         Kind.BS_RX_BATCH, Kind.DL_TX_BATCH)
 
 
 @dataclass
@@ -56,6 +54,32 @@ class _Period:
     dl: dict = field(default_factory=dict)        # slot -> DlTx
     sensing: object = None
     diag: object = None                            # the BS's DIAG of the period
+
+
+def _keep_batch_rx(p: _Period, f, t_ns: int) -> None:   # emulation.batch: the delivered slots in one frame
+    for j, t in enumerate(f.slots.tolist()):
+        p.rx.setdefault(t, (f.samples[:, j], t_ns))
+
+
+def _keep_batch_dl(p: _Period, f, t_ns: int) -> None:   # as the 3 DL_TX frames it replaces
+    for t in range(f.samples.shape[1]):
+        p.dl.setdefault(t, DlTx(f.run, f.period, t, f.sender, f.t_send_ns, f.samples[:, t], complex(f.scale[t]),
+                                seq=f.seq))
+
+
+# what rerun-bs reads from the log and where it keeps it: the BS's inputs and its recorded outputs (the
+# reader decodes these kinds only)
+_KEEP = {
+    Kind.CHANNEL_STATE: lambda p, f, t_ns: setattr(p, "csi", f),
+    Kind.BS_RX: lambda p, f, t_ns: p.rx.setdefault(f.slot, (f.samples, t_ns)),
+    Kind.BS_RX_BATCH: _keep_batch_rx,
+    Kind.ECHO: lambda p, f, t_ns: p.echo.setdefault(f.slot, f.samples),
+    Kind.DL_TX: lambda p, f, t_ns: p.dl.setdefault(f.slot, f),
+    Kind.DL_TX_BATCH: _keep_batch_dl,
+    Kind.SENSING: lambda p, f, t_ns: setattr(p, "sensing", f),
+    Kind.DIAG: lambda p, f, t_ns: setattr(p, "diag", f),
+}
+KINDS = tuple(_KEEP)
 
 
 def add_arguments(p) -> None:
@@ -340,26 +364,7 @@ def rerun(path: str, overrides: dict | None = None, config: dict | None = None, 
         p = pending.get(k)
         if p is None:
             p = pending[k] = _Period(k)
-        if kind == Kind.CHANNEL_STATE:
-            p.csi = f
-        elif kind == Kind.BS_RX:
-            p.rx.setdefault(f.slot, (f.samples, m.log_time_ns))
-        elif kind == Kind.BS_RX_BATCH:   # emulation.batch: the delivered slots in one frame
-            for j, t in enumerate(f.slots.tolist()):
-                p.rx.setdefault(t, (f.samples[:, j], m.log_time_ns))
-        elif kind == Kind.DL_TX_BATCH:   # as the 3 DL_TX frames it replaces
-            from isac_ota.protocol.frames import DlTx
-            for t in range(f.samples.shape[1]):
-                p.dl.setdefault(t, DlTx(f.run, f.period, t, f.sender, f.t_send_ns, f.samples[:, t],
-                                        complex(f.scale[t]), seq=f.seq))
-        elif kind == Kind.ECHO:
-            p.echo.setdefault(f.slot, f.samples)
-        elif kind == Kind.DL_TX:
-            p.dl.setdefault(f.slot, f)
-        elif kind == Kind.SENSING:
-            p.sensing = f
-        elif kind == Kind.DIAG:
-            p.diag = f
+        _KEEP[kind](p, f, m.log_time_ns)
         if k > max_seen:
             max_seen = k
         while next_k <= max_seen - LAG:

@@ -85,8 +85,9 @@ class Dims(NamedTuple):
 
 # ------------------------------------------------------------------------------------------------
 # frame objects: each kind's class carries its own encoding (``_fill``: frame -> message fields),
-# validation and conversion back (``_read``: checked message -> frame), header slot range (``SLOTS``)
-# and size bound (``_payload_bytes``); its key is its row of ``keys.KEY_SPACE``.  Adding a kind =
+# validation and conversion back (``_read``: checked message -> frame), header slot range (``SLOTS``),
+# size bound (``_payload_bytes``) and what the processes do with it (``SIGNAL_PATH``, ``DOWNLINK_TX``,
+# ``BATCH``); its key, publisher and subscribers are its row of ``keys.KEY_SPACE``.  Adding a kind =
 # a message in schema.py, a class here (in FRAME_CLASSES), a row in keys.KEY_SPACE, docs regenerated.
 # ------------------------------------------------------------------------------------------------
 
@@ -95,6 +96,11 @@ class Frame:
     """Common envelope. ``period`` k and ``slot`` t are 0-based (the paper's t = slot + 1)."""
     KIND: ClassVar[Kind]
     SLOTS: ClassVar[int] = 1   # header.slot must be < SLOTS (uplink kinds 6, downlink kinds 3, others 0 only)
+    SIGNAL_PATH: ClassVar[bool] = False   # samples or channel state of a period's slots: the Bus publishes it at
+                                          # high priority and, in real time, drops it rather than send it late
+    DOWNLINK_TX: ClassVar[bool] = False   # samples are the BS's downlink transmission: one per transmit antenna (Nt),
+                                          # one per UAV (N) in the ideal downlink (decoded with those dims)
+    BATCH: ClassVar[bool] = False         # a whole period in one frame (emulation.batch): header.slot 0
     run: str
     period: int
     slot: int
@@ -168,6 +174,7 @@ class UplinkTx(Frame):
     """One UAV's transmission in uplink slot t of period k: gamma * y[t] (one complex sample)."""
     KIND: ClassVar[Kind] = Kind.UPLINK_TX
     SLOTS: ClassVar[int] = UL_SLOTS
+    SIGNAL_PATH: ClassVar[bool] = True
     sample: complex
     uav: int
 
@@ -184,6 +191,7 @@ class UplinkTx(Frame):
 @dataclass(eq=False)
 class _ReceivedAtBS(Frame):
     """One slot received at the BS's Nr antennas: samples complex (Nr,) (BS_RX, ECHO)."""
+    SIGNAL_PATH: ClassVar[bool] = True
     samples: np.ndarray
 
     def _fill(self, m, st):
@@ -210,6 +218,7 @@ class BsRadarTx(Frame):
     """The BS's radar emission during uplink slot t: samples complex (Nt,)."""
     KIND: ClassVar[Kind] = Kind.BS_RADAR_TX
     SLOTS: ClassVar[int] = UL_SLOTS
+    SIGNAL_PATH: ClassVar[bool] = True
     samples: np.ndarray
     beam_angle: float = 0.0
 
@@ -233,6 +242,8 @@ class DlTx(Frame):
     """The BS's downlink transmission for downlink slot t: samples complex (Nt,), receive scaling a."""
     KIND: ClassVar[Kind] = Kind.DL_TX
     SLOTS: ClassVar[int] = DL_SLOTS
+    SIGNAL_PATH: ClassVar[bool] = True
+    DOWNLINK_TX: ClassVar[bool] = True
     samples: np.ndarray
     a: complex
 
@@ -258,6 +269,7 @@ class UavRx(Frame):
     air delivers them (the agent takes a from here, not from the BS's DL_TX: one path, through the channel emulator)."""
     KIND: ClassVar[Kind] = Kind.UAV_RX
     SLOTS: ClassVar[int] = DL_SLOTS
+    SIGNAL_PATH: ClassVar[bool] = True
     sample: complex
     uav: int
     a: complex = 0j
@@ -287,6 +299,7 @@ class Echo(_ReceivedAtBS):
 class ChannelState(Frame):
     """Channel state for the BS for period k: H_ul (Nr, N), H_dl (N, Nt), G (Nr, Nt)."""
     KIND: ClassVar[Kind] = Kind.CHANNEL_STATE
+    SIGNAL_PATH: ClassVar[bool] = True
     h_ul: np.ndarray
     h_dl: np.ndarray
     g: np.ndarray
@@ -548,6 +561,8 @@ def _uavs(m, d: Dims) -> np.ndarray:
 class UplinkBatch(Frame):
     """All uplink samples of period k of one agent process's UAVs: samples complex (n, 6)."""
     KIND: ClassVar[Kind] = Kind.UPLINK_BATCH
+    SIGNAL_PATH: ClassVar[bool] = True
+    BATCH: ClassVar[bool] = True
     uavs: np.ndarray          # (n,) int, strictly increasing
     samples: np.ndarray       # (n, 6) complex64: row i = gamma * y[0..5] of uavs[i]
 
@@ -569,6 +584,8 @@ class UplinkBatch(Frame):
 class UavRxBatch(Frame):
     """The downlink of period k for one agent process: z (n, 3), per-slot scaling (3,), received mask."""
     KIND: ClassVar[Kind] = Kind.UAV_RX_BATCH
+    SIGNAL_PATH: ClassVar[bool] = True
+    BATCH: ClassVar[bool] = True
     agent: str                # the receiving agent process (its key: dl/rxb/<agent>)
     uavs: np.ndarray          # (n,) int
     samples: np.ndarray       # (n, 3) complex64, 0 where not received
@@ -607,6 +624,7 @@ class UavRxBatch(Frame):
 class PoseBatch(Frame):
     """Ground truth of one agent process's UAVs at period k: states, references (n, 6), controls (n, 3)."""
     KIND: ClassVar[Kind] = Kind.POSE_BATCH
+    BATCH: ClassVar[bool] = True
     uavs: np.ndarray
     states: np.ndarray
     references: np.ndarray
@@ -643,6 +661,8 @@ class PoseBatch(Frame):
 class BsRxBatch(Frame):
     """The BS's received superpositions of period k: samples complex (Nr, m) for the m delivered ``slots``."""
     KIND: ClassVar[Kind] = Kind.BS_RX_BATCH
+    SIGNAL_PATH: ClassVar[bool] = True
+    BATCH: ClassVar[bool] = True
     slots: np.ndarray         # (m,) int, strictly increasing, < 6
     samples: np.ndarray       # (Nr, m) complex64
 
@@ -665,6 +685,9 @@ class BsRxBatch(Frame):
 class DlTxBatch(Frame):
     """The BS's 3 downlink transmissions of period k: samples complex (Nt, 3), per-slot scaling (3,)."""
     KIND: ClassVar[Kind] = Kind.DL_TX_BATCH
+    SIGNAL_PATH: ClassVar[bool] = True
+    DOWNLINK_TX: ClassVar[bool] = True
+    BATCH: ClassVar[bool] = True
     samples: np.ndarray
     scale: np.ndarray         # (3,) complex128
 
@@ -687,10 +710,7 @@ FRAME_CLASSES: dict[Kind, type[Frame]] = {c.KIND: c for c in (
     UplinkBatch, UavRxBatch, PoseBatch, BsRxBatch, DlTxBatch)}
 assert set(FRAME_CLASSES) == set(Kind), "every Kind needs its frame class"
 
-UPLINK_KINDS = frozenset(k for k, c in FRAME_CLASSES.items() if c.SLOTS == UL_SLOTS)   # header.slot < 6
-DOWNLINK_KINDS = frozenset(k for k, c in FRAME_CLASSES.items() if c.SLOTS == DL_SLOTS)
-BATCH_KINDS = frozenset({Kind.UPLINK_BATCH, Kind.UAV_RX_BATCH, Kind.POSE_BATCH, Kind.BS_RX_BATCH,
-                         Kind.DL_TX_BATCH})  # a whole period in one frame: header.slot = 0
+BATCH_KINDS = frozenset(k for k, c in FRAME_CLASSES.items() if c.BATCH)   # a whole period in one frame
 
 
 # ------------------------------------------------------------------------------------------------

@@ -159,40 +159,72 @@ def alive_all(run, role: str | None = None, prefix=DEFAULT_PREFIX) -> str:
     return f"{root(run, prefix)}/alive/" + (f"{_id('role', role)}/*" if role else "**")
 
 
+OWN = "own"   # ``Sub.only``: the receiver's own keys (the UAVs it hosts, or its process id)
+
+
+@dataclass(frozen=True)
+class Sub:
+    """A role's subscription to a kind: every key of the kind (``only`` None: ``.../*`` when the key has
+    a parameter), the receiver's own (``OWN``: ``dl/rx/<n>`` of the UAVs it hosts, ``dl/rxb/<its id>``),
+    or one process's (``only="air"``: ``diag/air``)."""
+    role: str
+    only: str | None = None
+
+
 @dataclass(frozen=True)
 class KeySpec:
     """One row of the key space: the key ``<prefix>/<run>/<path>[/<param>]`` of a frame kind.
     ``param``: None (a fixed key), ``uav`` (the frame's UAV index), ``process`` (the sending process:
     must equal the frame's sender), ``target`` (a recipient: ``attr`` of the frame, or the caller's
-    ``target`` when ``attr`` is None)."""
+    ``target`` when ``attr`` is None).  ``sent_by``: the role that publishes it (``*``: every process);
+    ``received_by``: the roles that subscribe to it (``subscriptions``; the recorder takes everything)."""
     kind: Kind
     path: tuple[str, ...]
     param: str | None
     attr: str | None          # the frame attribute that fills <param>
-    published_by: str
+    published_by: str         # who publishes it, for the docs
     function: str             # the helper of this module that builds the key (docs)
+    sent_by: str = "*"
+    received_by: tuple[Sub, ...] = ()
 
 
 # The key space of frames, one row per kind: ``key_for`` and ``parse_key`` read it, and the key table
 # of docs/protocol.md is generated from it (``key_table()``; ``python -m isac_ota.protocol.docgen``).
 KEY_SPACE: tuple[KeySpec, ...] = (
-    KeySpec(Kind.UPLINK_TX, ("ul", "tx"), "uav", "uav", "the agent hosting UAV `<uav>`", "`ul_tx(run, uav)`, `ul_tx_all(run)` = `.../ul/tx/*`"),
-    KeySpec(Kind.BS_RX, ("ul", "rx"), None, None, "air → BS", "`ul_rx(run)`"),
-    KeySpec(Kind.BS_RADAR_TX, ("ul", "radar"), None, None, "BS", "`ul_radar(run)`"),
-    KeySpec(Kind.DL_TX, ("dl", "tx"), None, None, "BS", "`dl_tx(run)`"),
-    KeySpec(Kind.UAV_RX, ("dl", "rx"), "uav", "uav", "air → agent", "`dl_rx(run, uav)`, `dl_rx_all(run)`"),
-    KeySpec(Kind.ECHO, ("dl", "echo"), None, None, "air → BS", "`dl_echo(run)`"),
-    KeySpec(Kind.CHANNEL_STATE, ("csi",), None, None, "air → BS", "`csi(run)`"),
-    KeySpec(Kind.POSE, ("pose",), "uav", "uav", "agent (ground truth)", "`pose(run, uav)`, `pose_all(run)`"),
-    KeySpec(Kind.SENSING, ("sense",), None, None, "BS", "`sense(run)`"),
-    KeySpec(Kind.DIAG, ("diag",), "process", "sender", "process `<process>` (= sender)", "`diag(run, process)`"),
-    KeySpec(Kind.CONTROL, ("ctl",), "target", None, "launcher; target `all`, a role or a process id", "`ctl(run, target=\"all\")`, `ctl_all(run)`"),
-    KeySpec(Kind.LOG, ("log",), "process", "sender", "process `<process>` (= sender)", "`log(run, process)`"),
-    KeySpec(Kind.UPLINK_BATCH, ("ul", "txb"), "process", "sender", "agent process `<process>` (= sender)", "`ul_txb(run, process)`, `ul_txb_all(run)`"),
-    KeySpec(Kind.BS_RX_BATCH, ("ul", "rxb"), None, None, "air → BS", "`ul_rxb(run)`"),
-    KeySpec(Kind.DL_TX_BATCH, ("dl", "txb"), None, None, "BS", "`dl_txb(run)`"),
-    KeySpec(Kind.UAV_RX_BATCH, ("dl", "rxb"), "target", "agent", "air → agent process `<process>` (= the frame's `agent`)", "`dl_rxb(run, process)`"),
-    KeySpec(Kind.POSE_BATCH, ("poseb",), "process", "sender", "agent process `<process>` (= sender)", "`pose_batch(run, process)`, `pose_batch_all(run)`"),
+    KeySpec(Kind.UPLINK_TX, ("ul", "tx"), "uav", "uav", "the agent hosting UAV `<uav>`", "`ul_tx(run, uav)`, `ul_tx_all(run)` = `.../ul/tx/*`",
+            "agent", (Sub("air"),)),
+    KeySpec(Kind.BS_RX, ("ul", "rx"), None, None, "air → BS", "`ul_rx(run)`",
+            "air", (Sub("bs"),)),
+    KeySpec(Kind.BS_RADAR_TX, ("ul", "radar"), None, None, "BS", "`ul_radar(run)`",
+            "bs", (Sub("air"),)),
+    KeySpec(Kind.DL_TX, ("dl", "tx"), None, None, "BS", "`dl_tx(run)`",
+            "bs", (Sub("air"),)),
+    KeySpec(Kind.UAV_RX, ("dl", "rx"), "uav", "uav", "air → agent", "`dl_rx(run, uav)`, `dl_rx_all(run)`",
+            "air", (Sub("agent", OWN),)),
+    KeySpec(Kind.ECHO, ("dl", "echo"), None, None, "air → BS", "`dl_echo(run)`",
+            "air", (Sub("bs"),)),
+    KeySpec(Kind.CHANNEL_STATE, ("csi",), None, None, "air → BS", "`csi(run)`",
+            "air", (Sub("bs"),)),
+    KeySpec(Kind.POSE, ("pose",), "uav", "uav", "agent (ground truth)", "`pose(run, uav)`, `pose_all(run)`",
+            "agent", (Sub("air"), Sub("launcher"))),
+    KeySpec(Kind.SENSING, ("sense",), None, None, "BS", "`sense(run)`",
+            "bs", (Sub("launcher"),)),
+    KeySpec(Kind.DIAG, ("diag",), "process", "sender", "process `<process>` (= sender)", "`diag(run, process)`",
+            "*", (Sub("bs", "air"), Sub("agent", "air"), Sub("launcher"))),
+    KeySpec(Kind.CONTROL, ("ctl",), "target", None, "launcher; target `all`, a role or a process id", "`ctl(run, target=\"all\")`, `ctl_all(run)`",
+            "launcher", (Sub("bs"), Sub("air"), Sub("agent"))),
+    KeySpec(Kind.LOG, ("log",), "process", "sender", "process `<process>` (= sender)", "`log(run, process)`",
+            "*", (Sub("launcher"),)),
+    KeySpec(Kind.UPLINK_BATCH, ("ul", "txb"), "process", "sender", "agent process `<process>` (= sender)", "`ul_txb(run, process)`, `ul_txb_all(run)`",
+            "agent", (Sub("air"),)),
+    KeySpec(Kind.BS_RX_BATCH, ("ul", "rxb"), None, None, "air → BS", "`ul_rxb(run)`",
+            "air", (Sub("bs"),)),
+    KeySpec(Kind.DL_TX_BATCH, ("dl", "txb"), None, None, "BS", "`dl_txb(run)`",
+            "bs", (Sub("air"),)),
+    KeySpec(Kind.UAV_RX_BATCH, ("dl", "rxb"), "target", "agent", "air → agent process `<process>` (= the frame's `agent`)", "`dl_rxb(run, process)`",
+            "air", (Sub("agent", OWN),)),
+    KeySpec(Kind.POSE_BATCH, ("poseb",), "process", "sender", "agent process `<process>` (= sender)", "`pose_batch(run, process)`, `pose_batch_all(run)`",
+            "agent", (Sub("air"), Sub("launcher"))),
 )
 KEY_OF_KIND: dict[Kind, KeySpec] = {s.kind: s for s in KEY_SPACE}
 _BY_PATH: dict[tuple[str, ...], KeySpec] = {s.path: s for s in KEY_SPACE}
@@ -220,12 +252,99 @@ def _pattern(spec: KeySpec) -> str:
     return "/".join(spec.path) + f"/<{name}>"
 
 
+def _subscribers(spec: KeySpec) -> str:
+    """The docs cell of who subscribes to a kind: ``bs``, ``agent (its own)``, ``bs (diag/air only)``."""
+    def one(sub: Sub) -> str:
+        if sub.only is None or spec.param is None:
+            return f"`{sub.role}`"
+        return f"`{sub.role}` (its own)" if sub.only == OWN else f"`{sub.role}` ({'/'.join(spec.path)}/{sub.only} only)"
+    return ", ".join([one(sub) for sub in spec.received_by] + ["`recorder`"])
+
+
 def key_table() -> str:
     """The key-space table of docs/protocol.md (Markdown), from ``KEY_SPACE`` and ``OTHER_KEYS``."""
-    rows = ["| key (after `<prefix>/<run>/`) | kind | published by | function |", "|---|---|---|---|"]
-    rows += [f"| `{_pattern(s)}` | {s.kind.name} | {s.published_by} | {s.function} |" for s in KEY_SPACE]
-    rows += [f"| {k} | {what} | {who} | {fn} |" for k, what, who, fn in OTHER_KEYS]
+    rows = ["| key (after `<prefix>/<run>/`) | kind | published by | subscribed by | function |",
+            "|---|---|---|---|---|"]
+    rows += [f"| `{_pattern(s)}` | {s.kind.name} | {s.published_by} | {_subscribers(s)} | {s.function} |"
+             for s in KEY_SPACE]
+    rows += [f"| {k} | {what} | {who} | | {fn} |" for k, what, who, fn in OTHER_KEYS]
     return "\n".join(rows)
+
+
+def _sub_pattern(spec: KeySpec, sub: Sub) -> str:
+    path = "/".join(spec.path)
+    if spec.param is None:
+        return f"`{path}`"
+    if sub.only is None:
+        return f"`{path}/*`"
+    return f"`{_pattern(spec)}` (its own)" if sub.only == OWN else f"`{path}/{sub.only}`"
+
+
+# the processes of a run in the role table: (role, its process id, what else it publishes, subscribes to)
+_PROCESSES = (
+    ("air", "air", "", ""),
+    ("bs", "bs", "", ""),
+    ("agent", "agent-a-b", "", ""),
+    ("launcher", "launcher", "queryable `start`", "liveliness `alive/**`"),
+    ("recorder", "recorder", "", "`**`"),
+)
+
+
+def role_table() -> str:
+    """The per-process table of docs/architecture.md (Markdown): what each process publishes and
+    subscribes to, from ``KEY_SPACE``'s ``sent_by`` and ``received_by``."""
+    rows = ["| process | publishes | subscribes |", "|---|---|---|"]
+    for role, ident, pub_extra, sub_extra in _PROCESSES:
+        pub = [f"`{_pattern(s)}`" for s in KEY_SPACE if s.sent_by == role]
+        sub = [_sub_pattern(s, b) for s in KEY_SPACE for b in s.received_by if b.role == role]
+        pub += [pub_extra] if pub_extra else []
+        sub += [sub_extra] if sub_extra else []
+        rows.append(f"| {ident} | {', '.join(pub)} | {', '.join(sub)} |")
+    anyone = ", ".join(f"{s.kind.name} on `{'/'.join(s.path)}/<its id>`" for s in KEY_SPACE if s.sent_by == "*")
+    return "\n".join(rows) + f"\n\nAny process may publish {anyone}."
+
+
+def subscriptions(role: str, run: str, prefix: str = DEFAULT_PREFIX, *, uavs=(), process: str | None = None
+                  ) -> list[str]:
+    """The key expressions a process of ``role`` subscribes to, from ``KEY_SPACE``'s ``received_by``:
+    every key of a kind (``.../*``), one process's (``diag/air``) or its own (``uavs``: the UAVs it
+    hosts, for per-UAV keys; ``process``: its id, for per-process keys)."""
+    out = []
+    for spec in KEY_SPACE:
+        for sub in spec.received_by:
+            if sub.role != role:
+                continue
+            base = f"{root(run, prefix)}/{'/'.join(spec.path)}"
+            if spec.param is None:
+                out.append(base)
+            elif sub.only is None:
+                out.append(base + "/*")
+            elif sub.only != OWN:
+                out.append(f"{base}/{_id(spec.param, sub.only)}")
+            elif spec.param == "uav":
+                out += [f"{base}/{_uav(n)}" for n in uavs]
+            else:
+                if process is None:
+                    raise ValueError(f"{role} subscribes to its own {spec.kind.name} key: give its process id")
+                out.append(f"{base}/{_id('process', process)}")
+    return out
+
+
+def matcher(key_exprs):
+    """A test ``key -> bool``: does a key match one of ``key_exprs`` (keys, or keys ending in ``/*``: one
+    chunk, as ``subscriptions`` makes them), as Zenoh would deliver it (the in-memory deployments route so)."""
+    exact, wild = set(), set()
+    for e in key_exprs:
+        if "*" in e.rsplit("/", 1)[0] or (e.endswith("*") and not e.endswith("/*")):
+            raise ValueError(f"{e!r}: only a last chunk '*' is supported")
+        if e.endswith("/*"):
+            wild.add(e[:-2])
+        else:
+            exact.add(e)
+
+    def match(key: str) -> bool:
+        return key in exact or key.rsplit("/", 1)[0] in wild
+    return match
 
 
 def key_for(frame, prefix: str = DEFAULT_PREFIX, target: str = "all") -> str:

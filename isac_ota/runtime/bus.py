@@ -21,17 +21,11 @@ import time
 from typing import Any
 
 from isac_ota.protocol import keys
-from isac_ota.protocol.frames import Dims, encode
+from isac_ota.protocol.frames import FRAME_CLASSES, Dims, encode
 from isac_ota.protocol.rejects import RejectCounter
+from isac_ota.protocol.schema import Kind
 
 log = logging.getLogger("isac_ota.bus")
-
-from isac_ota.protocol.schema import Kind  # noqa: E402
-
-_DL_TX_KINDS = (Kind.DL_TX, Kind.DL_TX_BATCH)   # N samples (not Nt) in the ideal downlink
-_SAMPLE_KINDS = frozenset({Kind.UPLINK_TX, Kind.BS_RX, Kind.BS_RADAR_TX, Kind.DL_TX, Kind.UAV_RX, Kind.ECHO,
-                           Kind.UPLINK_BATCH, Kind.UAV_RX_BATCH, Kind.BS_RX_BATCH, Kind.DL_TX_BATCH,
-                           Kind.CHANNEL_STATE})
 
 LOOPBACK = "127.0.0.1"
 
@@ -66,12 +60,13 @@ def open_session(emulation, listen=None, connect=None, name: str = ""):
     return zenoh.open(make_config(emulation, listen, connect, name=name))
 
 
-def dims_of(scenario, ideal_downlink: bool | None = None) -> dict:
-    """Per-kind Dims for decode: DL_TX carries N samples (not Nt) in the ideal downlink."""
+def dims_of(scenario, ideal_downlink: bool | None = None) -> dict[Kind, Dims]:
+    """The Dims each kind is decoded with: the run's (N, Nr, Nt), except that the kinds carrying the BS's
+    downlink transmission (``Frame.DOWNLINK_TX``) have N samples, not Nt, in the ideal downlink."""
     N, nr, nt = scenario.swarm.uavs, scenario.bs.antennas_rx, scenario.bs.antennas_tx
     ideal = scenario.downlink.mode == "ideal" if ideal_downlink is None else ideal_downlink
-    full = Dims(N, nr, nt)
-    return {"default": full, "DL_TX": Dims(N, nr, N if ideal else nt)}
+    full, dl = Dims(N, nr, nt), Dims(N, nr, N if ideal else nt)
+    return {k: dl if c.DOWNLINK_TX else full for k, c in FRAME_CLASSES.items()}
 
 
 class Bus:
@@ -117,8 +112,7 @@ class Bus:
         if kind is None:
             self.rejects.reject(None, "key", key, "not in the key space")
             return None
-        dims = self._dims["DL_TX"] if kind in _DL_TX_KINDS else self._dims["default"]
-        f = self.rejects.decode(key, data, dims=dims, prefix=self.prefix, key=key)
+        f = self.rejects.decode(key, data, dims=self._dims[kind], prefix=self.prefix, key=key)
         if f is not None and f.run != self.run:
             self.rejects.reject(kind, "key", key, f"run {f.run!r}")
             return None
@@ -166,14 +160,14 @@ class Bus:
 
     def _declare(self, key: str, kind):
         """One publisher per key, declared once.  express: no batching delay in Zenoh.  Congestion
-        control BLOCK (never drop locally) except realtime sample frames (DROP: a frame that cannot
-        go out now would be late anyway, and the receivers count it lost).  POSE / DIAG / CONTROL
-        always BLOCK (DROP in realtime lost final POSEs in tests)."""
+        control BLOCK (never drop locally) except realtime signal-path frames (``Frame.SIGNAL_PATH``;
+        DROP: a frame that cannot go out now would be late anyway, and the receivers count it lost).
+        POSE / DIAG / CONTROL always BLOCK (DROP in realtime lost final POSEs in tests)."""
         import zenoh
 
-        drop = self.realtime and kind in _SAMPLE_KINDS
-        cc = zenoh.CongestionControl.DROP if drop else zenoh.CongestionControl.BLOCK
-        prio = zenoh.Priority.INTERACTIVE_HIGH if kind in _SAMPLE_KINDS else zenoh.Priority.DATA
+        signal = FRAME_CLASSES[kind].SIGNAL_PATH
+        cc = zenoh.CongestionControl.DROP if self.realtime and signal else zenoh.CongestionControl.BLOCK
+        prio = zenoh.Priority.INTERACTIVE_HIGH if signal else zenoh.Priority.DATA
         pub = self.session.declare_publisher(key, express=True, congestion_control=cc, priority=prio)
         self._pubs[key] = pub
         return pub
@@ -199,14 +193,12 @@ class Bus:
 
     def request_start(self, timeout: float = 2.0):
         """The run's START (a Control frame) from the launcher, or None (not started yet, no launcher)."""
-        from isac_ota.protocol.schema import Kind as _K
-
         for reply in self.session.get(keys.start_request(self.run, self.prefix), timeout=timeout):
             try:
                 data = reply.ok.payload.to_bytes()
             except Exception:   # an error reply
                 continue
-            f = self.rejects.decode(_K.CONTROL, data, key=keys.start_request(self.run, self.prefix))
+            f = self.rejects.decode(Kind.CONTROL, data, key=keys.start_request(self.run, self.prefix))
             if f is not None and f.run == self.run:
                 return f
         return None
