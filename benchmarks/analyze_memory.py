@@ -3,7 +3,7 @@
     python benchmarks/analyze_memory.py [--uavs 50] [--minutes 10 1] [--dt 0.02] [--keep DIR]
 
 Synthesises, per requested length, a log of a real-time run (every period: N POSE, 6N UPLINK_TX,
-6 BS_RADAR_TX, CHANNEL_STATE, 6 BS_RX, 3 DL_TX, 3N UAV_RX, 3 ECHO, SENSING, the BS's, the air's
+6 BS_RADAR_TX, CHANNEL_STATE, 6 BS_RX, 3 DL_TX, 3N UAV_RX, 3 ECHO, SENSING, the BS's, the channel emulator's
 and every agent process's DIAG; Nr = Nt = 60, the paper's sizes) with ``deploy.synth.LogWriter``
 (bulky sample frames are pre-encoded once and reused: analyze never decodes them, but they are in
 the file, compressed, and the reader has to go through them), then runs ``isac-ota analyze --json``

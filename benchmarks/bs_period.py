@@ -1,7 +1,7 @@
 """The BS control period on a real simulated trajectory: fast path vs the cvxpy reference.
 
-For each gamma_SNR the closed loop (isac_ota.sim's period: UAV uplink -> air -> bs.uplink (W_R, u, W_S,
-MUSIC) -> bs.downlink (Algorithm 2) -> air -> UAVs) runs for --periods periods with the 'fast' downlink
+For each gamma_SNR the closed loop (isac_ota.sim's period: UAV uplink -> channel emulator -> bs.uplink (W_R, u, W_S,
+MUSIC) -> bs.downlink (Algorithm 2) -> channel emulator -> UAVs) runs for --periods periods with the 'fast' downlink
 solver, timing bs.uplink and bs.downlink of every period (the BS period = uplink + downlink).  On
 --cvxpy sampled periods the same downlink inputs are re-solved with the cvxpy reference (about a minute a
 period at N=50, Nt=60; 0 skips it) for the objective gap and the time ratio.  The worst constraint

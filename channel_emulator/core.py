@@ -114,7 +114,7 @@ class ChannelEmulatorCore:
 
     def start(self, now: float, t0: float | None = None, config: dict | None = None) -> list:
         """START: the schedule origin t0; from the launcher also the roster ({agent process: [lo, hi]})
-        and, for a restarted air, the period the run is at (``k``): its window starts there."""
+        and, for a restarted channel emulator, the period the run is at (``k``): its window starts there."""
         self.t0 = now if t0 is None else t0
         config = config or {}
         if config.get("roster"):

@@ -15,8 +15,8 @@ def add_arguments(p):
     role_arguments(p)
     p.add_argument("--ul-loss", type=float, help="loss of a whole uplink slot at the BS")
     p.add_argument("--dl-loss", type=float, help="loss of a UAV's downlink sample")
-    p.add_argument("--latency-ms", type=float, help="fixed one-way air latency (ms)")
-    p.add_argument("--jitter-ms", type=float, help="uniform air latency jitter (ms)")
+    p.add_argument("--latency-ms", type=float, help="fixed one-way latency it adds (ms)")
+    p.add_argument("--jitter-ms", type=float, help="uniform latency jitter it adds (ms)")
 
 
 def emulation_overrides(args) -> dict:

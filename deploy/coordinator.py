@@ -111,12 +111,12 @@ def run(args) -> int:
                 n_bs, last_bs_t = len(col.controlled), now
             if now - last_bs_t > stall and col.begun():
                 # POSEs alone can "progress" (every role closes its periods on the phase timeout) while
-                # the air and the BS are out of step with the agents and no control reaches a UAV
-                # (measured after the router's host restarted: the air rejoined behind the agents)
+                # the channel emulator and the BS are out of step with the agents and no control reaches a UAV
+                # (measured after the router's host restarted: the channel emulator rejoined behind the agents)
                 gone = sorted(expected - _alive(bus, run_id, pre))
                 raise RuntimeError(f"no period with control reaching a UAV for {stall:.0f} s (the BS at period "
-                                   f"{max(col.bs_diag, default=-1)}, the agents at {col.progress()}, of {K}): the air "
-                                   "and the BS are not in step with the agents" + (f"; gone: {gone}" if gone else ""))
+                                   f"{max(col.bs_diag, default=-1)}, the agents at {col.progress()}, of {K}): the channel "
+                                   "emulator and the BS are not in step with the agents" + (f"; gone: {gone}" if gone else ""))
             if not col.begun() and now - last_start > 1.0:
                 start.t_send_ns = time.time_ns()
                 bus.put(start)   # repeated until every agent has begun (processes ignore duplicates)

@@ -36,7 +36,7 @@ def routes(run: str, air, bs, agents) -> list:
 
 
 def run_cores(sc, groups=None, run: str = "warmup"):
-    """Air, BS and agents (one per UAV range ``groups``, default one agent for all) as pure cores.
+    """The channel emulator, BS and agents (one per UAV range ``groups``, default one agent for all) as pure cores.
     Returns (states (K+1, N, 6), (air, bs, agents), kinds seen, rejected frames)."""
     N, K = sc.swarm.uavs, sc.swarm.periods
     groups = groups or ((0, N - 1),)

@@ -1,6 +1,6 @@
 """`isac-ota run`: the distributed emulation on this machine, every role its own OS process.
 
-Starts the recorder, the channel emulator (air), the BS and the agents (``--agents-per-process``
+Starts the recorder, the channel emulator (role id ``air``), the BS and the agents (``--agents-per-process``
 UAVs each) as ``python -m deploy.cli <role> ...`` children in their own process groups, all in
 Zenoh peer mode on loopback (the launcher listens on a free 127.0.0.1 port; every child connects
 to it and listens on 127.0.0.1:0; gossip meshes them; multicast scouting is off).  Waits for all
@@ -45,7 +45,7 @@ def add_arguments(p):
     g.add_argument("--ul-loss", type=float, metavar="P", help="loss probability of an uplink slot at the BS")
     g.add_argument("--ul-uav-loss", type=float, metavar="P", help="loss probability of a UAV's uplink sample")
     g.add_argument("--dl-loss", type=float, metavar="P", help="loss probability of a UAV's downlink sample")
-    g.add_argument("--latency-ms", type=float, metavar="MS", help="fixed one-way air latency")
+    g.add_argument("--latency-ms", type=float, metavar="MS", help="fixed one-way latency the channel emulator adds")
     g.add_argument("--jitter-ms", type=float, metavar="MS", help="uniform latency jitter")
     g.add_argument("--phase-timeout", type=float, metavar="S", help="lockstep phase timeout")
     g.add_argument("--agents-per-process", type=int, default=10, metavar="M", help="UAVs hosted per agent process")
@@ -132,7 +132,7 @@ def mem_available_mb() -> float | None:
 
 def check_capacity(sc, agents_per_process: int, available_mb: float | None = None) -> None:
     """Refuse a run this machine cannot start: the agent processes (and, for built-in vehicles,
-    as many vehicle hosts) plus air, BS and recorder at ``PROCESS_MB`` each against MemAvailable."""
+    as many vehicle hosts) plus the channel emulator, BS and recorder at ``PROCESS_MB`` each against MemAvailable."""
     from isac_ota.config import ConfigError
 
     n_agents = len(agent_ranges(sc.swarm.uavs, agents_per_process))
@@ -785,7 +785,7 @@ def _stop(bus, children, run_id, col, grace: float = 15.0) -> dict:
 
 
 class Collector:
-    """What the launcher hears: POSE (states), DIAG (BS, agents, air, finals), SENSING."""
+    """What the launcher hears: POSE (states), DIAG (BS, agents, channel emulator, finals), SENSING."""
 
     def __init__(self, sc, roster: dict | None = None):
         from isac_ota.controller import object_geometry
@@ -794,7 +794,7 @@ class Collector:
         self.sc = sc
         self.N, self.K = sc.swarm.uavs, sc.swarm.periods
         # the run's roster ({agent process: [lo, hi]}): a UAV's POSE only from the process hosting it
-        # (as the air takes its uplink); another sender's is counted in ``rejected_roster``, not kept
+        # (as the channel emulator takes its uplink); another sender's is counted in ``rejected_roster``, not kept
         self.owner: list | None = None
         if roster:
             self.owner = [None] * self.N

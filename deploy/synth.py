@@ -168,7 +168,7 @@ def synth_run(scenario, path, run: str = "synth", *, lost=(), t0_ns: int = 1_700
             tx[n] = s
             for t in range(ctl.UL_SLOTS):
                 emit(UplinkTx(run, k, t, agent_of[n], 0, complex(s[t]), n))
-        # air: channels, CSI, uplink slots
+        # the channel emulator: channels, CSI, uplink slots
         ch = draw_channels(sc, x[:, :3], k)
         csi = ctl.channel_estimate(sc, ch, k)
         cs = ChannelState(run, k, 0, "air", 0, csi.H_ul, csi.H_dl, csi.G, float(sc.channel.csi_error_std))
@@ -201,7 +201,7 @@ def synth_run(scenario, path, run: str = "synth", *, lost=(), t0_ns: int = 1_700
                 spectra_ul[k] = np.asarray(up.spectrum_db, np.float32)
         dl = flush_bs([o for o in outs if o[1].KIND != Kind.BS_RADAR_TX])
         bs_out = [o for o in outs if o[1].KIND == Kind.BS_RADAR_TX]
-        # air: downlink to the agents, echo to the BS
+        # the channel emulator: downlink to the agents, echo to the BS
         z = np.zeros((N, ctl.DL_SLOTS), complex)
         have = np.zeros((N, ctl.DL_SLOTS), bool)
         a = np.full(ctl.DL_SLOTS, np.nan, complex) if dl else None

@@ -26,9 +26,9 @@ reads the same file, so every process derives the same scenario, run id and endp
     [[host]]
     name = "h1"
     address = "10.77.0.2"
-    roles = ["air", "bs"]             # air, bs, recorder, router, agent:<lo>-<hi> (one process each)
+    roles = ["air", "bs"]             # air (the channel emulator), bs, recorder, router, agent:<lo>-<hi> (one process each)
 
-    [[link]]                          # optional: the air's impairments (as before, deploy/topology Link)
+    [[link]]                          # optional: the channel emulator's impairments (as before, deploy/topology Link)
     link = "dl/*"
     loss = 0.01
 
@@ -48,7 +48,7 @@ ROLE_NAMES = ("air", "bs", "recorder", "router")
 
 @dataclass(frozen=True)
 class Link:
-    """An air link: 'ul' (the BS's reception of a slot), 'ul/<n>', 'dl/<n>', 'echo', or the
+    """A link of the channel emulator: 'ul' (the BS's reception of a slot), 'ul/<n>', 'dl/<n>', 'echo', or the
     group defaults 'ul/*' and 'dl/*'."""
     link: str
     loss: float | None = None
@@ -57,7 +57,7 @@ class Link:
 
 
 def links_to_emulation(links) -> dict:
-    """Dotted scenario overrides (``{'emulation.ul_loss': 0.05, ...}``) for these air links."""
+    """Dotted scenario overrides (``{'emulation.ul_loss': 0.05, ...}``) for these links."""
     ov: dict = {}
     per: dict = {}
     for l in links:
@@ -68,7 +68,7 @@ def links_to_emulation(links) -> dict:
         elif l.link in ("ul/*", "dl/*"):
             if "loss" in vals:
                 ov["emulation.ul_uav_loss" if l.link == "ul/*" else "emulation.dl_loss"] = vals.pop("loss")
-            for k in ("latency_ms", "jitter_ms"):  # the air's global latency
+            for k in ("latency_ms", "jitter_ms"):  # the channel emulator's global latency
                 if k in vals:
                     ov[f"emulation.{k}"] = vals.pop(k)
         if vals and l.link not in ("ul/*", "dl/*"):

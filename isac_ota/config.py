@@ -136,10 +136,10 @@ _KEY_CHUNK = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")   # protocol/keys.py ids: no
 
 @dataclass(frozen=True)
 class EmulationConfig:
-    """The distributed emulation: clock, air impairments, Zenoh. Owned by the process layer."""
+    """The distributed emulation: clock, the channel emulator's impairments, Zenoh. Owned by the process layer."""
     clock: str = _f("lockstep", choices=("lockstep", "realtime"),
                     doc="lockstep: each phase waits for its frames (deterministic); realtime: slots on a wall clock")
-    phase_timeout_s: float = _f(5.0, lo=0.0, lo_open=True, hi=3600.0, doc="lockstep: the air's longest wait for a phase's frames (the BS waits 2x, agents 3x, against a silent air)")
+    phase_timeout_s: float = _f(5.0, lo=0.0, lo_open=True, hi=3600.0, doc="lockstep: the channel emulator's longest wait for a phase's frames (the BS waits 2x, agents 3x, against a silent channel emulator)")
     ul_loss: float = _f(0.0, lo=0.0, hi=1.0, doc="uplink frame loss probability (per link and slot)")
     dl_loss: float = _f(0.0, lo=0.0, hi=1.0, doc="downlink frame loss probability (per link and slot)")
     loss_model: str = _f("bernoulli", choices=("bernoulli", "gilbert-elliott"), doc="loss process")
@@ -147,8 +147,8 @@ class EmulationConfig:
     ge_p_bad_good: float = _f(0.3, lo=0.0, hi=1.0, doc="Gilbert-Elliott P(bad -> good) per slot")
     ge_loss_bad: float = _f(0.8, lo=0.0, hi=1.0, doc="Gilbert-Elliott loss probability in the bad state")
     ge_loss_good: float = _f(0.0, lo=0.0, hi=1.0, doc="Gilbert-Elliott loss probability in the good state")
-    latency_ms: float = _f(0.0, lo=0.0, hi=60000.0, doc="fixed one-way latency added by the air, ms")
-    jitter_ms: float = _f(0.0, lo=0.0, hi=60000.0, doc="uniform latency jitter added by the air, ms")
+    latency_ms: float = _f(0.0, lo=0.0, hi=60000.0, doc="fixed one-way latency added by the channel emulator, ms")
+    jitter_ms: float = _f(0.0, lo=0.0, hi=60000.0, doc="uniform latency jitter added by the channel emulator, ms")
     prefix: str = _f("isac", doc="Zenoh key prefix: '/'-separated chunks of A-Z a-z 0-9 _ . - (no wildcards)")
     zenoh_mode: str = _f("peer", choices=("peer", "client"), doc="Zenoh session mode")
     zenoh_connect: str = _f("", doc="comma-separated Zenoh endpoints to connect to, e.g. tcp/10.0.0.2:7447")
@@ -159,9 +159,9 @@ class EmulationConfig:
     tls_key: str = _f("", doc="mutual TLS: each process's private key (PEM), e.g. certs/{name}.key")
     clock_offset_max_ms: float = _f(2.0, lo=0.0, lo_open=True, hi=1e6, doc="realtime: the run refuses to start when a role's measured clock offset to the coordinator exceeds this (NTP on a LAN keeps well under 1 ms)")
     ul_uav_loss: float = _f(0.0, lo=0.0, hi=1.0,
-                            doc="per-UAV uplink transmission loss (the sample drops out of the superposition; counted by the air). ul_loss is the BS's loss of a whole received slot")
+                            doc="per-UAV uplink transmission loss (the sample drops out of the superposition; counted by the channel emulator). ul_loss is the BS's loss of a whole received slot")
     link_overrides: str = _f("", doc='per-link impairments, a TOML table, e.g. [emulation.link_overrides] "dl/3" = {loss = 0.5, latency_ms = 2}; links: ul, ul/<n>, dl/<n>, echo; keys: ' + ", ".join(LINK_KEYS) + ' (the JSON string form is deprecated, still read; stored as canonical JSON)')
-    rt_ul_close: float = _f(0.45, lo=0.0, lo_open=True, hi=1.0, doc="realtime: the air closes the uplink at this fraction of dt")
+    rt_ul_close: float = _f(0.45, lo=0.0, lo_open=True, hi=1.0, doc="realtime: the channel emulator closes the uplink at this fraction of dt")
     rt_bs_deadline: float = _f(0.55, lo=0.0, lo_open=True, hi=1.0, doc="realtime: the BS stops waiting for uplink slots at this fraction of dt")
     rt_dl_deadline: float = _f(0.85, lo=0.0, lo_open=True, hi=1.0, doc="realtime: DL_TX sent after this fraction of dt is a deadline miss")
     rt_solve_margin: float = _f(0.10, lo=0.0, hi=1.0, doc="realtime: the downlink solver stops this fraction of dt before the DL_TX deadline and the BS sends its best feasible point (status 'time-limit'); lockstep runs are not limited")
@@ -338,9 +338,9 @@ RUNTIME_EMULATION_KEYS = ("ul_loss", "dl_loss", "ul_uav_loss", "latency_ms", "ji
 
 
 def check_emulation_change(scenario: "Scenario", changes) -> dict:
-    """A CONTROL CONFIG's run-time change of the air's impairments (``{"ul_loss": 0.2, "links":
+    """A CONTROL CONFIG's run-time change of the channel emulator's impairments (``{"ul_loss": 0.2, "links":
     {"dl/3": {"loss": 1}}}``), checked with the scenario's own rules; returns it coerced, or raises
-    ConfigError (the air then rejects the whole frame and counts it)."""
+    ConfigError (the channel emulator then rejects the whole frame and counts it)."""
     if not isinstance(changes, dict) or not changes:
         raise ConfigError(f"CONFIG: expected a non-empty table of emulation changes, got {changes!r}")
     unknown = sorted(set(changes) - set(RUNTIME_EMULATION_KEYS) - {"links"})
@@ -443,7 +443,7 @@ def _json_form(value, name: str):
 
 def _link_overrides(value, name: str) -> str:
     """emulation.link_overrides -> canonical JSON of {link: {key: value}}, every key and range checked
-    here (the air reads it as is)."""
+    here (the channel emulator reads it as is)."""
     v = _json_form(value, name)
     if v is None or v == {}:
         return ""

@@ -1,7 +1,7 @@
 """The ISAC-OTA controller as a library: one BS period and one UAV's share of it.
 
 These pure functions are the whole loop of a period, in the order the data flows:
-agents -> air -> BS -> air -> agents.  The offline simulator composes them in one process; the
+agents -> channel emulator -> BS -> channel emulator -> agents.  The offline simulator composes them in one process; the
 distributed emulation runs each group in its own process with the same functions on either side
 of the wire, so both give the same numbers.  Everything that crosses a process boundary is
 rounded to its wire type (complex64 samples) here, at the same place for both.
@@ -76,7 +76,7 @@ def uav_acceleration(z: np.ndarray, scale) -> np.ndarray:
     return np.real(np.asarray(scale) * np.asarray(z, dtype=np.complex128))
 
 
-# ---------------------------------------------------------------- the air
+# ---------------------------------------------------------------- the channel emulator
 
 def uplink_noise(scenario, period: int) -> np.ndarray:
     """(Nr, 6) receiver noise of the 6 uplink slots."""

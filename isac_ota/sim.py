@@ -1,9 +1,9 @@
 """The offline simulator: K periods of the whole loop in one process, deterministic per seed.
 
 Per period k (the order of the distributed emulation): each UAV reads its state and sends
-gamma*y over 6 uplink slots; the air superposes them with the radar echo and noise; the BS builds
+gamma*y over 6 uplink slots; the channel emulator superposes them with the radar echo and noise; the BS builds
 u_k = Re{W_R r_k} and senses (W_S, MUSIC); it solves the downlink (Algorithm 2) and transmits; the
-air delivers each UAV its 3 samples and the BS its echo; each UAV applies Re{a z} plus its
+channel emulator delivers each UAV its 3 samples and the BS its echo; each UAV applies Re{a z} plus its
 reference feed-forward.  Baselines (LQR, MPC, Tx-power OTA) replace the BS's control law.
 """
 from __future__ import annotations
@@ -134,7 +134,7 @@ def _baseline(scenario, kind, initial_error):
 def _isac_period(scenario, bs: ctl.BSController, ch, e, k, gamma, res: SimResult, times) -> np.ndarray:
     """One ISAC-OTA period through the same functions the processes use."""
     N = e.shape[0]
-    # agents -> air
+    # agents -> channel emulator
     tx = np.stack([ctl.uav_uplink_samples(scenario, n, k, e[n], gamma) for n in range(N)])  # (N, 6)
     radar_tx = bs.radar_uplink_tx(k)
     noise = ctl.uplink_noise(scenario, k)
@@ -151,7 +151,7 @@ def _isac_period(scenario, bs: ctl.BSController, ch, e, k, gamma, res: SimResult
     times["uplink"].append(up.t_control_ms)
     times["sensing"].append(up.t_sensing_ms)
     times["downlink"].append(down.t_solve_ms)
-    # air -> agents, air -> BS echo
+    # channel emulator -> agents, channel emulator -> BS echo
     if scenario.downlink.mode == "ideal":
         Z = down.zeta  # (N, 3)
     else:

@@ -139,7 +139,7 @@ def summary_lines(s: Mapping[str, Any]) -> list[str]:
         lines.append(f"lost uplink slots    {s['lost_slots']}   lost downlink samples {s['dl_lost_samples']}")
         air_missing = (s.get("air") or {}).get("ul_missing")
         if air_missing:   # lockstep waits its phase timeout for a missing agent, then closes without it
-            lines.append(f"missing uplinks      {air_missing} UAV uplink samples the air closed its slots without "
+            lines.append(f"missing uplinks      {air_missing} UAV uplink samples the channel emulator closed its slots without "
                          "(an agent it waited out)")
         lines.append(f"deadline misses      {s['deadline_misses']} (bs {s['deadline_misses_bs']}, "
                      f"agents {s['deadline_misses_agents']})")

@@ -33,3 +33,19 @@ def test_import_contract_catches_a_sideways_import(tmp_path):
                        cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert r.returncode != 0
     assert "uav_agent is not allowed to import bs_controller" in r.stdout
+
+
+def test_prose_names_the_channel_emulator_not_the_air():
+    """One name (docs/architecture.md): prose, help texts and docstrings say 'the channel emulator'; ``air`` is
+    its role id only (sender, keys, process lists, diagram arrows).  The paper's over-the-air physics keeps its
+    name."""
+    import re
+
+    prose = re.compile(r"(?<!over )\b(?:the|an|a|restarted|new|silent)\s+air\b(?!-)|\bair's\b|\bair (?:latency|impairments|links?)\b",
+                       re.I)
+    files = [p for d in ("isac_ota", "deploy", "bs_controller", "uav_agent", "channel_emulator", "benchmarks")
+             for p in (ROOT / d).rglob("*.py")]
+    files += list((ROOT / "docs").glob("*.md")) + [ROOT / "README.md"]
+    found = [f"{p.relative_to(ROOT)}:{i}: {line.strip()}" for p in files
+             for i, line in enumerate(p.read_text().splitlines(), 1) if prose.search(line)]
+    assert not found, "\n".join(found[:20])

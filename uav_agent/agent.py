@@ -69,8 +69,8 @@ class AgentCore:
         self._pose_sent = -1   # the last period whose POSE went out
         # lockstep: the channel emulator's liveliness (uav_agent/main.py sets a callable, None = always up). While
         # the channel emulator is gone the agent holds its period instead of closing it on the phase timeout (so
-        # the agents cannot run ahead of a restarted air); when it is back the period's POSE and
-        # uplink go out again (the new air has none of them), at most RESEND times
+        # the agents cannot run ahead of a restarted channel emulator); when it is back the period's POSE
+        # and uplink go out again (the new one has none of them), at most RESEND times
         self.air_alive = None
         self._air_up = True
         self._resend_left = 0
@@ -326,7 +326,7 @@ class AgentCore:
                 and any(k > self.dl.k for k in self.pending))
 
     def _resend(self, now: float) -> list:
-        """The held period again: its POSE and uplink to the (restarted) air, a new phase timeout."""
+        """The held period again: its POSE and uplink to the (restarted) channel emulator, a new phase timeout."""
         self._resend_left -= 1
         self.stats["resent"] += 1
         self._pose_sent = -1

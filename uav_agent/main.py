@@ -49,7 +49,7 @@ def _hand_back(ident: str, vehicles: dict, how: str) -> dict:
 
 
 def _watch_air(bus, run: str, prefix: str):
-    """A callable: is the air's liveliness token up (as this session sees it)?  Up until a DELETE."""
+    """A callable: is the channel emulator's liveliness token up (as this session sees it)?  Up until a DELETE."""
     import zenoh
 
     up = {"air": True}
@@ -129,7 +129,7 @@ def run(args) -> int:
         sup = VehicleSupervisor(vehicles, recover_timeout=sc.vehicle.recover_timeout_s, on_change=on_change)
         proxies = {n: SupervisedVehicle(n, v, sup, v.state()) for n, v in vehicles.items()}
         core = AgentCore(sc, r, ids, proxies, ident)
-        if sc.emulation.clock == "lockstep":   # hold a period while the air is gone (AgentCore.poll)
+        if sc.emulation.clock == "lockstep":   # hold a period while the channel emulator is gone (AgentCore.poll)
             core.air_alive = _watch_air(bus, r, pre)
         for n in ids:
             tokens[n] = liveliness.declare_token(keys.alive(r, "uav", str(n), pre))

@@ -500,7 +500,7 @@ class RunAnalysis:
                 ("downlink", f"{dl.mode}" + (f" ({dl.solver} solver)" if dl.mode == "sca" else "")),
                 ("gamma_SNR", f"{dl.gamma_snr_db:g} dB" if dl.mode == "sca" else "- (ideal downlink)"),
                 ("loss", (", ".join(loss) + f" ({em.loss_model})") if loss else "none"),
-                ("air latency", lat),
+                ("channel emulator latency", lat),
                 ("reference", sc.reference.kind),
                 ("periods K", str(sc.swarm.periods)),
                 ("seed", str(sc.seed))]

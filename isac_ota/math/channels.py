@@ -76,8 +76,8 @@ def unit_nlos(n, L, rng, convention="corrected"):
 
 def channel_matrix(link: LinkDraw, M: int) -> np.ndarray:
     """(M, N): column n is h_n = sum_l rho_{n,l} psi(theta_{n,l}, M) (uplink orientation)."""
-    # psi entries by recurrence e^m = e^(m-1) e: one complex exp per path instead of M (the air
-    # redraws every link each period, and exp dominated its time)
+    # psi entries by recurrence e^m = e^(m-1) e: one complex exp per path instead of M (the channel
+    # emulator redraws every link each period, and exp dominated its time)
     e1 = np.exp(1j * np.pi * np.cos(link.theta))          # (n, L)
     steer = np.empty((M,) + e1.shape, complex)
     steer[0] = 1.0

@@ -266,7 +266,7 @@ class DlTx(Frame):
 @dataclass(eq=False)
 class UavRx(Frame):
     """One UAV's received downlink sample z[t] for slot t and the slot's receive scaling a, both as the
-    air delivers them (the agent takes a from here, not from the BS's DL_TX: one path, through the channel emulator)."""
+    channel emulator delivers them (the agent takes a from here, not from the BS's DL_TX: one path, through the channel emulator)."""
     KIND: ClassVar[Kind] = Kind.UAV_RX
     SLOTS: ClassVar[int] = DL_SLOTS
     SIGNAL_PATH: ClassVar[bool] = True

@@ -4,13 +4,15 @@ the deadline that waits for them.
 
 Within period k (times as fractions of dt from the period start t0 + k dt):
 
-* the agents spread their 6 uplink slots over the first ``rt_ul_close / 2``; the air closes the
-  uplink at ``rt_ul_close``: the last slot's agent -> air hop has ``rt_ul_close (1 - 5/12)``;
-* the air's BS_RX must reach the BS by ``rt_bs_deadline``: air -> BS has ``rt_bs_deadline - rt_ul_close``;
+* the agents spread their 6 uplink slots over the first ``rt_ul_close / 2``; the channel emulator
+  closes the uplink at ``rt_ul_close``: the last slot's agent -> channel emulator hop has
+  ``rt_ul_close (1 - 5/12)``;
+* the channel emulator's BS_RX must reach the BS by ``rt_bs_deadline``: channel emulator -> BS has
+  ``rt_bs_deadline - rt_ul_close``;
 * the BS solves until ``rt_dl_deadline - rt_solve_margin`` and must send by ``rt_dl_deadline``;
-* DL_TX (BS -> air) and UAV_RX (air -> agent) must be in by ``rt_apply``: the two hops share
-  ``rt_apply - rt_dl_deadline`` when the BS sends at its deadline, and the air closes the downlink
-  at ``(rt_dl_deadline + rt_apply) / 2``.
+* DL_TX (BS -> channel emulator) and UAV_RX (channel emulator -> agent) must be in by ``rt_apply``: the
+  two hops share ``rt_apply - rt_dl_deadline`` when the BS sends at its deadline, and the channel
+  emulator closes the downlink at ``(rt_dl_deadline + rt_apply) / 2``.
 
 A one-way delay beyond a hop's budget loses that hop's frames every period: with 10 ms between
 hosts at dt = 20 ms no control ever arrives (the fault campaign: 6000 of 6000 downlink samples lost).
@@ -36,12 +38,13 @@ def latency_budget(sc) -> dict:
 
 
 def loop_round_trip_ms(delays: dict) -> float | None:
-    """The loop's round trip agent -> air -> BS -> air -> agent estimated from the roles' clock-sync
-    round trips to the coordinator ``delays`` {sender: ms} (clocksync.measure, the least-delay round):
-    by the triangle inequality RTT(agent, air) >= |d_agent - d_air| and RTT(air, BS) >= |d_air - d_bs|,
-    so the slowest agent's ``|d_agent - d_air| + |d_air - d_bs|`` is a lower bound (what a warning may
-    rest on).  With the coordinator beside the air (one host, or the air's host) it is the round trip
-    itself.  None when the air, the BS or every agent has no measurement."""
+    """The loop's round trip agent -> channel emulator -> BS -> channel emulator -> agent estimated from
+    the roles' clock-sync round trips to the coordinator ``delays`` {sender: ms} (clocksync.measure, the
+    least-delay round; the channel emulator's sender id is ``air``): by the triangle inequality
+    RTT(agent, air) >= |d_agent - d_air| and RTT(air, BS) >= |d_air - d_bs|, so the slowest agent's
+    ``|d_agent - d_air| + |d_air - d_bs|`` is a lower bound (what a warning may rest on).  With the
+    coordinator beside the channel emulator (one host, or the channel emulator's host) it is the round
+    trip itself.  None when the channel emulator, the BS or every agent has no measurement."""
     try:
         air, bs = float(delays["air"]), float(delays["bs"])
         agents = [float(v) for k, v in delays.items() if k.startswith("agent") and v is not None]
@@ -53,21 +56,21 @@ def loop_round_trip_ms(delays: dict) -> float | None:
 
 
 def budget_warnings(sc, round_trip_ms: float | None = None) -> list[str]:
-    """Warnings for a real-time run whose configured (air latency) or measured round trip exceeds
+    """Warnings for a real-time run whose configured (the channel emulator's latency) or measured round trip exceeds
     the budget; empty when it fits (or in lockstep, which waits for every frame)."""
     if sc.emulation.clock != "realtime":
         return []
     b = latency_budget(sc)
     em = sc.emulation
     out = []
-    one_way = em.latency_ms + em.jitter_ms   # the air adds it to BS_RX, UAV_RX and ECHO
+    one_way = em.latency_ms + em.jitter_ms   # the channel emulator adds it to BS_RX, UAV_RX and ECHO
     if one_way > b["air_to_bs"]:
         out.append(f"emulation.latency_ms + jitter_ms = {one_way:g} ms one way > the {b['air_to_bs']:g} ms the "
-                   f"air -> BS hop has at dt = {1e3 * sc.swarm.dt:g} ms (rt_bs_deadline - rt_ul_close): "
+                   f"channel emulator -> BS hop has at dt = {1e3 * sc.swarm.dt:g} ms (rt_bs_deadline - rt_ul_close): "
                    "the BS will miss its uplink every period")
     if one_way > b["bs_to_air_to_agent"]:
         out.append(f"emulation.latency_ms + jitter_ms = {one_way:g} ms > the {b['bs_to_air_to_agent']:g} ms "
-                   "BS -> air -> agent has (rt_apply - rt_dl_deadline): downlink samples will arrive after the apply")
+                   "BS -> channel emulator -> agent has (rt_apply - rt_dl_deadline): downlink samples will arrive after the apply")
     if round_trip_ms is not None and round_trip_ms > b["round_trip"]:
         out.append(f"measured round trip {round_trip_ms:.1f} ms > the period's budget {b['round_trip']:g} ms "
                    "(docs/architecture.md, latency budget): expect no control to arrive")

@@ -192,10 +192,10 @@ class ProcessLoop:
             while frames:
                 rounds += 1
                 self._handle(frames)
-                # frames that came in while these were handled (e.g. during the air's channel
-                # draw) arrived before the deadline poll() is about to enforce: handle them first,
-                # but at most MAX_ROUNDS drains (a flood must not starve the deadlines); what is
-                # still queued then stays in the inbox, undecoded, for the next turn
+                # frames that came in while these were handled (e.g. during the channel emulator's
+                # channel draw) arrived before the deadline poll() is about to enforce: handle them
+                # first, but at most MAX_ROUNDS drains (a flood must not starve the deadlines); what
+                # is still queued then stays in the inbox, undecoded, for the next turn
                 if rounds >= self.MAX_ROUNDS or self.bus.inbox.empty():
                     break
                 frames = self.bus.drain(0.0)

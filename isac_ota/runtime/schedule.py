@@ -1,4 +1,5 @@
-"""The real-time schedule of a control period, written once for the air, the BS and the agents.
+"""The real-time schedule of a control period, written once for the channel emulator, the BS and
+the agents.
 
 Period k starts at ``t0 + k dt``; every event of the period is at a fraction of dt after that start
 (``emulation.rt_*``, docs/architecture.md "Latency budget"):
@@ -7,11 +8,11 @@ Period k starts at ``t0 + k dt``; every event of the period is at a fraction of 
 event                time after the period start                 who waits for it
 ===================  ==========================================  =========================
 uplink slot t        ``t rt_ul_close dt / (2 UL)`` (t = 0..5)     agents send
-uplink closes        ``rt_ul_close dt``                           the air
+uplink closes        ``rt_ul_close dt``                           the channel emulator
 BS stops waiting     ``rt_bs_deadline dt``                        the BS (missing slots)
 solver stops         ``(rt_dl_deadline - rt_solve_margin) dt``    the BS's downlink solver
 DL_TX deadline       ``rt_dl_deadline dt``                        the BS (a later one is a miss)
-downlink closes      ``(rt_dl_deadline + rt_apply) dt / 2``       the air
+downlink closes      ``(rt_dl_deadline + rt_apply) dt / 2``       the channel emulator
 control applied      ``rt_apply dt``                              agents
 echo window ends     ``dt`` (the next period's start)             the BS's downlink sensing
 ===================  ==========================================  =========================
