@@ -46,7 +46,8 @@ def samples():
         Diag(RUN, 3, 0, "air", t, phase_end=fr.PhaseEnd(fr.Phase.DL, late_total=3, lost=((2, 1), (0, 2)),
                                                          slots=(0, 1, 2), echo=(0, 2))),
         Control(RUN, 0, 0, "launcher", t, Command.START, config={"swarm": {"uavs": 4}}),
-        Control(RUN, 0, 0, "launcher", t, Command.STEP, target_period=200),
+        Control(RUN, 0, 0, "launcher", t, Command.START, 199, {"k": 3}),   # as the launcher sends it: K - 1
+        Control(RUN, 0, 0, "launcher", t, Command.CONFIG, config={"ul_loss": 0.25}),
         Log(RUN, 3, 0, "bs", t, logging.WARNING, "slot 2 lost ünïcode", "bs_controller", "bs.py", 42, seq=9),
         # batched kinds (emulation.batch)
         fr.UplinkBatch(RUN, 3, 0, "agent-0", t, np.array([0, 2]), c((2, 6))),
@@ -434,3 +435,15 @@ def test_per_kind_attributes_drive_the_bus_and_the_decoders():
         assert set(d) == set(Kind)
         assert d[Kind.DL_TX] == d[Kind.DL_TX_BATCH] == Dims(5, 7, nt)
         assert d[Kind.BS_RADAR_TX] == d[Kind.CHANNEL_STATE] == Dims(5, 7, 8)
+
+
+def test_a_removed_command_is_out_of_range():
+    """Command 3 (was STEP, never sent) is reserved: a frame carrying it is rejected as ``range``; the .proto
+    reserves its number and name."""
+    assert 3 not in Command._value2member_map_ and not hasattr(Command, "STEP")
+    m = to_message(Control(RUN, 0, 0, "launcher", 1, Command.STOP))
+    m.command = 3
+    with pytest.raises(FrameError) as e:
+        decode(Kind.CONTROL, seal(m))
+    assert e.value.reason == "range"
+    assert 'reserved 3;\n  reserved "CMD_STEP";' in proto_source()

@@ -2,7 +2,8 @@
 and complex128, must give exactly the bytes recorded in tests/data/wire_bytes_v1.json (written by
 ``python tests/test_wire_bytes.py --write`` on main's code before the protocol refactor of issue 13).
 A refactor of encoding may change code, never bytes; a new kind adds entries, an existing entry changes
-only with a protocol version bump (docs/protocol.md, Versioning)."""
+only with a protocol version bump (docs/protocol.md, Versioning).  CONTROL.step went with Command.STEP
+(nothing ever sent it; its number is reserved)."""
 import json
 import logging
 import math
@@ -50,7 +51,6 @@ def fixed_frames() -> dict:
         "DIAG.phase_dl": fr.Diag(RUN, 7, 0, "air", T, phase_end=fr.PhaseEnd(fr.Phase.DL, lost=((2, 1),),
                                                                              slots=(0, 1, 2), echo=(0, 2))),
         "CONTROL.start": fr.Control(RUN, 0, 0, "launcher", T, Command.START, config={"swarm": {"uavs": 3}}),
-        "CONTROL.step": fr.Control(RUN, 0, 0, "launcher", T, Command.STEP, target_period=200),
         "LOG": fr.Log(RUN, 7, 0, "bs", T, logging.WARNING, "slot 2 lost ünïcode", "bs_controller", "bs.py", 42,
                       seq=9),
         "UPLINK_BATCH": fr.UplinkBatch(RUN, 7, 0, "agent-0-2", T, np.array([0, 2]), _c(rng, (2, 6))),

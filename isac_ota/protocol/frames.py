@@ -507,7 +507,7 @@ class Diag(Frame):
 
 @dataclass(eq=False)
 class Control(Frame):
-    """Run control: START / STOP / STEP (up to target_period) / CONFIG (config = scenario dict)."""
+    """Run control: START / STOP / CONFIG (config = scenario dict); START's target_period is the run's last period."""
     KIND: ClassVar[Kind] = Kind.CONTROL
     command: Command
     target_period: int = 0

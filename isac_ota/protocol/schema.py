@@ -59,8 +59,7 @@ class Phase(enum.IntEnum):
 class Command(enum.IntEnum):
     START = 1
     STOP = 2
-    STEP = 3
-    CONFIG = 4
+    CONFIG = 4   # 3 (STEP) is reserved: nothing ever sent it
 
 
 # message name per kind (schema name in MCAP is PACKAGE + "." + this)
@@ -199,8 +198,8 @@ _MESSAGES: dict[str, tuple[str, list]] = {
     ]),
     "Control": ("Run control.", [
         _HEADER_FIELD,
-        ("command", 2, "enum:Command", False, "START, STOP, STEP or CONFIG"),
-        ("target_period", 3, "uint64", False, "STEP: run up to and including this period"),
+        ("command", 2, "enum:Command", False, "START, STOP or CONFIG"),
+        ("target_period", 3, "uint64", False, "START: the run's last period K - 1 (the launcher sets it; no process reads it)"),
         ("config_json", 4, "string", False, "CONFIG / START: the scenario as JSON (or empty)"),
     ]),
     "Log": ("One process log line.", [
@@ -249,6 +248,8 @@ _ENUMS = {
     "Phase": [("PHASE_UNSPECIFIED", 0)] + [("PHASE_" + p.name, p.value) for p in Phase],
     "Command": [("COMMAND_UNSPECIFIED", 0)] + [("CMD_" + c.name, c.value) for c in Command],
 }
+# enum values removed: (number, name), never to be reused (docs/protocol.md, Versioning)
+_RESERVED = {"Command": [(3, "CMD_STEP")]}
 
 _FRAME_MESSAGES = set(MESSAGE_NAMES.values())
 
@@ -259,6 +260,9 @@ def _build_file() -> descriptor_pb2.FileDescriptorProto:
         e = fdp.enum_type.add(name=ename)
         for vname, num in values:
             e.value.add(name=vname, number=num)
+        for num, vname in _RESERVED.get(ename, ()):
+            e.reserved_range.add(start=num, end=num)   # inclusive, for enums
+            e.reserved_name.append(vname)
     for mname, (_, fields) in _MESSAGES.items():
         m = fdp.message_type.add(name=mname)
         allf = list(fields) + (_COMMON_TAIL if mname in _FRAME_MESSAGES else [])
@@ -317,6 +321,8 @@ def proto_source() -> str:
     for ename, values in _ENUMS.items():
         out.append(f"enum {ename} {{")
         out += [f"  {v} = {n};" for v, n in values]
+        for num, vname in _RESERVED.get(ename, ()):
+            out += [f"  reserved {num};", f'  reserved "{vname}";']
         out += ["}", ""]
     for mname, (doc, fields) in _MESSAGES.items():
         out.append(f"// {doc}")
