@@ -12,7 +12,9 @@ from __future__ import annotations
 import os
 import sys
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+from isac_ota.constants import pin_blas_threads
+
+pin_blas_threads()   # before numpy loads (isac_ota.constants imports only os)
 
 import pickle  # noqa: E402
 import time  # noqa: E402

@@ -49,3 +49,18 @@ def test_prose_names_the_channel_emulator_not_the_air():
     found = [f"{p.relative_to(ROOT)}:{i}: {line.strip()}" for p in files
              for i, line in enumerate(p.read_text().splitlines(), 1) if prose.search(line)]
     assert not found, "\n".join(found[:20])
+
+
+def test_blas_threads_are_pinned_in_one_place():
+    """Constants once: the BLAS thread variables are set by ``isac_ota.constants.pin_blas_threads`` only (the CLI,
+    the launcher's children, figures, benchmarks and tests call it), never written out beside it."""
+    import re
+
+    from isac_ota.constants import BLAS_THREAD_VARS
+
+    own = re.compile(r"environ(?:\.setdefault\(|\[)\s*[\"'](?:%s)[\"']" % "|".join(BLAS_THREAD_VARS))
+    files = [p for d in ("isac_ota", "deploy", "bs_controller", "uav_agent", "channel_emulator", "benchmarks", "tests")
+             for p in (ROOT / d).rglob("*.py")]
+    found = [f"{p.relative_to(ROOT)}:{i}" for p in files for i, line in enumerate(p.read_text().splitlines(), 1)
+             if own.search(line)]
+    assert not found, found
