@@ -45,7 +45,7 @@ from collections import Counter
 import zenoh
 from mcap.writer import CompressionType, Writer
 
-from isac_ota.protocol import (PROTOCOL_VERSION, Command, Dims, Kind, RejectCounter, keys)
+from isac_ota.protocol import PROTOCOL_VERSION, Command, Kind, RejectCounter, keys
 
 from isac_ota.mcaplog.channels import McapChannels
 
@@ -67,7 +67,7 @@ class Recorder:
     def __init__(self, session, run: str, path: str, scenario_dict: dict | None = None, *,
                  prefix: str = keys.DEFAULT_PREFIX, ident: str = "0", flush_interval: float = 0.5,
                  chunk_size: int = 1024 * 1024, compression: str = "lz4", linger: float = 0.2,
-                 dims: Dims | None = None, liveliness: bool = True, foxglove: bool = False):
+                 liveliness: bool = True, foxglove: bool = False):
         self.session = session
         self.run = run
         self.path = str(path)
@@ -78,7 +78,6 @@ class Recorder:
         self.chunk_size = chunk_size
         self.compression = _COMPRESSION[compression]
         self.linger = linger
-        self.dims = dims
         self.liveliness = liveliness
         self.root = keys.root(run, prefix)
         self.rejects = RejectCounter("recorder")
@@ -243,7 +242,7 @@ class Recorder:
             return False
         if info.kind is None:
             return False
-        frame = self.rejects.decode(key, data, dims=self.dims, prefix=self.prefix, key=key)
+        frame = self.rejects.decode(key, data, prefix=self.prefix, key=key)
         if frame is None:
             return False
         cid = self._channels.id(key, info)
