@@ -387,6 +387,9 @@ def test_each_role_subscribes_to_what_the_key_space_says():
         f"{keys.root(r, pre)}/log/*"])
     with pytest.raises(ValueError):
         keys.subscriptions("agent", r, pre, uavs=[3])   # its own UAV_RX_BATCH key needs its process id
+    with pytest.raises(ValueError):
+        keys.subscriptions("channel-emulator", r, pre)   # a role id (air), not a command name
+    assert keys.subscriptions("replay", r, pre) == []
 
 
 def test_in_memory_routes_deliver_what_zenoh_would():

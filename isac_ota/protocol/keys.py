@@ -229,6 +229,8 @@ KEY_SPACE: tuple[KeySpec, ...] = (
 KEY_OF_KIND: dict[Kind, KeySpec] = {s.kind: s for s in KEY_SPACE}
 _BY_PATH: dict[tuple[str, ...], KeySpec] = {s.path: s for s in KEY_SPACE}
 assert set(KEY_OF_KIND) == set(Kind) and len(_BY_PATH) == len(KEY_SPACE), "one key per kind"
+assert all(s.sent_by in ROLES + ("*",) and all(sub.role in ROLES for sub in s.received_by) for s in KEY_SPACE), \
+    "publishers and subscribers are roles"
 
 # keys that carry no frames (liveliness, queryables, the start-up route check): docs rows only
 OTHER_KEYS: tuple[tuple[str, str, str, str], ...] = (
@@ -309,6 +311,8 @@ def subscriptions(role: str, run: str, prefix: str = DEFAULT_PREFIX, *, uavs=(),
     """The key expressions a process of ``role`` subscribes to, from ``KEY_SPACE``'s ``received_by``:
     every key of a kind (``.../*``), one process's (``diag/air``) or its own (``uavs``: the UAVs it
     hosts, for per-UAV keys; ``process``: its id, for per-process keys)."""
+    if role not in ROLES:
+        raise ValueError(f"role {role!r}: one of {', '.join(ROLES)}")
     out = []
     for spec in KEY_SPACE:
         for sub in spec.received_by:
