@@ -23,29 +23,21 @@ _READ_MESSAGES = ["declare_subscriber", "declare_liveliness_subscriber", "liveli
 def publish_keys(name: str, run: str = "*", prefix: str = keys.DEFAULT_PREFIX) -> tuple[list[str], list[str]]:
     """(put key expressions, liveliness token key expressions) the process ``name`` may declare."""
     root = f"{prefix}/{run}"
-    own = [f"{root}/diag/{name}", f"{root}/log/{name}"]
-    if name == "air":
-        puts = [f"{root}/ul/rx", f"{root}/ul/rxb", f"{root}/dl/rx/*", f"{root}/dl/rxb/*", f"{root}/dl/echo",
-                f"{root}/csi"]
-        alive = [f"{root}/alive/air/air"]
-    elif name == "bs":
-        puts = [f"{root}/dl/tx", f"{root}/dl/txb", f"{root}/ul/radar", f"{root}/sense"]
-        alive = [f"{root}/alive/bs/bs"]
+    uavs = None
+    if name in ("air", "bs"):
+        role, alive = name, [f"{root}/alive/{name}/{name}"]
     elif name.startswith("agent-"):
         lo, _, hi = name[6:].partition("-")
-        uavs = range(int(lo), int(hi or lo) + 1)
-        puts = [f"{root}/ul/tx/{n}" for n in uavs] + [f"{root}/pose/{n}" for n in uavs] + \
-            [f"{root}/ul/txb/{name}", f"{root}/poseb/{name}"]
+        role, uavs = "agent", list(range(int(lo), int(hi or lo) + 1))
         alive = [f"{root}/alive/agent/{name}"] + [f"{root}/alive/uav/{n}" for n in uavs]
     elif name == "launcher":
-        puts = [f"{root}/ctl/*"]
-        alive = []
+        role, alive = name, []
     elif name == "recorder":
-        puts = []
-        alive = [f"{root}/alive/recorder/*"]
+        role, alive = name, [f"{root}/alive/recorder/*"]
     else:
         raise ValueError(f"no keys for process {name!r}")
-    return puts + own, alive
+    # the frames it sends: its rows of the key space (keys.KEY_SPACE sent_by), its own DIAG and LOG
+    return [f"{root}/{p}" for p in keys.published_paths(role, uavs=uavs, process=name)], alive
 
 
 def access_control(names, run: str = "*", prefix: str = keys.DEFAULT_PREFIX) -> dict:

@@ -192,3 +192,25 @@ def test_unsecured_run_is_stopped_by_the_same_intruder(tmp_path, certs):
     (rc, s, _, logs, _), sent = _deploy(tmp_path, certs, False, "open1", start_extra=["--stall-timeout", "8", "--start-timeout", "30"])
     assert sent[0] > 0
     assert rc != 0 and s is None
+
+
+def test_each_process_may_put_the_keys_the_key_space_says_it_sends():
+    """publish_keys reads keys.published_paths (KEY_SPACE's sent_by): the same puts as the lists it wrote out
+    before, plus its own DIAG and LOG; liveliness tokens only its own."""
+    from deploy.security import publish_keys
+
+    r = "isac/r"
+    want = {
+        "air": ["ul/rx", "ul/rxb", "dl/rx/*", "dl/rxb/*", "dl/echo", "csi"],
+        "bs": ["dl/tx", "dl/txb", "ul/radar", "sense"],
+        "agent-2-3": ["ul/tx/2", "ul/tx/3", "pose/2", "pose/3", "ul/txb/agent-2-3", "poseb/agent-2-3"],
+        "launcher": ["ctl/*"],
+        "recorder": [],
+    }
+    for name, puts in want.items():
+        got, alive = publish_keys(name, "r")
+        assert sorted(got) == sorted(f"{r}/{p}" for p in puts + [f"diag/{name}", f"log/{name}"]), name
+    assert publish_keys("agent-2-3", "r")[1] == [f"{r}/alive/agent/agent-2-3", f"{r}/alive/uav/2", f"{r}/alive/uav/3"]
+    assert publish_keys("air")[0][0].startswith("isac/*/")   # the default: every run
+    with pytest.raises(ValueError):
+        publish_keys("router")

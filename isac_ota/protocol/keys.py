@@ -334,6 +334,29 @@ def subscriptions(role: str, run: str, prefix: str = DEFAULT_PREFIX, *, uavs=(),
     return out
 
 
+def published_paths(role: str, *, uavs=None, process: str) -> list[str]:
+    """The keys (after ``<prefix>/<run>/``) a process of ``role`` publishes frames on, from ``KEY_SPACE``'s
+    ``sent_by`` (the router lets it put on these only: deploy/security.py): a per-UAV key for the UAVs it
+    hosts (``uavs``; without, every UAV's: ``dl/rx/*``), a key naming the sender with its id ``process``,
+    a key naming a recipient for every one (``ctl/*``, ``dl/rxb/*``); DIAG and LOG (any process) on its id."""
+    if role not in ROLES:
+        raise ValueError(f"role {role!r}: one of {', '.join(ROLES)}")
+    out = []
+    for spec in KEY_SPACE:
+        if spec.sent_by not in (role, "*"):
+            continue
+        path = "/".join(spec.path)
+        if spec.param is None:
+            out.append(path)
+        elif spec.param == "uav":
+            out += [f"{path}/*"] if uavs is None else [f"{path}/{_uav(n)}" for n in uavs]
+        elif spec.attr == "sender":
+            out.append(f"{path}/{_id('process', process)}")
+        else:
+            out.append(f"{path}/*")
+    return out
+
+
 def matcher(key_exprs):
     """A test ``key -> bool``: does a key match one of ``key_exprs`` (keys, or keys ending in ``/*``: one
     chunk, as ``subscriptions`` makes them), as Zenoh would deliver it (the in-memory deployments route so)."""
