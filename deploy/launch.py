@@ -48,7 +48,9 @@ def add_arguments(p):
     g.add_argument("--latency-ms", type=float, metavar="MS", help="fixed one-way latency the channel emulator adds")
     g.add_argument("--jitter-ms", type=float, metavar="MS", help="uniform latency jitter")
     g.add_argument("--phase-timeout", type=float, metavar="S", help="lockstep phase timeout")
-    g.add_argument("--agents-per-process", type=int, default=10, metavar="M", help="UAVs hosted per agent process")
+    g.add_argument("--agents-per-process", type=int, default=0, metavar="M",
+                   help="UAVs hosted per agent process (0, the default: all in one; at N=50 on 2 cores, real time, "
+                        "one process used ~6 CPU ms a period, five of 10 UAVs 13)")
     g.add_argument("--vehicles-per-host", type=int, default=0, metavar="M",
                    help="built-in vehicles served per vehicle-host process (0, the default: all in one host; one "
                         "event loop steps them all: at N=50 one host used 4.3 CPU ms a period, five 13.8)")
@@ -111,7 +113,7 @@ def build_scenario(args):
     sc = sc.with_overrides(ov)
     from isac_ota.runtime.role import check_controller
     check_controller(sc, "run")
-    check_capacity(sc, getattr(args, "agents_per_process", 10))
+    check_capacity(sc, getattr(args, "agents_per_process", 0), getattr(args, "vehicles_per_host", 0))
     return sc
 
 
@@ -130,13 +132,15 @@ def mem_available_mb() -> float | None:
     return None
 
 
-def check_capacity(sc, agents_per_process: int, available_mb: float | None = None) -> None:
-    """Refuse a run this machine cannot start: the agent processes (and, for built-in vehicles,
-    as many vehicle hosts) plus the channel emulator, BS and recorder at ``PROCESS_MB`` each against MemAvailable."""
+def check_capacity(sc, agents_per_process: int, vehicles_per_host: int = 0,
+                   available_mb: float | None = None) -> None:
+    """Refuse a run this machine cannot start: the agent processes (and, for built-in vehicles, the
+    vehicle hosts) plus the channel emulator, BS and recorder at ``PROCESS_MB`` each against MemAvailable."""
     from isac_ota.config import ConfigError
 
     n_agents = len(agent_ranges(sc.swarm.uavs, agents_per_process))
-    n_proc = n_agents * (2 if sc.vehicle.backend == "builtin" else 1) + 3
+    n_hosts = len(vehicle_host_ranges(sc.swarm.uavs, vehicles_per_host)) if sc.vehicle.backend == "builtin" else 0
+    n_proc = n_agents + n_hosts + 3
     need = n_proc * PROCESS_MB
     have = mem_available_mb() if available_mb is None else available_mb
     if have is not None and need > have:
@@ -152,7 +156,8 @@ RT_LEAD_S = 3.0   # realtime: period 0 starts this long after START; the Zenoh p
 
 
 def agent_ranges(n: int, per: int) -> list[tuple[int, int]]:
-    per = max(1, per)
+    """The UAV ranges of the agent processes, ``per`` UAVs each (0: all in one)."""
+    per = n if per <= 0 else per
     return [(lo, min(n, lo + per) - 1) for lo in range(0, n, per)]
 
 
@@ -216,6 +221,8 @@ def run(args) -> int:
         hub_listen, child_connect = hub, hub
     bus = Bus(sc, run_id, "launcher", listen=hub_listen, connect=args.connect)
     pre = em.prefix
+    if args.agents_per_process < 0:
+        raise SystemExit(f"isac-ota run: --agents-per-process {args.agents_per_process}: must be >= 0 (0: all in one)")
     ranges = agent_ranges(N, args.agents_per_process)
     roster = {(f"agent-{lo}" if lo == hi else f"agent-{lo}-{hi}"): [lo, hi] for lo, hi in ranges}
     state: dict = {"start": None, "col": None}   # what the START queryable answers a late joiner with
@@ -910,12 +917,25 @@ class Collector:
     def summary(self) -> dict:
         K = self.K
         e = self.states[:K] - self.refs[:K]
-        state_error = [float(v) for v in np.mean(np.abs(e), axis=(1, 2))]
-        s = RunSummary(self.sc.controller.kind, self.N, self.sc.bs.antennas_rx, K, state_error=state_error,
-                       mean_abs_state_error=float(np.mean(state_error)), final_state_error=float(state_error[-1]),
+        # a period some agent skipped in real time (behind the schedule) has no POSE for its UAVs: the
+        # means are over the (period, UAV) states that were reported; the count of the others is listed
+        seen = np.isfinite(e).all(axis=2)
+        err = np.abs(e)
+        per_k = ([float(v) for v in np.mean(err, axis=(1, 2))] if seen.all() else
+                 [float(np.mean(err[k][seen[k]])) if seen[k].any() else float("nan") for k in range(K)])
+        finite = [v for v in per_k if np.isfinite(v)]
+
+        def _mean(a):   # nan when no POSE was heard at all (printed as such)
+            return float(np.mean(a)) if np.size(a) else float("nan")
+
+        s = RunSummary(self.sc.controller.kind, self.N, self.sc.bs.antennas_rx, K,
+                       state_error=per_k,
+                       mean_abs_state_error=float(np.mean(per_k)) if seen.all() else _mean(err[seen]),
+                       final_state_error=finite[-1] if finite else float("nan"),
                        # the same mean, split by unit: position entries (m) and velocity entries (m/s)
-                       mean_abs_position_error_m=float(np.mean(np.abs(e[:, :, :3]))),
-                       mean_abs_velocity_error_mps=float(np.mean(np.abs(e[:, :, 3:]))))
+                       mean_abs_position_error_m=_mean(err[:, :, :3] if seen.all() else err[seen][:, :3]),
+                       mean_abs_velocity_error_mps=_mean(err[:, :, 3:] if seen.all() else err[seen][:, 3:]))
+        s.extra["poses_missing"] = int((~seen).sum())
         s.sensing_error_ul_rad, s.sensing_missing_ul = sensing_error(self.alpha_ul.values(), self.alpha_true)
         s.sensing_error_dl_rad, _ = sensing_error(self.alpha_dl.values(), self.alpha_true)
         s.sensing_missing_ul = s.sensing_missing_ul or None
@@ -938,6 +958,9 @@ class Collector:
         out["deadline_miss_periods_bs"] = sorted(k for k, x in self.bs_diag.items() if x.deadline_miss)
         out["deadline_miss_periods_agents"] = sorted(self.agent_miss_k)
         out["bs_skipped"] = int(self.finals.get("bs", {}).get("stats", {}).get("skipped", 0))
+        # real time: periods agent processes skipped because their apply time passed before they began
+        out["agent_periods_skipped"] = int(sum(v.get("stats", {}).get("skipped", 0) for p, v in self.finals.items()
+                                               if p.startswith("agent")))
         # real time: periods whose downlink solve hit its deadline and sent the best feasible point
         out["downlink_time_limited"] = int(sum(1 for x in self.bs_diag.values() if x.solver_status == "time-limit"))
         air = self.finals.get("air", {}).get("stats", {})

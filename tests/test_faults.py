@@ -397,3 +397,41 @@ def test_lockstep_frozen_agent_costs_the_others_no_period():
     assert frozen.stats["periods"] == 60 and frozen.stats["deadline_misses"] == 0, frozen.stats
     assert bs.stats["deadline_misses"] == 0, bs.stats
     assert all(a.done for a in agents)
+
+
+def test_realtime_agent_behind_schedule_skips_to_the_live_period():
+    """A real-time agent that comes back 3 s late (SIGSTOP, a starved CPU) skips the periods whose
+    apply time passed, each counted (deadline miss, its 3 samples per UAV lost, a DIAG saying
+    'skipped'), and its in-process vehicles step through them; its next uplink is for the live
+    period.  Was: it worked off every missed period one by one, each late, and never caught up
+    (the default real-time stack ran 50-130 periods behind the wall clock, issue 14)."""
+    from isac_ota.protocol.schema import Kind
+    from uav_agent.agent import AgentCore
+    from uav_agent.vehicles.integrator import IntegratorVehicle
+    from isac_ota.reference import initial_state
+
+    sc = _small(**{"emulation.clock": "realtime", "swarm.periods": 600})
+    dt = sc.swarm.dt
+    x0 = initial_state(sc)
+    veh = {n: IntegratorVehicle(x0[n], dt) for n in (0, 1)}
+    steps = {0: 0, 1: 0}
+    for n, v in veh.items():
+        v.step = (lambda orig, n: (lambda d=None: (steps.__setitem__(n, steps[n] + 1), orig(d))))(v.step, n)
+    a = AgentCore(sc, "r", [0, 1], veh, "agent-0-1")
+    t0 = 100.0
+    a.start(t0 - 0.01, t0, {})
+    out = a.poll(t0)                      # period 0 begins on time
+    assert any(f.KIND == Kind.UPLINK_BATCH and f.period == 0 for _, f in out)
+    now = t0 + 150.5 * dt                 # frozen since: period 150 is live, its apply (0.97) ahead
+    out = a.poll(now)                     # period 0's deadline passed: applied as lost, 1..149 skipped
+    diags = [f for _, f in out if f.KIND == Kind.DIAG]
+    assert [f.period for f in diags] == list(range(150))
+    assert all(f.deadline_miss for f in diags) and all(f.extra.get("skipped") for f in diags[1:])
+    ul = [f for _, f in out if f.KIND == Kind.UPLINK_BATCH]
+    assert [f.period for f in ul] == [150]      # the live period's uplink, nothing for the skipped ones
+    assert a.stats["skipped"] == 149 and a.stats["deadline_misses"] == 150
+    assert a.stats["dl_lost"] == 150 * 2 * 3 and a.stats["periods"] == 150
+    assert steps == {0: 150, 1: 150}            # the vehicles lived through every period
+    # on time again: the next period runs normally (its uplink at its start, no skip)
+    out = a.poll(t0 + 150.99 * dt)
+    assert a.stats["skipped"] == 149

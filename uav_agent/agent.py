@@ -74,7 +74,7 @@ class AgentCore:
         self.air_alive = None
         self._air_up = True
         self._resend_left = 0
-        self.stats.update({"held": 0, "resent": 0, "caught_up": 0})
+        self.stats.update({"held": 0, "resent": 0, "caught_up": 0, "skipped": 0})
 
     RESEND = 3
 
@@ -300,12 +300,48 @@ class AgentCore:
                            "clipped_total": self.clipped_total()})
         self.dl = None
         out = [(now, diag)]
-        if self.realtime and k + 1 <= self.K and now < self._start_time(k + 1):
-            self.k = k + 1        # begun by poll() at the period start
-            # the pose of k + 1 is known now (the vehicle has stepped): report it at once, so the channel emulator
-            # draws the channels of k + 1 in the idle rest of this period, off the next one's uplink
-            return out + self._poses(k + 1, now)
-        return out + self._begin(k + 1, now)
+        nxt = k + 1
+        if self.realtime:   # behind the schedule: periods whose apply time passed are skipped, not run late
+            while nxt < self.K and now >= self.sched.apply(nxt):
+                out += self._skip(nxt, now)
+                nxt += 1
+        if self.realtime and nxt <= self.K and now < self._start_time(nxt):
+            self.k = nxt          # begun by poll() at the period start
+            # the pose of the next period is known now (the vehicle has stepped): report it at once, so the
+            # channel emulator draws its channels in the idle rest of this period, off the next one's uplink
+            return out + self._poses(nxt, now)
+        return out + self._begin(nxt, now)
+
+    def _skip(self, k: int, now: float) -> list:
+        """Real time, behind the schedule (a stall, a starved CPU): period k's apply time passed before it
+        began, so it is not run at all (no POSE, no uplink: the channel emulator and the BS are past it).
+        Its control counts as lost, as a deadline miss, and its DIAG says so; each vehicle gets what a
+        period without control gets (the reference feed-forward, or the failsafe hold) and steps dt,
+        so an in-process vehicle's time keeps up with the wall clock.  Without the skip a late agent
+        worked off every missed period, each one late, and never caught up (issue 14)."""
+        m = len(self.uavs)
+        failsafe = 0
+        for n in self.uavs:
+            v = self.vehicles[n]
+            if now - self.last_control[n] > self.em.failsafe_s:
+                v.hold()
+                failsafe += 1
+                self.last_u[n] = np.zeros(3)
+            else:
+                u = np.asarray(self.ref.a[k][n], float)
+                v.command_accel(u)
+                self.last_u[n] = u
+            v.step(self.dt)
+        self.stats["failsafe"] += failsafe
+        self.stats["dl_lost"] += m * DL
+        self.stats["deadline_misses"] += 1
+        self.stats["periods"] += 1
+        self.stats["skipped"] += 1
+        return [(now, Diag(self.run, k, 0, self.sender, 0, lost_slots=m * DL, lost_slots_total=self.stats["dl_lost"],
+                           deadline_miss=True, deadline_misses_total=self.stats["deadline_misses"],
+                           extra={"uavs": [self.uavs[0], self.uavs[-1]], "failsafe": failsafe,
+                                  "failsafe_total": self.stats["failsafe"], "a_missing": True,
+                                  "skipped": True, "clipped_total": self.clipped_total()}))]
 
     def clipped_total(self) -> int:
         """Commands clipped to the vehicles' achievable acceleration / speed, all hosted UAVs."""
@@ -345,7 +381,11 @@ class AgentCore:
             self._air_up = up
         if self.dl is None:
             if self.realtime and now >= self._start_time(self.k):
-                return out + self._begin(self.k, now)
+                while self.k < self.K and now >= self.sched.apply(self.k):   # woke up past it (frozen)
+                    out += self._skip(self.k, now)
+                    self.k += 1
+                if self.k >= self.K or now >= self._start_time(self.k):
+                    return out + self._begin(self.k, now)
             return out
         if now >= self.deadline():
             if not self.realtime and self._nothing_from_air() and not self._air_ahead():
