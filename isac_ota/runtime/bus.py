@@ -54,6 +54,12 @@ def zenoh_config(connect=(), listen=(), multicast: bool = False, mode: str = "pe
     return build_config(mode, listen, connect, multicast=multicast, config_file=config_file, tls=tls)
 
 
+def _direct(cb):
+    import zenoh
+
+    return zenoh.handlers.Callback(cb, indirect=False)
+
+
 def open_session(emulation, listen=None, connect=None, name: str = ""):
     import zenoh
 
@@ -104,7 +110,9 @@ class Bus:
             except Exception:  # never let a callback raise into zenoh
                 pass
 
-        self._subs.append(self.session.declare_subscriber(key_expr, cb))
+        # indirect=False: the callback (a queue put) runs on Zenoh's receiving thread instead of one
+        # Python thread per subscriber (an agent process has ~55), each message a thread hop and a GIL handoff
+        self._subs.append(self.session.declare_subscriber(key_expr, _direct(cb)))
 
     def decode(self, key: str, data: bytes):
         """The frame on ``key`` or None (counted in ``rejects``)."""
