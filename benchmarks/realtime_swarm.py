@@ -16,7 +16,7 @@ counting wake-ups more than 5 ms late.  On a Firecracker VM (this machine) the v
 the code does, so the deadline misses have a floor set by the machine, not by the emulation.
 
 ``--case full`` runs the full default stack instead: ``isac-ota run --clock realtime`` with nothing
-stripped (built-in MAVLink vehicles in their own processes, 10 UAVs per agent process, the recorder
+stripped (built-in MAVLink vehicles in one host process, one agent process, the recorder
 with its Foxglove channels, the SCA downlink), and adds a CPU table: CPU ms per period of each kind of
 process (fleet, agent, air, BS, recorder, launcher, probe), from the run's own probe (utime + stime of
 /proc/<pid>/stat over the run's periods).
@@ -72,7 +72,7 @@ def main(argv=None) -> int:
     p.add_argument("--vehicle", default="integrator", choices=("integrator", "builtin"))
     p.add_argument("--case", default="matrix", choices=("matrix", "full"),
                    help="matrix: the stripped configuration per N and downlink; full: the default stack "
-                        "(builtin vehicles, recorder + Foxglove, SCA, 10 UAVs per agent process)")
+                        "(builtin vehicles in one host, recorder + Foxglove, SCA, one agent process)")
     p.add_argument("--before", metavar="REV", help="also run git revision REV (e.g. HEAD) and compare")
     p.add_argument("--after-exclude", metavar="PATHS",
                    help="run 'after' on HEAD plus the working tree's changes except these comma-separated "
@@ -193,7 +193,7 @@ def run_one(args, n: int, dl: str, tree: str, extra) -> dict:
     bs_final = s.get("process_errors", {})
     res.update({
         "exit_ok": r.returncode == 0 and all(v == 0 for v in s.get("exit_codes", {}).values()),
-        "antennas": s["antennas"], "agent_processes": -(-n // args.agents_per_process),
+        "antennas": s["antennas"], "agent_processes": 1 if args.case == "full" else -(-n // args.agents_per_process),
         "deadline_misses": s["deadline_misses"], "deadline_misses_bs": s["deadline_misses_bs"],
         "deadline_misses_agents": s["deadline_misses_agents"], "lost_slots": s["lost_slots"],
         "skipped_bs": s.get("bs_skipped"),
