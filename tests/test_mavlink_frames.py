@@ -43,3 +43,15 @@ def test_latlon_offset_matches_builtin_vehicle_home():
     np.testing.assert_allclose(off, home, atol=1e-6)
     # 1e-5 deg of latitude ~ 1.11 m north
     assert abs(frames.latlon_to_offset(1e-5, 0, 0, 0, 0)[1] - 1.113) < 0.01
+
+
+def test_state_conversion_is_the_general_map_written_out():
+    """local_ned_to_swarm_state (written out for one vehicle's (3,) vectors) gives the numbers of the
+    general (...,3) form, position + offset and velocity without it, for random inputs."""
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        p, v, o = rng.normal(0, 100, 3), rng.normal(0, 10, 3), rng.normal(0, 1000, 3)
+        general = np.concatenate([frames.local_ned_to_swarm_position(p, o), frames.ned_to_enu(v)])
+        x = frames.local_ned_to_swarm_state(p, v, o)
+        assert x.shape == (6,) and x.dtype == np.float64
+        np.testing.assert_array_equal(x, general)

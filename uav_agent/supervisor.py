@@ -37,6 +37,11 @@ class VehicleSupervisor:
         self._closed = threading.Event()
         self._lock = threading.Lock()
         self.stats = {"gone_events": 0, "rejoined": 0, "recover_attempts": 0}
+        self._ok_until: dict[int, float] = {}   # n -> until when its last health check holds
+
+    # a health verdict holds this long (heartbeat timeouts are seconds; a raised VehicleError or a
+    # failed check ends it at once)
+    HEALTH_TTL_S = 0.005
 
     def ok(self, n: int) -> bool:
         """True when UAV n's vehicle can be used this period (rejoins a recovered one)."""
@@ -50,6 +55,9 @@ class VehicleSupervisor:
             self.stats["rejoined"] += 1
             self._event(n, "rejoined")
             return True
+        now = time.monotonic()
+        if now < self._ok_until.get(n, 0.0):   # asked 4 times per UAV a period: one check serves them
+            return True
         v = self.vehicles[n]
         try:
             healthy = bool(v.healthy())
@@ -58,10 +66,12 @@ class VehicleSupervisor:
         if not healthy:
             self.fail(n, "unhealthy (heartbeat / link lost, or no longer armed in GUIDED/OFFBOARD)")
             return False
+        self._ok_until[n] = now + self.HEALTH_TTL_S
         return True
 
     def fail(self, n: int, why: str = "") -> None:
         """Declare UAV n gone (idempotent) and start its recovery."""
+        self._ok_until.pop(n, None)
         if n in self.gone:
             return
         self.gone.add(n)

@@ -52,8 +52,13 @@ def swarm_position_to_local_ned(p_swarm, offset) -> np.ndarray:
 
 
 def local_ned_to_swarm_state(p_ned, v_ned, offset) -> np.ndarray:
-    """LOCAL_POSITION_NED (x, y, z, vx, vy, vz) -> (6,) swarm state [x, y, z, vx, vy, vz]."""
-    return np.concatenate([local_ned_to_swarm_position(p_ned, offset), ned_to_enu(v_ned)])
+    """LOCAL_POSITION_NED (x, y, z, vx, vy, vz) -> (6,) swarm state [x, y, z, vx, vy, vz].
+
+    The map above written out for the (3,) vectors of one vehicle: the agent reads 2 states per UAV a
+    period, and the general (...,3) matrix form cost ~6 us each (the same numbers but for the sign of a
+    zero, tests/test_mavlink_frames.py)."""
+    p, v, o = p_ned, v_ned, offset
+    return np.array((o[0] + p[1], o[1] + p[0], o[2] - p[2], v[1], v[0], -v[2]), dtype=float)
 
 
 def swarm_state_to_local_ned(x_swarm, offset) -> tuple[np.ndarray, np.ndarray]:
