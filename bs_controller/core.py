@@ -1,6 +1,6 @@
 """The BS process's pure per-period core (no network; unit-tested directly).
 
-Per period k: emit the radar's uplink emission BS_RADAR_TX (k, 0..5); collect CHANNEL_STATE (k)
+Per period k: emit the radar's uplink emission BS_RADAR_TX (k, 0..5) (batch mode: one BS_RADAR_TX_BATCH); collect CHANNEL_STATE (k)
 and BS_RX (k, 0..5); the uplink phase closes when all 6 slots are in, when the channel emulator's end-of-phase
 DIAG (``phase_end.phase == Phase.UL``, ``phase_end.sent``) says the rest were lost, or at the deadline (lockstep: 2 phase_timeout_s
 after the period opened, a guard against a silent channel emulator, which closes its phase within one; realtime: t0 + (k + rt_bs_deadline) dt).  Missing slots go to
@@ -22,7 +22,7 @@ from isac_ota import controller as ctl
 from isac_ota.constants import DL_SLOTS, NO_ESTIMATE, UL_SLOTS
 from isac_ota.math.channels import Channels
 from isac_ota.period import bs_period, sense_echo, sensing_value, uplink_slots
-from isac_ota.protocol.frames import PERIOD_LOOKAHEAD, BsRadarTx, Diag, DlTx, DlTxBatch, Sensing
+from isac_ota.protocol.frames import PERIOD_LOOKAHEAD, BsRadarTx, BsRadarTxBatch, Diag, DlTx, DlTxBatch, Sensing
 from isac_ota.protocol.schema import Kind, Phase
 from isac_ota.runtime.schedule import Schedule
 
@@ -126,7 +126,10 @@ class BSCore:
         self.k = k
         radar = self.bs.radar_uplink_tx(k)
         ang = float(self.sc.radar.ul_beam_angle)
-        out += [(now, BsRadarTx(self.run, k, t, self.sender, 0, radar[:, t], ang)) for t in range(UL)]
+        if self.batch:   # the 6 slots' emission in one frame (one put and one delivery instead of 6)
+            out.append((now, BsRadarTxBatch(self.run, k, 0, self.sender, 0, radar, ang)))
+        else:
+            out += [(now, BsRadarTx(self.run, k, t, self.sender, 0, radar[:, t], ang)) for t in range(UL)]
         out += self._try_close(now)
         return out
 

@@ -247,6 +247,12 @@ class ChannelEmulatorCore:
                 self.stats["late"] += 1
             else:
                 p.radar[f.slot] = f.samples
+        elif kind == Kind.BS_RADAR_TX_BATCH:   # each slot as the BS_RADAR_TX it replaces
+            for t in range(UL):
+                if p.ul_done or p.ul_closed[t]:
+                    self.stats["late"] += 1
+                elif t not in p.radar:
+                    p.radar[t] = f.samples[:, t]
         elif kind == Kind.DL_TX:
             if p.dl_done or p.dl_seen[f.slot]:
                 self.stats["late"] += 1

@@ -199,8 +199,9 @@ def synth_run(scenario, path, run: str = "synth", *, lost=(), t0_ns: int = 1_700
             up = spec_bs.uplink(c, R, received=None if got.all() else got, gamma=bs.gamma)
             if up.music is not None:
                 spectra_ul[k] = np.asarray(up.spectrum_db, np.float32)
-        dl = flush_bs([o for o in outs if o[1].KIND != Kind.BS_RADAR_TX])
-        bs_out = [o for o in outs if o[1].KIND == Kind.BS_RADAR_TX]
+        radar = (Kind.BS_RADAR_TX, Kind.BS_RADAR_TX_BATCH)   # the next period's, sent when it opened
+        dl = flush_bs([o for o in outs if o[1].KIND not in radar])
+        bs_out = [o for o in outs if o[1].KIND in radar]
         # the channel emulator: downlink to the agents, echo to the BS
         z = np.zeros((N, ctl.DL_SLOTS), complex)
         have = np.zeros((N, ctl.DL_SLOTS), bool)

@@ -107,11 +107,17 @@ def test_realtime_n10_summary(tmp_path):
     assert 0 <= s["lost_slots"] <= 6 * K and 0 <= s["dl_lost_samples"] <= 3 * 10 * K
     p50, p99 = s["period_latency_ms_p50"], s["period_latency_ms_p99"]
     assert p50 is not None and 0.0 < p50 <= p99 and math.isfinite(p99)
-    assert s["air"]["periods_ul"] == K and s["air"]["periods_dl"] == K
+    # the channel emulator closes both phases of every period it opened; a period whose frames all came
+    # after its downlink closed by the schedule (an agent behind it skips such periods) it never opens
+    assert 0 < s["air"]["periods_ul"] == s["air"]["periods_dl"] <= K
+    assert 0 <= s["agent_periods_skipped"] <= s["deadline_misses_agents"]
     assert set(s["timings_ms"]) == {"uplink", "sensing", "downlink", "bs_period"}
     assert sum(v for v in s["process_errors"].values()) == 0
-    assert states.shape == (K + 1, 10, 6) and np.all(np.isfinite(states))
-    assert len(s["state_error"]) == K and all(math.isfinite(e) for e in s["state_error"])
+    # a period an agent skipped (behind the schedule) has no POSE: those and only those states are missing
+    missing = int(sum(not math.isfinite(e) for e in s["state_error"]))
+    assert states.shape == (K + 1, 10, 6) and missing <= s["agent_periods_skipped"]
+    assert int((~np.isfinite(states[:K]).all(axis=(1, 2))).sum()) == missing and np.isfinite(states[K]).all()
+    assert len(s["state_error"]) == K and s["poses_missing"] == 10 * missing
     # the platform probe ran beside the run; its attribution covers every BS miss exactly once
     ps = s["platform_stalls"]
     assert ps["seconds"] > 0 and 0 <= ps["stalls_gt20ms"] <= ps["stalls_gt5ms"]

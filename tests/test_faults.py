@@ -65,11 +65,14 @@ def test_non_utf8_toml_is_a_config_error(tmp_path):
 def test_run_refuses_what_the_machine_cannot_start():
     from deploy.launch import check_capacity
     sc = Scenario().with_overrides({"swarm.uavs": 10000})
-    with pytest.raises(ConfigError, match="1000 agent|2003 processes") as exc:   # was: accepted
+    # 1000 agent processes + one vehicle host + channel emulator, BS and recorder
+    with pytest.raises(ConfigError, match="1004 processes") as exc:   # was: accepted
         check_capacity(sc, 10, available_mb=20000.0)
     assert "MB available" in str(exc.value) and "--agents-per-process" in str(exc.value)
+    with pytest.raises(ConfigError, match="2003 processes"):          # a vehicle host per agent process too
+        check_capacity(sc, 10, 10, available_mb=20000.0)
     check_capacity(Scenario(), 10, available_mb=20000.0)     # the default run fits
-    check_capacity(sc, 10000, available_mb=20000.0)          # all in one process fits
+    check_capacity(sc, 0, available_mb=20000.0)              # the default: all in one process fits
 
 
 # -- hostile or absurd frames ------------------------------------------------------------------------

@@ -56,6 +56,7 @@ def samples():
         fr.PoseBatch(RUN, 3, 0, "agent-0", t, np.array([1]), np.arange(6.0)[None], np.zeros((1, 6))),
         fr.BsRxBatch(RUN, 3, 0, "air", t, np.array([0, 1, 4]), c((NR, 3))),
         fr.DlTxBatch(RUN, 3, 0, "bs", t, c((NT, 3)), np.array([1.0, 2.0, 0.5j])),
+        fr.BsRadarTxBatch(RUN, 3, 0, "bs", t, c((NT, 6)), 0.25),
     ]
 
 
@@ -378,7 +379,7 @@ def test_each_role_subscribes_to_what_the_key_space_says():
         keys.ul_rxb(r, pre)])
     assert sorted(keys.subscriptions("air", r, pre)) == sorted([
         keys.ul_tx_all(r, pre), keys.ul_radar(r, pre), keys.dl_tx(r, pre), keys.pose_all(r, pre), keys.ctl_all(r, pre),
-        keys.ul_txb_all(r, pre), keys.dl_txb(r, pre), keys.pose_batch_all(r, pre)])
+        keys.ul_txb_all(r, pre), keys.dl_txb(r, pre), keys.pose_batch_all(r, pre), keys.ul_radarb(r, pre)])
     assert sorted(keys.subscriptions("agent", r, pre, uavs=[3, 4], process="agent-3-4")) == sorted([
         keys.dl_rx(r, 3, pre), keys.dl_rx(r, 4, pre), keys.diag(r, "air", pre), keys.ctl_all(r, pre),
         keys.dl_rxb(r, "agent-3-4", pre)])

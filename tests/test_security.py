@@ -202,7 +202,7 @@ def test_each_process_may_put_the_keys_the_key_space_says_it_sends():
     r = "isac/r"
     want = {
         "air": ["ul/rx", "ul/rxb", "dl/rx/*", "dl/rxb/*", "dl/echo", "csi"],
-        "bs": ["dl/tx", "dl/txb", "ul/radar", "sense"],
+        "bs": ["dl/tx", "dl/txb", "ul/radar", "ul/radarb", "sense"],
         "agent-2-3": ["ul/tx/2", "ul/tx/3", "pose/2", "pose/3", "ul/txb/agent-2-3", "poseb/agent-2-3"],
         "launcher": ["ctl/*"],
         "recorder": [],

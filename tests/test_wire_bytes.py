@@ -60,6 +60,8 @@ def fixed_frames() -> dict:
                                    np.zeros((2, 6)), np.ones((2, 3))),
         "BS_RX_BATCH": fr.BsRxBatch(RUN, 7, 0, "air", T, np.array([0, 1, 4]), _c(rng, (nr, 3))),
         "DL_TX_BATCH": fr.DlTxBatch(RUN, 7, 0, "bs", T, _c(rng, (nt, 3)), np.array([1.0, 2.0, 0.5j])),
+        # added 2026-12-22 (the BS's 6 radar slots in one frame): frozen from here on
+        "BS_RADAR_TX_BATCH": fr.BsRadarTxBatch(RUN, 7, 0, "bs", T, _c(rng, (nt, 6)), 0.3),
     }
 
 

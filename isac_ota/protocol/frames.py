@@ -705,9 +705,33 @@ class DlTxBatch(Frame):
         return None if nt is None else nt * DL_SLOTS * _C + DL_SLOTS * _C
 
 
+@dataclass(eq=False)
+class BsRadarTxBatch(Frame):
+    """The BS's radar emission during the 6 uplink slots of period k: samples complex (Nt, 6)."""
+    KIND: ClassVar[Kind] = Kind.BS_RADAR_TX_BATCH
+    SIGNAL_PATH: ClassVar[bool] = True
+    BATCH: ClassVar[bool] = True
+    samples: np.ndarray
+    beam_angle: float = 0.0
+
+    def _fill(self, m, st):
+        _put_array(m.samples, self.samples, st)
+        m.beam_angle = float(self.beam_angle)
+
+    @classmethod
+    def _read(cls, m, env, seq, d, keyinfo):
+        arr = _array("samples", m.samples, 2, (d.nt, UL_SLOTS))
+        _finite("beam_angle", m.beam_angle)
+        return cls(*env, arr, m.beam_angle, seq=seq)
+
+    @classmethod
+    def _payload_bytes(cls, n, nr, nt):
+        return None if nt is None else nt * UL_SLOTS * _C + 16
+
+
 FRAME_CLASSES: dict[Kind, type[Frame]] = {c.KIND: c for c in (
     UplinkTx, BsRx, BsRadarTx, DlTx, UavRx, Echo, ChannelState, Pose, Sensing, Diag, Control, Log,
-    UplinkBatch, UavRxBatch, PoseBatch, BsRxBatch, DlTxBatch)}
+    UplinkBatch, UavRxBatch, PoseBatch, BsRxBatch, DlTxBatch, BsRadarTxBatch)}
 assert set(FRAME_CLASSES) == set(Kind), "every Kind needs its frame class"
 
 BATCH_KINDS = frozenset(k for k, c in FRAME_CLASSES.items() if c.BATCH)   # a whole period in one frame

@@ -68,6 +68,10 @@ def ul_radar(run, prefix=DEFAULT_PREFIX) -> str:
     return f"{root(run, prefix)}/ul/radar"
 
 
+def ul_radarb(run, prefix=DEFAULT_PREFIX) -> str:
+    return f"{root(run, prefix)}/ul/radarb"
+
+
 def dl_tx(run, prefix=DEFAULT_PREFIX) -> str:
     return f"{root(run, prefix)}/dl/tx"
 
@@ -220,6 +224,8 @@ KEY_SPACE: tuple[KeySpec, ...] = (
     KeySpec(Kind.BS_RX_BATCH, ("ul", "rxb"), None, None, "channel emulator → BS", "`ul_rxb(run)`",
             "air", (Sub("bs"),)),
     KeySpec(Kind.DL_TX_BATCH, ("dl", "txb"), None, None, "BS", "`dl_txb(run)`",
+            "bs", (Sub("air"),)),
+    KeySpec(Kind.BS_RADAR_TX_BATCH, ("ul", "radarb"), None, None, "BS", "`ul_radarb(run)`",
             "bs", (Sub("air"),)),
     KeySpec(Kind.UAV_RX_BATCH, ("dl", "rxb"), "target", "agent", "channel emulator → agent process `<process>` (= the frame's `agent`)", "`dl_rxb(run, process)`",
             "air", (Sub("agent", OWN),)),

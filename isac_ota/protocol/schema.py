@@ -43,6 +43,7 @@ class Kind(enum.IntEnum):
     POSE_BATCH = 15
     BS_RX_BATCH = 16
     DL_TX_BATCH = 17
+    BS_RADAR_TX_BATCH = 18
 
 
 class SampleType(enum.IntEnum):
@@ -81,6 +82,7 @@ MESSAGE_NAMES = {
     Kind.POSE_BATCH: "PoseBatch",
     Kind.BS_RX_BATCH: "BsRxBatch",
     Kind.DL_TX_BATCH: "DlTxBatch",
+    Kind.BS_RADAR_TX_BATCH: "BsRadarTxBatch",
 }
 
 _F = descriptor_pb2.FieldDescriptorProto
@@ -239,6 +241,11 @@ _MESSAGES: dict[str, tuple[str, list]] = {
         _HEADER_FIELD,
         ("samples", 2, "msg:ComplexArray", False, "shape [Nt, 3] (ideal downlink: [N, 3])"),
         ("scale", 3, "msg:ComplexArray", False, "shape [3]: the receive scaling of each slot"),
+    ]),
+    "BsRadarTxBatch": ("The BS's radar emission during the 6 uplink slots of period k (emulation.batch).", [
+        _HEADER_FIELD,
+        ("samples", 2, "msg:ComplexArray", False, "shape [Nt, 6]: column t = slot t"),
+        ("beam_angle", 3, "double", False, "look direction (rad)"),
     ]),
 }
 
