@@ -167,7 +167,7 @@ class EmulationConfig:
     rt_solve_margin: float = _f(0.10, lo=0.0, hi=1.0, doc="realtime: the downlink solver stops this fraction of dt before the DL_TX deadline and the BS sends its best feasible point (status 'time-limit'); lockstep runs are not limited")
     rt_apply: float = _f(0.97, lo=0.0, lo_open=True, hi=1.0, doc="realtime: agents apply the control (or count it lost) at this fraction of dt")
     failsafe_s: float = _f(1.0, lo=0.0, lo_open=True, hi=3600.0, doc="agent failsafe: no control for this long -> vehicle.hold()")
-    batch: bool = _f(True, doc="batched frames: one UPLINK_BATCH / POSE_BATCH per agent process and period, one UAV_RX_BATCH back, BS_RX_BATCH and DL_TX_BATCH (false: one frame per UAV and slot)")
+    batch: bool = _f(True, doc="batched frames: one UPLINK_BATCH / POSE_BATCH per agent process and period, one UAV_RX_BATCH back, BS_RX_BATCH, DL_TX_BATCH and BS_RADAR_TX_BATCH (false: one frame per UAV and slot)")
 
 
 @dataclass(frozen=True)
