@@ -4,6 +4,7 @@ Capture (the closed loop of benchmarks/bs_period.py, inputs of every downlink so
     .venv/bin/python benchmarks/downlink_replay.py capture N NT GAMMA_DB PERIODS OUT.pkl
 Replay (cold unless --warm: then each period gets the previous period's solution, as the BS does):
     .venv/bin/python benchmarks/downlink_replay.py replay CASES.pkl [n] [--warm] [--prof] [--deadline-ms D]
+        [--opt NAME=VALUE ...]      (SolverOptions fields, e.g. --opt slot_beam=0 for an A/B on the same inputs)
 Prints one line a period (wall ms, CPU ms, method, interior-point iterations, objective) and a summary
 (median / p99 of wall and CPU ms, methods).  BLAS is pinned to one thread (see bs_period.py).
 """
@@ -54,13 +55,20 @@ def replay(argv):
     cfg = Scenario().with_overrides({"downlink.power_form": "per-slot", "downlink.solver": "fast",
                                      "downlink.mode": "sca"}).downlink
     dlms = float(argv[argv.index("--deadline-ms") + 1]) if "--deadline-ms" in argv else None
+    opts = {}
+    for i, a in enumerate(argv):
+        if a == "--opt":
+            k, val = argv[i + 1].split("=", 1)
+            opts[k] = bool(int(val)) if val in ("0", "1") else type(getattr(dl.SolverOptions(), k))(val)
+    options = dl.SolverOptions(**opts)
     rows = []
     warm = None
     for c in cases[:n]:
         t0, c0 = time.perf_counter(), time.process_time()
         dead = None if dlms is None else t0 + dlms / 1e3
         sol = dl.solve_downlink(c["u_slots"], c["H_dl"], c["G"], c["sigma2"], c["gamma_snr"], c["p_bs"], cfg,
-                                warm=warm if "--warm" in argv else None, deadline=dead)
+                                warm=warm if "--warm" in argv else None, deadline=dead,
+                                options=options)
         warm = sol
         rows.append((1e3 * (time.perf_counter() - t0), 1e3 * (time.process_time() - c0), str(sol.method),
                      sol.ipm_iterations, sol.objective))

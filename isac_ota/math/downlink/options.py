@@ -16,6 +16,10 @@ class SolverOptions:
     anderson: bool = True
     # per-slot: the SNR-free step through the slot relaxations first (``slot_relax.free_relaxed``)
     slot_relax: bool = True
+    # per-slot, SNR-active periods: the SCA starts from ``SlotData.beam_start`` (the sensing beam on)
+    slot_beam: bool = True
+    # ... and P2-1's per-slot dual (``slot_p21.slot_ipm``) is skipped when that start exists
+    slot_beam_only: bool = False
     # what every deadline check reads (``time.perf_counter`` values); a test passes a ticking stand-in
     clock: Callable[[], float] = time.perf_counter
 

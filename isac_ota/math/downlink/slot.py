@@ -5,6 +5,7 @@ docs/model.md "The downlink solver: derivations", "Per-slot reduction"."""
 from __future__ import annotations
 
 import functools
+import math
 import time
 
 import numpy as np
@@ -206,6 +207,44 @@ class SlotData:
         beta = float(cands[int(np.argmax(okv))])
         Xs = X + beta * d.b[:, None] * e[None, :]
         a = float(np.max(self.power(Xs, v)))
+        return self.best_scale(Xs, v, a)
+
+    def beam_start(self, X):
+        """A feasible point whose sensing beam carries the SNR: X scaled by s, v matched to b's phases on
+        every antenna's leftover power (v_m = sqrt(1 - s^2 max_t |X_mt|^2) b_m / |b_m| at the level a = 1;
+        the echo |b^H v| = sum_m |b_m| sqrt(...) is the largest those radii allow), s the largest meeting
+        every slot's SNR row (bisection: the rows' slack falls with s), then best-scaled.  An SCA from a
+        point with v = 0 never turns v on (the linearised row's gradient in v is b b^H v0 = 0); this start
+        does (docs/model.md, "Per-slot solver").  (X, v, a) or (None, None, None) when the beam alone
+        cannot meet the SNR."""
+        d = self.d
+        p = np.max(np.abs(X) ** 2, axis=1)
+        pm = float(np.max(p))
+        c = float(np.min(np.abs(d.b.conj() @ X) ** 2))
+        ab = np.abs(d.b)
+        ph = np.where(ab > 0, d.b / np.maximum(ab, 1e-300), 1.0)
+        qq = d.q * (1 + 1e-9)
+
+        def radii(s2):
+            r = np.sqrt(np.maximum(1.0 - s2 * p, 0.0))
+            return float(ab @ r) ** 2 + s2 * c, r
+
+        if not pm > 0 or radii(0.0)[0] < qq:
+            return None, None, None
+        lo, hi = 0.0, 1.0 / pm
+        if radii(hi)[0] >= qq:
+            lo = hi
+        else:
+            for _ in range(40):
+                mid = 0.5 * (lo + hi)
+                if radii(mid)[0] >= qq:
+                    lo = mid
+                else:
+                    hi = mid
+        Xs, v = math.sqrt(lo) * X, radii(lo)[1] * ph
+        a = float(np.max(self.power(Xs, v)))
+        if not np.min(self.snr_terms(Xs, v)) >= d.q * a * (1 + 1e-9):
+            return None, None, None
         return self.best_scale(Xs, v, a)
 
     def ridge(self, c: float):

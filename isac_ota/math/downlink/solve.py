@@ -295,6 +295,7 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws: WarmStart | None, deadline, s
     # else the full 3 Nt dual
     z0: np.ndarray | None
     tau0 = None
+    Xf = None
     rl = slot_relax.free_relaxed(sd, deadline=deadline, clock=clock) if options.slot_relax else None
     if rl is not None:
         info.ipm_iters += rl.iters
@@ -320,7 +321,11 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws: WarmStart | None, deadline, s
             st = sd.steer(Xf, zero)
             offer(*st)
             z0 = np.concatenate([inf.z, np.zeros(3)])
-    if deadline is None or clock() < deadline:
+    beam = (None, None, None)
+    if options.slot_beam and Xf is not None:
+        beam = sd.beam_start(Xf)
+        offer(*beam)
+    if (deadline is None or clock() < deadline) and not (options.slot_beam_only and beam[0] is not None):
         res = slot_p21.slot_ipm(sd, z0=z0, tau0=tau0, deadline=deadline, clock=clock)
         if res is not None:
             X, v, a, inf = res
@@ -333,6 +338,10 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws: WarmStart | None, deadline, s
     X, v, a, f = best()
     if not _fits(deadline, sd.P, 3.0, clock=clock):      # an SCA step is a few interior-point iterations
         return done(X, v, a, [f], 0, Status.TIME_LIMIT, Method.TIME_LIMIT)
+    if beam[0] is not None:
+        # the SCA from the beam start (v on): from a point with v = 0 it stays at v = 0, from P2-1's
+        # uncertified point it ended in a worse local optimum on 9 of 20 replayed 50 dB periods
+        X, v, a = beam
     # uncertified (P2-1's Lagrangian relaxation not tight, or its dual optimum on the W-domain edge):
     # Algorithm 2 from the best feasible point, every P2-2 through its own dual
     X, v, a, hist, it, status, z, n = slot_p22.fast_sca(sd, X, v, a, cfg.sca_tol, cfg.sca_max_iter, deadline,
