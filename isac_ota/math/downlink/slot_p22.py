@@ -182,6 +182,11 @@ def fast_sca(sd: SlotData, X, v, a, tol: float, max_iter: int, deadline=None, z0
         an = max(an, float(np.max(sd.power(Xn, vn))))
         on = sd.objective(Xn, vn, an)
         if np.min(sd.snr_terms(Xn, vn)) < d.q * an * (1 - 1e-12) or on > hist[-1] * (1 + 1e-12):
+            if ipm_tol > 1e-7 and not inf.interrupted:
+                # an inexact P2-2 (gap up to ipm_tol) can land above the current point near convergence:
+                # solve this step exactly before calling the point a fixed point
+                ipm_tol = 1e-7
+                continue
             status, it = (Status.TIME_LIMIT if inf.interrupted else Status.OPTIMAL), it - 1
             break
         X, v, a = Xn, vn, an

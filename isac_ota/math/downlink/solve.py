@@ -221,6 +221,10 @@ def _finish(d: _Data, W, v, a, hist, it, solver, status, G, t_start, clock, info
     return sol
 
 
+# a P2-1 dual point whose certified relative gap is at most this starts the SCA (else the beam start does)
+_NEAR_CERTIFIED = 1e-4
+
+
 def _solve_per_slot(d: _Data, cfg, G, t_start, ws: WarmStart | None, deadline, solver, options: SolverOptions):
     """P2-1 with the per-slot power rows (``slot``): the reduced problem in X = W us^T.
 
@@ -246,7 +250,11 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws: WarmStart | None, deadline, s
         return _finish(d, sd.W_of(X), v, a, [sc * h for h in hist], it, solver, status, G, t_start, clock, info, ws)
 
     def snr_ok(X, v, a):
-        return np.min(sd.snr_terms(X, v)) >= d.q * a * (1 + 1e-9)
+        # half the steering margin: ``SlotData.steer`` (P2-1's certified points come through it) lands
+        # its points ON q a (1 + 1e-9), and a test at that margin rejected them by rounding (measured:
+        # 9.99999861e-10) -- then a certified global optimum was dropped and the SCA ran from a v = 0
+        # point into a local optimum 26-52 % higher (9 of 20 replayed 50 dB periods)
+        return np.min(sd.snr_terms(X, v)) >= d.q * a * (1 + 5e-10)
 
     def initial():
         W0, v0, _ = initial_point(d)
@@ -322,6 +330,7 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws: WarmStart | None, deadline, s
             offer(*st)
             z0 = np.concatenate([inf.z, np.zeros(3)])
     beam = (None, None, None)
+    p21_gap = np.inf
     if options.slot_beam and Xf is not None:
         beam = sd.beam_start(Xf)
         offer(*beam)
@@ -335,12 +344,16 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws: WarmStart | None, deadline, s
             if -1e-9 <= inf.gap <= ACCEPT and snr_ok(X, v, a):
                 info.gap = inf.gap
                 return done(X, v, a, [sd.objective(X, v, a)], 1, Status.OPTIMAL, Method.P21_DUAL)
+            p21_gap = inf.gap
     X, v, a, f = best()
     if not _fits(deadline, sd.P, 3.0, clock=clock):      # an SCA step is a few interior-point iterations
         return done(X, v, a, [f], 0, Status.TIME_LIMIT, Method.TIME_LIMIT)
-    if beam[0] is not None:
+    if beam[0] is not None and not p21_gap <= _NEAR_CERTIFIED:
         # the SCA from the beam start (v on): from a point with v = 0 it stays at v = 0, from P2-1's
-        # uncertified point it ended in a worse local optimum on 9 of 20 replayed 50 dB periods
+        # uncertified point (gap ~0.5) it ended in a worse local optimum on 9 of 20 replayed 50 dB
+        # periods.  A nearly certified P2-1 point (within _NEAR_CERTIFIED of the global optimum) is the
+        # better start: on the tests' (8, 12, 2, 8 dB) instance (gap 3e-6) the SCA from the beam ends at
+        # another local optimum 6.6e-4 above it
         X, v, a = beam
     # uncertified (P2-1's Lagrangian relaxation not tight, or its dual optimum on the W-domain edge):
     # Algorithm 2 from the best feasible point, every P2-2 through its own dual
