@@ -9,6 +9,8 @@ import scipy.linalg as sla
 
 _potrf, _potri, _potrs_c = sla.lapack.get_lapack_funcs(("potrf", "potri", "potrs"), (np.zeros(1, complex),))
 _dpotrf, _dpotrs = sla.lapack.get_lapack_funcs(("potrf", "potrs"), (np.zeros(1),))
+_ztrsm = sla.blas.get_blas_funcs("trsm", (np.zeros(1, complex),))
+_dsyrk = sla.blas.get_blas_funcs("syrk", (np.zeros(1),))
 
 
 def _hpd_inv(K):

@@ -9,7 +9,7 @@ import numpy as np
 from isac_ota.math.downlink.linalg import _herm_upper, _potrf, _potri, _potrs_c
 from isac_ota.math.downlink.ipm import p22_ipm_loop, simplex_ipm
 from isac_ota.math.downlink.result import IPMInfo, Status
-from isac_ota.math.downlink.slot import _MAX_ITER, _TOL, SlotBudget, SlotData, _fits, _note_iter, _orig_inverse
+from isac_ota.math.downlink.slot import _MAX_ITER, _TOL, SlotBudget, SlotData, _fits, _note_iter, _x_kinv_x
 
 def free_ipm(sd: SlotData, z0=None, deadline=None, tol=_TOL, max_iter=_MAX_ITER, clock=time.perf_counter):
     """The SNR-free problem (no sensing rows, v = 0): min f(X, 0, a) s.t. |X_mt|^2 <= a, a convex QCQP
@@ -82,7 +82,6 @@ def _p22_eval(sd: SlotData, z, lin, hess=True):
     l = 2 * np.real(np.conj(c0) * c + np.conj(dv0) * bv) - e0
     out = dict(X=X, x=x, v=v, p=p, l=l, c=c)
     if hess:
-        Ki = _orig_inverse(sd, cK)
         KB = (sd.V @ KBp.reshape(Nt, 9)).reshape(P, 3)
         Kvi = _herm_upper(_potri(cv, lower=False, overwrite_c=False)[0])
         Beta = sd.BpH @ KBp
@@ -90,7 +89,7 @@ def _p22_eval(sd: SlotData, z, lin, hess=True):
         n = P + 3
         H = np.empty((n, n))
         xc = x.conj()
-        H[:P, :P] = 2 * np.real(xc[:, None] * Ki * x[None, :])
+        H[:P, :P] = _x_kinv_x(sd, cK, x)
         Hv = 2 * np.real(v.conj()[:, None] * Kvi * v[None, :])
         H[:P, :P] += np.repeat(np.repeat(Hv, 3, axis=0), 3, axis=1)
         Hml = -2 * np.real(xc[:, None] * KB * c0[None, :]) - np.repeat(2 * np.real(v.conj() * yv * dv0), 3)[:, None]
