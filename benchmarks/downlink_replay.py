@@ -1,7 +1,9 @@
 """Replay captured per-period downlink inputs through ``solve_downlink`` (per-slot power form, fast solver).
 
 Capture (the closed loop of benchmarks/bs_period.py, inputs of every downlink solve pickled):
-    .venv/bin/python benchmarks/downlink_replay.py capture N NT GAMMA_DB PERIODS OUT.pkl
+    .venv/bin/python benchmarks/downlink_replay.py capture N NT GAMMA_DB PERIODS OUT.pkl [--power-form F]
+        (the closed loop's own power form: normalised by default, the fast loop the old captures used;
+        per-slot gives the inputs the per-slot BS actually sees)
 Replay (cold unless --warm: then each period gets the previous period's solution, as the BS does):
     .venv/bin/python benchmarks/downlink_replay.py replay CASES.pkl [n] [--warm] [--prof] [--deadline-ms D]
         [--opt NAME=VALUE ...]      (SolverOptions fields, e.g. --opt slot_beam=0 for an A/B on the same inputs)
@@ -30,6 +32,7 @@ def capture(argv):
     import bs_period as B
 
     N, Nt, gdb, periods, out = int(argv[0]), int(argv[1]), float(argv[2]), int(argv[3]), argv[4]
+    form = argv[argv.index("--power-form") + 1] if "--power-form" in argv else "normalised"
     rec = []
     orig = dl.solve_downlink
 
@@ -41,7 +44,7 @@ def capture(argv):
     dl.solve_downlink = wrap
     sc = Scenario().with_overrides({"swarm.uavs": N, "bs.antennas_rx": Nt, "bs.antennas_tx": Nt,
                                     "downlink.gamma_snr_db": gdb, "downlink.solver": "fast",
-                                    "downlink.mode": "sca", "downlink.power_form": "normalised", "seed": 1})
+                                    "downlink.mode": "sca", "downlink.power_form": form, "seed": 1})
     B.run(sc, periods, 0, "capture")
     with open(out, "wb") as fh:
         pickle.dump(rec, fh)

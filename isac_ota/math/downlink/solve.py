@@ -298,6 +298,8 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws: WarmStart | None, deadline, s
                 offer(*sd.best_scale(Xr, zero, float(np.max(sd.power(Xr, zero)))))
             else:
                 offer(*sd.steer(Xr, zero))
+                if options.slot_beam:
+                    offer(*sd.beam_start(Xr))      # the beam on: no 23000x tail at 60 dB (docs/model.md)
     # the slot relaxations first (Nt x Nt systems, ~10 iterations, for one kept slot): usually
     # tight, and then certified directly or, with an SNR row short, the start of P2-1's dual;
     # else the full 3 Nt dual
