@@ -277,6 +277,27 @@ def test_per_slot_dual_derivatives():
     assert np.abs(Hn - ev["H"]).max() <= 1e-5 * np.abs(Hn).max()
 
 
+@pytest.mark.parametrize("N,Nt,seed,margin_db", [(8, 12, 2, 8.0), (10, 12, 11, 3.0), (12, 16, 12, 12.0)])
+def test_beam_start_is_feasible_with_the_beam_on(N, Nt, seed, margin_db):
+    """SlotData.beam_start: a feasible point of the per-slot P2-1 (power rows at a, every SNR row with the
+    1e-9 margin) whose sensing beam carries the echo (v != 0, so an SCA from it can use v), from the
+    SNR-free optimum; and steered points, P2-1's certified candidates, pass the SNR test the per-slot
+    orchestration admits them with (q a (1 + 5e-10); they sit ON q a (1 + 1e-9), so a test at that margin
+    dropped them by rounding)."""
+    u, H, G = instance(N, Nt, seed)
+    cfg = DownlinkConfig(power_form="per-slot")
+    gamma = 10 ** ((cap_db(u, G, cfg) - margin_db) / 10)
+    d = problem.prepare(u, H, G, SIGMA2, gamma, 1.0, cfg)
+    sd = slot.SlotData(d)
+    W0, v0, _ = starts.initial_point(d)
+    Xf, vf, af = reference_cvxpy.cvxpy_p22(sd, W0 @ d.us.T, v0, snr_rows=False)
+    X, v, a = sd.beam_start(Xf)
+    assert X is not None and sd.feasible(X, v, a)
+    assert abs(np.vdot(d.b, v)) ** 2 >= 0.5 * d.q * a          # the beam, not X, carries the echo
+    Xs, vs, as_ = sd.steer(Xf, np.zeros(Nt, complex))
+    assert Xs is not None and np.min(sd.snr_terms(Xs, vs)) >= d.q * as_ * (1 + 5e-10)
+
+
 def _relax_case(N, Nt, seed):
 
     u, H, G = instance(N, Nt, seed)
