@@ -333,6 +333,7 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws: WarmStart | None, deadline, s
             z0 = np.concatenate([inf.z, np.zeros(3)])
     beam = (None, None, None)
     p21_gap = np.inf
+    z_p21 = None
     if options.slot_beam and Xf is not None:
         beam = sd.beam_start(Xf)
         offer(*beam)
@@ -341,6 +342,7 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws: WarmStart | None, deadline, s
         if res is not None:
             X, v, a, inf = res
             info.z_slot, info.tau_slot = inf.z, inf.tau
+            z_p21 = inf.z
             info.ipm_iters += inf.iters
             offer(X, v, a)
             if -1e-9 <= inf.gap <= ACCEPT and snr_ok(X, v, a):
@@ -359,8 +361,12 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws: WarmStart | None, deadline, s
         X, v, a = beam
     # uncertified (P2-1's Lagrangian relaxation not tight, or its dual optimum on the W-domain edge):
     # Algorithm 2 from the best feasible point, every P2-2 through its own dual
+    # the first P2-2 starts from this period's P2-1 multipliers (mu, lam: the layout P2-2's dual shares),
+    # else from last period's P2-2 ones: measured on 8 replayed 60 dB periods (cold), 645 -> 528 interior-point
+    # iterations, objectives within -3.8e-6 .. +2.8e-5
+    zs = z_p21 if z_p21 is not None else (None if ws is None else ws.z_slot_sca)
     X, v, a, hist, it, status, z, n = slot_p22.fast_sca(sd, X, v, a, cfg.sca_tol, cfg.sca_max_iter, deadline,
-                                                        None if ws is None else ws.z_slot_sca, clock=clock)
+                                                        zs, clock=clock)
     info.z_slot_sca = z
     info.ipm_iters += n
     return done(X, v, a, hist, it, status, Method.SCA)
