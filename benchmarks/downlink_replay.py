@@ -1,9 +1,12 @@
 """Replay captured per-period downlink inputs through ``solve_downlink`` (per-slot power form, fast solver).
 
 Capture (the closed loop of benchmarks/bs_period.py, inputs of every downlink solve pickled):
-    .venv/bin/python benchmarks/downlink_replay.py capture N NT GAMMA_DB PERIODS OUT.pkl
+    .venv/bin/python benchmarks/downlink_replay.py capture N NT GAMMA_DB PERIODS OUT.pkl [--power-form F]
+        (the closed loop's own power form: normalised by default, the fast loop the old captures used;
+        per-slot gives the inputs the per-slot BS actually sees)
 Replay (cold unless --warm: then each period gets the previous period's solution, as the BS does):
     .venv/bin/python benchmarks/downlink_replay.py replay CASES.pkl [n] [--warm] [--prof] [--deadline-ms D]
+        [--opt NAME=VALUE ...]      (SolverOptions fields, e.g. --opt slot_beam=0 for an A/B on the same inputs)
 Prints one line a period (wall ms, CPU ms, method, interior-point iterations, objective) and a summary
 (median / p99 of wall and CPU ms, methods).  BLAS is pinned to one thread (see bs_period.py).
 """
@@ -31,6 +34,7 @@ def capture(argv):
     import bs_period as B
 
     N, Nt, gdb, periods, out = int(argv[0]), int(argv[1]), float(argv[2]), int(argv[3]), argv[4]
+    form = argv[argv.index("--power-form") + 1] if "--power-form" in argv else "normalised"
     rec = []
     orig = dl.solve_downlink
 
@@ -42,7 +46,7 @@ def capture(argv):
     dl.solve_downlink = wrap
     sc = Scenario().with_overrides({"swarm.uavs": N, "bs.antennas_rx": Nt, "bs.antennas_tx": Nt,
                                     "downlink.gamma_snr_db": gdb, "downlink.solver": "fast",
-                                    "downlink.mode": "sca", "downlink.power_form": "normalised", "seed": 1})
+                                    "downlink.mode": "sca", "downlink.power_form": form, "seed": 1})
     B.run(sc, periods, 0, "capture")
     with open(out, "wb") as fh:
         pickle.dump(rec, fh)
@@ -56,13 +60,20 @@ def replay(argv):
     cfg = Scenario().with_overrides({"downlink.power_form": "per-slot", "downlink.solver": "fast",
                                      "downlink.mode": "sca"}).downlink
     dlms = float(argv[argv.index("--deadline-ms") + 1]) if "--deadline-ms" in argv else None
+    opts = {}
+    for i, a in enumerate(argv):
+        if a == "--opt":
+            k, val = argv[i + 1].split("=", 1)
+            opts[k] = bool(int(val)) if val in ("0", "1") else type(getattr(dl.SolverOptions(), k))(val)
+    options = dl.SolverOptions(**opts)
     rows = []
     warm = None
     for c in cases[:n]:
         t0, c0 = time.perf_counter(), time.process_time()
         dead = None if dlms is None else t0 + dlms / 1e3
         sol = dl.solve_downlink(c["u_slots"], c["H_dl"], c["G"], c["sigma2"], c["gamma_snr"], c["p_bs"], cfg,
-                                warm=warm if "--warm" in argv else None, deadline=dead)
+                                warm=warm if "--warm" in argv else None, deadline=dead,
+                                options=options)
         warm = sol
         rows.append((1e3 * (time.perf_counter() - t0), 1e3 * (time.process_time() - c0), str(sol.method),
                      sol.ipm_iterations, sol.objective))

@@ -221,6 +221,10 @@ def _finish(d: _Data, W, v, a, hist, it, solver, status, G, t_start, clock, info
     return sol
 
 
+# a P2-1 dual point whose certified relative gap is at most this starts the SCA (else the beam start does)
+_NEAR_CERTIFIED = 1e-4
+
+
 def _solve_per_slot(d: _Data, cfg, G, t_start, ws: WarmStart | None, deadline, solver, options: SolverOptions):
     """P2-1 with the per-slot power rows (``slot``): the reduced problem in X = W us^T.
 
@@ -246,7 +250,11 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws: WarmStart | None, deadline, s
         return _finish(d, sd.W_of(X), v, a, [sc * h for h in hist], it, solver, status, G, t_start, clock, info, ws)
 
     def snr_ok(X, v, a):
-        return np.min(sd.snr_terms(X, v)) >= d.q * a * (1 + 1e-9)
+        # half the steering margin: ``SlotData.steer`` (P2-1's certified points come through it) lands
+        # its points ON q a (1 + 1e-9), and a test at that margin rejected them by rounding (measured:
+        # 9.99999861e-10) -- then a certified global optimum was dropped and the SCA ran from a v = 0
+        # point into a local optimum 26-52 % higher (9 of 20 replayed 50 dB periods)
+        return np.min(sd.snr_terms(X, v)) >= d.q * a * (1 + 5e-10)
 
     def initial():
         W0, v0, _ = initial_point(d)
@@ -290,11 +298,14 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws: WarmStart | None, deadline, s
                 offer(*sd.best_scale(Xr, zero, float(np.max(sd.power(Xr, zero)))))
             else:
                 offer(*sd.steer(Xr, zero))
+                if options.slot_beam:
+                    offer(*sd.beam_start(Xr))      # the beam on: no 23000x tail at 60 dB (docs/model.md)
     # the slot relaxations first (Nt x Nt systems, ~10 iterations, for one kept slot): usually
     # tight, and then certified directly or, with an SNR row short, the start of P2-1's dual;
     # else the full 3 Nt dual
     z0: np.ndarray | None
     tau0 = None
+    Xf = None
     rl = slot_relax.free_relaxed(sd, deadline=deadline, clock=clock) if options.slot_relax else None
     if rl is not None:
         info.ipm_iters += rl.iters
@@ -320,23 +331,42 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws: WarmStart | None, deadline, s
             st = sd.steer(Xf, zero)
             offer(*st)
             z0 = np.concatenate([inf.z, np.zeros(3)])
-    if deadline is None or clock() < deadline:
+    beam = (None, None, None)
+    p21_gap = np.inf
+    z_p21 = None
+    if options.slot_beam and Xf is not None:
+        beam = sd.beam_start(Xf)
+        offer(*beam)
+    if (deadline is None or clock() < deadline) and not (options.slot_beam_only and beam[0] is not None):
         res = slot_p21.slot_ipm(sd, z0=z0, tau0=tau0, deadline=deadline, clock=clock)
         if res is not None:
             X, v, a, inf = res
             info.z_slot, info.tau_slot = inf.z, inf.tau
+            z_p21 = inf.z
             info.ipm_iters += inf.iters
             offer(X, v, a)
             if -1e-9 <= inf.gap <= ACCEPT and snr_ok(X, v, a):
                 info.gap = inf.gap
                 return done(X, v, a, [sd.objective(X, v, a)], 1, Status.OPTIMAL, Method.P21_DUAL)
+            p21_gap = inf.gap
     X, v, a, f = best()
     if not _fits(deadline, sd.P, 3.0, clock=clock):      # an SCA step is a few interior-point iterations
         return done(X, v, a, [f], 0, Status.TIME_LIMIT, Method.TIME_LIMIT)
+    if beam[0] is not None and not p21_gap <= _NEAR_CERTIFIED:
+        # the SCA from the beam start (v on): from a point with v = 0 it stays at v = 0, from P2-1's
+        # uncertified point (gap ~0.5) it ended in a worse local optimum on 9 of 20 replayed 50 dB
+        # periods.  A nearly certified P2-1 point (within _NEAR_CERTIFIED of the global optimum) is the
+        # better start: on the tests' (8, 12, 2, 8 dB) instance (gap 3e-6) the SCA from the beam ends at
+        # another local optimum 6.6e-4 above it
+        X, v, a = beam
     # uncertified (P2-1's Lagrangian relaxation not tight, or its dual optimum on the W-domain edge):
     # Algorithm 2 from the best feasible point, every P2-2 through its own dual
+    # the first P2-2 starts from this period's P2-1 multipliers (mu, lam: the layout P2-2's dual shares),
+    # else from last period's P2-2 ones: measured on 8 replayed 60 dB periods (cold), 645 -> 528 interior-point
+    # iterations, objectives within -3.8e-6 .. +2.8e-5
+    zs = z_p21 if z_p21 is not None else (None if ws is None else ws.z_slot_sca)
     X, v, a, hist, it, status, z, n = slot_p22.fast_sca(sd, X, v, a, cfg.sca_tol, cfg.sca_max_iter, deadline,
-                                                        None if ws is None else ws.z_slot_sca, clock=clock)
+                                                        zs, clock=clock)
     info.z_slot_sca = z
     info.ipm_iters += n
     return done(X, v, a, hist, it, status, Method.SCA)
