@@ -234,11 +234,7 @@ class FleetLoop:
             for key, _ in events:
                 s = key.data
                 try:
-                    msg = s.conn.recv_match(blocking=False)
-                    while msg is not None:
-                        with s._lock:
-                            s.handle(msg)
-                        msg = s.conn.recv_match(blocking=False)
+                    s.pump()
                 except (OSError, ValueError) as e:
                     s._log(f"recv error: {e}")
             for s in self.servers:

@@ -58,9 +58,11 @@ import socket
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
+from isac_ota.protocol import mavlink as wire
 from isac_ota.protocol.mavlink import mavlink, mavutil
 from .model import ModelParams, PointMass
 
@@ -77,6 +79,10 @@ PX4_RTL = (PX4_MAIN_AUTO << 16) | (PX4_SUB_RTL << 24)
 PX4_LAND = (PX4_MAIN_AUTO << 16) | (PX4_SUB_LAND << 24)
 PX4_OFFBOARD = PX4_MAIN_OFFBOARD << 16
 MSG_SYS_STATUS, MSG_GLOBAL_POSITION_INT = 1, 33
+_LPN = mavlink.MAVLink_local_position_ned_message
+_LPN_ID, _LPN_EXTRA, _LPN_PACK = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, _LPN.crc_extra, _LPN.unpacker.pack
+_SETPOINT_ID = mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
+_RAW_LINKS = (mavutil.mavtcpin, mavutil.mavudp)    # links pump() reads itself (recv semantics known)
 
 
 @dataclass
@@ -208,7 +214,7 @@ class VehicleServer:
         self._t0 = time.monotonic()
         self._intervals: dict[int, float] = {}      # msg id -> interval [s]
         self._next_send: dict[int, float] = {}
-        self._setpoint_times: list[float] = []      # wall times of recent setpoints (PX4 offboard check)
+        self._setpoint_times: deque = deque()       # wall times of recent setpoints (PX4 offboard check)
         self._last_step_seq: float | None = None
         self.steps = 0
         self._peer_seen = False
@@ -349,8 +355,17 @@ class VehicleServer:
         if not self._has_position():           # ArduPilot: no local position before the EKF origin
             return
         m = self.model
-        self._send(mavlink.MAVLink_local_position_ned_message(
-            self._time_boot_ms(), *(float(x) for x in m.p), *(float(x) for x in m.v)))
+        t = self._time_boot_ms()
+        p, v = m.p.tolist(), m.v.tolist()
+        if self._silent():
+            return
+        try:                                    # the bulk of the output: packed here, same bytes
+            if wire.send_v2(self.conn.mav, _LPN_ID, _LPN_EXTRA, _LPN_PACK(t, *p, *v)):
+                return
+        except Exception as e:                  # client went away: keep serving (as _send)
+            self._log(f"send failed: {e}")
+            return
+        self._send(_LPN(t, *p, *v))
 
     def _send_global_position(self) -> None:
         if not self._has_position():
@@ -623,7 +638,10 @@ class VehicleServer:
         if pos is None and vel is None and acc is None:
             return
         now = time.monotonic()
-        self._setpoint_times = [t for t in self._setpoint_times if now - t <= 2.0] + [now]
+        st = self._setpoint_times                   # the last 2 s (times only grow: drop from the left)
+        while st and now - st[0] > 2.0:
+            st.popleft()
+        st.append(now)
         self._last_setpoint = (pos, vel, acc)
         self._apply_setpoint(self._last_setpoint)
 
@@ -636,6 +654,31 @@ class VehicleServer:
         m.set_target(*sp)
 
     # ---- main loop ----------------------------------------------------------------------------
+    def pump(self) -> None:
+        """Read what the link has (one recv) and handle every message completed, in order (the fleet
+        loop's reader).  Same messages as ``conn.recv_match`` one at a time (isac_ota.protocol.mavlink.parse:
+        pymavlink's robust parsing without its per-message header / body reads); the setpoint stream is
+        not posted to the connection's message bookkeeping (conn.messages, packet-loss counts), which
+        the vehicle never reads.  Links of other kinds: recv_match."""
+        c = self.conn
+        if not isinstance(c, _RAW_LINKS):
+            msg = c.recv_match(blocking=False)
+            while msg is not None:
+                with self._lock:
+                    self.handle(msg)
+                msg = c.recv_match(blocking=False)
+            return
+        data = c.recv(65536)
+        if not data:
+            return
+        if c.first_byte:
+            c.auto_mavlink_version(data)
+        for msg in wire.parse(c.mav, data):
+            if msg._header.msgId != _SETPOINT_ID:
+                c.post_message(msg)
+            with self._lock:
+                self.handle(msg)
+
     def _check_tcp_eof(self) -> None:
         """pymavlink's tcpin never notices a client that hung up: detect it so a new one can connect."""
         c = self.conn
