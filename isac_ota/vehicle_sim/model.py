@@ -160,12 +160,122 @@ class PointMass:
     def altitude(self) -> float:
         return -float(self.p[2])
 
+    # ---- physics ------------------------------------------------------------------------------
+    # The state lives in plain floats while a step runs (numpy's per-call cost on 3-vectors was most of
+    # the built-in vehicle host's physics time, issue 14 section 1); every formula and its order of
+    # operations is the array model's (tests/vehicle_model_reference.py), so trajectories are the same
+    # bit for bit (tests/test_vehicle_model_equivalence.py).  p, v, a, r are arrays again after the step.
+    def step(self, dt: float) -> None:
+        """Advance the simulation by dt seconds (deterministic: fixed substeps)."""
+        if dt <= 0:
+            return
+        n = max(1, int(math.ceil(dt / self.params.substep - 1e-9)))
+        h = dt / n
+        S = self.p.tolist() + self.v.tolist() + self.a.tolist() + self.r.tolist()
+        for _ in range(n):
+            self._substep(S, h)
+        self._store(S)
+
+    def _store(self, S: list) -> None:
+        self.p, self.v = np.array(S[0:3]), np.array(S[3:6])
+        self.a, self.r = np.array(S[6:9]), np.array(S[9:12])
+
+    def _substep(self, S: list, h: float) -> None:
+        P = self.params
+        px, py, pz, vx, vy, vz, ax, ay, az, rx, ry, rz = S
+        armed = self.armed
+        if armed:
+            cx, cy, cz, vt = self._commanded_accel(S)
+            xx, xy, xz = cx, cy, cz
+            if P.delay > 0.0:
+                xx, xy, xz = self._delayed((cx, cy, cz))
+            if P.jerk_max_xy < math.inf or P.jerk_max_z < math.inf:
+                dx, dy, dz = xx - rx, xy - ry, xz - rz
+                nd = math.hypot(dx, dy)
+                st = P.jerk_max_xy * h
+                f = 1.0 if nd <= st else st / nd
+                rx = rx + dx * f
+                ry = ry + dy * f
+                jz = P.jerk_max_z * h
+                rz = rz + min(max(dz, -jz), jz)
+                xx, xy, xz = rx, ry, rz
+            k = 1.0 - math.exp(-h / P.tau) if P.tau > 0 else 1.0
+            ax = ax + (xx - ax) * k
+            ay = ay + (xy - ay) * k
+            az = az + (xz - az) * k
+            if P.plain:
+                d = P.drag
+                nx, ny, nz = ax - d * vx, ay - d * vy, az - d * vz
+            else:
+                gz = P.gain if P.gain_z is None else P.gain_z
+                dz_ = P.drag if P.drag_z is None else P.drag_z
+                up = P.climb_bias if not pz >= -1e-3 else 0.0
+                nx = P.gain * ax - P.drag * vx
+                ny = P.gain * ay - P.drag * vy
+                nz = gz * az - dz_ * vz - up
+        else:
+            cz = 0.0
+            ax = ay = az = rx = ry = rz = 0.0
+            self._hist.clear()
+            nx, ny, nz = (0.0, 0.0, G) if not pz >= -1e-3 else (0.0, 0.0, 0.0)
+        vx = vx + nx * h
+        vy = vy + ny * h
+        vz = vz + nz * h
+        if armed:
+            fx, fy, fz = vx, vy, vz                     # v_free
+            nv = math.hypot(vx, vy)
+            if nv > P.vel_max_xy:
+                s = P.vel_max_xy / nv
+                vx, vy = vx * s, vy * s
+            vz = min(max(vz, -P.vel_max_up), P.vel_max_down)   # NED: negative = up
+            if P.limit_accel_at_speed and not (fx == vx and fy == vy and fz == vz):
+                # at a speed limit the autopilot stops tilting into the motion: the achieved (and
+                # ramped) acceleration loses its component along the limited velocity
+                nv = math.hypot(vx, vy)
+                if math.hypot(fx, fy) > nv + 1e-12 and nv > 0:
+                    ux, uy = vx / nv, vy / nv
+                    c = ax * ux + ay * uy
+                    if c > 0:
+                        ax, ay = ax - c * ux, ay - c * uy
+                    c = rx * ux + ry * uy
+                    if c > 0:
+                        rx, ry = rx - c * ux, ry - c * uy
+                if fz != vz:
+                    if az * vz > 0:
+                        az = 0.0
+                    if rz * vz > 0:
+                        rz = 0.0
+        px = px + vx * h
+        py = py + vy * h
+        pz = pz + vz * h
+        self.t += h
+        # ground contact (NED: z >= 0 is at/below ground)
+        if pz >= 0.0:
+            pz = 0.0
+            if vz > 0.0:
+                vz = 0.0
+            if not armed or cz >= 0.0:              # not lifting off: sits on the ground
+                vx = vy = vz = 0.0
+                if az > 0.0:
+                    az = 0.0
+                ax = ay = 0.0
+                rx = ry = 0.0
+                if rz > 0.0:
+                    rz = 0.0
+                if self.rtl_phase == "land":          # RTL ends: landed, motors off
+                    self.armed = False
+                    self.target = None
+                    self.rtl_phase = None
+        S[:] = (px, py, pz, vx, vy, vz, ax, ay, az, rx, ry, rz)
+
     # ---- control ------------------------------------------------------------------------------
-    def _commanded_accel(self) -> np.ndarray:
+    def _commanded_accel(self, S: list) -> tuple:
+        """(a_cmd x, y, z, whether a velocity target was in play) for the state S."""
         P = self.params
         tgt = self.target
         if tgt is not None and tgt.times_out(P) and self.t - tgt.t > P.guid_timeout:
             if P.timeout_action == "rtl":
+                self._store(S)                  # rtl() reads the position
                 self.rtl()
             else:
                 # GUID_TIMEOUT: stop (zero velocity target) and hold the current altitude/position
@@ -173,153 +283,64 @@ class PointMass:
                 self.braking = True
             tgt = self.target
         if self.rtl_phase is not None:
+            self._store(S)
             self._rtl_progress()
             tgt = self.target
         if tgt is None:
-            return np.zeros(3)
-        a_cmd = np.zeros(3)
-        v_t = None
-        if tgt.pos is not None:
-            v_t = P.kp_pos * (tgt.pos - self.p)
-            if tgt.vel is not None:
-                v_t = v_t + tgt.vel
-        elif tgt.vel is not None:
-            v_t = tgt.vel.copy()
-        if v_t is not None:
-            v_t = self._limit_velocity(v_t)
-            a_cmd = a_cmd + P.kv * (v_t - self.v)
-        if tgt.acc is not None:
-            a_cmd = a_cmd + tgt.acc
+            return 0.0, 0.0, 0.0, False
+        cx = cy = cz = 0.0
+        pos, vel, acc = tgt.pos, tgt.vel, tgt.acc
+        vt = False
+        if pos is not None:
+            kp = P.kp_pos
+            tx, ty, tz = pos.tolist()
+            wx, wy, wz = kp * (tx - S[0]), kp * (ty - S[1]), kp * (tz - S[2])
+            if vel is not None:
+                ux, uy, uz = vel.tolist()
+                wx, wy, wz = wx + ux, wy + uy, wz + uz
+            vt = True
+        elif vel is not None:
+            wx, wy, wz = vel.tolist()
+            vt = True
+        if vt:
+            n = math.hypot(wx, wy)
+            if n > P.vel_max_xy:
+                s = P.vel_max_xy / n
+                wx, wy = wx * s, wy * s
+            wz = min(max(wz, -P.vel_max_up), P.vel_max_down)   # NED: negative = up
+            kv = P.kv
+            cx, cy, cz = cx + kv * (wx - S[3]), cy + kv * (wy - S[4]), cz + kv * (wz - S[5])
+        if acc is not None:
+            ux, uy, uz = acc.tolist()
+            cx, cy, cz = cx + ux, cy + uy, cz + uz
         if self.braking and P.brake_accel < math.inf:
-            n = math.hypot(a_cmd[0], a_cmd[1])
+            n = math.hypot(cx, cy)
             if n > P.brake_accel:
-                a_cmd[:2] *= P.brake_accel / n
-        a_cmd = self._limit_accel(a_cmd)
-        if v_t is not None and not P.plain:
-            a_cmd = self._limit_accel(self._compensate(a_cmd))
-        return a_cmd
+                s = P.brake_accel / n
+                cx, cy = cx * s, cy * s
+        cx, cy, cz = self._limit_accel(cx, cy, cz)
+        if vt and not P.plain:
+            # what the autopilot's loops (with integrators) converge to under a position / velocity
+            # target: the command that yields a_cmd net of drag, climb bias and gain
+            gz = P.gain if P.gain_z is None else P.gain_z
+            dz = P.drag if P.drag_z is None else P.drag_z
+            bias = P.climb_bias if not S[2] >= -1e-3 else 0.0
+            cx, cy, cz = self._limit_accel((cx + P.drag * S[3]) / P.gain, (cy + P.drag * S[4]) / P.gain,
+                                           (cz + dz * S[5] + bias) / gz)
+        return cx, cy, cz, vt
 
-    def _compensate(self, a_cmd: np.ndarray) -> np.ndarray:
-        """What the autopilot's loops (with integrators) converge to under a position / velocity
-        target: the command that yields a_cmd net of drag, climb bias and gain."""
+    def _limit_accel(self, x: float, y: float, z: float) -> tuple:
         P = self.params
-        gz = P.gain if P.gain_z is None else P.gain_z
-        dz = P.drag if P.drag_z is None else P.drag_z
-        bias = P.climb_bias if not self.on_ground else 0.0
-        return np.array([(a_cmd[0] + P.drag * self.v[0]) / P.gain,
-                         (a_cmd[1] + P.drag * self.v[1]) / P.gain,
-                         (a_cmd[2] + dz * self.v[2] + bias) / gz])
-
-    def _limit_accel(self, a: np.ndarray) -> np.ndarray:
-        P = self.params
-        a = a.copy()
-        n = math.hypot(a[0], a[1])
+        n = math.hypot(x, y)
         if n > P.accel_max_xy:
-            a[:2] *= P.accel_max_xy / n
-        a[2] = min(max(a[2], -P.accel_max_z), P.accel_max_z)
-        return a
+            s = P.accel_max_xy / n
+            x, y = x * s, y * s
+        return x, y, min(max(z, -P.accel_max_z), P.accel_max_z)
 
-    def _limit_velocity(self, v: np.ndarray) -> np.ndarray:
-        P = self.params
-        v = v.copy()
-        n = math.hypot(v[0], v[1])
-        if n > P.vel_max_xy:
-            v[:2] *= P.vel_max_xy / n
-        v[2] = min(max(v[2], -P.vel_max_up), P.vel_max_down)   # NED: negative = up
-        return v
-
-    # ---- physics ------------------------------------------------------------------------------
-    def step(self, dt: float) -> None:
-        """Advance the simulation by dt seconds (deterministic: fixed substeps)."""
-        if dt <= 0:
-            return
-        n = max(1, int(math.ceil(dt / self.params.substep - 1e-9)))
-        h = dt / n
-        for _ in range(n):
-            self._substep(h)
-
-    def _substep(self, h: float) -> None:
-        P = self.params
-        if self.armed:
-            a_cmd = self._commanded_accel()
-            x = a_cmd
-            if P.delay > 0.0:
-                x = self._delayed(a_cmd)
-            if P.jerk_max_xy < math.inf or P.jerk_max_z < math.inf:
-                x = self.r = self._ramp(x, h)
-            k = 1.0 - math.exp(-h / P.tau) if P.tau > 0 else 1.0
-            self.a = self.a + (x - self.a) * k
-            if P.plain:
-                a_net = self.a - P.drag * self.v
-            else:
-                gz = P.gain if P.gain_z is None else P.gain_z
-                dz = P.drag if P.drag_z is None else P.drag_z
-                up = P.climb_bias if not self.on_ground else 0.0
-                a_net = np.array([P.gain * self.a[0] - P.drag * self.v[0],
-                                  P.gain * self.a[1] - P.drag * self.v[1],
-                                  gz * self.a[2] - dz * self.v[2] - up])
-        else:
-            a_cmd = np.zeros(3)
-            self.a = np.zeros(3)
-            self.r = np.zeros(3)
-            self._hist.clear()
-            a_net = np.array([0.0, 0.0, G]) if not self.on_ground else np.zeros(3)
-        self.v = self.v + a_net * h
-        if self.armed:
-            v_free = self.v
-            self.v = self._limit_velocity(self.v)
-            if P.limit_accel_at_speed and not np.array_equal(v_free, self.v):
-                self._drop_accel_along(v_free)
-        self.p = self.p + self.v * h
-        self.t += h
-        # ground contact (NED: z >= 0 is at/below ground)
-        if self.p[2] >= 0.0:
-            self.p[2] = 0.0
-            if self.v[2] > 0.0:
-                self.v[2] = 0.0
-            if not self.armed or a_cmd[2] >= 0.0:   # not lifting off: sits on the ground
-                self.v[:] = 0.0
-                if self.a[2] > 0.0:
-                    self.a[2] = 0.0
-                self.a[:2] = 0.0
-                self.r[:2] = 0.0
-                if self.r[2] > 0.0:
-                    self.r[2] = 0.0
-                if self.rtl_phase == "land":          # RTL ends: landed, motors off
-                    self.armed = False
-                    self.target = None
-                    self.rtl_phase = None
-
-    def _delayed(self, a_cmd: np.ndarray) -> np.ndarray:
+    def _delayed(self, a_cmd: tuple) -> tuple:
         """a_cmd as commanded ``delay`` seconds ago (zero before anything was commanded)."""
         hist, t_old = self._hist, self.t - self.params.delay + 1e-9
         hist.append((self.t, a_cmd))
         while len(hist) > 1 and hist[1][0] <= t_old:
             hist.popleft()
-        return hist[0][1] if hist[0][0] <= t_old else np.zeros(3)
-
-    def _ramp(self, x: np.ndarray, h: float) -> np.ndarray:
-        """Move the ramp state towards x at no more than the jerk limits (horizontal: the norm)."""
-        P = self.params
-        d = x - self.r
-        out = self.r.copy()
-        n = math.hypot(d[0], d[1])
-        step = P.jerk_max_xy * h
-        out[:2] += d[:2] * (1.0 if n <= step else step / n)
-        out[2] += min(max(d[2], -P.jerk_max_z * h), P.jerk_max_z * h)
-        return out
-
-    def _drop_accel_along(self, v_free: np.ndarray) -> None:
-        """At a speed limit the autopilot stops tilting into the motion: the achieved (and ramped)
-        acceleration loses its component along the limited velocity."""
-        n = math.hypot(self.v[0], self.v[1])
-        if math.hypot(v_free[0], v_free[1]) > n + 1e-12 and n > 0:
-            u = self.v[:2] / n
-            for vec in (self.a, self.r):
-                c = float(vec[:2] @ u)
-                if c > 0:
-                    vec[:2] -= c * u
-        if v_free[2] != self.v[2]:
-            for vec in (self.a, self.r):
-                if vec[2] * self.v[2] > 0:
-                    vec[2] = 0.0
+        return hist[0][1] if hist[0][0] <= t_old else (0.0, 0.0, 0.0)

@@ -1,0 +1,107 @@
+"""PointMass's float-based stepping (issue 14 section 1) against the array model it replaced
+(tests/vehicle_model_reference.py, main at 67ac985): the same inputs give the same trajectories, bit for
+bit, over random setpoint sequences (position / velocity / acceleration in any combination, arming,
+take-off, RTL, land, setpoint timeouts, ground contact, speed limits) for every built-in profile and
+random parameter sets."""
+import math
+import random
+
+import numpy as np
+import pytest
+
+import vehicle_model_reference as ref
+from isac_ota.vehicle_profile import BUILTIN
+from isac_ota.vehicle_sim.model import ModelParams, PointMass
+
+
+def _params(rng: random.Random, base: ModelParams) -> dict:
+    kw = dict(vars(base))
+    if rng.random() < 0.5:
+        kw.update(drag=rng.choice([0.0, 0.3, 0.75]), gain=rng.choice([1.0, 0.89, 1.1]),
+                  gain_z=rng.choice([None, 1.0, 0.9]), drag_z=rng.choice([None, 0.0, 0.5]),
+                  climb_bias=rng.choice([0.0, 0.45]), tau=rng.choice([0.0, 0.05, 0.3]),
+                  delay=rng.choice([0.0, 0.0, 0.013, 0.24]),
+                  jerk_max_xy=rng.choice([math.inf, 3.9, 20.0]), jerk_max_z=rng.choice([math.inf, 5.0]),
+                  limit_accel_at_speed=rng.random() < 0.6, vel_max_xy=rng.choice([2.0, 10.2, 15.0]),
+                  brake_accel=rng.choice([math.inf, 1.8]), timeout_action=rng.choice(["brake", "rtl"]),
+                  guid_timeout=rng.choice([0.3, 1.0, 3.0]), rtl_alt=rng.choice([3.0, 8.0]),
+                  land_speed=rng.choice([0.7, 2.0]), timeout_position=rng.random() < 0.3)
+    return kw
+
+
+def _vec(rng, scale):
+    return [rng.uniform(-scale, scale) for _ in range(3)]
+
+
+def _act(rng, models, t_ground):
+    r = rng.random()
+    for m in models:
+        pass
+    if r < 0.35:
+        pos = None if rng.random() < 0.6 else [rng.uniform(-30, 30), rng.uniform(-30, 30), -rng.uniform(0, 15)]
+        vel = None if rng.random() < 0.4 else _vec(rng, 6)
+        acc = None if (rng.random() < 0.3 and (pos or vel)) else _vec(rng, 8)
+        for m in models:
+            m.set_target(pos, vel, acc)
+    elif r < 0.42:
+        arm = rng.random() < 0.85
+        for m in models:
+            m.armed = arm
+            if not arm:
+                m.clear_target()
+    elif r < 0.50:
+        alt = rng.uniform(1, 12)
+        for m in models:
+            m.takeoff(alt)
+    elif r < 0.53:
+        for m in models:
+            m.rtl()
+    elif r < 0.56:
+        for m in models:
+            m.land()
+    elif r < 0.58:
+        for m in models:
+            m.clear_target()
+
+
+def _state(m):
+    tg = m.target
+    tgt = None if tg is None else tuple(None if x is None else tuple(np.asarray(x).tolist())
+                                        for x in (tg.pos, tg.vel, tg.acc)) + (tg.t, tg.failsafe)
+    return (tuple(m.p.tolist()), tuple(m.v.tolist()), tuple(m.a.tolist()), tuple(m.r.tolist()), m.t,
+            m.armed, m.braking, m.failsafe, m.rtl_phase, tgt)
+
+
+@pytest.mark.parametrize("profile", sorted(BUILTIN))
+@pytest.mark.parametrize("seed", range(6))
+def test_float_stepping_is_the_array_model_bit_for_bit(profile, seed):
+    rng = random.Random(1000 * seed + len(profile))
+    kw = _params(rng, ModelParams.from_profile(BUILTIN[profile]))
+    new, old = PointMass(params=ModelParams(**kw)), ref.PointMass(params=ref.ModelParams(**kw))
+    new.armed = old.armed = True
+    new.takeoff(5.0)
+    old.takeoff(5.0)
+    steps = 0
+    for _ in range(700):
+        if rng.random() < 0.3:
+            _act(rng, (new, old), None)
+        dt = rng.choice([0.02, 0.02, 0.005, 0.0049, 0.013, 0.001, 0.1, 0.2, rng.uniform(0, 0.25), 0.0])
+        if rng.random() < 0.01:
+            dt = rng.uniform(1.0, 4.0)              # a gap: setpoint timeouts
+        new.step(dt)
+        old.step(dt)
+        steps += 1
+        assert _state(new) == _state(old), f"step {steps}: {_state(new)} != {_state(old)}"
+
+
+def test_signed_zeros_and_ground_contact_as_before():
+    for kw in (vars(ModelParams()), vars(ModelParams.from_profile(BUILTIN["px4"]))):
+        new, old = PointMass(params=ModelParams(**kw)), ref.PointMass(params=ref.ModelParams(**kw))
+        for m in (new, old):
+            m.v = np.array([-0.0, 0.0, -0.0])
+            m.p = np.array([0.0, -0.0, -0.5])
+        for _ in range(60):                          # disarmed: falls, lands
+            new.step(0.02)
+            old.step(0.02)
+        assert [math.copysign(1, x) for x in new.v] == [math.copysign(1, x) for x in old.v]
+        assert _state(new) == _state(old)
