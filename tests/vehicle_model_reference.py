@@ -325,3 +325,101 @@ class PointMass:
             for vec in (self.a, self.r):
                 if vec[2] * self.v[2] > 0:
                     vec[2] = 0.0
+
+
+# ---- isac_ota/vehicle_sim/fleetloop.py's batch step at 67ac985, verbatim -------------------------
+def _eligible(m: PointMass, dt: float) -> bool:
+    P, tgt = m.params, m.target
+    if not m.armed or tgt is None or tgt.pos is not None or tgt.vel is not None or tgt.acc is None:
+        return False
+    if m.braking or m.rtl_phase is not None or P.delay > 0.0:
+        return False
+    if m.t + dt - tgt.t > P.guid_timeout - 1e-9:        # may time out within the step
+        return False
+    return m.p[2] + max(P.vel_max_down, 0.0) * dt < -0.05   # no ground contact within the step
+
+
+def step_batch(models: list[PointMass], dt: float) -> int:
+    """Advance every model by dt; the eligible ones of a shared parameter set in one vectorised
+    integration.  Returns how many were batched."""
+    if dt <= 0 or not models:
+        return 0
+    groups: dict[tuple, list[PointMass]] = {}
+    for m in models:
+        if _eligible(m, dt):
+            groups.setdefault(tuple(vars(m.params).values()), []).append(m)
+        else:
+            m.step(dt)
+    batched = 0
+    for group in groups.values():
+        if len(group) == 1:
+            group[0].step(dt)
+            continue
+        _integrate(group, dt)
+        batched += len(group)
+    return batched
+
+
+def _integrate(group: list[PointMass], dt: float) -> None:
+    P = group[0].params
+    n = max(1, int(math.ceil(dt / P.substep - 1e-9)))
+    h = dt / n
+    p = np.array([m.p for m in group])
+    v = np.array([m.v for m in group])
+    a = np.array([m.a for m in group])
+    r = np.array([m.r for m in group])
+    acc = np.array([m.target.acc for m in group], dtype=float)
+    # the commanded acceleration of an acceleration-only target is constant over the step
+    nxy = np.hypot(acc[:, 0], acc[:, 1])
+    sc = np.where(nxy > P.accel_max_xy, P.accel_max_xy / np.where(nxy > 0, nxy, 1.0), 1.0)
+    a_cmd = acc.copy()
+    a_cmd[:, :2] *= sc[:, None]
+    a_cmd[:, 2] = np.clip(a_cmd[:, 2], -P.accel_max_z, P.accel_max_z)
+    k = 1.0 - math.exp(-h / P.tau) if P.tau > 0 else 1.0
+    ramp = P.jerk_max_xy < math.inf or P.jerk_max_z < math.inf
+    gz = P.gain if P.gain_z is None else P.gain_z
+    dz = P.drag if P.drag_z is None else P.drag_z
+    for _ in range(n):
+        x = a_cmd
+        if ramp:
+            d = x - r
+            dn = np.hypot(d[:, 0], d[:, 1])
+            step = P.jerk_max_xy * h
+            f = np.where(dn <= step, 1.0, step / np.where(dn > 0, dn, 1.0))
+            r = r.copy()
+            r[:, :2] += d[:, :2] * f[:, None]
+            r[:, 2] += np.clip(d[:, 2], -P.jerk_max_z * h, P.jerk_max_z * h)
+            x = r
+        a = a + (x - a) * k
+        if P.plain:
+            a_net = a - P.drag * v
+        else:
+            a_net = np.empty_like(a)
+            a_net[:, :2] = P.gain * a[:, :2] - P.drag * v[:, :2]
+            a_net[:, 2] = gz * a[:, 2] - dz * v[:, 2] - P.climb_bias
+        v_free = v + a_net * h
+        v = v_free.copy()
+        vn = np.hypot(v[:, 0], v[:, 1])
+        over = vn > P.vel_max_xy
+        if np.any(over):
+            v[over, :2] *= (P.vel_max_xy / vn[over])[:, None]
+        v[:, 2] = np.clip(v[:, 2], -P.vel_max_up, P.vel_max_down)
+        if P.limit_accel_at_speed:
+            hit = over & (vn > 0)
+            if np.any(hit):
+                u = v[hit, :2] / np.hypot(v[hit, 0], v[hit, 1])[:, None]
+                for arr in (a, r):
+                    c = np.einsum("ij,ij->i", arr[hit, :2], u)
+                    arr[hit, :2] -= np.maximum(c, 0.0)[:, None] * u
+            zhit = v_free[:, 2] != v[:, 2]
+            if np.any(zhit):
+                for arr in (a, r):
+                    same = zhit & (arr[:, 2] * v[:, 2] > 0)
+                    arr[same, 2] = 0.0
+        p = p + v * h
+    for i, m in enumerate(group):
+        m.p, m.v, m.a, m.r = p[i].copy(), v[i].copy(), a[i].copy(), r[i].copy()
+        for _ in range(n):
+            m.t += h
+
+

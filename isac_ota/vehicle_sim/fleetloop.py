@@ -101,26 +101,30 @@ def _integrate(group: list[PointMass], dt: float) -> None:
         v = v_free.copy()
         vn = np.hypot(v[:, 0], v[:, 1])
         over = vn > P.vel_max_xy
-        if np.any(over):
+        if over.any():
             v[over, :2] *= (P.vel_max_xy / vn[over])[:, None]
         v[:, 2] = np.clip(v[:, 2], -P.vel_max_up, P.vel_max_down)
         if P.limit_accel_at_speed:
             hit = over & (vn > 0)
-            if np.any(hit):
+            if hit.any():
                 u = v[hit, :2] / np.hypot(v[hit, 0], v[hit, 1])[:, None]
                 for arr in (a, r):
                     c = np.einsum("ij,ij->i", arr[hit, :2], u)
                     arr[hit, :2] -= np.maximum(c, 0.0)[:, None] * u
             zhit = v_free[:, 2] != v[:, 2]
-            if np.any(zhit):
+            if zhit.any():
                 for arr in (a, r):
                     same = zhit & (arr[:, 2] * v[:, 2] > 0)
                     arr[same, 2] = 0.0
         p = p + v * h
-    for i, m in enumerate(group):
-        m.p, m.v, m.a, m.r = p[i].copy(), v[i].copy(), a[i].copy(), r[i].copy()
+    # p, v, a, r are this call's own arrays (every substep made new ones): each model gets its rows as
+    # views (no copy: rows do not overlap, nothing else holds the arrays)
+    for m, pi, vi, ai, ri in zip(group, p, v, a, r):
+        m.p, m.v, m.a, m.r = pi, vi, ai, ri
+        t = m.t
         for _ in range(n):
-            m.t += h
+            t += h
+        m.t = t
 
 
 class FleetLoop:
