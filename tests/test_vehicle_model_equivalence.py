@@ -33,10 +33,8 @@ def _vec(rng, scale):
     return [rng.uniform(-scale, scale) for _ in range(3)]
 
 
-def _act(rng, models, t_ground):
+def _act(rng, models):
     r = rng.random()
-    for m in models:
-        pass
     if r < 0.35:
         pos = None if rng.random() < 0.6 else [rng.uniform(-30, 30), rng.uniform(-30, 30), -rng.uniform(0, 15)]
         vel = None if rng.random() < 0.4 else _vec(rng, 6)
@@ -84,7 +82,7 @@ def test_float_stepping_is_the_array_model_bit_for_bit(profile, seed):
     steps = 0
     for _ in range(700):
         if rng.random() < 0.3:
-            _act(rng, (new, old), None)
+            _act(rng, (new, old))
         dt = rng.choice([0.02, 0.02, 0.005, 0.0049, 0.013, 0.001, 0.1, 0.2, rng.uniform(0, 0.25), 0.0])
         if rng.random() < 0.01:
             dt = rng.uniform(1.0, 4.0)              # a gap: setpoint timeouts
@@ -126,7 +124,7 @@ def test_batch_step_is_the_old_batch_step_bit_for_bit(profile):
             out.append(m)
         return out
 
-    state = np.random.default_rng(5)
+    state = np.random.default_rng(5)        # the setpoints
     new, old = fleet(PointMass, ModelParams), fleet(ref.PointMass, ref.ModelParams)
     for m, o in zip(new, old):
         o.p = m.p.copy()

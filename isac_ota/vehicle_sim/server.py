@@ -655,8 +655,8 @@ class VehicleServer:
 
     # ---- main loop ----------------------------------------------------------------------------
     def pump(self) -> None:
-        """Read what the link has (one recv) and handle every message completed, in order (the fleet
-        loop's reader).  Same messages as ``conn.recv_match`` one at a time (isac_ota.protocol.mavlink.parse:
+        """Read what the link has (one recv at a time, until it is empty) and handle every message
+        completed, in order (the fleet loop's reader).  Same messages as ``conn.recv_match`` one at a time (isac_ota.protocol.mavlink.parse:
         pymavlink's robust parsing without its per-message header / body reads); the setpoint stream is
         not posted to the connection's message bookkeeping (conn.messages, packet-loss counts), which
         the vehicle never reads.  Links of other kinds: recv_match."""
@@ -668,16 +668,17 @@ class VehicleServer:
                     self.handle(msg)
                 msg = c.recv_match(blocking=False)
             return
-        data = c.recv(65536)
-        if not data:
-            return
-        if c.first_byte:
-            c.auto_mavlink_version(data)
-        for msg in wire.parse(c.mav, data):
-            if msg._header.msgId != _SETPOINT_ID:
-                c.post_message(msg)
-            with self._lock:
-                self.handle(msg)
+        while True:                         # until the socket is empty, as the recv_match loop did
+            data = c.recv(65536)
+            if not data:
+                return
+            if c.first_byte:
+                c.auto_mavlink_version(data)
+            for msg in wire.parse(c.mav, data):
+                if msg._header.msgId != _SETPOINT_ID:
+                    c.post_message(msg)
+                with self._lock:
+                    self.handle(msg)
 
     def _check_tcp_eof(self) -> None:
         """pymavlink's tcpin never notices a client that hung up: detect it so a new one can connect."""
