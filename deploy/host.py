@@ -36,8 +36,10 @@ def run(args) -> int:
         dep.run = args.run_id
     host = dep.host(args.name)
     sc = dep.scenario()
-    logdir = args.logs or tempfile.mkdtemp(prefix=f"isac-{dep.run}-{host.name}-")
-    os.makedirs(logdir, exist_ok=True)
+    logdir = instance_logdir(args.logs) if args.logs else tempfile.mkdtemp(prefix=f"isac-{dep.run}-{host.name}-")
+    if args.logs and logdir != args.logs:
+        print(f"isac-ota host {host.name}: {args.logs} holds the logs of an earlier start of this host (restarted?): "
+              f"logging to {logdir}", file=sys.stderr, flush=True)
     scen_path = os.path.join(logdir, "scenario.json")
     with open(scen_path, "w") as fh:
         json.dump(sc.to_dict(), fh)
@@ -118,6 +120,22 @@ def run(args) -> int:
         out["vehicle_signing"] = vehicle_signing_summary(logdir)   # the built-in vehicles' ignored messages
     print(json.dumps(out), flush=True)
     return rc or (1 if bad else 0)
+
+
+def instance_logdir(base: str) -> str:
+    """The directory this start of a host logs to: ``base``, or ``base/part<n>`` when ``base`` already
+    holds an earlier start's logs (its ``scenario.json``; the host was killed and started again with the
+    same ``--logs``).  Each process's log is opened for writing: a restart writing into ``base`` again
+    erased the killed instance's router / role logs, the only account of what they did before the kill."""
+    os.makedirs(base, exist_ok=True)
+    if not os.path.exists(os.path.join(base, "scenario.json")):
+        return base
+    part = 2
+    while os.path.exists(os.path.join(base, f"part{part}")):
+        part += 1
+    out = os.path.join(base, f"part{part}")
+    os.makedirs(out)
+    return out
 
 
 def _start_vehicles(scen_path, lo, hi, logdir, hosts: list, timeout: float = 30.0) -> dict:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -155,3 +156,20 @@ def test_coordinator_counts_role_outages_and_ends_after_the_bound():
     time.sleep(0.4)
     with pytest.raises(RuntimeError, match=r"air/air gone for 0 s since period 10.*--role-gone-timeout"):
         o.check(11)
+
+
+def test_a_restarted_host_keeps_the_killed_instances_logs(tmp_path):
+    """`isac-ota host --logs DIR` started again after its host was killed: the earlier start's process
+    logs stay (a restart wrote router.log, air.log ... into DIR again and erased them: a failed
+    router-host restart run kept only the restarted roles' logs); each later start logs to DIR/part<n>."""
+    from deploy.host import instance_logdir
+
+    base = tmp_path / "h1"
+    assert instance_logdir(str(base)) == str(base)
+    (base / "scenario.json").write_text("{}")
+    (base / "air.log").write_text("the killed air's account")
+    second = instance_logdir(str(base))
+    assert second == str(base / "part2") and os.path.isdir(second)
+    (base / "part2" / "scenario.json").write_text("{}")
+    assert instance_logdir(str(base)) == str(base / "part3")
+    assert (base / "air.log").read_text() == "the killed air's account"
