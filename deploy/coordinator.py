@@ -15,6 +15,12 @@ period the run is at; each outage is in the summary's ``role_outages``.  A role 
 ``--role-gone-timeout``, no period completed for the stall timeout, or for that long no new period
 in which control reached a UAV (roles out of step, closing periods on their phase timeouts), ends
 the run with exit 1 naming the roles that are gone.
+
+Never silent after START: with no new period for 15 s one line says what it waits for (the UAVs whose
+POSE is missing, the BS's period, the roles gone), the roles gone come from the liveliness subscriber
+(no Zenoh query on the way to an error message), SIGTERM stops the run with STOP and a reason like
+Ctrl-C, a native crash prints every thread's stack (faulthandler), and a loop stuck for 60 s prints
+them too (``Watchdog``), again every 60 s while it stays stuck.
 """
 from __future__ import annotations
 
@@ -54,6 +60,10 @@ def run(args) -> int:
     from isac_ota.runtime.role import setup_logging
 
     setup_logging(args.log_level)
+    import faulthandler
+
+    faulthandler.enable()   # a crash in native code (Zenoh) prints every thread's stack, not a silent exit
+    _term_raises()
     dep = Deployment.load(args.topology)
     if args.run_id:
         dep.run = args.run_id
@@ -82,6 +92,7 @@ def run(args) -> int:
     rc, col, t_start, t_end = 0, None, None, None
     outages = Outages(bus, run_id, expected, alive_now, args.role_gone_timeout)
     t_begin = time.time()
+    watchdog = None
     try:
         problems = _wait_ready(bus, clock, expected, clocked, args.start_timeout, run_id, pre, em, sha, realtime)
         if problems:
@@ -99,41 +110,18 @@ def run(args) -> int:
         bus.put(start)
         print(f"isac-ota start: START sent, run {run_id}, {K} periods ({em.clock})", file=sys.stderr, flush=True)
         stall = args.stall_timeout or (3 * em.phase_timeout_s + 10.0)
-        last_progress = last_start = last_bs_t = time.time()
-        n_bs = 0   # periods in which control reached a UAV: must grow within the stall timeout
-        while not col.complete():
-            for f in bus.drain(0.05):
-                if col.add(f):
-                    last_progress = time.time()
-            now = time.time()
-            outages.check(col.frontier(), col)
-            if len(col.controlled) != n_bs:
-                n_bs, last_bs_t = len(col.controlled), now
-            if now - last_bs_t > stall and col.begun():
-                # POSEs alone can "progress" (every role closes its periods on the phase timeout) while
-                # the channel emulator and the BS are out of step with the agents and no control reaches a UAV
-                # (measured after the router's host restarted: the channel emulator rejoined behind the agents)
-                gone = sorted(expected - _alive(bus, run_id, pre))
-                raise RuntimeError(f"no period with control reaching a UAV for {stall:.0f} s (the BS at period "
-                                   f"{max(col.bs_diag, default=-1)}, the agents at {col.progress()}, of {K}): the channel "
-                                   "emulator and the BS are not in step with the agents" + (f"; gone: {gone}" if gone else ""))
-            if not col.begun() and now - last_start > 1.0:
-                start.t_send_ns = time.time_ns()
-                bus.put(start)   # repeated until every agent has begun (processes ignore duplicates)
-                last_start = now
-            if now - last_progress > stall:
-                gone = sorted(expected - _alive(bus, run_id, pre))
-                raise RuntimeError(f"no progress for {stall:.0f} s (period {col.progress()} of {K}); "
-                                   + (f"gone: {gone} (their host stopped or lost the router)" if gone else
-                                      "every role is still alive (a frame lost for good, or a stuck role)"))
+        watchdog = Watchdog(WATCHDOG_S)
+        collect(bus, col, start, outages, expected, alive_now, K, stall, watchdog=watchdog)
         t_end = time.time()
     except RuntimeError as exc:
         print(f"isac-ota start: {exc}", file=sys.stderr)
         rc = 1
-    except KeyboardInterrupt:
-        print("isac-ota start: interrupted, stopping the run", file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        print(f"isac-ota start: {exc or 'interrupted'}, stopping the run", file=sys.stderr, flush=True)
         rc = 130
     finally:
+        if watchdog is not None:
+            watchdog.pet(force=True)   # the stop below (STOP, the finals, closing the session) is watched too
         bus.put(Control(run_id, 0, 0, "launcher", time.time_ns(), Command.STOP))
         finals_from = {"air", "bs"} | {n for n in clocked if n.startswith("agent")}
         t_stop = time.time()
@@ -143,6 +131,8 @@ def run(args) -> int:
                 col.add(f)
         clock.close()
         bus.close()
+        if watchdog is not None:
+            watchdog.close()
     if rc:
         return rc
     s = col.summary()
@@ -164,6 +154,127 @@ def run(args) -> int:
         print_summary(s)
         print("clock offsets ms     " + ", ".join(f"{n} {v:+.3f}" for n, v in s["clock_offsets_ms"].items()))
     return rc
+
+
+WATCHDOG_S = 60.0   # the coordinator's loop comes back every 50 ms; stuck this long, every thread's stack is printed
+STATUS_S = 15.0     # no new period this long: one line on stderr saying what the coordinator is waiting for
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM: stop the run (STOP to the roles) and say so, as Ctrl-C does."""
+
+
+def _term_raises() -> None:
+    import signal
+
+    def _on_term(signum, _frame):
+        raise Terminated(f"{signal.Signals(signum).name}")
+
+    try:
+        signal.signal(signal.SIGTERM, _on_term)
+    except ValueError:   # not the main thread (tests)
+        pass
+
+
+class Watchdog:
+    """A loop that does not come back (``pet``) within ``seconds`` gets every thread's stack printed on
+    ``file`` (faulthandler, from its own thread), again every ``seconds`` while it stays stuck: a hung
+    coordinator says where it hangs instead of leaving only its last line (issue 15: a router-host
+    restart run whose coordinator log ended at "START sent")."""
+
+    def __init__(self, seconds: float, file=None):
+        self.seconds, self.file = float(seconds), file or sys.stderr
+        self._last = 0.0
+        self.pet()
+
+    def pet(self, force: bool = False) -> None:
+        import faulthandler
+
+        now = time.monotonic()
+        if now - self._last < 1.0 and not force:   # re-arming costs a lock round trip: once a second is enough
+            return
+        self._last = now
+        try:
+            faulthandler.dump_traceback_later(self.seconds, repeat=True, file=self.file)
+        except (ValueError, OSError, AttributeError):   # no usable file descriptor (a captured stderr in tests)
+            pass
+
+    def close(self) -> None:
+        import faulthandler
+
+        faulthandler.cancel_dump_traceback_later()
+
+
+def collect(bus, col, start, outages, expected: set, alive_now: set, K: int, stall: float, *,
+            status_s: float = STATUS_S, watchdog=None, clock=time.time, say=None) -> None:
+    """Collect the run's frames into ``col`` until its last period (``col.complete()``), after START.
+
+    START is repeated every second until every UAV's period-0 POSE is in (processes ignore duplicates);
+    role outages are tracked (``outages``).  With no new period for ``status_s`` one line says what is
+    awaited (which UAVs' POSE, the BS's period, the roles gone), every ``status_s`` while it lasts.
+    RuntimeError (the run ends, exit 1) when nothing progresses for ``stall`` s, or for that long no
+    control reached a UAV.  Which roles are gone comes from ``alive_now`` (the liveliness subscriber's
+    view), never from a Zenoh query: the reason to stop is said even when the session is wedged."""
+    say = say or (lambda m: print(f"isac-ota start: {m}", file=sys.stderr, flush=True))
+    last_progress = last_start = last_bs_t = last_status = clock()
+    n_bs = 0   # periods in which control reached a UAV: must grow within the stall timeout
+    sent = 1
+    while not col.complete():
+        if watchdog is not None:
+            watchdog.pet()
+        for f in bus.drain(0.05):
+            if col.add(f):
+                last_progress = clock()
+        now = clock()
+        outages.check(col.frontier(), col)
+        if len(col.controlled) != n_bs:
+            n_bs, last_bs_t = len(col.controlled), now
+        gone = sorted(expected - set(alive_now))
+        if now - last_bs_t > stall and col.begun():
+            # POSEs alone can "progress" (every role closes its periods on the phase timeout) while
+            # the channel emulator and the BS are out of step with the agents and no control reaches a UAV
+            # (measured after the router's host restarted: the channel emulator rejoined behind the agents)
+            raise RuntimeError(f"no period with control reaching a UAV for {stall:.0f} s (the BS at period "
+                               f"{max(col.bs_diag, default=-1)}, the agents at {col.progress()}, of {K}): the channel "
+                               "emulator and the BS are not in step with the agents" + (f"; gone: {gone}" if gone else ""))
+        if not col.begun() and now - last_start > 1.0:
+            start.t_send_ns = time.time_ns()
+            bus.put(start)   # repeated until every agent has begun (processes ignore duplicates)
+            last_start = now
+            sent += 1
+        if now - last_progress > stall:
+            raise RuntimeError(f"no progress for {stall:.0f} s ({waiting_for(col, K, gone, sent)}); "
+                               + (f"gone: {gone} (their host stopped or lost the router)" if gone else
+                                  "every role is still alive (a frame lost for good, or a stuck role)"))
+        if now - last_progress >= status_s and now - last_status >= status_s:
+            last_status = now
+            say(f"waiting {now - last_progress:.0f} s for a new period: {waiting_for(col, K, gone, sent)}")
+
+
+def waiting_for(col, K: int, gone: list, sent: int) -> str:
+    """What the run waits for, in a line: before the first period the UAVs whose period-0 POSE is missing
+    (START sent ``sent`` times), after it the period, the BS's last DIAG and the missing POSEs."""
+    g = f"; gone: {gone}" if gone else ""
+    if not col.begun():
+        missing = [int(n) for n in np.nonzero(~col.have[0])[0]]
+        return f"no POSE of period 0 from UAVs {_ranges(missing)} yet, START sent {sent} times{g}"
+    k = col.progress()
+    nxt = min(K, k + 1)
+    missing = [int(n) for n in np.nonzero(~col.have[nxt])[0]]
+    return (f"period {k} of {K} complete, the BS's last DIAG period {max(col.bs_diag, default=-1)}, period {nxt} "
+            f"lacks the POSEs of UAVs {_ranges(missing)}{g}")
+
+
+def _ranges(ns: list) -> str:
+    """[0, 1, 2, 5] -> '0-2, 5'."""
+    out, i = [], 0
+    while i < len(ns):
+        j = i
+        while j + 1 < len(ns) and ns[j + 1] == ns[j] + 1:
+            j += 1
+        out.append(f"{ns[i]}-{ns[j]}" if j > i else f"{ns[i]}")
+        i = j + 1
+    return ", ".join(out) or "none"
 
 
 class Outages:
