@@ -158,6 +158,10 @@ def run(args) -> int:
 
 WATCHDOG_S = 60.0   # the coordinator's loop comes back every 50 ms; stuck this long, every thread's stack is printed
 STATUS_S = 15.0     # no new period this long: one line on stderr saying what the coordinator is waiting for
+# frames decoded per turn of the loop: a backlog (a coordinator starved of CPU, a burst after a reconnect) is
+# worked off over several turns, each followed by the outage, stall and status checks.  Bus.drain's own bound
+# (100000) let one turn decode for minutes first: the checks, and so every line after "START sent", waited.
+DRAIN_LIMIT = 500
 
 
 class Terminated(KeyboardInterrupt):
@@ -222,7 +226,7 @@ def collect(bus, col, start, outages, expected: set, alive_now: set, K: int, sta
     while not col.complete():
         if watchdog is not None:
             watchdog.pet()
-        for f in bus.drain(0.05):
+        for f in bus.drain(0.05, limit=DRAIN_LIMIT):
             if col.add(f):
                 last_progress = clock()
         now = clock()

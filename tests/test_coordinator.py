@@ -28,16 +28,20 @@ class FakeBus:
     def __init__(self):
         self.t = 1000.0
         self.put_frames: list = []
-        self.feed: list = []   # (time, frame)
+        self.feed: list = []   # (time, frame), in time order
+        self.cost_s = 0.0      # fake time one frame's decode takes
 
     def clock(self) -> float:
         return self.t
 
-    def drain(self, timeout: float):
+    def drain(self, timeout: float, limit: int = 100000):   # Bus.drain's signature and default bound
         self.t += timeout
-        out = [f for t, f in self.feed if t <= self.t]
-        self.feed = [(t, f) for t, f in self.feed if t > self.t]
-        return out
+        n = 0
+        while n < len(self.feed) and n < limit and self.feed[n][0] <= self.t:
+            n += 1
+        due, self.feed = self.feed[:n], self.feed[n:]
+        self.t += self.cost_s * n   # decoding takes time
+        return [f for _, f in due]
 
     def put(self, frame):
         self.put_frames.append(frame)
@@ -135,3 +139,27 @@ def test_sigterm_stops_the_run_with_a_reason():
             time.sleep(1.0)
     finally:
         signal.signal(signal.SIGTERM, old)
+
+
+def test_a_backlog_of_frames_does_not_hold_back_the_outage_check():
+    """5000 frames queued at once (a coordinator starved of CPU, a burst after a reconnect), 1 ms each
+    to decode, and the air's token gone: the outage is said within a turn of the loop's bounded drain,
+    not after the whole backlog (5 s: with Bus.drain's 100000 bound one turn decoded everything first,
+    and a starved coordinator said nothing after "START sent")."""
+    alive = EXPECTED - {"air/air"}
+    bus, col, _ = _setup(alive)
+    seen: list = []
+
+    class Watch(Outages):
+        def check(self, k, col=None):
+            if self.gone:
+                seen.append(bus.t)
+            super().check(k, col)
+
+    outages = Watch(bus, "r1", EXPECTED, alive)
+    bus.cost_s = 0.001
+    bus.feed = [(1000.0, _pose(1 + i // N, i % N)) for i in range(5000)]
+    with pytest.raises(RuntimeError):
+        collect(bus, col, _start(), outages, EXPECTED, alive, K, 20.0, clock=bus.clock, say=lambda m: None)
+    assert "air/air" in outages.gone
+    assert seen and seen[0] - 1000.0 < 1.5, seen[:3]   # the second check: after at most 2 bounded turns
