@@ -62,11 +62,17 @@ def run_deployment(topo: str, tmp, host_names, spawn, timeout: float = 300.0, ro
         t0 = time.time()
         start = spawn(coordinator_ns_host, py + ["start", "--topology", topo, "--json", "--states-out", states,
                                                  *start_extra], out)
+        timed_out = False
         try:
             start.wait(timeout)
         except subprocess.TimeoutExpired:
-            start.kill()
-            start.wait()
+            timed_out = True   # SIGTERM first: the coordinator stops the run and says why (deploy/coordinator.py)
+            start.terminate()
+            try:
+                start.wait(15)
+            except subprocess.TimeoutExpired:
+                start.kill()
+                start.wait()
         wall = time.time() - t0
         for h, p in procs.items():
             if h != router_host:
@@ -93,6 +99,9 @@ def run_deployment(topo: str, tmp, host_names, spawn, timeout: float = 300.0, ro
             logs[name] = open(path, errors="replace").read()
         except OSError:
             logs[name] = ""
+    logs["harness"] = (f"coordinator exit {start.returncode} after {wall:.1f} s"
+                       + (f" (still running at the {timeout:.0f} s timeout: SIGTERM, then SIGKILL after 15 s)"
+                          if timed_out else ""))
     summary = None
     for line in reversed(logs["start"].splitlines()):
         if line.startswith("{"):
@@ -102,6 +111,23 @@ def run_deployment(topo: str, tmp, host_names, spawn, timeout: float = 300.0, ro
         summary["_wall"] = wall
     st = np.load(states) if os.path.exists(states) and summary is not None else None
     return start.returncode, summary, st, logs, {h: p.returncode for h, p in procs.items()}
+
+
+def failure_report(tmp, logs: dict, n: int = 1500) -> str:
+    """What a failed deployment test shows: the harness's line (the coordinator's exit code, how long it
+    ran, whether it was killed), the coordinator's log, and the tail of every host's and process's log
+    under ``tmp`` (a restarted host's earlier start included: DIR/*.log, its restart DIR/part<n>/*.log)."""
+    import glob
+
+    out = [f"--- harness: {logs.get('harness', '?')}", "--- coordinator (start.json):", logs.get("start", "")[-3 * n:]]
+    for path in sorted(glob.glob(os.path.join(str(tmp), "*.log")) + glob.glob(os.path.join(str(tmp), "*", "*.log"))
+                       + glob.glob(os.path.join(str(tmp), "*", "part*", "*.log"))):
+        try:
+            text = open(path, errors="replace").read()
+        except OSError:
+            continue
+        out += [f"--- {os.path.relpath(path, str(tmp))}:", text[-n:]]
+    return "\n".join(out)
 
 
 def local_spawn(host, argv, log_path):

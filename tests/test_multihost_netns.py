@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import netns
-from multihost_helpers import ROOT, lab_spawn, run_deployment, write_topology
+from multihost_helpers import ROOT, failure_report, lab_spawn, run_deployment, write_topology
 from isac_ota.config import Scenario
 from isac_ota.sim import simulate
 
@@ -381,12 +381,15 @@ def test_the_router_host_killed_and_restarted(tmp_path):
         t.join(30)
     finally:
         lab.close()
-    assert "restart" in events, events
+    report = failure_report(tmp_path, logs)
+    assert "restart" in events, (events, report)
     again = (tmp_path / "h1-again.log").read_text(errors="replace")
-    assert "recording to" in again and "ns6.part2.mcap" in again, again[-2000:]
-    assert "role air/air back at period" in logs["start"], logs["start"][-3000:]
-    assert rc == 0 and s is not None, logs["start"][-4000:]
-    assert host_rc["h2"] == 0 and host_rc["h3"] == 0, host_rc
+    assert "recording to" in again and "ns6.part2.mcap" in again, report
+    # the restarted host logs apart (h1/part2): the killed router's and roles' logs stay in h1/
+    assert (tmp_path / "h1" / "part2" / "air.log").exists() and "final" in (tmp_path / "h1" / "air.log").read_text(), report
+    assert "role air/air back at period" in logs["start"], report
+    assert rc == 0 and s is not None, report
+    assert host_rc["h2"] == 0 and host_rc["h3"] == 0, (host_rc, report)
     outs = {o["role"]: o for o in s["role_outages"]}
     for r in ("air/air", "bs/bs", "recorder/0"):
         assert r in outs and outs[r]["gone_period"] <= outs[r]["back_period"] < K, s["role_outages"]
