@@ -119,7 +119,12 @@ def failure_report(tmp, logs: dict, n: int = 1500) -> str:
     under ``tmp`` (a restarted host's earlier start included: DIR/*.log, its restart DIR/part<n>/*.log)."""
     import glob
 
-    out = [f"--- harness: {logs.get('harness', '?')}", "--- coordinator (start.json):", logs.get("start", "")[-3 * n:]]
+    out = [f"--- harness: {logs.get('harness', '?')}"]
+    frozen = oversleeps(tmp)
+    if frozen:   # every role's loop woke up late at the same moment: the machine did not run the test's processes
+        out.append("--- processes not scheduled for > 5 s (their loops' 'oversleep' stalls; longer than Zenoh's 10 s lease "
+                   "every session resets at once): " + "; ".join(f"{p} {ms / 1000:.1f} s at {t:.1f}" for p, t, ms in frozen))
+    out += ["--- coordinator (start.json):", logs.get("start", "")[-3 * n:]]
     for path in sorted(glob.glob(os.path.join(str(tmp), "*.log")) + glob.glob(os.path.join(str(tmp), "*", "*.log"))
                        + glob.glob(os.path.join(str(tmp), "*", "part*", "*.log"))):
         try:
@@ -128,6 +133,30 @@ def failure_report(tmp, logs: dict, n: int = 1500) -> str:
             continue
         out += [f"--- {os.path.relpath(path, str(tmp))}:", text[-n:]]
     return "\n".join(out)
+
+
+def oversleeps(tmp, min_ms: float = 5000.0) -> list:
+    """(process, wall time, ms) of every role loop's 'oversleep' stall above ``min_ms`` (its final DIAG
+    line's ``loop.stalls``: the loop's timed wait returned that much late, i.e. the OS did not run it)."""
+    import glob
+
+    out = []
+    for path in glob.glob(os.path.join(str(tmp), "**", "*.log"), recursive=True):
+        try:
+            lines = open(path, errors="replace").read().splitlines()
+        except OSError:
+            continue
+        for line in lines:
+            if not (line.startswith("{") and '"final"' in line and '"stalls"' in line):
+                continue
+            try:
+                d = json.loads(line)
+            except ValueError:
+                continue
+            for t, what, ms in (d.get("loop") or {}).get("stalls") or []:
+                if what == "oversleep" and ms > min_ms:
+                    out.append((os.path.relpath(path, str(tmp)), float(t), float(ms)))
+    return sorted(out, key=lambda x: x[1])
 
 
 def local_spawn(host, argv, log_path):

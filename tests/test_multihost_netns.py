@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import netns
-from multihost_helpers import ROOT, failure_report, lab_spawn, run_deployment, write_topology
+from multihost_helpers import ROOT, failure_report, lab_spawn, oversleeps, run_deployment, write_topology
 from isac_ota.config import Scenario
 from isac_ota.sim import simulate
 
@@ -423,10 +423,10 @@ def test_the_router_host_killed_and_restarted(tmp_path):
     print(f"\nrouter host killed/restarted: wall {s['wall_s']:.1f} s, outages {s['role_outages']}, periods without "
           f"a BS DIAG {no_bs}, without all POSEs {gaps}, lost slots {s['lost_slots']}")
     print(f"the BS: last period in the first part {last_before}, joined again at {joined}")
-    assert n_parts == 2 and no_bs == list(range(last_before + 1, joined)), (no_bs, last_before, joined)
+    assert n_parts == 2 and no_bs == list(range(last_before + 1, joined)), (no_bs, last_before, joined, oversleeps(tmp_path))
     # the log's gap may begin a few periods before the coordinator's first "gone" (a liveliness token
     # goes ~0.2 s after its process, ~4 periods here; measured: the recorder's last BS DIAG 48, gone at 50)
-    assert lo <= last_before + 4 and all(lo - 4 <= k <= joined + 2 for k in gaps), (gaps, lo, joined)
+    assert lo <= last_before + 4 and all(lo - 4 <= k <= joined + 2 for k in gaps), (gaps, lo, joined, oversleeps(tmp_path))
     assert any("air/air back at period" in m for m in launcher_logs), launcher_logs
     assert np.all(np.isfinite(states[K]))
 
