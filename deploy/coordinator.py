@@ -32,6 +32,8 @@ import time
 
 import numpy as np
 
+from deploy.launch import DRAIN_LIMIT
+
 
 def add_arguments(p) -> None:
     p.add_argument("--topology", required=True, metavar="T.toml", help="the deployment: hosts, their roles, the Zenoh router (docs/architecture.md)")
@@ -158,10 +160,6 @@ def run(args) -> int:
 
 WATCHDOG_S = 60.0   # the coordinator's loop comes back every 50 ms; stuck this long, every thread's stack is printed
 STATUS_S = 15.0     # no new period this long: one line on stderr saying what the coordinator is waiting for
-# frames decoded per turn of the loop: a backlog (a coordinator starved of CPU, a burst after a reconnect) is
-# worked off over several turns, each followed by the outage, stall and status checks.  Bus.drain's own bound
-# (100000) let one turn decode for minutes first: the checks, and so every line after "START sent", waited.
-DRAIN_LIMIT = 500
 
 
 class Terminated(KeyboardInterrupt):

@@ -310,7 +310,7 @@ def run(args) -> int:
         last_start = time.time()
         bar = progress_bar(K, em.clock, quiet=args.json)
         while not col.complete():
-            for f in bus.drain(0.05):
+            for f in bus.drain(0.05, limit=DRAIN_LIMIT):
                 if col.add(f):
                     last_progress = time.time()
             now = time.time()
@@ -401,6 +401,13 @@ def run(args) -> int:
     else:
         print_summary(summary)
     return rc
+
+
+# frames decoded per turn of a launcher's loop (`run`, `start`): a backlog (a launcher starved of CPU, a burst
+# after a reconnect) is worked off over several turns, each followed by the role, outage and stall checks.
+# Bus.drain's own bound (100000) let one turn decode for minutes first: the checks, and so every line after
+# "START sent", waited (issue 15).  No throughput cost: the next turn's get returns at once while frames wait.
+DRAIN_LIMIT = 500
 
 
 def control_verdict(summary: dict, N: int, K: int, who: str) -> int:
