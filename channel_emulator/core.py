@@ -104,6 +104,11 @@ class ChannelEmulatorCore:
         self.dl_links = [f"dl/{n}" for n in range(self.N)]
         self.K = scenario.swarm.periods
         self.low = 0                           # the first period not finished (the run's window starts here)
+        # started again mid-run (START with the period ``k`` the coordinator saw): until the first period
+        # opens here, ``low`` is that guess.  The coordinator lost the router with this host, so k can be a
+        # period the channel emulator replaced here had finished and nobody sends again: the first
+        # period that opens is where the run is (lockstep: a frame of k + 1 exists only after k's downlink)
+        self.joining = False
         self.owner: list | None = None         # the run's roster: UAV n -> the agent process hosting it
         self.stats = {"ul_lost_slots": 0, "ul_uav_lost": 0, "ul_missing": 0, "dl_lost": 0,
                       "late": 0, "periods_ul": 0, "periods_dl": 0, "dl_without_channel": 0,
@@ -122,6 +127,7 @@ class ChannelEmulatorCore:
         k = config.get("k")
         if isinstance(k, int) and 0 <= k <= self.K and k > self.low:
             self.low = self.floor = k
+            self.joining = True
         return []
 
     def set_roster(self, roster: dict) -> None:
@@ -183,6 +189,10 @@ class ChannelEmulatorCore:
             return None
         p = self.periods.get(k)
         if p is None:
+            if self.joining:
+                self.joining = False
+                if k > self.low:   # the START's k was finished before the restart: the window starts here
+                    self.low = self.floor = k
             p = _Period(k, now, self.N)
             p.tx = np.zeros((self.N, UL), ctl.WIRE)
             p.have = np.zeros((self.N, UL), bool)

@@ -96,13 +96,13 @@ class _World:
         while self.now < t_end and not cond():
             self.step()
 
-    def restart_air_bs(self, k):
-        """A new air and BS with the START the coordinator answers: its period ``k``."""
+    def restart_air_bs(self, k, k_bs=None):
+        """A new air and BS with the START the coordinator answers: its period ``k`` (``k_bs`` for the
+        BS when it asked later and the coordinator's view had moved on)."""
         self.air, self.bs = self.ChannelEmulatorCore(self.sc, "r"), self.BSCore(self.sc, "r")
         self.air_gone = False
-        cfg = {"k": k}
-        self.emit(self.air.start(self.now, 0.0, cfg), "airbs")
-        self.emit(self.bs.start(self.now, 0.0, cfg), "airbs")
+        self.emit(self.air.start(self.now, 0.0, {"k": k}), "airbs")
+        self.emit(self.bs.start(self.now, 0.0, {"k": k if k_bs is None else k_bs}), "airbs")
 
     def controlled(self, a, lo, hi):
         return [k for k in range(lo, hi) if (a.sender, k) in self.diag and not self.diag[(a.sender, k)].extra["a_missing"]]
@@ -135,6 +135,35 @@ def test_restarted_air_and_bs_rejoin_where_the_agents_are():
         assert len(ctl) == K - frontier - 2, (a.sender, sorted(set(range(frontier + 2, K)) - set(ctl)))
         assert a.stats["held"] >= 1 and a.stats["resent"] >= 1, a.stats
     assert w.air.stats["rejected_window"] == 0, w.air.stats
+
+
+def test_a_restarted_air_told_a_period_already_finished_joins_where_the_run_is():
+    """The air's host dies just after its air finished period p; the coordinator (cut off with it) never
+    saw p's DIAGs, so the restarted air asks START first and is told p, while the BS, asking a moment
+    later when the agents' POSEs of p + 1 are in, is told p + 1.  Nobody sends period p again: the air's
+    window (from its first unfinished period, p) stayed at p, it rejected every frame past p + 8 and no
+    control reached a UAV again (measured in the namespaces: rejected_window 300, the run stopped after
+    the 60 s control stall, 1 of 13 runs).  Now a restarted air's window starts at the first period it
+    sees: control in every period from p + 3 on, nothing rejected."""
+    sc = _sc()
+    K = sc.swarm.periods
+    w = _World(sc, [(0, 1), (2, 3)])
+    w.run_until(lambda: w.air.low >= 12, 30)
+    p = w.air.low - 1                          # just finished by the air that dies now
+    w.air_gone = True
+    for s in w.seen_up:
+        w.seen_up[s] = False
+    w.run_until(lambda: False, 3.0)
+    w.restart_air_bs(p, k_bs=p + 1)
+    w.run_until(lambda: False, 0.3)
+    for s in w.seen_up:
+        w.seen_up[s] = True
+    w.run_until(lambda: all(a.done for a in w.agents), 120)
+    assert all(a.done for a in w.agents), [(a.k, a.stats) for a in w.agents]
+    assert w.air.stats["rejected_window"] == 0, w.air.stats
+    for a in w.agents:
+        ctl = w.controlled(a, p + 3, K)
+        assert len(ctl) == K - p - 3, (a.sender, sorted(set(range(p + 3, K)) - set(ctl)))
 
 
 def test_an_agent_cut_off_holds_then_catches_up_with_the_air():
