@@ -162,6 +162,9 @@ WATCHDOG_S = 60.0   # the coordinator's loop comes back every 50 ms; stuck this 
 STATUS_S = 15.0     # no new period this long: one line on stderr saying what the coordinator is waiting for
 
 
+FROZEN_S = 5.0      # one turn of the loop this much late: the process was not scheduled (not counted as a stall)
+
+
 class Terminated(KeyboardInterrupt):
     """SIGTERM: stop the run (STOP to the roles) and say so, as Ctrl-C does."""
 
@@ -224,7 +227,19 @@ def collect(bus, col, start, outages, expected: set, alive_now: set, K: int, sta
     while not col.complete():
         if watchdog is not None:
             watchdog.pet()
-        for f in bus.drain(0.05, limit=DRAIN_LIMIT):
+        t_wait = clock()
+        frames = bus.drain(0.05, limit=DRAIN_LIMIT)
+        frozen = clock() - t_wait - 0.05
+        if frozen > FROZEN_S:
+            # a 50 ms wait (and at most DRAIN_LIMIT decodes) that took seconds: this process was not run
+            # (measured here: 25-66 s, every role's loop at the same instant; the roles were not run either).
+            # The run did not stall for that long: the stall and gone clocks leave it out
+            last_progress, last_start, last_bs_t, last_status = (last_progress + frozen, last_start + frozen,
+                                                                 last_bs_t + frozen, last_status + frozen)
+            outages.skip(frozen)
+            say(f"this process was not scheduled for {frozen:.0f} s (the machine stalled it): the stall and "
+                "role-gone clocks leave that time out")
+        for f in frames:
             if col.add(f):
                 last_progress = clock()
         now = clock()
@@ -289,6 +304,10 @@ class Outages:
         self.gone: dict[str, tuple[float, int]] = {}   # role -> (since, period)
         self.last: dict[str, int | None] = {}           # agent role -> its UAVs' last complete POSE period
         self.done: list[dict] = []
+
+    def skip(self, seconds: float) -> None:
+        """``seconds`` during which this process was not scheduled: not counted towards the bound."""
+        self.gone = {r: (t + seconds, k) for r, (t, k) in self.gone.items()}
 
     @staticmethod
     def _last_pose(role: str, col) -> int | None:

@@ -13,7 +13,7 @@ import pytest
 from deploy.coordinator import Outages, Terminated, Watchdog, _term_raises, collect, waiting_for
 from deploy.launch import Collector
 from isac_ota.config import Scenario
-from isac_ota.protocol.frames import Command, Control, Pose
+from isac_ota.protocol.frames import Command, Control, Diag, Pose
 
 N, K = 4, 20
 SC = {"swarm.uavs": N, "swarm.periods": K, "downlink.mode": "ideal", "vehicle.backend": "integrator", "seed": 3}
@@ -30,12 +30,15 @@ class FakeBus:
         self.put_frames: list = []
         self.feed: list = []   # (time, frame), in time order
         self.cost_s = 0.0      # fake time one frame's decode takes
+        self.jumps: list = []  # (at, seconds): a drain that returns that much late
 
     def clock(self) -> float:
         return self.t
 
     def drain(self, timeout: float, limit: int = 100000):   # Bus.drain's signature and default bound
         self.t += timeout
+        if self.jumps and self.t >= self.jumps[0][0]:   # this process not scheduled for that long
+            self.t += self.jumps.pop(0)[1]
         n = 0
         while n < len(self.feed) and n < limit and self.feed[n][0] <= self.t:
             n += 1
@@ -163,3 +166,26 @@ def test_a_backlog_of_frames_does_not_hold_back_the_outage_check():
         collect(bus, col, _start(), outages, EXPECTED, alive, K, 20.0, clock=bus.clock, say=lambda m: None)
     assert "air/air" in outages.gone
     assert seen and seen[0] - 1000.0 < 1.5, seen[:3]   # the second check: after at most 2 bounded turns
+
+
+def test_a_process_not_scheduled_for_longer_than_the_stall_timeout_is_not_a_stall():
+    """Every process of the run frozen 70 s at once (measured in this VM's loop: 25-66 s, the tests'
+    processes run SCHED_IDLE beside benchmarks): the coordinator's 50 ms wait returns 70 s late.  That
+    is not 70 s without progress or control (it ended such a run: "no period with control reaching a
+    UAV for 60 s", exit 1); the freeze is said and left out, and the stall bound still holds after it."""
+    alive = set(EXPECTED)
+    bus, col, outages = _setup(alive)
+    feed = []
+    for k in range(12):
+        t = 1000.5 + 0.5 * k + (71.0 if k >= 6 else 0.0)   # the roles send again 1 s after the wake
+        feed += [(t, _pose(k, n)) for n in range(N)]
+        feed.append((t, Diag("r1", k, 0, "agent-0-3", 0, extra={"uavs": [0, 3]})))
+    bus.feed = sorted(feed, key=lambda x: x[0])
+    bus.jumps = [(1003.6, 70.0)]
+    said: list = []
+    with pytest.raises(RuntimeError, match=r"for 60 s \(the BS at period -1, the agents at 11, of 20\)"):
+        collect(bus, col, _start(), outages, EXPECTED, alive, K, 60.0, clock=bus.clock, say=said.append)
+    assert col.progress() == 11
+    assert bus.t > 1077.0 + 60.0, bus.t   # the bound counted from the last progress after the freeze
+    frozen = [m for m in said if "not scheduled for 70 s" in m]
+    assert len(frozen) == 1, said
