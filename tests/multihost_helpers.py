@@ -62,11 +62,17 @@ def run_deployment(topo: str, tmp, host_names, spawn, timeout: float = 300.0, ro
         t0 = time.time()
         start = spawn(coordinator_ns_host, py + ["start", "--topology", topo, "--json", "--states-out", states,
                                                  *start_extra], out)
+        timed_out = False
         try:
             start.wait(timeout)
         except subprocess.TimeoutExpired:
-            start.kill()
-            start.wait()
+            timed_out = True   # SIGTERM first: the coordinator stops the run and says why (deploy/coordinator.py)
+            start.terminate()
+            try:
+                start.wait(15)
+            except subprocess.TimeoutExpired:
+                start.kill()
+                start.wait()
         wall = time.time() - t0
         for h, p in procs.items():
             if h != router_host:
@@ -93,6 +99,9 @@ def run_deployment(topo: str, tmp, host_names, spawn, timeout: float = 300.0, ro
             logs[name] = open(path, errors="replace").read()
         except OSError:
             logs[name] = ""
+    logs["harness"] = (f"coordinator exit {start.returncode} after {wall:.1f} s"
+                       + (f" (still running at the {timeout:.0f} s timeout: SIGTERM, then SIGKILL after 15 s)"
+                          if timed_out else ""))
     summary = None
     for line in reversed(logs["start"].splitlines()):
         if line.startswith("{"):
@@ -102,6 +111,52 @@ def run_deployment(topo: str, tmp, host_names, spawn, timeout: float = 300.0, ro
         summary["_wall"] = wall
     st = np.load(states) if os.path.exists(states) and summary is not None else None
     return start.returncode, summary, st, logs, {h: p.returncode for h, p in procs.items()}
+
+
+def failure_report(tmp, logs: dict, n: int = 1500) -> str:
+    """What a failed deployment test shows: the harness's line (the coordinator's exit code, how long it
+    ran, whether it was killed), the coordinator's log, and the tail of every host's and process's log
+    under ``tmp`` (a restarted host's earlier start included: DIR/*.log, its restart DIR/part<n>/*.log)."""
+    import glob
+
+    out = [f"--- harness: {logs.get('harness', '?')}"]
+    frozen = oversleeps(tmp)
+    if frozen:   # every role's loop woke up late at the same moment: the machine did not run the test's processes
+        out.append("--- processes not scheduled for > 5 s (their loops' 'oversleep' stalls; longer than Zenoh's 10 s lease "
+                   "every session resets at once): " + "; ".join(f"{p} {ms / 1000:.1f} s at {t:.1f}" for p, t, ms in frozen))
+    out += ["--- coordinator (start.json):", logs.get("start", "")[-3 * n:]]
+    for path in sorted(glob.glob(os.path.join(str(tmp), "*.log")) + glob.glob(os.path.join(str(tmp), "*", "*.log"))
+                       + glob.glob(os.path.join(str(tmp), "*", "part*", "*.log"))):
+        try:
+            text = open(path, errors="replace").read()
+        except OSError:
+            continue
+        out += [f"--- {os.path.relpath(path, str(tmp))}:", text[-n:]]
+    return "\n".join(out)
+
+
+def oversleeps(tmp, min_ms: float = 5000.0) -> list:
+    """(process, wall time, ms) of every role loop's 'oversleep' stall above ``min_ms`` (its final DIAG
+    line's ``loop.stalls``: the loop's timed wait returned that much late, i.e. the OS did not run it)."""
+    import glob
+
+    out = []
+    for path in glob.glob(os.path.join(str(tmp), "**", "*.log"), recursive=True):
+        try:
+            lines = open(path, errors="replace").read().splitlines()
+        except OSError:
+            continue
+        for line in lines:
+            if not (line.startswith("{") and '"final"' in line and '"stalls"' in line):
+                continue
+            try:
+                d = json.loads(line)
+            except ValueError:
+                continue
+            for t, what, ms in (d.get("loop") or {}).get("stalls") or []:
+                if what == "oversleep" and ms > min_ms:
+                    out.append((os.path.relpath(path, str(tmp)), float(t), float(ms)))
+    return sorted(out, key=lambda x: x[1])
 
 
 def local_spawn(host, argv, log_path):
