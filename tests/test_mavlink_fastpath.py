@@ -71,11 +71,16 @@ def _fields(m):
             bytes(m.get_payload() or b""), m.get_crc(), m._signed, m._header.__dict__)
 
 
-def _reference(data, chunks, key=None, accept=None):
+def _link(key=None, accept=None):
     mav = _mav()
     if key is not None:
         mav.signing.secret_key = key
         mav.signing.allow_unsigned_callback = accept
+    return mav
+
+
+def _reference(data, chunks, key=None, accept=None):
+    mav = _link(key, accept)
     out = []
     for ch in chunks(data):
         m = mav.parse_char(ch)
@@ -87,10 +92,7 @@ def _reference(data, chunks, key=None, accept=None):
 
 
 def _fast(data, chunks, key=None, accept=None):
-    mav = _mav()
-    if key is not None:
-        mav.signing.secret_key = key
-        mav.signing.allow_unsigned_callback = accept
+    mav = _link(key, accept)
     out = []
     for ch in chunks(data):
         out += [_fields(m) for m in wire.parse(mav, ch)]

@@ -278,14 +278,8 @@ class AgentCore:
                 self.last_control[n] = now
                 v.command_accel(u)
                 self.last_u[n] = u
-            elif now - self.last_control[n] > self.em.failsafe_s:
-                v.hold()
-                failsafe += 1
-                self.last_u[n] = np.zeros(3)
-            else:   # no control this period: reference feed-forward only
-                u = np.asarray(self.ref.a[k][n], float)
-                v.command_accel(u)
-                self.last_u[n] = u
+            else:
+                failsafe += self._no_control(n, k, now)
             v.step(self.dt)
         self.stats["failsafe"] += failsafe
         self.stats["deadline_misses"] += int(timed_out)
@@ -322,16 +316,8 @@ class AgentCore:
         m = len(self.uavs)
         failsafe = 0
         for n in self.uavs:
-            v = self.vehicles[n]
-            if now - self.last_control[n] > self.em.failsafe_s:
-                v.hold()
-                failsafe += 1
-                self.last_u[n] = np.zeros(3)
-            else:
-                u = np.asarray(self.ref.a[k][n], float)
-                v.command_accel(u)
-                self.last_u[n] = u
-            v.step(self.dt)
+            failsafe += self._no_control(n, k, now)
+            self.vehicles[n].step(self.dt)
         self.stats["failsafe"] += failsafe
         self.stats["dl_lost"] += m * DL
         self.stats["deadline_misses"] += 1
@@ -342,6 +328,19 @@ class AgentCore:
                            extra={"uavs": [self.uavs[0], self.uavs[-1]], "failsafe": failsafe,
                                   "failsafe_total": self.stats["failsafe"], "a_missing": True,
                                   "skipped": True, "clipped_total": self.clipped_total()}))]
+
+    def _no_control(self, n: int, k: int, now: float) -> int:
+        """UAV n in a period without control: the failsafe hold once the last control is older than
+        failsafe_s (returns 1), else the reference feed-forward alone (returns 0)."""
+        v = self.vehicles[n]
+        if now - self.last_control[n] > self.em.failsafe_s:
+            v.hold()
+            self.last_u[n] = np.zeros(3)
+            return 1
+        u = np.asarray(self.ref.a[k][n], float)
+        v.command_accel(u)
+        self.last_u[n] = u
+        return 0
 
     def clipped_total(self) -> int:
         """Commands clipped to the vehicles' achievable acceleration / speed, all hosted UAVs."""

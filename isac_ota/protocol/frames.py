@@ -214,11 +214,11 @@ class BsRx(_ReceivedAtBS):
 
 
 @dataclass(eq=False)
-class BsRadarTx(Frame):
-    """The BS's radar emission during uplink slot t: samples complex (Nt,)."""
-    KIND: ClassVar[Kind] = Kind.BS_RADAR_TX
-    SLOTS: ClassVar[int] = UL_SLOTS
+class _RadarEmission(Frame):
+    """The BS's radar emission during uplink slots: samples complex (Nt,) one slot (BS_RADAR_TX) or
+    (Nt, 6) the whole period (BS_RADAR_TX_BATCH), and the beam's angle."""
     SIGNAL_PATH: ClassVar[bool] = True
+    SLOTS_PER_FRAME: ClassVar[int] = 1
     samples: np.ndarray
     beam_angle: float = 0.0
 
@@ -228,9 +228,17 @@ class BsRadarTx(Frame):
 
     @classmethod
     def _read(cls, m, env, seq, d, keyinfo):
-        arr = _array("samples", m.samples, 1, (d.nt,))
+        shape = (d.nt,) if cls.SLOTS_PER_FRAME == 1 else (d.nt, cls.SLOTS_PER_FRAME)
+        arr = _array("samples", m.samples, len(shape), shape)
         _finite("beam_angle", m.beam_angle)
         return cls(*env, arr, m.beam_angle, seq=seq)
+
+
+@dataclass(eq=False)
+class BsRadarTx(_RadarEmission):
+    """The BS's radar emission during uplink slot t: samples complex (Nt,)."""
+    KIND: ClassVar[Kind] = Kind.BS_RADAR_TX
+    SLOTS: ClassVar[int] = UL_SLOTS
 
     @classmethod
     def _payload_bytes(cls, n, nr, nt):
@@ -706,23 +714,11 @@ class DlTxBatch(Frame):
 
 
 @dataclass(eq=False)
-class BsRadarTxBatch(Frame):
+class BsRadarTxBatch(_RadarEmission):
     """The BS's radar emission during the 6 uplink slots of period k: samples complex (Nt, 6)."""
     KIND: ClassVar[Kind] = Kind.BS_RADAR_TX_BATCH
-    SIGNAL_PATH: ClassVar[bool] = True
     BATCH: ClassVar[bool] = True
-    samples: np.ndarray
-    beam_angle: float = 0.0
-
-    def _fill(self, m, st):
-        _put_array(m.samples, self.samples, st)
-        m.beam_angle = float(self.beam_angle)
-
-    @classmethod
-    def _read(cls, m, env, seq, d, keyinfo):
-        arr = _array("samples", m.samples, 2, (d.nt, UL_SLOTS))
-        _finite("beam_angle", m.beam_angle)
-        return cls(*env, arr, m.beam_angle, seq=seq)
+    SLOTS_PER_FRAME: ClassVar[int] = UL_SLOTS
 
     @classmethod
     def _payload_bytes(cls, n, nr, nt):
