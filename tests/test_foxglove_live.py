@@ -13,6 +13,7 @@ import pytest
 import zenoh
 
 from isac_ota.config import Scenario
+from isac_ota.mcaplog.foxglove import TOPICS
 from isac_ota.protocol import encode, keys
 from isac_ota.protocol.frames import Diag, PoseBatch
 from zenoh_helpers import free_port, zconf
@@ -24,10 +25,12 @@ SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 
 
 async def _collect(port, topics, until, timeout=30.0):
-    """Connect, subscribe to ``topics``, collect {topic: [payload bytes]} until ``until(got)``."""
+    """Connect, subscribe to ``topics``, collect {topic: [payload bytes]} until ``until(got)``; also the
+    advertise messages' topic lists and the server's status messages, in order."""
     from websockets.asyncio.client import connect
 
     got = {t: [] for t in topics}
+    adverts, statuses = [], []
     deadline = time.monotonic() + timeout
     while True:   # the server may not be up yet
         try:
@@ -49,7 +52,10 @@ async def _collect(port, topics, until, timeout=30.0):
                 break
             if isinstance(msg, str):
                 m = json.loads(msg)
+                if m.get("op") == "status":
+                    statuses.append(m)
                 if m.get("op") == "advertise":
+                    adverts.append([ch["topic"] for ch in m["channels"]])
                     new = []
                     for ch in m["channels"]:
                         chans[ch["id"]] = ch
@@ -62,7 +68,7 @@ async def _collect(port, topics, until, timeout=30.0):
             elif msg[0] == 0x01:   # message data: opcode, subscription id (u32), log time (u64), payload
                 sid, _t = struct.unpack_from("<IQ", msg, 1)
                 got[subs[sid]].append(bytes(msg[13:]))
-    return got, chans
+    return got, chans, adverts, statuses
 
 
 def _pose_batch(k, n, t):
@@ -108,12 +114,15 @@ def test_live_view_serves_the_swarm_to_a_websocket_client():
             await task
 
     try:
-        got, chans = asyncio.run(main())
+        got, chans, adverts, statuses = asyncio.run(main())
     finally:
         view.close()
         sub.close()
         pub.close()
     assert {c["topic"] for c in chans.values()} >= {"/tf", "/foxglove/swarm", "/foxglove/poses", "/foxglove/metrics"}
+    # every channel in the client's first advertise, and no subscription refused: a channel advertised
+    # while the client is connected could be refused as "Unknown channel ID" (foxglove-sdk 0.30.3)
+    assert set(adverts[0]) == set(TOPICS) and not statuses, (adverts, statuses)
     enc = {c["topic"]: (c["encoding"], c["schemaName"]) for c in chans.values()}
     assert enc["/foxglove/swarm"] == ("protobuf", "foxglove.SceneUpdate") and enc["/foxglove/metrics"][0] == "json"
     scenes = [SceneUpdate.FromString(d) for d in got["/foxglove/swarm"]]
@@ -146,7 +155,8 @@ def test_isac_ota_run_foxglove_live(tmp_path):
             return len(g["/foxglove/metrics"]) >= 20 and any(
                 SceneUpdate.FromString(d).entities for d in g["/foxglove/swarm"])
 
-        got, chans = asyncio.run(_collect(port, ["/foxglove/swarm", "/foxglove/metrics"], enough, timeout=120))
+        got, chans, adverts, statuses = asyncio.run(
+            _collect(port, ["/foxglove/swarm", "/foxglove/metrics"], enough, timeout=120))
         out, err = proc.communicate(timeout=180)
     finally:
         proc.kill()
@@ -156,5 +166,32 @@ def test_isac_ota_run_foxglove_live(tmp_path):
     print(f"\nmessages per topic {seen}; channels advertised {sorted(c['topic'] for c in chans.values())}")
     periods = [json.loads(d)["period"] for d in got["/foxglove/metrics"]]
     assert len(periods) >= 20 and periods == sorted(periods)
+    assert not [m for m in statuses if m.get("level", 0) >= 2], statuses   # no refused subscription
     ids = {e.id for d in got["/foxglove/swarm"] for e in SceneUpdate.FromString(d).entities}
     assert {"uav/0", "uav/1", "uav/2"} <= ids, (seen, sorted(c["topic"] for c in chans.values()), err[-2000:])
+
+
+def test_live_view_channels_exist_before_its_server_starts(monkeypatch):
+    """A client connected while a channel is added may have its subscription refused ("Unknown channel
+    ID", foxglove-sdk 0.30.3: 1 live-view run in 10 never got /foxglove/swarm); so every channel is
+    created before the server accepts a client."""
+    import foxglove
+
+    from isac_ota.foxglove_live.live import LiveView
+
+    at_start = []
+    real = foxglove.start_server
+
+    def spy(*a, **kw):
+        at_start.append(set(view._channels))
+        return real(*a, **kw)
+
+    monkeypatch.setattr(foxglove, "start_server", spy)
+    session = zenoh.open(zconf())
+    view = LiveView(session, RUN, Scenario().to_dict(), port=free_port(), liveliness=False)
+    try:
+        view.start()
+    finally:
+        view.close()
+        session.close()
+    assert at_start == [set(TOPICS)]

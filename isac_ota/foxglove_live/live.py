@@ -49,13 +49,17 @@ class LiveView:
         import foxglove
 
         self._ctx = foxglove.Context()
+        self._der = FoxgloveDeriver(self.scenario)
+        pb = self._der.pb
+        # Every channel exists before the server starts, so a client gets them all in its first advertise.
+        # A channel added while a client is connected is advertised to it before the server can resolve
+        # its id (foxglove-sdk 0.30.3: the client's subscribe came back "Unknown channel ID: 2" in 1 of 10
+        # runs, and that client never received the channel: the live-view test's flake).
+        for topic in TOPICS:
+            self._channel(topic, pb[SCHEMAS[topic]]() if topic in SCHEMAS else {})
         self._server = foxglove.start_server(name=f"isac-ota {self.run}", host=self.host, port=self.port,
                                              context=self._ctx)
         self.port = self._server.port
-        self._der = FoxgloveDeriver(self.scenario)
-        pb = self._der.pb
-        for topic in TOPICS:   # advertised up front, so a client can subscribe before the first frame
-            self._channel(topic, pb[SCHEMAS[topic]]() if topic in SCHEMAS else {})
         self._thread = threading.Thread(target=self._loop, name="foxglove-live", daemon=True)
         self._thread.start()
         self._sub = self.session.declare_subscriber(keys.everything(self.run, self.prefix), self._on_sample)
