@@ -1,6 +1,7 @@
 """Regenerate the generated parts of docs/protocol.md (the key-space table ``keys.key_table()``, from
 ``keys.KEY_SPACE``, and the schema as ``.proto``, ``schema.proto_source()``) and of docs/architecture.md
-(what each process publishes and subscribes to, ``keys.role_table()``, from the same table).
+(what each process publishes and subscribes to, ``keys.role_table()``, from the same table) and of
+docs/security.md (what the router lets each process put, ``keys.put_table()``).
 
     python -m isac_ota.protocol.docgen            # rewrite docs/protocol.md in place
     python -m isac_ota.protocol.docgen --check    # exit 1 if it is stale (tests/test_protocol.py checks too)
@@ -22,7 +23,8 @@ DOC = DOCS / "protocol.md"
 def blocks() -> dict[str, dict[str, str]]:
     """The generated blocks of each document: {file name: {block name: body}}."""
     return {"protocol.md": {"key-table": keys.key_table(), "proto": "```proto\n" + proto_source().strip() + "\n```"},
-            "architecture.md": {"role-keys": keys.role_table()}}
+            "architecture.md": {"role-keys": keys.role_table()},
+            "security.md": {"may-put": keys.put_table()}}
 
 
 def render(text: str, doc: str = "protocol.md") -> str:

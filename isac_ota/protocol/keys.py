@@ -312,6 +312,17 @@ def role_table() -> str:
     return "\n".join(rows) + f"\n\nAny process may publish {anyone}."
 
 
+def put_table() -> str:
+    """The router's put rule per process, docs/security.md (Markdown): the keys each process may put,
+    from ``KEY_SPACE``'s ``sent_by`` (the same rule ``published_paths`` gives the router's ACL)."""
+    rows = ["| process | may put |", "| --- | --- |"]
+    for role, ident, _, _ in _PROCESSES:
+        pub = [f"`{_pattern(s)}`" for s in KEY_SPACE if s.sent_by == role]
+        rows.append(f"| `{ident}` | {', '.join(pub) or 'nothing'} |")
+    anyone = ", ".join(f"`{'/'.join(s.path)}/<itself>`" for s in KEY_SPACE if s.sent_by == "*")
+    return "\n".join(rows) + f"\n\nplus, for each, {anyone}"
+
+
 def subscriptions(role: str, run: str, prefix: str = DEFAULT_PREFIX, *, uavs=(), process: str | None = None
                   ) -> list[str]:
     """The key expressions a process of ``role`` subscribes to, from ``KEY_SPACE``'s ``received_by``:
