@@ -94,3 +94,18 @@ def test_sensing_matrix_nulls_uav_channels():
     assert np.linalg.norm(W_S @ H) < 1e-12 * np.linalg.norm(H)
     assert np.allclose(W_S @ W_S.conj().T, np.eye(6), atol=1e-12)
     assert ul.sensing_dim(10, 50) == 2
+
+
+@pytest.mark.parametrize("M", [1, 2, 3, 7, 60, 266])
+def test_channel_matrix_is_the_sum_of_path_steering_vectors(M):
+    """h_n = sum_l rho_{n,l} psi(theta_{n,l}, M) [1], entry by entry, for any array size (the fast
+    form builds the powers e^m by doubling)."""
+    from isac_ota.math.channels import LinkDraw, channel_matrix
+
+    rng = np.random.default_rng(7)
+    n, L = 5, 4
+    link = LinkDraw(rng.normal(size=(n, L)) + 1j * rng.normal(size=(n, L)), rng.uniform(0, np.pi, (n, L)))
+    ref = np.stack([sum(link.rho[i, l] * steering(link.theta[i, l], M) for l in range(L)) for i in range(n)], axis=1)
+    H = channel_matrix(link, M)
+    assert H.shape == (M, n)
+    np.testing.assert_allclose(H, ref, rtol=0, atol=1e-13 * np.abs(ref).max())

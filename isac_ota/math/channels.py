@@ -76,14 +76,18 @@ def unit_nlos(n, L, rng, convention="corrected"):
 
 def channel_matrix(link: LinkDraw, M: int) -> np.ndarray:
     """(M, N): column n is h_n = sum_l rho_{n,l} psi(theta_{n,l}, M) (uplink orientation)."""
-    # psi entries by recurrence e^m = e^(m-1) e: one complex exp per path instead of M (the channel
-    # emulator redraws every link each period, and exp dominated its time)
+    # psi entries e^m by doubling (e^(f+j) = e^j e^f for the f powers already there): one complex exp
+    # per path instead of M, log2 M multiplies, and the sum over paths as one contraction (the channel
+    # emulator redraws every link each period: N = 50, M = 60, L = 10 took 0.90 ms with a multiply per m)
     e1 = np.exp(1j * np.pi * np.cos(link.theta))          # (n, L)
     steer = np.empty((M,) + e1.shape, complex)
     steer[0] = 1.0
-    for m in range(1, M):
-        np.multiply(steer[m - 1], e1, out=steer[m])
-    return (steer * link.rho).sum(axis=-1)
+    f = 1
+    while f < M:
+        c = min(f, M - f)
+        np.multiply(steer[:c], steer[f - 1] * e1, out=steer[f:f + c])
+        f += c
+    return np.einsum("mnl,nl->mn", steer, link.rho)
 
 
 def echo_gain(object_position, bs_position, c0, eta_los, rcs_factor=0.1, mode="amplitude") -> float:
