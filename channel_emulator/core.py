@@ -287,21 +287,20 @@ class ChannelEmulatorCore:
     def _uplink_batch(self, p: _Period, f) -> None:
         """A batch's (uav, slot) samples, each as if it came in its own UPLINK_TX: a sample of a
         closed slot is late (counted, dropped); each draws its own 'ul/<n>' loss."""
-        for i, n in enumerate(f.uavs.tolist()):
-            if p.ul_done:
-                self.stats["late"] += UL
-                continue
-            lost = self.imp.lost_mask(self.ul_links[n], f.period)
-            row, have = f.samples[i], p.have[n]
-            for t in range(UL):
-                if p.ul_closed[t]:
-                    self.stats["late"] += 1
-                elif not have[t]:
-                    have[t] = True
-                    if lost[t]:
-                        p.ul_uav_lost += 1
-                    else:
-                        p.tx[n, t] = row[t]
+        rows = np.asarray(f.uavs, np.int64)   # strictly increasing (the frame's check)
+        if not len(rows):
+            return
+        if p.ul_done:
+            self.stats["late"] += UL * len(rows)
+            return
+        closed = np.asarray(p.ul_closed, bool)
+        self.stats["late"] += int(closed.sum()) * len(rows)
+        new = ~p.have[rows] & ~closed          # (uav, slot) pairs this batch is the first to bring
+        p.have[rows] |= new
+        lost = self.imp.lost_matrix([self.ul_links[n] for n in rows.tolist()], f.period) & new
+        p.ul_uav_lost += int(lost.sum())
+        i, t = np.nonzero(new & ~lost)
+        p.tx[rows[i], t] = f.samples[i, t]
 
     # -- uplink -------------------------------------------------------------------------------
     def _channels(self, p: _Period, now: float) -> list:
@@ -388,20 +387,22 @@ class ChannelEmulatorCore:
                 p.scale_dl = np.zeros(DL, complex)
             if p.scale_dl is not None:
                 p.scale_dl[t] = f.a
-            for n in range(self.N):
-                link = self.dl_links[n]
-                if self.imp.lost(link, k, t):
-                    p.dl_lost += 1
-                    p.dl_lost_pairs.append([n, t])
-                    continue
-                due = now + self.imp.delay_s(link, k, t)
-                p.last_due = max(p.last_due, due)
-                if self.batched[n]:   # goes out in its agent's UAV_RX_BATCH when the downlink closes
-                    p.z_dl[n, t] = z[n]
-                    p.rx_dl[n, t] = True
-                    p.due_dl[n] = max(p.due_dl[n], due)
-                else:
-                    out.append((due, UavRx(self.run, k, t, self.sender, 0, complex(z[n]), n, complex(f.a))))
+            # every UAV's sample at once: its 'dl/<n>' loss and delay for this slot
+            lost = self.imp.lost_matrix(self.dl_links, k)[:, t]
+            due = now + self.imp.delays_s(self.dl_links, k)[:, t]
+            for n in np.flatnonzero(lost).tolist():
+                p.dl_lost += 1
+                p.dl_lost_pairs.append([n, t])
+            ok = ~lost
+            if ok.any():
+                p.last_due = max(p.last_due, float(due[ok].max()))
+            bat = ok & self.batched   # go out in their agent's UAV_RX_BATCH when the downlink closes
+            if bat.any():
+                p.z_dl[bat, t] = z[bat]
+                p.rx_dl[bat, t] = True
+                p.due_dl[bat] = np.maximum(p.due_dl[bat], due[bat])
+            for n in np.flatnonzero(ok & ~self.batched).tolist():
+                out.append((float(due[n]), UavRx(self.run, k, t, self.sender, 0, complex(z[n]), n, complex(f.a))))
             if not self.ideal and not self.imp.lost("echo", k, t):
                 echo = ctl.air_echo_slot(p.ch.G, zeta, ctl.echo_noise(self.sc, k)[:, t])
                 due = now + self.imp.delay_s("echo", k, t)

@@ -54,7 +54,7 @@ class Impairments:
     # -- configuration (also at run time, from a CONTROL CONFIG frame) ---------------------------
     def configure(self, em, overrides: dict | None = None) -> None:
         self.em = em
-        ge = em.loss_model == "gilbert-elliott"
+        self._shared_cache: dict[tuple[str, ...], LinkParams | None] = {}
         base = LinkParams(0.0, em.latency_ms, em.jitter_ms, em.loss_model, em.ge_p_good_bad,
                           em.ge_p_bad_good, em.ge_loss_bad, em.ge_loss_good)
         self.defaults = {
@@ -63,8 +63,6 @@ class Impairments:
             "dl/": replace(base, loss=em.dl_loss),
             "echo": replace(base, loss=0.0),
         }
-        if not ge:
-            pass
         ov = {}
         if em.link_overrides:
             ov.update(json.loads(em.link_overrides))
@@ -140,11 +138,42 @@ class Impairments:
     def lost(self, link: str, period: int, slot: int) -> bool:
         return bool(self.lost_mask(link, period)[slot])
 
+    def _shared(self, links: list[str]) -> LinkParams | None:
+        """The parameters every link of ``links`` (one per-UAV group, e.g. all ``dl/<n>``) has, when
+        none of them is overridden; else None."""
+        key = tuple(links)
+        if key not in self._shared_cache:   # the emulator asks for the same few lists every slot
+            group = links[0].split("/")[0] + "/"
+            mixed = any(link in self.overrides or not link.startswith(group) for link in links)
+            self._shared_cache[key] = None if mixed else self.defaults[group]
+        return self._shared_cache[key]
+
+    def lost_matrix(self, links: list[str], period: int) -> np.ndarray:
+        """(len(links), slots) bool: ``lost_mask`` of each link, stacked; all False at once when the
+        links share a loss-free Bernoulli default (the channel emulator asks for N links a slot)."""
+        p = self._shared(links)
+        if p is not None and p.model != "gilbert-elliott" and p.loss <= 0.0:
+            return np.zeros((len(links), self._nslots(links[0])), bool)
+        return np.stack([self.lost_mask(link, period) for link in links])
+
     # -- latency ------------------------------------------------------------------------------
-    def delay_s(self, link: str, period: int, slot: int) -> float:
-        p = self.params(link)
-        d = p.latency_ms
+    def _delays_ms(self, link: str, period: int, p: LinkParams) -> np.ndarray | float:
         if p.jitter_ms > 0:
-            d += float(stream(self.seed, "latency", period, link_id(link)).uniform(0.0, p.jitter_ms,
-                                                                                 self._nslots(link))[slot])
-        return d / 1e3
+            return p.latency_ms + stream(self.seed, "latency", period, link_id(link)).uniform(
+                0.0, p.jitter_ms, self._nslots(link))
+        return p.latency_ms
+
+    def delay_s(self, link: str, period: int, slot: int) -> float:
+        d = self._delays_ms(link, period, self.params(link))
+        return float(d if np.isscalar(d) else d[slot]) / 1e3
+
+    def delays_s(self, links: list[str], period: int) -> np.ndarray:
+        """(len(links), slots) s: ``delay_s`` of each link and slot, the same numbers."""
+        ns = self._nslots(links[0])
+        p = self._shared(links)
+        if p is not None and p.jitter_ms <= 0:
+            return np.full((len(links), ns), p.latency_ms / 1e3)
+        out = np.empty((len(links), ns))
+        for i, link in enumerate(links):
+            out[i] = self._delays_ms(link, period, self.params(link))
+        return out / 1e3

@@ -74,6 +74,28 @@ def test_latency_fixed_plus_jitter_and_runtime_change():
     assert imp.lost_mask("dl/2", 3).all() and not imp.lost_mask("dl/1", 3).any()
 
 
+def _stacked(imp, links, k):
+    return (np.stack([imp.lost_mask(link, k) for link in links]),
+            np.array([[imp.delay_s(link, k, t) for t in range(3)] for link in links]))
+
+
+@pytest.mark.parametrize("em", [EmulationConfig(), EmulationConfig(dl_loss=0.2, latency_ms=3.0, jitter_ms=1.5),
+                                EmulationConfig(loss_model="gilbert-elliott", ge_p_good_bad=0.2)])
+def test_link_matrices_are_the_per_link_draws_stacked(em):
+    """lost_matrix / delays_s (the emulator's one call per slot for all N links) equal the per-link calls,
+    also once a run-time update overrides one link of the group (the shared-parameter shortcut must not
+    outlive it)."""
+    imp = Impairments(em, seed=5)
+    links = [f"dl/{n}" for n in range(8)]
+    for k in range(20):
+        lost, d = _stacked(imp, links, k)
+        assert np.array_equal(imp.lost_matrix(links, k), lost) and np.array_equal(imp.delays_s(links, k), d)
+    imp.update({"links": {"dl/5": {"model": "bernoulli", "loss": 1.0, "latency_ms": 9.0}}})
+    lost, d = _stacked(imp, links, 21)
+    assert lost[5].all() and d[5].min() >= 0.009
+    assert np.array_equal(imp.lost_matrix(links, 21), lost) and np.array_equal(imp.delays_s(links, 21), d)
+
+
 # ------------------------------------------------------------------------------ the air
 
 def _uplink_inputs(sc, k):
