@@ -3,7 +3,7 @@
 Connects to the router as a Zenoh client, follows the run's POSE_BATCH frames and, for every period k it
 sees, publishes a POSE_BATCH and an UPLINK_BATCH of periods k+1 and k+2 for UAVs lo..hi under its own
 process name (not in the run's roster): ahead of the real agents' frames, so without a per-sender
-roster check at the air its samples are the ones superposed (first arrival).  Writes the number of frames
+roster check at the channel emulator its samples are the ones superposed (first arrival).  Writes the number of frames
 sent to ``--count-out`` at exit (SIGTERM)."""
 import argparse
 import signal

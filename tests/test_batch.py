@@ -1,4 +1,4 @@
-"""Batched frames (emulation.batch): the protocol kinds, and the air, BS and agent cores run
+"""Batched frames (emulation.batch): the protocol kinds, and the channel emulator, BS and agent cores run
 in-process over encode/decode in lockstep reproduce `simulate` bit for bit, batched or not."""
 from __future__ import annotations
 

@@ -19,7 +19,7 @@ def test_budget_at_the_defaults_is_the_documented_table():
 
 
 def test_loop_round_trip_from_the_clock_round_trips():
-    # coordinator beside the air (one host): the agent's and the BS's round trips add up
+    # coordinator beside the channel emulator (one host): the agent's and the BS's round trips add up
     assert loop_round_trip_ms({"air": 0.2, "bs": 0.3, "agent-0-4": 20.4}) == pytest.approx(20.2 + 0.1)
     # coordinator on its own host h0, air + BS on h1, agents on h2 (10 ms one way per link): 20 ms
     assert loop_round_trip_ms({"air": 20.0, "bs": 20.0, "agent-0-4": 40.0, "agent-5-9": 38.0}) == pytest.approx(20.0)

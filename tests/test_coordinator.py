@@ -65,7 +65,7 @@ def _setup(alive):
 
 
 def test_no_pose_after_start_is_said_and_ends_the_run_naming_the_gone_roles():
-    """START sent, no POSE ever comes (the agents never got it), the air's token is gone: START is
+    """START sent, no POSE ever comes (the agents never got it), the channel emulator's token is gone: START is
     repeated every second, every 15 s one line says which UAVs' period-0 POSE is missing and which
     role is gone, and after the stall timeout the run ends with that reason - from the subscriber's
     view of the tokens, without a Zenoh query (FakeBus has none)."""
@@ -146,7 +146,7 @@ def test_sigterm_stops_the_run_with_a_reason():
 
 def test_a_backlog_of_frames_does_not_hold_back_the_outage_check():
     """5000 frames queued at once (a coordinator starved of CPU, a burst after a reconnect), 1 ms each
-    to decode, and the air's token gone: the outage is said within a turn of the loop's bounded drain,
+    to decode, and the channel emulator's token gone: the outage is said within a turn of the loop's bounded drain,
     not after the whole backlog (5 s: with Bus.drain's 100000 bound one turn decoded everything first,
     and a starved coordinator said nothing after "START sent")."""
     alive = EXPECTED - {"air/air"}

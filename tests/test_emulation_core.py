@@ -1,4 +1,4 @@
-"""Unit tests of the emulation's pure cores (no network): impairments, the air, the BS, the agents,
+"""Unit tests of the emulation's pure cores (no network): impairments, the channel emulator, the BS, the agents,
 and the three cores wired through an in-memory bus (encode/decode round trip) against simulate."""
 from __future__ import annotations
 
@@ -96,7 +96,7 @@ def test_link_matrices_are_the_per_link_draws_stacked(em):
     assert np.array_equal(imp.lost_matrix(links, 21), lost) and np.array_equal(imp.delays_s(links, 21), d)
 
 
-# ------------------------------------------------------------------------------ the air
+# ------------------------------------------------------------------------------ the channel emulator
 
 def _uplink_inputs(sc, k):
     N = sc.swarm.uavs
@@ -161,7 +161,7 @@ def test_air_slot_loss_latency_and_timeout():
 
 @pytest.mark.parametrize("clock", ["lockstep", "realtime"])
 def test_air_final_pose_does_not_open_period_K(clock):
-    """The agents' last POSE carries period K (the state after period K - 1): the air draws no
+    """The agents' last POSE carries period K (the state after period K - 1): the channel emulator draws no
     channel for it, opens no period, sends nothing, and its period counts stay K (issue 14 §3)."""
     sc = small(**{"emulation.clock": clock})
     K = sc.swarm.periods
@@ -310,7 +310,7 @@ def test_agent_failsafe_and_missing_samples():
     ag = AgentCore(sc, "r", ids, veh, "agent-1-2")
     out = ag.start(0.0)
     assert sum(f.KIND == Kind.POSE for _, f in out) == 2 and sum(f.KIND == Kind.UPLINK_TX for _, f in out) == 12
-    # period 0: 5 of 6 samples (each with its slot's scaling a, through the air), then the air's marker
+    # period 0: 5 of 6 samples (each with its slot's scaling a, through the channel emulator), then the channel emulator's marker
     # says UAV 2 slot 1 was lost; a DL_TX straight from the BS is not the agents' business (ignored)
     for t in range(3):
         ag.on_frame(fr.DlTx("r", 0, t, "bs", 0, np.zeros(4, np.complex64), 7.0), 0.1)

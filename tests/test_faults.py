@@ -1,7 +1,7 @@
 """Issue 16, the fault campaign: each defect it found, as a test that failed before the fix.
 
 Several-host cases (network namespaces) are done on loopback here: a role is killed and started
-again by hand on the same machine, and slow links are the air's own latency impairment."""
+again by hand on the same machine, and slow links are the channel emulator's own latency impairment."""
 import json
 
 import pytest
@@ -14,7 +14,7 @@ from isac_ota.config import ConfigError, Scenario
 @pytest.mark.parametrize("value,needle", [
     ('{"dl/0": {"loss": "x"}}', "dl/0.loss = 'x' must be a finite number"),   # was: air raises on every DL_TX
     ('{"dl/0": {"loss": 7}}', "out of range"),                                   # was: accepted
-    ("{bad json", "not valid JSON"),                                             # was: traceback at the air's start
+    ("{bad json", "not valid JSON"),                                             # was: traceback at the channel emulator's start
     ({"dl/60": {"loss": 0.5}}, "names UAV 60, but swarm.uavs = 50"),
     ({"up/1": {"loss": 0.5}}, "unknown link 'up/1'"),
     ({"dl/1": {"los": 0.5}}, "unknown key 'los'"),
@@ -92,7 +92,7 @@ def _small(**ov):
 
 def _run_cores(sc, groups, inject=(), roster=None, start_config=None, freeze=None):
     """Air, BS and agents in memory on a fake clock (10 ms a step; every core polled every step),
-    with ``inject`` = [(period, frame for the air)] hostile frames, each sent once the air is at that period,
+    with ``inject`` = [(period, frame for the channel emulator)] hostile frames, each sent once the channel emulator is at that period,
     and ``freeze`` = (agent index, period, seconds): once that agent is at the period it is neither polled
     nor handed frames for that long (SIGSTOP); what came for it meanwhile is handed over after, in order."""
     from bs_controller.core import BSCore
@@ -154,7 +154,7 @@ def _run_cores(sc, groups, inject=(), roster=None, start_config=None, freeze=Non
             if k == Kind.POSE_BATCH and key is not None:   # the agents' own
                 have[f.period, f.uavs] = True
             for receives, c in to:
-                if not (c is air if key is None else receives(key)):   # injected (no key): for the air
+                if not (c is air if key is None else receives(key)):   # injected (no key): for the channel emulator
                     continue
                 if c is not air and c is not bs and frozen(c, now):
                     held.append(f)
@@ -175,7 +175,7 @@ def _pose_batch(k, uavs, sender):
 
 def test_a_pose_batch_far_ahead_moves_no_state():
     """One POSE_BATCH with period 9,999,999 (and ones just inside K but far ahead): rejected and
-    counted; the run completes (was: the air's window floor followed the largest period seen and
+    counted; the run completes (was: the channel emulator's window floor followed the largest period seen and
     it rejected every frame after ~256 periods, a zombie run)."""
     sc = _small(**{"swarm.periods": 300, "emulation.phase_timeout_s": 0.5})
     bad = [(3, _pose_batch(9_999_999, [0, 1, 2, 3], "agent-0-3")), (5, _pose_batch(299, [0, 1, 2, 3], "agent-0-3")),
@@ -189,7 +189,7 @@ def test_a_pose_batch_far_ahead_moves_no_state():
 
 
 def test_bs_late_counts_end_of_phase_markers_apart():
-    """A clean run: the air's 'ul' marker after a complete uplink is normal, not late (was: 100-450
+    """A clean run: the channel emulator's 'ul' marker after a complete uplink is normal, not late (was: 100-450
     'late' per clean run hid the real ones)."""
     sc = _small()
     have, air, bs, agents = _run_cores(sc, [(0, 3)])
@@ -199,7 +199,7 @@ def test_bs_late_counts_end_of_phase_markers_apart():
 
 
 def test_air_roster_rejects_frames_for_a_uav_from_another_sender():
-    """Duplicate UAV ids from two senders: with the run's roster (from START) the air takes UAV n's
+    """Duplicate UAV ids from two senders: with the run's roster (from START) the channel emulator takes UAV n's
     frames only from the agent process hosting it (was: the first arrival)."""
     sc = _small()
     roster = {"agent-0-1": [0, 1], "agent-2-3": [2, 3]}
@@ -208,7 +208,7 @@ def test_air_roster_rejects_frames_for_a_uav_from_another_sender():
     have, air, bs, agents = _run_cores(sc, [(0, 1), (2, 3)], inject=evil, roster=roster)
     assert all(a.done for a in agents)
     assert air.stats["rejected_roster"] == 4
-    # without a roster (roles started on their own) the air cannot tell: the old behaviour
+    # without a roster (roles started on their own) the channel emulator cannot tell: the old behaviour
     have, air, bs, agents = _run_cores(sc, [(0, 1), (2, 3)], inject=evil)
     assert air.stats["rejected_roster"] == 0
 
@@ -359,7 +359,7 @@ def test_analyze_flags_an_incomplete_run(tmp_path, capsys):
 
 
 def test_realtime_air_drops_a_frozen_backlog_counted():
-    """The air SIGSTOPped in real time works off its inbox after SIGCONT: frames of periods whose
+    """The channel emulator SIGSTOPped in real time works off its inbox after SIGCONT: frames of periods whose
     downlink closed by the schedule before they came are counted ``stale`` and open no period (was:
     every backlog period drew its channel and sent a CHANNEL_STATE nobody waited for, while the live
     periods missed); a frame of the live period still opens it."""
@@ -380,10 +380,10 @@ def test_realtime_air_drops_a_frozen_backlog_counted():
 
 
 def test_lockstep_frozen_agent_costs_the_others_no_period():
-    """Lockstep, one agent process frozen (SIGSTOP) for 3 s with phase_timeout 0.5 s: the air closes
+    """Lockstep, one agent process frozen (SIGSTOP) for 3 s with phase_timeout 0.5 s: the channel emulator closes
     each uplink without it at its timeout, and the BS and the other agent must wait for that close
-    (was: the BS opened each period before the air and timed out a few ms before the air's forced
-    close, sent its downlink blind, and the air, not having drawn that period's channels, dropped the
+    (was: the BS opened each period before the channel emulator and timed out a few ms before the channel emulator's forced
+    close, sent its downlink blind, and the channel emulator, not having drawn that period's channels, dropped the
     whole period: no control for any UAV in ~13 periods of 600, the healthy agent's too, and the
     BS late for ~20 periods after the freeze; tests/test_faults_e2e.py's SIGSTOP case)."""
     sc = _small(**{"swarm.periods": 60, "emulation.phase_timeout_s": 0.5})

@@ -2,7 +2,7 @@
 killed, a role left gone, a full disk, a slow link.
 
 Here on one host, on loopback: a role is killed and started again by hand with the same id (what an
-operator does on another host), and the slow link is the air's own one-way latency
+operator does on another host), and the slow link is the channel emulator's own one-way latency
 (``--latency-ms``), which delays the same frames a slow link between hosts would (air -> BS, air ->
 UAVs).  The same cases between network namespaces (a role killed and restarted on another "host",
 10 ms one way on a real link): tests/test_multihost_netns.py."""
@@ -144,7 +144,7 @@ class Run:
 # -- recovery ----------------------------------------------------------------------------------------
 
 # lockstep variants are -m slow (~30 s each; the real-time ones, the harder case, stay in the suite)
-# the suite keeps the BS's real-time restart (36 s); the air's and the agents' (36 s each) and the
+# the suite keeps the BS's real-time restart (36 s); the channel emulator's and the agents' (36 s each) and the
 # lockstep variants run with the slow tests (the suite must stay well under 20 min on 2 cores)
 @pytest.mark.parametrize("clock", [pytest.param("lockstep", marks=pytest.mark.slow), "realtime"])
 @pytest.mark.parametrize("role", [pytest.param("channel-emulator", marks=pytest.mark.slow), "bs",
@@ -327,7 +327,7 @@ def test_record_never_overwrites_a_log(tmp_path):
 def test_realtime_over_a_slow_link_is_flagged(tmp_path):
     """A slow link at dt = 20 ms: the start warns that it is over the period's budget and the run in
     which no control arrived exits 1 (was: 6000 of 6000 downlink samples lost, exit 0, no warning).
-    The campaign's 10 ms between hosts delayed every hop; the air's latency delays only its own
+    The campaign's 10 ms between hosts delayed every hop; the channel emulator's latency delays only its own
     outbound hops (air -> BS, air -> UAVs), so 10 ms here still lets ~20 % of the periods through
     (measured: 24 of 100, 1056 of 1200 samples lost); 40 ms (two periods: none can, even with the agents waking late on a loaded machine)."""
     r = Run(tmp_path, *SMALL, "--periods", "100", "--clock", "realtime", "--no-probe", "--latency-ms", "40",
@@ -379,7 +379,7 @@ def _role_pid(r: Run, role: str) -> int:
 # the agent's lockstep case failed here once in two runs before (misses went on 60 periods after SIGCONT,
 # 85 s): the BS and the other agents timed out a few ms before the channel emulator's forced close of the frozen
 # agent's uplink; their lockstep guards are now 2 / 3 phase timeouts (tests/test_faults.py)
-# (the air's and the BS's lockstep cases, ~15 s each, with the slow set: the suite must stay well under 20 min)
+# (the channel emulator's and the BS's lockstep cases, ~15 s each, with the slow set: the suite must stay well under 20 min)
 @pytest.mark.parametrize("role", [pytest.param("channel-emulator", marks=pytest.mark.slow),
                                   pytest.param("bs", marks=pytest.mark.slow), "agent"])
 def test_sigstop_of_a_role_mid_run(tmp_path, role, clock):
@@ -419,23 +419,23 @@ def test_sigstop_of_a_role_mid_run(tmp_path, role, clock):
           f"after {sum(1 for k in range(hi + 50, summary['periods']) if k in missed)} of {summary['periods'] - hi - 50}")
     if clock == "realtime":   # ~150 periods of the schedule passed while it was frozen: each one counted
         assert hi - lo >= 100 and len(in_freeze) >= 0.8 * (hi - lo), (lo, hi, len(in_freeze))
-    elif role == "agent":     # lockstep: the air closes each uplink without it at its phase timeout;
+    elif role == "agent":     # lockstep: the channel emulator closes each uplink without it at its phase timeout;
         # the BS and the other agents wait for that close (no deadline of theirs runs out), so the
         # freeze is the frozen agent's missing uplink (2 UAVs x 6 slots a period), nothing more
         assert summary["air"]["ul_missing"] >= 12 * 3 and not in_freeze, (summary["air"], sorted(missed))
         assert summary["air"]["dl_without_channel"] == 0 and summary["periods_with_control"] == summary["periods"]
-    elif role == "bs":        # lockstep: the air closes each downlink without the BS's DL_TX at its phase
+    elif role == "bs":        # lockstep: the channel emulator closes each downlink without the BS's DL_TX at its phase
         # timeout; its 'dl' marker tells the agents nothing came (no control that period, no timeout of
-        # theirs), and the BS's backlog DL_TX after SIGCONT is late at the air, counted
+        # theirs), and the BS's backlog DL_TX after SIGCONT is late at the channel emulator, counted
         assert summary["periods_with_control"] < summary["periods"] and summary["air"]["late"] > 0, summary["air"]
     else:                     # lockstep waits: a few phase timeouts, each a miss
         assert in_freeze, (lo, hi, sorted(missed))
     assert summary["periods_with_control"] > 0
     if clock == "lockstep":   # it recovers: 50 periods after the freeze no period misses any more
         # (real time is not judged so: at a load of 11-15 on 2 cores a run without any freeze missed
-        # 40-50 of every 50 periods; tests/test_faults.py checks the air's backlog rule instead)
+        # 40-50 of every 50 periods; tests/test_faults.py checks the channel emulator's backlog rule instead)
         assert not [k for k in range(hi + 50, summary["periods"]) if k in missed], sorted(missed)
-    if role == "channel-emulator" and clock == "realtime":   # the air's backlog of the frozen periods, counted
+    if role == "channel-emulator" and clock == "realtime":   # the channel emulator's backlog of the frozen periods, counted
         assert summary["air"]["stale"] > 0, summary["air"]
 
 

@@ -42,7 +42,7 @@ def pose(i: int):
 
 
 class ChainCore:
-    """Each frame handled brings the next one into the inbox (as frames that come in while the air
+    """Each frame handled brings the next one into the inbox (as frames that come in while the channel emulator
     draws a channel do), so the loop sees ``n`` drains in a row with one frame each; a STOP follows
     the last.  Records the order of frames and polls."""
 

@@ -1,7 +1,7 @@
 """Several "hosts" (network namespaces on an emulated Ethernet, tests/netns.py) running one deployment.
 
 The coordinator on h0 (10.77.0.1), the router with air + BS + recorder on h1 (10.77.0.2: the BS and
-the air then talk on the host, only the agents' frames cross the network), agents 0-4 on h2, agents
+the channel emulator then talk on the host, only the agents' frames cross the network), agents 0-4 on h2, agents
 5-9 on h3; every link through the test suite's own AF_PACKET hub (delay, jitter, loss per frame and
 direction).  Skipped, with the reason, where namespaces cannot be made (not root, no iproute2)."""
 from __future__ import annotations
@@ -109,7 +109,7 @@ def test_realtime_over_lossy_links_reports_what_it_lost(tmp_path):
     assert s["clock"] == "realtime"
     assert s["deadline_misses"] == s["deadline_misses_bs"] + s["deadline_misses_agents"]
     assert 0 <= s["lost_slots"] <= 6 * 60 and np.all(np.isfinite(states))
-    assert s["air"]["periods_ul"] >= 60   # the air may open one more period before the STOP reaches it
+    assert s["air"]["periods_ul"] >= 60   # the channel emulator may open one more period before the STOP reaches it
 
 
 def test_realtime_refused_when_an_offset_exceeds_the_bound(tmp_path):
@@ -218,7 +218,7 @@ def _wait_start_sent(tmp_path, timeout: float = 240.0) -> bool:
 
 def _bs_diag_times_and_poses(path):
     """From the run's MCAP: the BS DIAGs' log times and, by period, the uplink slots the BS lost plus
-    the UAV uplink samples missing at the air's forced uplink close (its 'ul' marker: an agent the
+    the UAV uplink samples missing at the channel emulator's forced uplink close (its 'ul' marker: an agent the
     air waited out), which UAVs' POSE each period has, the launcher's LOG lines."""
     from isac_ota.mcaplog.read import LogReader
     from isac_ota.protocol.schema import Kind, Phase
@@ -274,7 +274,7 @@ def test_link_down_3s_then_a_host_killed_and_restarted(tmp_path):
         events["restart"] = time.time()
         procs["h3-again"] = lab_spawn(lab)("h3", procs["argv-h3"], str(tmp_path / "h3-again.log"))
 
-    # a period crosses h2's and h3's links twice (uplink to the air on h1, downlink back): >= 10 ms, so
+    # a period crosses h2's and h3's links twice (uplink to the channel emulator on h1, downlink back): >= 10 ms, so
     # 1200 periods last >= 12 s, past the faults (done ~5.5 s after START, + the restart) on any machine
     K = 1200
     try:
@@ -308,7 +308,7 @@ def test_link_down_3s_then_a_host_killed_and_restarted(tmp_path):
     o = outs[0]
     assert 0 < o["gone_period"] <= o["back_period"] < K, o
     assert "role agent/agent-5-9 gone at period" in logs["start"] and "back at period" in logs["start"]
-    # what the outages cost: uplink samples the air closed without (the BS waits for the air's close,
+    # what the outages cost: uplink samples the channel emulator closed without (the BS waits for the channel emulator's close,
     # so it loses no slot of its own: lost_slots counts those) and slots the BS lost
     lost = s["lost_slots"] + s["air"]["ul_missing"]
     assert lost > 0 and s["periods_with_control"] > o["back_period"] - o["gone_period"]
@@ -318,13 +318,13 @@ def test_link_down_3s_then_a_host_killed_and_restarted(tmp_path):
     gaps = sorted(k for k in range(K + 1) if have.get(k, set()) != set(range(N)))
     down = [k for k, t in bs_t.items() if events["down"] <= t <= events["down"] + 4.0]
     print(f"link down 3 s + h3 killed/restarted: wall {s['wall_s']:.1f} s, outage {o}, lost slots "
-          f"{s['lost_slots']} + missing at the air {s['air']['ul_missing']} (DIAGs in the log: "
+          f"{s['lost_slots']} + missing at the channel emulator {s['air']['ul_missing']} (DIAGs in the log: "
           f"{sum(cost.values())}; in the 3 s link outage {sum(cost.get(k, 0) for k in down)} over periods {down[:1]}..{down[-1:]}), periods without every POSE "
           f"in the log: {len(gaps)} ({gaps[:1]}..{gaps[-1:]})")
     # (no gap at all when the restart beat the phase timeout: lockstep waited for it; measured at load 3-5)
     assert all(o["gone_period"] - 2 <= k <= o["back_period"] + 2 for k in gaps), (gaps, o)
     assert any("gone at period" in m for m in launcher_logs) and any("back at period" in m for m in launcher_logs)
-    # the link outage (longer than the 1 s phase timeout): what it cost is in the air's / BS's DIAGs
+    # the link outage (longer than the 1 s phase timeout): what it cost is in the channel emulator's / BS's DIAGs
     assert down and sum(cost.get(k, 0) for k in down) > 0, (down, {k: cost.get(k) for k in down})
     assert sum(cost.values()) == lost
     assert len(bs_t) == K and np.all(np.isfinite(states[K]))
@@ -346,7 +346,7 @@ def test_link_down_3s_then_a_host_killed_and_restarted(tmp_path):
 def test_the_router_host_killed_and_restarted(tmp_path):
     """h1 (router + air + BS + recorder) is killed with SIGKILL mid-run and started again: its router
     stops with it (an orphaned router held the port: the new one could not listen), every client
-    reconnects to the new router, the air and BS rejoin at the period the run is at, the recorder
+    reconnects to the new router, the channel emulator and BS rejoin at the period the run is at, the recorder
     writes a second part (never overwriting the first), the run finishes with exit 0.  The two logs
     account for every gap: each period without a BS DIAG or without all POSEs lies inside the
     outages the coordinator recorded (its LOG frames are in the second part)."""
@@ -592,7 +592,7 @@ def test_a_foreign_agent_claiming_uavs_0_4_is_rejected_by_the_roster(tmp_path, r
     """Unsecured run (issue 15 section 3, issue 16 "duplicate UAV ids from two senders"): a foreign session
     in the coordinator's namespace claims UAVs 0-4 under a process name of its own, publishing their
     POSE_BATCH and UPLINK_BATCH one and two periods ahead of the real agents (first arrival).  The
-    coordinator's START carries the roster from the topology; the air takes a UAV's frames only from the
+    coordinator's START carries the roster from the topology; the channel emulator takes a UAV's frames only from the
     process hosting it, and the coordinator a UAV's POSE likewise: every foreign frame is rejected and
     counted, and the run is `simulate` bit for bit (was: the coordinator kept the intruder's POSEs,
     first arrival)."""
@@ -612,7 +612,7 @@ def test_a_foreign_agent_claiming_uavs_0_4_is_rejected_by_the_roster(tmp_path, r
     assert rc == 0 and s is not None, "\n".join(f"--- {k}\n{v[-3000:]}" for k, v in logs.items())
     sent = int(count.read_text() or 0)
     rej_air, rej_pose = s["air"].get("rejected_roster", 0), s.get("poses_rejected_roster", -1)
-    print(f"\nforeign agent claiming UAVs 0-4: {sent} frames sent, the air rejected {rej_air} (roster), the "
+    print(f"\nforeign agent claiming UAVs 0-4: {sent} frames sent, the channel emulator rejected {rej_air} (roster), the "
           f"coordinator {rej_pose} POSEs; max |multi - simulate| = {np.max(np.abs(states - reference.states)):.3g}")
     assert sent > 20, open(tmp_path / "intruder.log", errors="replace").read()[-2000:]
     assert rej_air > 0 and rej_pose > 0, (s["air"], rej_pose)
@@ -623,9 +623,9 @@ def test_a_foreign_agent_claiming_uavs_0_4_is_rejected_by_the_roster(tmp_path, r
 @pytest.mark.timeout(900)
 @pytest.mark.slow   # ~40-90 s
 def test_the_air_and_bs_host_killed_and_restarted(tmp_path):
-    """The air and the BS on a host of their own (h4; the router and the recorder on h1) killed with
+    """The channel emulator and the BS on a host of their own (h4; the router and the recorder on h1) killed with
     SIGKILL mid-run and the host started again (`isac-ota host` on it): the agents hold their period while
-    the air is gone (lockstep), the restarted air and BS get the run's START with the period the run is
+    the channel emulator is gone (lockstep), the restarted air and BS get the run's START with the period the run is
     at and rejoin there, the run completes with exit 0 and the outage counted (`role_outages`)."""
     import signal
     import threading
@@ -677,6 +677,6 @@ def test_the_air_and_bs_host_killed_and_restarted(tmp_path):
     back = max(o["back_period"] for o in outs.values())
     print(f"\nair + BS host killed/restarted: outages {s['role_outages']}; control in {s['periods_with_control']} of "
           f"{K} periods; lost slots {s['lost_slots']}; wall {s['wall_s']:.1f} s")
-    # the agents held while the air was gone: control in every period but a few around the outage
+    # the agents held while the channel emulator was gone: control in every period but a few around the outage
     assert s["periods_with_control"] >= K - (back - gone) - 5, (s["periods_with_control"], outs)
     assert again is not None and again.returncode == 0, open(tmp_path / "h4-again.log", errors="replace").read()[-2000:]

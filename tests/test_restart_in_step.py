@@ -1,13 +1,13 @@
 """Restarted air and BS rejoin in step with the agents (issue 15 section 2, the router host's restart).
 
-The cores in memory on a fake clock: the air and the BS (the router's host) die mid-run and a new
+The cores in memory on a fake clock: the channel emulator and the BS (the router's host) die mid-run and a new
 air and BS start, with the START the coordinator answers (the period it last saw, its own view
 stale: it lost the router too).  In lockstep the agents closed one period per phase timeout while
-the air was gone, so after an outage longer than the look-ahead (8 periods) they were past the
+the channel emulator was gone, so after an outage longer than the look-ahead (8 periods) they were past the
 restarted air's window: every frame rejected, no control ever again (measured in the namespaces:
-4 of 9 runs).  Now an agent holds its period while the air's liveliness token is gone, sends that
-period's POSE and uplink again when the air is back, and, behind an air that went on without it
-(its own link was down), closes the periods the air already closed at once."""
+4 of 9 runs).  Now an agent holds its period while the channel emulator's liveliness token is gone, sends that
+period's POSE and uplink again when the channel emulator is back, and, behind an air that went on without it
+(its own link was down), closes the periods the channel emulator already closed at once."""
 import numpy as np
 
 from deploy.inmemory import routes
@@ -25,7 +25,7 @@ def _sc(**ov):
 
 class _World:
     """Air, BS and agents on a fake clock (10 ms a step); ``air_gone`` drops every frame to and from
-    the air and the BS; ``cut`` = agents whose link is down (their frames and frames to them dropped)."""
+    the channel emulator and the BS; ``cut`` = agents whose link is down (their frames and frames to them dropped)."""
 
     def __init__(self, sc, groups):
         from bs_controller.core import BSCore
@@ -41,7 +41,7 @@ class _World:
         self.agents = [AgentCore(sc, "r", list(range(lo, hi + 1)),
                                  {n: IntegratorVehicle(x0[n], sc.swarm.dt) for n in range(lo, hi + 1)},
                                  f"agent-{lo}-{hi}") for lo, hi in groups]
-        self.seen_up = {a.sender: True for a in self.agents}   # what each agent's session sees of the air
+        self.seen_up = {a.sender: True for a in self.agents}   # what each agent's session sees of the channel emulator
         for a in self.agents:
             a.air_alive = (lambda s=a.sender: self.seen_up[s])
         self.dims = dims_of(sc)
@@ -109,7 +109,7 @@ class _World:
 
 
 def test_restarted_air_and_bs_rejoin_where_the_agents_are():
-    """The air and the BS gone for 6 s = 12 phase timeouts (more than the 8-period look-ahead), then
+    """The channel emulator and the BS gone for 6 s = 12 phase timeouts (more than the 8-period look-ahead), then
     started again at the coordinator's (stale) period: the run completes with control in every
     period after the rejoin (was: the agents 12 periods ahead, every frame rejected, no control)."""
     sc = _sc()
@@ -138,9 +138,9 @@ def test_restarted_air_and_bs_rejoin_where_the_agents_are():
 
 
 def test_a_restarted_air_told_a_period_already_finished_joins_where_the_run_is():
-    """The air's host dies just after its air finished period p; the coordinator (cut off with it) never
+    """The channel emulator's host dies just after its air finished period p; the coordinator (cut off with it) never
     saw p's DIAGs, so the restarted air asks START first and is told p, while the BS, asking a moment
-    later when the agents' POSEs of p + 1 are in, is told p + 1.  Nobody sends period p again: the air's
+    later when the agents' POSEs of p + 1 are in, is told p + 1.  Nobody sends period p again: the channel emulator's
     window (from its first unfinished period, p) stayed at p, it rejected every frame past p + 8 and no
     control reached a UAV again (measured in the namespaces: rejected_window 300, the run stopped after
     the 60 s control stall, 1 of 13 runs).  Now a restarted air's window starts at the first period it
@@ -149,7 +149,7 @@ def test_a_restarted_air_told_a_period_already_finished_joins_where_the_run_is()
     K = sc.swarm.periods
     w = _World(sc, [(0, 1), (2, 3)])
     w.run_until(lambda: w.air.low >= 12, 30)
-    p = w.air.low - 1                          # just finished by the air that dies now
+    p = w.air.low - 1                          # just finished by the channel emulator that dies now
     w.air_gone = True
     for s in w.seen_up:
         w.seen_up[s] = False
@@ -167,9 +167,9 @@ def test_a_restarted_air_told_a_period_already_finished_joins_where_the_run_is()
 
 
 def test_an_agent_cut_off_holds_then_catches_up_with_the_air():
-    """An agent whose own link is down 3 s sees the air's token go too (its session lost the router):
-    it holds; the air and the other agent go on (every period closed by the phase timeout).  When its
-    link is back it closes the periods the air already closed at once and is in step again: control
+    """An agent whose own link is down 3 s sees the channel emulator's token go too (its session lost the router):
+    it holds; the channel emulator and the other agent go on (every period closed by the phase timeout).  When its
+    link is back it closes the periods the channel emulator already closed at once and is in step again: control
     in every period from a few after its return."""
     sc = _sc()
     K = sc.swarm.periods

@@ -1,4 +1,4 @@
-"""The real-time schedule (isac_ota/runtime/schedule.py), the one the air, BS and agents use, and the
+"""The real-time schedule (isac_ota/runtime/schedule.py), the one the channel emulator, BS and agents use, and the
 latency budget (isac_ota/runtime/budget.py) computed from the same fractions."""
 import pytest
 

@@ -61,7 +61,7 @@ def test_one_printer_for_every_source():
     text = "\n".join(summary_lines(dist))
     assert "clock lockstep  run r1" in text and "lost uplink slots    0" in text and "isac-ota analyze x.mcap" in text
     assert "missing uplinks" not in text
-    dist["air"] = {"ul_missing": 60}   # an agent the air waited out (lockstep): said, not only in --json
+    dist["air"] = {"ul_missing": 60}   # an agent the channel emulator waited out (lockstep): said, not only in --json
     assert "missing uplinks      60 UAV uplink samples" in "\n".join(summary_lines(dist))
     assert math.isnan(dist["mean_abs_state_error"])          # no POSE heard: nan, printed as such
 
