@@ -572,3 +572,37 @@ def test_report_skipped_periods_are_gaps_and_the_scenario_is_shown(lockstep, tmp
     for text in ("realtime, dt = 20 ms", "Nr = 16, Nt = 16", "gamma_SNR", "20 dB", "UL slot 0.1", "builtin",
                  "BS periods skipped"):
         assert text in html, text
+
+
+def test_foxglove_uav_entity_and_poses_carry_each_periods_values():
+    """Every field of a UAV's SceneUpdate entity and of the per-period PosesInFrame, as the Foxglove
+    panels read them; the entity is a copy of a per-UAV fixed part, so a later period's values must not
+    leak into an earlier period's message (nor one UAV's into another's)."""
+    from isac_ota.mcaplog import foxglove as fx
+
+    d = fx.FoxgloveDeriver({"swarm": {"uavs": 2, "dt": 0.02}})
+    d.start(0)
+    rng = np.random.default_rng(3)
+    frames = {k: [(n, rng.normal(size=6), rng.normal(size=6), rng.normal(size=3)) for n in range(2)] for k in range(2)}
+    out = {k: d._poses(k, frames[k], 10**9 * (k + 1) + 7) for k in range(2)}
+    for k, items in frames.items():
+        by = {}
+        for topic, m, _ in out[k]:
+            by.setdefault(topic, []).append(m)
+        (su,) = by[fx.TOPIC_SCENE]
+        for e, (n, x, r, _) in zip(su.entities, items):
+            assert (e.id, e.frame_id, e.frame_locked, e.metadata[0].key, e.metadata[0].value) == (f"uav/{n}", "swarm", True, "period", str(k))
+            assert (e.timestamp.seconds, e.timestamp.nanos) == (k + 1, 7)
+            (s,), (c,), (ln,) = e.spheres, e.cubes, e.lines
+            assert [s.pose.position.x, s.pose.position.y, s.pose.position.z] == x[:3].tolist()
+            assert [c.pose.position.x, c.pose.position.y, c.pose.position.z] == r[:3].tolist()
+            assert [[p.x, p.y, p.z] for p in ln.points] == [x[:3].tolist(), r[:3].tolist()]
+            assert (s.size.x, c.size.x, ln.thickness, ln.scale_invariant) == (1.5, 0.6, 1.0, True)
+            assert s.pose.orientation.w == c.pose.orientation.w == ln.pose.orientation.w == 1.0
+            rgb = pytest.approx(fx._rgb(n), abs=1e-6)   # float32 on the wire
+            assert [s.color.r, s.color.g, s.color.b] == rgb and [ln.color.r, ln.color.g, ln.color.b] == rgb
+            assert (s.color.a, c.color.a) == pytest.approx((1.0, 0.4)) and ln.color.a == pytest.approx(0.6)
+        for topic, idx in ((fx.TOPIC_POSES, 1), (fx.TOPIC_REFS, 2)):
+            (pf,) = by[topic]
+            assert [[p.position.x, p.position.y, p.position.z] for p in pf.poses] == [it[idx][:3].tolist() for it in items]
+            assert all(p.orientation.w == 1.0 for p in pf.poses)

@@ -125,6 +125,7 @@ class FoxgloveDeriver:
         self.dt = float((self.sc.get("swarm", {}) or {}).get("dt", 0.0) or 0.0)
         self.pb = _pb()
         self.open: dict[int, dict] = {}     # period -> uav -> (state, ref)
+        self._templates: dict = {}          # uav -> its SceneUpdate entity's fixed part (_entity)
         self.max_k = -1
         self.alpha_true = None
         try:
@@ -236,18 +237,37 @@ class FoxgloveDeriver:
         return out
 
     def _entity(self, su, n: int, k: int, x, r, t_ns: int) -> None:
+        """UAV n's entity: a copy of its fixed part (ids, sizes, colours) with this period's stamp,
+        positions and period (the same message as built field by field: ~15 protobuf writes, not ~45)."""
+        tpl = self._templates.get(n)
+        if tpl is None:
+            tpl = self._templates[n] = self._entity_template(n)
         e = su.entities.add()
+        e.CopyFrom(tpl)
         _stamp(e.timestamp, t_ns)
+        e.metadata[0].value = str(k)
+        x0, x1, x2 = x[:3].tolist()
+        r0, r1, r2 = r[:3].tolist()
+        p = e.spheres[0].pose.position
+        p.x, p.y, p.z = x0, x1, x2
+        p = e.cubes[0].pose.position
+        p.x, p.y, p.z = r0, r1, r2
+        a, b = e.lines[0].points
+        a.x, a.y, a.z = x0, x1, x2
+        b.x, b.y, b.z = r0, r1, r2
+
+    def _entity_template(self, n: int):
+        """UAV n's entity with every field but the stamp, the period and the positions: a sphere at the
+        UAV, a cube at its reference, the error line between them, in UAV n's colour."""
+        e = self.pb["foxglove.SceneUpdate"]().entities.add()
         e.frame_id, e.id, e.frame_locked = self.frame_id, f"uav/{n}", True
-        kv = e.metadata.add()
-        kv.key, kv.value = "period", str(k)
+        e.metadata.add().key = "period"
         s = e.spheres.add()
-        s.pose.position.x, s.pose.position.y, s.pose.position.z = (float(v) for v in x[:3])
+        s.pose.position.x = 0.0
         s.pose.orientation.w = 1.0
         s.size.x = s.size.y = s.size.z = 1.5
         _color(s.color, n)
         c = e.cubes.add()
-        c.pose.position.x, c.pose.position.y, c.pose.position.z = (float(v) for v in r[:3])
         c.pose.orientation.w = 1.0
         c.size.x = c.size.y = c.size.z = 0.6
         _color(c.color, n, 0.4)
@@ -255,33 +275,35 @@ class FoxgloveDeriver:
         ln.type = 0  # LINE_STRIP
         ln.thickness, ln.scale_invariant = 1.0, True
         ln.pose.orientation.w = 1.0
-        for p in (x[:3], r[:3]):
-            q = ln.points.add()
-            q.x, q.y, q.z = (float(v) for v in p)
+        ln.points.add()
+        ln.points.add()
         _color(ln.color, n, 0.6)
+        return e
 
     def _close(self, k: int) -> list:
         per = self.open.pop(k, None)
         if not per:
             return []
         t_ns = max(v[3] for v in per.values())
+        ns = sorted(per)
+        x = np.stack([per[n][0] for n in ns])
+        ref = np.stack([per[n][1] for n in ns])
         out = []
-        for topic, idx in ((TOPIC_POSES, 0), (TOPIC_REFS, 1)):
+        for topic, rows in ((TOPIC_POSES, x[:, :3].tolist()), (TOPIC_REFS, ref[:, :3].tolist())):
             m = self.pb["foxglove.PosesInFrame"]()
             _stamp(m.timestamp, t_ns)
             m.frame_id = self.frame_id
-            for n in sorted(per):
+            for px, py, pz in rows:
                 p = m.poses.add()
-                p.position.x, p.position.y, p.position.z = (float(v) for v in per[n][idx][:3])
+                q = p.position
+                q.x, q.y, q.z = px, py, pz
                 p.orientation.w = 1.0
             out.append((topic, m, t_ns))
         size = max(per) + 1
         errs: list = [None] * size
         pos: list = [None] * size
         uavs: list = [{"id": n} for n in range(size)]
-        ns = sorted(per)
-        x = np.stack([per[n][0] for n in ns])
-        d = x - np.stack([per[n][1] for n in ns])
+        d = x - ref
         e_state = np.mean(np.abs(d), axis=1).tolist()        # the summary's state error, per UAV
         e_pos = np.sqrt(np.sum(d[:, :3] ** 2, axis=1)).tolist()
         speed = np.sqrt(np.sum(x[:, 3:] ** 2, axis=1)).tolist()
@@ -293,7 +315,7 @@ class FoxgloveDeriver:
                    "x_m": xl[i][0], "y_m": xl[i][1], "z_m": xl[i][2]}
             u = per[n][2]
             if u is not None:
-                ux, uy, uz = (float(v) for v in u)
+                ux, uy, uz = u.tolist()
                 row.update(ax_mps2=ux, ay_mps2=uy, az_mps2=uz, accel_mps2=math.sqrt(ux * ux + uy * uy + uz * uz))
                 acc.append(row["accel_mps2"])
             uavs[n] = row
