@@ -815,6 +815,9 @@ class Collector:
             for proc, (lo, hi) in roster.items():
                 for n in range(max(0, int(lo)), min(self.N - 1, int(hi)) + 1):
                     self.owner[n] = str(proc)
+        # sender -> the UAVs it hosts, for a POSE_BATCH's rows at once
+        self._owned = {p: np.array([o == p for o in self.owner]) for p in set(self.owner) - {None}} \
+            if self.owner is not None else {}
         self.rejected_roster = 0
         self.states = np.full((self.K + 1, self.N, 6), np.nan)
         self.refs = make_reference(sc, self.K).x
@@ -843,11 +846,24 @@ class Collector:
         from isac_ota.protocol.schema import Kind
 
         k = f.period
-        if f.KIND == Kind.POSE_BATCH:
-            done = False
-            for p in f.poses():
-                done = self.add(p) or done
-            return done
+        if f.KIND == Kind.POSE_BATCH:   # as its POSEs one by one would be, without making 50 frames
+            uavs = np.asarray(f.uavs, np.int64)
+            inside = (uavs >= 0) & (uavs < self.N)
+            if self.owner is not None:
+                mine = self._owned.get(f.sender)
+                owned = mine[np.clip(uavs, 0, self.N - 1)] if mine is not None else np.zeros(len(uavs), bool)
+                foreign = inside & ~owned
+                self.rejected_roster += int(foreign.sum())
+                inside &= ~foreign
+            if not 0 <= k <= self.K:
+                return False
+            new = inside.copy()
+            new[inside] = ~self.have[k, uavs[inside]]
+            if not new.any():
+                return False
+            self.states[k, uavs[new]] = f.states[new]
+            self.have[k, uavs[new]] = True
+            return bool(self.have[k].all())
         if f.KIND == Kind.POSE:
             if self.owner is not None and 0 <= f.uav < self.N and self.owner[f.uav] != f.sender:
                 self.rejected_roster += 1

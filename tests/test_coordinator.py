@@ -189,3 +189,29 @@ def test_a_process_not_scheduled_for_longer_than_the_stall_timeout_is_not_a_stal
     assert bus.t > 1077.0 + 60.0, bus.t   # the bound counted from the last progress after the freeze
     frozen = [m for m in said if "not scheduled for 70 s" in m]
     assert len(frozen) == 1, said
+
+
+@pytest.mark.parametrize("roster", [ROSTER, {"agent-0-1": [0, 1], "agent-2-3": [2, 3]}, None])
+def test_collector_takes_a_pose_batch_as_its_poses_one_by_one(roster):
+    """A POSE_BATCH row by row as the equivalent POSEs: the roster's foreign rows counted and dropped,
+    a period's first pose of a UAV kept (a repeat ignored), out-of-range periods ignored, and the
+    return value (the period now complete) the same."""
+    from isac_ota.protocol.frames import PoseBatch
+
+    rng = np.random.default_rng(2)
+    sc = Scenario().with_overrides(SC)
+    batches = []
+    for k in (0, 0, 1, 1, K, K + 3):
+        for sender in ("agent-0-3", "agent-0-1", "agent-2-3", "intruder"):
+            uavs = np.sort(rng.choice(N, size=rng.integers(1, N + 1), replace=False))
+            batches.append(PoseBatch("r1", k, 0, sender, 0, uavs, rng.normal(size=(len(uavs), 6)),
+                                     rng.normal(size=(len(uavs), 6)), None))
+    a, b = Collector(sc, roster), Collector(sc, roster)
+    for f in batches:
+        done_a = a.add(f)
+        done_b = False
+        for p in f.poses():
+            done_b = b.add(p) or done_b
+        assert done_a == done_b
+    assert a.rejected_roster == b.rejected_roster and (roster is None or a.rejected_roster > 0)
+    assert np.array_equal(a.have, b.have) and np.array_equal(a.states, b.states, equal_nan=True)
