@@ -20,6 +20,8 @@ import logging
 import threading
 import time
 
+from uav_agent.vehicles.base import VehicleError
+
 log = logging.getLogger("uav_agent.supervisor")
 
 
@@ -125,8 +127,6 @@ class SupervisedVehicle:
         self._last = None if x0 is None else np.asarray(x0, float).copy()
 
     def _guard(self, what: str, fn, *args):
-        from uav_agent.vehicles.base import VehicleError
-
         if not self.sup.ok(self.n):
             return None
         try:

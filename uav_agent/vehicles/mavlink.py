@@ -660,8 +660,8 @@ class MavlinkVehicle:
             try:
                 # the bytes pymavlink would send, packed without a message object (mavhub.send_packed)
                 sent = mavhub.send_packed(link, mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED, SP_CRC_EXTRA,
-                                          SP_STRUCT.pack(ms, *(float(x) for x in pos), *(float(x) for x in vel),
-                                                         *(float(x) for x in acc), 0.0, 0.0, mask,
+                                          SP_STRUCT.pack(ms, *map(float, pos), *map(float, vel),
+                                                         *map(float, acc), 0.0, 0.0, mask,
                                                          self.sysid or 0, self.compid or 0,
                                                          mavlink.MAV_FRAME_LOCAL_NED))
             except Exception:
