@@ -39,6 +39,7 @@ def _pin_blas(argv):
 
 _pin_blas(sys.argv)
 
+import os  # noqa: E402
 import resource  # noqa: E402
 import time  # noqa: E402
 
@@ -70,6 +71,7 @@ def run(scenario, periods, n_cvxpy, label):
     bs = ctl.BSController(scenario, N)
     gamma_ul = ctl.uplink_gamma(scenario, x - ref.x[0])
     gamma, p_bs, form = scenario.gamma_snr, scenario.bs.p_bs, scenario.downlink.power_form
+    t_bs_cpu: list = []
     t_up, t_dn, t_bs, t_cpu, viol, screened, ipm, sca, p21, pw = [], [], [], [], [], [], [], [], [], []
     samples = set(np.linspace(periods // 4, periods - 1, n_cvxpy).astype(int).tolist()) if n_cvxpy else set()
     saved = []
@@ -83,9 +85,9 @@ def run(scenario, periods, n_cvxpy, label):
         R = np.column_stack([ctl.air_uplink_slot(ch.H_ul, tx[:, t], ch.G, radar_tx[:, t], noise[:, t])
                              for t in range(ctl.UL_SLOTS)])
         csi = ctl.channel_estimate(scenario, ch, k)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         p = bs_period(bs, k, csi, R, None, gamma_ul)   # the one BS period (isac_ota/period.py), as sim runs it
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.process_time()
         if p.error is not None:
             print(f"{label}: period {k}: {p.error}", flush=True)
             return None
@@ -94,6 +96,7 @@ def run(scenario, periods, n_cvxpy, label):
         t_up.append(up.t_control_ms + up.t_sensing_ms)
         t_dn.append(p.t_downlink_ms)
         t_bs.append(1e3 * (t2 - t0))
+        t_bs_cpu.append(1e3 * (c2 - c0))
         sol = down.solution
         u_slots = np.asarray(up.u, float).T
         viol.append(violation(sol, u_slots, gamma, p_bs, form))
@@ -111,6 +114,7 @@ def run(scenario, periods, n_cvxpy, label):
         x = step(x, u_rx + ref.a[k], sw.dt)
     err = float(np.mean(np.abs(x - ref.x[periods])))
     out = dict(label=label, t_up=np.array(t_up), t_dn=np.array(t_dn), t_bs=np.array(t_bs), t_cpu=np.array(t_cpu),
+               t_bs_cpu=np.array(t_bs_cpu),
                viol=max(viol),
                screened=float(np.mean(screened)), p21=float(np.mean(p21)), ipm=np.median(ipm), sca=np.median(sca), final_err=err,
                gaps=[], t_ref=[], t_fast_ref=[], ref_viol=0.0, pmax=max(pw),
@@ -169,12 +173,13 @@ def main():
                 print_row(r)
     print()
     print(f"{'case':26s} {'BS period ms':>17s} {'uplink ms':>16s} {'downlink ms':>16s} {'screen':>6s} "
-          f"{'P2-1':>5s} {'SCA':>4s} {'IPM':>4s} {'dl cpu':>7s} {'viol':>8s} {'P max W':>8s} {'peak MiB':>8s} | {'cvxpy ms':>9s} {'ratio':>8s} {'max|gap|':>9s} {'ref viol':>8s}")
-    print(f"{'':26s} {'median':>8s} {'p99':>8s} {'median':>8s} {'p99':>7s} {'median':>8s} {'p99':>7s}")
+          f"{'P2-1':>5s} {'SCA':>4s} {'IPM':>4s} {'dl cpu':>7s} {'BS cpu':>16s} {'viol':>8s} {'P max W':>8s} {'peak MiB':>8s} | {'cvxpy ms':>9s} {'ratio':>8s} {'max|gap|':>9s} {'ref viol':>8s}")
+    print(f"{'':26s} {'median':>8s} {'p99':>8s} {'median':>8s} {'p99':>7s} {'median':>8s} {'p99':>7s}"
+          f"{'':32s} {'median':>8s} {'p99':>7s}")
     for r in rows:
         line = (f"{r['label']:26s} {np.median(r['t_bs']):8.2f} {pct(r['t_bs'], 99):8.2f} {np.median(r['t_up']):8.2f} "
                 f"{pct(r['t_up'], 99):7.2f} {np.median(r['t_dn']):8.2f} {pct(r['t_dn'], 99):7.2f} "
-                f"{100 * r['screened']:5.0f}% {100 * r['p21']:4.0f}% {r['sca']:4.0f} {r['ipm']:4.0f} {np.median(r['t_cpu']):7.2f} {r['viol']:8.1e} {r['pmax']:8.4f} {r['rss']:8.0f} |")
+                f"{100 * r['screened']:5.0f}% {100 * r['p21']:4.0f}% {r['sca']:4.0f} {r['ipm']:4.0f} {np.median(r['t_cpu']):7.2f} {np.median(r['t_bs_cpu']):8.2f} {pct(r['t_bs_cpu'], 99):7.2f} {r['viol']:8.1e} {r['pmax']:8.4f} {r['rss']:8.0f} |")
         if r["t_ref"]:
             ratio = np.median(r["t_ref"]) / np.median(r["t_fast_ref"])
             line += (f" {np.median(r['t_ref']):9.0f} {ratio:7.0f}x {np.max(np.abs(r['gaps'])):9.1e} "
@@ -182,13 +187,16 @@ def main():
         print(line)
     print("\nscreen: periods where the SNR-free optimum met the true SNR (step 0 optimal); P2-1: periods solved"
           " by P2-1's own dual (certified optimum; the rest ran the SCA fallback);"
-          " SCA/IPM: median SCA and interior-point iterations; dl cpu: median downlink CPU ms (process time: load-independent); gap = (fast - cvxpy)/cvxpy objective;"
+          " SCA/IPM: median SCA and interior-point iterations; dl cpu: median downlink CPU ms (process time: load-independent);"
+          " BS cpu: median / p99 CPU ms of the whole BS period (uplink + downlink, process time); gap = (fast - cvxpy)/cvxpy objective;"
           " ratio = cvxpy / fast downlink solve time on the sampled periods.")
 
 
 def print_row(r):
     print(f"{r['label']}: BS period median {np.median(r['t_bs']):.2f} ms p99 {pct(r['t_bs'], 99):.2f} ms "
-          f"(uplink {np.median(r['t_up']):.2f}, downlink {np.median(r['t_dn']):.2f}); screened "
+          f"(uplink {np.median(r['t_up']):.2f}, downlink {np.median(r['t_dn']):.2f}); BS period CPU median "
+          f"{np.median(r['t_bs_cpu']):.2f} ms p99 {pct(r['t_bs_cpu'], 99):.2f} ms (downlink CPU median "
+          f"{np.median(r['t_cpu']):.2f}); load {os.getloadavg()[0]:.1f}; screened "
           f"{100 * r['screened']:.0f}%; P2-1 dual {100 * r['p21']:.0f}%; methods {r['methods']}; worst violation {r['viol']:.1e}; "
           f"P max {r['pmax']:.4f} W; final mean |error| {r['final_err']:.3g}; peak RSS {r['rss']:.0f} MiB"
           + (f"; cvxpy {np.median(r['t_ref']):.0f} ms, gaps {['%+.1e' % g for g in r['gaps']]}" if r["t_ref"] else ""),
