@@ -80,6 +80,8 @@ def main(argv=None) -> int:
     p.add_argument("--probe-s", type=float, default=5.0, help="platform probe length (0: none)")
     p.add_argument("--save", metavar="FILE.json", help="write every figure to this JSON file")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--keep-mcap", metavar="DIR", help="--case full: keep each run's MCAP log in DIR "
+                                                      "(for benchmarks/rt_timeline.py)")
     args, extra = p.parse_known_args(argv)
     extra = [a for a in extra if a != "--"]
     plat = probe(args.probe_s) if args.probe_s > 0 else None
@@ -181,7 +183,11 @@ def run_one(args, n: int, dl: str, tree: str, extra) -> dict:
            "total_wall_s": round(time.time() - t0, 1), "load_before": load0, "load_after": os.getloadavg()}
     if mcap:
         res["mcap_bytes"] = os.path.getsize(mcap) if os.path.exists(mcap) else None
-        if os.path.exists(mcap):
+        if os.path.exists(mcap) and getattr(args, "keep_mcap", None):
+            os.makedirs(args.keep_mcap, exist_ok=True)
+            res["mcap"] = os.path.join(args.keep_mcap, f"{os.path.basename(tree.rstrip('/'))}-n{n}-{int(t0)}.mcap")
+            os.replace(mcap, res["mcap"])
+        elif os.path.exists(mcap):
             os.remove(mcap)
     try:
         s = json.loads(r.stdout.strip().splitlines()[-1])

@@ -99,6 +99,10 @@ class Bus:
         self.received = 0
         self.closed = False
         self.clock = None   # this process's clock offset to the coordinator (runtime/clocksync.py)
+        # per kind: [n, transport total, transport max, inbox wait total, inbox wait max] (s): transport =
+        # the Zenoh callback's time minus the frame's t_send_ns (one clock on one host), wait = the loop's
+        # decode minus the callback: where a hop's milliseconds go (final DIAG ``extra.latency``)
+        self.latency: dict[str, list] = {}
 
     # -- receive ------------------------------------------------------------------------------
     def subscribe(self, key_expr: str) -> None:
@@ -106,7 +110,7 @@ class Bus:
 
         def cb(sample):
             try:
-                inbox.put((str(sample.key_expr), sample.payload.to_bytes()))
+                inbox.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
             except Exception:  # never let a callback raise into zenoh
                 pass
 
@@ -114,8 +118,8 @@ class Bus:
         # Python thread per subscriber (an agent process has ~55), each message a thread hop and a GIL handoff
         self._subs.append(self.session.declare_subscriber(key_expr, _direct(cb)))
 
-    def decode(self, key: str, data: bytes):
-        """The frame on ``key`` or None (counted in ``rejects``)."""
+    def decode(self, key: str, data: bytes, t_cb_ns: int = 0):
+        """The frame on ``key`` or None (counted in ``rejects``); ``t_cb_ns``: when the Zenoh callback queued it."""
         kind = keys.kind_of_key(key, self.prefix)
         if kind is None:
             self.rejects.reject(None, "key", key, "not in the key space")
@@ -126,15 +130,39 @@ class Bus:
             return None
         if f is not None:
             self.received += 1
+            if t_cb_ns:
+                self._note_latency(f, t_cb_ns)
         return f
+
+    def _note_latency(self, f, t_cb_ns: int) -> None:
+        name = f.KIND.name
+        v = self.latency.get(name)
+        if v is None:
+            v = self.latency[name] = [0, 0.0, 0.0, 0.0, 0.0]
+        tr = max(0.0, (t_cb_ns - f.t_send_ns) * 1e-9) if f.t_send_ns else 0.0
+        wait = max(0.0, (time.time_ns() - t_cb_ns) * 1e-9)
+        v[0] += 1
+        v[1] += tr
+        v[3] += wait
+        if tr > v[2]:
+            v[2] = tr
+        if wait > v[4]:
+            v[4] = wait
+
+    def latency_report(self) -> dict:
+        """Per kind received: mean / max ms from the sender's put to our Zenoh callback (transport) and from
+        the callback to the loop's decode (inbox wait)."""
+        return {k: {"n": n, "transport_ms": round(1e3 * tr / max(n, 1), 3), "transport_max_ms": round(1e3 * trm, 2),
+                    "wait_ms": round(1e3 * w / max(n, 1), 3), "wait_max_ms": round(1e3 * wm, 2)}
+                for k, (n, tr, trm, w, wm) in sorted(self.latency.items())}
 
     def get(self, timeout: float):
         """Next decoded frame (or None on timeout or reject)."""
         try:
-            key, data = self.inbox.get(timeout=max(0.0, timeout))
+            item = self.inbox.get(timeout=max(0.0, timeout))
         except queue.Empty:
             return None
-        return self.decode(key, data)
+        return self.decode(*item)
 
     def drain(self, timeout: float, limit: int = 100000):
         """Decoded frames: wait up to ``timeout`` for the first, then take what is queued."""
@@ -144,10 +172,10 @@ class Bus:
             out.append(f)
         for _ in range(limit):
             try:
-                key, data = self.inbox.get_nowait()
+                item = self.inbox.get_nowait()
             except queue.Empty:
                 break
-            f = self.decode(key, data)
+            f = self.decode(*item)
             if f is not None:
                 out.append(f)
         return out

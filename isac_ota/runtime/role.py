@@ -161,7 +161,8 @@ def finish(bus, core, loop, rc: int) -> int:
               "handled": getattr(loop, "handled", None), "unhandled": bus.received - getattr(loop, "handled", 0),
               "queued_at_exit": bus.inbox.qsize() if hasattr(bus, "inbox") else None,
               "loop": loop.timing.report() if hasattr(loop, "timing") else {}, "t0": getattr(core, "t0", None),
-              "clock": getattr(bus, "clock", None)}
+              "clock": getattr(bus, "clock", None),
+              "latency": bus.latency_report() if hasattr(bus, "latency_report") else {}}
     try:
         period = min(int(getattr(core, "k", 0)), 10_000_000)
         bus.put(Diag(bus.run, period, 0, bus.sender, 0, extra=report))
