@@ -138,3 +138,32 @@ def test_route_check_waits_for_every_process_on_the_run_keys():
     finally:
         for bus in (b, a, launcher):
             bus.close()
+
+
+# ------------------------------------------------------------------------------ per-kind latency
+
+def test_latency_report_splits_transport_from_inbox_wait():
+    """The final DIAG's ``extra.latency``: transport = callback time - the frame's t_send_ns, inbox wait =
+    decode time - callback time, per kind received; a frame without t_send_ns adds no transport."""
+    import time
+
+    from isac_ota.config import Scenario
+    from isac_ota.protocol import encode, keys
+    from isac_ota.runtime.bus import LOOPBACK, Bus
+
+    bus = Bus(Scenario(), "rt", "bs", listen=f"tcp/{LOOPBACK}:0")
+    try:
+        now = time.time_ns()
+        sent = Control("rt", 0, 0, "launcher", now - 30_000_000, Command.STOP)
+        key = keys.key_for(sent, bus.prefix, "all")
+        assert bus.decode(key, encode(sent), now - 10_000_000) is not None   # 20 ms on the wire, 10 ms queued
+        unstamped = Control("rt", 0, 0, "launcher", 0, Command.STOP)
+        assert bus.decode(key, encode(unstamped), time.time_ns()) is not None
+        rep = bus.latency_report()["CONTROL"]
+        assert rep["n"] == 2
+        assert 9.9 <= rep["transport_ms"] <= 10.1           # (20 + 0) / 2
+        assert 19.9 <= rep["transport_max_ms"] <= 20.1
+        assert 5.0 <= rep["wait_ms"] <= 8.0                 # (10 + ~0) / 2
+        assert 10.0 <= rep["wait_max_ms"] <= 13.0
+    finally:
+        bus.close()
