@@ -606,3 +606,18 @@ def test_foxglove_uav_entity_and_poses_carry_each_periods_values():
             (pf,) = by[topic]
             assert [[p.position.x, p.position.y, p.position.z] for p in pf.poses] == [it[idx][:3].tolist() for it in items]
             assert all(p.orientation.w == 1.0 for p in pf.poses)
+
+
+def test_foxglove_json_bytes_parse_back_with_non_finite_as_null():
+    """A derived JSON message (the per-period metrics) written as compact JSON that any reader parses back:
+    NaN / inf become null, numpy arrays and scalars their values, an unknown object null."""
+    import json
+
+    from isac_ota.mcaplog.foxglove import to_bytes
+
+    msg = {"period": 3, "state_error": float("nan"), "max": float("inf"), "uav": [{"id": 0, "x_m": 1.5}],
+           "errors": [None, 0.25, float("-inf")], "arr": np.array([1.0, np.nan]), "s": np.float64(2.5),
+           "obj": object()}
+    assert json.loads(to_bytes(msg)) == {"period": 3, "state_error": None, "max": None,
+                                         "uav": [{"id": 0, "x_m": 1.5}], "errors": [None, 0.25, None],
+                                         "arr": [1.0, None], "s": 2.5, "obj": None}
