@@ -64,3 +64,20 @@ def test_blas_threads_are_pinned_in_one_place():
     found = [f"{p.relative_to(ROOT)}:{i}" for p in files for i, line in enumerate(p.read_text().splitlines(), 1)
              if own.search(line)]
     assert not found, found
+
+
+def test_importing_the_package_pins_blas_unless_the_user_chose():
+    """``import isac_ota`` before numpy sets one BLAS thread (the CLI's bits from Python too); a user's value stays."""
+    import os
+    import subprocess
+    import sys
+
+    from isac_ota.constants import BLAS_THREAD_VARS
+
+    code = "import os, isac_ota; print(os.environ.get('OPENBLAS_NUM_THREADS'), os.environ.get('OMP_NUM_THREADS'))"
+    env = {k: v for k, v in os.environ.items() if k not in BLAS_THREAD_VARS}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["1", "1"]
+    env.update({BLAS_THREAD_VARS[0]: "4"})   # the user's choice (OPENBLAS_NUM_THREADS)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["4", "1"]
