@@ -339,6 +339,44 @@ def test_slot_relaxation_bound_and_certificate(N, Nt, seed):
             assert phi <= f_ref * (1 + 1e-7)
 
 
+def test_null_qr_matches_the_eigendecomposition_and_falls_back():
+    """SlotData.null_qr (the QR of Hs^H): Vn spans the null space A's eigendecomposition finds (same
+    projector), Hp = Hs^+ (pinv), W_perp and the slot relaxations' free columns as from eigh; a
+    rank-deficient Hs (a repeated UAV channel) has no QR answer and takes the eigendecomposition path,
+    with the same relaxation certificate."""
+    u, H, G = instance(6, 10, 0)
+    d = problem.prepare(u, H, G, SIGMA2, 1.0, 1.0, DownlinkConfig(power_form="per-slot"))
+    sd = slot.SlotData(d)
+    Vn, Hp = sd.null_qr
+    assert Vn.shape == (d.Nt, d.Nt - d.N)
+    assert np.abs(Vn.conj().T @ Vn - np.eye(d.Nt - d.N)).max() <= 1e-13
+    Ve = sd.V[:, sd.sig == 0]
+    assert np.abs(Vn @ Vn.conj().T - Ve @ Ve.conj().T).max() <= 1e-10
+    assert np.abs(Hp - np.linalg.pinv(d.Hs)).max() <= 1e-10 * np.abs(Hp).max()
+    sd_e = slot.SlotData(d)
+    sd_e.null_qr = None                                  # the eigendecomposition path
+    assert np.abs(sd.Wperp() - sd_e.Wperp()).max() <= 1e-10 * np.abs(sd_e.Wperp()).max()
+    assert sd.perp() == pytest.approx(sd_e.perp(), rel=1e-9, abs=1e-12)
+    for perm, S in (([2, 0, 1], 1), ([1, 0, 2], 2)):
+        rl, rl_e = slot_relax.SlotRelax(sd, perm, S), slot_relax.SlotRelax(sd_e, perm, S)
+        assert np.abs(rl.Yzf - rl_e.Yzf).max() <= 1e-10 * np.abs(rl_e.Yzf).max()
+        assert np.abs(rl.Vn @ rl.Vn.conj().T - rl_e.Vn @ rl_e.Vn.conj().T).max() <= 1e-10
+    r, r_e = slot_relax.free_relaxed(sd), slot_relax.free_relaxed(sd_e)
+    assert r.power_ok and r_e.power_ok and r.kept == r_e.kept
+    assert r.f == pytest.approx(r_e.f, rel=1e-9)
+    # rank-deficient Hs: no QR answer, the eigendecomposition path certifies the same relaxation
+    H2 = H.copy()
+    H2[1] = H2[0]
+    d2 = problem.prepare(u, H2, G, SIGMA2, 1.0, 1.0, DownlinkConfig(power_form="per-slot"))
+    sd2 = slot.SlotData(d2)
+    assert sd2.ok and sd2.null_qr is None
+    r2 = slot_relax.free_relaxed(sd2)
+    assert r2 is not None and r2.power_ok and r2.gap <= 1e-6
+    assert np.max(sd2.power(r2.X, np.zeros(d2.Nt, complex))) <= r2.a * (1 + 1e-12)
+    R = d2.Hs @ sd2.Wperp() - (np.eye(d2.N) - sd2.Ub.T @ sd2.Ub)
+    assert sd2.perp() == pytest.approx(float(d2.N * np.vdot(R, R).real), rel=1e-12)
+
+
 @pytest.mark.parametrize("S,orig", [(1, True), (1, False), (2, True), (2, False)])
 def test_slot_relaxation_derivatives(S, orig):
     """SlotRelax.evaluate: d phi / d mu = p and d p / d mu = -H (finite differences), both in the original
@@ -370,7 +408,9 @@ def test_slot_relaxation_derivatives(S, orig):
     assert np.abs(gn - ev["p"]).max() <= 1e-5 * np.abs(ev["p"]).max()
     Jn = np.column_stack([(rl.evaluate(mu + h * I[i])["p"] - rl.evaluate(mu - h * I[i])["p"]) / (2 * h)
                           for i in range(rl.n)])
-    assert np.abs(Jn + ev["H"]).max() <= 1e-5 * np.abs(ev["H"]).max()
+    # the original basis sets H's upper triangle only (all the Newton step reads)
+    Hu = np.triu(ev["H"])
+    assert np.abs(np.triu(Jn) + Hu).max() <= 1e-5 * np.abs(Hu).max()
 
 
 def test_per_slot_relaxation_path_agrees_with_the_full_dual():

@@ -22,29 +22,49 @@ def _newton_step(H: np.ndarray, rd: np.ndarray, z: np.ndarray, s: np.ndarray, E:
                  clip: Callable[[float], float]):
     """One Mehrotra predictor-corrector step on {z >= 0, E^T z = const} for the KKT residual rd (the
     Newton matrix H + diag(s / z), the equality's multiplier y eliminated by its Schur complement);
-    ``clip`` limits the predictor's step.  (dz, ds, dy, alpha) or None when the factorisation fails."""
+    ``clip`` limits the predictor's step.  (dz, ds, dy, alpha) or None when the factorisation fails.
+    Only H's upper triangle is read (the relaxation's Hessian leaves its lower one unspecified); the
+    predictor's solve and E's share one triangular solve."""
     n = z.size
     mu_c = float(z @ s) / n
-    L, info = _dpotrf(H + np.diag(s / z), lower=True, clean=False, overwrite_a=True)
+    M = H.copy()
+    M.flat[::n + 1] += s / z
+    U, info = _dpotrf(M, lower=False, clean=False, overwrite_a=True)
     if info != 0:
         return None
-    Mi_E = _dpotrs(L, E, lower=True)[0]
+    rhs = np.empty((n, 2))
+    rhs[:, 0] = E
+    np.subtract(-rd, s, out=rhs[:, 1])              # the predictor: rc = z s, rc / z = s
+    both = _dpotrs(U, rhs, lower=False, overwrite_b=True)[0]
+    Mi_E = both[:, 0]
     EMiE = float(E @ Mi_E)
 
-    def solve(rc):
-        Mi = _dpotrs(L, -rd - rc / z, lower=True)[0]
+    def finish(Mi, rc):
         dy = float(E @ Mi) / EMiE
         dz = Mi - dy * Mi_E
         return dz, (-rc - s * dz) / z, dy
 
     # predictor
-    dz, ds, dy = solve(z * s)
-    al = clip(_max_step_all((z, dz), (s, ds)))
+    dz, ds, dy = finish(both[:, 1], z * s)
+    al = clip(_max_step2(z, dz, s, ds))
     mu_aff = float((z + al * dz) @ (s + al * ds)) / n
     sigma = (mu_aff / mu_c) ** 3 if mu_c > 0 else 0.0
     # corrector
-    dz, ds, dy = solve(z * s + dz * ds - sigma * mu_c)
-    return dz, ds, dy, min(1.0, 0.99 * _max_step_all((z, dz), (s, ds)))
+    rc = z * s + dz * ds - sigma * mu_c
+    dz, ds, dy = finish(_dpotrs(U, -rd - rc / z, lower=False)[0], rc)
+    return dz, ds, dy, min(1.0, 0.99 * _max_step2(z, dz, s, ds))
+
+
+def _max_step2(z: np.ndarray, dz: np.ndarray, s: np.ndarray, ds: np.ndarray) -> float:
+    """``_max_step_all((z, dz), (s, ds))`` without the concatenation (two calls a Newton step)."""
+    al = np.inf
+    m = dz < 0
+    if m.any():
+        al = float(np.min(z[m] / -dz[m]))
+    m = ds < 0
+    if m.any():
+        al = min(al, float(np.min(s[m] / -ds[m])))
+    return al
 
 
 def _below_one(al: float) -> float:

@@ -83,26 +83,73 @@ class SlotData:
         if not (ev[0] > 1e-10 * max(ev[-1], 1e-300)):
             return                           # slots linearly dependent (e.g. N < 3): not this path
         self.C = np.linalg.cholesky(M)       # M = C C^T, lower
-        self.Ub = sla.solve_triangular(self.C, us, lower=True)      # (3, N) orthonormal rows
+        self.Ub = self.cinv_t(us.T).T        # (3, N) orthonormal rows
         Gi = np.linalg.inv(M)
         self.Gi = 0.5 * (Gi + Gi.T)
         Hs = d.Hs
         self.A = Hs.conj().T @ Hs
-        # x*(z) is solved in the eigenbasis of A (x = kron(V, I_3) x'): there the N A part is exactly
-        # zero on A's null space (Nt - N dimensions per slot), so a slot whose power rows are all
-        # inactive (mu -> 0) is factored at its own scale, not at eps ||N A|| (measured: x*(z) off by
-        # 1e-4 relative and phi above feasible objectives in the original basis)
-        sig, V = np.linalg.eigh(self.A)
-        sig = np.where(sig > 1e-12 * max(sig[-1], 1e-300), sig, 0.0)
-        self.sig = sig
-        self.V, self.Vh = V, V.conj().T
-        self.Nsig = d.N * sig
         self.P = 3 * Nt
         self.E = np.concatenate([np.ones(self.P), -d.q * np.ones(3)])
         self.di = np.diag_indices(self.P)
         self.dv = np.diag_indices(Nt)
         self.c_perp = None
         self.ok = True
+
+    def cinv_t(self, X):
+        """X C^-T for X (n, 3): forward substitution with the 3 x 3 factor (a LAPACK call through
+        scipy's solve_triangular costs ~20 us of validation and dispatch for these 3 columns)."""
+        C = self.C
+        Y = np.empty(X.shape, np.result_type(X, float))
+        Y[:, 0] = X[:, 0] / C[0, 0]
+        Y[:, 1] = (X[:, 1] - C[1, 0] * Y[:, 0]) / C[1, 1]
+        Y[:, 2] = (X[:, 2] - C[2, 0] * Y[:, 0] - C[2, 1] * Y[:, 1]) / C[2, 2]
+        return Y
+
+    # A's eigendecomposition, on first use: the full duals (``domain``, ``NKp``, ...), the ridge and
+    # the rank-deficient fallback of ``null_pinv`` need it; a period the slot relaxations certify
+    # does not (measured: eigh of the 60 x 60 A 0.87 ms against the QR of Hs^H 0.33 ms, load ~4)
+    @functools.cached_property
+    def _eig(self):
+        # x*(z) is solved in the eigenbasis of A (x = kron(V, I_3) x'): there the N A part is exactly
+        # zero on A's null space (Nt - N dimensions per slot), so a slot whose power rows are all
+        # inactive (mu -> 0) is factored at its own scale, not at eps ||N A|| (measured: x*(z) off by
+        # 1e-4 relative and phi above feasible objectives in the original basis)
+        sig, V = np.linalg.eigh(self.A)
+        sig = np.where(sig > 1e-12 * max(sig[-1], 1e-300), sig, 0.0)
+        return sig, V
+
+    @functools.cached_property
+    def sig(self):
+        return self._eig[0]
+
+    @functools.cached_property
+    def V(self):
+        return self._eig[1]
+
+    @functools.cached_property
+    def Vh(self):
+        return self._eig[1].conj().T
+
+    @functools.cached_property
+    def Nsig(self):
+        return self.d.N * self._eig[0]
+
+    @functools.cached_property
+    def null_qr(self):
+        """(Vn, Hp) from the complete QR of Hs^H = Q [R1; 0] when Hs has full row rank N < Nt (R1's
+        diagonal within 1e-6 of its largest, as ``_eig``'s eigenvalue cut at 1e-12): Vn = Q[:, N:] an
+        orthonormal basis of Hs's null space, Hp = Q[:, :N] R1^-H = Hs^+.  None otherwise (the callers
+        then use A's eigendecomposition).  Measured (60 x 50, load ~4): 0.33 ms against eigh's 0.87 ms."""
+        d = self.d
+        N, Nt = d.N, d.Nt
+        if N >= Nt:
+            return None
+        Q, R = sla.qr(d.Hs.conj().T, mode="full", check_finite=False)
+        dg = np.abs(np.diagonal(R))
+        if not dg.min() > 1e-6 * dg.max():
+            return None
+        Hp = sla.solve_triangular(R[:N], Q[:, :N].conj().T, lower=False, check_finite=False).conj().T
+        return Q[:, N:], Hp
 
     # the (3 Nt)-sized data of the full duals, built on first use (a period the slot relaxations
     # certify never needs them)
@@ -133,7 +180,7 @@ class SlotData:
     def objective(self, X, v, a) -> float:
         """Scaled P2-1 objective of (X, v, a) with the optimal W_perp (c_perp: see the docstring)."""
         d = self.d
-        Y = sla.solve_triangular(self.C, X.T, lower=True).T          # X C^-T
+        Y = self.cinv_t(X)                                          # X C^-T
         R = d.Hs @ Y - self.Ub.T
         Hv = d.Hs @ v
         return float(d.N * np.vdot(R, R).real + self.perp() + np.vdot(Hv, Hv).real + d.nu * a)
@@ -148,9 +195,12 @@ class SlotData:
         if getattr(self, "_wp", None) is None:
             d = self.d
             IP = np.eye(d.N) - self.Ub.T @ self.Ub
-            pos = self.sig > 0
-            if np.count_nonzero(pos) and self.sig[pos].min() > 1e-10 * self.sig.max():
-                # Hs^+ from A's eigendecomposition (already at hand; an SVD costs ~0.8 ms at N = 50):
+            qr = self.null_qr
+            pos = None if qr is not None else self.sig > 0
+            if qr is not None:
+                Hp = qr[1]
+            elif np.count_nonzero(pos) and self.sig[pos].min() > 1e-10 * self.sig.max():
+                # Hs^+ from A's eigendecomposition (an SVD costs ~0.8 ms at N = 50):
                 # measured within 1.1e-9 of pinv at cond(A) <= 1.7e7 (N = 256); W_perp radiates
                 # nothing either way and the objective sees the error squared
                 Hp = (self.V[:, pos] / self.sig[pos]) @ (self.Vh[pos] @ d.Hs.conj().T)
@@ -163,7 +213,7 @@ class SlotData:
 
     def W_of(self, X):
         """The scaled W (Nt x N) of the slot transmissions X: W us^T = X."""
-        Y = sla.solve_triangular(self.C, X.T, lower=True).T
+        Y = self.cinv_t(X)                                          # X C^-T
         return Y @ self.Ub + self.Wperp()
 
     def power(self, X, v):
@@ -176,7 +226,7 @@ class SlotData:
     def best_scale(self, X, v, a):
         """All rows are invariant under (X, v, a) -> (c X, c v, c^2 a): the c minimising f."""
         d = self.d
-        Y = sla.solve_triangular(self.C, X.T, lower=True).T
+        Y = self.cinv_t(X)                                          # X C^-T
         HY, Hv = d.Hs @ Y, d.Hs @ v
         den = d.N * np.vdot(HY, HY).real + np.vdot(Hv, Hv).real + d.nu * a
         cs = d.N * float(np.sum(self.Ub.T * HY).real) / den if den > 0 else 1.0

@@ -31,16 +31,22 @@ class SlotRelax:
         self.sd, self.perm, self.S = sd, [int(t) for t in perm], S
         usp = d.us[self.perm]
         self.Cp = np.linalg.cholesky(usp @ usp.T)
-        Ubp = sla.solve_triangular(self.Cp, usp, lower=True)
+        Ubp = sla.solve_triangular(self.Cp, usp, lower=True, check_finite=False)
         Msi = np.linalg.inv(usp[:S] @ usp[:S].T)
         Msi = 0.5 * (Msi + Msi.T)
         self.Msi = Msi
         self.G = d.N * (d.Hs.conj().T @ (usp[:S].T @ Msi))           # linear term (Nt x S)
-        pos = sd.sig > 0
-        # the free columns' minimisers: Hs^+ ub_j (min norm) + Vn c_j, Vn = Hs's null space
-        HsU = sd.Vh[pos] @ (d.Hs.conj().T @ Ubp[S:].T)
-        self.Yzf = sd.V[:, pos] @ (HsU / sd.sig[pos][:, None])        # (Nt, 3 - S)
-        self.Vn = sd.V[:, ~pos]
+        # the free columns' minimisers: Hs^+ ub_j (min norm) + Vn c_j, Vn = Hs's null space (from the QR of
+        # Hs^H when Hs has full row rank, else from A's eigendecomposition)
+        qr = sd.null_qr
+        if qr is not None:
+            self.Vn, Hp = qr
+            self.Yzf = Hp @ Ubp[S:].T                                  # (Nt, 3 - S)
+        else:
+            pos = sd.sig > 0
+            HsU = sd.Vh[pos] @ (d.Hs.conj().T @ Ubp[S:].T)
+            self.Yzf = sd.V[:, pos] @ (HsU / sd.sig[pos][:, None])
+            self.Vn = sd.V[:, ~pos]
         self.n = S * d.Nt
         # K = N kron(A, M_S^-1) + diag(mu) in the original basis: unlike the full problem, a kept slot has
         # active rows (the relaxation is only used when tight), so K stays well conditioned (measured:
@@ -50,12 +56,14 @@ class SlotRelax:
         # orig_basis=False (A's eigenbasis, as ``SlotData``) is kept as the cross-check of the tests
         self.orig = orig_basis
         if self.orig:
-            self.Kq = d.N * np.kron(sd.A, Msi).astype(complex)
+            self.Kq = d.N * (sd.A * Msi[0, 0]) if S == 1 else d.N * np.kron(sd.A, Msi)      # kron's rounding
             self.dn = np.diag_indices(self.n)
 
     def evaluate(self, mu):
         """x*(mu) of the relaxation's Lagrangian: X_S (Nt x S), p = |X_S|^2 (antenna-major) and the
-        Hessian of -phi (as ``SlotData.hessian`` with lam = 0)."""
+        Hessian of -phi (as ``SlotData.hessian`` with lam = 0).  In the original basis (the default) only
+        H's upper triangle is set (the lower one is unspecified: ``ipm._newton_step`` reads the upper
+        one only; a full copy would cost ~26 us an iteration at Nt = 60)."""
         sd, S = self.sd, self.S
         Nt = sd.d.Nt
         if np.min(mu) <= 0:
@@ -67,9 +75,12 @@ class SlotRelax:
             if info != 0:
                 return None
             x = _potrs_c(cK, self.G.reshape(-1), lower=False)[0]
-            Ki = _herm_upper(_potri(cK, lower=False, overwrite_c=False)[0])
-            return dict(x=x, XS=x.reshape(Nt, S), p=x.real ** 2 + x.imag ** 2,
-                        H=2 * np.real(x.conj()[:, None] * Ki * x[None, :]))
+            # the upper triangle of K^-1 (potri's lower one is unspecified): the Hessian's upper
+            # triangle, all ``simplex_ipm``'s Newton step reads
+            Ki = _potri(cK, lower=False, overwrite_c=True)[0]
+            Ki *= x[None, :]
+            Ki *= x.conj()[:, None]
+            return dict(x=x, XS=x.reshape(Nt, S), p=x.real ** 2 + x.imag ** 2, H=2 * Ki.real)
         if getattr(self, "NKp", None) is None:      # the eigenbasis data, on first use
             self.NKp = (sd.d.N * np.kron(np.diag(sd.sig), self.Msi)).astype(complex)
             self.gp = (sd.Vh @ self.G).reshape(-1)
@@ -99,7 +110,7 @@ class SlotRelax:
         th (k per free column)."""
         Cp, S, k = self.Cp, self.S, self.Vn.shape[1]
         Nt = XS.shape[0]
-        YS = sla.solve_triangular(Cp[:S, :S], XS.T, lower=True).T      # XS C_S^-T
+        YS = sla.solve_triangular(Cp[:S, :S], XS.T, lower=True, check_finite=False).T      # XS C_S^-T
         Y = np.concatenate([YS, self.Yzf + self.Vn @ th.reshape(3 - S, k).T], axis=1)
         Xp = Y @ Cp.T
         X = np.empty((Nt, 3), complex)
@@ -161,7 +172,11 @@ class SlotRelax:
                     gr = np.concatenate([gr, -np.concatenate([Lc.real, -Lc.imag], axis=1)])
                 Sm = (Bc.T * ((2.0 / a) * w[:P])[None, :]) @ B
                 Hm = np.empty((2 * n + 1, 2 * n + 1))
-                Hm[:2 * n, :2 * n] = np.block([[Sm.real, -Sm.imag], [Sm.imag, Sm.real]]) + (gr.T * w ** 2) @ gr
+                Hm[:2 * n, :2 * n] = (gr.T * w ** 2) @ gr
+                Hm[:n, :n] += Sm.real
+                Hm[:n, n:2 * n] -= Sm.imag
+                Hm[n:2 * n, :n] += Sm.imag
+                Hm[n:2 * n, n:2 * n] += Sm.real
                 ht = -(gr.T @ (w ** 2))
                 Hm[:2 * n, 2 * n] = ht
                 Hm[2 * n, :2 * n] = ht
@@ -253,7 +268,7 @@ def free_relaxed(sd: SlotData, deadline=None, tol=_TOL, order=_RELAX_ORDER, cloc
     dual value, a lower bound on the full problem), ``power_ok`` (the free slots' rows met: X is the
     SNR-free optimum within gap), ``snr_ok`` (every slot's SNR row met too), iterations, ``kept``."""
     d = sd.d
-    if int(np.count_nonzero(sd.sig == 0)) == 0:
+    if sd.null_qr is None and int(np.count_nonzero(sd.sig == 0)) == 0:
         return None                          # Hs without a null space: nothing to complete with
     zero = np.zeros(d.Nt, complex)
     by_norm = [int(t) for t in np.argsort(-np.linalg.norm(d.us, axis=1), kind="stable")]
