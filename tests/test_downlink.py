@@ -484,6 +484,22 @@ def test_p21_dual_point_with_an_invalid_bound_falls_back_to_sca(monkeypatch):
     assert p21_dual.p21_attempt(None, None, None, [1.0], info) is not None and info.method == "p21-dual"
 
 
+def test_max_step2_equals_max_step_all():
+    """ipm._max_step2 (the simplex Newton step's step to the boundary) is _max_step_all on (z, dz), (s, ds)
+    bit for bit: directions with and without negative entries, zeros, z = 0, wide magnitudes."""
+    from isac_ota.math.downlink import ipm
+    rng = np.random.default_rng(5)
+    for n in (1, 3, 60, 180):
+        for _ in range(300):
+            z = rng.random(n) * 10.0 ** rng.uniform(-12, 3, n)
+            s = rng.random(n) * 10.0 ** rng.uniform(-12, 3, n)
+            z[rng.random(n) < 0.05] = 0.0
+            dz = rng.standard_normal(n) * 10.0 ** rng.uniform(-9, 3, n) * (rng.random(n) < 0.7)
+            ds = rng.standard_normal(n) * 10.0 ** rng.uniform(-9, 3, n) * (rng.random(n) < 0.7)
+            for a, b in ((dz, ds), (np.abs(dz), ds), (dz, np.abs(ds)), (np.abs(dz), np.abs(ds))):
+                assert ipm._max_step2(z, a, s, b) == linalg._max_step_all((z, a), (s, b))
+
+
 def test_sym3_max_eig_matches_eigvalsh():
     # the W-domain test of the P2-1 dual runs on this closed form: it must equal LAPACK to rounding,
     # including zero multipliers and repeated eigenvalues

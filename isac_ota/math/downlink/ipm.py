@@ -56,15 +56,11 @@ def _newton_step(H: np.ndarray, rd: np.ndarray, z: np.ndarray, s: np.ndarray, E:
 
 
 def _max_step2(z: np.ndarray, dz: np.ndarray, s: np.ndarray, ds: np.ndarray) -> float:
-    """``_max_step_all((z, dz), (s, ds))`` without the concatenation (two calls a Newton step)."""
-    al = np.inf
-    m = dz < 0
-    if m.any():
-        al = float(np.min(z[m] / -dz[m]))
-    m = ds < 0
-    if m.any():
-        al = min(al, float(np.min(s[m] / -ds[m])))
-    return al
+    """``_max_step_all((z, dz), (s, ds))`` without the concatenation or the boolean gathers (two calls a
+    Newton step): -max(z_i / dz_i) over dz_i < 0 is min(z_i / -dz_i) exactly (negation is exact)."""
+    r = np.divide(z, dz, out=np.full(z.shape, -np.inf), where=dz < 0).max()
+    t = np.divide(s, ds, out=np.full(s.shape, -np.inf), where=ds < 0).max()
+    return -float(max(r, t))
 
 
 def _below_one(al: float) -> float:
@@ -95,7 +91,7 @@ def simplex_ipm(evaluate: Callable[[np.ndarray], dict | None], z: np.ndarray, ev
     it = 0
     interrupted = False
     for it in range(1, max_iter + 1):
-        ap = float(np.max(ev["p"]))
+        ap = float(ev["p"].max())
         gap = nu0 * ap - float(z @ ev["p"])
         if best is None or gap < best[3]:
             best = (ev[point], ap, z.copy(), gap)

@@ -66,7 +66,7 @@ class SlotRelax:
         one only; a full copy would cost ~26 us an iteration at Nt = 60)."""
         sd, S = self.sd, self.S
         Nt = sd.d.Nt
-        if np.min(mu) <= 0:
+        if mu.min() <= 0:
             return None
         if self.orig:
             K = self.Kq.copy()
@@ -146,6 +146,7 @@ class SlotRelax:
             sq = math.sqrt(q * a) * (1 + 1e-8)
             Lc = (ph.conj()[:, None] * np.einsum("m,smn->sn", bH, B.reshape(F, Nt, n))) / sq
             l0 = np.real(ph.conj() * rb) / sq
+            gr_snr = -np.concatenate([Lc.real, -Lc.imag], axis=1)      # the SNR rows' gradients (constant)
         th = np.zeros(n, complex)
 
         def rows(th):
@@ -156,7 +157,7 @@ class SlotRelax:
             return e, np.concatenate([gp, 1.0 - (l0 + np.real(Lc @ th))])
 
         e, g = rows(th)
-        best = (float(np.max(g)), th.copy())
+        best = (float(g.max()), th.copy())
         if best[0] > 0 and k:
             tau = best[0] + 0.1 * max(1.0, abs(best[0]))
             R = g.size
@@ -169,7 +170,7 @@ class SlotRelax:
                 ge = Bc * e[:, None]
                 gr = (2.0 / a) * np.concatenate([ge.real, ge.imag], axis=1)      # power rows' gradients
                 if snr_rows:
-                    gr = np.concatenate([gr, -np.concatenate([Lc.real, -Lc.imag], axis=1)])
+                    gr = np.concatenate([gr, gr_snr])
                 Sm = (Bc.T * ((2.0 / a) * w[:P])[None, :]) @ B
                 Hm = np.empty((2 * n + 1, 2 * n + 1))
                 Hm[:2 * n, :2 * n] = (gr.T * w ** 2) @ gr
@@ -180,8 +181,8 @@ class SlotRelax:
                 ht = -(gr.T @ (w ** 2))
                 Hm[:2 * n, 2 * n] = ht
                 Hm[2 * n, :2 * n] = ht
-                Hm[2 * n, 2 * n] = float(np.sum(w ** 2))
-                gv = np.concatenate([gr.T @ w, [tb - float(np.sum(w))]])
+                Hm[2 * n, 2 * n] = float((w ** 2).sum())
+                gv = np.concatenate([gr.T @ w, [tb - float(w.sum())]])
                 try:
                     step = -np.linalg.solve(Hm, gv)
                 except np.linalg.LinAlgError:
@@ -189,19 +190,19 @@ class SlotRelax:
                 dth = step[:n] + 1j * step[n:2 * n]
                 dtau = float(step[2 * n])
                 dec = float(-gv @ step)
-                F0 = tb * tau - float(np.sum(np.log(f)))
+                F0 = tb * tau - float(np.log(f).sum())
                 al = 1.0
                 for _ls in range(40):
                     thn, taun = th + al * dth, tau + al * dtau
                     en, gn = rows(thn)
                     fn = taun - gn
-                    if np.min(fn) > 0 and tb * taun - float(np.sum(np.log(fn))) <= F0 - 0.25 * al * dec:
+                    if fn.min() > 0 and tb * taun - float(np.log(fn).sum()) <= F0 - 0.25 * al * dec:
                         break
                     al *= 0.5
                 else:
                     break
                 th, tau, e, g = thn, taun, en, gn
-                gm = float(np.max(g))
+                gm = float(g.max())
                 if gm < best[0]:
                     best = (gm, th.copy())
                 if gm <= 0:
