@@ -375,6 +375,17 @@ def test_null_qr_matches_the_eigendecomposition_and_falls_back():
     assert np.max(sd2.power(r2.X, np.zeros(d2.Nt, complex))) <= r2.a * (1 + 1e-12)
     R = d2.Hs @ sd2.Wperp() - (np.eye(d2.N) - sd2.Ub.T @ sd2.Ub)
     assert sd2.perp() == pytest.approx(float(d2.N * np.vdot(R, R).real), rel=1e-12)
+    # ill-conditioned without a small pivot: Hs^H = Q K with K unit upper triangular, -c above the diagonal
+    # (R's diagonal all ones, cond(K) 8.3e3 at c = 3, 5.1e6 at c = 10): QR only below the ~1e6 the eigenvalue
+    # cut allows
+    Q = np.linalg.qr(np.random.default_rng(3).standard_normal((d.Nt, d.N)))[0]
+    for c, qr_ok in ((3.0, True), (10.0, False)):
+        K = np.eye(d.N) + np.triu(-c * np.ones((d.N, d.N)), 1)
+        H3 = (Q @ K).conj().T * np.abs(H).max()
+        d3 = problem.prepare(u, H3, G, SIGMA2, 1.0, 1.0, DownlinkConfig(power_form="per-slot"))
+        dg = np.abs(np.diagonal(np.linalg.qr(d3.Hs.conj().T)[1]))
+        assert dg.min() >= 0.99 * dg.max()               # R's diagonal alone would pass both
+        assert (slot.SlotData(d3).null_qr is not None) == qr_ok
 
 
 @pytest.mark.parametrize("S,orig", [(1, True), (1, False), (2, True), (2, False)])

@@ -136,19 +136,24 @@ class SlotData:
 
     @functools.cached_property
     def null_qr(self):
-        """(Vn, Hp) from the complete QR of Hs^H = Q [R1; 0] when Hs has full row rank N < Nt (R1's
-        diagonal within 1e-6 of its largest, as ``_eig``'s eigenvalue cut at 1e-12): Vn = Q[:, N:] an
-        orthonormal basis of Hs's null space, Hp = Q[:, :N] R1^-H = Hs^+.  None otherwise (the callers
-        then use A's eigendecomposition).  Measured (60 x 50, load ~4): 0.33 ms against eigh's 0.87 ms."""
+        """(Vn, Hp) from the complete QR of Hs^H = Q [R1; 0] when Hs is well conditioned, N < Nt: Vn =
+        Q[:, N:] an orthonormal basis of Hs's null space, Hp = Q[:, :N] R1^-H = Hs^+.  None otherwise (the
+        callers then use A's eigendecomposition).  "Well conditioned": LAPACK's estimate of R1's reciprocal
+        1-norm condition number above 1e-6 (trcon, ~26 us), i.e. cond(Hs) below ~1e6, the scale of
+        ``_eig``'s eigenvalue cut at 1e-12 (cond_2 and cond_1 differ by at most a factor N; R1's diagonal
+        alone, without pivoting, does not bound it).  Measured (60 x 50, load ~4): 0.33 ms against eigh's
+        0.87 ms."""
         d = self.d
         N, Nt = d.N, d.Nt
         if N >= Nt:
             return None
         Q, R = sla.qr(d.Hs.conj().T, mode="full", check_finite=False)
-        dg = np.abs(np.diagonal(R))
-        if not dg.min() > 1e-6 * dg.max():
+        R1 = R[:N]
+        trcon = sla.get_lapack_funcs("trcon", (R1,))
+        rcond, info = trcon(R1, norm="1", uplo="U", diag="N")
+        if info != 0 or not rcond > 1e-6:
             return None
-        Hp = sla.solve_triangular(R[:N], Q[:, :N].conj().T, lower=False, check_finite=False).conj().T
+        Hp = sla.solve_triangular(R1, Q[:, :N].conj().T, lower=False, check_finite=False).conj().T
         return Q[:, N:], Hp
 
     # the (3 Nt)-sized data of the full duals, built on first use (a period the slot relaxations
