@@ -330,6 +330,28 @@ def test_agent_failsafe_and_missing_samples():
     assert ag.stats["deadline_misses"] == 3 and ag.stats["failsafe"] == 2 * 1 and veh[1].holding
 
 
+def test_agent_takes_its_rows_of_a_downlink_batch():
+    """A UAV_RX_BATCH holding other agents' UAVs too (and not all of ours): each hosted UAV gets its own
+    row, u = Re{a z} + feed-forward with z = 0 where a sample was not received, and the batch's missing
+    UAV gets no control."""
+    sc = small()
+    ids = [1, 2, 3]
+    x0 = initial_state(sc)
+    veh = {n: IntegratorVehicle(x0[n], sc.swarm.dt) for n in ids}
+    ag = AgentCore(sc, "r", ids, veh, "agent-x")
+    ag.start(0.0)
+    uavs = np.array([0, 1, 3])                          # our UAV 2 absent, 0 another agent's
+    z = (np.arange(9).reshape(3, 3) + 1j * np.arange(12, 21).reshape(3, 3)).astype(np.complex64)
+    rec = np.array([[1, 1, 1], [1, 0, 1], [0, 1, 1]], bool)
+    scale = np.array([0.5, 2.0 - 1.0j, -1.0])
+    out = ag.on_frame(fr.UavRxBatch("r", 0, 0, "air", 0, "agent-x", uavs, np.where(rec, z, 0), scale, rec), 0.1)
+    assert [f for _, f in out if f.KIND == Kind.DIAG]                  # the period closed
+    for n, j in ((1, 1), (3, 2)):
+        want = np.real(scale * np.where(rec[j], z[j], 0).astype(complex)) + ag.ref.a[0][n]
+        assert np.array_equal(ag.last_u[n], want), n
+    assert ag.stats["controlled"] == 2 and ag.stats["dl_lost"] == 1 + 1 + 3
+
+
 def test_parse_ids():
     assert parse_ids("0-3,7", 10) == [0, 1, 2, 3, 7] and parse_ids("all", 3) == [0, 1, 2]
     with pytest.raises(ValueError):

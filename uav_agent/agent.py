@@ -66,6 +66,7 @@ class AgentCore:
         self.latency_ms: list[float] = []
         self.batch = bool(getattr(self.em, "batch", False))   # POSE_BATCH / UPLINK_BATCH out
         self._uav_arr = np.array(self.uavs, np.int64)
+        self._rows_cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
         self._pose_sent = -1   # the last period whose POSE went out
         # lockstep: the channel emulator's liveliness (uav_agent/main.py sets a callable, None = always up). While
         # the channel emulator is gone the agent holds its period instead of closing it on the phase timeout (so
@@ -175,22 +176,16 @@ class AgentCore:
     def _store(self, f) -> None:
         d = self.dl
         if f.KIND == Kind.UAV_RX_BATCH:   # the whole downlink of the period: self-contained
-            for j, n in enumerate(f.uavs):
-                i = self.idx.get(int(n))
-                if i is None:
-                    continue
-                rx = f.received[j] & ~d.have[i]
-                d.z[i, rx] = f.samples[j, rx]
-                d.have[i] |= rx
+            js, ii = self._rows(f.uavs)   # the batch's rows of our UAVs, and their rows here
+            rx = f.received[js] & ~d.have[ii]
+            d.z[ii] = np.where(rx, f.samples[js], d.z[ii])
+            d.have[ii] |= rx
             if d.a is None:
                 d.a = np.full(DL, np.nan, complex)
             d.a[:] = np.where(f.received.any(axis=0), f.scale, np.nan)
             d.air_closed = True
             d.expect = np.zeros_like(d.have)
-            for j, n in enumerate(f.uavs):
-                i = self.idx.get(int(n))
-                if i is not None:
-                    d.expect[i] = f.received[j]
+            d.expect[ii] = f.received[js]
             return
         if f.KIND == Kind.UAV_RX:
             i = self.idx.get(f.uav)
@@ -212,6 +207,20 @@ class AgentCore:
                 if i is not None:
                     expect[i, t] = False
             d.expect = expect
+
+    def _rows(self, uavs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(js, ii): the rows j of a batch's ``uavs`` (strictly increasing, validated) that are ours, and
+        their rows i in this agent's arrays; cached per roster (the channel emulator sends the same one
+        every period)."""
+        key = uavs.tobytes()
+        hit = self._rows_cache.get(key)
+        if hit is None:
+            pairs = [(j, self.idx[int(n)]) for j, n in enumerate(uavs) if int(n) in self.idx]
+            hit = (np.array([j for j, _ in pairs], np.intp), np.array([i for _, i in pairs], np.intp))
+            if len(self._rows_cache) > 64:   # rosters change only on a reconfiguration
+                self._rows_cache.clear()
+            self._rows_cache[key] = hit
+        return hit
 
     def on_frame(self, f, now: float) -> list:
         kind = f.KIND
@@ -268,13 +277,17 @@ class AgentCore:
         lost = int((~d.have).sum())
         self.stats["dl_lost"] += lost
         failsafe = 0
+        U = None
+        if a is not None:   # every hosted UAV's u = Re{a z} + feed-forward at once (row by row the same numbers)
+            aa = np.where(np.isnan(a), 0, a)  # a slot whose scaling never came gives no control
+            aa = aa.real if not np.any(aa.imag) else aa
+            U = ctl.uav_acceleration(d.z, aa) + self.ref.a[k][self._uav_arr]
+            got = d.have.any(axis=1).tolist()
         for i, n in enumerate(self.uavs):
             v = self.vehicles[n]
-            if a is not None and d.have[i].any():
+            if U is not None and got[i]:
                 self.stats["controlled"] += 1   # (UAV, period)s with control applied: 0 = the loop never closed
-                aa = np.where(np.isnan(a), 0, a)  # a slot whose scaling never came gives no control
-                aa = aa.real if not np.any(aa.imag) else aa
-                u = ctl.uav_acceleration(d.z[i], aa) + self.ref.a[k][n]
+                u = U[i]
                 self.last_control[n] = now
                 v.command_accel(u)
                 self.last_u[n] = u
