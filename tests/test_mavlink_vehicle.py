@@ -372,3 +372,32 @@ def test_cli_builds_server():
         assert srv.url == "tcp:127.0.0.1:5780"
     finally:
         srv.close()
+
+
+def test_repeated_hold_keeps_the_brake_without_resending(cleanup):
+    """An agent behind the schedule holds every period: a hold while braking sends nothing new (the
+    keep-alive still re-sends the zero-velocity setpoint at its rate), and a command resumes control."""
+    srv = server("udpin:127.0.0.1:0")
+    v = agent(srv, keepalive=0.2, settle_time=0.3)
+    cleanup += [srv, v]
+    v.start(timeout=20)
+
+    def setpoints():
+        return sum(m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" for m in list(srv.received))
+
+    v.hold()
+    assert wait_for(lambda: srv.model.target.vel is not None and srv.model.target.acc is None, 2.0)
+    n0, t0 = setpoints(), time.monotonic()
+    for _ in range(200):                       # 200 periods of a late agent within ~1 s
+        v.hold()
+        time.sleep(0.005)
+    time.sleep(0.1)
+    sent, elapsed = setpoints() - n0, time.monotonic() - t0
+    assert v.stats["holds_kept"] == 200
+    assert 1 <= sent <= elapsed / 0.2 + 2, (sent, elapsed)   # the keep-alive's re-sends only
+    assert np.allclose(srv.model.target.vel, 0.0)
+    v.command_accel([0.0, 0.5, 0.0])
+    assert wait_for(lambda: srv.model.target.acc is not None, 1.0)
+    v.hold()
+    assert v.stats["holds_kept"] == 200        # a hold after a command brakes again (sent)
+    assert wait_for(lambda: srv.model.target.acc is None, 1.0)

@@ -159,7 +159,7 @@ class MavlinkVehicle:
         self.accel_limit = None if self.opt.accel_limit is None else tuple(float(x) for x in self.opt.accel_limit)
         self.speed_limit = None if self.opt.speed_limit is None else tuple(float(x) for x in self.opt.speed_limit)
         self.stats = {"commands": 0, "clipped": 0, "clipped_accel": 0, "clipped_speed": 0,
-                      "stale_holds": 0, "velaccel_anchored": 0}
+                      "stale_holds": 0, "velaccel_anchored": 0, "holds_kept": 0}
         self._next_hb = 0.0                     # monotonic time of the next GCS heartbeat
         self._hub = mavhub.hub()                # the process's one MAVLink thread and selector
 
@@ -263,10 +263,17 @@ class MavlinkVehicle:
 
     def hold(self) -> None:
         """Brake: zero-velocity setpoint (ArduCopter/PX4 stop and hover), re-sent by the keep-alive."""
+        self._last_cmd = time.monotonic()
+        sp = self._setpoint
+        if self._holding and not self.opt.lockstep and sp is not None and sp[0] == TYPE_MASK_VEL \
+                and sp[2] is not None and not np.any(sp[2]):
+            # already braking: the same setpoint, which the keep-alive re-sends (0.1 s PX4, 0.5 s ArduPilot);
+            # an agent behind the schedule holds every period of its 50 UAVs, and each send cost ~40 us
+            self.stats["holds_kept"] += 1
+            return
         if not self._holding:
             self._progress(f"{self._who()}: HOLD (zero velocity)")
         self._holding = True
-        self._last_cmd = time.monotonic()
         self._v_ref = self._t_ref = None
         self._set_setpoint(TYPE_MASK_VEL, vel=np.zeros(3))
 
