@@ -73,6 +73,8 @@ def measure(n: int, seconds: float, profile: str, dt: float = 0.02) -> dict:
         if errs:
             raise RuntimeError(f"{len(errs)} vehicles failed to start: {errs[0]}")
         time.sleep(1.0)
+        from uav_agent.vehicles import mavhub
+        h0 = (mavhub.hub().wakeups, mavhub.hub().frames)
         c0, f0, w0 = cpu_s(), cpu_s(proc.pid), time.monotonic()
         k, nxt = 0, w0
         while time.monotonic() - w0 < seconds:
@@ -85,10 +87,12 @@ def measure(n: int, seconds: float, profile: str, dt: float = 0.02) -> dict:
             time.sleep(max(0.0, nxt - time.monotonic()))
         c1, f1, w1 = cpu_s(), cpu_s(proc.pid), time.monotonic()
         periods = (w1 - w0) / dt
+        h1 = (mavhub.hub().wakeups, mavhub.hub().frames)
         return {"agent_cpu_ms_per_period": 1000 * (c1 - c0) / periods,
                 "fleet_cpu_ms_per_period": 1000 * (f1 - f0) / periods,
                 "periods_commanded": k, "periods_wall": round(periods, 1),
-                "threads": threading.active_count(), "window_s": w1 - w0, "load": os.getloadavg()}
+                "threads": threading.active_count(), "window_s": w1 - w0, "load": os.getloadavg(),
+                "hub_per_s": [round((b - a) / (w1 - w0)) for a, b in zip(h0, h1)]}
     finally:
         for v in vs:
             v.close()
@@ -119,7 +123,8 @@ def main(argv=None) -> int:
           f"{r['agent_cpu_ms_per_period']:.2f} CPU ms per 20 ms period, fleet host "
           f"{r['fleet_cpu_ms_per_period']:.2f}, {r['threads']} threads, {r['periods_commanded']} of "
           f"{r['periods_wall']} periods commanded in {r['window_s']:.1f} s; load average "
-          f"{l0[0]:.1f} before, {r['load'][0]:.1f} after", flush=True)
+          f"{l0[0]:.1f} before, {r['load'][0]:.1f} after; the agent's hub per s: wake-ups, frames "
+          f"{r['hub_per_s']}", flush=True)
     return 0
 
 

@@ -89,3 +89,86 @@ def test_fleet_loop_serves_vehicles():
         for v in vs:
             v.close()
         loop.close()
+
+
+def _gcs_frames(n: int, kind: str = "setpoint") -> bytes:
+    from isac_ota.protocol.mavlink import mavlink
+
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    out = b""
+    for i in range(n):
+        if kind == "setpoint":
+            msg = mavlink.MAVLink_set_position_target_local_ned_message(
+                i, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, 0b110000111111, 0, 0, 0, 0, 0, 0, 0.5, -0.25, 0.0, 0, 0)
+        else:
+            msg = mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3)
+        out += msg.pack(mav)
+    return out
+
+
+def _client(srv):
+    import socket
+    import time
+
+    sock = socket.create_connection(srv.address)
+    t = time.monotonic()
+    while srv.conn.port is None and time.monotonic() - t < 5:     # accepted by the first pump
+        srv.pump()
+        time.sleep(0.01)
+    return sock
+
+
+def test_pump_reads_a_short_tcp_burst_in_one_recv():
+    """A TCP read shorter than asked is all the socket had: pump() handles it and does not recv again
+    (the second recv only heard EAGAIN, one syscall and exception per readable socket)."""
+    import time
+
+    from isac_ota.vehicle_sim.server import VehicleServer
+
+    srv = VehicleServer("tcpin:127.0.0.1:0", sysid=1)
+    srv.prepare()
+    sock = _client(srv)
+    try:
+        sock.sendall(_gcs_frames(20, "heartbeat") + _gcs_frames(30))
+        time.sleep(0.2)
+        calls = []
+        real = srv.conn.recv
+        srv.conn.recv = lambda n=None: calls.append(n) or real(n)
+        n0 = len(srv.received)
+        srv.pump()
+        assert len(srv.received) - n0 == 50                        # every message handled
+        assert calls == [65536]                                    # in one recv
+        srv.pump()                                                 # nothing left: one recv, nothing handled
+        assert len(srv.received) - n0 == 50 and len(calls) == 2
+    finally:
+        sock.close()
+        srv.close()
+
+
+def test_fleet_loop_handles_a_burst_longer_than_one_recv():
+    """More than one recv's worth (64 KiB) sent at once: every message is handled, in order (the loop
+    reads on while the reads come back full, then the next select reports what came after)."""
+    import threading
+    import time
+
+    from isac_ota.vehicle_sim.server import VehicleServer
+
+    srv = VehicleServer("tcpin:127.0.0.1:0", sysid=1)
+    srv.prepare()
+    sock = _client(srv)
+    loop = FleetLoop([srv]).start()
+    try:
+        n0 = len(srv.received)
+        burst = _gcs_frames(3000)                                  # ~150 KB of setpoints
+        assert len(burst) > 2 * 65536
+        th = threading.Thread(target=sock.sendall, args=(burst,))
+        th.start()
+        t = time.monotonic()
+        while len(srv.received) - n0 < 3000 and time.monotonic() - t < 20:
+            time.sleep(0.02)
+        th.join(5)
+        got = [m for m in srv.received[n0:] if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+        assert [m.time_boot_ms for m in got] == list(range(3000))
+    finally:
+        loop.close()
+        sock.close()

@@ -141,3 +141,43 @@ def test_batch_step_is_the_old_batch_step_bit_for_bit(profile):
         for m, o in zip(new, old):
             assert _state(m) == _state(o)
     assert batched > 2000 or profile == "px4"
+
+
+def test_batch_step_state_blocks_follow_replaced_states():
+    """The batch step keeps a fleet's states in shared arrays between calls (each model's p, v, a, r
+    are row views): a model whose state was replaced (a scalar step, a new position, a reset) or that
+    left or joined the group is gathered again, so trajectories stay the old batch step's bit for bit;
+    params equal in value but distinct objects still share a group."""
+    from isac_ota.vehicle_sim.fleetloop import step_batch
+
+    kw = {**vars(ModelParams.from_profile(BUILTIN["arducopter"])), "delay": 0.0}
+    rng = np.random.default_rng(7)
+    new = [PointMass(params=ModelParams(**kw)) for _ in range(10)]
+    old = [ref.PointMass(params=ref.ModelParams(**kw)) for _ in range(10)]
+    for m, o in zip(new, old):
+        m.armed = o.armed = True
+        m.p = np.array([rng.uniform(-9, 9), rng.uniform(-9, 9), -rng.uniform(10, 20)])
+        o.p = m.p.copy()
+    reused = 0
+    for k in range(400):
+        for j, (m, o) in enumerate(zip(new, old)):
+            if k == 0 or (k + j) % 9 == 0 or (j == 8 and k % 50 == 20):
+                acc = rng.uniform(-6, 6, 3).tolist()
+                m.set_target(acc=acc)
+                o.set_target(acc=acc)
+        if k % 37 == 5:                                   # a state replaced from outside
+            p = [rng.uniform(-9, 9), 0.5, -15.0]
+            new[3].p, old[3].p = np.array(p), np.array(p)
+        if k % 23 == 7:                                   # a scalar step of one model in between
+            new[6].step(0.003)
+            old[6].step(0.003)
+        if k % 50 == 10:                                  # one out of the group for a while (a position target)
+            new[8].set_target(pos=[0.0, 0.0, -12.0])
+            old[8].set_target(pos=[0.0, 0.0, -12.0])
+        p0 = new[0].p
+        assert step_batch(new, 0.005) >= 8
+        ref.step_batch(old, 0.005)
+        reused += new[0].p is p0
+        for m, o in zip(new, old):
+            assert _state(m) == _state(o)
+    assert reused > 300                                   # the arrays were kept between most calls

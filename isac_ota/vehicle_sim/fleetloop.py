@@ -39,15 +39,30 @@ def _eligible(m: PointMass, dt: float) -> bool:
     return m.p[2] + max(P.vel_max_down, 0.0) * dt < -0.05   # no ground contact within the step
 
 
+_KEYS: dict[int, tuple] = {}   # id(params) -> (params, its values): the group key, built once per parameter set
+                               # (ModelParams is frozen: its values cannot change under the cache)
+
+
 def step_batch(models: list[PointMass], dt: float) -> int:
     """Advance every model by dt; the eligible ones of a shared parameter set in one vectorised
     integration.  Returns how many were batched."""
     if dt <= 0 or not models:
         return 0
     groups: dict[tuple, list[PointMass]] = {}
+    keys = _KEYS
     for m in models:
         if _eligible(m, dt):
-            groups.setdefault(tuple(vars(m.params).values()), []).append(m)
+            P = m.params
+            pk = keys.get(id(P))
+            if pk is None or pk[0] is not P:
+                if len(keys) > 4096:
+                    keys.clear()
+                pk = keys[id(P)] = (P, tuple(vars(P).values()))
+            g = groups.get(pk[1])
+            if g is None:
+                groups[pk[1]] = [m]
+            else:
+                g.append(m)
         else:
             m.step(dt)
     batched = 0
@@ -64,10 +79,7 @@ def _integrate(group: list[PointMass], dt: float) -> None:
     P = group[0].params
     n = max(1, int(math.ceil(dt / P.substep - 1e-9)))
     h = dt / n
-    p = np.array([m.p for m in group])
-    v = np.array([m.v for m in group])
-    a = np.array([m.a for m in group])
-    r = np.array([m.r for m in group])
+    p, v, a, r = _state_arrays(group)
     acc = np.array([m.target.acc for m in group], dtype=float)
     # the commanded acceleration of an acceleration-only target is constant over the step
     nxy = np.hypot(acc[:, 0], acc[:, 1])
@@ -86,11 +98,10 @@ def _integrate(group: list[PointMass], dt: float) -> None:
             dn = np.hypot(d[:, 0], d[:, 1])
             step = P.jerk_max_xy * h
             f = np.where(dn <= step, 1.0, step / np.where(dn > 0, dn, 1.0))
-            r = r.copy()
             r[:, :2] += d[:, :2] * f[:, None]
             r[:, 2] += np.clip(d[:, 2], -P.jerk_max_z * h, P.jerk_max_z * h)
             x = r
-        a = a + (x - a) * k
+        a += (x - a) * k
         if P.plain:
             a_net = a - P.drag * v
         else:
@@ -98,7 +109,7 @@ def _integrate(group: list[PointMass], dt: float) -> None:
             a_net[:, :2] = P.gain * a[:, :2] - P.drag * v[:, :2]
             a_net[:, 2] = gz * a[:, 2] - dz * v[:, 2] - P.climb_bias
         v_free = v + a_net * h
-        v = v_free.copy()
+        v[:] = v_free
         vn = np.hypot(v[:, 0], v[:, 1])
         over = vn > P.vel_max_xy
         if over.any():
@@ -116,15 +127,39 @@ def _integrate(group: list[PointMass], dt: float) -> None:
                 for arr in (a, r):
                     same = zhit & (arr[:, 2] * v[:, 2] > 0)
                     arr[same, 2] = 0.0
-        p = p + v * h
-    # p, v, a, r are this call's own arrays (every substep made new ones): each model gets its rows as
-    # views (no copy: rows do not overlap, nothing else holds the arrays)
-    for m, pi, vi, ai, ri in zip(group, p, v, a, r):
-        m.p, m.v, m.a, m.r = pi, vi, ai, ri
+        p += v * h
+    # p, v, a, r were updated in place: every model's state is its row of them already
+    for m in group:
         t = m.t
         for _ in range(n):
             t += h
         m.t = t
+
+
+_BLOCKS: dict[tuple, tuple] = {}   # the ids of a group's models -> (p, v, a, r arrays, their row views)
+
+
+def _state_arrays(group: list[PointMass]) -> tuple:
+    """The group's states as (len(group), 3) arrays p, v, a, r, of which each model's ``p``, ``v``, ``a``,
+    ``r`` are the row views: the same arrays as the last call while the group is the same models and
+    none of their states was replaced since (a scalar step, a reset: a model then holds arrays of its
+    own), so a fleet that flies batched tick after tick is not gathered and scattered each tick."""
+    ids = tuple(map(id, group))
+    blk = _BLOCKS.get(ids)
+    if blk is not None:
+        rows = blk[4]
+        if all(m.p is rp and m.v is rv and m.a is ra and m.r is rr
+               for m, (rp, rv, ra, rr) in zip(group, rows)):
+            return blk[:4]
+    arrs = tuple(np.array([getattr(m, f) for m in group], dtype=float) for f in ("p", "v", "a", "r"))
+    rows = []
+    for i, m in enumerate(group):
+        m.p, m.v, m.a, m.r = (x[i] for x in arrs)
+        rows.append((m.p, m.v, m.a, m.r))
+    if len(_BLOCKS) > 64:
+        _BLOCKS.clear()
+    _BLOCKS[ids] = (*arrs, rows)
+    return arrs
 
 
 class FleetLoop:

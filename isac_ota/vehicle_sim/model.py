@@ -35,7 +35,7 @@ import numpy as np
 G = 9.80665
 
 
-@dataclass
+@dataclass(frozen=True)   # the fleet loop caches a parameter set's values by identity (fleetloop._KEYS)
 class ModelParams:
     tau: float = 0.3                 # first-order acceleration response time constant [s]
     drag: float = 0.0                # linear drag [1/s]

@@ -83,6 +83,7 @@ _LPN = mavlink.MAVLink_local_position_ned_message
 _LPN_ID, _LPN_EXTRA, _LPN_PACK = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, _LPN.crc_extra, _LPN.unpacker.pack
 _SETPOINT_ID = mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
 _RAW_LINKS = (mavutil.mavtcpin, mavutil.mavudp)    # links pump() reads itself (recv semantics known)
+_RECV_MAX = 65536                                  # bytes asked of one recv
 
 
 @dataclass
@@ -668,8 +669,9 @@ class VehicleServer:
                     self.handle(msg)
                 msg = c.recv_match(blocking=False)
             return
-        while True:                         # until the socket is empty, as the recv_match loop did
-            data = c.recv(65536)
+        stream = isinstance(c, mavutil.mavtcpin)
+        while True:                         # until the socket is empty (a short TCP read), as recv_match did
+            data = c.recv(_RECV_MAX)
             if not data:
                 return
             if c.first_byte:
@@ -679,6 +681,11 @@ class VehicleServer:
                     c.post_message(msg)
                 with self._lock:
                     self.handle(msg)
+            if stream and len(data) < _RECV_MAX:
+                # a TCP read shorter than asked took all the socket had: no second recv to hear EAGAIN
+                # (one syscall and one exception in pymavlink per readable socket, half of the fleet's
+                # recvs); bytes that come meanwhile keep the socket readable for the next select
+                return
 
     def _check_tcp_eof(self) -> None:
         """pymavlink's tcpin never notices a client that hung up: detect it so a new one can connect."""
