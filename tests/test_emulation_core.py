@@ -352,6 +352,32 @@ def test_agent_takes_its_rows_of_a_downlink_batch():
     assert ag.stats["controlled"] == 2 and ag.stats["dl_lost"] == 1 + 1 + 3
 
 
+def test_agent_control_per_uav_from_the_period_scalings():
+    """Each UAV's control is Re{a z} with the period's slot scalings a (a slot whose scaling never came
+    gives none; complex scalings kept complex) plus its reference feed-forward: computed once for the
+    process's UAVs, the same numbers as UAV by UAV."""
+    sc = small()
+    ids = parse_ids("0-3", 4)
+    x0 = initial_state(sc)
+    veh = {n: IntegratorVehicle(x0[n], sc.swarm.dt) for n in ids}
+    ag = AgentCore(sc, "r", ids, veh, "agent-0-3")
+    ag.start(0.0)
+    scal = {0: 0.8 + 0.0j, 2: 0.5 + 0.25j}              # slot 1: no sample, so no scaling, for anyone
+    z = {(n, t): complex(0.3 * n - 0.2 * t, 0.1 * t + 0.05 * n) for n in ids for t in (0, 2)}
+    for (n, t), zz in z.items():
+        if (n, t) != (3, 2):                                 # UAV 3 also misses slot 2
+            ag.on_frame(fr.UavRx("r", 0, t, "air", 0, zz, n, scal[t]), 0.1)
+    lost = tuple((n, 1) for n in ids) + ((3, 2),)
+    ag.on_frame(fr.Diag("r", 0, 0, "air", 0, phase_end=fr.PhaseEnd(Phase.DL, lost=lost, slots=(0, 1, 2))), 0.1)
+    assert ag.k == 1 and ag.stats["controlled"] == 4
+    a = np.array([scal[0], np.nan, scal[2]], dtype=complex)
+    aa = np.where(np.isnan(a), 0, a)
+    for n in ids:
+        zn = np.array([z[n, 0], 0.0, 0.0 if n == 3 else z[n, 2]])
+        want = ctl.uav_acceleration(zn, aa) + ag.ref.a[0][n]
+        assert veh[n]._u.ravel().tolist() == np.asarray(want, float).tolist(), n
+
+
 def test_parse_ids():
     assert parse_ids("0-3,7", 10) == [0, 1, 2, 3, 7] and parse_ids("all", 3) == [0, 1, 2]
     with pytest.raises(ValueError):

@@ -332,8 +332,9 @@ def test_accel_and_speed_clipping_counted(cleanup):
     # (unclipped: 2 m/s^2 for 4 s = 8 m/s)
     assert abs(v.state()[3]) < 1.5 + 0.7
     assert v.stats["clipped_speed"] > 50
-    with pytest.raises(ValueError):
-        v.command_accel([np.nan, 0, 0])
+    for bad in ([np.nan, 0, 0], [0, np.inf, 0], [0, 0, -np.inf]):     # any component (ENU or NED order)
+        with pytest.raises(ValueError, match="non-finite"), np.errstate(invalid="ignore"):
+            v.command_accel(bad)                           # (inf * 0 in the frame change: nan, no warning)
 
 
 def test_server_protocol_answers(cleanup):

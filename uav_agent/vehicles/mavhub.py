@@ -24,7 +24,7 @@ import struct
 import threading
 import time
 
-from isac_ota.protocol.mavlink import mavlink
+from isac_ota.protocol.mavlink import crc16, mavlink
 
 # HEARTBEAT, SYS_STATUS, PARAM_VALUE, LOCAL_POSITION_NED, COMMAND_ACK, STATUSTEXT: what _dispatch reads
 WANTED = frozenset({0, 1, 22, 32, 77, 253})
@@ -253,7 +253,7 @@ def local_position(frame) -> tuple | None:
     the field order is the wire order for this message."""
     plen = frame[1]
     body = bytes(frame[1:10 + plen])
-    if mavlink.x25crc(body + _LPN_EXTRA).crc != frame[10 + plen] | frame[11 + plen] << 8:
+    if crc16(body + _LPN_EXTRA) != frame[10 + plen] | frame[11 + plen] << 8:
         return None
     return _LPN_STRUCT.unpack(body[9:].ljust(_LPN_SIZE, b"\0")[:_LPN_SIZE])
 
@@ -268,7 +268,7 @@ def send_packed(link, msgid: int, crc_extra: int, payload: bytes) -> bool:
     payload = payload.rstrip(b"\0") or payload[:1]
     buf = _H2.pack(MAGIC_V2, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
                    msgid & 0xFFFF, msgid >> 16) + payload
-    buf += _CRC.pack(mavlink.x25crc(buf[1:] + bytes((crc_extra,))).crc)
+    buf += _CRC.pack(crc16(buf[1:] + bytes((crc_extra,))))      # x25crc's value, without its object
     link.write(buf)
     mav.seq = (mav.seq + 1) % 256
     mav.total_packets_sent += 1

@@ -27,6 +27,7 @@ ground (ArduCopter DISARM_DELAY) or leaves the mode before it is airborne.
 """
 from __future__ import annotations
 
+import math
 import sys
 import threading
 import time
@@ -228,7 +229,8 @@ class MavlinkVehicle:
     def _clip(self, a_ned: np.ndarray) -> np.ndarray:
         """The acceleration the vehicle can achieve: |a_xy| <= accel_limit[0], |a_z| <= accel_limit[1],
         and no component that would push beyond the speed limit; each clip is counted."""
-        if not np.all(np.isfinite(a_ned)):
+        x, y, z = a_ned.tolist()           # math.isfinite on 3 floats: 0.2 us; np.all(np.isfinite()) 3.6 us
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
             raise ValueError(f"non-finite acceleration command {a_ned}")
         out = a_ned
         if self.accel_limit is not None:
