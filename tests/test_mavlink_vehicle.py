@@ -402,3 +402,29 @@ def test_repeated_hold_keeps_the_brake_without_resending(cleanup):
     v.hold()
     assert v.stats["holds_kept"] == 200        # a hold after a command brakes again (sent)
     assert wait_for(lambda: srv.model.target.acc is None, 1.0)
+
+
+def test_the_same_command_again_is_not_resent(cleanup):
+    """A period without control sends every UAV the same feed-forward: a command equal to the target the
+    vehicle has goes no further (the keep-alive re-sends it at its rate), a different one goes out at once,
+    and a vehicle commanded the same all along is never taken for a stalled agent (no stale hold)."""
+    srv = server("udpin:127.0.0.1:0")
+    v = agent(srv, keepalive=0.2, settle_time=0.3, stale_after=0.3)
+    cleanup += [srv, v]
+    v.start(timeout=20)
+
+    def setpoints():
+        return sum(m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" for m in list(srv.received))
+
+    v.command_accel([0.0, 0.2, 0.0])
+    assert wait_for(lambda: srv.model.target.acc is not None and abs(srv.model.target.acc[0] - 0.2) < 1e-6, 2.0)
+    n0, t0 = setpoints(), time.monotonic()
+    for _ in range(150):                       # 150 periods of 5 ms, ~0.9 s, > stale_after
+        v.command_accel([0.0, 0.2, 0.0])
+        time.sleep(0.005)
+    sent, elapsed = setpoints() - n0, time.monotonic() - t0
+    assert v.stats["setpoints_kept"] == 150 and v.stats["stale_holds"] == 0
+    assert 1 <= sent <= elapsed / 0.2 + 2, (sent, elapsed)   # the keep-alive's re-sends only
+    v.command_accel([0.0, -0.1, 0.0])          # a new target: sent at once
+    assert wait_for(lambda: abs(srv.model.target.acc[0] + 0.1) < 1e-6, 1.0)
+    assert v.stats["setpoints_kept"] == 150

@@ -101,6 +101,16 @@ class MavlinkOptions:
     signing_key: bytes | None = None        # MAVLink 2 signing: everything sent is signed with it
 
 
+
+def _same_setpoint(a, b) -> bool:
+    """Whether two (type_mask, pos, vel, acc) setpoints ask for the same target (None: not set)."""
+    if a is None or b is None or a[0] != b[0]:
+        return False
+    for x, y in zip(a[1:], b[1:]):
+        if (x is None) != (y is None) or (x is not None and not np.array_equal(x, y)):
+            return False
+    return True
+
 class MavlinkVehicle:
     """A swarm vehicle behind a MAVLink link (implements uav_agent.vehicles.base.Vehicle).
 
@@ -160,7 +170,8 @@ class MavlinkVehicle:
         self.accel_limit = None if self.opt.accel_limit is None else tuple(float(x) for x in self.opt.accel_limit)
         self.speed_limit = None if self.opt.speed_limit is None else tuple(float(x) for x in self.opt.speed_limit)
         self.stats = {"commands": 0, "clipped": 0, "clipped_accel": 0, "clipped_speed": 0,
-                      "stale_holds": 0, "velaccel_anchored": 0, "holds_kept": 0}
+                      "stale_holds": 0, "velaccel_anchored": 0, "holds_kept": 0,
+                      "setpoints_kept": 0}
         self._next_hb = 0.0                     # monotonic time of the next GCS heartbeat
         self._hub = mavhub.hub()                # the process's one MAVLink thread and selector
 
@@ -648,7 +659,14 @@ class MavlinkVehicle:
 
     def _set_setpoint(self, mask: int, pos=None, vel=None, acc=None) -> None:
         with self._send_lock:
-            self._setpoint = (mask, pos, vel, acc)
+            new = (mask, pos, vel, acc)
+            if not self.opt.lockstep and _same_setpoint(self._setpoint, new):
+                # the target the autopilot already has (a period without control sends the same
+                # feed-forward to every UAV): the keep-alive re-sends it at its rate.  Sent anyway, these
+                # were 50 TCP sends at the period's end that made the next uplink late (issue 14)
+                self.stats["setpoints_kept"] += 1
+                return
+            self._setpoint = new
             self._send_setpoint()
         self._hub.due(self._due())             # wakes the hub only if it would sleep past it
 
