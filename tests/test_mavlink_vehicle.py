@@ -428,3 +428,34 @@ def test_the_same_command_again_is_not_resent(cleanup):
     v.command_accel([0.0, -0.1, 0.0])          # a new target: sent at once
     assert wait_for(lambda: abs(srv.model.target.acc[0] + 0.1) < 1e-6, 1.0)
     assert v.stats["setpoints_kept"] == 150
+
+
+def test_streams_keep_their_rate_when_the_loop_wakes_late():
+    """A streamed message (LOCAL_POSITION_NED at 50 Hz) keeps its average rate when every wake-up is up
+    to 40 % of an interval late (the next send is the next slot of a fixed grid), and a
+    long gap is followed by one send, not a burst."""
+    import random
+
+    srv = server("udpin:127.0.0.1:0")
+    try:
+        from pymavlink.dialects.v20 import common as mavlink
+
+        mid = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+        srv._intervals = {mid: 0.02}
+        srv._next_send = {mid: 0.0}
+        sent = []
+        srv._send_local_position = lambda: sent.append(srv._next_send[mid])
+        srv._send_heartbeat = lambda: None
+        rng = random.Random(1)
+        t = srv._t0
+        while t - srv._t0 < 10.0:              # 10 s of wake-ups, each late by 0-8 ms after its due time
+            due = srv._next_send[mid]
+            t = srv._t0 + due + rng.uniform(0.0, 0.008)
+            srv._periodic(t)
+        assert 498 <= len(sent) <= 502, len(sent)   # 50 Hz for 10 s, the first and last slots aside
+        n = len(sent)
+        srv._periodic(t + 0.2)                 # a 200 ms stall: one send, then the rate from there
+        srv._periodic(t + 0.2)
+        assert len(sent) == n + 1
+    finally:
+        srv.close()
