@@ -101,7 +101,6 @@ class MavlinkOptions:
     signing_key: bytes | None = None        # MAVLink 2 signing: everything sent is signed with it
 
 
-
 def _same_setpoint(a, b) -> bool:
     """Whether two (type_mask, pos, vel, acc) setpoints ask for the same target (None: not set)."""
     if a is None or b is None or a[0] != b[0]:
@@ -277,18 +276,13 @@ class MavlinkVehicle:
     def hold(self) -> None:
         """Brake: zero-velocity setpoint (ArduCopter/PX4 stop and hover), re-sent by the keep-alive."""
         self._last_cmd = time.monotonic()
-        sp = self._setpoint
-        if self._holding and not self.opt.lockstep and sp is not None and sp[0] == TYPE_MASK_VEL \
-                and sp[2] is not None and not np.any(sp[2]):
-            # already braking: the same setpoint, which the keep-alive re-sends (0.1 s PX4, 0.5 s ArduPilot);
-            # an agent behind the schedule holds every period of its 50 UAVs, and each send cost ~40 us
-            self.stats["holds_kept"] += 1
-            return
         if not self._holding:
             self._progress(f"{self._who()}: HOLD (zero velocity)")
         self._holding = True
         self._v_ref = self._t_ref = None
-        self._set_setpoint(TYPE_MASK_VEL, vel=np.zeros(3))
+        if not self._set_setpoint(TYPE_MASK_VEL, vel=np.zeros(3)):
+            # already braking (an agent behind the schedule holds every period): the keep-alive re-sends it
+            self.stats["holds_kept"] += 1
 
     def step(self, dt: float) -> None:
         """Lockstep: re-send the current setpoint, then MAV_CMD_USER_1(dt) and wait for its ACK.
@@ -657,18 +651,21 @@ class MavlinkVehicle:
         self._send(mavlink.MAVLink_heartbeat_message(
             mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE, 3))
 
-    def _set_setpoint(self, mask: int, pos=None, vel=None, acc=None) -> None:
+    def _set_setpoint(self, mask: int, pos=None, vel=None, acc=None) -> bool:
+        """Make this the vehicle's target and send it; False when it already was (real time: not sent)."""
         with self._send_lock:
             new = (mask, pos, vel, acc)
             if not self.opt.lockstep and _same_setpoint(self._setpoint, new):
                 # the target the autopilot already has (a period without control sends the same
-                # feed-forward to every UAV): the keep-alive re-sends it at its rate.  Sent anyway, these
-                # were 50 TCP sends at the period's end that made the next uplink late (issue 14)
+                # feed-forward to every UAV, a late agent holds every period): the keep-alive re-sends it
+                # at its rate.  Sent anyway, these were 50 TCP sends at the period's end that made the
+                # next uplink late (issue 14)
                 self.stats["setpoints_kept"] += 1
-                return
+                return False
             self._setpoint = new
             self._send_setpoint()
         self._hub.due(self._due())             # wakes the hub only if it would sleep past it
+        return True
 
     def _send_setpoint(self) -> None:
         with self._send_lock:
