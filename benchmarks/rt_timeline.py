@@ -16,6 +16,7 @@ from collections import defaultdict
 
 import numpy as np
 
+from isac_ota.config import EmulationConfig
 from isac_ota.mcaplog.read import LogReader
 from isac_ota.protocol.schema import Command, Kind
 
@@ -24,9 +25,11 @@ def role_of(sender: str) -> str:
     return sender.split("-")[0] if sender else "?"
 
 
-def timeline(path: str, dt: float = 0.02, skip: int = 20) -> dict:
+def frame_times(path: str, dt: float = 0.02) -> list:
+    """[(kind, role, period, send ms, recorder ms)] of every frame after the run's START, the times
+    relative to its period's start t0 + k dt (read once; both tables below come from it)."""
     t0 = None
-    rows: dict[tuple, list] = defaultdict(list)
+    out = []
     for m in LogReader(path):
         f = m.frame
         if f is None:
@@ -37,38 +40,32 @@ def timeline(path: str, dt: float = 0.02, skip: int = 20) -> dict:
         if t0 is None or f.KIND in (Kind.CONTROL, Kind.LOG):
             continue
         k = int(f.period)
-        if k < skip:
-            continue
         start = t0 + k * int(round(dt * 1e9))
-        rows[(f.KIND.name, role_of(f.sender))].append(((f.t_send_ns - start) / 1e6, (m.log_time_ns - start) / 1e6))
+        out.append((f.KIND.name, role_of(f.sender), k, (f.t_send_ns - start) / 1e6, (m.log_time_ns - start) / 1e6))
+    return out
+
+
+def timeline(rows: list, skip: int = 20) -> dict:
+    """Per (kind, role): p10 / p50 / p90 / max of the send and recorder times of periods >= skip."""
+    by: dict[tuple, list] = defaultdict(list)
+    for kind, role, k, send, recv in rows:
+        if k >= skip:
+            by[(kind, role)].append((send, recv))
     out = {}
-    for key, v in rows.items():
+    for key, v in by.items():
         a = np.array(v)
         out[key] = {"n": len(a), "send": np.percentile(a[:, 0], [10, 50, 90, 100]),
                     "recv": np.percentile(a[:, 1], [10, 50, 90, 100])}
     return out
 
 
-def chains(path: str, dt: float = 0.02, skip: int = 20) -> dict:
-    """Per period k, the first send time (ms after the period start) of each (kind, role) of period k."""
-    t0 = None
+def chains(rows: list, skip: int = 20) -> dict:
+    """Per period k >= skip, the first send time (ms after the period start) of each (kind, role) of period k."""
     per: dict[int, dict] = defaultdict(dict)
-    for m in LogReader(path):
-        f = m.frame
-        if f is None:
-            continue
-        if f.KIND == Kind.CONTROL and f.command == Command.START and f.config and "t0_ns" in f.config:
-            t0 = int(f.config["t0_ns"])
-            continue
-        if t0 is None or f.KIND in (Kind.CONTROL, Kind.LOG):
-            continue
-        k = int(f.period)
-        start = t0 + k * int(round(dt * 1e9))
-        key = (f.KIND.name, role_of(f.sender))
-        v = (f.t_send_ns - start) / 1e6
+    for kind, role, k, send, _ in rows:
         d = per[k]
-        if key not in d or v < d[key]:
-            d[key] = v
+        if (kind, role) not in d or send < d[(kind, role)]:
+            d[(kind, role)] = send
     return {k: v for k, v in per.items() if k >= skip}
 
 
@@ -96,13 +93,12 @@ def hop_table(per: dict) -> list:
     return out
 
 
-def print_hops(path: str, dt: float = 0.02, skip: int = 20) -> None:
-    per = chains(path, dt, skip)
+def print_hops(per: dict, dl_deadline_ms: float) -> None:
     print(f"\n{'hop':<40}{'n':>6}   p10 / p50 / p90 / p99 ms")
     for name, n, q in hop_table(per):
         print(f"{name:<40}{n:>6}   {q[0]:6.2f} {q[1]:6.2f} {q[2]:6.2f} {q[3]:6.2f}")
-    late = [k for k, d in per.items() if d.get(("DL_TX_BATCH", "bs"), 99) > 17.0 or ("DL_TX_BATCH", "bs") not in d]
-    print(f"periods with DL_TX after 17 ms or none: {len(late)} of {len(per)}")
+    late = [k for k, d in per.items() if d.get(("DL_TX_BATCH", "bs"), np.inf) > dl_deadline_ms]
+    print(f"periods with DL_TX after {dl_deadline_ms:g} ms or none: {len(late)} of {len(per)}")
 
 
 def main(argv=None) -> int:
@@ -111,13 +107,14 @@ def main(argv=None) -> int:
     p.add_argument("--dt", type=float, default=0.02)
     p.add_argument("--skip", type=int, default=20, help="periods skipped at the start")
     a = p.parse_args(argv)
-    tl = timeline(a.mcap, a.dt, a.skip)
+    rows = frame_times(a.mcap, a.dt)
+    tl = timeline(rows, a.skip)
     print(f"{'kind':<20}{'role':<10}{'n':>7}   send p10/p50/p90/max ms     recorder p10/p50/p90/max ms")
     for (kind, role), r in sorted(tl.items(), key=lambda kv: kv[1]["send"][1]):
         s, v = r["send"], r["recv"]
         print(f"{kind:<20}{role:<10}{r['n']:>7}   {s[0]:6.2f} {s[1]:6.2f} {s[2]:6.2f} {s[3]:7.2f}"
               f"   {v[0]:6.2f} {v[1]:6.2f} {v[2]:6.2f} {v[3]:7.2f}")
-    print_hops(a.mcap, a.dt, a.skip)
+    print_hops(chains(rows, a.skip), EmulationConfig().rt_dl_deadline * a.dt * 1e3)
     return 0
 
 
