@@ -652,3 +652,44 @@ def test_no_uplink_at_all_sends_the_sensing_beam_alone(form):
     assert np.all(sol.snr <= gamma * (1 + 1e-6))            # on the target: no more power than it needs
     assert np.allclose(np.abs(sol.v), np.abs(sol.v[0]))      # equal power on every antenna
     assert np.all(np.isfinite(sol.zeta(u, np.ones(3))))
+
+
+def test_slot_completion_takes_no_newton_step_past_the_deadline():
+    # an interrupted relaxation's completion ran its 25 Newton steps (3 ms) twice past the solver's
+    # budget (11 ms against 5 on closed-loop periods): with a deadline none starts after it
+    u, H, G = instance(6, 10, 0)
+    d = problem.prepare(u, H, G, SIGMA2, 1.0, 1.0, DownlinkConfig(power_form="per-slot"))
+    sd = slot.SlotData(d)
+    rl = slot_relax.SlotRelax(sd, [0, 1, 2], 1)
+    mu = np.full(rl.n, d.nu / rl.n)
+    XS = rl.evaluate(mu)["XS"]
+    X0 = rl.slots(XS, np.zeros(2 * rl.Vn.shape[1], complex))
+    a = 0.5 * float(np.max(np.abs(X0[:, 1:]) ** 2))        # the free rows violated at th = 0: Newton work
+
+    def counting():
+        calls = []
+        return calls, (lambda: calls.append(1) or 0.0)
+
+    calls, clk = counting()
+    X1, _, s1 = rl.complete(XS, a, deadline=1.0, clock=clk)      # the clock never reaches it
+    assert len(calls) >= 2 and s1 < float(np.max(np.abs(X0[:, 1:]) ** 2))
+    assert np.array_equal(X1, rl.complete(XS, a)[0])            # the deadline changes nothing before it
+    calls, clk = counting()
+    X2, _, _ = rl.complete(XS, a, deadline=-1.0, clock=clk)
+    assert len(calls) == 1 and np.array_equal(X2, X0)
+
+
+def test_per_slot_ridge_points_only_for_an_uncertified_period(monkeypatch):
+    # the deadline's fallback points cost ~2 ms of every real-time period when computed up front; a
+    # certified period does not need them
+    u, H, G = instance(10, 16, 3)
+    cfg = DownlinkConfig(power_form="per-slot")
+    gamma = 10 ** ((cap_db(u, G, cfg) - 30.0) / 10)
+    calls = []
+    ridge = slot.SlotData.ridge
+    monkeypatch.setattr(slot.SlotData, "ridge", lambda self, c: calls.append(c) or ridge(self, c))
+    sol = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg, deadline=time.perf_counter() + 100.0)
+    assert sol.status == "optimal" and sol.gap <= 1e-6 and calls == []
+    part = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg, deadline=time.perf_counter() - 1.0)
+    assert part.status == "time-limit" and len(calls) >= 1
+    check_feasible(part, u, gamma, "per-slot", tol=1e-9)

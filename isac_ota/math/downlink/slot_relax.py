@@ -117,7 +117,7 @@ class SlotRelax:
         X[:, self.perm] = Xp
         return X
 
-    def complete(self, XS, a, q=None, max_newton=25):
+    def complete(self, XS, a, q=None, max_newton=25, deadline=None, clock=time.perf_counter):
         """Null-space parts of the free columns (the objective does not see them) such that the free
         slots' power rows hold at a and, with ``q``, every slot's SNR row |b^H X_s|^2 >= q a (the kept
         slots' are fixed by XS; the free ones through the convex restriction Re(conj(e_s) b^H X_s) >=
@@ -125,7 +125,9 @@ class SlotRelax:
         g_i(th) <= tau  (rows normalised: |e_m|^2 / a - 1 and 1 - Re(.)/sqrt(q a)), stopping as soon as
         every row holds (or min tau > 0 is certain).  At most ``max_newton`` Newton steps: measured, every
         successful completion of the replayed periods (352, N = 10 / 50 / 256) took <= 5, failing ones
-        ran to the old bound of 80 (up to ~20 ms).  Returns (X, ok, smax): the full X, whether all the
+        ran to the old bound of 80 (up to ~20 ms).  With a ``deadline`` (real time) no Newton step starts
+        after it: a failing completion after an interrupted relaxation ran 25 steps, 3 ms, twice, past
+        the solver's budget (11 ms against 5 on closed-loop periods).  Returns (X, ok, smax): the full X, whether all the
         rows asked for hold, and the largest power row of the free slots."""
         d = self.sd.d
         Cp, Vn, S = self.Cp, self.Vn, self.S
@@ -165,6 +167,8 @@ class SlotRelax:
             Bc = B.conj()
             P = F * Nt
             for _ in range(max_newton):
+                if deadline is not None and clock() >= deadline:
+                    break
                 f = tau - g
                 w = 1.0 / f
                 ge = Bc * e[:, None]
@@ -288,10 +292,10 @@ def free_relaxed(sd: SlotData, deadline=None, tol=_TOL, order=_RELAX_ORDER, cloc
             continue
         XS, a, mu, gap_abs, it = res
         iters += it
-        X, ok_all, _ = rl.complete(XS, a, q=d.q)          # every row: power and SNR
+        X, ok_all, _ = rl.complete(XS, a, q=d.q, deadline=deadline, clock=clock)   # every row: power and SNR
         power_ok = ok_all
         if not ok_all:                                    # is the relaxation tight (power rows alone)?
-            X, power_ok, _ = rl.complete(XS, a)
+            X, power_ok, _ = rl.complete(XS, a, deadline=deadline, clock=clock)
         f = sd.objective(X, zero, a)
         z = np.zeros((d.Nt, 3))
         z[:, first] = mu.reshape(d.Nt, S)

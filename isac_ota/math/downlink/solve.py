@@ -15,7 +15,7 @@ from isac_ota.math.downlink.problem import (Run, _check_cap, _Data, prepare, rep
                                             p21_objective)
 from isac_ota.math.downlink.reference_cvxpy import cvxpy_p22_rows, cvxpy_p22, cvxpy_sca
 from isac_ota.math.downlink.result import (WARM_KEYS, DownlinkSolution, Method, SolveInfo, Status, WarmStart)
-from isac_ota.math.downlink.slot import ACCEPT, SlotData, _fits
+from isac_ota.math.downlink.slot import _SAFETY, ACCEPT, ITER_S, SlotData, _fits, _note_iter
 from isac_ota.math.downlink.starts import initial_point, _sca_starts
 
 
@@ -287,12 +287,25 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws: WarmStart | None, deadline, s
         X, v, a, hist, it, status = cvxpy_sca(sd, *start[:3], cfg.sca_tol, cfg.sca_max_iter)
         return done(X, v, a, hist, it, status, Method.SCA)
 
-    if deadline is not None:
-        # real time: cheap feasible points first (regularised zero forcing at uniform multipliers, ~0.1 ms
-        # each), so a period whose budget ends before the first interior-point iteration still sends a
-        # good precoder (the generic initial point is ~1e3 x the optimum's objective at N = 10, 20 dB)
+    ridge_key = ("ridge", d.Nt)
+    ridge_left = deadline is not None
+
+    def ridge_points():
+        # real time: cheap feasible points (regularised zero forcing at uniform multipliers, ~0.1 ms each,
+        # then steered or given the beam: ~0.5 ms each at Nt = 60), so a period whose budget
+        # ends before a certificate still sends a good precoder (the generic initial point is ~1e3 x the
+        # optimum's objective at N = 10, 20 dB).  Only for a period that ends uncertified: computed at
+        # the start, they took ~2.2 ms of every real-time period's CPU (median 4.7 -> 6.9 ms on 200
+        # closed-loop periods, N = 50, 20 dB) and most periods are certified
+        nonlocal ridge_left
+        if not ridge_left:
+            return
+        ridge_left = False
         c0 = d.nu / sd.P
-        for c in (0.1 * c0, c0, 10 * c0):
+        for c in (c0, 0.1 * c0, 10 * c0):          # c0 first: the others only while they fit
+            if c != c0 and not _fits(t_end, ridge_key, clock=clock):
+                break
+            t_r = clock()
             Xr = sd.ridge(c)
             if snr_ok(Xr, zero, float(np.max(sd.power(Xr, zero)))):
                 offer(*sd.best_scale(Xr, zero, float(np.max(sd.power(Xr, zero)))))
@@ -300,6 +313,15 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws: WarmStart | None, deadline, s
                 offer(*sd.steer(Xr, zero))
                 if options.slot_beam:
                     offer(*sd.beam_start(Xr))      # the beam on: no 23000x tail at 60 dB (docs/model.md)
+            _note_iter(ridge_key, clock() - t_r)
+
+    t_end = deadline
+    if deadline is not None:
+        if not _fits(deadline, ("relax", d.Nt), 3.0, clock=clock):
+            ridge_points()                         # no time for the solver's own points: these now
+        else:
+            # the solver's loops stop early enough for one ridge point to fit after them
+            deadline = deadline - _SAFETY * ITER_S.get(ridge_key, 0.0)
     # the slot relaxations first (Nt x Nt systems, ~10 iterations, for one kept slot): usually
     # tight, and then certified directly or, with an SNR row short, the start of P2-1's dual;
     # else the full 3 Nt dual
@@ -349,6 +371,7 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws: WarmStart | None, deadline, s
                 info.gap = inf.gap
                 return done(X, v, a, [sd.objective(X, v, a)], 1, Status.OPTIMAL, Method.P21_DUAL)
             p21_gap = inf.gap
+    ridge_points()
     X, v, a, f = best()
     if not _fits(deadline, sd.P, 3.0, clock=clock):      # an SCA step is a few interior-point iterations
         return done(X, v, a, [f], 0, Status.TIME_LIMIT, Method.TIME_LIMIT)
