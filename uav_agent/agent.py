@@ -68,6 +68,7 @@ class AgentCore:
         self._uav_arr = np.array(self.uavs, np.int64)
         self._rows_cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
         self._pose_sent = -1   # the last period whose POSE went out
+        self._states_now: np.ndarray | None = None   # states read by this _begin's POSE_BATCH
         # lockstep: the channel emulator's liveliness (uav_agent/main.py sets a callable, None = always up). While
         # the channel emulator is gone the agent holds its period instead of closing it on the phase timeout (so
         # the agents cannot run ahead of a restarted channel emulator); when it is back the period's POSE
@@ -116,6 +117,7 @@ class AgentCore:
         self.k = k
         out = []
         final = k >= self.K
+        self._states_now = None
         if self._pose_sent != k:   # realtime: usually sent already, right after the last apply
             out += self._poses(k, now)
         if final:
@@ -124,7 +126,8 @@ class AgentCore:
             return out
         base = self._start_time(k) if self.realtime else now
         if self.batch:   # all 6 slots of all hosted UAVs in one UPLINK_BATCH at the period start
-            out.append((max(now, base), self._uplink_batch(k)))
+            out.append((max(now, base), self._uplink_batch(k, self._states_now)))
+        self._states_now = None
         for n in ([] if self.batch else self.uavs):
             e = self.vehicles[n].state() - self.ref.x[k][n]
             s = ctl.uav_uplink_samples(self.sc, n, k, e, self.gamma)
@@ -161,16 +164,26 @@ class AgentCore:
     def _pose_batch(self, k: int) -> PoseBatch:
         kk = min(k, self.K)
         states = np.array([self.vehicles[n].state() for n in self.uavs], float)
+        # the uplink of the same _begin call reads these (not every vehicle a second time: 50 state() calls,
+        # ~0.7 ms, on the late agent's path to its uplink)
+        self._states_now = states
         refs = np.array([self.ref.x[kk][n] for n in self.uavs], float)
         us = [self.last_u[n] for n in self.uavs]
         controls = None if any(u is None for u in us) else np.array(us, float)
         return PoseBatch(self.run, k, 0, self.sender, 0, self._uav_arr, states, refs, controls)
 
-    def _uplink_batch(self, k: int) -> UplinkBatch:
-        s = self._ul_buf = np.empty((len(self.uavs), UL), ctl.WIRE)
-        for i, n in enumerate(self.uavs):
-            e = self.vehicles[n].state() - self.ref.x[k][n]
-            s[i] = ctl.uav_uplink_samples(self.sc, n, k, e, self.gamma)
+    def _uplink_batch(self, k: int, states: np.ndarray | None = None) -> UplinkBatch:
+        """Every hosted UAV's 6 samples (``ctl.uav_uplink_samples`` row by row; without observation noise
+        all rows at once, the same numbers); ``states``: read already in this call (by the POSE_BATCH)."""
+        if states is None:
+            states = np.array([self.vehicles[n].state() for n in self.uavs], float)
+        E = states - self.ref.x[k][self._uav_arr]
+        if self.sc.swarm.obs_noise_std > 0:
+            s = np.empty((len(self.uavs), UL), ctl.WIRE)
+            for i, n in enumerate(self.uavs):
+                s[i] = ctl.uav_uplink_samples(self.sc, n, k, E[i], self.gamma)
+        else:
+            s = ctl.wire(self.gamma * E)
         return UplinkBatch(self.run, k, 0, self.sender, 0, self._uav_arr, s)
 
     def _store(self, f) -> None:

@@ -101,14 +101,13 @@ class MavlinkOptions:
     signing_key: bytes | None = None        # MAVLink 2 signing: everything sent is signed with it
 
 
-def _same_setpoint(a, b) -> bool:
-    """Whether two (type_mask, pos, vel, acc) setpoints ask for the same target (None: not set)."""
-    if a is None or b is None or a[0] != b[0]:
-        return False
-    for x, y in zip(a[1:], b[1:]):
-        if (x is None) != (y is None) or (x is not None and not np.array_equal(x, y)):
-            return False
-    return True
+def _f3(x) -> tuple | None:
+    """A setpoint vector as a tuple of 3 floats (None: not set).  The command path works on plain floats:
+    on 3-vectors each numpy call costs 1-4 us, ~35 us a command with 50 commands a period (issue 14)."""
+    if x is None or type(x) is tuple:
+        return x
+    return tuple(np.asarray(x, dtype=float).reshape(3).tolist())
+
 
 class MavlinkVehicle:
     """A swarm vehicle behind a MAVLink link (implements uav_agent.vehicles.base.Vehicle).
@@ -159,8 +158,8 @@ class MavlinkVehicle:
         self._setpoint: tuple | None = None     # (type_mask, pos, vel, acc) NED
         self._last_sp_send = -1e9
         self._last_cmd = -1e9                   # monotonic time of the last command_accel / hold
-        self._v_ref: np.ndarray | None = None
-        self._a_prev: np.ndarray | None = None  # the acceleration commanded since _t_ref (velaccel)
+        self._v_ref: tuple | None = None        # NED, floats
+        self._a_prev: tuple | None = None       # the acceleration commanded since _t_ref (velaccel)
         self._t_ref: float | None = None
         self._vclock = 0.0                      # lockstep: vehicle time advanced by step() [s]
         self._pace_next: float | None = None
@@ -187,7 +186,8 @@ class MavlinkVehicle:
             return frames.local_ned_to_swarm_state(self._pos_ned, self._vel_ned, self.offset)
 
     def command_accel(self, a) -> None:
-        a_ned = self._clip(frames.enu_to_ned(np.asarray(a, dtype=float).reshape(3)))
+        e, n, u = np.asarray(a, dtype=float).reshape(3).tolist()
+        a_ned = self._clip((n, e, -u))         # ENU -> NED (frames.enu_to_ned)
         self.stats["commands"] += 1
         if self._holding:
             self._progress(f"{self._who()}: control resumed")
@@ -202,32 +202,33 @@ class MavlinkVehicle:
         """The vehicle's time: lockstep, the sum of the steps taken; otherwise the wall clock."""
         return self._vclock if self.opt.lockstep else time.monotonic()
 
-    def _velocity_reference(self, a_ned: np.ndarray) -> np.ndarray:
+    def _velocity_reference(self, a_ned: tuple) -> tuple:
         """velaccel: v_ref integrates the commanded accelerations over the time that actually elapsed
         between commands, anchored within ``velaccel_window`` of the measured velocity (anti-windup: a
         vehicle that cannot follow, saturated or speed-limited, is never asked for a velocity that runs
-        away from its own) and within the speed limit."""
+        away from its own) and within the speed limit.  NED, plain floats."""
         now = self._clock()
         with self._cv:
-            v_meas = self._vel_ned.copy() if self._vel_ned is not None else np.zeros(3)
+            mx, my, mz = self._vel_ned.tolist() if self._vel_ned is not None else (0.0, 0.0, 0.0)
         if self._v_ref is None or self._t_ref is None:
-            v_ref = v_meas
+            vx, vy, vz = mx, my, mz
         else:
-            elapsed = min(max(now - self._t_ref, 0.0), 5.0 * self.opt.control_period + 0.5)
-            v_ref = self._v_ref + self._a_prev * elapsed
-            d = v_ref - v_meas
+            el = min(max(now - self._t_ref, 0.0), 5.0 * self.opt.control_period + 0.5)
+            (px, py, pz), (ax, ay, az) = self._v_ref, self._a_prev
+            vx, vy, vz = px + ax * el, py + ay * el, pz + az * el
+            dx, dy, dz = vx - mx, vy - my, vz - mz
             w = self.opt.velaccel_window
-            n = float(np.linalg.norm(d))
+            n = math.sqrt(dx * dx + dy * dy + dz * dz)
             if n > w:
-                v_ref = v_meas + d * (w / n)
+                vx, vy, vz = mx + dx * (w / n), my + dy * (w / n), mz + dz * (w / n)
                 self.stats["velaccel_anchored"] += 1
         if self.speed_limit is not None:
             sxy, up, down = self.speed_limit
-            h = float(np.hypot(v_ref[0], v_ref[1]))
+            h = math.hypot(vx, vy)
             if h > sxy:
-                v_ref = v_ref.copy()
-                v_ref[:2] *= sxy / h
-            v_ref[2] = min(max(v_ref[2], -up), down)      # NED: negative = up
+                vx, vy = vx * (sxy / h), vy * (sxy / h)
+            vz = min(max(vz, -up), down)              # NED: negative = up
+        v_ref = (vx, vy, vz)
         self._v_ref, self._a_prev, self._t_ref = v_ref, a_ned, now
         return v_ref
 
@@ -236,42 +237,44 @@ class MavlinkVehicle:
         """Commands clipped so far (acceleration or speed limit)."""
         return self.stats["clipped"]
 
-    def _clip(self, a_ned: np.ndarray) -> np.ndarray:
-        """The acceleration the vehicle can achieve: |a_xy| <= accel_limit[0], |a_z| <= accel_limit[1],
-        and no component that would push beyond the speed limit; each clip is counted."""
-        x, y, z = a_ned.tolist()           # math.isfinite on 3 floats: 0.2 us; np.all(np.isfinite()) 3.6 us
+    def _clip(self, a_ned: tuple) -> tuple:
+        """The acceleration the vehicle can achieve (NED, 3 floats): |a_xy| <= accel_limit[0],
+        |a_z| <= accel_limit[1], and no component that would push beyond the speed limit; each clip is
+        counted."""
+        x, y, z = a_ned
         if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
-            raise ValueError(f"non-finite acceleration command {a_ned}")
-        out = a_ned
+            raise ValueError(f"non-finite acceleration command {list(a_ned)}")
+        changed = False
         if self.accel_limit is not None:
             axy, az = self.accel_limit
-            h = float(np.hypot(out[0], out[1]))
-            if h > axy * (1 + 1e-9) or abs(out[2]) > az * (1 + 1e-9):
-                out = out.copy()
+            h = math.hypot(x, y)
+            if h > axy * (1 + 1e-9) or abs(z) > az * (1 + 1e-9):
                 if h > axy:
-                    out[:2] *= axy / h
-                out[2] = min(max(out[2], -az), az)
+                    x, y = x * (axy / h), y * (axy / h)
+                z = min(max(z, -az), az)
                 self.stats["clipped_accel"] += 1
-        if self.speed_limit is not None and self._vel_ned is not None:
+                changed = True
+        v = self._vel_ned
+        if self.speed_limit is not None and v is not None:
             sxy, up, down = self.speed_limit
-            v = self._vel_ned
+            vx, vy, vz = v.tolist()
             clipped = False
-            h = float(np.hypot(v[0], v[1]))
+            h = math.hypot(vx, vy)
             if h >= sxy and h > 0:
-                along = (out[0] * v[0] + out[1] * v[1]) / h
+                along = (x * vx + y * vy) / h
                 if along > 0:            # pushing faster along the velocity: keep only the turn / brake
-                    out = out.copy()
-                    out[:2] -= along * v[:2] / h
+                    x, y = x - along * vx / h, y - along * vy / h
                     clipped = True
-            if (v[2] <= -up and out[2] < 0) or (v[2] >= down and out[2] > 0):
-                out = out.copy()
-                out[2] = 0.0
+            if (vz <= -up and z < 0) or (vz >= down and z > 0):
+                z = 0.0
                 clipped = True
             if clipped:
                 self.stats["clipped_speed"] += 1
-        if out is not a_ned:
-            self.stats["clipped"] += 1
-        return out
+                changed = True
+        if not changed:
+            return a_ned
+        self.stats["clipped"] += 1
+        return (x, y, z)
 
     def hold(self) -> None:
         """Brake: zero-velocity setpoint (ArduCopter/PX4 stop and hover), re-sent by the keep-alive."""
@@ -654,8 +657,8 @@ class MavlinkVehicle:
     def _set_setpoint(self, mask: int, pos=None, vel=None, acc=None) -> bool:
         """Make this the vehicle's target and send it; False when it already was (real time: not sent)."""
         with self._send_lock:
-            new = (mask, pos, vel, acc)
-            if not self.opt.lockstep and _same_setpoint(self._setpoint, new):
+            new = (mask, _f3(pos), _f3(vel), _f3(acc))
+            if not self.opt.lockstep and new == self._setpoint:
                 # the target the autopilot already has (a period without control sends the same
                 # feed-forward to every UAV, a late agent holds every period): the keep-alive re-sends it
                 # at its rate.  Sent anyway, these were 50 TCP sends at the period's end that made the
@@ -673,7 +676,7 @@ class MavlinkVehicle:
             if sp is None:
                 return
             mask, pos, vel, acc = sp
-            z = (0.0, 0.0, 0.0)
+            z = (0.0, 0.0, 0.0)               # a setpoint's vectors are float tuples (_f3)
             pos = z if pos is None else pos
             vel = z if vel is None else vel
             acc = z if acc is None else acc
@@ -684,8 +687,7 @@ class MavlinkVehicle:
             try:
                 # the bytes pymavlink would send, packed without a message object (mavhub.send_packed)
                 sent = mavhub.send_packed(link, mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED, SP_CRC_EXTRA,
-                                          SP_STRUCT.pack(ms, *map(float, pos), *map(float, vel),
-                                                         *map(float, acc), 0.0, 0.0, mask,
+                                          SP_STRUCT.pack(ms, *pos, *vel, *acc, 0.0, 0.0, mask,
                                                          self.sysid or 0, self.compid or 0,
                                                          mavlink.MAV_FRAME_LOCAL_NED))
             except Exception:
