@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from isac_ota import controller as ctl
-from isac_ota.math.channels import draw_channels
+from isac_ota.math.channels import draw_channels, draw_nlos
 from isac_ota.protocol.frames import (PERIOD_LOOKAHEAD, BsRx, BsRxBatch, ChannelState, Diag, Echo, PhaseEnd, UavRx,
                                       UavRxBatch)
 from isac_ota.protocol.schema import Kind, Phase
@@ -112,7 +112,9 @@ class ChannelEmulatorCore:
         self.owner: list | None = None         # the run's roster: UAV n -> the agent process hosting it
         self.stats = {"ul_lost_slots": 0, "ul_uav_lost": 0, "ul_missing": 0, "dl_lost": 0,
                       "late": 0, "periods_ul": 0, "periods_dl": 0, "dl_without_channel": 0,
-                      "rejected_window": 0, "rejected_roster": 0, "stale": 0}
+                      "rejected_window": 0, "rejected_roster": 0, "stale": 0, "drawn_ahead": 0}
+        self._ahead: dict[int, tuple] = {}     # period -> (NLoS part, uplink noise) drawn ahead (``idle``)
+        self._drawn = -1                       # the last period whose channels were drawn
 
     # -- run control --------------------------------------------------------------------------
     started = True   # the channel emulator reacts to frames from the start; START only sets the schedule
@@ -312,8 +314,10 @@ class ChannelEmulatorCore:
         for n, xyz in p.poses.items():
             pos[n] = xyz
         self.last_pos = pos
-        p.ch = draw_channels(self.sc, pos, p.k)
-        p.noise_ul = ctl.uplink_noise(self.sc, p.k)
+        nlos, noise = self._ahead.pop(p.k, (None, None))
+        p.ch = draw_channels(self.sc, pos, p.k, nlos=nlos)
+        p.noise_ul = ctl.uplink_noise(self.sc, p.k) if noise is None else noise
+        self._drawn = max(self._drawn, p.k)
         csi = ctl.channel_estimate(self.sc, p.ch, p.k)
         frame = ChannelState(self.run, p.k, 0, self.sender, 0, csi.H_ul, csi.H_dl, csi.G,
                              float(self.sc.channel.csi_error_std))
@@ -442,6 +446,21 @@ class ChannelEmulatorCore:
         return [(max(now, p.last_due), d)]
 
     # -- time ---------------------------------------------------------------------------------
+    def idle(self, now: float) -> None:
+        """Off the critical path (the loop calls it after this turn's frames went out, once the period's
+        downlink is done): the next period's position-free channel part (``draw_nlos``) and uplink noise, so that period's POSE -> CHANNEL_STATE
+        is the geometry alone (0.65 -> 0.22 ms at N = 50, 60 antennas; the same numbers either way)."""
+        k = self._drawn + 1
+        if k >= self.K or k in self._ahead or k < self.low:
+            return
+        cur = self.periods.get(k - 1)
+        if cur is not None and not cur.dl_done:
+            return   # not while this period's uplink and downlink are on (the BS solves then, on a 2-core host)
+        if len(self._ahead) > 4:               # periods that never came (a restart, a skip): forget them
+            self._ahead.clear()
+        self._ahead[k] = (draw_nlos(self.sc, self.N, k), ctl.uplink_noise(self.sc, k))
+        self.stats["drawn_ahead"] += 1
+
     def poll(self, now: float) -> list:
         out: list = []
         for k in sorted(self.periods):

@@ -693,3 +693,40 @@ def test_per_slot_ridge_points_only_for_an_uncertified_period(monkeypatch):
     part = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg, deadline=time.perf_counter() - 1.0)
     assert part.status == "time-limit" and len(calls) >= 1
     check_feasible(part, u, gamma, "per-slot", tol=1e-9)
+
+
+def test_per_slot_loops_leave_room_for_the_wrapup_of_an_uncertified_period(monkeypatch):
+    # what follows the loops of a time-limited period (ridge points, best candidate, mapping back) is
+    # measured, and the next solve's loops get the deadline minus it: DL_TX went out past its deadline
+    # in 391 of 3000 real-time periods when the loops used the whole budget
+    from isac_ota.math.downlink import solve as solve_mod
+
+    u, H, G = instance(10, 16, 3)
+    cfg = DownlinkConfig(power_form="per-slot")
+    gamma = 10 ** ((cap_db(u, G, cfg) - 30.0) / 10)
+    key = ("wrapup", 16)
+    monkeypatch.delitem(slot.ITER_S, key, raising=False)
+    part = dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg, deadline=time.perf_counter() - 1.0)
+    assert part.status == "time-limit" and slot.ITER_S.get(key, 0.0) > 0.0
+    seen = []
+    relaxed = solve_mod.slot_relax.free_relaxed
+    monkeypatch.setattr(solve_mod.slot_relax, "free_relaxed",
+                        lambda sd, deadline=None, clock=None: seen.append(deadline) or relaxed(sd, deadline=deadline,
+                                                                                               clock=clock))
+    monkeypatch.setitem(slot.ITER_S, key, 0.5)
+    t_dl = time.perf_counter() + 100.0
+    dl.solve_downlink(u, H, G, SIGMA2, gamma, 1.0, cfg, deadline=t_dl)
+    assert seen and seen[0] == pytest.approx(t_dl - slot._SAFETY * 0.5, abs=1e-9)
+
+
+def test_per_slot_full_dual_not_begun_on_a_zero_estimate(monkeypatch):
+    # the full 3 Nt dual never ran in this process: its first iteration is predicted from the relaxation's
+    # (x 27), not as free (a first evaluation of ~10 ms overran a 6 ms budget)
+    u, H, G = instance(10, 12, 11)
+    d = problem.prepare(u, H, G, SIGMA2, 10.0, 1.0, DownlinkConfig(power_form="per-slot"))
+    sd = slot.SlotData(d)
+    monkeypatch.delitem(slot.ITER_S, sd.P, raising=False)
+    monkeypatch.setitem(slot.ITER_S, ("relax", d.Nt), 1e-3)          # -> 27 ms for the full dual
+    assert slot_p22.free_ipm(sd, deadline=time.perf_counter() + 5e-3) is None
+    monkeypatch.setitem(slot.ITER_S, ("relax", d.Nt), 0.0)
+    assert slot_p22.free_ipm(sd, deadline=time.perf_counter() + 5e-3) is not None or sd.P in slot.ITER_S

@@ -140,6 +140,66 @@ def test_air_uplink_slots_equal_the_model():
     assert out[-1][1].extra == {}   # the end of the phase is typed, nothing left in the JSON
 
 
+def test_air_draws_the_next_periods_channels_ahead_with_the_same_numbers():
+    # idle(): the NLoS part and the uplink noise of the next period, off the critical path (once the
+    # current period's downlink is done); the period's BS_RX and CHANNEL_STATE are bit for bit those
+    # drawn at its POSE
+    sc = small()
+    outs = []
+    for ahead in (False, True):
+        air = ChannelEmulatorCore(sc, "r")
+        got = []
+        for k in range(2):
+            x, ref, tx, radar = _uplink_inputs(sc, k)
+            if ahead:
+                air.idle(0.0)
+            got.append(_feed_uplink(air, sc, k, x, ref, tx, radar))
+            if ahead:   # not while the period's downlink is open (the BS solves then)
+                n = air.stats["drawn_ahead"]
+                air.idle(0.0)
+                assert air.stats["drawn_ahead"] == n
+                air.periods[k].dl_done = True
+        outs.append((got, air.stats["drawn_ahead"]))
+    (plain, n0), (pre, n1) = outs
+    assert n0 == 0 and n1 == 2
+    for a, b in zip(plain, pre):
+        fa, fb = [f for _, f in a if f.KIND in (Kind.BS_RX, Kind.CHANNEL_STATE)], \
+                 [f for _, f in b if f.KIND in (Kind.BS_RX, Kind.CHANNEL_STATE)]
+        assert len(fa) == len(fb) == 7
+        for u, v in zip(fa, fb):
+            assert u.KIND == v.KIND
+            arrs = ("samples",) if u.KIND == Kind.BS_RX else ("h_ul", "h_dl", "g")
+            assert all(np.array_equal(getattr(u, n), getattr(v, n)) for n in arrs)
+
+
+def test_channels_from_a_part_drawn_ahead_equal_the_path_sum():
+    # draw_channels = LoS from the geometry + the period's NLoS part (draw_nlos) scaled by the path loss:
+    # the sum over all paths of channel_matrix (to rounding), and the same bits with the part given
+    from isac_ota.math import channels as C
+
+    for over in ({}, {"channel.downlink_nlos": "reciprocal"}, {"channel.downlink_nlos": "printed"},
+                 {"channel.nlos": "static"}, {"channel.paths": 1}):
+        sc = small(**over)
+        x = initial_state(sc)[:, :3]
+        ch = C.draw_channels(sc, x, 3)
+        again = C.draw_channels(sc, x, 3, nlos=C.draw_nlos(sc, x.shape[0], 3))
+        assert np.array_equal(ch.H_ul, again.H_ul) and np.array_equal(ch.H_dl, again.H_dl)
+        c = sc.channel
+        args = (x, c.bs_position, c.paths, c.c0, c.eta_los, c.eta_nlos)
+        dp = 0 if c.nlos == "static" else 3
+        ul = C.draw_links(*args, C.stream(sc.seed, "channel_ul", dp), c.angle_convention)
+        H_ul = C.channel_matrix(ul, sc.bs.antennas_rx)
+        assert np.abs(ch.H_ul - H_ul).max() <= 1e-14 * np.abs(H_ul).max()
+        if c.downlink_nlos != "reciprocal":
+            rng = C.stream(sc.seed, "channel_dl", dp)
+            nl = (C.LinkDraw(C.crandn(rng, (x.shape[0], c.paths - 1)), ul.theta[:, 1:])
+                  if c.downlink_nlos == "printed" and c.paths > 1 else None)
+            H_dl = C.channel_matrix(C.draw_links(*args, rng, c.angle_convention, nlos=nl), sc.bs.antennas_tx).T
+            assert np.abs(ch.H_dl - H_dl).max() <= 1e-14 * np.abs(H_dl).max()
+    with pytest.raises(ValueError, match="NLoS part"):
+        C.draw_channels(sc, x, 3, nlos=C.draw_nlos(small(**{"channel.paths": 4}), x.shape[0] + 1, 3))
+
+
 def test_air_slot_loss_latency_and_timeout():
     sc = small(**{"emulation.ul_loss": 0.5, "emulation.latency_ms": 3.0, "emulation.phase_timeout_s": 1.0})
     x, ref, tx, radar = _uplink_inputs(sc, 0)

@@ -167,3 +167,31 @@ def test_latency_report_splits_transport_from_inbox_wait():
         assert 10.0 <= rep["wait_max_ms"] <= 13.0
     finally:
         bus.close()
+
+
+def test_idle_work_runs_after_the_turns_frames_are_sent_and_never_stops_the_loop():
+    # ProcessLoop calls core.idle(now) after each turn's flush (the channel emulator draws the next period's
+    # channels there): the frames a turn produced are already out when it runs; a failing idle is counted
+    bus = FakeBus()
+
+    class IdleCore(ChainCore):
+        def __init__(self, bus, n):
+            super().__init__(bus, n)
+            self.seen_sent: list = []
+
+        def on_frame(self, f, now):
+            super().on_frame(f, now)
+            return [(now, types.SimpleNamespace(KIND=Kind.DIAG, period=f.period, t_send_ns=0))]
+
+        def idle(self, now):
+            self.seen_sent.append(len(bus.sent))
+            if len(self.seen_sent) == 1:
+                raise RuntimeError("boom")
+
+    core = IdleCore(bus, 2 * ProcessLoop.MAX_ROUNDS + 3)   # at least three turns
+    loop = ProcessLoop(bus, core, idle_exit_s=0.0)
+    bus.inbox.put(pose(0))
+    assert run_loop(loop) == 0 and loop.stopped_by == "STOP"
+    assert core.seen_sent and core.seen_sent[0] >= 1        # the first turn's DIAG went out before idle
+    assert len(core.seen_sent) >= 3 and core.seen_sent == sorted(core.seen_sent)   # on after the failure
+    assert loop.errors == 1

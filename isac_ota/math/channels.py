@@ -112,28 +112,65 @@ class Channels:
     alpha: float
 
 
-def draw_channels(scenario, positions: np.ndarray, period: int) -> Channels:
-    """The channels of period ``period`` from the UAVs' current positions (block fading).
+@dataclass(frozen=True)
+class NlosPart:
+    """What a period's channels take from the random draw alone, not from where the UAVs are (block
+    fading): every link's NLoS paths as a unit-gain array response, sum_{l>=1} g_{n,l} psi(theta_{n,l}, M)
+    with g ~ CN(0, 1) (the path loss scales column n by sqrt(C0 d_n^-eta_NLoS / (L-1))); ul (Nr, n),
+    dl (Nt, n) (None: the reciprocal downlink); both None with L = 1 (LoS only).  The channel emulator
+    draws it for the next period off the critical path (``draw_nlos``), so a POSE costs the geometry."""
+    ul: np.ndarray | None
+    dl: np.ndarray | None
+
+
+def draw_nlos(scenario, n: int, period: int) -> NlosPart:
+    """The NLoS part of period ``period``'s channels for n UAVs (deterministic in (seed, period); period
+    0's with ``channel.nlos = 'static'``)."""
+    ch, bs = scenario.channel, scenario.bs
+    if ch.paths <= 1:
+        return NlosPart(None, None)
+    draw_period = 0 if ch.nlos == "static" else period
+    unit, ang = unit_nlos(n, ch.paths, stream(scenario.seed, "channel_ul", draw_period), ch.angle_convention)
+    ul = channel_matrix(LinkDraw(unit, ang), bs.antennas_rx)
+    if ch.downlink_nlos == "reciprocal":
+        return NlosPart(ul, None)
+    rng = stream(scenario.seed, "channel_dl", draw_period)
+    if ch.downlink_nlos == "printed":        # new gains on the uplink's angles
+        unit_dl, ang_dl = crandn(rng, (n, ch.paths - 1)), ang
+    else:
+        unit_dl, ang_dl = unit_nlos(n, ch.paths, rng, ch.angle_convention)
+    return NlosPart(ul, channel_matrix(LinkDraw(unit_dl, ang_dl), bs.antennas_tx))
+
+
+def draw_channels(scenario, positions: np.ndarray, period: int, nlos: NlosPart | None = None) -> Channels:
+    """The channels of period ``period`` from the UAVs' current positions (block fading): the LoS
+    path from the geometry, plus the period's NLoS part (``draw_nlos``, or ``nlos`` drawn ahead)
+    scaled by each link's NLoS path loss.
 
     Deterministic in (scenario.seed, period); with ``channel.nlos = 'static'`` the NLoS draws
     are those of period 0 for the whole run (LoS still follows the positions)."""
     ch, bs, radar = scenario.channel, scenario.bs, scenario.radar
     Nr, Nt = bs.antennas_rx, bs.antennas_tx
-    n = positions.shape[0]
-    draw_period = 0 if ch.nlos == "static" else period
-    args = (positions, ch.bs_position, ch.paths, ch.c0, ch.eta_los, ch.eta_nlos)
-    ul = draw_links(*args, stream(scenario.seed, "channel_ul", draw_period), ch.angle_convention)
-    H_ul = channel_matrix(ul, Nr)
+    pts = np.atleast_2d(positions)
+    n = pts.shape[0]
+    if nlos is None:
+        nlos = draw_nlos(scenario, n, period)
+    for part, M in ((nlos.ul, Nr), (nlos.dl, Nt)):
+        if part is not None and part.shape != (M, n):
+            raise ValueError(f"NLoS part of shape {part.shape} for {n} UAVs and {M} antennas")
+    d = distance(pts, ch.bs_position)
+    los = LinkDraw(np.sqrt(ch.c0 * d ** (-ch.eta_los))[:, None].astype(complex), azimuth(pts, ch.bs_position)[:, None])
+    s = np.sqrt(ch.c0 * d ** (-ch.eta_nlos) / max(ch.paths - 1, 1))
+    H_ul = channel_matrix(los, Nr)
+    if nlos.ul is not None:
+        H_ul += nlos.ul * s
     if ch.downlink_nlos == "reciprocal":
         H_dl = H_ul.T.copy()
     else:
-        rng = stream(scenario.seed, "channel_dl", draw_period)
-        if ch.downlink_nlos == "printed" and ch.paths > 1:
-            unit = crandn(rng, (n, ch.paths - 1))
-            dl = draw_links(*args, rng, ch.angle_convention, nlos=LinkDraw(unit, ul.theta[:, 1:]))
-        else:
-            dl = draw_links(*args, rng, ch.angle_convention)
-        H_dl = np.ascontiguousarray(channel_matrix(dl, Nt).T)
+        H_t = channel_matrix(los, Nt)
+        if nlos.dl is not None:
+            H_t += nlos.dl * s
+        H_dl = np.ascontiguousarray(H_t.T)
     beta = echo_gain(radar.object_position, ch.bs_position, ch.c0, ch.eta_los, radar.rcs_factor, radar.beta_mode)
     alpha = float(azimuth(np.asarray(radar.object_position, float), ch.bs_position)[0])
     return Channels(H_ul, H_dl, radar_response(beta, alpha, Nr, Nt), beta, alpha)

@@ -70,7 +70,8 @@ class ProcessLoop:
     ``t0_ns`` for the realtime schedule), STOP (exit), CONFIG (``on_config(dict)``).
 
     ``core`` provides start(now, t0, config), on_frame(f, now), poll(now), next_deadline(), done
-    (config: the START's, e.g. the roster and, for a late joiner, the period ``k`` the run is at).
+    (config: the START's, e.g. the roster and, for a late joiner, the period ``k`` the run is at) and,
+    optionally, idle(now): work off the critical path, run after each turn's frames are sent.
     The loop exits on STOP, on SIGTERM/SIGINT, or ``idle_exit_s`` after the core is done
     without a STOP (so an orphaned process never lingers)."""
 
@@ -167,6 +168,7 @@ class ProcessLoop:
         t_begin = time.time()
         done_at = None
         next_parent_check = t_begin + 1.0
+        idle = getattr(self.core, "idle", None)   # optional: work off the critical path (ChannelEmulatorCore.idle)
         tm = self.timing
         self._ask_start(time.time())   # a late joiner (a restarted role) gets the run's START now
         next_ask = t_begin + 2.0
@@ -207,6 +209,13 @@ class ProcessLoop:
             c2 = time.perf_counter()
             tm.add("poll", c1 - c0, now)
             tm.add("flush", c2 - c1, now)
+            if idle is not None:   # the core's work off the critical path, after this turn's frames are out
+                try:
+                    idle(now)
+                except Exception:   # noqa: BLE001 - counted and logged; the loop goes on
+                    self.errors += 1
+                    log.exception("idle work failed")
+                tm.add("idle", time.perf_counter() - c2, now)
             if self.core.done and not self.heap:
                 done_at = done_at or now
                 if now - done_at > self.idle_exit_s:

@@ -36,7 +36,13 @@ def _fits(deadline, P, n_iter: float = 1.0, clock=time.perf_counter) -> bool:
     """True when ``n_iter`` more iterations (of the estimated cost for this size) end before ``deadline``."""
     if deadline is None:
         return True
-    return clock() + _SAFETY * n_iter * ITER_S.get(P, 0.0) <= deadline
+    est = ITER_S.get(P)
+    if est is None:
+        # the full 3 Nt dual not run yet in this process (most periods end in a slot relaxation): its
+        # first iteration costs ~27 of the Nt-sized relaxation's ((3 Nt)^3 against Nt^3; measured ~30 at
+        # Nt = 60), not 0 (a first evaluation of ~10 ms overran a 6 ms budget)
+        est = 27.0 * ITER_S.get(("relax", P // 3), 0.0) if isinstance(P, int) else 0.0
+    return clock() + _SAFETY * n_iter * est <= deadline
 
 
 class SlotBudget(Budget):

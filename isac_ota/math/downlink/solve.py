@@ -316,12 +316,16 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws: WarmStart | None, deadline, s
             _note_iter(ridge_key, clock() - t_r)
 
     t_end = deadline
+    # real time, an uncertified period: what follows the loops (the ridge points, the best candidate, the
+    # mapping back) has its own running estimate, so the loops stop early enough for it: measured in
+    # the default real-time stack, solves given ~3 ms ended ~5.5 ms after their start (p50; 391 of
+    # 3000 periods' DL_TX past the deadline)
+    wrap_key = ("wrapup", d.Nt)
     if deadline is not None:
         if not _fits(deadline, ("relax", d.Nt), 3.0, clock=clock):
             ridge_points()                         # no time for the solver's own points: these now
         else:
-            # the solver's loops stop early enough for one ridge point to fit after them
-            deadline = deadline - _SAFETY * ITER_S.get(ridge_key, 0.0)
+            deadline = deadline - _SAFETY * max(ITER_S.get(wrap_key, 0.0), ITER_S.get(ridge_key, 0.0))
     # the slot relaxations first (Nt x Nt systems, ~10 iterations, for one kept slot): usually
     # tight, and then certified directly or, with an SNR row short, the start of P2-1's dual;
     # else the full 3 Nt dual
@@ -371,10 +375,14 @@ def _solve_per_slot(d: _Data, cfg, G, t_start, ws: WarmStart | None, deadline, s
                 info.gap = inf.gap
                 return done(X, v, a, [sd.objective(X, v, a)], 1, Status.OPTIMAL, Method.P21_DUAL)
             p21_gap = inf.gap
+    t_wrap = clock()
     ridge_points()
     X, v, a, f = best()
     if not _fits(deadline, sd.P, 3.0, clock=clock):      # an SCA step is a few interior-point iterations
-        return done(X, v, a, [f], 0, Status.TIME_LIMIT, Method.TIME_LIMIT)
+        out = done(X, v, a, [f], 0, Status.TIME_LIMIT, Method.TIME_LIMIT)
+        if t_end is not None:
+            _note_iter(wrap_key, clock() - t_wrap)
+        return out
     if beam[0] is not None and not p21_gap <= _NEAR_CERTIFIED:
         # the SCA from the beam start (v on): from a point with v = 0 it stays at v = 0, from P2-1's
         # uncertified point (gap ~0.5) it ended in a worse local optimum on 9 of 20 replayed 50 dB
