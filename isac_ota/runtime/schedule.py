@@ -13,7 +13,7 @@ BS stops waiting     ``rt_bs_deadline dt``                        the BS (missin
 solver stops         ``(rt_dl_deadline - rt_solve_margin) dt``    the BS's downlink solver
 DL_TX deadline       ``rt_dl_deadline dt``                        the BS (a later one is a miss)
 downlink closes      ``(rt_dl_deadline + rt_apply) dt / 2``       the channel emulator
-control applied      ``rt_apply dt``                              agents
+control applied      when complete, at the latest ``rt_apply dt`` agents
 echo window ends     ``dt`` (the next period's start)             the BS's downlink sensing
 ===================  ==========================================  =========================
 
