@@ -23,6 +23,11 @@ process (fleet, agent, air, BS, recorder, launcher, probe), from the run's own p
 
     python benchmarks/realtime_swarm.py --case full --uavs 50 --periods 3000 [--before REV]
 
+``speed_unit_ms`` is the machine's speed around each run (a fixed pure-Python unit's median CPU time
+before and after it, averaged; larger = slower).  The same code's figures spread widely on this VM
+(58-1360 BS misses of 3000 within an hour), so ``--repeat R`` runs each tree R times, alternating, and
+the table shows every run's figure.
+
 Last recorded figures: benchmarks/realtime_swarm_results.txt (table) and .json (every run).
 """
 from __future__ import annotations
@@ -43,7 +48,7 @@ ROWS = ["deadline_misses", "deadline_misses_bs", "bs_misses_not_stall", "bs_miss
         "bs_misses_pct_no_stall20", "platform_stalls_gt20ms",
         "deadline_misses_agents", "skipped_bs", "lost_slots",
         "dl_lost_samples", "late_frames_air", "period_latency_ms_p50", "period_latency_ms_p99",
-        "bs_solve_ms", "downlink_time_limited", "run_cpu_share", "exit_ok"]
+        "bs_solve_ms", "downlink_time_limited", "run_cpu_share", "speed_unit_ms", "exit_ok"]
 
 
 def cpu_group(name: str) -> str:
@@ -58,6 +63,29 @@ def probe(seconds: float) -> dict:
     s = stats(run_probe(seconds), seconds)
     return {"seconds": seconds, "late_wakeups_gt5ms_per_s": s["stalls_gt5ms_per_s"],
             "late_wakeups_gt20ms": s["stalls_gt20ms"], "worst_ms": s["worst_ms"]}
+
+
+def speed_unit_ms(seconds: float = 1.5) -> float:
+    """The machine's speed now: the median thread-CPU time of a fixed pure-Python work unit, repeated for
+    ``seconds``, beside each run.  On this 2-vCPU VM a 3e6-iteration loop took 0.31-0.47 s in
+    consecutive runs on the idle machine (12:50 UTC, 2026-12-22), and real-time runs of the same code
+    gave 58-1360 BS misses of 3000 within the hour; this unit, taken idle before and after each run,
+    read 5.2-5.4 ms for runs with 670 and 1360 misses alike: it does not explain the spread (the
+    slowdown shows under load: the same code's CPU ms a period rose from 31.3 to 33.6-35.9)."""
+    import statistics
+
+    def unit() -> float:
+        c = time.thread_time()
+        x = 0
+        for i in range(100_000):
+            x += i * i
+        return 1e3 * (time.thread_time() - c)
+
+    t_end = time.perf_counter() + seconds
+    v = [unit()]
+    while time.perf_counter() < t_end:
+        v.append(unit())
+    return round(statistics.median(v), 3)
 
 
 def main(argv=None) -> int:
@@ -78,6 +106,9 @@ def main(argv=None) -> int:
                    help="run 'after' on HEAD plus the working tree's changes except these comma-separated "
                         "paths (e.g. a file someone else is editing)")
     p.add_argument("--probe-s", type=float, default=5.0, help="platform probe length (0: none)")
+    p.add_argument("--repeat", type=int, default=1,
+                   help="run each tree this many times, alternating before / after (the machine's speed drifts: "
+                        "one run says little; the table shows every run's figure)")
     p.add_argument("--save", metavar="FILE.json", help="write every figure to this JSON file")
     p.add_argument("--json", action="store_true")
     p.add_argument("--keep-mcap", metavar="DIR", help="--case full: keep each run's MCAP log in DIR "
@@ -91,14 +122,18 @@ def main(argv=None) -> int:
     results = []
     if args.case == "full":
         args.downlinks, args.vehicle = "default", "builtin"
+    if args.repeat < 1:
+        p.error("--repeat must be >= 1")
     for n in [int(x) for x in args.uavs.split(",")]:
         for dl in args.downlinks.split(","):
-            for label, tree in trees:
-                r = run_one(args, n, dl, tree, extra)
-                r.update({"tree": label, "rev": args.before if label == "before" else "worktree"})
-                results.append(r)
-                print(f"  {label:<6} N={n:<3} {dl:<5} misses {r['deadline_misses']} lost {r['lost_slots']} "
-                      f"p50 {r['period_latency_ms_p50']} p99 {r['period_latency_ms_p99']}", file=sys.stderr)
+            for rep in range(args.repeat):
+                for label, tree in trees:
+                    r = run_one(args, n, dl, tree, extra)
+                    r.update({"tree": label, "rev": args.before if label == "before" else "worktree", "rep": rep})
+                    results.append(r)
+                    print(f"  {label:<6} N={n:<3} {dl:<5} misses {r['deadline_misses']} lost {r['lost_slots']} "
+                          f"p50 {r['period_latency_ms_p50']} p99 {r['period_latency_ms_p99']} "
+                          f"speed unit {r['speed_unit_ms']} ms", file=sys.stderr)
     out = {"platform": plat, "periods": args.periods, "dt_ms": 1e3 * args.dt, "cpus": os.cpu_count(),
            "vehicle": args.vehicle, "case": args.case, "load_before": os.getloadavg(), "runs": results,
            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
@@ -139,16 +174,22 @@ def print_table(out: dict, labels: list) -> None:
           + (f"  platform: {pl['late_wakeups_gt5ms_per_s']}/s idle wake-ups >5 ms late, "
              f"{pl['late_wakeups_gt20ms']} >20 ms, worst {pl['worst_ms']} ms in {pl['seconds']:.0f} s" if pl else ""))
     cols = sorted({(r["uavs"], r["downlink"]) for r in out["runs"]}, key=lambda c: (c[0], c[1] != "ideal"))
-    head = f"{'':<34}" + "".join(f"{f'N={n} {dl}':>{14 * len(labels)}}" for n, dl in cols)
-    print(head)
-    print(f"{'':<34}" + "".join(f"{lab:>14}" for _ in cols for lab in labels))
-    by = {(r["uavs"], r["downlink"], r["tree"]): r for r in out["runs"]}
+    by: dict = {}
+    for r in out["runs"]:
+        by.setdefault((r["uavs"], r["downlink"], r["tree"]), []).append(r)
+
+    def cell(rs, get) -> str:   # every repeat's figure, '/'-joined
+        vals = [get(r) for r in rs] or [None]
+        return "/".join(str(round(v, 2) if isinstance(v, float) else ("" if v is None else v)) for v in vals)
+
+    w = 14 * max((len(v) for v in by.values()), default=1)
+    print(f"{'':<34}" + "".join(f"{f'N={n} {dl}':>{w * len(labels)}}" for n, dl in cols))
+    print(f"{'':<34}" + "".join(f"{lab:>{w}}" for _ in cols for lab in labels))
     for k in ROWS:
         line = f"{k:<34}"
         for n, dl in cols:
             for lab in labels:
-                v = by.get((n, dl, lab), {}).get(k)
-                line += f"{(round(v, 2) if isinstance(v, float) else v)!s:>14}"
+                line += f"{cell(by.get((n, dl, lab), []), lambda r: r.get(k)):>{w}}"
         print(line)
     if any(r.get("cpu_ms") for r in out["runs"]):
         print("CPU ms per period (utime + stime from period 0 to the last POSE, per period; the capacity is "
@@ -157,8 +198,7 @@ def print_table(out: dict, labels: list) -> None:
             line = f"  {g:<32}"
             for n, dl in cols:
                 for lab in labels:
-                    v = (by.get((n, dl, lab), {}).get("cpu_ms") or {}).get(g)
-                    line += f"{'' if v is None else round(v, 2)!s:>14}"
+                    line += f"{cell(by.get((n, dl, lab), []), lambda r: (r.get('cpu_ms') or {}).get(g)):>{w}}"
             print(line)
 
 
@@ -176,11 +216,16 @@ def run_one(args, n: int, dl: str, tree: str, extra) -> dict:
                "--vehicle", args.vehicle, *extra]
     env = dict(os.environ)
     env["PYTHONPATH"] = tree + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    speed0 = speed_unit_ms()
     t0 = time.time()
     load0 = os.getloadavg()
     r = subprocess.run(cmd, cwd=tree, capture_output=True, text=True, env=env)
+    t_wall = round(time.time() - t0, 1)
+    load1 = os.getloadavg()
+    speed1 = speed_unit_ms()
     res = {"uavs": n, "downlink": dl, "periods": args.periods, "dt_ms": 1e3 * args.dt, "exit_ok": False,
-           "total_wall_s": round(time.time() - t0, 1), "load_before": load0, "load_after": os.getloadavg()}
+           "total_wall_s": t_wall, "load_before": load0, "load_after": load1,
+           "speed_unit_ms": round(0.5 * (speed0 + speed1), 3), "speed_unit_ms_before_after": [speed0, speed1]}
     if mcap:
         res["mcap_bytes"] = os.path.getsize(mcap) if os.path.exists(mcap) else None
         if os.path.exists(mcap) and getattr(args, "keep_mcap", None):
