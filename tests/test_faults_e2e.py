@@ -421,8 +421,12 @@ def test_sigstop_of_a_role_mid_run(tmp_path, role, clock):
         assert hi - lo >= 100 and len(in_freeze) >= 0.8 * (hi - lo), (lo, hi, len(in_freeze))
     elif role == "agent":     # lockstep: the channel emulator closes each uplink without it at its phase timeout;
         # the BS and the other agents wait for that close (no deadline of theirs runs out), so the
-        # freeze is the frozen agent's missing uplink (2 UAVs x 6 slots a period), nothing more
-        assert summary["air"]["ul_missing"] >= 12 * 3 and not in_freeze, (summary["air"], sorted(missed))
+        # freeze is the frozen agent's missing uplink (2 UAVs x 6 slots a period) and, after SIGCONT, its own
+        # period the channel emulator closed without it (caught up: one agent miss, at the freeze's start,
+        # which the launcher's 0.2 s freeze check places in or just before [lo, hi)), nothing more
+        assert summary["air"]["ul_missing"] >= 12 * 3, summary["air"]
+        assert summary["deadline_misses_bs"] == 0 and summary["deadline_misses"] <= 1, sorted(missed)
+        assert all(k <= lo for k in in_freeze), (lo, sorted(missed))
         assert summary["air"]["dl_without_channel"] == 0 and summary["periods_with_control"] == summary["periods"]
     elif role == "bs":        # lockstep: the channel emulator closes each downlink without the BS's DL_TX at its phase
         # timeout; its 'dl' marker tells the agents nothing came (no control that period, no timeout of
