@@ -248,7 +248,7 @@ class ChannelEmulatorCore:
                     res += self._downlink(p, DlSlot(t, f.samples[:, t], complex(f.scale[t])), now)
             # the agents' samples before the BS's echoes (same due time: the loop sends in list order): the
             # agents apply at rt_apply, on the period's critical path; the echo is sensed by the period's end
-            out += [o for o in res if o[1].KIND != Kind.ECHO] + [o for o in res if o[1].KIND == Kind.ECHO]
+            out += sorted(res, key=lambda o: o[1].KIND == Kind.ECHO)   # stable: otherwise in order
         elif kind == Kind.UPLINK_TX:
             if p.ul_done or p.ul_closed[f.slot] or not 0 <= f.uav < self.N:
                 self.stats["late"] += 1

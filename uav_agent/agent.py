@@ -68,7 +68,6 @@ class AgentCore:
         self._uav_arr = np.array(self.uavs, np.int64)
         self._rows_cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
         self._pose_sent = -1   # the last period whose POSE went out
-        self._states_now: np.ndarray | None = None   # states read by this _begin's POSE_BATCH
         # lockstep: the channel emulator's liveliness (uav_agent/main.py sets a callable, None = always up). While
         # the channel emulator is gone the agent holds its period instead of closing it on the phase timeout (so
         # the agents cannot run ahead of a restarted channel emulator); when it is back the period's POSE
@@ -117,17 +116,17 @@ class AgentCore:
         self.k = k
         out = []
         final = k >= self.K
-        self._states_now = None
+        states = None   # read once for this call's POSE_BATCH and UPLINK_BATCH (50 state() calls, ~0.7 ms)
         if self._pose_sent != k:   # realtime: usually sent already, right after the last apply
-            out += self._poses(k, now)
+            states = self._states() if self.batch else None
+            out += self._poses(k, now, states)
         if final:
             self.dl = None
             self.done = True
             return out
         base = self._start_time(k) if self.realtime else now
         if self.batch:   # all 6 slots of all hosted UAVs in one UPLINK_BATCH at the period start
-            out.append((max(now, base), self._uplink_batch(k, self._states_now)))
-        self._states_now = None
+            out.append((max(now, base), self._uplink_batch(k, states)))
         for n in ([] if self.batch else self.uavs):
             e = self.vehicles[n].state() - self.ref.x[k][n]
             s = ctl.uav_uplink_samples(self.sc, n, k, e, self.gamma)
@@ -140,10 +139,10 @@ class AgentCore:
             self._store(f)
         return out + self._try_apply(now)
 
-    def _poses(self, k: int, now: float) -> list:
+    def _poses(self, k: int, now: float, states: np.ndarray | None = None) -> list:
         self._pose_sent = k
         if self.batch:   # one POSE_BATCH for all hosted UAVs
-            return [(now, self._pose_batch(k))]
+            return [(now, self._pose_batch(k, states))]
         out = []
         for n in self.uavs:
             x = self.vehicles[n].state()
@@ -161,12 +160,12 @@ class AgentCore:
         # another agent was missing, so every agent lost the period.  Ours guards a silent channel emulator only.
         return self.dl.opened + 3 * self.em.phase_timeout_s
 
-    def _pose_batch(self, k: int) -> PoseBatch:
+    def _states(self) -> np.ndarray:
+        return np.array([self.vehicles[n].state() for n in self.uavs], float)
+
+    def _pose_batch(self, k: int, states: np.ndarray | None = None) -> PoseBatch:
         kk = min(k, self.K)
-        states = np.array([self.vehicles[n].state() for n in self.uavs], float)
-        # the uplink of the same _begin call reads these (not every vehicle a second time: 50 state() calls,
-        # ~0.7 ms, on the late agent's path to its uplink)
-        self._states_now = states
+        states = self._states() if states is None else states
         refs = np.array([self.ref.x[kk][n] for n in self.uavs], float)
         us = [self.last_u[n] for n in self.uavs]
         controls = None if any(u is None for u in us) else np.array(us, float)
@@ -176,7 +175,7 @@ class AgentCore:
         """Every hosted UAV's 6 samples (``ctl.uav_uplink_samples`` row by row; without observation noise
         all rows at once, the same numbers); ``states``: read already in this call (by the POSE_BATCH)."""
         if states is None:
-            states = np.array([self.vehicles[n].state() for n in self.uavs], float)
+            states = self._states()
         E = states - self.ref.x[k][self._uav_arr]
         if self.sc.swarm.obs_noise_std > 0:
             s = np.empty((len(self.uavs), UL), ctl.WIRE)
