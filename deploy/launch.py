@@ -34,6 +34,7 @@ from isac_ota.constants import pin_blas_threads
 from isac_ota.runtime.role import endpoint_list
 from isac_ota.runtime.scenario_args import add_scenario_arguments, scenario_from_args
 from isac_ota.summary import RunSummary, link_counts, print_summary, sensing_error
+from isac_ota.recorder.run import FOXGLOVE_HZ, positive_rate
 
 
 def add_arguments(p):
@@ -72,6 +73,9 @@ def add_arguments(p):
     g.add_argument("--log-level", default="WARNING", help="children's log level")
     g.add_argument("--keep-logs", action="store_true", help="keep the children's stderr logs")
     g.add_argument("--no-foxglove", action="store_true", help="record without the derived Foxglove channels")
+    g.add_argument("--foxglove-hz", type=positive_rate, default=FOXGLOVE_HZ, metavar="HZ",
+                   help=f"the recorded swarm's Foxglove channels at this rate (default {FOXGLOVE_HZ:g}; "
+                        "every frame is recorded whatever this says; `isac-ota record --help`)")
     g.add_argument("--foxglove-live", nargs="?", type=int, const=8765, default=None, metavar="PORT",
                    help="serve the run live to Foxglove on ws://127.0.0.1:PORT (Foxglove WebSocket protocol; "
                         "PORT defaults to 8765)")
@@ -262,7 +266,7 @@ def run(args) -> int:
                    "--no-multicast", "--config", scen_path, "--id", "0", "--log-level", args.log_level,
                    "--linger", "60"]
             if not getattr(args, "no_foxglove", False):
-                rec += ["--foxglove"]
+                rec += ["--foxglove", "--foxglove-hz", repr(args.foxglove_hz)]
             if not args.connect:
                 rec += ["--listen", f"tcp/{LOOPBACK}:0"]
             children.append(Child("recorder", rec, tmp, "recorder/0"))
@@ -316,8 +320,16 @@ def run(args) -> int:
         last_progress = time.time()
         last_start = time.time()
         bar = progress_bar(K, em.clock, quiet=args.json)
+        t_turn, backlog = time.monotonic(), False
         while not col.complete():
-            for f in bus.drain(0.05, limit=DRAIN_LIMIT):
+            # one turn every TURN_S, taking what arrived meanwhile: no wake-up per frame (the launcher is
+            # off the period's path, its CPU is not: see TURN_S)
+            if not backlog:
+                time.sleep(max(0.0, t_turn + TURN_S - time.monotonic()))
+            t_turn = time.monotonic()
+            frames = bus.drain(0.0, limit=DRAIN_LIMIT)
+            backlog = bus.inbox.qsize() > 0   # more than a turn's worth waiting: the next turn at once
+            for f in frames:
                 if col.add(f):
                     last_progress = time.time()
             now = time.time()
@@ -415,6 +427,11 @@ def run(args) -> int:
 # Bus.drain's own bound (100000) let one turn decode for minutes first: the checks, and so every line after
 # "START sent", waited (issue 15).  No throughput cost: the next turn's get returns at once while frames wait.
 DRAIN_LIMIT = 500
+# the launcher's turn: it collects POSE_BATCH, SENSE and DIAG for the summary and the progress bar and checks
+# the roles, none of it urgent.  Woken by every frame (drain with a 50 ms timeout) it took ~5 turns a period,
+# 2.3 ms of CPU a period in the default real-time stack (N = 50, dt = 20 ms, 2 cores: CPU the roles on the
+# period's path wait for); one turn every 50 ms: see benchmarks/realtime_swarm_results.txt (session 12)
+TURN_S = 0.05
 
 
 def control_verdict(summary: dict, N: int, K: int, who: str) -> int:

@@ -621,3 +621,33 @@ def test_foxglove_json_bytes_parse_back_with_non_finite_as_null():
     assert json.loads(to_bytes(msg)) == {"period": 3, "state_error": None, "max": None,
                                          "uav": [{"id": 0, "x_m": 1.5}], "errors": [None, 0.25, None],
                                          "arr": [1.0, None], "s": 2.5, "obj": None}
+
+
+def test_foxglove_hz_thins_the_swarm_channels_only():
+    """``hz`` keeps the swarm's channels (scene, poses, references, metrics) for every (1 / (hz dt))-th
+    period and every other channel (the BS's DIAG) for every period; without it every period."""
+    from isac_ota.mcaplog import foxglove as fx
+    from isac_ota.protocol.frames import Diag, PoseBatch
+
+    def topics(hz):
+        d = fx.FoxgloveDeriver({"swarm": {"uavs": 2, "dt": 0.02}}, hz=hz)
+        seen: dict = {}
+        for k in range(12):
+            pb = PoseBatch("r", k, 0, "agent-0-1", 1, np.array([0, 1]), np.ones((2, 6)) * k, np.zeros((2, 6)), np.zeros((2, 3)))
+            for topic, m, _ in d.on_frame(pb, 10**6 * k) + d.on_frame(Diag("r", k, 0, "bs", 1, snr_db=20.0), 10**6 * k):
+                if topic == fx.TOPIC_SCENE:
+                    m = [int(e.metadata[0].value) for e in m.entities if e.id.startswith("uav")]
+                elif topic in (fx.TOPIC_METRICS, fx.TOPIC_BS):
+                    m = m["period"]
+                else:
+                    continue
+                seen.setdefault(topic, []).append(m)
+        return seen
+
+    thin, full = topics(10.0), topics(None)
+    assert thin[fx.TOPIC_METRICS] == [0, 5, 10] and full[fx.TOPIC_METRICS] == list(range(12))
+    assert [p for p in thin[fx.TOPIC_SCENE] if p] == [[0, 0], [5, 5], [10, 10]]
+    assert thin[fx.TOPIC_BS] == full[fx.TOPIC_BS] == list(range(12))
+    assert fx.FoxgloveDeriver({"swarm": {"dt": 0.02}}, hz=100.0).every == 1   # at most one a period
+    with pytest.raises(ValueError, match="hz"):
+        fx.FoxgloveDeriver({"swarm": {"dt": 0.02}}, hz=0.0)

@@ -252,3 +252,74 @@ def test_reader_reads_logs_whose_topic_is_the_whole_key(tmp_path):
     (m,), r = read_log(out)
     assert r.complete and m.topic == key and m.key == key and m.kind == Kind.LOG and m.frame == f
     assert [x.key for x in LogReader(out, topics=[key])] == [key]
+
+
+class _NoNetSession:
+    """What Recorder.start needs of a Zenoh session when nothing arrives through it."""
+
+    class _Ent:
+        def undeclare(self):
+            pass
+
+    def declare_subscriber(self, *a, **k):
+        return self._Ent()
+
+
+@pytest.mark.parametrize("batch_s", [0.0, 0.05])
+def test_recorder_writer_takes_frames_in_batches(tmp_path, batch_s):
+    """The writer thread sleeps ``batch_s`` once its queue is empty, so frames arriving one by one
+    (every 2.5 ms here, as a real-time run's ~15 a period) wake it a few times, not once each; every
+    frame is still recorded."""
+    from isac_ota.protocol.frames import Diag
+
+    rec = Recorder(_NoNetSession(), RUN, str(tmp_path / "b.mcap"), liveliness=False, batch_s=batch_s).start()
+    n = 40
+    for k in range(n):
+        f = Diag(RUN, k, 0, "bs", time.time_ns())
+        rec._q.put((keys.key_for(f), encode(f), time.time_ns()))
+        time.sleep(0.0025)
+    time.sleep(0.1)
+    rec.close()
+    assert rec.messages == n
+    if batch_s:
+        assert rec.wakeups <= 6, rec.wakeups
+    else:
+        assert rec.wakeups >= n // 2, rec.wakeups      # the unbatched writer: about one a frame
+    msgs, _ = read_log(str(tmp_path / "b.mcap"))
+    assert sorted(m.frame.period for m in msgs if m.frame is not None) == list(range(n))
+
+
+def test_skip_corrupt_keeps_later_messages_of_channels_the_bad_chunk_introduced(tmp_path):
+    """The writer puts a channel's record in the chunk of its first message; a corrupt chunk skipped
+    with ``skip_corrupt`` must not orphan that channel's messages in later chunks (a closed file's summary
+    repeats every channel, and the reader takes them from there)."""
+    from mcap.writer import CompressionType, Writer
+
+    from isac_ota.protocol.frames import Diag
+
+    path = tmp_path / "c.mcap"
+    with open(path, "wb") as fh:
+        w = Writer(fh, chunk_size=1 << 20, compression=CompressionType.NONE)
+        w.start()
+        sid = w.register_schema("isac_ota.v1.Diag", "protobuf", b"")
+        chans = {}
+        # three chunks of three messages; chunk 2 introduces p1, whose messages go on in chunk 3
+        for k, who in enumerate(["p0", "p0", "p0", "p1", "p1", "p1", "p1", "p2", "p1"]):
+            if who not in chans:
+                chans[who] = w.register_channel(f"/diag/{who}", "protobuf", sid)
+            w.add_message(chans[who], k + 1, encode(Diag("r", k, 0, who, k + 1)), k + 1)
+            if k % 3 == 2:
+                w._Writer__finalize_chunk()   # cut the chunk here (as the recorder's flush does)
+        w.finish()
+    msgs, r = read_log(path)
+    assert r.complete and len(msgs) == 9
+    chunks = sorted({m.offset for m in msgs})
+    assert len(chunks) == 3
+    data = bytearray(path.read_bytes())
+    data[chunks[1] + 60] ^= 0xFF
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    got, r2 = read_log(bad, skip_corrupt=True)
+    assert r2.corrupt_chunks == [chunks[1]] and r2.orphans == 0
+    assert sorted(m.frame.period for m in got) == sorted(m.frame.period for m in msgs if m.offset != chunks[1])
+    assert [m.topic for m in got] == ["/diag/p0"] * 3 + ["/diag/p1", "/diag/p2", "/diag/p1"]

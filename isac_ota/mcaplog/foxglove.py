@@ -119,11 +119,17 @@ class FoxgloveDeriver:
     """Frames in, Foxglove messages out: ``on_frame(frame, t_ns) -> [(topic, message, t_ns)]`` where
     message is a protobuf object (SCHEMAS) or a dict (the JSON topics)."""
 
-    def __init__(self, scenario_dict: dict | None = None, n_uavs: int | None = None, frame_id: str = FRAME_ID):
+    def __init__(self, scenario_dict: dict | None = None, n_uavs: int | None = None, frame_id: str = FRAME_ID,
+                 hz: float | None = None):
         self.frame_id = frame_id
         self.sc = scenario_dict or {}
         self.N = n_uavs or (self.sc.get("swarm", {}) or {}).get("uavs")
         self.dt = float((self.sc.get("swarm", {}) or {}).get("dt", 0.0) or 0.0)
+        if hz is not None and not (hz > 0 and math.isfinite(hz)):
+            raise ValueError(f"hz {hz!r}: a rate > 0 (or None: every period)")
+        # the swarm's channels (scene, poses, references, per-UAV metrics) for every ``every``-th period only:
+        # at ``hz`` instead of 1 / dt; the BS and sensing channels and the logs stay at every period
+        self.every = max(1, round(1.0 / (hz * self.dt))) if hz and self.dt > 0 else 1
         self.pb = _pb()
         self.open: dict[int, dict] = {}     # period -> uav -> (state, ref)
         self._templates: dict = {}          # uav -> its SceneUpdate entity's fixed part (_entity)
@@ -182,6 +188,8 @@ class FoxgloveDeriver:
 
         out = [] if self.started else self.start(t_ns)
         k = f.KIND
+        if k in (Kind.POSE, Kind.POSE_BATCH) and f.period % self.every:
+            return out
         if k == Kind.POSE:
             out += self._poses(f.period, [(f.uav, f.state, f.reference, f.control)], t_ns)
         elif k == Kind.POSE_BATCH:

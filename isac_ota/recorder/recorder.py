@@ -4,6 +4,8 @@
   ``FileDescriptorSet`` as its schema (one schema record per kind, named ``isac_ota.v1.<Msg>``),
   channel metadata ``kind``, ``protocol_version``, ``run``, ``prefix`` and ``uav`` / ``process`` /
   ``target`` where the key has one;
+* the writer thread takes the frames in batches (``batch_s``, 50 ms: it sleeps that long once the queue is
+  empty), so it wakes ~20 times a second instead of once a frame;
 * the message data is the frame's bytes exactly as received (so a replay republishes them
   bit-identically); ``log_time`` = receive time (ns, ``time.time_ns()`` in the Zenoh callback),
   ``publish_time`` = the frame's ``t_send_ns``, ``sequence`` = per-channel count;
@@ -23,6 +25,8 @@
 * ``foxglove=True`` also writes Foxglove-native channels derived from the frames (the swarm as a
   ``foxglove.SceneUpdate`` in the frame ``swarm``, ``foxglove.PosesInFrame``, LOG frames as
   ``foxglove.Log``, per-UAV error / BS SNR as JSON; see ``isac_ota/analysis/foxglove.py``); off by default;
+  ``foxglove_hz`` thins the swarm's channels to that rate (``isac-ota record`` and ``run``: 10 Hz, every
+  5th period at dt = 20 ms; the frames themselves are all recorded);
 * a CONTROL STOP frame on ``ctl/all`` or ``ctl/recorder`` (or ``ctl/<process id>``) requests a stop
   (after ``linger`` s, for late frames): ``wait()`` returns; the owner then calls ``close()``;
 * never overwrites: ``start()`` refuses an existing file (``FileExistsError``);
@@ -67,7 +71,8 @@ class Recorder:
     def __init__(self, session, run: str, path: str, scenario_dict: dict | None = None, *,
                  prefix: str = keys.DEFAULT_PREFIX, ident: str = "0", flush_interval: float = 0.5,
                  chunk_size: int = 1024 * 1024, compression: str = "lz4", linger: float = 0.2,
-                 liveliness: bool = True, foxglove: bool = False):
+                 liveliness: bool = True, foxglove: bool = False, foxglove_hz: float | None = None,
+                 batch_s: float = 0.05):
         self.session = session
         self.run = run
         self.path = str(path)
@@ -79,12 +84,15 @@ class Recorder:
         self.compression = _COMPRESSION[compression]
         self.linger = linger
         self.liveliness = liveliness
+        self.batch_s = batch_s
+        self.foxglove_hz = foxglove_hz
         self.root = keys.root(run, prefix)
         self.rejects = RejectCounter("recorder")
         self.counts: Counter = Counter()  # messages per topic
         self.messages = 0
         self.deletes = 0
         self.queue_max = 0
+        self.wakeups = 0    # the writer's waits on an empty queue (one a frame without batching)
         self.stop_requested = threading.Event()
         self._stop_reason = ""
         self._q: queue.SimpleQueue = queue.SimpleQueue()
@@ -120,7 +128,7 @@ class Recorder:
             self._write_config(self.scenario, source="argument")
         if self.foxglove:
             from isac_ota.mcaplog.foxglove import FoxgloveDeriver, FoxgloveWriter
-            self._fox = (FoxgloveDeriver(self.scenario), FoxgloveWriter(self._writer))
+            self._fox = (FoxgloveDeriver(self.scenario, hz=self.foxglove_hz), FoxgloveWriter(self._writer))
         self._file.flush()
         self._thread = threading.Thread(target=self._loop, name="recorder-writer", daemon=True)
         self._thread.start()
@@ -180,6 +188,8 @@ class Recorder:
             timeout = max(0.0, last_flush + self.flush_interval - now) if dirty else self.flush_interval
             if self._stop_at is not None:
                 timeout = min(timeout, max(0.0, self._stop_at - now))
+            if self._q.empty():
+                self.wakeups += 1   # a wait the next frame (or the timeout) ends: a thread switch
             try:
                 item = self._q.get(timeout=timeout)
             except queue.Empty:
@@ -198,6 +208,10 @@ class Recorder:
                     self.not_recorded += 1
                 except Exception:
                     log.exception("recording a frame on %s", item[0])
+                if self.batch_s > 0 and self._q.empty():
+                    # let the next frames gather: one wake-up per batch, not per frame (~15 a period, each a
+                    # thread switch and a GIL hand-off against the Zenoh threads, on cores the run shares)
+                    time.sleep(self.batch_s)
             now = time.monotonic()
             if dirty and now - last_flush >= self.flush_interval and self.write_error is None:
                 try:
@@ -317,7 +331,8 @@ class Recorder:
         w.add_metadata("recorder_stats", {
             "messages": str(self.messages), "channels": str(len(self._channels)),
             "rejects": str(self.rejects.total), "deletes_ignored": str(self.deletes),
-            "queue_max": str(self.queue_max), "started_ns": str(self._started_ns),
+            "queue_max": str(self.queue_max), "writer_wakeups": str(self.wakeups),
+            "started_ns": str(self._started_ns),
             "stopped_ns": str(time.time_ns()), "stop_reason": self._stop_reason or "closed",
             "counts_json": json.dumps(dict(self.counts), sort_keys=True),
             "not_recorded": str(self.not_recorded), "write_error": self.write_error or "",

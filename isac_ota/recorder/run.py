@@ -47,7 +47,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="leave out the Foxglove channels derived from the frames (scene, poses, logs, "
                              "per-UAV error; isac_ota/mcaplog/foxglove.py), as `isac-ota run --no-foxglove`")
     parser.add_argument("--foxglove", dest="foxglove", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--foxglove-hz", type=positive_rate, default=FOXGLOVE_HZ, metavar="HZ",
+                        help=f"the swarm's Foxglove channels (scene, poses, per-UAV error) at this rate, at most one "
+                             f"a period (default {FOXGLOVE_HZ:g}: a viewer's rate; deriving every period cost ~1.3 ms "
+                             "of CPU a period at N = 50, CPU a real-time run on 2 cores needs); the frames are all "
+                             "recorded whatever this says")
     parser.add_argument("--log-level", default="INFO", help="Python logging level")
+
+
+FOXGLOVE_HZ = 10.0
+
+
+def positive_rate(text: str) -> float:
+    import math
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: a rate in Hz") from None
+    if not (v > 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"{text!r}: a rate > 0 Hz")
+    return v
 
 
 def run(args) -> int:
@@ -78,7 +98,7 @@ def run(args) -> int:
         rec = Recorder(session, args.run, args.out, scenario, prefix=args.prefix, ident=args.ident,
                        flush_interval=args.flush_interval, chunk_size=args.chunk_size,
                        compression=args.compression, linger=args.linger,
-                       foxglove=getattr(args, "foxglove", False))
+                       foxglove=getattr(args, "foxglove", False), foxglove_hz=args.foxglove_hz)
         try:
             rec.start()
         except FileExistsError as exc:
