@@ -99,3 +99,30 @@ def test_cpu_samples_and_own_load_is_not_a_platform_stall(tmp_path):
     assert explained == [5] and unexplained == [15]          # the second is the run's own load
     assert attribute_misses([5, 15], t0, dt, events)[0] == [5, 15]   # stalls alone would excuse both
     assert RUN_BUSY < 1.0
+
+
+def test_cpu_sampler_rereads_in_place_and_keeps_a_gone_process_last_value(tmp_path):
+    """The sampler keeps each /proc/<pid>/stat open and re-reads it (pread): a busy child's CPU time
+    grows between samples; once the child is gone its column keeps the last value and its file is
+    closed; the lines are all in the file after close()."""
+    import subprocess
+    import sys
+
+    from isac_ota.runtime.platform_probe import CpuSampler, read_cpu
+
+    child = subprocess.Popen([sys.executable, "-c", "import time\nt=time.time()\nwhile time.time()-t<0.6: pass"])
+    path = tmp_path / "cpu.txt"
+    with open(path, "w") as fh:
+        s = CpuSampler({"busy": child.pid}, fh)
+        for _ in range(8):
+            s.sample()
+            time.sleep(0.1)
+        child.wait()
+        for _ in range(3):
+            s.sample()
+        assert s.fds == [None]          # the gone process's file is closed
+        s.close()
+    names, t, cpu = read_cpu(str(path))
+    assert names == ["busy"] and len(t) == 11
+    assert cpu[-1, 0] >= 0.2 and np.all(np.diff(cpu[:, 0]) >= 0)
+    assert cpu[-1, 0] == cpu[-2, 0] == cpu[-3, 0]

@@ -40,21 +40,56 @@ def proc_cpu_s(pid: int) -> float | None:
 
 class CpuSampler:
     """Writes ``<wall time s> <cpu s of process 1> ...`` lines (a gone process keeps its last value)
-    after a ``# name1 name2 ...`` header."""
+    after a ``# name1 name2 ...`` header.  Each process's stat file stays open and is re-read in place
+    (pread), and the lines go out once a second: opening 7 files and flushing a line 100 times a
+    second was most of the probe's CPU (0.45 s in 10 s, against 0.16 s for the sleep loop alone)."""
+
+    FLUSH_S = 1.0
 
     def __init__(self, pids: dict, out):
         self.names, self.pids = list(pids), [int(v) for v in pids.values()]
         self.last = [0.0] * len(self.pids)
         self.out = out
+        self.fds: list[int | None] = [self._open(p) for p in self.pids]
+        self._flushed = time.monotonic()
         out.write("# " + " ".join(self.names) + "\n")
+        out.flush()
+
+    @staticmethod
+    def _open(pid: int) -> int | None:
+        try:
+            return os.open(f"/proc/{pid}/stat", os.O_RDONLY)
+        except OSError:
+            return None
+
+    def _read(self, i: int) -> float | None:
+        fd = self.fds[i]
+        if fd is None:
+            return None
+        try:
+            fields = os.pread(fd, 4096, 0).rsplit(b")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / CLK_TCK   # fields 14, 15 of proc(5)
+        except (OSError, IndexError, ValueError):   # the process is gone (ESRCH): keep its last value
+            os.close(fd)
+            self.fds[i] = None
+            return None
 
     def sample(self) -> None:
         t = time.time()
-        for i, pid in enumerate(self.pids):
-            v = proc_cpu_s(pid)
+        for i in range(len(self.pids)):
+            v = self._read(i)
             if v is not None:
                 self.last[i] = v
         self.out.write(f"{t:.6f} " + " ".join(f"{v:.2f}" for v in self.last) + "\n")
+        if time.monotonic() - self._flushed >= self.FLUSH_S:
+            self.out.flush()
+            self._flushed = time.monotonic()
+
+    def close(self) -> None:
+        for fd in self.fds:
+            if fd is not None:
+                os.close(fd)
+        self.fds = [None] * len(self.fds)
         self.out.flush()
 
 
@@ -198,11 +233,14 @@ def main(argv=None) -> int:
         pids["probe"] = os.getpid()   # the probe is part of the run's load too
     fh = open(a.out, "w") if a.out else sys.stdout
     cfh = open(a.cpu_out, "w") if pids else None
+    sampler = CpuSampler(pids, cfh) if pids else None
     try:
-        probe(a.seconds, a.tick_ms / 1e3, a.late_ms, fh, CpuSampler(pids, cfh) if pids else None, a.cpu_ms / 1e3)
+        probe(a.seconds, a.tick_ms / 1e3, a.late_ms, fh, sampler, a.cpu_ms / 1e3)
     finally:
         if a.out:
             fh.close()
+        if sampler is not None:
+            sampler.close()
         if cfh is not None:
             cfh.close()
     return 0
