@@ -474,8 +474,15 @@ class ChannelEmulatorCore:
             self.finished.add(k)
         while self.low in self.finished:
             self.low += 1
-        if len(self.finished) > 256:   # forget old periods: the floor follows the run, not the largest seen
-            self.floor = max(self.floor, self.low - 128)
+        if len(self.finished) > 256:
+            # forget old periods: the floor follows the run, not the largest seen.  A period that never opened
+            # here (real time: its frames came after its downlink closed, `_stale`, or never came) is over
+            # once 128 later ones finished: the window's low end stayed at it before, and this set grew
+            # with the run (one pass over it every poll: ~6 % of the channel emulator's CPU at 3000 periods)
+            self.floor = max(self.floor, self.low - 128, max(self.finished) - 128)
+            self.low = max(self.low, self.floor)
+            while self.low in self.finished:
+                self.low += 1
             self.finished = {k for k in self.finished if k >= self.floor}
         return out
 

@@ -483,3 +483,25 @@ def test_cores_in_memory_equal_simulate(mode):
     poses = run_in_memory(sc)
     ref = simulate(sc, progress=False)
     assert np.array_equal(poses, ref.states)
+
+
+def test_air_window_moves_past_a_period_that_never_opened():
+    """Real time: a period nobody sent for (or whose frames all came stale) never finishes; the channel
+    emulator's window must move past it once 128 later periods finished, so its set of finished periods
+    stays bounded (it grew with the run, one pass over it every poll)."""
+    sc = small(**{"emulation.clock": "realtime", "swarm.periods": 600})
+    dt = sc.swarm.dt
+    air = ChannelEmulatorCore(sc, "r")
+    air.start(0.0, 0.0)
+    x, ref, tx, radar = _uplink_inputs(sc, 0)
+    sizes = []
+    for k in range(500):
+        if k == 7:
+            continue                       # period 7: no frame at all
+        t = k * dt + 1e-4
+        _feed_uplink(air, sc, k, x, ref, tx, radar, now=t)
+        air.poll(k * dt + 0.999 * dt)     # every deadline of period k has passed (no downlink: closed empty)
+        sizes.append(len(air.finished))
+    assert 7 not in air.periods
+    assert max(sizes) <= 257 and air.low > 400, (max(sizes), air.low)
+    assert air.on_frame(fr.Pose("r", 7, 0, "agent", 0, 0, x[0], ref.x[7][0]), 500 * dt) == []   # still over
