@@ -34,7 +34,7 @@ from isac_ota.constants import pin_blas_threads
 from isac_ota.runtime.role import endpoint_list
 from isac_ota.runtime.scenario_args import add_scenario_arguments, scenario_from_args
 from isac_ota.summary import RunSummary, link_counts, print_summary, sensing_error
-from isac_ota.recorder.run import FOXGLOVE_HZ, positive_rate
+from isac_ota.recorder.run import FOXGLOVE_HZ_REALTIME, positive_rate
 
 
 def add_arguments(p):
@@ -73,9 +73,10 @@ def add_arguments(p):
     g.add_argument("--log-level", default="WARNING", help="children's log level")
     g.add_argument("--keep-logs", action="store_true", help="keep the children's stderr logs")
     g.add_argument("--no-foxglove", action="store_true", help="record without the derived Foxglove channels")
-    g.add_argument("--foxglove-hz", type=positive_rate, default=FOXGLOVE_HZ, metavar="HZ",
-                   help=f"the recorded swarm's Foxglove channels at this rate (default {FOXGLOVE_HZ:g}; "
-                        "every frame is recorded whatever this says; `isac-ota record --help`)")
+    g.add_argument("--foxglove-hz", type=positive_rate, default=None, metavar="HZ",
+                   help=f"the recorded swarm's Foxglove channels at this rate (default: {FOXGLOVE_HZ_REALTIME:g} in "
+                        "real time, every period in lockstep; every frame is recorded whatever this says; "
+                        "`isac-ota record --help`)")
     g.add_argument("--foxglove-live", nargs="?", type=int, const=8765, default=None, metavar="PORT",
                    help="serve the run live to Foxglove on ws://127.0.0.1:PORT (Foxglove WebSocket protocol; "
                         "PORT defaults to 8765)")
@@ -266,7 +267,7 @@ def run(args) -> int:
                    "--no-multicast", "--config", scen_path, "--id", "0", "--log-level", args.log_level,
                    "--linger", "60"]
             if not getattr(args, "no_foxglove", False):
-                rec += ["--foxglove", "--foxglove-hz", repr(args.foxglove_hz)]
+                rec += ["--foxglove"] + ([] if args.foxglove_hz is None else ["--foxglove-hz", repr(args.foxglove_hz)])
             if not args.connect:
                 rec += ["--listen", f"tcp/{LOOPBACK}:0"]
             children.append(Child("recorder", rec, tmp, "recorder/0"))

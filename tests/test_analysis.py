@@ -651,3 +651,14 @@ def test_foxglove_hz_thins_the_swarm_channels_only():
     assert fx.FoxgloveDeriver({"swarm": {"dt": 0.02}}, hz=100.0).every == 1   # at most one a period
     with pytest.raises(ValueError, match="hz"):
         fx.FoxgloveDeriver({"swarm": {"dt": 0.02}}, hz=0.0)
+
+
+def test_recorder_foxglove_rate_default_by_clock():
+    """`isac-ota record` without --foxglove-hz: 10 Hz for a real-time scenario, every period in lockstep;
+    a given rate wins in both."""
+    from isac_ota.recorder.run import FOXGLOVE_HZ_REALTIME, foxglove_hz
+
+    rt, ls = {"emulation": {"clock": "realtime"}}, {"emulation": {"clock": "lockstep"}}
+    assert foxglove_hz(None, rt) == FOXGLOVE_HZ_REALTIME == 10.0
+    assert foxglove_hz(None, ls) is None and foxglove_hz(None, None) is None and foxglove_hz(None, {}) is None
+    assert foxglove_hz(2.0, ls) == foxglove_hz(2.0, rt) == 2.0

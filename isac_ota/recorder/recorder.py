@@ -25,8 +25,8 @@
 * ``foxglove=True`` also writes Foxglove-native channels derived from the frames (the swarm as a
   ``foxglove.SceneUpdate`` in the frame ``swarm``, ``foxglove.PosesInFrame``, LOG frames as
   ``foxglove.Log``, per-UAV error / BS SNR as JSON; see ``isac_ota/analysis/foxglove.py``); off by default;
-  ``foxglove_hz`` thins the swarm's channels to that rate (``isac-ota record`` and ``run``: 10 Hz, every
-  5th period at dt = 20 ms; the frames themselves are all recorded);
+  ``foxglove_hz`` thins the swarm's channels to that rate (``isac-ota record`` and ``run``: 10 Hz in a
+  real-time run, every 5th period at dt = 20 ms, every period in lockstep; the frames are all recorded);
 * a CONTROL STOP frame on ``ctl/all`` or ``ctl/recorder`` (or ``ctl/<process id>``) requests a stop
   (after ``linger`` s, for late frames): ``wait()`` returns; the owner then calls ``close()``;
 * never overwrites: ``start()`` refuses an existing file (``FileExistsError``);

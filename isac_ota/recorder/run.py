@@ -47,15 +47,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="leave out the Foxglove channels derived from the frames (scene, poses, logs, "
                              "per-UAV error; isac_ota/mcaplog/foxglove.py), as `isac-ota run --no-foxglove`")
     parser.add_argument("--foxglove", dest="foxglove", action="store_true", help=argparse.SUPPRESS)
-    parser.add_argument("--foxglove-hz", type=positive_rate, default=FOXGLOVE_HZ, metavar="HZ",
+    parser.add_argument("--foxglove-hz", type=positive_rate, default=None, metavar="HZ",
                         help=f"the swarm's Foxglove channels (scene, poses, per-UAV error) at this rate, at most one "
-                             f"a period (default {FOXGLOVE_HZ:g}: a viewer's rate; deriving every period cost ~1.3 ms "
-                             "of CPU a period at N = 50, CPU a real-time run on 2 cores needs); the frames are all "
-                             "recorded whatever this says")
+                             f"a period (default: {FOXGLOVE_HZ_REALTIME:g} for a real-time scenario, a viewer's rate: "
+                             "deriving every period cost ~1.3 ms of CPU a period at N = 50, CPU a real-time run on 2 "
+                             "cores needs; every period in lockstep); the frames are all recorded whatever this says")
     parser.add_argument("--log-level", default="INFO", help="Python logging level")
 
 
-FOXGLOVE_HZ = 10.0
+FOXGLOVE_HZ_REALTIME = 10.0
+
+
+def foxglove_hz(given: float | None, scenario) -> float | None:
+    """The swarm's Foxglove rate: ``given``, else FOXGLOVE_HZ_REALTIME for a real-time scenario (a dict, as the
+    launcher's scenario.json), else None (every period)."""
+    if given is not None:
+        return given
+    em = (scenario or {}).get("emulation") if isinstance(scenario, dict) else None
+    return FOXGLOVE_HZ_REALTIME if isinstance(em, dict) and em.get("clock") == "realtime" else None
 
 
 def positive_rate(text: str) -> float:
@@ -98,7 +107,7 @@ def run(args) -> int:
         rec = Recorder(session, args.run, args.out, scenario, prefix=args.prefix, ident=args.ident,
                        flush_interval=args.flush_interval, chunk_size=args.chunk_size,
                        compression=args.compression, linger=args.linger,
-                       foxglove=getattr(args, "foxglove", False), foxglove_hz=args.foxglove_hz)
+                       foxglove=getattr(args, "foxglove", False), foxglove_hz=foxglove_hz(args.foxglove_hz, scenario))
         try:
             rec.start()
         except FileExistsError as exc:
