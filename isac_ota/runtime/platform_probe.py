@@ -28,16 +28,6 @@ RUN_BUSY = 0.9   # the run's own CPU use at or above this share of the cores: a 
 CLK_TCK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
 
 
-def proc_cpu_s(pid: int) -> float | None:
-    """utime + stime of process ``pid`` (all its threads) in seconds, or None when it is gone."""
-    try:
-        with open(f"/proc/{pid}/stat", "rb") as fh:
-            fields = fh.read().rsplit(b")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / CLK_TCK   # fields 14, 15 of proc(5)
-    except (OSError, IndexError, ValueError):
-        return None
-
-
 class CpuSampler:
     """Writes ``<wall time s> <cpu s of process 1> ...`` lines (a gone process keeps its last value)
     after a ``# name1 name2 ...`` header.  Each process's stat file stays open and is re-read in place
