@@ -23,6 +23,7 @@ from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkIndex, DataEnd, Footer, Header,
                           Message, MessageIndex, Metadata, MetadataIndex, Schema, Statistics, SummaryOffset)
+from mcap.reader import SeekingReader
 from mcap.stream_reader import breakup_chunk
 
 from isac_ota.mcaplog.channels import key_of_topic
@@ -110,7 +111,7 @@ class LogReader:
                     return
                 raise LogError(f"{self.path}: not an MCAP file", 0)
             if self.skip_corrupt:
-                self._preload_channels(fh, size)
+                self._preload_channels(fh)
                 fh.seek(8)
             offset = self.good_offset = 8
             while True:
@@ -153,33 +154,19 @@ class LogReader:
                         self.error_offset = None
                     return
 
-    def _preload_channels(self, fh, size: int) -> None:
-        """The schemas and channels of a closed file's summary section, before the scan: the writer
-        puts a channel's record in the chunk of its first message, so a skipped corrupt chunk would
-        otherwise orphan every later message on the channels it introduced (the summary repeats them
-        all).  A file without a readable summary (cut short, damaged there) is scanned as before."""
-        foot = 1 + 8 + 8 + 8 + 4
-        if size < 8 + foot + 8:
-            return
+    def _preload_channels(self, fh) -> None:
+        """The schemas and channels of a closed file's summary section (mcap's own summary reader), before
+        the scan: the writer puts a channel's record in the chunk of its first message, so a skipped
+        corrupt chunk would otherwise orphan every later message on the channels it introduced (the
+        summary repeats them all).  A file without a readable summary (cut short, damaged there) is
+        scanned as before."""
         try:
-            fh.seek(size - 8 - foot)
-            tail = fh.read(foot + 8)
-            if tail[-8:] != MAGIC or tail[0] != Opcode.FOOTER:
+            fh.seek(0)
+            summary = SeekingReader(fh).get_summary()
+            if summary is None:
                 return
-            summary_start = struct.unpack_from("<Q", tail, 9)[0]
-            end = size - 8 - foot
-            if not 8 <= summary_start < end:
-                return
-            fh.seek(summary_start)
-            data = fh.read(end - summary_start)
-            pos = 0
-            while pos + 9 <= len(data):
-                opcode, length = struct.unpack_from("<BQ", data, pos)
-                body = data[pos + 9: pos + 9 + length]
-                pos += 9 + length
-                if opcode in (Opcode.SCHEMA, Opcode.CHANNEL) and len(body) == length:
-                    for rec in self._parse(opcode, body):
-                        self._handle(rec, summary_start)
+            for rec in [*summary.schemas.values(), *summary.channels.values()]:
+                self._handle(rec, 0)
         except Exception:   # a damaged summary: the scan finds what it can, as without one
             self.schemas.clear()
             self.channels.clear()
