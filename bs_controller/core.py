@@ -183,6 +183,9 @@ class BSCore:
             u = self._up_for(f.period, now)
             if u is not None:
                 u.csi = Channels(f.h_ul, f.h_dl, f.g, self.beta, self.alpha)
+                # the channels-only work now, while the uplink slots are still on their way (real time:
+                # CHANNEL_STATE comes ahead of BS_RX; off the BS_RX -> DL_TX path); the same numbers
+                self.bs.prepare_channels(u.csi, self.gamma)
                 return self._try_close(now)
         elif kind == Kind.BS_RX:
             u = self._up_for(f.period, now)

@@ -153,6 +153,10 @@ class DownlinkResult:
     dl_power_w_max: float = float("nan")   # max expected per-antenna power of the 3 slots, W (nan: ideal)
 
 
+def _c128(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.complex128)   # layout fixed, see channel_estimate
+
+
 @dataclass
 class BSController:
     """The ISAC-OTA BS: Algorithm 1 (W_R, W_S), MUSIC and Algorithm 2, period by period."""
@@ -164,6 +168,8 @@ class BSController:
     music: mu.UlaMusic = field(init=False)
     last_slots: np.ndarray | None = field(init=False, default=None)
     warm: DownlinkSolution | None = field(init=False, default=None)
+    # the latest prepare_channels: (csi, gamma, (H, C) of the uplink, the downlink's ChannelPrep or None)
+    _pre: tuple | None = field(init=False, default=None, repr=False)
 
     def __post_init__(self):
         sw, bs = self.scenario.swarm, self.scenario.bs
@@ -184,6 +190,40 @@ class BSController:
         bs, radar = self.scenario.bs, self.scenario.radar
         v_ul = np.sqrt(bs.p_bs) * np.conj(steering(radar.ul_beam_angle, bs.antennas_tx))
         return wire(np.outer(v_ul, self.radar_waveform(period)[:UL_SLOTS]))
+
+    def prepare_channels(self, csi: Channels, gamma: float = 1.0) -> None:
+        """The period's work that needs its channels only: the uplink combiner C of W_R (eq. (19)) and
+        the downlink problem's ``ChannelPrep`` (A, the QR of Hs^H).  A real-time BS calls it when the
+        period's CHANNEL_STATE arrives, ahead of the uplink slots, so that work is off the path between
+        BS_RX and DL_TX (issue 14 section 1); ``uplink_control`` and ``downlink`` use it for this same
+        ``csi`` object and compute it inline otherwise: the same numbers either way.  Channels the
+        downlink cannot use (H_dl zero) or a combiner that fails are left to the period to report, as
+        without the preparation."""
+        self._pre = None
+        try:
+            comb = self._combiner(csi, gamma)
+        except (ValueError, np.linalg.LinAlgError):
+            return
+        chan = None
+        if self.scenario.downlink.mode != "ideal":
+            from isac_ota.math import downlink as dl  # cvxpy is heavy: import on first use
+
+            try:
+                chan = dl.ChannelPrep(_c128(csi.H_dl), _c128(csi.G)).warm_up()
+            except (ValueError, np.linalg.LinAlgError):
+                chan = None
+        self._pre = (csi, gamma, comb, chan)
+
+    def _prepared(self, csi: Channels, gamma: float | None = None) -> tuple | None:
+        pre = self._pre
+        if pre is None or pre[0] is not csi or (gamma is not None and pre[1] != gamma):
+            return None
+        return pre
+
+    def _combiner(self, csi: Channels, gamma: float) -> tuple[np.ndarray, np.ndarray]:
+        H = gamma * csi.H_ul.astype(np.complex128)
+        psi_r = steering(csi.alpha, H.shape[0])
+        return H, ul.combiner(H, psi_r, self.scenario.sigma2, self.scenario.uplink.w_form)
 
     def uplink(self, csi: Channels, R_slots: np.ndarray, received: np.ndarray | None = None,
                gamma: float = 1.0) -> UplinkResult:
@@ -207,9 +247,8 @@ class BSController:
             lost = int(miss.sum())
             R[:, miss] = 0.0 if self.last_slots is None else self.last_slots[:, miss]
         self.last_slots = R
-        H = gamma * csi.H_ul.astype(np.complex128)
-        psi_r = steering(csi.alpha, H.shape[0])
-        C = ul.combiner(H, psi_r, self.scenario.sigma2, self.scenario.uplink.w_form)
+        pre = self._prepared(csi, gamma)
+        H, C = pre[2] if pre is not None else self._combiner(csi, gamma)
         u = ul.control_from_slots(C, self.Kbar, R)
         up = UplinkResult(u, float("nan"), None, lost, 1e3 * (time.perf_counter() - t0))
         up._sense_input = (H, R, got)
@@ -254,10 +293,12 @@ class BSController:
         from isac_ota.math import downlink as dl  # cvxpy is heavy: import on first use
 
         t0 = time.perf_counter()
-        c128 = lambda a: np.ascontiguousarray(a, dtype=np.complex128)  # noqa: E731 (layout fixed, see channel_estimate)
-        sol = dl.solve_downlink(u_slots, c128(csi.H_dl), c128(csi.G),
+        pre = self._prepared(csi)
+        chan = None if pre is None else pre[3]
+        H_dl, G = (chan.H, chan.G) if chan is not None else (_c128(csi.H_dl), _c128(csi.G))
+        sol = dl.solve_downlink(u_slots, H_dl, G,
                                 self.scenario.sigma2, self.scenario.gamma_snr, self.scenario.bs.p_bs,
-                                self.scenario.downlink, warm=self.warm, deadline=deadline)
+                                self.scenario.downlink, warm=self.warm, deadline=deadline, chan=chan)
         t1 = time.perf_counter()
         self.warm = sol
         zeta = sol.zeta(u_slots, s)

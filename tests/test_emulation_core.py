@@ -279,6 +279,8 @@ def test_bs_missing_slot_handled_and_counted():
     out = bs.start(0.0)
     assert [f.KIND for _, f in out] == [Kind.BS_RADAR_TX] * 6
     out = bs.on_frame(fr.ChannelState("r", k, 0, "air", 0, csi.H_ul, csi.H_dl, csi.G), 0.0)
+    # the channels-only work was done on arrival, before any uplink slot (off the BS_RX -> DL_TX path)
+    assert bs.bs._pre is not None and bs.bs._pre[0] is bs.up.csi
     for t in (0, 1, 3, 4, 5):
         out += bs.on_frame(fr.BsRx("r", k, t, "air", 0, R[:, t]), 0.0)
     assert not any(f.KIND == Kind.DL_TX for _, f in out)       # still waiting for slot 2

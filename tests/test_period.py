@@ -59,3 +59,42 @@ def test_a_failed_solve_is_returned_not_raised():
     bs, _, csi, R, gamma = _inputs(sc)
     p = bs_period(bs, 0, csi, R, None, gamma)
     assert p.down is None and isinstance(p.error, ValueError) and p.solver()[0] == "failed"
+
+
+def test_channels_prepared_ahead_give_the_same_period_bit_for_bit(monkeypatch):
+    """BSController.prepare_channels (what the real-time BS runs when CHANNEL_STATE arrives, before
+    BS_RX): the period computed from it equals the one computed inline, bit for bit, at paper scale
+    and with the SNR row active; and the prepared work is what the period uses (the combiner and the
+    channels-only downlink data are not computed again)."""
+    from isac_ota.math import downlink as dl
+    from isac_ota.math import uplink as ul
+    from isac_ota.math.downlink import problem
+
+    methods = set()
+    for kw in ({"swarm.uavs": 20, "bs.antennas_rx": 24, "bs.antennas_tx": 24},
+               {"downlink.gamma_snr_db": 40}, {"downlink.gamma_snr_db": 45}):   # snr-free, sca, p21-dual
+        sc = _sc(**kw)
+        bs, _, csi, R, gamma = _inputs(sc)
+        inline = bs_period(bs, 0, csi, R, None, gamma)
+        bs2 = ctl.BSController(sc, sc.swarm.uavs)
+        bs2.prepare_channels(csi, gamma)
+        with monkeypatch.context() as m:
+            def refuse(*a, **k):
+                raise AssertionError("computed again")
+            m.setattr(ul, "combiner", refuse)
+            m.setattr(problem.ChannelPrep, "__init__", refuse)
+            ahead = bs_period(bs2, 0, csi, R, None, gamma)
+        assert np.array_equal(ahead.up.u, inline.up.u)
+        assert np.array_equal(ahead.down.zeta, inline.down.zeta) and np.array_equal(ahead.down.scale, inline.down.scale)
+        assert ahead.solver() == inline.solver() and ahead.method() == inline.method()
+        methods.add(inline.method())
+        assert isinstance(bs2._pre[3], dl.ChannelPrep)
+    assert methods == {"snr-free", "sca", "p21-dual"}
+    # another period's channels: not used (computed inline, same result as a fresh controller)
+    sc = _sc()
+    bs, _, csi, R, gamma = _inputs(sc)
+    _, _, csi1, _, _ = _inputs(sc, k=1)
+    bs.prepare_channels(csi1, gamma)
+    p = bs_period(bs, 0, csi, R, None, gamma)
+    q = bs_period(ctl.BSController(sc, 3), 0, csi, R, None, gamma)
+    assert np.array_equal(p.down.zeta, q.down.zeta) and np.array_equal(p.up.u, q.up.u)

@@ -12,7 +12,7 @@ One method per module (cvxpy's solver interface is the model):
 |---|---|
 | ``result`` | ``DownlinkSolution``, ``Status``, ``Method`` (enums), ``SolveInfo``, ``WarmStart``, ``IPMInfo``, ``DownlinkInfeasible`` |
 | ``options`` | ``SolverOptions`` (frozen: the P2-1 dual, Anderson, slot relaxations, the clock) |
-| ``problem`` | the scaled problem (``_Data``, ``prepare``: the public entry tests use), rank-one G, the cap (``snr_cap``), objective / power / SNR rows, ``Run`` (one solve's state) |
+| ``problem`` | the scaled problem (``_Data``, ``prepare``: the public entry tests use; ``ChannelPrep``: its channels-only part, built ahead by a real-time BS), rank-one G, the cap (``snr_cap``), objective / power / SNR rows, ``Run`` (one solve's state) |
 | ``linalg`` | LAPACK handles, Hermitian PD inverse, 3 x 3 closed forms, the interior-point step |
 | ``ipm`` | the Mehrotra loops: on the simplex (``simplex_ipm``: ``free_ipm``, ``relax_ipm``), of the P2-1 duals (``p21_ipm``: ``nc_ipm``, ``slot_ipm``), of the P2-2 duals (``p22_ipm_loop``: ``_dual_ipm``, ``p22_ipm``) |
 | ``starts`` | feasible starts: generic initial point, steered SNR-free optimum, last period's point |
@@ -30,10 +30,10 @@ clock; at the deadline the best FEASIBLE point seen is returned with ``status = 
 Offline and lockstep solves never pass a deadline.
 """
 from isac_ota.math.downlink.options import SolverOptions
-from isac_ota.math.downlink.problem import p21_objective, snr_cap
+from isac_ota.math.downlink.problem import ChannelPrep, p21_objective, snr_cap
 from isac_ota.math.downlink.result import (DownlinkInfeasible, DownlinkSolution, IPMInfo, Method, SolveInfo, Status,
                                            WarmStart)
 from isac_ota.math.downlink.solve import solve_downlink
 
-__all__ = ["DownlinkSolution", "DownlinkInfeasible", "Status", "Method", "solve_downlink", "snr_cap",
+__all__ = ["ChannelPrep", "DownlinkSolution", "DownlinkInfeasible", "Status", "Method", "solve_downlink", "snr_cap",
            "p21_objective", "SolverOptions", "SolveInfo", "WarmStart", "IPMInfo"]

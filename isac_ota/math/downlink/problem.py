@@ -3,10 +3,12 @@ derivations", "Scaling"), the rank-one echo channel, the feasibility cap (``snr_
 ``DownlinkInfeasible`` before any solve) and the scaled problem's objective, power and SNR rows."""
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg as sla
 
 from isac_ota.math.downlink.options import SolverOptions
 from isac_ota.math.downlink.result import DownlinkInfeasible
@@ -32,6 +34,57 @@ class _Data:
     D: float
     gamma: float
     unorm2: np.ndarray    # (3,) ||us[t]||^2
+    chan: ChannelPrep     # what depends on the channels only (A, the QR of Hs^H)
+
+
+class ChannelPrep:
+    """The part of a period's downlink problem that depends on the channels (H_dl, G) only, not on the
+    control u: b and kappa of G (``rank_one``), h0 and Hs = H / h0, and on first use A = Hs^H Hs and the
+    QR of Hs^H (``null_qr``).  A real-time BS builds it when the period's CHANNEL_STATE arrives
+    (``warm_up``), before its uplink slots, so that work is off the path between BS_RX and DL_TX
+    (issue 14 section 1); ``prepare`` builds it inline otherwise.  The same operations on the same
+    arrays either way: the same numbers, bit for bit."""
+
+    def __init__(self, H_dl: np.ndarray, G: np.ndarray):
+        self.H, self.G = H_dl, G          # the arrays it was built from (``prepare`` checks identity)
+        H = np.asarray(H_dl, complex)
+        self.b, self.kappa = rank_one(np.asarray(G, complex))
+        h0 = float(np.sqrt(np.mean(np.abs(H) ** 2)))
+        if not h0 > 0:
+            raise ValueError("H_dl is zero")
+        self.h0, self.Hs = h0, H / h0
+
+    def warm_up(self) -> ChannelPrep:
+        """Compute the lazy parts now (A and the QR; not A's eigendecomposition, which only the full
+        duals and the time limit's points need)."""
+        self.A
+        self.null_qr
+        return self
+
+    @functools.cached_property
+    def A(self) -> np.ndarray:
+        return self.Hs.conj().T @ self.Hs
+
+    @functools.cached_property
+    def null_qr(self):
+        """(Vn, Hp) from the complete QR of Hs^H = Q [R1; 0] when Hs is well conditioned, N < Nt: Vn =
+        Q[:, N:] an orthonormal basis of Hs's null space, Hp = Q[:, :N] R1^-H = Hs^+.  None otherwise (the
+        callers then use A's eigendecomposition).  "Well conditioned": LAPACK's estimate of R1's reciprocal
+        1-norm condition number above 1e-6 (trcon, ~26 us), i.e. cond(Hs) below ~1e6, the scale of
+        ``SlotData._eig``'s eigenvalue cut at 1e-12 (cond_2 and cond_1 differ by at most a factor N; R1's
+        diagonal alone, without pivoting, does not bound it).  Measured (60 x 50, load ~4): 0.33 ms
+        against eigh's 0.87 ms."""
+        N, Nt = self.Hs.shape
+        if N >= Nt:
+            return None
+        Q, R = sla.qr(self.Hs.conj().T, mode="full", check_finite=False)
+        R1 = R[:N]
+        trcon = sla.get_lapack_funcs("trcon", (R1,))
+        rcond, info = trcon(R1, norm="1", uplo="U", diag="N")
+        if info != 0 or not rcond > 1e-6:
+            return None
+        Hp = sla.solve_triangular(R1, Q[:, :N].conj().T, lower=False, check_finite=False).conj().T
+        return Q[:, N:], Hp
 
 
 def rank_one(G: np.ndarray) -> tuple[np.ndarray, float]:
@@ -57,7 +110,9 @@ def rank_one(G: np.ndarray) -> tuple[np.ndarray, float]:
     return Vh[0].conj(), float(s[0] ** 2)
 
 
-def prepare(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg) -> _Data:
+def prepare(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, chan: ChannelPrep | None = None) -> _Data:
+    """The scaled problem of one period; ``chan``: its channels' ``ChannelPrep`` built ahead from these
+    same H_dl and G arrays (any other is ignored and built anew)."""
     u = np.asarray(u_slots, float)
     H = np.asarray(H_dl, complex)
     N, Nt = H.shape
@@ -66,10 +121,9 @@ def prepare(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg) -> _Data:
     if G.shape[1] != Nt:
         raise ValueError(f"G must have Nt={Nt} columns, got {G.shape}")
     Nr = G.shape[0]
-    b, kappa = rank_one(np.asarray(G, complex))
-    h0 = float(np.sqrt(np.mean(np.abs(H) ** 2)))
-    if not h0 > 0:
-        raise ValueError("H_dl is zero")
+    if chan is None or chan.H is not H_dl or chan.G is not G:
+        chan = ChannelPrep(H_dl, G)
+    b, kappa, h0 = chan.b, chan.kappa, chan.h0
     D = (Nr if cfg.snr_noise == "Nr" else N) * sigma2
     unorm = float(np.sum(u ** 2))
     u0raw = math.sqrt(unorm / (3 * N)) if unorm > 0 else 1.0
@@ -84,10 +138,10 @@ def prepare(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg) -> _Data:
         u0 = u0raw
         form = "slot" if cfg.power_form == "per-slot" else "rows"
         rho = 1.0 / u0raw ** 2 if form == "rows" else 1.0
-    return _Data(N=N, Nt=Nt, Hs=H / h0, us=us, b=b, kappa=kappa, q=D * gamma_snr / (kappa * p_bs),
+    return _Data(N=N, Nt=Nt, Hs=chan.Hs, us=us, b=b, kappa=kappa, q=D * gamma_snr / (kappa * p_bs),
                  nu=N * sigma2 / (h0 ** 2 * p_bs), rho=rho, form=form, taylor=cfg.taylor, h0=h0, u0=u0,
                  obj_scale=u0raw ** 2, slot_scale=st, p_bs=p_bs, D=D, gamma=gamma_snr,
-                 unorm2=np.sum(us ** 2, axis=1))
+                 unorm2=np.sum(us ** 2, axis=1), chan=chan)
 
 
 def _mu_bounds(us: np.ndarray) -> tuple[float, float]:
@@ -226,5 +280,5 @@ class Run:
 
     def gram(self, d: _Data) -> np.ndarray:
         if self.A is None:
-            self.A = d.Hs.conj().T @ d.Hs
+            self.A = d.chan.A
         return self.A

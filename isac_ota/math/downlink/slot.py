@@ -9,7 +9,6 @@ import math
 import time
 
 import numpy as np
-import scipy.linalg as sla
 
 from isac_ota.math.downlink.ipm import Budget
 from isac_ota.math.downlink.linalg import _dsyrk, _potrf, _potrs_c, _ztrsm, steer_candidates
@@ -92,8 +91,7 @@ class SlotData:
         self.Ub = self.cinv_t(us.T).T        # (3, N) orthonormal rows
         Gi = np.linalg.inv(M)
         self.Gi = 0.5 * (Gi + Gi.T)
-        Hs = d.Hs
-        self.A = Hs.conj().T @ Hs
+        self.A = d.chan.A                    # channels only: built ahead when the BS could (ChannelPrep)
         self.P = 3 * Nt
         self.E = np.concatenate([np.ones(self.P), -d.q * np.ones(3)])
         self.di = np.diag_indices(self.P)
@@ -142,25 +140,9 @@ class SlotData:
 
     @functools.cached_property
     def null_qr(self):
-        """(Vn, Hp) from the complete QR of Hs^H = Q [R1; 0] when Hs is well conditioned, N < Nt: Vn =
-        Q[:, N:] an orthonormal basis of Hs's null space, Hp = Q[:, :N] R1^-H = Hs^+.  None otherwise (the
-        callers then use A's eigendecomposition).  "Well conditioned": LAPACK's estimate of R1's reciprocal
-        1-norm condition number above 1e-6 (trcon, ~26 us), i.e. cond(Hs) below ~1e6, the scale of
-        ``_eig``'s eigenvalue cut at 1e-12 (cond_2 and cond_1 differ by at most a factor N; R1's diagonal
-        alone, without pivoting, does not bound it).  Measured (60 x 50, load ~4): 0.33 ms against eigh's
-        0.87 ms."""
-        d = self.d
-        N, Nt = d.N, d.Nt
-        if N >= Nt:
-            return None
-        Q, R = sla.qr(d.Hs.conj().T, mode="full", check_finite=False)
-        R1 = R[:N]
-        trcon = sla.get_lapack_funcs("trcon", (R1,))
-        rcond, info = trcon(R1, norm="1", uplo="U", diag="N")
-        if info != 0 or not rcond > 1e-6:
-            return None
-        Hp = sla.solve_triangular(R1, Q[:, :N].conj().T, lower=False, check_finite=False).conj().T
-        return Q[:, N:], Hp
+        """(Vn, Hp) of the QR of Hs^H, or None (``problem.ChannelPrep.null_qr``: channels only; a test
+        may set it to None for the eigendecomposition path)."""
+        return self.d.chan.null_qr
 
     # the (3 Nt)-sized data of the full duals, built on first use (a period the slot relaxations
     # certify never needs them)

@@ -11,8 +11,8 @@ from isac_ota.math.downlink import slot_p21, slot_p22, slot_relax
 from isac_ota.math.downlink.options import DEFAULT, SolverOptions
 from isac_ota.math.downlink.p21_dual import p21_attempt
 from isac_ota.math.downlink.p22_dual import _fast_free, _fast_p22, _fast_sca
-from isac_ota.math.downlink.problem import (Run, _check_cap, _Data, prepare, repair, _snr_terms, _with_objective,
-                                            p21_objective)
+from isac_ota.math.downlink.problem import (ChannelPrep, Run, _check_cap, _Data, prepare, repair, _snr_terms,
+                                            _with_objective, p21_objective)
 from isac_ota.math.downlink.reference_cvxpy import cvxpy_p22_rows, cvxpy_p22, cvxpy_sca
 from isac_ota.math.downlink.result import (WARM_KEYS, DownlinkSolution, Method, SolveInfo, Status, WarmStart)
 from isac_ota.math.downlink.slot import _SAFETY, ACCEPT, ITER_S, SlotData, _fits, _note_iter
@@ -20,7 +20,8 @@ from isac_ota.math.downlink.starts import initial_point, _sca_starts
 
 
 def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm: DownlinkSolution | None = None,
-                   deadline: float | None = None, options: SolverOptions = DEFAULT) -> DownlinkSolution:
+                   deadline: float | None = None, options: SolverOptions = DEFAULT,
+                   chan: ChannelPrep | None = None) -> DownlinkSolution:
     """Algorithm 2: SCA on P2-1 via the convex problems P2-2 (docs/model.md "The downlink solver:
     derivations").
 
@@ -37,10 +38,13 @@ def solve_downlink(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, warm: Downlin
     ``status = 'time-limit'`` (candidates: the P2-1 dual's feasible or steered points, the SNR-free
     optimum steered onto the target, last period's point, the generic initial point; the SCA's own
     iterates are feasible).  Feasibility never depends on the deadline, only optimality.
+
+    ``chan``: a ``ChannelPrep`` of these same H_dl and G arrays, built ahead (the real-time BS, when the
+    period's channel state arrived); the same result as without it.
     """
     clock = options.clock
     t_start = clock()
-    d = prepare(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg)
+    d = prepare(u_slots, H_dl, G, sigma2, gamma_snr, p_bs, cfg, chan)
     _check_cap(d, cfg, u_slots, G, sigma2)
     if not np.any(u_slots):
         return _sensing_only(d, G, gamma_snr, clock, t_start)
