@@ -164,7 +164,7 @@ class EmulationConfig:
     rt_ul_close: float = _f(0.45, lo=0.0, lo_open=True, hi=1.0, doc="realtime: the channel emulator closes the uplink at this fraction of dt")
     rt_bs_deadline: float = _f(0.55, lo=0.0, lo_open=True, hi=1.0, doc="realtime: the BS stops waiting for uplink slots at this fraction of dt")
     rt_dl_deadline: float = _f(0.85, lo=0.0, lo_open=True, hi=1.0, doc="realtime: DL_TX sent after this fraction of dt is a deadline miss")
-    rt_solve_margin: float = _f(0.10, lo=0.0, hi=1.0, doc="realtime: the downlink solver stops this fraction of dt before the DL_TX deadline and the BS sends its best feasible point (status 'time-limit'); lockstep runs are not limited")
+    rt_solve_margin: float = _f(0.20, lo=0.0, hi=1.0, doc="realtime: the downlink solver stops this fraction of dt before the DL_TX deadline (0.65 dt: the channel emulator and the agents' apply after it take ~0.3-0.4 dt on a busy host, so a later stop pushes the next period's uplink late) and the BS sends its best feasible point (status 'time-limit'); lockstep runs are not limited")
     rt_apply: float = _f(0.97, lo=0.0, lo_open=True, hi=1.0, doc="realtime: agents apply the control as soon as their downlink is complete, at the latest (or count it lost) at this fraction of dt")
     failsafe_s: float = _f(1.0, lo=0.0, lo_open=True, hi=3600.0, doc="agent failsafe: no control for this long -> vehicle.hold()")
     batch: bool = _f(True, doc="batched frames: one UPLINK_BATCH / POSE_BATCH per agent process and period, one UAV_RX_BATCH back, BS_RX_BATCH, DL_TX_BATCH and BS_RADAR_TX_BATCH (false: one frame per UAV and slot)")

@@ -13,7 +13,7 @@ RT = Scenario().with_overrides({"emulation.clock": "realtime"})
 
 def test_budget_at_the_defaults_is_the_documented_table():
     b = latency_budget(RT)   # docs/architecture.md, "Latency budget": dt = 20 ms
-    assert b == {"agent_to_air": 5.25, "air_to_bs": 2.0, "bs_solve": 4.0, "bs_to_air_to_agent": 2.4,
+    assert b == {"agent_to_air": 5.25, "air_to_bs": 2.0, "bs_solve": 2.0, "bs_to_air_to_agent": 2.4,
                  "round_trip": 15.65}
     assert latency_budget(RT.with_overrides({"swarm.dt": 0.1}))["round_trip"] == pytest.approx(78.25)
 

@@ -15,7 +15,7 @@ def test_events_in_order_at_the_configured_fractions():
                                                           s.dl_deadline(k), s.dl_close(k), s.apply(k), s.echo_end(k)]
     assert events == sorted(events) and events[0] == s.start(k) == 100.14
     assert s.ul_close(k) - s.start(k) == pytest.approx(0.45 * 0.02)
-    assert s.solver_stop(k) - s.start(k) == pytest.approx(0.75 * 0.02)
+    assert s.solver_stop(k) - s.start(k) == pytest.approx(0.65 * 0.02)
     assert s.apply(k) - s.start(k) == pytest.approx(0.97 * 0.02)
     assert s.echo_end(k) == pytest.approx(s.start(k + 1))
     assert s.period_at(s.start(k) + 1e-6) == k and s.period_at(s.start(k) - 1e-6) == k - 1
