@@ -168,7 +168,8 @@ class BSController:
     music: mu.UlaMusic = field(init=False)
     last_slots: np.ndarray | None = field(init=False, default=None)
     warm: DownlinkSolution | None = field(init=False, default=None)
-    # the latest prepare_channels: (csi, gamma, (H, C) of the uplink, the downlink's ChannelPrep or None)
+    # the latest prepare_channels: (csi, gamma, (H, C) of the uplink, the downlink's ChannelPrep or None,
+    # the ms each took)
     _pre: tuple | None = field(init=False, default=None, repr=False)
 
     def __post_init__(self):
@@ -200,10 +201,12 @@ class BSController:
         downlink cannot use (H_dl zero) or a combiner that fails are left to the period to report, as
         without the preparation."""
         self._pre = None
+        t0 = time.perf_counter()
         try:
             comb = self._combiner(csi, gamma)
         except (ValueError, np.linalg.LinAlgError):
             return
+        t1 = time.perf_counter()
         chan = None
         if self.scenario.downlink.mode != "ideal":
             from isac_ota.math import downlink as dl  # cvxpy is heavy: import on first use
@@ -212,7 +215,9 @@ class BSController:
                 chan = dl.ChannelPrep(_c128(csi.H_dl), _c128(csi.G)).warm_up()
             except (ValueError, np.linalg.LinAlgError):
                 chan = None
-        self._pre = (csi, gamma, comb, chan)
+        # the times go into the uplink's and the downlink's reported times: a DIAG times the work, done
+        # ahead or not (its t_period_ms is the wall time from the uplink to the DL_TX)
+        self._pre = (csi, gamma, comb, chan, 1e3 * (t1 - t0), 1e3 * (time.perf_counter() - t1))
 
     def _prepared(self, csi: Channels, gamma: float | None = None) -> tuple | None:
         pre = self._pre
@@ -250,7 +255,8 @@ class BSController:
         pre = self._prepared(csi, gamma)
         H, C = pre[2] if pre is not None else self._combiner(csi, gamma)
         u = ul.control_from_slots(C, self.Kbar, R)
-        up = UplinkResult(u, float("nan"), None, lost, 1e3 * (time.perf_counter() - t0))
+        ahead_ms = pre[4] if pre is not None else 0.0
+        up = UplinkResult(u, float("nan"), None, lost, 1e3 * (time.perf_counter() - t0) + ahead_ms)
         up._sense_input = (H, R, got)
         return up
 
@@ -302,7 +308,8 @@ class BSController:
         t1 = time.perf_counter()
         self.warm = sol
         zeta = sol.zeta(u_slots, s)
-        return DownlinkResult(wire(zeta), float(sol.a), np.asarray(sol.uav_scale, float), sol, 1e3 * (t1 - t0),
+        ahead_ms = pre[5] if pre is not None and chan is not None else 0.0
+        return DownlinkResult(wire(zeta), float(sol.a), np.asarray(sol.uav_scale, float), sol, 1e3 * (t1 - t0) + ahead_ms,
                               sol.dl_power_w_max(u_slots))
 
     def sense_downlink(self, echo: np.ndarray) -> mu.MusicResult | None:

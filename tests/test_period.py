@@ -87,6 +87,8 @@ def test_channels_prepared_ahead_give_the_same_period_bit_for_bit(monkeypatch):
         assert np.array_equal(ahead.up.u, inline.up.u)
         assert np.array_equal(ahead.down.zeta, inline.down.zeta) and np.array_equal(ahead.down.scale, inline.down.scale)
         assert ahead.solver() == inline.solver() and ahead.method() == inline.method()
+        # the work done ahead is in the reported times (a DIAG times the work, not where it ran)
+        assert ahead.up.t_control_ms >= bs2._pre[4] > 0 and ahead.down.t_solve_ms >= bs2._pre[5] > 0
         methods.add(inline.method())
         assert isinstance(bs2._pre[3], dl.ChannelPrep)
     assert methods == {"snr-free", "sca", "p21-dual"}
