@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -153,6 +153,16 @@ class DownlinkResult:
     dl_power_w_max: float = float("nan")   # max expected per-antenna power of the 3 slots, W (nan: ideal)
 
 
+class _Prepared(NamedTuple):
+    """What ``BSController.prepare_channels`` computed ahead for one channel state."""
+    csi: Channels
+    gamma: float
+    uplink: tuple[np.ndarray, np.ndarray]   # (H = gamma H_ul, the combiner C)
+    chan: Any                               # the downlink's ChannelPrep; None: ideal downlink, unusable H_dl
+    uplink_ms: float                        # what each took: counted in the period's reported times
+    chan_ms: float
+
+
 def _c128(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.complex128)   # layout fixed, see channel_estimate
 
@@ -168,9 +178,7 @@ class BSController:
     music: mu.UlaMusic = field(init=False)
     last_slots: np.ndarray | None = field(init=False, default=None)
     warm: DownlinkSolution | None = field(init=False, default=None)
-    # the latest prepare_channels: (csi, gamma, (H, C) of the uplink, the downlink's ChannelPrep or None,
-    # the ms each took)
-    _pre: tuple | None = field(init=False, default=None, repr=False)
+    _pre: _Prepared | None = field(init=False, default=None, repr=False)   # the latest prepare_channels
 
     def __post_init__(self):
         sw, bs = self.scenario.swarm, self.scenario.bs
@@ -217,11 +225,11 @@ class BSController:
                 chan = None
         # the times go into the uplink's and the downlink's reported times: a DIAG times the work, done
         # ahead or not (its t_period_ms is the wall time from the uplink to the DL_TX)
-        self._pre = (csi, gamma, comb, chan, 1e3 * (t1 - t0), 1e3 * (time.perf_counter() - t1))
+        self._pre = _Prepared(csi, gamma, comb, chan, 1e3 * (t1 - t0), 1e3 * (time.perf_counter() - t1))
 
-    def _prepared(self, csi: Channels, gamma: float | None = None) -> tuple | None:
+    def _prepared(self, csi: Channels, gamma: float | None = None) -> _Prepared | None:
         pre = self._pre
-        if pre is None or pre[0] is not csi or (gamma is not None and pre[1] != gamma):
+        if pre is None or pre.csi is not csi or (gamma is not None and pre.gamma != gamma):
             return None
         return pre
 
@@ -253,9 +261,9 @@ class BSController:
             R[:, miss] = 0.0 if self.last_slots is None else self.last_slots[:, miss]
         self.last_slots = R
         pre = self._prepared(csi, gamma)
-        H, C = pre[2] if pre is not None else self._combiner(csi, gamma)
+        H, C = pre.uplink if pre is not None else self._combiner(csi, gamma)
         u = ul.control_from_slots(C, self.Kbar, R)
-        ahead_ms = pre[4] if pre is not None else 0.0
+        ahead_ms = pre.uplink_ms if pre is not None else 0.0
         up = UplinkResult(u, float("nan"), None, lost, 1e3 * (time.perf_counter() - t0) + ahead_ms)
         up._sense_input = (H, R, got)
         return up
@@ -300,7 +308,7 @@ class BSController:
 
         t0 = time.perf_counter()
         pre = self._prepared(csi)
-        chan = None if pre is None else pre[3]
+        chan = None if pre is None else pre.chan
         H_dl, G = (chan.H, chan.G) if chan is not None else (_c128(csi.H_dl), _c128(csi.G))
         sol = dl.solve_downlink(u_slots, H_dl, G,
                                 self.scenario.sigma2, self.scenario.gamma_snr, self.scenario.bs.p_bs,
@@ -308,7 +316,7 @@ class BSController:
         t1 = time.perf_counter()
         self.warm = sol
         zeta = sol.zeta(u_slots, s)
-        ahead_ms = pre[5] if pre is not None and chan is not None else 0.0
+        ahead_ms = pre.chan_ms if pre is not None and chan is not None else 0.0
         return DownlinkResult(wire(zeta), float(sol.a), np.asarray(sol.uav_scale, float), sol, 1e3 * (t1 - t0) + ahead_ms,
                               sol.dl_power_w_max(u_slots))
 

@@ -63,8 +63,13 @@ def foxglove_hz(given: float | None, scenario) -> float | None:
     launcher's scenario.json), else None (every period)."""
     if given is not None:
         return given
-    em = (scenario or {}).get("emulation") if isinstance(scenario, dict) else None
+    em = _emulation(scenario)
     return FOXGLOVE_HZ_REALTIME if isinstance(em, dict) and em.get("clock") == "realtime" else None
+
+
+def _emulation(scenario):
+    """The scenario dict's emulation section (None without one)."""
+    return scenario.get("emulation") if isinstance(scenario, dict) else None
 
 
 def positive_rate(text: str) -> float:
@@ -98,8 +103,7 @@ def run(args) -> int:
 
     old = {s: signal.signal(s, _signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        em = (scenario or {}).get("emulation") if isinstance(scenario, dict) else None
-        session = zenoh.open(config_from_args(args, "recorder", em))
+        session = zenoh.open(config_from_args(args, "recorder", _emulation(scenario)))
     except Exception as exc:  # zenoh.ZError: bad endpoint, port in use
         print(f"isac-ota record: cannot open Zenoh session: {exc}", file=sys.stderr)
         return 2

@@ -272,13 +272,11 @@ def _with_objective(d: _Data, W, v, a):
 @dataclass
 class Run:
     """One solve's shared state on the row forms' path (was a string-keyed cache): the options, the
-    deadline (None: offline), whether a loop hit it, and A = Hs^H Hs computed once."""
+    deadline (None: offline), whether a loop hit it."""
     opts: SolverOptions
     deadline: float | None = None
     expired: bool = False
-    A: np.ndarray | None = None
 
     def gram(self, d: _Data) -> np.ndarray:
-        if self.A is None:
-            self.A = d.chan.A
-        return self.A
+        """A = Hs^H Hs, computed once per channel draw (``ChannelPrep.A``)."""
+        return d.chan.A
