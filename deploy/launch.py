@@ -357,6 +357,9 @@ def run(args) -> int:
         print(f"isac-ota run: {how}, stopping the processes", file=sys.stderr)
         rc = 143 if isinstance(exc, Terminated) else 130
         col = locals().get("col")
+        if col is not None:   # what arrived before the signal but after the last turn (TURN_S) counts too
+            for f in bus.drain(0.0, limit=DRAIN_LIMIT):
+                col.add(f)
     except RuntimeError as exc:
         print(f"isac-ota run: {exc}", file=sys.stderr)
         rc = 1
